@@ -1,0 +1,128 @@
+"""The paper's control laws for one segment and one tick, as pure JAX functions.
+
+Each function is the single source of truth for its equation; the composed
+controller (:mod:`segment._controller`), the NumPy baseline and the docs state
+the same formulas. All angles are radians, all times seconds, inputs are the
+paper's shifted duty units (``u = duty - 50``). Every function works on scalars
+for one segment; batch with ``jax.vmap``.
+
+Conventions that differ from the printed paper (see ``README.md``, "Errata"):
+
+* ``a1`` is stiffness and ``a2`` damping: ``x'' + a2 x' + a1 x = b u``.
+* The MIT rule is ``theta += gamma (x_m - x) x_m dt`` (the printed eq. 5 has the
+  sign reversed, which is positive feedback).
+* ``gamma`` is in SI, 1/(rad^2 s); see :func:`segment.gamma_from_paper`.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+
+from ._units import DUTY_CENTER, DUTY_MAX, DUTY_MIN, UC_LIMIT
+
+
+class ReferenceModelParams(NamedTuple):
+    """Reference model ``x_m'' = -a1m x_m - a2m x_m' + b_m u_c`` (eq. 6).
+
+    Attributes (scalars for one segment, ``(N,)`` when batched):
+        a1m_stiffness: a1m [1/s^2]; the paper uses 4000.
+        a2m_damping: a2m [1/s]; the paper uses 460.
+        bm_gain: b_m [rad/(s^2 duty unit)]; 80 (sine), 100 (steps), 117.74 (identified).
+        hold_s: start hold [s]; the acceleration is held at zero while
+            ``t < hold_s`` to match the plant's dead time (Sec. VI; 0.05 s).
+        uc_limit: bound on u_c [duty units]; 30 (Sec. IV).
+    """
+
+    a1m_stiffness: jnp.ndarray
+    a2m_damping: jnp.ndarray
+    bm_gain: jnp.ndarray
+    hold_s: jnp.ndarray
+    uc_limit: jnp.ndarray
+
+
+class ReferenceModelState(NamedTuple):
+    """Reference model state: angle ``x_m`` [rad] and rate ``v_m`` [rad/s]."""
+
+    x_m: jnp.ndarray
+    v_m: jnp.ndarray
+
+
+def saturate_uc(u_c, uc_limit):
+    """``clip(u_c, -uc_limit, uc_limit)``; a non-finite u_c becomes 0 (safe output)."""
+    u_c = jnp.where(jnp.isfinite(u_c), u_c, 0.0)
+    return jnp.clip(u_c, -uc_limit, uc_limit)
+
+
+def reference_model_step(params: ReferenceModelParams, state: ReferenceModelState, u_c, t, dt):
+    """One tick of the constant-acceleration reference model, eq. (6)-(8).
+
+    ``a = -a1m x_m - a2m v_m + b_m sat(u_c)`` (eq. 6), held at 0 while ``t < hold_s``;
+    ``x_m += v_m dt + a dt^2 / 2`` (eq. 7); ``v_m += a dt`` (eq. 8).
+
+    Args:
+        u_c: nominal input [duty units], saturated here to ``+/- uc_limit``.
+        t: time of this tick [s]; ``dt``: tick [s].
+    Returns:
+        The next :class:`ReferenceModelState`.
+    """
+    u_c = saturate_uc(u_c, params.uc_limit)
+    accel = (
+        -params.a1m_stiffness * state.x_m - params.a2m_damping * state.v_m + params.bm_gain * u_c
+    )
+    accel = jnp.where(t < params.hold_s, 0.0, accel)
+    x_next = state.x_m + state.v_m * dt + 0.5 * accel * dt * dt
+    v_next = state.v_m + accel * dt
+    return ReferenceModelState(x_next, v_next)
+
+
+def mit_rule_update(theta, x_measured, x_m, gamma, dt, theta_min, theta_max):
+    """MIT-rule adaptive gain, eq. (5) with the errata's sign.
+
+    ``theta(n) = clip(theta(n-1) + gamma (x_m(n) - x(n)) x_m(n) dt, theta_min, theta_max)``
+
+    Args:
+        theta: previous adaptive gain [-].
+        x_measured: measured plant angle x(n) [rad].
+        x_m: reference model angle x_m(n) [rad].
+        gamma: SI adaptation gain [1/(rad^2 s)] (``>= 0``).
+        dt: tick [s].
+        theta_min, theta_max: guard bounds [-]. Together with the non-finite guard
+            they keep theta finite whatever the sensor reports.
+    Returns:
+        The new theta. A non-finite measurement leaves theta unchanged.
+    """
+    increment = gamma * (x_m - x_measured) * x_m * dt
+    increment = jnp.where(jnp.isfinite(increment), increment, 0.0)
+    return jnp.clip(theta + increment, theta_min, theta_max)
+
+
+def mrac_duty(u_c, theta, duty_center=DUTY_CENTER, duty_min=DUTY_MIN, duty_max=DUTY_MAX):
+    """Duty command, eq. (4): ``u = clip(u_c theta + 50, 20, 80)`` [%].
+
+    A non-finite product falls back to ``duty_center`` (both valves at 50 %).
+    """
+    duty = u_c * theta + duty_center
+    duty = jnp.where(jnp.isfinite(duty), duty, duty_center)
+    return jnp.clip(duty, duty_min, duty_max)
+
+
+def inverse_dynamics_uc(params: ReferenceModelParams, x_desired, x_m, v_m, x_m_past, horizon_s):
+    """Inverse-dynamic feedforward, eq. (9)-(10) with a horizon of k ticks.
+
+    ``a_R = (x_d - 2 x_m(n) + x_m(n-k)) / (k dt)^2`` (eq. 9, the paper uses k = 10,
+    so ``k dt = 0.01 s``), then ``u_c = (a_R + a1m x_m + a2m v_m) / b_m`` (eq. 10),
+    saturated to ``+/- uc_limit``.
+
+    Args:
+        x_desired: desired angle x_d [rad].
+        x_m, v_m: reference model state at tick n [rad, rad/s].
+        x_m_past: x_m(n-k) [rad].
+        horizon_s: ``k dt`` [s].
+    Returns:
+        u_c [duty units].
+    """
+    accel_required = (x_desired - 2.0 * x_m + x_m_past) / (horizon_s * horizon_s)
+    u_c = (accel_required + params.a1m_stiffness * x_m + params.a2m_damping * v_m) / params.bm_gain
+    return saturate_uc(u_c, params.uc_limit)

@@ -1,0 +1,63 @@
+"""Argument checks at the API boundary: clear errors before anything is traced."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def as_float_array(name: str, value) -> np.ndarray:
+    """``value`` as a float64 NumPy array; raises ``ValueError`` if any entry is NaN/inf."""
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be numeric, got {value!r}") from exc
+    if not np.all(np.isfinite(arr)):
+        bad = int(np.size(arr) - np.count_nonzero(np.isfinite(arr)))
+        raise ValueError(f"{name} must be finite; {bad} entr{'y is' if bad == 1 else 'ies are'} NaN or inf")
+    return arr
+
+
+def check_positive(name: str, value) -> np.ndarray:
+    arr = as_float_array(name, value)
+    if np.any(arr <= 0):
+        raise ValueError(f"{name} must be > 0, got min {arr.min():g}")
+    return arr
+
+
+def check_nonnegative(name: str, value) -> np.ndarray:
+    arr = as_float_array(name, value)
+    if np.any(arr < 0):
+        raise ValueError(f"{name} must be >= 0, got min {arr.min():g}")
+    return arr
+
+
+def check_range(name: str, value, low: float, high: float) -> np.ndarray:
+    arr = as_float_array(name, value)
+    if np.any(arr < low) or np.any(arr > high):
+        raise ValueError(f"{name} must lie in [{low:g}, {high:g}], got [{arr.min():g}, {arr.max():g}]")
+    return arr
+
+
+def leading_size(tree) -> int:
+    """The common leading dimension of every leaf of a batched pytree.
+
+    Raises ``ValueError`` naming the field when the leaves disagree or are scalars.
+    """
+    sizes = {}
+    for path, leaf in _leaves_with_names(tree):
+        shape = np.shape(leaf)
+        if not shape:
+            raise ValueError(f"{path} is a scalar; batched inputs need a leading actuator axis")
+        sizes.setdefault(shape[0], path)
+    if len(sizes) > 1:
+        detail = ", ".join(f"{name} has {n}" for n, name in sizes.items())
+        raise ValueError(f"mismatched batch sizes: {detail}")
+    return next(iter(sizes))
+
+
+def _leaves_with_names(tree, prefix=""):
+    if hasattr(tree, "_fields"):
+        for field in tree._fields:
+            yield from _leaves_with_names(getattr(tree, field), f"{prefix}{field}.")
+    else:
+        yield prefix.rstrip("."), tree
