@@ -69,3 +69,31 @@ __all__ = [
     "steps",
     "trial_variation",
 ]
+
+from ._experiments import (  # noqa: E402
+    EXPERIMENTS,
+    PAPER_ACTUATORS,
+    PAPER_FREQS_HZ,
+    PAPER_GAMMAS,
+    PAPER_STEPS_DEG,
+    ExperimentResult,
+    knob_experiment,
+    sine_experiment,
+    step_experiment,
+    step_metrics,
+    theta_experiment,
+)
+
+__all__ += [
+    "EXPERIMENTS",
+    "PAPER_ACTUATORS",
+    "PAPER_FREQS_HZ",
+    "PAPER_GAMMAS",
+    "PAPER_STEPS_DEG",
+    "ExperimentResult",
+    "knob_experiment",
+    "sine_experiment",
+    "step_experiment",
+    "step_metrics",
+    "theta_experiment",
+]

@@ -86,12 +86,16 @@ def _tick(controller: SegmentController, switched: bool, ctrl_params, model, car
     return _Carry(ctrl, plant), (r, y, out.x_m, out.u_c, out.duty, out.theta)
 
 
+def noise_seeds(seed, n: int):
+    """The per-actuator sensor-noise seeds (uint32, ``(n,)``) a rollout with ``seed`` uses."""
+    return jax.random.bits(jax.random.key(seed), (n,), jnp.uint32)
+
+
 @functools.partial(jax.jit, static_argnames=("controller",))
 def _prepare(controller: SegmentController, ctrl_params, plant_params, seed):
     models = _plant.discretize(plant_params, ctrl_params.dt_s)
     n = ctrl_params.dt_s.shape[0]
-    noise_seeds = jax.random.bits(jax.random.key(seed), (n,), jnp.uint32)
-    return models, _Carry(controller.init(ctrl_params), _plant.init(models, noise_seeds))
+    return models, _Carry(controller.init(ctrl_params), _plant.init(models, noise_seeds(seed, n)))
 
 
 @functools.partial(jax.jit, static_argnames=("controller", "switched", "every", "blocks"), donate_argnums=(6,))

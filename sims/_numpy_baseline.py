@@ -1,0 +1,129 @@
+"""The closed loop in plain NumPy: the benchmark's baseline, and a parity check.
+
+Same equations as :mod:`segment` and :mod:`sims._plant` (inverse dynamics + MRAC,
+averaged PWM, dead time, asymmetry, bias, moment limit, drift, sensor noise),
+vectorized over actuators with NumPy and stepped tick by tick in Python, as one
+would write it without JAX. ``tests/test_sims.py`` checks it against
+:func:`sims.rollout` tick for tick.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.linalg
+
+from segment import DUTY_CENTER, DUTY_MAX, DUTY_MIN
+
+from ._plant import DELAY_LINE_LEN, MOMENT_KNEE
+
+_NOISE_SCALE = 1.0 / np.sqrt(6.0 + 1.0 / 12.0)
+
+
+def _hash32(x):
+    x = x ^ (x >> np.uint32(16))
+    x = x * np.uint32(0x7FEB352D)
+    x = x ^ (x >> np.uint32(15))
+    x = x * np.uint32(0x846CA68B)
+    return x ^ (x >> np.uint32(16))
+
+
+def _popcount24(word):
+    w = (word >> np.uint32(8)).astype(np.uint32)
+    return np.bitwise_count(w).astype(np.float32)
+
+
+def sensor_noise(seed, tick):
+    """NumPy twin of :func:`sims.sensor_noise` (bit-identical words)."""
+    with np.errstate(over="ignore"):
+        word = _hash32(seed + np.uint32(tick) * np.uint32(0x9E3779B9))
+    dither = ((word & np.uint32(0xFF)).astype(np.float32) + 0.5) / 256.0 - 0.5
+    return (_popcount24(word) - 12.0 + dither) * _NOISE_SCALE
+
+
+def knob_value(knots, knot_dt, limit, t):
+    """NumPy twin of :meth:`sims.Knob.value` for a shared scalar time."""
+    count = knots.shape[0]
+    pos = t / knot_dt
+    i = int(np.floor(pos))
+    s = pos - i
+    p0, p1, p2, p3 = (knots[min(max(j, 0), count - 1)] for j in (i - 1, i, i + 1, i + 2))
+    y = 0.5 * (2 * p1 + (p2 - p0) * s + (2 * p0 - 5 * p1 + 4 * p2 - p3) * s**2 + (3 * p1 - p0 - 3 * p2 + p3) * s**3)
+    return np.clip(y, -limit, limit)
+
+
+def discretize(a1, a2, b, dt):
+    """Per-actuator ZOH matrices with SciPy: ``phi (4, N)``, ``gam (2, N)``."""
+    phi = np.empty((4, a1.size))
+    gam = np.empty((2, a1.size))
+    for i in range(a1.size):
+        m = scipy.linalg.expm(np.array([[0.0, 1.0, 0.0], [-a1[i], -a2[i], b[i]], [0.0, 0.0, 0.0]]) * dt)
+        phi[:, i] = m[0, 0], m[0, 1], m[1, 0], m[1, 1]
+        gam[:, i] = m[0, 2], m[1, 2]
+    return phi, gam
+
+
+def simulate(ctrl, plant, knob, n_ticks: int, noise_seeds, horizon_ticks: int = 10, record_every: int = 25):
+    """Inverse dynamics + MRAC over ``n_ticks`` for all actuators at once.
+
+    Args:
+        ctrl, plant: :class:`segment.ControllerParams` / :class:`sims.PlantParams`
+            (any array type; converted to NumPy), batch ``(N,)``.
+        knob: a batched :class:`sims.Knob` (the reference x_d [rad]).
+        noise_seeds: uint32 ``(N,)`` sensor-noise seeds.
+    Returns:
+        dict of recorded ``x`` (measured), ``x_m``, ``theta``, ``duty``: ``(N, R)``.
+    """
+    c = {k: np.asarray(v, np.float64) for k, v in ctrl._asdict().items() if k != "model"}
+    m = {k: np.asarray(v, np.float64) for k, v in ctrl.model._asdict().items()}
+    p = {k: np.asarray(v, np.float64) for k, v in plant._asdict().items()}
+    knots, knot_dt, limit = np.asarray(knob.knots, np.float64), float(knob.knot_dt_s), np.asarray(knob.limit)
+    seeds = np.asarray(noise_seeds, np.uint32)
+    n = seeds.size
+    dt = float(c["dt_s"].reshape(-1)[0])
+    phi, gam = discretize(p["a1_stiffness"], p["a2_damping"], p["b_gain"], dt)
+    delay = np.clip(np.round(p["delay_s"] / dt), 0, DELAY_LINE_LEN - 1).astype(np.int64)
+    drift_alpha = -np.expm1(-dt / p["drift_tau_s"])
+    knee = MOMENT_KNEE * p["moment_limit"]
+    span = p["moment_limit"] - knee
+    cols = np.arange(n)
+
+    x_m = np.zeros(n)
+    v_m = np.zeros(n)
+    theta = c["theta_init"].copy()
+    history = np.zeros((horizon_ticks + 1, n))
+    x = np.zeros(n)
+    v = np.zeros(n)
+    drift = np.ones(n)
+    line = np.full((DELAY_LINE_LEN, n), DUTY_CENTER)
+    records = {k: [] for k in ("x", "x_m", "theta", "duty")}
+    horizon_s = horizon_ticks * dt
+    for tick in range(n_ticks):
+        t = tick * dt
+        x_d = knob_value(knots, knot_dt, limit, t)
+        y = x + p["noise_std_rad"] * sensor_noise(seeds, tick)
+        # eq. (9)-(10): inverse dynamics from x_m(n), v_m(n), x_m(n-k)
+        history[tick % (horizon_ticks + 1)] = x_m
+        x_past = history[(tick + 1) % (horizon_ticks + 1)]
+        accel_req = (x_d - 2.0 * x_m + x_past) / horizon_s**2
+        u_c = np.clip((accel_req + m["a1m_stiffness"] * x_m + m["a2m_damping"] * v_m) / m["bm_gain"],
+                      -m["uc_limit"], m["uc_limit"])
+        # eq. (5), errata sign, and eq. (4)
+        theta = np.clip(theta + c["gamma"] * (x_m - y) * x_m * dt, c["theta_min"], c["theta_max"])
+        duty = np.clip(u_c * theta + c["duty_center"], c["duty_min"], c["duty_max"])
+        if tick % record_every == 0:
+            for key, val in (("x", y), ("x_m", x_m), ("theta", theta), ("duty", duty)):
+                records[key].append(val.copy())
+        # eq. (6)-(8): reference model, held for hold_s
+        accel = np.where(t < m["hold_s"], 0.0, -m["a1m_stiffness"] * x_m - m["a2m_damping"] * v_m + m["bm_gain"] * u_c)
+        x_m, v_m = x_m + v_m * dt + 0.5 * accel * dt * dt, v_m + accel * dt
+        # plant: valve clamp, dead time, asymmetry + bias, moment limit, drift, ZOH core
+        line[tick % DELAY_LINE_LEN] = np.clip(duty, DUTY_MIN, DUTY_MAX)
+        u = line[(tick - delay) % DELAY_LINE_LEN, cols] - DUTY_CENTER
+        u = np.where(u >= 0.0, p["gain_pos"], p["gain_neg"]) * u + p["bias_duty"]
+        mag = np.abs(u)
+        z = np.maximum(mag - knee, 0.0) / span
+        moment = np.sign(u) * np.minimum(mag, knee + span * z / (1.0 + z))
+        drift = drift + (p["drift_gain"] - drift) * drift_alpha
+        force = drift * moment
+        x, v = phi[0] * x + phi[1] * v + gam[0] * force, phi[2] * x + phi[3] * v + gam[1] * force
+    return {k: np.stack(val, axis=1) for k, val in records.items()}

@@ -1,0 +1,72 @@
+"""``tentacle bench sim``: closed-loop throughput, JAX against plain NumPy, side by side.
+
+Both run the same loop (full plant with noise, dead time, asymmetry, bias, moment
+limit, drift, averaged PWM; inverse dynamics + MRAC; a knob reference) on the same
+population. JAX runs the whole ``duration_s``; NumPy, which steps tick by tick in
+Python, runs ``numpy_duration_s`` (throughput is per actuator-step, so the shorter
+horizon does not favour either side; the JSON says which horizon each used).
+"""
+
+from __future__ import annotations
+
+import resource
+import time
+
+import jax
+import numpy as np
+
+import segment
+import sims
+from sims import _numpy_baseline
+from sims._rollout import noise_seeds
+
+from ._compile import CompileCounter
+
+
+def _setup(n: int, duration_s: float, seed: int):
+    plants = sims.sample_population(n, seed=seed)
+    ctrl = segment.controller_params(gamma_paper=0.005, bm=np.full(n, 100.0))
+    ref = sims.knob(seed, duration_s, segment.deg_to_rad(30.0), n=n)
+    return plants, ctrl, ref
+
+
+def bench_sim(sizes=(1, 64, 1024, 8192), duration_s: float = 30.0, numpy_duration_s: float = 3.0,
+              repeats: int = 3, seed: int = 0, progress=None) -> dict:
+    """Measure JAX and NumPy actuator-steps per second for each population size.
+
+    ``compile_s`` is the tracing + lowering + XLA compile time of the first call,
+    from JAX's own compile events; the JAX rate is the median of ``repeats`` calls
+    after it. ``peak_rss_mb`` is the process's peak resident set after the row.
+    """
+    controller = segment.inverse_dynamics_mrac()
+    rows = []
+    for n in sizes:
+        plants, ctrl, ref = _setup(n, duration_s, seed)
+        with CompileCounter() as counter:
+            sims.rollout(controller, ctrl, plants, ref, duration_s, seed=seed)
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            trace = sims.rollout(controller, ctrl, plants, ref, duration_s, seed=seed)
+            times.append(time.perf_counter() - t0)
+        steps = n * trace.n_ticks
+        jax_rate = steps / float(np.median(times))
+        np_ticks = int(round(numpy_duration_s / trace.dt))
+        t0 = time.perf_counter()
+        _numpy_baseline.simulate(ctrl, plants, ref, np_ticks, np.asarray(noise_seeds(np.uint32(seed), n)))
+        np_rate = n * np_ticks / (time.perf_counter() - t0)
+        rows.append(dict(
+            n_actuators=int(n),
+            actuator_steps_per_s=jax_rate,
+            numpy_actuator_steps_per_s=np_rate,
+            ratio=jax_rate / np_rate,
+            compile_s=counter.seconds,
+            peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+            jax_median_s=float(np.median(times)),
+            jax_simulated_s=float(duration_s),
+            numpy_simulated_s=float(numpy_duration_s),
+            finite=bool(np.isfinite(trace.x).all()),
+        ))
+        if progress is not None:
+            progress(rows[-1])
+    return {"benchmark": "sim", "device": str(jax.devices()[0]), "repeats": int(repeats), "results": rows}

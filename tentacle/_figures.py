@@ -1,0 +1,131 @@
+"""PNG figures of the paper's experiments and of simulation runs (matplotlib, Agg)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from segment import rad_to_deg  # noqa: E402
+
+
+def _save(fig, path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return path
+
+
+def sine_figures(result, out_dir) -> list:
+    """Fig. 3 (RMS bars per actuator, frequency, gamma) and Fig. 2 (example trajectories)."""
+    p = result.parameters
+    rows = result.results
+    actuators, freqs, gammas = p["actuators"], p["freqs_hz"], p["gammas_paper"]
+    fig, axes = plt.subplots(1, len(actuators), figsize=(4.2 * len(actuators), 3.4), sharey=True, squeeze=False)
+    width = 0.8 / len(gammas)
+    for ax, name in zip(axes[0], actuators):
+        for k, g in enumerate(gammas):
+            sel = [r for r in rows if r["actuator"] == name and r["gamma_paper"] == g]
+            ax.bar(np.arange(len(freqs)) + (k - (len(gammas) - 1) / 2) * width, [r["rms_deg_mean"] for r in sel],
+                   width, yerr=[r["rms_deg_std"] for r in sel], label=f"gamma={g:g}", capsize=2)
+        ax.set_xticks(np.arange(len(freqs)), [f"{f:g} Hz" for f in freqs])
+        ax.set_title(f"actuator {name}")
+    axes[0, 0].set_ylabel("RMS(x - x_m) [deg]")
+    axes[0, -1].legend(fontsize=7)
+    paths = [_save(fig, Path(out_dir) / "sine_rms.png")]
+
+    trace, grid = result.traces["trace"], result.traces["grid"]
+    fig, axes = plt.subplots(len(freqs), 1, figsize=(8, 2.3 * len(freqs)), squeeze=False)
+    for ax, f in zip(axes[:, 0], freqs):
+        for g, style in ((0.0, ":"), (0.005, "-")):
+            idx = next((i for i, row in enumerate(grid) if row[0] == actuators[0] and row[1] == f and row[2] == g
+                        and row[3] == 0), None)
+            if idx is None:
+                continue
+            ax.plot(trace.t, rad_to_deg(trace.x[idx]), style, label=f"x, gamma={g:g}")
+            if g == 0.005:
+                ax.plot(trace.t, rad_to_deg(trace.x_m[idx]), "k--", lw=0.8, label="x_m")
+        ax.set_xlim(0, min(trace.t[-1], 4.0 / f))
+        ax.set_ylabel(f"{f:g} Hz [deg]")
+    axes[0, 0].legend(fontsize=7, loc="upper right")
+    axes[-1, 0].set_xlabel("t [s]")
+    paths.append(_save(fig, Path(out_dir) / "sine_trajectories.png"))
+    return paths
+
+
+def theta_figures(result, out_dir) -> list:
+    """Fig. 4: theta over time with the model and plant angles."""
+    trace = result.traces["trace"]
+    fig, (a0, a1) = plt.subplots(2, 1, figsize=(8, 4.5), sharex=True)
+    a0.plot(trace.t, rad_to_deg(trace.x[0]), label="x")
+    a0.plot(trace.t, rad_to_deg(trace.x_m[0]), "k--", lw=0.8, label="x_m")
+    a0.set_ylabel("angle [deg]")
+    a0.legend(fontsize=7)
+    a1.plot(trace.t, trace.theta[0])
+    a1.set_ylabel("theta [-]")
+    a1.set_xlabel("t [s]")
+    a1.set_xlim(0, min(trace.t[-1], 10.0))
+    return [_save(fig, Path(out_dir) / "theta.png")]
+
+
+def step_figures(result, out_dir) -> list:
+    """Fig. 5/6 (step responses, open loop vs MRAC) and Fig. 7 (steady-state theta)."""
+    trace, grid = result.traces["trace"], result.traces["grid"]
+    actuators, steps = result.parameters["actuators"], result.parameters["steps_deg"]
+    fig, axes = plt.subplots(len(actuators), len(steps), figsize=(2.4 * len(steps), 2.0 * len(actuators)),
+                             sharex=True, squeeze=False)
+    for i, row in enumerate(grid):
+        ax = axes[actuators.index(row[0]), steps.index(row[1])]
+        ax.plot(trace.t, rad_to_deg(trace.x[i]), lw=0.8, label=row[2])
+        if row[2] == "mrac":
+            ax.plot(trace.t, rad_to_deg(trace.x_m[i]), "k--", lw=0.6, label="x_m")
+            ax.axhline(row[1], color="gray", lw=0.5)
+        ax.set_title(f"act {row[0]}, {row[1]:+g} deg", fontsize=8)
+    axes[0, 0].legend(fontsize=6)
+    paths = [_save(fig, Path(out_dir) / "step_responses.png")]
+    fig, ax = plt.subplots(figsize=(6, 3))
+    for name in actuators:
+        sel = [r for r in result.results if r["actuator"] == name and r["controller"] == "mrac"]
+        ax.plot([r["step_deg"] for r in sel], [r["ss_theta"] for r in sel], "o-", label=f"actuator {name}")
+    ax.set_xlabel("step [deg]")
+    ax.set_ylabel("steady-state theta")
+    ax.legend(fontsize=7)
+    paths.append(_save(fig, Path(out_dir) / "step_theta.png"))
+    return paths
+
+
+def knob_figures(result, out_dir) -> list:
+    """Fig. 8/9: knob reference, model and plant for each gamma."""
+    trace = result.traces["trace"]
+    gammas = result.parameters["gammas_paper"]
+    fig, axes = plt.subplots(len(gammas), 1, figsize=(9, 2.3 * len(gammas)), sharex=True, squeeze=False)
+    for i, (ax, g) in enumerate(zip(axes[:, 0], gammas)):
+        ax.plot(trace.t, rad_to_deg(trace.reference[i]), color="gray", lw=0.8, label="x_d (knob)")
+        ax.plot(trace.t, rad_to_deg(trace.x_m[i]), "k--", lw=0.8, label="x_m")
+        ax.plot(trace.t, rad_to_deg(trace.x[i]), lw=0.9, label="x")
+        ax.set_ylabel(f"gamma={g:g} [deg]")
+    axes[0, 0].legend(fontsize=7, loc="upper right")
+    axes[-1, 0].set_xlabel("t [s]")
+    return [_save(fig, Path(out_dir) / "knob.png")]
+
+
+def sim_figure(trace, path, max_lines: int = 8) -> Path:
+    """Tracking of the first few actuators of a ``tentacle sim`` run, and every theta."""
+    fig, (a0, a1) = plt.subplots(2, 1, figsize=(9, 5), sharex=True)
+    for i in range(min(max_lines, trace.x.shape[0])):
+        a0.plot(trace.t, rad_to_deg(trace.x[i]), lw=0.7)
+    a0.plot(trace.t, rad_to_deg(trace.x_m[0]), "k--", lw=0.8, label="x_m (actuator 0)")
+    a0.set_ylabel("angle [deg]")
+    a0.legend(fontsize=7)
+    a1.plot(trace.t, trace.theta.T, lw=0.4)
+    a1.set_ylabel("theta [-]")
+    a1.set_xlabel("t [s]")
+    return _save(fig, path)
+
+
+FIGURES = {"sine": sine_figures, "theta": theta_figures, "step": step_figures, "knob": knob_figures}
