@@ -27,7 +27,8 @@ Per tick n, in this order (the same order as the firmware):
 from __future__ import annotations
 
 import functools
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax.numpy as jnp
 import numpy as np

@@ -20,7 +20,7 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from ._units import DUTY_CENTER, DUTY_MAX, DUTY_MIN, UC_LIMIT
+from ._units import DUTY_CENTER, DUTY_MAX, DUTY_MIN
 
 
 class ReferenceModelParams(NamedTuple):

@@ -68,6 +68,7 @@ __all__ = [
     "step",
     "steps",
     "trial_variation",
+    "valve_input",
 ]
 
 from ._experiments import (  # noqa: E402

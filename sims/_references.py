@@ -137,6 +137,9 @@ def steps(times_s, levels) -> Steps:
         raise ValueError(f"times_s and levels need the same leading length K, got {times.shape} and {levels.shape}")
     if np.any(np.diff(times, axis=0) < 0):
         raise ValueError("step times_s must be ascending")
+    # Times (K,) with levels (K, N): the batch axes trail, so align them explicitly.
+    times = times.reshape(times.shape + (1,) * max(0, levels.ndim - times.ndim))
+    levels = levels.reshape(levels.shape + (1,) * max(0, times.ndim - levels.ndim))
     times, levels = np.broadcast_arrays(times, levels)
     return Steps(jnp.asarray(times, jnp.float32), jnp.asarray(levels, jnp.float32))
 

@@ -17,14 +17,14 @@ compiled program (for a progress bar); the padding of the last chunk is masked o
 from __future__ import annotations
 
 import functools
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from segment import ControllerParams, ControllerState, SegmentController, SegmentObs
-from segment import RECORD_HZ_PAPER
+from segment import RECORD_HZ_PAPER, ControllerParams, ControllerState, SegmentController, SegmentObs
 from segment._validate import as_float_array, check_positive, leading_size
 
 from . import _plant

@@ -1,0 +1,334 @@
+"""Plants, populations, references and batched rollouts."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import segment
+import sims
+from sims import _numpy_baseline
+from sims._rollout import noise_seeds
+from tentacle._compile import CompileCounter
+
+
+def quiet(plants, **kw):
+    return plants._replace(noise_std_rad=jnp.zeros_like(plants.noise_std_rad), **kw)
+
+
+# --- plant --------------------------------------------------------------------------
+
+def test_plant_dc_gain_and_exact_discretization():
+    p = sims.plant_params(delay_s=0.0, noise_std_rad=0.0)
+    model = sims.discretize(p, 1e-3)
+    state = sims.plant_init(model, 1)
+    for tick in range(3000):
+        state = sims.plant_step(model, state, 65.0, tick)
+    assert float(state.x) == pytest.approx(117.74 * 15.0 / 4221.8, rel=2e-3)  # b u / a1, a1 is stiffness
+
+
+def test_dead_time_is_exact_in_ticks():
+    p = sims.plant_params(delay_s=0.037, noise_std_rad=0.0)
+    model = sims.discretize(p, 1e-3)
+    state = sims.plant_init(model, 1)
+    xs = []
+    for tick in range(60):
+        state = sims.plant_step(model, state, 80.0 if tick == 0 else 50.0, tick)
+        xs.append(float(state.x))
+    moved = np.nonzero(np.abs(xs) > 0)[0]
+    assert moved[0] == 37  # the input of tick 0 acts during tick 37
+
+
+def test_delay_line_per_actuator():
+    line = jnp.zeros((sims.DELAY_LINE_LEN, 3))
+    delays = jnp.array([0, 5, 127])
+    outs = []
+    for tick in range(200):
+        out, line = sims.delay(line, jnp.full(3, float(tick + 1)), delays, tick)
+        outs.append(np.asarray(out))
+    outs = np.array(outs)
+    ticks = np.arange(200)
+    for j, d in enumerate([0, 5, 127]):
+        expected = np.where(ticks >= d, ticks - d + 1, 0.0)
+        np.testing.assert_array_equal(outs[:, j], expected)
+
+
+def test_switched_pwm_has_the_averaged_mean_and_ripple():
+    dt, hz = 1e-3, 60.0
+    for duty in (20.0, 35.0, 50.0, 80.0):
+        ticks = np.arange(3000)  # 3 s = 180 whole PWM periods
+        u = np.asarray(sims.valve_input(jnp.full(3000, duty), ticks * dt, hz, dt, True))
+        assert u.mean() == pytest.approx(duty - 50.0, abs=1e-3)
+        assert u.min() >= -50.0 - 1e-4 and u.max() <= 50.0 + 1e-4
+        if duty not in (0.0, 100.0):
+            assert u.std() > 5.0  # the ripple is there
+    assert float(sims.valve_input(65.0, 0.0, hz, dt, False)) == 15.0
+
+
+def test_chamber_asymmetry_and_bias():
+    p = sims.plant_params(delay_s=0.0, noise_std_rad=0.0, gain_neg=0.5, bias_duty=0.0)
+    model = sims.discretize(p, 1e-3)
+    finals = []
+    for duty in (60.0, 40.0):
+        state = sims.plant_init(model, 1)
+        for tick in range(3000):
+            state = sims.plant_step(model, state, duty, tick)
+        finals.append(float(state.x))
+    assert finals[1] == pytest.approx(-0.5 * finals[0], rel=1e-3)
+    biased = sims.discretize(sims.plant_params(delay_s=0.0, bias_duty=-2.0), 1e-3)
+    state = sims.plant_init(biased, 1)
+    for tick in range(3000):
+        state = sims.plant_step(biased, state, 50.0, tick)
+    assert float(state.x) < -0.05  # not at rest at 50 % duty
+
+
+def test_soft_limit_is_linear_below_knee_and_bounded():
+    u = jnp.linspace(-200, 200, 4001)
+    out = np.asarray(sims.soft_limit(u, 30.0))
+    inside = np.abs(np.asarray(u)) <= 24.0
+    np.testing.assert_allclose(out[inside], np.asarray(u)[inside], rtol=0, atol=1e-5)
+    assert np.all(np.abs(out) < 30.0) and np.all(np.diff(out) >= -1e-6)
+    np.testing.assert_allclose(np.asarray(sims.soft_limit(-u, 30.0)), -out, atol=1e-6)  # odd
+    slope = jax.grad(lambda v: sims.soft_limit(v, 30.0))
+    assert float(slope(24.0 - 1e-3)) == pytest.approx(1.0) and float(slope(24.0 + 1e-3)) == pytest.approx(1.0, abs=1e-3)
+
+
+def test_sensor_noise_is_unit_variance_and_deterministic():
+    seeds = jnp.asarray(np.arange(4096, dtype=np.uint32))
+    n = np.asarray(jax.vmap(lambda k: sims.sensor_noise(seeds, k))(jnp.arange(100)))
+    assert abs(n.mean()) < 0.01 and n.std() == pytest.approx(1.0, abs=0.01)
+    np.testing.assert_array_equal(n[3], np.asarray(sims.sensor_noise(seeds, 3)))
+    np.testing.assert_allclose(n[7], _numpy_baseline.sensor_noise(np.arange(4096, dtype=np.uint32), 7), atol=1e-6)
+
+
+# --- populations --------------------------------------------------------------------
+
+def test_population_is_reproducible_and_heterogeneous():
+    a, b, c = sims.sample_population(256, seed=4), sims.sample_population(256, seed=4), sims.sample_population(256, 5)
+    for fa, fb, fc in zip(a, b, c):
+        np.testing.assert_array_equal(np.asarray(fa), np.asarray(fb))
+    assert not np.array_equal(np.asarray(a.a1_stiffness), np.asarray(c.a1_stiffness))
+    assert np.median(np.asarray(a.a1_stiffness)) == pytest.approx(sims.A1_IDENTIFIED, rel=0.05)
+    delays = np.asarray(a.delay_s)
+    assert delays.min() >= 0.02 and delays.max() <= 0.08 and np.ptp(delays) > 0.04
+    assert np.ptp(np.asarray(a.gain_neg) / np.asarray(a.gain_pos)) > 0.2
+
+
+def test_named_actuators_are_distinct_and_unknown_names_rejected():
+    named = sims.named_actuators(["1", "2", "3"])
+    assert len({float(v) for v in named.a1_stiffness}) == 3
+    assert float(named.gain_neg[2]) == pytest.approx(0.8)
+    with pytest.raises(ValueError, match="unknown actuator '4'"):
+        sims.named_actuators(["1", "4"])
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    (dict(a1_stiffness=-1.0), "a1_stiffness must be > 0"),
+    (dict(delay_s=0.5), "delay_s must lie in"),
+    (dict(noise_std_rad=float("nan")), "must be finite"),
+    (dict(stiffness=1.0), "unknown plant parameter"),
+])
+def test_plant_params_reject_bad_input(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        sims.plant_params(**kwargs)
+
+
+# --- references ---------------------------------------------------------------------
+
+def test_references_values():
+    t = jnp.array([0.0, 0.25, 1.0])
+    np.testing.assert_allclose(np.asarray(sims.sine(2.0, 1.0).value(t)), [0.0, 2.0, 0.0], atol=1e-5)
+    st = sims.steps([0.5, 1.0], [3.0, -1.0])
+    np.testing.assert_allclose(np.asarray(st.value(jnp.array([0.0, 0.5, 0.9, 1.0, 5.0]))), [0, 3, 3, -1, -1])
+    kn = sims.knob(1, 5.0, 0.5)
+    vals = np.asarray(kn.value(jnp.linspace(0, 5, 501)))
+    assert np.all(np.abs(vals) <= 0.5) and vals[0] == 0.0 and np.ptp(vals) > 0.2
+    np.testing.assert_allclose(np.asarray(kn.value(0.4 * 5)), float(kn.knots[5]), atol=1e-6)  # passes through knots
+    sm = sims.samples([1.0, 2.0, 3.0], 0.1)
+    np.testing.assert_allclose(np.asarray(sm.value(jnp.array([0.0, 0.1, 0.15, 9.0]))), [1, 2, 2, 3])
+
+
+def test_reference_rejects_nan_and_bad_shapes():
+    with pytest.raises(ValueError, match="finite"):
+        sims.samples([0.0, float("nan")], 1e-3)
+    with pytest.raises(ValueError, match="finite"):
+        sims.sine(float("nan"), 1.0)
+    with pytest.raises(ValueError, match="ascending"):
+        sims.steps([1.0, 0.5], [1.0, 2.0])
+    with pytest.raises(ValueError, match="freq_hz must be > 0"):
+        sims.sine(1.0, 0.0)
+
+
+# --- rollouts -----------------------------------------------------------------------
+
+def setup(n=4, gamma=0.005, seed=1, duration=2.0):
+    plants = sims.sample_population(n, seed=seed)
+    ctrl = segment.controller_params(gamma_paper=np.full(n, gamma), bm=100.0)
+    ref = sims.knob(seed, duration, segment.deg_to_rad(30.0), n=n)
+    return plants, ctrl, ref
+
+
+def single_run(ctrl_params, plant_params, x_desired, seeds):
+    """One actuator, all scalars: the per-segment laws scanned over ticks."""
+    controller = segment.inverse_dynamics_mrac()
+    model = sims.discretize(plant_params, ctrl_params.dt_s)
+
+    def body(carry, inputs):
+        c, p = carry
+        tick, x_d = inputs
+        y = sims.measure(model, p, tick)
+        out, c = controller.step(ctrl_params, c, segment.SegmentObs(x_d, y))
+        return (c, sims.plant_step(model, p, out.duty, tick)), (y, out.theta, out.duty)
+
+    init = (controller.init(ctrl_params), sims.plant_init(model, seeds))
+    ticks = jnp.arange(x_desired.shape[0], dtype=jnp.int32)
+    return jax.lax.scan(body, init, (ticks, x_desired))[1]
+
+
+def test_vmap_equals_python_loop_and_batched_rollout():
+    n, ticks = 3, 800
+    plants, ctrl, ref = setup(n, gamma=0.02)
+    x_d = ref.value(jnp.arange(ticks) * 1e-3)  # (T, n)
+    seeds = noise_seeds(jnp.uint32(7), n)
+    run = jax.jit(single_run)
+    looped = [run(jax.tree.map(lambda a: a[i], ctrl), jax.tree.map(lambda a: a[i], plants), x_d[:, i], seeds[i])
+              for i in range(n)]
+    vmapped = jax.vmap(single_run, in_axes=(0, 0, 1, 0))(ctrl, plants, x_d, seeds)
+    for k in range(3):
+        np.testing.assert_allclose(np.stack([np.asarray(r[k]) for r in looped]), np.asarray(vmapped[k]), rtol=2e-5, atol=1e-5)
+    trace = sims.rollout(segment.inverse_dynamics_mrac(), ctrl, plants, ref, ticks * 1e-3, seed=7, full_rate=True)
+    np.testing.assert_allclose(trace.x, np.asarray(vmapped[0]), atol=2e-5)
+    np.testing.assert_allclose(trace.theta, np.asarray(vmapped[1]), atol=2e-5)
+
+
+def test_jit_and_grad_are_finite_through_1000_ticks():
+    plants, ctrl, ref = setup(1, gamma=0.01)
+    one = jax.tree.map(lambda a: a[0], plants)
+    c1 = jax.tree.map(lambda a: a[0], ctrl)
+    x_d = ref.value(jnp.arange(1000) * 1e-3)[:, 0]
+
+    def loss(a1, a2, b, gamma):
+        p = one._replace(a1_stiffness=a1, a2_damping=a2, b_gain=b)
+        y, theta, duty = single_run(c1._replace(gamma=gamma), p, x_d, jnp.uint32(3))
+        return jnp.mean((y - x_d) ** 2)
+
+    args = (one.a1_stiffness, one.a2_damping, one.b_gain, c1.gamma)
+    value, grads = jax.jit(jax.value_and_grad(loss, argnums=(0, 1, 2, 3)))(*args)
+    assert np.isfinite(float(value))
+    assert all(np.isfinite(float(g)) for g in grads)
+    assert float(grads[2]) != 0.0
+
+
+def test_mrac_beats_no_adaptation_on_mismatched_plant_at_half_hertz():
+    plants = sims.named_actuators(["1", "1", "3", "3"])
+    ctrl = segment.controller_params(gamma_paper=np.array([0.0, 0.005, 0.0, 0.005]), bm=80.0)
+    trace = sims.rollout(segment.mrac(), ctrl, plants, sims.sine(20.0, 0.5), 20.0, seed=2)
+    rms = trace.rms_model_error
+    assert rms[1] < 0.7 * rms[0] and rms[3] < 0.8 * rms[2]
+
+
+def test_duty_never_leaves_valve_limits():
+    n = 6
+    plants = sims.sample_population(n, seed=9)
+    ctrl = segment.controller_params(gamma_paper=np.array([0.0, 0.02, 0.2, 1.0, 5.0, 0.02]), bm=117.74)
+    ref = sims.steps([0.0, 1.0, 2.0], np.tile(np.array([[1.5], [-1.5], [0.2]]), (1, n)))
+    trace = sims.rollout(segment.inverse_dynamics_mrac(), ctrl, plants, ref, 3.0, full_rate=True)
+    assert trace.duty.min() >= 20.0 and trace.duty.max() <= 80.0
+    assert trace.duty_saturated.max() > 0.1  # the limits were actually reached
+    assert np.all(np.isfinite(trace.theta))
+
+
+def test_theta_diverges_when_the_actuator_cannot_follow_a_high_bm():
+    weak = sims.plant_params(moment_limit=np.array([18.0, 18.0]), a1_stiffness=4221.8)
+    ctrl = segment.controller_params(gamma_paper=0.02, bm=np.array([117.74, 80.0]), theta_max=10.0)
+    trace = sims.rollout(segment.mrac(), ctrl, weak, sims.sine(30.0, 0.25), 30.0)
+    assert trace.theta_range[0, 1] >= 9.9  # ran to its guard bound
+    assert trace.theta_range[1, 1] < 5.0
+    assert np.all(np.isfinite(trace.theta))
+
+
+def test_runs_are_deterministic_for_a_seed():
+    plants, ctrl, ref = setup(4)
+    a = sims.rollout(segment.inverse_dynamics_mrac(), ctrl, plants, ref, 1.0, seed=3)
+    b = sims.rollout(segment.inverse_dynamics_mrac(), ctrl, plants, ref, 1.0, seed=3)
+    c = sims.rollout(segment.inverse_dynamics_mrac(), ctrl, plants, ref, 1.0, seed=4)
+    np.testing.assert_array_equal(a.x, b.x)
+    assert not np.array_equal(a.x, c.x)
+
+
+def test_chunked_run_equals_single_chunk():
+    plants, ctrl, ref = setup(3)
+    seen = []
+    a = sims.rollout(segment.inverse_dynamics_mrac(), ctrl, plants, ref, 2.0, chunk_s=0.3,
+                     progress=lambda d, t: seen.append(d))
+    b = sims.rollout(segment.inverse_dynamics_mrac(), ctrl, plants, ref, 2.0)
+    np.testing.assert_array_equal(a.x, b.x)
+    assert a.x.shape == (3, 80) and seen[-1] == pytest.approx(2.0) and len(seen) > 3
+
+
+def test_recording_is_decimated():
+    plants, ctrl, ref = setup(2)
+    trace = sims.rollout(segment.inverse_dynamics_mrac(), ctrl, plants, ref, 3.0)
+    assert trace.record_every == 25 and trace.x.shape == (2, 120)
+    np.testing.assert_allclose(np.diff(trace.t), 0.025)
+    full = sims.rollout(segment.inverse_dynamics_mrac(), ctrl, plants, ref, 0.5, full_rate=True)
+    assert full.x.shape == (2, 500)
+
+
+def test_inverse_dynamics_open_loop_equals_mrac_with_zero_gamma():
+    plants, _, ref = setup(2)
+    ctrl = segment.controller_params(gamma_paper=0.0, bm=100.0)
+    ctrl = jax.tree.map(lambda a: jnp.broadcast_to(a, (2,)), ctrl)
+    a = sims.rollout(segment.inverse_dynamics(), ctrl, plants, ref, 2.0)
+    b = sims.rollout(segment.inverse_dynamics_mrac(), ctrl, plants, ref, 2.0)
+    np.testing.assert_array_equal(a.x, b.x)
+    assert np.all(a.theta == 1.0)
+
+
+def test_no_recompilation_when_gamma_plant_or_amplitude_change():
+    plants, ctrl, ref = setup(8)
+    controller = segment.inverse_dynamics_mrac()
+    sims.rollout(controller, ctrl, plants, ref, 1.0)
+    # Build the changed inputs first: eager array arithmetic compiles small kernels of its own.
+    faster = ctrl._replace(gamma=ctrl.gamma * 3.0, model=ctrl.model._replace(bm_gain=ctrl.model.bm_gain * 0.8))
+    others = sims.sample_population(8, seed=99)
+    stiffer = plants._replace(a1_stiffness=plants.a1_stiffness * 1.1)
+    smaller = ref._replace(knots=ref.knots * 0.5, limit=ref.limit * 0.5)
+    with CompileCounter() as counter:
+        sims.rollout(controller, faster, plants, ref, 1.0)
+        sims.rollout(controller, ctrl, others, ref, 1.0)
+        sims.rollout(controller, ctrl, stiffer, ref, 1.0, seed=5)
+        sims.rollout(controller, ctrl, plants, smaller, 1.0)
+    assert counter.count == 0
+    with CompileCounter() as counter:
+        sims.rollout(controller, ctrl, plants, ref, 1.0, pwm="switched")  # a structural change does compile
+    assert counter.count > 0
+
+
+def test_numpy_baseline_matches_rollout():
+    plants, ctrl, ref = setup(6, gamma=0.01, duration=1.5)
+    trace = sims.rollout(segment.inverse_dynamics_mrac(), ctrl, plants, ref, 1.5, seed=5)
+    out = _numpy_baseline.simulate(ctrl, plants, ref, 1500, np.asarray(noise_seeds(jnp.uint32(5), 6)))
+    for key in ("x", "x_m", "theta", "duty"):
+        np.testing.assert_allclose(getattr(trace, key), out[key], atol=2e-3 if key == "duty" else 2e-4)
+
+
+def test_rollout_rejects_bad_input():
+    plants, ctrl, ref = setup(3)
+    ctrl_id = segment.inverse_dynamics_mrac()
+    with pytest.raises(ValueError, match="mismatched batch sizes"):
+        sims.rollout(ctrl_id, ctrl, sims.sample_population(4), ref, 1.0)
+    with pytest.raises(ValueError, match="mismatched batch sizes"):
+        sims.rollout(ctrl_id, ctrl, plants, sims.knob(0, 1.0, 0.5, n=5), 1.0)
+    with pytest.raises(ValueError, match="finite"):
+        sims.rollout(ctrl_id, ctrl, plants, ref._replace(knots=ref.knots.at[3, 1].set(jnp.nan)), 1.0)
+    with pytest.raises(ValueError, match="dt must be > 0"):
+        sims.rollout(ctrl_id, ctrl._replace(dt_s=jnp.zeros(3)), plants, ref, 1.0)
+    with pytest.raises(ValueError, match="gamma must be >= 0"):
+        sims.rollout(ctrl_id, ctrl._replace(gamma=-ctrl.gamma - 1), plants, ref, 1.0)
+    with pytest.raises(ValueError, match="duration_s must be > 0"):
+        sims.rollout(ctrl_id, ctrl, plants, ref, 0.0)
+    with pytest.raises(ValueError, match="pwm must be one of"):
+        sims.rollout(ctrl_id, ctrl, plants, ref, 1.0, pwm="bang")
+    with pytest.raises(ValueError, match="unknown reference type"):
+        sims.rollout(ctrl_id, ctrl, plants, np.zeros(3), 1.0)

@@ -1,0 +1,50 @@
+"""Zenoh key expressions of a tentacle deployment.
+
+    tentacle/<tentacle>/segment/<id>/setpoint    coordinator -> segment (inverse-dynamic setpoints)
+    tentacle/<tentacle>/segment/<id>/telemetry   segment -> coordinator (batched samples)
+    tentacle/<tentacle>/segment/<id>/alive       liveliness token of a running segment node
+"""
+
+from __future__ import annotations
+
+import re
+
+_NAME = re.compile(r"^[A-Za-z0-9_\-]+$")
+CHANNELS = ("setpoint", "telemetry", "alive")
+
+
+def _check_name(tentacle: str) -> str:
+    if not _NAME.match(str(tentacle)):
+        raise ValueError(f"tentacle name must match [A-Za-z0-9_-]+, got {tentacle!r}")
+    return str(tentacle)
+
+
+def _check_segment(segment_id) -> int:
+    if int(segment_id) != segment_id or not 0 <= int(segment_id) <= 0xFFFF:
+        raise ValueError(f"segment id must be an integer in 0..65535, got {segment_id!r}")
+    return int(segment_id)
+
+
+def segment_key(tentacle: str, segment_id: int, channel: str) -> str:
+    """The key of one segment's ``channel`` (``setpoint``, ``telemetry`` or ``alive``)."""
+    if channel not in CHANNELS:
+        raise ValueError(f"unknown channel {channel!r}; choose one of {CHANNELS}")
+    return f"tentacle/{_check_name(tentacle)}/segment/{_check_segment(segment_id)}/{channel}"
+
+
+def all_segments(tentacle: str, channel: str) -> str:
+    """The wildcard over every segment's ``channel``."""
+    if channel not in CHANNELS:
+        raise ValueError(f"unknown channel {channel!r}; choose one of {CHANNELS}")
+    return f"tentacle/{_check_name(tentacle)}/segment/*/{channel}"
+
+
+def parse_segment_key(key: str) -> tuple:
+    """``(tentacle, segment_id, channel)`` from a key; ``ValueError`` if it is not one of ours."""
+    parts = str(key).split("/")
+    if len(parts) != 5 or parts[0] != "tentacle" or parts[2] != "segment" or parts[4] not in CHANNELS:
+        raise ValueError(f"not a tentacle segment key: {key!r}")
+    try:
+        return _check_name(parts[1]), _check_segment(int(parts[3])), parts[4]
+    except ValueError as exc:
+        raise ValueError(f"not a tentacle segment key: {key!r} ({exc})") from None
