@@ -1,0 +1,111 @@
+"""End to end: the ``tentacle`` command the way a user runs it."""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+import rerun as rr
+
+EXPECTED_SINE_KEYS = {"actuator", "freq_hz", "gamma_paper", "rms_deg_mean", "rms_deg_std"}
+
+
+def run(*args, timeout=300):
+    env = dict(os.environ, JAX_PLATFORMS="cpu", RERUN_ANALYTICS="0")
+    return subprocess.run([sys.executable, "-m", "tentacle", *args], capture_output=True, text=True,
+                          timeout=timeout, env=env)
+
+
+def test_experiment_sine_full_grid_json(tmp_path):
+    proc = run("experiment", "sine", "--json", "--out", str(tmp_path))
+    assert proc.returncode == 0, proc.stderr
+    payload = json.loads(proc.stdout)
+    rows = payload["results"]
+    assert len(rows) == 3 * 3 * 4 and payload["parameters"]["runs"] == 108
+    assert EXPECTED_SINE_KEYS <= set(rows[0])
+    assert all(r["rms_deg_mean"] > 0 and r["rms_deg_std"] >= 0 for r in rows)
+    # the paper's headline: gamma = 0.005 improves on gamma = 0 at 0.5 Hz for every actuator
+    for name in "123":
+        by_gamma = {r["gamma_paper"]: r["rms_deg_mean"] for r in rows if r["actuator"] == name and r["freq_hz"] == 0.5}
+        assert by_gamma[0.005] < by_gamma[0.0]
+    for png in ("sine_rms.png", "sine_trajectories.png"):
+        assert (tmp_path / png).stat().st_size > 10_000
+
+
+def test_experiment_step_table_and_figures(tmp_path):
+    proc = run("experiment", "step", "--out", str(tmp_path), "--actuators", "1,3", "--duration", "4")
+    assert proc.returncode == 0, proc.stderr
+    assert "ss error [deg]" in proc.stdout and "mrac" in proc.stdout and "open_loop" in proc.stdout
+    assert (tmp_path / "step_responses.png").exists() and (tmp_path / "step_theta.png").exists()
+
+
+def test_experiment_step_json_mrac_removes_steady_state_error():
+    proc = run("experiment", "step", "--json", "--actuators", "1", "--duration", "6")
+    assert proc.returncode == 0, proc.stderr
+    rows = json.loads(proc.stdout)["results"]
+    assert {"ss_error_deg", "overshoot_pct", "settling_time_s", "ss_theta"} <= set(rows[0])
+    for step in (30.0, -30.0):
+        open_loop = next(r for r in rows if r["step_deg"] == step and r["controller"] == "open_loop")
+        mrac = next(r for r in rows if r["step_deg"] == step and r["controller"] == "mrac")
+        assert abs(mrac["ss_error_deg"]) < 0.5 * abs(open_loop["ss_error_deg"])
+
+
+@pytest.mark.parametrize("name", ["theta", "knob"])
+def test_experiment_theta_and_knob(name, tmp_path):
+    proc = run("experiment", name, "--json", "--duration", "8", "--out", str(tmp_path))
+    assert proc.returncode == 0, proc.stderr
+    rows = json.loads(proc.stdout)["results"]
+    assert rows and all(r["theta_max"] >= r["theta_min"] for r in rows)
+    assert any(p.suffix == ".png" for p in tmp_path.iterdir())
+
+
+def test_sim_main_job_writes_rrd_and_png(tmp_path):
+    proc = run("sim", "--n", "8", "--duration", "6", "--out", str(tmp_path))
+    assert proc.returncode == 0, proc.stderr
+    assert "RMS x-x_m [deg]" in proc.stdout and "theta min" in proc.stdout
+    assert "s simulated" in proc.stderr  # the progress bar
+    rrd, png = tmp_path / "sim.rrd", tmp_path / "sim.png"
+    assert png.stat().st_size > 10_000
+    verify = subprocess.run([os.path.join(os.path.dirname(sys.executable), "rerun"), "rrd", "verify", str(rrd)],
+                            capture_output=True, text=True, timeout=120)
+    assert verify.returncode == 0, verify.stderr
+    rows = {}
+    for chunk in rr.chunk.RrdReader(str(rrd)).stream():
+        if not chunk.is_static and str(chunk.entity_path).startswith("/actuators"):
+            rows[str(chunk.entity_path)] = rows.get(str(chunk.entity_path), 0) + chunk.num_rows
+    assert len(rows) == 8 * 5  # 8 actuators x (x, x_m, reference, theta, duty)
+    assert rows["/actuators/0/theta"] == 6 * 40  # 6 s at the 40 Hz recording rate
+
+
+def test_sim_json_summary(tmp_path):
+    proc = run("sim", "--n", "4", "--duration", "3", "--json", "--out", str(tmp_path))
+    assert proc.returncode == 0, proc.stderr
+    payload = json.loads(proc.stdout)
+    assert len(payload["actuators"]) == 4 and payload["parameters"]["controller"] == "inverse_dynamics_mrac"
+
+
+def test_bench_sim_json_keys():
+    proc = run("bench", "sim", "--json", "--sizes", "1,16", "--duration", "1", "--numpy-duration", "0.2",
+               "--repeats", "1")
+    assert proc.returncode == 0, proc.stderr
+    rows = json.loads(proc.stdout)["results"]
+    keys = {"n_actuators", "actuator_steps_per_s", "numpy_actuator_steps_per_s", "ratio", "compile_s", "peak_rss_mb"}
+    assert [r["n_actuators"] for r in rows] == [1, 16]
+    assert all(keys <= set(r) and r["actuator_steps_per_s"] > 0 and r["finite"] for r in rows)
+
+
+@pytest.mark.parametrize("args, message", [
+    (("experiment", "sine", "--actuators", "1,4"), "unknown actuator '4'"),
+    (("experiment", "theta", "--actuators", "1,2"), "takes one actuator"),
+    (("experiment", "sine", "--duration", "-1"), "duration_s must be > 0"),
+    (("sim", "--n", "0"), "population size must be a positive integer"),
+    (("sim", "--gamma", "-0.1"), "gamma_paper must be >= 0"),
+    (("sim", "--duration", "nan"), "must be finite"),
+    (("bench", "sim", "--sizes", "0"), "--sizes must be positive"),
+])
+def test_cli_rejects_bad_input_with_a_clear_error(args, message):
+    proc = run(*args)
+    assert proc.returncode == 2
+    assert message in proc.stderr
+    assert "Traceback" not in proc.stderr
