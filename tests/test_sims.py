@@ -105,7 +105,7 @@ def test_sensor_noise_is_unit_variance_and_deterministic():
 
 def test_population_is_reproducible_and_heterogeneous():
     a, b, c = sims.sample_population(256, seed=4), sims.sample_population(256, seed=4), sims.sample_population(256, 5)
-    for fa, fb, fc in zip(a, b, c):
+    for fa, fb in zip(a, b):
         np.testing.assert_array_equal(np.asarray(fa), np.asarray(fb))
     assert not np.array_equal(np.asarray(a.a1_stiffness), np.asarray(c.a1_stiffness))
     assert np.median(np.asarray(a.a1_stiffness)) == pytest.approx(sims.A1_IDENTIFIED, rel=0.05)
@@ -191,11 +191,14 @@ def test_vmap_equals_python_loop_and_batched_rollout():
     x_d = ref.value(jnp.arange(ticks) * 1e-3)  # (T, n)
     seeds = noise_seeds(jnp.uint32(7), n)
     run = jax.jit(single_run)
-    looped = [run(jax.tree.map(lambda a: a[i], ctrl), jax.tree.map(lambda a: a[i], plants), x_d[:, i], seeds[i])
-              for i in range(n)]
+    def take(tree, i):
+        return jax.tree.map(lambda a: a[i], tree)
+
+    looped = [run(take(ctrl, i), take(plants, i), x_d[:, i], seeds[i]) for i in range(n)]
     vmapped = jax.vmap(single_run, in_axes=(0, 0, 1, 0))(ctrl, plants, x_d, seeds)
     for k in range(3):
-        np.testing.assert_allclose(np.stack([np.asarray(r[k]) for r in looped]), np.asarray(vmapped[k]), rtol=2e-5, atol=1e-5)
+        stacked = np.stack([np.asarray(r[k]) for r in looped])
+        np.testing.assert_allclose(stacked, np.asarray(vmapped[k]), rtol=2e-5, atol=1e-5)
     trace = sims.rollout(segment.inverse_dynamics_mrac(), ctrl, plants, ref, ticks * 1e-3, seed=7, full_rate=True)
     np.testing.assert_allclose(trace.x, np.asarray(vmapped[0]), atol=2e-5)
     np.testing.assert_allclose(trace.theta, np.asarray(vmapped[1]), atol=2e-5)
