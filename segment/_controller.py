@@ -30,6 +30,7 @@ import functools
 from collections.abc import Callable
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
@@ -127,7 +128,9 @@ class SegmentController(NamedTuple):
 
 def _make_init(history_len: int):
     def init(params: ControllerParams) -> ControllerState:
-        theta = jnp.asarray(params.theta_init, jnp.float32)
+        # The state has the batch shape of all parameters together (scalars are shared).
+        batch = jnp.broadcast_shapes(*(jnp.shape(leaf) for leaf in jax.tree.leaves(params)))
+        theta = jnp.broadcast_to(jnp.asarray(params.theta_init, jnp.float32), batch)
         zero = jnp.zeros_like(theta)
         return ControllerState(
             model=ReferenceModelState(zero, zero),
@@ -233,7 +236,8 @@ def controller_params(
 
     Give the adaptation gain either as ``gamma_paper`` (the paper's 0.005 ... 0.02,
     1/(deg^2 s)) or as ``gamma_si`` (1/(rad^2 s)); the default is 0 (no adaptation).
-    Arrays broadcast against each other to one batch shape.
+    Each field keeps its own shape: a scalar is shared by every segment of a batch,
+    an array ``(N,)`` sets one value per segment; the shapes must broadcast together.
 
     Raises:
         ValueError: NaN/inf, ``dt <= 0``, ``gamma < 0``, non-positive model
@@ -264,11 +268,15 @@ def controller_params(
         raise ValueError("theta bounds must satisfy theta_min <= theta_init <= theta_max")
     if np.any(fields["duty_min"] >= fields["duty_center"]) or np.any(fields["duty_center"] >= fields["duty_max"]):
         raise ValueError("duty bounds must satisfy duty_min < duty_center < duty_max")
-    shape = np.broadcast_shapes(*(np.shape(a) for a in fields.values()))
-    f = {k: np.broadcast_to(a, shape) for k, a in fields.items()}
+    try:
+        np.broadcast_shapes(*(np.shape(a) for a in fields.values()))
+    except ValueError:
+        shapes = {k: np.shape(a) for k, a in fields.items() if np.ndim(a)}
+        raise ValueError(f"controller parameters do not broadcast together: {shapes}") from None
 
     def f32(key):
-        return jnp.asarray(f[key], jnp.float32)
+        # Scalars stay scalars: a setting shared by the whole batch costs nothing per tick.
+        return jnp.asarray(fields[key], jnp.float32)
 
     return ControllerParams(
         model=ReferenceModelParams(f32("a1m"), f32("a2m"), f32("bm"), f32("hold_s"), f32("uc_limit")),

@@ -1,5 +1,6 @@
 """What stands in for hardware: plants, populations, references, rollouts, experiments."""
 
+from ._devices import configure_host_devices
 from ._plant import (
     DELAY_LINE_LEN,
     MAX_DELAY_TICKS,
@@ -50,6 +51,7 @@ __all__ = [
     "Steps",
     "Trace",
     "batch_reference",
+    "configure_host_devices",
     "delay",
     "discretize",
     "knob",

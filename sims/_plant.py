@@ -189,7 +189,7 @@ def soft_limit(u, limit):
     knee = MOMENT_KNEE * limit
     span = limit - knee
     mag = jnp.abs(u)
-    z = jnp.maximum(mag - knee, 0.0) / span
+    z = jnp.maximum(mag - knee, 0.0) * (1.0 / span)
     return jnp.sign(u) * jnp.minimum(mag, knee + span * z / (1.0 + z))
 
 

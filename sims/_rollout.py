@@ -23,6 +23,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh
+from jax.sharding import PartitionSpec as P
 
 from segment import RECORD_HZ_PAPER, ControllerParams, ControllerState, SegmentController, SegmentObs
 from segment._validate import as_float_array, check_positive, leading_size
@@ -31,6 +33,8 @@ from . import _plant
 from ._plant import PWM_MODES, PlantParams
 from ._references import batch_reference, check_reference
 
+#: Below this many actuators per CPU device the batch is not split (the split costs more).
+MIN_ACTUATORS_PER_SHARD = 256
 #: Fields a trace records, each ``(N, R)``.
 TRACE_FIELDS = ("reference", "x", "x_m", "u_c", "duty", "theta")
 
@@ -93,13 +97,13 @@ def noise_seeds(seed, n: int):
 
 @functools.partial(jax.jit, static_argnames=("controller",))
 def _prepare(controller: SegmentController, ctrl_params, plant_params, seed):
-    models = _plant.discretize(plant_params, ctrl_params.dt_s)
-    n = ctrl_params.dt_s.shape[0]
-    return models, _Carry(controller.init(ctrl_params), _plant.init(models, noise_seeds(seed, n)))
+    n = plant_params.a1_stiffness.shape[0]
+    models = _plant.discretize(plant_params, jnp.broadcast_to(ctrl_params.dt_s, (n,)))
+    batched = ctrl_params._replace(theta_init=jnp.broadcast_to(ctrl_params.theta_init, (n,)))
+    return models, _Carry(controller.init(batched), _plant.init(models, noise_seeds(seed, n)))
 
 
-@functools.partial(jax.jit, static_argnames=("controller", "switched", "every", "blocks"), donate_argnums=(6,))
-def _run_chunk(controller, switched, every, blocks, ctrl_params, models, carry, reference, dt):
+def _chunk(controller, switched, every, blocks, ctrl_params, models, carry, reference, dt):
     """``blocks`` blocks of ``every`` ticks; the first tick of each block is recorded.
 
     Per block, the reference and the sensor noise of all its ticks are computed in
@@ -122,6 +126,66 @@ def _run_chunk(controller, switched, every, blocks, ctrl_params, models, carry, 
         return c, signals
 
     return jax.lax.scan(block, carry, None, length=blocks)  # records: tuple of (blocks, N)
+
+
+def _batch_spec(ndim: int):
+    """Shard the actuator axis (always the last); 0-d leaves (tick, dt) are replicated."""
+    return P() if ndim == 0 else P(*([None] * (ndim - 1)), "batch")
+
+
+@functools.lru_cache(maxsize=64)
+def _compiled_chunk(controller, switched: bool, every: int, blocks: int, n_shards: int, treedef, ndims: tuple):
+    """The jitted chunk for one configuration, cached so repeated calls never retrace.
+
+    With ``n_shards > 1`` the batch is split over that many host devices with
+    ``shard_map``: every shard runs the same scan on its own actuators with no
+    communication, one shard per CPU core (see :func:`sims.configure_host_devices`).
+    """
+    def body(fixed, carry):
+        ctrl_params, models, reference, dt = fixed
+        return _chunk(controller, switched, every, blocks, ctrl_params, models, carry, reference, dt)
+
+    if n_shards == 1:
+        return jax.jit(body, donate_argnums=1)
+    mesh = Mesh(np.array(jax.local_devices()[:n_shards]), ("batch",))
+    fixed_specs, carry_specs = jax.tree.unflatten(treedef, [_batch_spec(nd) for nd in ndims])
+    out_specs = (carry_specs, tuple(P(None, "batch") for _ in TRACE_FIELDS))
+    mapped = jax.shard_map(body, mesh=mesh, in_specs=(fixed_specs, carry_specs), out_specs=out_specs,
+                           check_vma=False)
+    return jax.jit(mapped, donate_argnums=1)
+
+
+def _shard_count(n: int, shards: int | None) -> int:
+    devices = len(jax.local_devices())
+    if shards is not None:
+        if int(shards) != shards or not 1 <= shards <= devices:
+            raise ValueError(f"shards must be an integer in 1..{devices} (the CPU devices JAX sees), got {shards!r}")
+        return min(int(shards), n)
+    return devices if devices > 1 and n >= MIN_ACTUATORS_PER_SHARD * devices else 1
+
+
+def _pad_batch(tree, n: int, n_padded: int):
+    """Repeat the last actuator so the batch divides evenly into shards (dropped afterwards)."""
+    if n_padded == n:
+        return tree
+
+    def pad(leaf):
+        leaf = jnp.asarray(leaf)
+        if leaf.ndim == 0:
+            return leaf
+        widths = [(0, 0)] * (leaf.ndim - 1) + [(0, n_padded - n)]
+        return jnp.pad(leaf, widths, mode="edge")
+
+    return jax.tree.map(pad, tree)
+
+
+def _check_shared_or_batched(ctrl_params, n: int) -> None:
+    """Controller fields are scalars (shared by the batch) or one value per actuator."""
+    for path, leaf in jax.tree_util.tree_leaves_with_path(ctrl_params):
+        shape = jnp.shape(leaf)
+        if shape not in ((), (n,)):
+            name = "ctrl_params" + jax.tree_util.keystr(path)
+            raise ValueError(f"mismatched batch sizes: {name} has shape {shape}, plant_params has {n} actuators")
 
 
 def _check_inputs(controller, ctrl_params, plant_params, reference, duration_s, record_hz, pwm):
@@ -147,8 +211,19 @@ def _check_inputs(controller, ctrl_params, plant_params, reference, duration_s, 
     return float(dts.reshape(-1)[0])
 
 
-def _rms(error):
-    return np.sqrt(np.mean(np.square(error, dtype=np.float64), axis=1))
+@functools.partial(jax.jit, static_argnames=("n", "total_blocks"))
+def _metrics(fields, duty_min, duty_max, n: int, total_blocks: int):
+    """On device, over the time-major records ``(R, N_padded)``: the Trace's metrics."""
+    signals = {k: v[:total_blocks, :n] for k, v in zip(TRACE_FIELDS, fields)}
+
+    def rms(error):
+        return jnp.sqrt(jnp.mean(jnp.square(error), axis=0))
+
+    duty = signals["duty"]
+    at_clamp = (duty <= duty_min) | (duty >= duty_max)
+    theta = signals["theta"]
+    return (rms(signals["x"] - signals["x_m"]), rms(signals["x"] - signals["reference"]),
+            jnp.stack([theta.min(axis=0), theta.max(axis=0)], axis=-1), jnp.mean(at_clamp, axis=0))
 
 
 def rollout(
@@ -164,6 +239,7 @@ def rollout(
     pwm: str = "averaged",
     chunk_s: float | None = None,
     progress: Callable[[float, float], None] | None = None,
+    shards: int | None = None,
 ) -> Trace:
     """Simulate N actuators in closed loop for ``duration_s`` seconds.
 
@@ -180,6 +256,10 @@ def rollout(
         pwm: ``"averaged"`` or ``"switched"`` (60 Hz ripple).
         chunk_s: split the run into chunks of about this length (for ``progress``).
         progress: called as ``progress(simulated_s, duration_s)`` after each chunk.
+        shards: split the batch over this many CPU devices, each running its own
+            actuators on its own core (default: every device, once there are at least
+            ``MIN_ACTUATORS_PER_SHARD`` actuators per device). See
+            :func:`sims.configure_host_devices`.
 
     Returns:
         A :class:`Trace`.
@@ -189,10 +269,8 @@ def rollout(
             sizes, an unknown reference type or PWM mode.
     """
     dt = _check_inputs(controller, ctrl_params, plant_params, reference, duration_s, record_hz, pwm)
-    n = leading_size(ctrl_params)
-    n_plant = leading_size(plant_params)
-    if n_plant != n:
-        raise ValueError(f"mismatched batch sizes: ctrl_params has {n} actuators, plant_params has {n_plant}")
+    n = leading_size(plant_params)
+    _check_shared_or_batched(ctrl_params, n)
     reference = batch_reference(reference, n)
     if tuple(reference.batch_shape) != (n,):
         raise ValueError(f"mismatched batch sizes: {n} actuators but the reference has batch "
@@ -208,26 +286,28 @@ def rollout(
     n_chunks = -(-total_blocks // blocks)
 
     models, carry = _prepare(controller, ctrl_params, plant_params, jnp.uint32(seed))
+    n_shards = _shard_count(n, shards)
+    n_padded = -(-n // n_shards) * n_shards
+    fixed, carry = _pad_batch(((ctrl_params, models, reference, jnp.float32(dt)), carry), n, n_padded)
+    leaves, treedef = jax.tree.flatten((fixed, carry))
+    run = _compiled_chunk(controller, pwm == "switched", every, blocks, n_shards, treedef,
+                          tuple(jnp.ndim(leaf) for leaf in leaves))
     pieces = []
     for chunk in range(n_chunks):
-        carry, records = _run_chunk(controller, pwm == "switched", every, blocks,
-                                    ctrl_params, models, carry, reference, jnp.float32(dt))
+        carry, records = run(fixed, carry)
         pieces.append(records)
         if progress is not None:
             progress(min((chunk + 1) * blocks * every, n_ticks) * dt, n_ticks * dt)
-    pieces, final_x = jax.device_get((pieces, carry.plant.x))
-    fields = [np.concatenate([p[i] for p in pieces], axis=0)[:total_blocks].T for i in range(len(TRACE_FIELDS))]
-    signals = dict(zip(TRACE_FIELDS, fields))
-    cp = jax.device_get(ctrl_params)
-    at_clamp = (signals["duty"] <= cp.duty_min[:, None]) | (signals["duty"] >= cp.duty_max[:, None])
+    fields = pieces[0] if len(pieces) == 1 else [jnp.concatenate(p, axis=0) for p in zip(*pieces)]
+    metrics = _metrics(fields, ctrl_params.duty_min, ctrl_params.duty_max, n, total_blocks)
+    fields, metrics, final_x = jax.device_get((fields, metrics, carry.plant.x))
+    # Records are time-major on device; the Trace shows them actuator-major as views (no copy).
+    fields = [f[:total_blocks, :n].T for f in fields]
     return Trace(
         np.arange(total_blocks) * every * dt,
         *fields,
-        rms_model_error=_rms(signals["x"] - signals["x_m"]),
-        rms_reference_error=_rms(signals["x"] - signals["reference"]),
-        theta_range=np.stack([signals["theta"].min(axis=1), signals["theta"].max(axis=1)], axis=-1),
-        duty_saturated=at_clamp.mean(axis=1),
-        final_x=final_x,
+        *metrics,
+        final_x[..., :n],
         n_ticks=n_ticks,
         dt=dt,
         record_every=every,

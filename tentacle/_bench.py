@@ -25,7 +25,7 @@ from ._compile import CompileCounter
 
 def _setup(n: int, duration_s: float, seed: int):
     plants = sims.sample_population(n, seed=seed)
-    ctrl = segment.controller_params(gamma_paper=0.005, bm=np.full(n, 100.0))
+    ctrl = segment.controller_params(gamma_paper=0.005, bm=100.0)  # shared settings, heterogeneous plants
     ref = sims.knob(seed, duration_s, segment.deg_to_rad(30.0), n=n)
     return plants, ctrl, ref
 

@@ -27,7 +27,7 @@ def run_sim(n: int = 64, duration_s: float = 60.0, gamma_paper: float = 0.005, b
     recorded range, and the fraction of samples with the duty at a clamp.
     """
     plants = sims.sample_population(n, seed=seed)
-    ctrl = segment.controller_params(gamma_paper=np.full(n, gamma_paper), bm=bm)
+    ctrl = segment.controller_params(gamma_paper=gamma_paper, bm=bm)
     ref = sims.knob(seed, duration_s, segment.deg_to_rad(limit_deg), n=n)
     trace = sims.rollout(segment.inverse_dynamics_mrac(), ctrl, plants, ref, duration_s, seed=seed, pwm=pwm,
                          chunk_s=min(5.0, duration_s), progress=progress)

@@ -205,6 +205,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    from sims import configure_host_devices
+
+    configure_host_devices()  # one XLA CPU device per core; must precede any JAX computation
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

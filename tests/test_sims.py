@@ -191,11 +191,12 @@ def test_vmap_equals_python_loop_and_batched_rollout():
     x_d = ref.value(jnp.arange(ticks) * 1e-3)  # (T, n)
     seeds = noise_seeds(jnp.uint32(7), n)
     run = jax.jit(single_run)
-    def take(tree, i):
-        return jax.tree.map(lambda a: a[i], tree)
+    def take(tree, i):  # one actuator's parameters; shared (scalar) settings stay as they are
+        return jax.tree.map(lambda a: a[i] if jnp.ndim(a) else a, tree)
 
     looped = [run(take(ctrl, i), take(plants, i), x_d[:, i], seeds[i]) for i in range(n)]
-    vmapped = jax.vmap(single_run, in_axes=(0, 0, 1, 0))(ctrl, plants, x_d, seeds)
+    ctrl_axes = jax.tree.map(lambda a: 0 if jnp.ndim(a) else None, ctrl)
+    vmapped = jax.vmap(single_run, in_axes=(ctrl_axes, 0, 1, 0))(ctrl, plants, x_d, seeds)
     for k in range(3):
         stacked = np.stack([np.asarray(r[k]) for r in looped])
         np.testing.assert_allclose(stacked, np.asarray(vmapped[k]), rtol=2e-5, atol=1e-5)
@@ -207,7 +208,7 @@ def test_vmap_equals_python_loop_and_batched_rollout():
 def test_jit_and_grad_are_finite_through_1000_ticks():
     plants, ctrl, ref = setup(1, gamma=0.01)
     one = jax.tree.map(lambda a: a[0], plants)
-    c1 = jax.tree.map(lambda a: a[0], ctrl)
+    c1 = jax.tree.map(lambda a: a[0] if jnp.ndim(a) else a, ctrl)
     x_d = ref.value(jnp.arange(1000) * 1e-3)[:, 0]
 
     def loss(a1, a2, b, gamma):
@@ -335,3 +336,15 @@ def test_rollout_rejects_bad_input():
         sims.rollout(ctrl_id, ctrl, plants, ref, 1.0, pwm="bang")
     with pytest.raises(ValueError, match="unknown reference type"):
         sims.rollout(ctrl_id, ctrl, plants, np.zeros(3), 1.0)
+
+
+def test_sharded_rollout_equals_single_device():
+    assert len(jax.devices()) == 2  # conftest asks XLA for two CPU devices
+    plants, ctrl, ref = setup(601, gamma=0.01, duration=0.6)  # odd: the split needs padding
+    one = sims.rollout(segment.inverse_dynamics_mrac(), ctrl, plants, ref, 0.6, seed=2, shards=1)
+    two = sims.rollout(segment.inverse_dynamics_mrac(), ctrl, plants, ref, 0.6, seed=2, shards=2)
+    assert two.x.shape == one.x.shape == (601, 24)
+    for field in ("x", "x_m", "theta", "duty", "rms_model_error", "theta_range", "final_x"):
+        np.testing.assert_allclose(getattr(two, field), getattr(one, field), rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="shards must be an integer"):
+        sims.rollout(segment.inverse_dynamics_mrac(), ctrl, plants, ref, 0.6, shards=3)
