@@ -230,7 +230,8 @@ def delay(line, signal, delay_ticks, tick):
     rows = jnp.mod(tick - delay_ticks, length)
     width = int(np.prod(line.shape[1:], dtype=np.int64))
     flat_index = rows * width + jnp.arange(width, dtype=jnp.int32).reshape(line.shape[1:])
-    delayed = jnp.take(line.reshape(-1), flat_index, mode="clip", unique_indices=True)
+    # The indices are in bounds by construction; promising it drops a clamp per element.
+    delayed = line.reshape(-1).at[flat_index].get(mode="promise_in_bounds", unique_indices=True)
     return delayed, line
 
 

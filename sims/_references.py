@@ -117,7 +117,7 @@ def _rows(table, index):
     """Rows of a time-first table at a scalar or ``(B,)`` index: whole-row reads."""
     if jnp.ndim(index) == 0:
         return lax.dynamic_index_in_dim(table, index, 0, keepdims=False)
-    return jnp.take(table, index, axis=0, mode="clip")
+    return table.at[index].get(mode="promise_in_bounds")  # callers clip the index
 
 
 def sine(amplitude, freq_hz, phase_rad=0.0, offset=0.0) -> Sine:
