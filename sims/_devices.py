@@ -6,6 +6,7 @@ import os
 import re
 
 _FLAG = "--xla_force_host_platform_device_count"
+_EIGEN_FLAG = "--xla_cpu_multi_thread_eigen"
 
 
 def configure_host_devices(count: int | None = None) -> int:
@@ -22,5 +23,9 @@ def configure_host_devices(count: int | None = None) -> int:
     if existing:
         return int(existing.group(1))
     count = count or os.cpu_count() or 1
-    os.environ["XLA_FLAGS"] = f"{flags} {_FLAG}={int(count)}".strip()
+    extra = f"{_FLAG}={int(count)}"
+    if count > 1 and _EIGEN_FLAG not in flags:
+        # One shard per core already fills the cores; Eigen's own pool would only contend.
+        extra += f" {_EIGEN_FLAG}=false"
+    os.environ["XLA_FLAGS"] = f"{flags} {extra}".strip()
     return count

@@ -16,7 +16,7 @@ from segment import DUTY_CENTER, DUTY_MAX, DUTY_MIN
 
 from ._plant import DELAY_LINE_LEN, MOMENT_KNEE
 
-_NOISE_SCALE = 1.0 / np.sqrt(6.0 + 1.0 / 12.0)
+_NOISE_SCALE = np.float32(1.0 / np.sqrt(6.0 + 1.0 / 12.0))
 
 
 def _hash32(x):
@@ -36,17 +36,18 @@ def sensor_noise(seed, tick):
     """NumPy twin of :func:`sims.sensor_noise` (bit-identical words)."""
     with np.errstate(over="ignore"):
         word = _hash32(seed + np.uint32(tick) * np.uint32(0x9E3779B9))
-    dither = ((word & np.uint32(0xFF)).astype(np.float32) + 0.5) / 256.0 - 0.5
-    return (_popcount24(word) - 12.0 + dither) * _NOISE_SCALE
+    dither = ((word & np.uint32(0xFF)).astype(np.float32) + np.float32(0.5)) / np.float32(256.0) - np.float32(0.5)
+    return (_popcount24(word) - np.float32(12.0) + dither) * _NOISE_SCALE
 
 
 def knob_value(knots, knot_dt, limit, t):
-    """NumPy twin of :meth:`sims.Knob.value` for a shared scalar time."""
-    count = knots.shape[0]
+    """NumPy twin of :meth:`sims.Knob.value` for a shared scalar time (``knots`` padded)."""
+    count = knots.shape[0] - 3
     pos = t / knot_dt
     i = int(np.floor(pos))
-    s = pos - i
-    p0, p1, p2, p3 = (knots[min(max(j, 0), count - 1)] for j in (i - 1, i, i + 1, i + 2))
+    s = 1.0 if i > count - 1 else pos - i
+    i = min(max(i, 0), count - 1)
+    p0, p1, p2, p3 = knots[i], knots[i + 1], knots[i + 2], knots[i + 3]
     y = 0.5 * (2 * p1 + (p2 - p0) * s + (2 * p0 - 5 * p1 + 4 * p2 - p3) * s**2 + (3 * p1 - p0 - 3 * p2 + p3) * s**3)
     return np.clip(y, -limit, limit)
 
@@ -62,7 +63,8 @@ def discretize(a1, a2, b, dt):
     return phi, gam
 
 
-def simulate(ctrl, plant, knob, n_ticks: int, noise_seeds, horizon_ticks: int = 10, record_every: int = 25):
+def simulate(ctrl, plant, knob, n_ticks: int, noise_seeds, horizon_ticks: int = 10, record_every: int = 25,
+             dtype=np.float64):
     """Inverse dynamics + MRAC over ``n_ticks`` for all actuators at once.
 
     Args:
@@ -70,31 +72,33 @@ def simulate(ctrl, plant, knob, n_ticks: int, noise_seeds, horizon_ticks: int = 
             (any array type; converted to NumPy), batch ``(N,)``.
         knob: a batched :class:`sims.Knob` (the reference x_d [rad]).
         noise_seeds: uint32 ``(N,)`` sensor-noise seeds.
+        dtype: the float type of the state and parameters (NumPy's default float64,
+            or float32 as JAX uses).
     Returns:
         dict of recorded ``x`` (measured), ``x_m``, ``theta``, ``duty``: ``(N, R)``.
     """
-    c = {k: np.asarray(v, np.float64) for k, v in ctrl._asdict().items() if k != "model"}
-    m = {k: np.asarray(v, np.float64) for k, v in ctrl.model._asdict().items()}
-    p = {k: np.asarray(v, np.float64) for k, v in plant._asdict().items()}
-    knots, knot_dt, limit = np.asarray(knob.knots, np.float64), float(knob.knot_dt_s), np.asarray(knob.limit)
+    c = {k: np.asarray(v, dtype) for k, v in ctrl._asdict().items() if k != "model"}
+    m = {k: np.asarray(v, dtype) for k, v in ctrl.model._asdict().items()}
+    p = {k: np.asarray(v, dtype) for k, v in plant._asdict().items()}
+    knots, knot_dt, limit = np.asarray(knob.knots, dtype), float(knob.knot_dt_s), np.asarray(knob.limit, dtype)
     seeds = np.asarray(noise_seeds, np.uint32)
     n = seeds.size
     dt = float(c["dt_s"].reshape(-1)[0])
-    phi, gam = discretize(p["a1_stiffness"], p["a2_damping"], p["b_gain"], dt)
+    phi, gam = (a.astype(dtype) for a in discretize(p["a1_stiffness"], p["a2_damping"], p["b_gain"], dt))
     delay = np.clip(np.round(p["delay_s"] / dt), 0, DELAY_LINE_LEN - 1).astype(np.int64)
     drift_alpha = -np.expm1(-dt / p["drift_tau_s"])
     knee = MOMENT_KNEE * p["moment_limit"]
     span = p["moment_limit"] - knee
     cols = np.arange(n)
 
-    x_m = np.zeros(n)
-    v_m = np.zeros(n)
-    theta = c["theta_init"].copy()
-    history = np.zeros((horizon_ticks + 1, n))
-    x = np.zeros(n)
-    v = np.zeros(n)
-    drift = np.ones(n)
-    line = np.full((DELAY_LINE_LEN, n), DUTY_CENTER)
+    x_m = np.zeros(n, dtype)
+    v_m = np.zeros(n, dtype)
+    theta = np.broadcast_to(c["theta_init"], (n,)).astype(dtype)
+    history = np.zeros((horizon_ticks + 1, n), dtype)
+    x = np.zeros(n, dtype)
+    v = np.zeros(n, dtype)
+    drift = np.ones(n, dtype)
+    line = np.full((DELAY_LINE_LEN, n), DUTY_CENTER, dtype)
     records = {k: [] for k in ("x", "x_m", "theta", "duty")}
     horizon_s = horizon_ticks * dt
     for tick in range(n_ticks):

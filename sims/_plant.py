@@ -37,7 +37,7 @@ from jax import lax
 
 from segment import DUTY_CENTER, DUTY_MAX, DUTY_MIN
 
-#: Longest dead time [ticks] (127 ms at 1 kHz); the ring holds one row more.
+#: Longest dead time [ticks] (127 ms at 1 kHz); the ring holds one row more (a power of two).
 MAX_DELAY_TICKS = 127
 DELAY_LINE_LEN = MAX_DELAY_TICKS + 1
 #: Fraction of ``moment_limit`` up to which the moment limit is exactly linear.
@@ -227,7 +227,8 @@ def delay(line, signal, delay_ticks, tick):
     """
     length = line.shape[0]
     line = lax.dynamic_update_index_in_dim(line, signal, jnp.mod(tick, length), 0)
-    rows = jnp.mod(tick - delay_ticks, length)
+    # The ring length is a power of two, so a bit mask is the (non-negative) modulo.
+    rows = (tick - delay_ticks) & (length - 1)
     width = int(np.prod(line.shape[1:], dtype=np.int64))
     flat_index = rows * width + jnp.arange(width, dtype=jnp.int32).reshape(line.shape[1:])
     # The indices are in bounds by construction; promising it drops a clamp per element.

@@ -59,23 +59,30 @@ class Steps(NamedTuple):
 
 class Knob(NamedTuple):
     """A person turning a knob: a Catmull-Rom spline through knots ``knot_dt_s`` apart
-    (a shared scalar), clipped to ``+/- limit``. ``knots``: ``(K,) + batch``. The
-    signal holds the last knot after the end."""
+    (a shared scalar), clipped to ``+/- limit``. The signal holds the last knot after
+    the end.
+
+    ``knots``: ``(K + 3,) + batch``, the K knots with the spline's phantom end points
+    (the first knot once more in front, the last twice more behind), so that the four
+    control points of every interval are four consecutive rows (one slice, no clamps).
+    """
 
     knots: jnp.ndarray
     knot_dt_s: jnp.ndarray
     limit: jnp.ndarray
 
     def value(self, t):
-        count = self.knots.shape[0]
+        count = self.knots.shape[0] - 3
         pos = jnp.asarray(t) / self.knot_dt_s
         i = jnp.floor(pos).astype(jnp.int32)
-        s = _expand(pos - i, self.batch_shape)
-
-        def knot(j):
-            return _rows(self.knots, jnp.clip(j, 0, count - 1))
-
-        p0, p1, p2, p3 = knot(i - 1), knot(i), knot(i + 1), knot(i + 2)
+        past_end = i > count - 1
+        s = _expand(jnp.where(past_end, 1.0, pos - i), self.batch_shape)  # s = 1 gives the last knot
+        i = jnp.clip(i, 0, count - 1)
+        if jnp.ndim(i) == 0:
+            window = lax.dynamic_slice_in_dim(self.knots, i, 4, axis=0)
+        else:
+            window = jax.vmap(lambda start: lax.dynamic_slice_in_dim(self.knots, start, 4, axis=0))(i)
+        p0, p1, p2, p3 = (window[..., j, *([slice(None)] * len(self.batch_shape))] for j in range(4))
         s2 = s * s
         s3 = s2 * s
         y = 0.5 * (2.0 * p1 + (p2 - p0) * s + (2.0 * p0 - 5.0 * p1 + 4.0 * p2 - p3) * s2
@@ -174,6 +181,7 @@ def knob(seed: int, duration_s: float, limit, knot_dt_s: float = 0.4, n: int | N
     limit_b = np.broadcast_to(limit_arr, batch)
     knots = 0.9 * unit * limit_b
     knots[:2] = 0.0  # start at rest
+    knots = np.concatenate([knots[:1], knots, knots[-1:], knots[-1:]], axis=0)  # phantom end points
     return Knob(jnp.asarray(knots, jnp.float32), jnp.float32(knot_dt_s), jnp.asarray(limit_b, jnp.float32))
 
 

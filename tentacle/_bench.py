@@ -2,13 +2,14 @@
 
 Both run the same loop (full plant with noise, dead time, asymmetry, bias, moment
 limit, drift, averaged PWM; inverse dynamics + MRAC; a knob reference) on the same
-population. JAX runs the whole ``duration_s``; NumPy, which steps tick by tick in
+population, both in float32. JAX runs the whole ``duration_s``; NumPy, which steps tick by tick in
 Python, runs ``numpy_duration_s`` (throughput is per actuator-step, so the shorter
 horizon does not favour either side; the JSON says which horizon each used).
 """
 
 from __future__ import annotations
 
+import os
 import resource
 import time
 
@@ -42,6 +43,12 @@ def bench_sim(sizes=(1, 64, 1024, 8192), duration_s: float = 30.0, numpy_duratio
     rows = []
     for n in sizes:
         plants, ctrl, ref = _setup(n, duration_s, seed)
+        # NumPy first: right after a JAX run XLA's worker threads are still spinning.
+        np_ticks = int(round(numpy_duration_s / float(ctrl.dt_s)))
+        t0 = time.perf_counter()
+        _numpy_baseline.simulate(ctrl, plants, ref, np_ticks, np.asarray(noise_seeds(np.uint32(seed), n)),
+                                 dtype=np.float32)  # the precision JAX runs at: like against like
+        np_rate = n * np_ticks / (time.perf_counter() - t0)
         with CompileCounter() as counter:
             sims.rollout(controller, ctrl, plants, ref, duration_s, seed=seed)
         times = []
@@ -51,10 +58,6 @@ def bench_sim(sizes=(1, 64, 1024, 8192), duration_s: float = 30.0, numpy_duratio
             times.append(time.perf_counter() - t0)
         steps = n * trace.n_ticks
         jax_rate = steps / float(np.median(times))
-        np_ticks = int(round(numpy_duration_s / trace.dt))
-        t0 = time.perf_counter()
-        _numpy_baseline.simulate(ctrl, plants, ref, np_ticks, np.asarray(noise_seeds(np.uint32(seed), n)))
-        np_rate = n * np_ticks / (time.perf_counter() - t0)
         rows.append(dict(
             n_actuators=int(n),
             actuator_steps_per_s=jax_rate,
@@ -65,8 +68,10 @@ def bench_sim(sizes=(1, 64, 1024, 8192), duration_s: float = 30.0, numpy_duratio
             jax_median_s=float(np.median(times)),
             jax_simulated_s=float(duration_s),
             numpy_simulated_s=float(numpy_duration_s),
+            numpy_dtype="float32",
             finite=bool(np.isfinite(trace.x).all()),
         ))
         if progress is not None:
             progress(rows[-1])
-    return {"benchmark": "sim", "device": str(jax.devices()[0]), "repeats": int(repeats), "results": rows}
+    return {"benchmark": "sim", "devices": [str(d) for d in jax.devices()], "xla_flags": os.environ.get("XLA_FLAGS", ""),
+            "repeats": int(repeats), "results": rows}

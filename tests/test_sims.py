@@ -143,7 +143,10 @@ def test_references_values():
     kn = sims.knob(1, 5.0, 0.5)
     vals = np.asarray(kn.value(jnp.linspace(0, 5, 501)))
     assert np.all(np.abs(vals) <= 0.5) and vals[0] == 0.0 and np.ptp(vals) > 0.2
-    np.testing.assert_allclose(np.asarray(kn.value(0.4 * 5)), float(kn.knots[5]), atol=1e-6)  # passes through knots
+    np.testing.assert_allclose(np.asarray(kn.value(0.4 * 5)), float(kn.knots[5 + 1]), atol=1e-6)  # passes through knots
+    np.testing.assert_allclose(np.asarray(kn.value(100.0)), float(kn.knots[-1]), atol=1e-6)  # holds the last knot
+    times = jnp.linspace(0, 6, 97)
+    np.testing.assert_allclose(np.asarray(kn.value(times)), [float(kn.value(t)) for t in times], atol=1e-6)
     sm = sims.samples([1.0, 2.0, 3.0], 0.1)
     np.testing.assert_allclose(np.asarray(sm.value(jnp.array([0.0, 0.1, 0.15, 9.0]))), [1, 2, 2, 3])
 
