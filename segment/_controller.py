@@ -174,7 +174,11 @@ def _make_step(horizon_ticks: int, adaptive: bool):
 
 
 def _check_horizon(horizon_ticks) -> int:
-    if int(horizon_ticks) != horizon_ticks or horizon_ticks < 1:
+    try:
+        ok = int(horizon_ticks) == horizon_ticks and horizon_ticks >= 1
+    except (TypeError, ValueError, OverflowError):
+        ok = False
+    if not ok:
         raise ValueError(f"horizon_ticks must be a positive integer number of ticks, got {horizon_ticks!r}")
     return int(horizon_ticks)
 

@@ -123,7 +123,8 @@ def inverse_dynamics_uc(params: ReferenceModelParams, x_desired, x_m, v_m, x_m_p
     Returns:
         u_c [duty units].
     """
-    # Multiplying by the (loop-invariant) reciprocals keeps divisions out of the 1 kHz loop.
     accel_required = (x_desired - 2.0 * x_m + x_m_past) * (1.0 / (horizon_s * horizon_s))
-    u_c = (accel_required + params.a1m_stiffness * x_m + params.a2m_damping * v_m) * (1.0 / params.bm_gain)
+    # A true division, not a reciprocal product: XLA's fusion then computes u_c once per
+    # tick and shares it, instead of recomputing the whole law in each of its consumers.
+    u_c = (accel_required + params.a1m_stiffness * x_m + params.a2m_damping * v_m) / params.bm_gain
     return saturate_uc(u_c, params.uc_limit)

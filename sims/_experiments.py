@@ -53,8 +53,16 @@ class ExperimentResult(NamedTuple):
 
 def _actuator_names(actuators) -> tuple:
     names = tuple(str(a) for a in actuators)
+    if not names:
+        raise ValueError("no actuators given; the named actuators are 1, 2, 3")
     named_actuators(names)  # raises a clear error for an unknown name
     return names
+
+
+def _check_duration(duration_s, at_least_s: float) -> float:
+    if not duration_s >= at_least_s:  # also rejects NaN
+        raise ValueError(f"duration_s must be at least {at_least_s:g} s for this experiment, got {duration_s!r}")
+    return float(duration_s)
 
 
 def sine_experiment(actuators=PAPER_ACTUATORS, freqs_hz=PAPER_FREQS_HZ, gammas_paper=PAPER_GAMMAS,
@@ -69,6 +77,7 @@ def sine_experiment(actuators=PAPER_ACTUATORS, freqs_hz=PAPER_FREQS_HZ, gammas_p
     RMS(x - x_m) in degrees, mean and std over the repeats.
     """
     names = _actuator_names(actuators)
+    _check_duration(duration_s, 0.1)
     if int(repeats) < 1:
         raise ValueError(f"repeats must be >= 1, got {repeats!r}")
     grid = list(itertools.product(names, freqs_hz, gammas_paper, range(int(repeats))))
@@ -98,6 +107,7 @@ def theta_experiment(actuator: str = "3", freq_hz: float = 0.5, gamma_paper: flo
     "drives the adaptive gain up").
     """
     (name,) = _actuator_names([actuator])
+    _check_duration(duration_s, 1.0)
     ctrl = segment.controller_params(gamma_paper=np.array([gamma_paper]), bm=bm)
     trace = rollout(segment.mrac(), ctrl, named_actuators([name]), sine(np.array([amplitude]), freq_hz),
                     duration_s, seed=seed, full_rate=True, pwm=pwm)
@@ -148,6 +158,7 @@ def step_experiment(actuators=PAPER_ACTUATORS, steps_deg=PAPER_STEPS_DEG, gamma_
     theta held at 1 (tests prove it equals :func:`segment.inverse_dynamics`).
     """
     names = _actuator_names(actuators)
+    _check_duration(duration_s, 2 * STEADY_WINDOW_S)
     grid = list(itertools.product(names, steps_deg, ("open_loop", "mrac")))
     gammas = np.array([gamma_paper if g[2] == "mrac" else 0.0 for g in grid])
     ctrl = segment.controller_params(gamma_paper=gammas, bm=bm)
@@ -173,6 +184,7 @@ def knob_experiment(actuator: str = "1", gammas_paper=(0.0, 0.005, 0.02), durati
     baseline. Rows give RMS(x - x_m) and RMS(x - x_d) in degrees and theta's range.
     """
     (name,) = _actuator_names([actuator])
+    _check_duration(duration_s, 0.1)
     gammas = np.asarray(gammas_paper, dtype=float)
     n = gammas.size
     ref = knob(seed, duration_s, deg_to_rad(limit_deg))

@@ -45,8 +45,8 @@ def knob_value(knots, knot_dt, limit, t):
     count = knots.shape[0] - 3
     pos = t / knot_dt
     i = int(np.floor(pos))
-    s = 1.0 if i > count - 1 else pos - i
-    i = min(max(i, 0), count - 1)
+    s = 1.0 if i >= count - 1 else pos - i
+    i = min(max(i, 0), count - 2)
     p0, p1, p2, p3 = knots[i], knots[i + 1], knots[i + 2], knots[i + 3]
     y = 0.5 * (2 * p1 + (p2 - p0) * s + (2 * p0 - 5 * p1 + 4 * p2 - p3) * s**2 + (3 * p1 - p0 - 3 * p2 + p3) * s**3)
     return np.clip(y, -limit, limit)

@@ -75,9 +75,10 @@ class Knob(NamedTuple):
         count = self.knots.shape[0] - 3
         pos = jnp.asarray(t) / self.knot_dt_s
         i = jnp.floor(pos).astype(jnp.int32)
-        past_end = i > count - 1
-        s = _expand(jnp.where(past_end, 1.0, pos - i), self.batch_shape)  # s = 1 gives the last knot
-        i = jnp.clip(i, 0, count - 1)
+        past_end = i >= count - 1  # at or after the last knot: hold it
+        # the last real interval at s = 1 is exactly the last knot
+        s = _expand(jnp.where(past_end, 1.0, pos - i), self.batch_shape)
+        i = jnp.clip(i, 0, count - 2)
         if jnp.ndim(i) == 0:
             window = lax.dynamic_slice_in_dim(self.knots, i, 4, axis=0)
         else:

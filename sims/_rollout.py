@@ -8,10 +8,13 @@ single-segment step runs a whole batch; buffers are time-first)::
     plant_state = plant.step(plant_model, plant_state, output.duty, n)
 
 The tick counter ``n`` is shared by all actuators, so ring-buffer writes are row
-updates in place. Repeats and parameter grids are flattened into the batch. Recording is decimated: one sample every
-``round(1 / (record_hz dt))`` ticks (40 Hz by default, as the paper logged), so a
-trace takes ``N * T / decimation`` memory. Long runs are cut into equal chunks that reuse one
-compiled program (for a progress bar); the padding of the last chunk is masked out.
+updates in place. Repeats and parameter grids are flattened into the batch.
+
+Recording is decimated: one sample every ``round(1 / (record_hz dt))`` ticks (40 Hz
+by default, as the paper logged), so a trace takes ``N * T / decimation`` memory.
+Long runs are cut into equal chunks that reuse one compiled program (for a progress
+bar); leftover blocks and a final partial block run in shorter programs, so exactly
+``duration_s`` is simulated.
 """
 
 from __future__ import annotations
@@ -126,6 +129,20 @@ def _chunk(controller, switched, every, blocks, ctrl_params, models, carry, refe
         return c, signals
 
     return jax.lax.scan(block, carry, None, length=blocks)  # records: tuple of (blocks, N)
+
+
+def _chunk_plan(n_ticks: int, every: int, chunk_blocks: int) -> list:
+    """``[(ticks per block, blocks), ...]`` covering exactly ``n_ticks`` ticks."""
+    whole, rest = divmod(n_ticks, every)
+    plan = []
+    if whole:
+        full, left = divmod(whole, chunk_blocks)
+        plan += [(every, chunk_blocks)] * full
+        if left:
+            plan.append((every, left))
+    if rest:
+        plan.append((rest, 1))
+    return plan
 
 
 def _batch_spec(ndim: int):
@@ -277,27 +294,31 @@ def rollout(
                          f"{tuple(reference.batch_shape)}")
 
     n_ticks = int(round(duration_s / dt))
+    if n_ticks < 1:
+        raise ValueError(f"duration_s = {duration_s:g} s is shorter than one tick (dt = {dt:g} s)")
     every = 1 if full_rate else max(1, int(round(1.0 / (record_hz * dt))))
     total_blocks = -(-n_ticks // every)
-    if chunk_s is None:
-        blocks = total_blocks
-    else:
-        blocks = max(1, min(total_blocks, int(round(check_positive("chunk_s", chunk_s) / (every * dt)))))
-    n_chunks = -(-total_blocks // blocks)
+    chunk_blocks = n_ticks // every
+    if chunk_s is not None:
+        chunk_blocks = max(1, min(chunk_blocks, int(round(check_positive("chunk_s", chunk_s) / (every * dt)))))
 
     models, carry = _prepare(controller, ctrl_params, plant_params, jnp.uint32(seed))
     n_shards = _shard_count(n, shards)
     n_padded = -(-n // n_shards) * n_shards
     fixed, carry = _pad_batch(((ctrl_params, models, reference, jnp.float32(dt)), carry), n, n_padded)
     leaves, treedef = jax.tree.flatten((fixed, carry))
-    run = _compiled_chunk(controller, pwm == "switched", every, blocks, n_shards, treedef,
-                          tuple(jnp.ndim(leaf) for leaf in leaves))
+    ndims = tuple(jnp.ndim(leaf) for leaf in leaves)
     pieces = []
-    for chunk in range(n_chunks):
+    done = 0
+    # Exactly n_ticks: equal chunks (one compiled program), then at most two shorter
+    # programs for the leftover whole blocks and the final partial block.
+    for tick_every, n_blocks in _chunk_plan(n_ticks, every, chunk_blocks):
+        run = _compiled_chunk(controller, pwm == "switched", tick_every, n_blocks, n_shards, treedef, ndims)
         carry, records = run(fixed, carry)
         pieces.append(records)
+        done += tick_every * n_blocks
         if progress is not None:
-            progress(min((chunk + 1) * blocks * every, n_ticks) * dt, n_ticks * dt)
+            progress(done * dt, n_ticks * dt)
     fields = pieces[0] if len(pieces) == 1 else [jnp.concatenate(p, axis=0) for p in zip(*pieces)]
     metrics = _metrics(fields, ctrl_params.duty_min, ctrl_params.duty_max, n, total_blocks)
     fields, metrics, final_x = jax.device_get((fields, metrics, carry.plant.x))

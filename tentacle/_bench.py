@@ -39,6 +39,11 @@ def bench_sim(sizes=(1, 64, 1024, 8192), duration_s: float = 30.0, numpy_duratio
     from JAX's own compile events; the JAX rate is the median of ``repeats`` calls
     after it. ``peak_rss_mb`` is the process's peak resident set after the row.
     """
+    if int(repeats) != repeats or repeats < 1:
+        raise ValueError(f"repeats must be a positive integer, got {repeats!r}")
+    for name, value in (("duration_s", duration_s), ("numpy_duration_s", numpy_duration_s)):
+        if not value >= 0.01:  # also rejects NaN
+            raise ValueError(f"{name} must be at least 0.01 s (10 ticks), got {value!r}")
     controller = segment.inverse_dynamics_mrac()
     rows = []
     for n in sizes:

@@ -98,11 +98,16 @@ def test_bench_sim_json_keys():
 @pytest.mark.parametrize("args, message", [
     (("experiment", "sine", "--actuators", "1,4"), "unknown actuator '4'"),
     (("experiment", "theta", "--actuators", "1,2"), "takes one actuator"),
-    (("experiment", "sine", "--duration", "-1"), "duration_s must be > 0"),
+    (("experiment", "sine", "--duration", "-1"), "duration_s must be at least"),
     (("sim", "--n", "0"), "population size must be a positive integer"),
     (("sim", "--gamma", "-0.1"), "gamma_paper must be >= 0"),
     (("sim", "--duration", "nan"), "must be finite"),
     (("bench", "sim", "--sizes", "0"), "--sizes must be positive"),
+    (("bench", "sim", "--sizes", "1", "--repeats", "0"), "repeats must be a positive integer"),
+    (("bench", "sim", "--sizes", "1", "--numpy-duration", "0"), "numpy_duration_s must be at least"),
+    (("sim", "--duration", "0.0004"), "shorter than one tick"),
+    (("experiment", "theta", "--duration", "0.001"), "duration_s must be at least"),
+    (("experiment", "sine", "--actuators", ","), "no actuators given"),
 ])
 def test_cli_rejects_bad_input_with_a_clear_error(args, message):
     proc = run(*args)

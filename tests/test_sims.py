@@ -145,6 +145,9 @@ def test_references_values():
     assert np.all(np.abs(vals) <= 0.5) and vals[0] == 0.0 and np.ptp(vals) > 0.2
     np.testing.assert_allclose(np.asarray(kn.value(0.4 * 5)), float(kn.knots[5 + 1]), atol=1e-6)  # passes through knots
     np.testing.assert_allclose(np.asarray(kn.value(100.0)), float(kn.knots[-1]), atol=1e-6)  # holds the last knot
+    last = (kn.knots.shape[0] - 4) * 0.4  # the time of the last real knot
+    after = np.asarray(kn.value(jnp.linspace(last, last + 2.0, 41)))
+    np.testing.assert_allclose(after, float(kn.knots[-1]), atol=1e-6)  # no bump past the end
     times = jnp.linspace(0, 6, 97)
     np.testing.assert_allclose(np.asarray(kn.value(times)), [float(kn.value(t)) for t in times], atol=1e-6)
     sm = sims.samples([1.0, 2.0, 3.0], 0.1)
@@ -271,6 +274,23 @@ def test_chunked_run_equals_single_chunk():
     b = sims.rollout(segment.inverse_dynamics_mrac(), ctrl, plants, ref, 2.0)
     np.testing.assert_array_equal(a.x, b.x)
     assert a.x.shape == (3, 80) and seen[-1] == pytest.approx(2.0) and len(seen) > 3
+
+
+def test_exactly_the_requested_duration_is_simulated():
+    plants, ctrl, ref = setup(2, duration=1.2)
+    c = segment.inverse_dynamics_mrac()
+    whole = sims.rollout(c, ctrl, plants, ref, 1.0)
+    chunked = sims.rollout(c, ctrl, plants, ref, 1.0, chunk_s=0.3)  # 0.3 + 0.3 + 0.3 + 0.1
+    np.testing.assert_array_equal(chunked.final_x, whole.final_x)
+    np.testing.assert_array_equal(chunked.x, whole.x)
+    odd = sims.rollout(c, ctrl, plants, ref, 1.01, full_rate=True)
+    assert odd.n_ticks == 1010 and odd.x.shape == (2, 1010)
+    partial = sims.rollout(c, ctrl, plants, ref, 1.01)  # 40 whole blocks and one of 10 ticks
+    assert partial.x.shape == (2, 41)
+    np.testing.assert_allclose(partial.final_x, odd.final_x, rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(partial.x, odd.x[:, ::25], rtol=1e-6, atol=1e-7)
+    with pytest.raises(ValueError, match="shorter than one tick"):
+        sims.rollout(c, ctrl, plants, ref, 0.0004)
 
 
 def test_recording_is_decimated():

@@ -75,6 +75,23 @@ def test_wire_never_carries_nan():
         transport.decode(body + zlib.crc32(body).to_bytes(4, "little"))
 
 
+def test_wire_rejects_bad_arguments():
+    for args, message in [
+        ((9, 1, 0, telemetry()), "unknown frame kind"),
+        ((transport.KIND_TELEMETRY, 3.7, 0, telemetry()), "segment id must be an integer"),
+        ((transport.KIND_TELEMETRY, None, 0, telemetry()), "segment id must be an integer"),
+        ((transport.KIND_TELEMETRY, 1, None, telemetry()), "sequence number"),
+        ((transport.KIND_TELEMETRY, 1, 0, np.zeros((3, 2))), "fields"),
+        ((transport.KIND_TELEMETRY, 1, 0, [(2**40, 0.0, 0.0, 1.0, 50.0)]), "do not fit"),
+        ((transport.KIND_SETPOINT, 1, 0, [(0.0,)]), "do not fit"),
+    ]:
+        with pytest.raises(WireError, match=message):
+            transport.encode(*args)
+    for data in (None, "abc", 5):
+        with pytest.raises(WireError, match="a frame is bytes"):
+            transport.decode(data)
+
+
 def test_session_config_rejects_bad_mode():
     with pytest.raises(ValueError, match="zenoh mode"):
         transport.session_config(mode="mesh")

@@ -53,28 +53,47 @@ class Frame(NamedTuple):
     samples: np.ndarray
 
 
-def encode(kind: int, segment_id: int, seq: int, samples) -> bytes:
-    """Encode ``samples`` (a structured array of the kind's dtype, or a list of tuples).
+def _check_int(name: str, value, high: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or not 0 <= value <= high:
+        raise WireError(f"{name} must be an integer in 0..{high}, got {value!r}")
+    return int(value)
 
-    Raises ``WireError`` for an unknown kind, out-of-range ids, too many samples or
+
+def encode(kind: int, segment_id: int, seq: int, samples) -> bytes:
+    """Encode ``samples``: a 1-D structured array of the kind's dtype, or a list of tuples.
+
+    ``seq`` wraps modulo 2**32. Raises ``WireError`` for an unknown kind, ids that are
+    not integers in range, samples of the wrong layout, too many samples, or
     non-finite values: a NaN never leaves the process.
     """
-    dtype = _DTYPES.get(kind)
+    dtype = _DTYPES.get(kind) if isinstance(kind, int | np.integer) else None
     if dtype is None:
         raise WireError(f"unknown frame kind {kind!r}")
-    if not 0 <= int(segment_id) <= 0xFFFF:
-        raise WireError(f"segment id {segment_id!r} outside 0..65535")
-    arr = np.asarray(samples, dtype=dtype) if not isinstance(samples, np.ndarray) else samples.astype(dtype)
-    arr = np.atleast_1d(arr)
+    segment_id = _check_int("segment id", segment_id, 0xFFFF)
+    if isinstance(seq, bool) or not isinstance(seq, int | np.integer):
+        raise WireError(f"sequence number must be an integer, got {seq!r}")
+    try:
+        if isinstance(samples, np.ndarray):
+            if samples.dtype.names != dtype.names:
+                raise WireError(f"samples must have fields {dtype.names}, got {samples.dtype.names}")
+            arr = samples.astype(dtype)
+        else:
+            arr = np.array([tuple(row) for row in samples], dtype=dtype)
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise WireError(f"samples do not fit the {dtype.names} layout: {exc}") from None
+    if arr.ndim != 1:
+        raise WireError(f"samples must be one-dimensional, got shape {arr.shape}")
     if arr.size > MAX_SAMPLES:
         raise WireError(f"{arr.size} samples exceed the frame limit of {MAX_SAMPLES}")
     _check_finite(arr)
-    body = _HEADER.pack(MAGIC, VERSION, kind, int(segment_id), int(seq) & 0xFFFFFFFF, arr.size) + arr.tobytes()
+    body = _HEADER.pack(MAGIC, VERSION, int(kind), segment_id, int(seq) & 0xFFFFFFFF, arr.size) + arr.tobytes()
     return body + _CRC.pack(zlib.crc32(body))
 
 
 def decode(data: bytes) -> Frame:
     """Decode one frame; raises :class:`WireError` naming the defect."""
+    if not isinstance(data, bytes | bytearray | memoryview):
+        raise WireError(f"a frame is bytes, got {type(data).__name__}")
     data = bytes(data)
     if len(data) < _HEADER.size + _CRC.size:
         raise WireError(f"frame too short: {len(data)} bytes, need at least {_HEADER.size + _CRC.size}")
