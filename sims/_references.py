@@ -79,11 +79,7 @@ class Knob(NamedTuple):
         # the last real interval at s = 1 is exactly the last knot
         s = _expand(jnp.where(past_end, 1.0, pos - i), self.batch_shape)
         i = jnp.clip(i, 0, count - 2)
-        if jnp.ndim(i) == 0:
-            window = lax.dynamic_slice_in_dim(self.knots, i, 4, axis=0)
-        else:
-            window = jax.vmap(lambda start: lax.dynamic_slice_in_dim(self.knots, start, 4, axis=0))(i)
-        p0, p1, p2, p3 = (window[..., j, *([slice(None)] * len(self.batch_shape))] for j in range(4))
+        p0, p1, p2, p3 = (_rows(self.knots, i + j) for j in range(4))
         s2 = s * s
         s3 = s2 * s
         y = 0.5 * (2.0 * p1 + (p2 - p0) * s + (2.0 * p0 - 5.0 * p1 + 4.0 * p2 - p3) * s2
