@@ -51,18 +51,8 @@ def _json_default(value):
 
 
 def _dump(obj) -> str:
-    return json.dumps(obj, indent=2, default=_json_default, allow_nan=False) if _all_finite(obj) else \
-        json.dumps(_nan_to_none(obj), indent=2, default=_json_default)
-
-
-def _all_finite(obj) -> bool:
-    if isinstance(obj, float):
-        return math.isfinite(obj)
-    if isinstance(obj, dict):
-        return all(_all_finite(v) for v in obj.values())
-    if isinstance(obj, list | tuple):
-        return all(_all_finite(v) for v in obj)
-    return True
+    """JSON text; NaN (a step that never settles) becomes null, so the output is strict JSON."""
+    return json.dumps(_nan_to_none(obj), indent=2, default=_json_default, allow_nan=False)
 
 
 def _nan_to_none(obj):
