@@ -84,7 +84,7 @@ class _Carry(NamedTuple):
 
 def _tick(controller: SegmentController, switched: bool, ctrl_params, model, carry: _Carry, inputs):
     """One tick for the whole batch; ``inputs`` = (r, noise), this tick's reference and
-    unit sensor noise (precomputed per block, see :func:`_run_chunk`)."""
+    unit sensor noise (precomputed per block, see :func:`_chunk`)."""
     r, noise = inputs
     tick = carry.ctrl.tick
     y = carry.plant.x + model.params.noise_std_rad * noise  # == plant.measure(model, state, tick)
@@ -110,10 +110,10 @@ def _chunk(controller, switched, every, blocks, ctrl_params, models, carry, refe
     """``blocks`` blocks of ``every`` ticks; the first tick of each block is recorded.
 
     Per block, the reference and the sensor noise of all its ticks are computed in
-    one vectorized pass and fed to the tick scan as rows. XLA on CPU does not share
-    a value between several consumers inside a loop body, it recomputes it in each:
-    a sine or a hash left inside the tick was evaluated up to six times per tick.
-    For the same reason nothing is accumulated per tick; metrics come from the
+    one vectorized pass and fed to the tick scan as rows. Inside a loop body XLA on
+    CPU often recomputes a cheap value in each of its consumers instead of storing
+    it once: a sine or a hash left inside the tick was evaluated up to six times per
+    tick. For the same reason nothing is accumulated per tick; metrics come from the
     recorded samples, as the paper computed them from its 40 Hz log.
     """
     tick_fn = functools.partial(_tick, controller, switched, ctrl_params, models)
