@@ -178,7 +178,7 @@ def _shard_count(n: int, shards: int | None) -> int:
         if int(shards) != shards or not 1 <= shards <= devices:
             raise ValueError(f"shards must be an integer in 1..{devices} (the CPU devices JAX sees), got {shards!r}")
         return min(int(shards), n)
-    return devices if devices > 1 and n >= MIN_ACTUATORS_PER_SHARD * devices else 1
+    return max(1, min(devices, n // MIN_ACTUATORS_PER_SHARD))
 
 
 def _pad_batch(tree, n: int, n_padded: int):
@@ -274,8 +274,8 @@ def rollout(
         chunk_s: split the run into chunks of about this length (for ``progress``).
         progress: called as ``progress(simulated_s, duration_s)`` after each chunk.
         shards: split the batch over this many CPU devices, each running its own
-            actuators on its own core (default: every device, once there are at least
-            ``MIN_ACTUATORS_PER_SHARD`` actuators per device). See
+            actuators on its own core (default: as many devices as keep at least
+            ``MIN_ACTUATORS_PER_SHARD`` actuators each). See
             :func:`sims.configure_host_devices`.
 
     Returns:
