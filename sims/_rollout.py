@@ -256,6 +256,7 @@ def rollout(
     pwm: str = "averaged",
     chunk_s: float | None = None,
     progress: Callable[[float, float], None] | None = None,
+    on_chunk: Callable[[np.ndarray, dict], None] | None = None,
     shards: int | None = None,
 ) -> Trace:
     """Simulate N actuators in closed loop for ``duration_s`` seconds.
@@ -273,6 +274,9 @@ def rollout(
         pwm: ``"averaged"`` or ``"switched"`` (60 Hz ripple).
         chunk_s: split the run into chunks of about this length (for ``progress``).
         progress: called as ``progress(simulated_s, duration_s)`` after each chunk.
+        on_chunk: called after each chunk as ``on_chunk(t, fields)`` with that chunk's
+            sample times ``(R_chunk,)`` and a dict of :data:`TRACE_FIELDS` arrays
+            ``(N, R_chunk)``, so a caller can persist a long run as it goes.
         shards: split the batch over this many CPU devices, each running its own
             actuators on its own core (default: as many devices as keep at least
             ``MIN_ACTUATORS_PER_SHARD`` actuators each). See
@@ -316,6 +320,10 @@ def rollout(
         run = _compiled_chunk(controller, pwm == "switched", tick_every, n_blocks, n_shards, treedef, ndims)
         carry, records = run(fixed, carry)
         pieces.append(records)
+        if on_chunk is not None:
+            chunk_t = (done + np.arange(n_blocks) * tick_every) * dt
+            chunk_fields = jax.device_get(records)
+            on_chunk(chunk_t, {k: v[:, :n].T for k, v in zip(TRACE_FIELDS, chunk_fields)})
         done += tick_every * n_blocks
         if progress is not None:
             progress(done * dt, n_ticks * dt)

@@ -20,17 +20,19 @@ class SimResult(NamedTuple):
 
 
 def run_sim(n: int = 64, duration_s: float = 60.0, gamma_paper: float = 0.005, bm: float = 100.0,
-            seed: int = 0, limit_deg: float = 30.0, pwm: str = "averaged", progress=None) -> SimResult:
+            seed: int = 0, limit_deg: float = 30.0, pwm: str = "averaged", progress=None, on_chunk=None) -> SimResult:
     """Simulate ``n`` actuators drawn from ``seed`` following independent knob signals.
 
     Rows: actuator index, its dead time, RMS(x - x_m) and RMS(x - x_d) [deg], theta's
-    recorded range, and the fraction of samples with the duty at a clamp.
+    recorded range, and the fraction of samples with the duty at a clamp. The run is
+    chunked (5 s) so that ``progress`` and ``on_chunk`` (see :func:`sims.rollout`)
+    are called as it goes.
     """
     plants = sims.sample_population(n, seed=seed)
     ctrl = segment.controller_params(gamma_paper=gamma_paper, bm=bm)
     ref = sims.knob(seed, duration_s, segment.deg_to_rad(limit_deg), n=n)
     trace = sims.rollout(segment.inverse_dynamics_mrac(), ctrl, plants, ref, duration_s, seed=seed, pwm=pwm,
-                         chunk_s=min(5.0, duration_s), progress=progress)
+                         chunk_s=min(5.0, duration_s), progress=progress, on_chunk=on_chunk)
     delay = np.asarray(plants.delay_s)
     rows = [dict(actuator=i, delay_ms=float(delay[i] * 1e3),
                  rms_model_deg=float(segment.rad_to_deg(trace.rms_model_error[i])),

@@ -113,16 +113,20 @@ def _cmd_experiment(args) -> int:
 
 def _cmd_sim(args) -> int:
     from tentacle._figures import sim_figure
-    from tentacle._rerun import write_trace_rrd
+    from tentacle._rerun import TraceRecorder
     from tentacle._sim import run_sim
 
+    if int(args.n) != args.n or args.n < 1:
+        raise ValueError(f"population size must be a positive integer, got {args.n!r}")
     progress = None if (args.json or args.no_progress) else _progress_bar()
-    t0 = time.perf_counter()
-    result = run_sim(n=args.n, duration_s=args.duration, gamma_paper=args.gamma, bm=args.bm, seed=args.seed,
-                     pwm=args.pwm, progress=progress)
-    elapsed = time.perf_counter() - t0
     out = Path(args.out)
-    rrd = write_trace_rrd(result.trace, out / "sim.rrd")
+    t0 = time.perf_counter()
+    # The recording grows chunk by chunk: a run stopped early keeps what it simulated.
+    with TraceRecorder(out / "sim.rrd", range(args.n)) as recorder:
+        result = run_sim(n=args.n, duration_s=args.duration, gamma_paper=args.gamma, bm=args.bm, seed=args.seed,
+                         pwm=args.pwm, progress=progress, on_chunk=recorder.append)
+    elapsed = time.perf_counter() - t0
+    rrd = recorder.path
     png = sim_figure(result.trace, out / "sim.png")
     if args.json:
         print(_dump(dict(parameters=result.parameters, elapsed_s=elapsed, rrd=str(rrd), png=str(png),

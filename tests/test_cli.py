@@ -4,6 +4,8 @@ import json
 import os
 import subprocess
 import sys
+import time
+import warnings
 
 import pytest
 import rerun as rr
@@ -114,3 +116,29 @@ def test_cli_rejects_bad_input_with_a_clear_error(args, message):
     assert proc.returncode == 2
     assert message in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def test_killed_sim_keeps_what_it_recorded(tmp_path):
+    """SIGKILL in the middle of a long run: the chunks recorded so far stay readable."""
+    env = dict(os.environ, JAX_PLATFORMS="cpu", RERUN_ANALYTICS="0")
+    proc = subprocess.Popen([sys.executable, "-m", "tentacle", "sim", "--n", "256", "--duration", "600",
+                             "--no-progress", "--out", str(tmp_path)], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    rrd = tmp_path / "sim.rrd"
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and (not rrd.exists() or rrd.stat().st_size < 20_000_000):
+            time.sleep(0.05)
+        assert proc.poll() is None, "the run finished before it could be killed"
+    finally:
+        proc.kill()
+        proc.wait()
+    rows = 0
+    with warnings.catch_warnings():  # a killed writer leaves no footer; the reader scans the file
+        warnings.simplefilter("ignore")
+        chunks = list(rr.chunk.RrdReader(str(rrd)).stream())
+    for chunk in chunks:
+        if str(chunk.entity_path) == "/actuators/0/theta" and not chunk.is_static:
+            rows += chunk.num_rows
+    assert rows >= 200 and rows % 200 == 0  # whole 5 s chunks at 40 Hz
+    assert rows < 600 * 40
