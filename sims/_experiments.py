@@ -20,7 +20,7 @@ from typing import NamedTuple
 import numpy as np
 
 import segment
-from segment import deg_to_rad, rad_to_deg
+from segment import RECORD_HZ_PAPER, deg_to_rad, rad_to_deg
 
 from ._population import named_actuators, trial_variation
 from ._references import knob, sine, step
@@ -36,7 +36,8 @@ SETTLING_FRACTION = 0.05
 SETTLING_MIN_DEG = 0.5
 SETTLING_SMOOTH_S = 0.01
 #: The paper's steady-state window: the last 20 samples of its 40 Hz log (0.5 s).
-STEADY_WINDOW_S = 20 / 40.0
+STEADY_SAMPLES = 20
+STEADY_WINDOW_S = STEADY_SAMPLES / RECORD_HZ_PAPER
 
 
 class ExperimentResult(NamedTuple):
@@ -126,12 +127,14 @@ def theta_experiment(actuator: str = "3", freq_hz: float = 0.5, gamma_paper: flo
 def step_metrics(t, x, x_target, theta, dt):
     """Step-response metrics for one run (arrays at the full 1 kHz rate, radians).
 
-    Returns a dict: ``ss_error_deg`` (mean of x - x_d over the last 0.5 s),
-    ``overshoot_pct`` (peak beyond the target, % of the step), ``settling_time_s``
-    (when a 10 ms moving average enters the band ``max(5 % step, 0.5 deg)`` for
-    good; NaN if it never does) and ``ss_theta`` (mean theta over the last 0.5 s).
+    Returns a dict: ``ss_error_deg`` and ``ss_theta`` (means of x - x_d and of theta
+    over the last 20 samples of a 40 Hz log, as the paper took its steady-state
+    theta), ``overshoot_pct`` (peak beyond the target, % of the step) and
+    ``settling_time_s`` (when a 10 ms moving average enters the band
+    ``max(5 % step, 0.5 deg)`` for good; NaN if it never does).
     """
-    window = max(1, int(round(STEADY_WINDOW_S / dt)))
+    log_every = max(1, int(round(1.0 / (RECORD_HZ_PAPER * dt))))
+    logged = slice(len(x) - 1 - (STEADY_SAMPLES - 1) * log_every, None, log_every)  # the last 20 log samples
     sign = np.sign(x_target) or 1.0
     error = x - x_target
     smooth_n = max(1, int(round(SETTLING_SMOOTH_S / dt)))
@@ -145,8 +148,8 @@ def step_metrics(t, x, x_target, theta, dt):
     else:
         settling = float(t[outside[-1] + 1])
     overshoot = float(max(0.0, float(np.max(sign * x) - abs(x_target))) / abs(x_target) * 100.0)
-    return dict(ss_error_deg=float(rad_to_deg(error[-window:].mean())), overshoot_pct=overshoot,
-                settling_time_s=settling, ss_theta=float(theta[-window:].mean()))
+    return dict(ss_error_deg=float(rad_to_deg(error[logged].mean())), overshoot_pct=overshoot,
+                settling_time_s=settling, ss_theta=float(theta[logged].mean()))
 
 
 def step_experiment(actuators=PAPER_ACTUATORS, steps_deg=PAPER_STEPS_DEG, gamma_paper: float = 0.02,

@@ -371,3 +371,20 @@ def test_sharded_rollout_equals_single_device():
         np.testing.assert_allclose(getattr(two, field), getattr(one, field), rtol=1e-5, atol=1e-6)
     with pytest.raises(ValueError, match="shards must be an integer"):
         sims.rollout(segment.inverse_dynamics_mrac(), ctrl, plants, ref, 0.6, shards=3)
+
+
+def test_step_metrics_hand_computed():
+    t = np.arange(4000) * 1e-3
+    target = segment.deg_to_rad(20.0)
+    x = np.full(4000, target)
+    x[500:600] = 1.2 * target  # a 100 ms overshoot of 20 %
+    x[-100:] += segment.deg_to_rad(0.1)  # a small steady-state error over the last 0.1 s
+    theta = np.linspace(0.5, 1.5, 4000)
+    m = sims.step_metrics(t, x, target, theta, 1e-3)
+    assert m["overshoot_pct"] == pytest.approx(20.0, rel=1e-6)
+    assert 0.59 <= m["settling_time_s"] <= 0.62
+    logged = np.arange(3999 - 19 * 25, 4000, 25)  # the last 20 samples of a 40 Hz log
+    assert m["ss_theta"] == pytest.approx(theta[logged].mean())
+    assert m["ss_error_deg"] == pytest.approx(np.mean(segment.rad_to_deg(x[logged] - target)))
+    never = sims.step_metrics(t, np.zeros(4000), target, theta, 1e-3)
+    assert np.isnan(never["settling_time_s"])
