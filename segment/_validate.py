@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import jax
 import numpy as np
 
 
@@ -44,20 +45,13 @@ def leading_size(tree) -> int:
     Raises ``ValueError`` naming the field when the leaves disagree or are scalars.
     """
     sizes = {}
-    for path, leaf in _leaves_with_names(tree):
+    for path, leaf in jax.tree_util.tree_leaves_with_path(tree):
+        name = jax.tree_util.keystr(path).lstrip(".")
         shape = np.shape(leaf)
         if not shape:
-            raise ValueError(f"{path} is a scalar; batched inputs need a leading actuator axis")
-        sizes.setdefault(shape[0], path)
+            raise ValueError(f"{name} is a scalar; batched inputs need a leading actuator axis")
+        sizes.setdefault(shape[0], name)
     if len(sizes) > 1:
         detail = ", ".join(f"{name} has {n}" for n, name in sizes.items())
         raise ValueError(f"mismatched batch sizes: {detail}")
     return next(iter(sizes))
-
-
-def _leaves_with_names(tree, prefix=""):
-    if hasattr(tree, "_fields"):
-        for field in tree._fields:
-            yield from _leaves_with_names(getattr(tree, field), f"{prefix}{field}.")
-    else:
-        yield prefix.rstrip("."), tree

@@ -214,12 +214,8 @@ def _check_inputs(controller, ctrl_params, plant_params, reference, duration_s, 
     check_positive("record_hz", record_hz)
     check_reference(reference)
     for name, tree in (("ctrl_params", ctrl_params), ("plant_params", plant_params)):
-        for field, leaf in zip(tree._fields, tree):
-            if hasattr(leaf, "_fields"):
-                for sub, sleaf in zip(leaf._fields, leaf):
-                    as_float_array(f"{name}.{field}.{sub}", np.asarray(sleaf))
-            else:
-                as_float_array(f"{name}.{field}", np.asarray(leaf))
+        for path, leaf in jax.tree_util.tree_leaves_with_path(tree):
+            as_float_array(name + jax.tree_util.keystr(path), np.asarray(leaf))
     dts = check_positive("dt", np.asarray(ctrl_params.dt_s))
     if np.any(np.asarray(ctrl_params.gamma) < 0):
         raise ValueError("gamma must be >= 0")
