@@ -2,8 +2,9 @@
 
 Reference model (eq. 6-8), MIT-rule MRAC (eq. 4-5, errata sign), inverse-dynamic
 feedforward (eq. 9-10, horizon k) and the three controllers built from them.
-Everything is SI (seconds, radians); see :mod:`segment._units` for the one place
-where the paper's degrees, duty percent and gamma are converted.
+System identification (eq. 2-3 step fits and output-error fits with standard
+errors) and the shared trace schema live here too. Everything is SI (seconds,
+radians); see :mod:`segment._units` for the one place where the paper's degrees, duty percent and gamma are converted.
 """
 
 from ._controller import (
@@ -29,6 +30,32 @@ from ._laws import (
     reference_model_step,
     saturate_uc,
 )
+from ._lm import LMResult, gauss_newton_covariance, levenberg_marquardt
+from ._model import params_from_time_constants, step_coefficients, step_response, time_constants, zoh_matrices
+from ._sysid import (
+    MODELS,
+    REL_STD_WARN,
+    ReferenceRecommendation,
+    SegmentFit,
+    delayed_input,
+    fit_segments,
+    identifiability_warnings,
+    recommend_reference_model,
+    simulate_output,
+    step_features,
+)
+from ._trace import (
+    COLUMNS,
+    SegmentTrace,
+    Series,
+    TraceError,
+    check_trace,
+    concat_traces,
+    make_trace,
+    read_trace,
+    split_series,
+    write_trace,
+)
 from ._units import (
     DEG_PER_RAD,
     DT_PAPER_S,
@@ -47,6 +74,34 @@ from ._units import (
 )
 
 __all__ = [
+    "COLUMNS",
+    "LMResult",
+    "MODELS",
+    "REL_STD_WARN",
+    "ReferenceRecommendation",
+    "SegmentFit",
+    "SegmentTrace",
+    "Series",
+    "TraceError",
+    "check_trace",
+    "concat_traces",
+    "delayed_input",
+    "fit_segments",
+    "gauss_newton_covariance",
+    "identifiability_warnings",
+    "levenberg_marquardt",
+    "make_trace",
+    "params_from_time_constants",
+    "read_trace",
+    "recommend_reference_model",
+    "simulate_output",
+    "split_series",
+    "step_coefficients",
+    "step_features",
+    "step_response",
+    "time_constants",
+    "write_trace",
+    "zoh_matrices",
     "CONTROLLERS",
     "DEG_PER_RAD",
     "DT_PAPER_S",

@@ -30,12 +30,11 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from segment import DUTY_CENTER, DUTY_MAX, DUTY_MIN
+from segment import DUTY_CENTER, DUTY_MAX, DUTY_MIN, zoh_matrices
 
 #: Longest dead time [ticks] (127 ms at 1 kHz); the ring holds one row more (a power of two).
 MAX_DELAY_TICKS = 127
@@ -111,22 +110,11 @@ class PlantState(NamedTuple):
 def discretize(params: PlantParams, dt) -> PlantModel:
     """Exact ZOH discretization of the core at tick ``dt`` [s]; any batch shape.
 
-    ``expm([[A, B], [0, 0]] dt)`` with ``A = [[0, 1], [-a1, -a2]]``, ``B = [0, b]``
-    gives Phi and Gamma in one matrix exponential; differentiable in a1, a2, b.
-    ``phi`` and ``gam`` come out with the component axis first: ``(4,) + batch``.
+    Phi and Gamma come from :func:`segment.zoh_matrices` (one matrix exponential,
+    differentiable in a1, a2, b), component axis first: ``(4,) + batch``.
     """
     dt = jnp.asarray(dt, jnp.float32)
-    a1, a2, b = jnp.broadcast_arrays(params.a1_stiffness, params.a2_damping, params.b_gain)
-    zero = jnp.zeros_like(a1)
-    one = zero + 1.0
-    aug = jnp.stack([
-        jnp.stack([zero, one, zero], -1),
-        jnp.stack([-a1, -a2, b], -1),
-        jnp.stack([zero, zero, zero], -1),
-    ], -2)
-    m = jax.scipy.linalg.expm(aug * jnp.reshape(dt, jnp.shape(dt) + (1, 1)))
-    phi = jnp.stack([m[..., 0, 0], m[..., 0, 1], m[..., 1, 0], m[..., 1, 1]])
-    gam = jnp.stack([m[..., 0, 2], m[..., 1, 2]])
+    phi, gam = zoh_matrices(params.a1_stiffness, params.a2_damping, params.b_gain, dt)
     delay_ticks = jnp.clip(jnp.round(params.delay_s / dt), 0, MAX_DELAY_TICKS).astype(jnp.int32)
     drift_alpha = -jnp.expm1(-dt / params.drift_tau_s)
     return PlantModel(params, phi, gam, delay_ticks, drift_alpha, dt)

@@ -29,7 +29,16 @@ import numpy as np
 from jax.sharding import Mesh
 from jax.sharding import PartitionSpec as P
 
-from segment import RECORD_HZ_PAPER, ControllerParams, ControllerState, SegmentController, SegmentObs
+from segment import (
+    DUTY_CENTER,
+    RECORD_HZ_PAPER,
+    ControllerParams,
+    ControllerState,
+    SegmentController,
+    SegmentObs,
+    SegmentTrace,
+    make_trace,
+)
 from segment._validate import as_float_array, check_positive, leading_size
 
 from . import _plant
@@ -75,6 +84,20 @@ class Trace(NamedTuple):
     n_ticks: int
     dt: float
     record_every: int
+
+    def to_segment_trace(self, segments=None, experiment=0) -> SegmentTrace:
+        """The recorded input and measured angle in the shared trace schema (:mod:`segment._trace`).
+
+        ``u = duty - 50`` [shifted duty units], ``x`` the measured angle [rad];
+        ``segments`` gives the ids (default ``0 .. N-1``), ``experiment`` one id or ``(N,)``.
+        """
+        n, r = self.x.shape
+        ids = np.arange(n) if segments is None else np.asarray(segments)
+        if ids.shape != (n,):
+            raise ValueError(f"segments must have {n} ids, got shape {ids.shape}")
+        exp = np.broadcast_to(np.asarray(experiment), (n,))
+        return make_trace(np.tile(self.t, n), (self.duty - DUTY_CENTER).ravel(), self.x.ravel(),
+                          np.repeat(ids, r), np.repeat(exp, r), source="simulated trace")
 
 
 class _Carry(NamedTuple):

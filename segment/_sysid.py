@@ -1,0 +1,586 @@
+"""System identification of a segment's model (eq. 1-3), batched over segments.
+
+Two models, both fitted by Levenberg-Marquardt (:mod:`segment._lm`) on the
+simulation (output) error, ``vmap``-ed over segments, several experiments per
+segment jointly (shared plant, one angle offset per experiment):
+
+* ``"step"`` -- the paper's method (Sec. III): eq. 2 fitted to step responses,
+  mapped through eq. 3 (errata ordering) to a1, a2, b. Parameters: tau1, tau2
+  (``tau2 < 0.95 tau1``), the DC gain ``K = b / a1`` [rad/duty unit], the dead time.
+  Exact at any sampling rate, because eq. 2 is evaluated at the sample times.
+* ``"output-error"`` -- any input (sines, the knob, closed-loop records): the
+  exact ZOH discretization of eq. 1 at the data's tick (:func:`segment.zoh_matrices`,
+  the same function the plant simulation uses) is run over the recorded input
+  ``u`` delayed by a fractional dead time (linear interpolation between samples, a
+  differentiable relaxation of the whole-tick delay), starting at rest at the
+  equilibrium of the first input. Parameters: a1, a2, b, the dead time.
+
+``asymmetric=True`` fits separate gains for positive and negative input (the
+chamber asymmetry): ``b_pos``/``b_neg`` (``K_pos``/``K_neg`` for steps).
+
+Positivity is by reparameterization (logs, a scaled sigmoid for the pole ratio, a
+softplus for the dead time), never by clipping. Initialization: the step model
+starts from step features (final value, onset, 63 % rise time); the output-error
+model from the identified defaults with the dead time chosen on a grid (gains and
+offsets solved linearly at each grid point). Standard errors come from the
+Gauss-Newton Fisher information at the optimum; a parameter whose relative
+standard error exceeds :data:`REL_STD_WARN`, or a fast pole shorter than the
+sample interval, earns an identifiability warning.
+
+Iterations run in float32 (the fit is bound by memory traffic on a CPU) to a
+relative cost change of 1e-6; the covariance is then taken in float64
+(``jax.enable_x64`` scoped to the call).
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from ._lm import gauss_newton_covariance, levenberg_marquardt
+from ._model import params_from_time_constants, step_coefficients, step_response, zoh_matrices
+from ._trace import Series, TraceError
+from ._units import DEG_PER_RAD, UC_LIMIT
+
+MODELS = ("step", "output-error")
+#: Defaults the output-error fit starts from (the paper's identified model, Sec. III).
+A1_DEFAULT, A2_DEFAULT, B_DEFAULT = 4221.8, 476.4912, 117.74
+#: A relative standard error above this makes a parameter "poorly determined".
+REL_STD_WARN = 0.25
+#: Largest pole ratio tau2 / tau1 the step model represents (eq. 2 needs tau1 != tau2).
+MAX_POLE_RATIO = 0.95
+#: Dead-time softplus scale [s]: d = s softplus(z / s) is ~z above a few s.
+_DELAY_SCALE = 0.004
+#: Dead-time grid of the output-error initialization [s].
+DELAY_GRID_S = np.arange(0.0, 0.128, 0.004)
+#: Smallest input step [duty units] the step model accepts.
+MIN_STEP = 1.0
+PHYSICAL = ("a1", "a2", "b", "b_neg", "delay_s", "tau1", "tau2", "dc_gain", "dc_gain_neg")
+
+
+class SegmentFit(NamedTuple):
+    """The fit of one segment. Values in SI; ``*_std`` are standard errors.
+
+    Attributes:
+        segment: segment id.
+        model: ``"step"`` or ``"output-error"``.
+        a1, a2, b: eq. 1 (a1 stiffness [1/s^2], a2 damping [1/s], b [rad/(s^2 duty)]);
+            with ``asymmetric``, ``b`` is the positive-input gain and ``b_neg`` the negative.
+        delay_s: dead time [s].
+        tau1, tau2: slow and fast time constants [s] (NaN for complex poles).
+        dc_gain, dc_gain_neg: ``b / a1`` [rad/duty unit].
+        c0, c1, c2: eq. 2 coefficients [rad] of the largest step (step model; NaN otherwise).
+        std: standard errors, a dict keyed like :data:`PHYSICAL`.
+        rms: RMS residual [rad]; ``n_samples``: samples fitted; ``experiments``: their count.
+        iterations, converged: of the optimizer.
+        warnings: identifiability and convergence warnings (strings).
+    """
+
+    segment: int
+    model: str
+    asymmetric: bool
+    a1: float
+    a2: float
+    b: float
+    b_neg: float
+    delay_s: float
+    tau1: float
+    tau2: float
+    dc_gain: float
+    dc_gain_neg: float
+    c0: float
+    c1: float
+    c2: float
+    std: dict
+    rms: float
+    n_samples: int
+    experiments: int
+    sample_dt: float
+    iterations: int
+    converged: bool
+    warnings: tuple
+
+    def to_json(self) -> dict:
+        """The ``tentacle fit --json`` row."""
+        row = {"segment": self.segment, "model": self.model}
+        for name in ("a1", "a2", "b"):
+            row[name] = getattr(self, name)
+            row[f"{name}_std"] = self.std[name]
+        if self.asymmetric:
+            row["b_neg"], row["b_neg_std"] = self.b_neg, self.std["b_neg"]
+        row["delay_s"], row["delay_s_std"] = self.delay_s, self.std["delay_s"]
+        row.update(tau1=self.tau1, tau1_std=self.std["tau1"], tau2=self.tau2, tau2_std=self.std["tau2"])
+        if self.model == "step":
+            row.update(c0=self.c0, c1=self.c1, c2=self.c2)
+        row.update(rms=self.rms, rms_deg=self.rms * DEG_PER_RAD, n_samples=self.n_samples,
+                   experiments=self.experiments, converged=self.converged, warnings=list(self.warnings))
+        return row
+
+
+def _softplus_delay(z):
+    return _DELAY_SCALE * jax.nn.softplus(z / _DELAY_SCALE)
+
+
+def _inverse_softplus_delay(d):
+    d = np.maximum(np.asarray(d, np.float64), 1e-4)
+    return _DELAY_SCALE * np.log(np.expm1(d / _DELAY_SCALE))
+
+
+class _Batch(NamedTuple):
+    """Padded data for S segments x E experiments x T samples."""
+
+    t: np.ndarray  # (S, E, T) time from the experiment's start [s]
+    u: np.ndarray  # (S, E, T)
+    x: np.ndarray  # (S, E, T)
+    mask: np.ndarray  # (S, E, T) 1 for a real sample
+    dt: np.ndarray  # (S, E)
+    step_time: np.ndarray  # (S, E) step model: time of the input step
+    step_size: np.ndarray  # (S, E) step model: du
+    segments: list
+    experiments: np.ndarray  # (S,) real experiments per segment
+
+
+def _pad(groups: list[list[Series]]) -> _Batch:
+    n_seg = len(groups)
+    n_exp = max(len(g) for g in groups)
+    n_t = max(s.t.size for g in groups for s in g)
+    t = np.zeros((n_seg, n_exp, n_t))
+    u = np.zeros_like(t)
+    x = np.zeros_like(t)
+    mask = np.zeros_like(t)
+    dt = np.ones((n_seg, n_exp)) * 1e-3
+    for i, group in enumerate(groups):
+        for j in range(n_exp):
+            s = group[j % len(group)]  # pad with a repeat, fully masked (keeps shapes valid)
+            k = s.t.size
+            t[i, j, :k] = s.t - s.t[0]
+            t[i, j, k:] = t[i, j, k - 1] + s.dt * np.arange(1, n_t - k + 1)
+            u[i, j, :k], u[i, j, k:] = s.u, s.u[-1]
+            x[i, j, :k], x[i, j, k:] = s.x, s.x[-1]
+            mask[i, j, :k] = 1.0 if j < len(group) else 0.0
+            dt[i, j] = s.dt
+    return _Batch(t, u, x, mask, dt, np.zeros((n_seg, n_exp)), np.zeros((n_seg, n_exp)),
+                  [g[0].segment for g in groups], np.array([len(g) for g in groups]))
+
+
+def _noise_std(x) -> float:
+    """Robust white-noise level of a series from its second differences (their median
+    absolute value; second differences of white noise have variance 6 sigma^2)."""
+    d2 = np.diff(x, 2)
+    return float(1.4826 * np.median(np.abs(d2)) / np.sqrt(6.0)) if d2.size else 0.0
+
+
+class _StepFeatures(NamedTuple):
+    step_time: float
+    step_size: float
+    x_before: float
+    c0: float
+    delay: float
+    tau1: float
+
+
+def step_features(s: Series) -> _StepFeatures:
+    """Features of one step response: where the input steps, and the response's shape.
+
+    The step is the first sample whose input differs from the first by more than
+    :data:`MIN_STEP`; the input must then stay constant (it is a step, not a signal).
+    Onset: the first sample beyond ``max(4 noise, 5 % of the final change)``; the
+    slow time constant: from onset to 63 % of the final change.
+    """
+    where = f"segment {s.segment}, experiment {s.experiment}"
+    moved = np.flatnonzero(np.abs(s.u - s.u[0]) > MIN_STEP)
+    if moved.size == 0:
+        raise TraceError(f"{where}: the input has no step (it never moves by more than {MIN_STEP} duty units); "
+                         "fit other inputs with --model output-error")
+    k = int(moved[0])
+    after = s.u[k:]
+    level = float(np.median(after))
+    if np.max(np.abs(after - level)) > max(0.02 * abs(level - s.u[0]), 0.5):
+        raise TraceError(f"{where}: the input is not a single step (it keeps changing after t = {s.t[k]:.4g} s); "
+                         "fit it with --model output-error")
+    du = level - float(np.mean(s.u[:k]))
+    x_before = float(np.mean(s.x[:k])) if k >= 1 else float(s.x[0])
+    tail = max(s.t.size // 10, 1)
+    c0 = float(np.mean(s.x[-tail:])) - x_before
+    noise = _noise_std(s.x)
+    rel = s.x[k:] - x_before
+    onset_rows = np.flatnonzero(np.abs(rel) > max(4.0 * noise, 0.05 * abs(c0)))
+    onset = float(s.t[k + onset_rows[0]] - s.t[k]) if onset_rows.size else 0.0
+    rise_rows = np.flatnonzero(np.abs(rel) >= 0.632 * abs(c0))
+    rise = float(s.t[k + rise_rows[0]] - s.t[k]) if rise_rows.size else 0.3 * float(s.t[-1] - s.t[k])
+    tau1 = max(rise - onset, 2.0 * s.dt, 1e-3)
+    # A first-order lag reaches 5 % after 0.05 tau1; the rest of the onset is dead time.
+    delay = max(onset - 0.05 * tau1 - s.dt, 0.0)
+    return _StepFeatures(float(s.t[k] - s.t[0]), du, x_before, c0, delay, tau1)
+
+
+# ---------------------------------------------------------------------------- step model
+
+def _step_unpack(z, n_exp: int, asymmetric: bool):
+    tau1 = jnp.exp(z[0])
+    tau2 = tau1 * MAX_POLE_RATIO * jax.nn.sigmoid(z[1])
+    k_pos = jnp.exp(z[2])
+    k_neg = jnp.exp(z[3]) if asymmetric else k_pos
+    i = 4 if asymmetric else 3
+    delay = _softplus_delay(z[i])
+    offsets = z[i + 1:i + 1 + n_exp]
+    return tau1, tau2, k_pos, k_neg, delay, offsets
+
+
+def _step_physical(z, n_exp: int, asymmetric: bool):
+    tau1, tau2, k_pos, k_neg, delay, _ = _step_unpack(z, n_exp, asymmetric)
+    a1, a2, b = params_from_time_constants(tau1, tau2, k_pos, 1.0)
+    return jnp.stack([a1, a2, b, a1 * k_neg, delay, tau1, tau2, k_pos, k_neg])
+
+
+def _step_residual(z, data, asymmetric: bool):
+    t, x, mask, step_time, step_size = data
+    tau1, tau2, k_pos, k_neg, delay, offsets = _step_unpack(z, x.shape[0], asymmetric)
+    c0 = step_size * jnp.where(step_size >= 0.0, k_pos, k_neg)
+    model = offsets[:, None] + step_response(t - step_time[:, None] - delay, tau1, tau2, c0[:, None])
+    return ((model - x) * mask).ravel()
+
+
+def _step_init(features: list[list[_StepFeatures]], asymmetric: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    n_exp = max(len(g) for g in features)
+    z0, step_time, step_size = [], np.zeros((len(features), n_exp)), np.zeros((len(features), n_exp))
+    for i, feats in enumerate(features):
+        for j in range(n_exp):
+            f = feats[j % len(feats)]
+            step_time[i, j], step_size[i, j] = f.step_time, f.step_size
+        big = max(feats, key=lambda f: abs(f.step_size))
+        k_all = max(abs(big.c0 / big.step_size), 1e-6)
+        k_pos, k_neg = (
+            max(float(np.mean(ks)), 1e-6) if ks else k_all
+            for ks in ([abs(f.c0 / f.step_size) for f in feats if np.sign(f.step_size) == sign] for sign in (1.0, -1.0)))
+        tau1 = big.tau1
+        ratio = 0.05  # tau2 / tau1 to start from; the identified actuator has ~0.02
+        z = [np.log(tau1), np.log(ratio / (MAX_POLE_RATIO - ratio)), np.log(k_pos)]
+        if asymmetric:
+            z.append(np.log(k_neg))
+        z.append(_inverse_softplus_delay(big.delay))
+        z.extend(feats[j].x_before if j < len(feats) else 0.0 for j in range(n_exp))
+        z0.append(z)
+    return np.asarray(z0), step_time, step_size
+
+
+# --------------------------------------------------------------------- output-error model
+
+def _oe_unpack(z, n_exp: int, asymmetric: bool):
+    a1, a2, b_pos = jnp.exp(z[0]), jnp.exp(z[1]), jnp.exp(z[2])
+    b_neg = jnp.exp(z[3]) if asymmetric else b_pos
+    i = 4 if asymmetric else 3
+    return a1, a2, b_pos, b_neg, _softplus_delay(z[i]), z[i + 1:i + 1 + n_exp]
+
+
+def _oe_physical(z, n_exp: int, asymmetric: bool):
+    a1, a2, b_pos, b_neg, delay, _ = _oe_unpack(z, n_exp, asymmetric)
+    disc = jnp.sqrt(jnp.maximum(a2**2 - 4.0 * a1, 0.0))
+    real = a2**2 > 4.0 * a1
+    tau1 = jnp.where(real, 2.0 / (a2 - disc), jnp.nan)
+    tau2 = jnp.where(real, 2.0 / (a2 + disc), jnp.nan)
+    return jnp.stack([a1, a2, b_pos, b_neg, delay, tau1, tau2, b_pos / a1, b_neg / a1])
+
+
+def delayed_input(u, delay_ticks):
+    """``u(n - delay_ticks)`` for a fractional delay, by linear interpolation; ``u[0]`` before the start.
+
+    ``u``: ``(T,)`` or ``(E, T)``; ``delay_ticks``: scalar or ``(E,)``. Differentiable in the delay.
+    """
+    u = jnp.asarray(u)
+    n_t = u.shape[-1]
+    shift = jnp.asarray(delay_ticks)[..., None]
+    whole = jnp.floor(shift)
+    frac = shift - whole
+    index = jnp.arange(n_t) - whole.astype(jnp.int32)
+    first = jnp.take_along_axis(u, jnp.clip(index, 0, n_t - 1).astype(jnp.int32) + jnp.zeros_like(u, jnp.int32), -1)
+    second = jnp.take_along_axis(u, jnp.clip(index - 1, 0, n_t - 1).astype(jnp.int32) + jnp.zeros_like(u, jnp.int32), -1)
+    return (1.0 - frac) * first + frac * second
+
+
+def simulate_output(a1, a2, gain_pos, gain_neg, delay_s, u, dt):
+    """Angle [rad] of eq. 1 driven by ``u`` [duty units] at tick ``dt`` [s], from rest at ``u[0]``'s equilibrium.
+
+    ``x(n)`` is the angle *before* the input of tick ``n`` acts (as a sensor reads it),
+    the input is ``gain(u(n - delay)) u(n - delay)`` with the gain chosen by the sign
+    of the delayed input. ``u``: ``(E, T)``, ``dt``: ``(E,)``; returns ``(E, T)``.
+    """
+    ud = delayed_input(u, delay_s / dt)
+    m = jnp.where(ud >= 0.0, gain_pos, gain_neg) * ud
+    phi, gam = zoh_matrices(a1 + jnp.zeros_like(dt), a2 + jnp.zeros_like(dt), jnp.ones_like(dt), dt)
+    x0 = m[:, 0] / a1
+
+    def tick(state, m_n):
+        x, v = state
+        return (phi[0] * x + phi[1] * v + gam[0] * m_n, phi[2] * x + phi[3] * v + gam[1] * m_n), x
+
+    _, xs = lax.scan(tick, (x0, jnp.zeros_like(x0)), m.T)
+    return xs.T
+
+
+def _oe_residual(z, data, asymmetric: bool):
+    u, x, mask, dt = data
+    a1, a2, b_pos, b_neg, delay, offsets = _oe_unpack(z, x.shape[0], asymmetric)
+    model = offsets[:, None] + simulate_output(a1, a2, b_pos, b_neg, delay, u, dt)
+    return ((model - x) * mask).ravel()
+
+
+@functools.partial(jax.jit, static_argnames=("asymmetric",))
+def _oe_grid(u, x, mask, dt, asymmetric: bool):
+    """Per segment: the grid dead time whose linear least-squares gains and offsets fit best."""
+    n_exp = x.shape[0]
+
+    def at_delay(delay):
+        unit_pos = simulate_output(A1_DEFAULT, A2_DEFAULT, 1.0, 0.0, delay, u, dt)
+        unit_neg = simulate_output(A1_DEFAULT, A2_DEFAULT, 0.0, 1.0, delay, u, dt)
+        gains = [unit_pos, unit_neg] if asymmetric else [unit_pos + unit_neg]
+        offsets = [jnp.zeros_like(x).at[e].set(1.0) for e in range(n_exp)]
+        cols = jnp.stack([(c * mask).ravel() for c in gains + offsets], 1)
+        coef, *_ = jnp.linalg.lstsq(cols, (x * mask).ravel())
+        cost = jnp.sum((cols @ coef - (x * mask).ravel()) ** 2)
+        return cost, coef
+
+    costs, coefs = jax.vmap(at_delay)(jnp.asarray(DELAY_GRID_S))
+    best = jnp.argmin(costs)
+    return DELAY_GRID_S[0] + best * (DELAY_GRID_S[1] - DELAY_GRID_S[0]), coefs[best]
+
+
+# ---------------------------------------------------------------------------- the fit
+
+def _functions(model: str):
+    return (_step_residual, _step_physical) if model == "step" else (_oe_residual, _oe_physical)
+
+
+def _on_devices(fn, *args):
+    """Run a batched ``fn`` with its leading axis split over the host's devices (one core each).
+
+    Every problem is independent (its own while loop), so the devices never talk.
+    The batch is padded with copies of its first problem to a multiple of the
+    device count; small batches stay on one device.
+    """
+    devices = jax.devices()
+    n = jax.tree_util.tree_leaves(args)[0].shape[0]
+    n_dev = len(devices) if n >= 16 * len(devices) else 1
+    if n_dev == 1:
+        return fn(*args)
+    padded = -(-n // n_dev) * n_dev
+    args = jax.tree_util.tree_map(lambda a: jnp.concatenate([a, jnp.repeat(a[:1], padded - n, 0)]), args)
+    mesh = jax.sharding.Mesh(np.array(devices[:n_dev]), ("batch",))
+    spec = jax.sharding.PartitionSpec("batch")
+    out = jax.shard_map(fn, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)(*args)
+    return jax.tree_util.tree_map(lambda a: a[:n], out)
+
+
+@functools.partial(jax.jit, static_argnames=("model", "asymmetric", "max_iter"))
+def _solve(z0, damping0, data, model: str, asymmetric: bool, max_iter: int):
+    residual_of, _ = _functions(model)
+
+    def batch(z0, damping0, data):
+        def one(z0, damping0, data):
+            residual = functools.partial(residual_of, data=data, asymmetric=asymmetric)
+            # float32 cannot resolve a relative cost change below ~1e-7: stop at 1e-6 there.
+            tol = 1e-6 if z0.dtype == jnp.float32 else 1e-8
+            return levenberg_marquardt(residual, z0, max_iter=max_iter, damping0=damping0, ftol=tol, xtol=tol)
+        return jax.vmap(one)(z0, damping0, data)
+
+    return _on_devices(batch, z0, damping0, data)
+
+
+@functools.partial(jax.jit, static_argnames=("model", "asymmetric"))
+def _uncertainty(z, data, n_effective, model: str, asymmetric: bool):
+    residual_of, physical_of = _functions(model)
+
+    def one(z, data, n_eff):
+        residual = functools.partial(residual_of, data=data, asymmetric=asymmetric)
+        cov, sigma2 = gauss_newton_covariance(residual, z, n_eff)
+        to_physical = functools.partial(physical_of, n_exp=data[1].shape[0], asymmetric=asymmetric)
+        jac = jax.jacfwd(to_physical)(z)
+        return to_physical(z), jnp.sqrt(jnp.maximum(jnp.diag(jac @ cov @ jac.T), 0.0)), sigma2
+
+    # One device: eigh (LAPACK) under shard_map across host devices deadlocked here.
+    return jax.vmap(one)(z, data, n_effective)
+
+
+#: Iterations per round: after each round only the unconverged segments continue.
+ROUND_ITERATIONS = (10, 10, 20, 60)
+
+
+def _solve_in_rounds(z0, data, model: str, asymmetric: bool, max_iter: int):
+    """Levenberg-Marquardt over the batch, re-batching the stragglers.
+
+    A batched while loop runs until its slowest problem is done. Most segments
+    converge in about ten iterations and a few need fifty, so the iterations are
+    given in rounds (:data:`ROUND_ITERATIONS`) and after each round only the
+    unconverged segments continue, gathered into a batch padded to a power of two
+    (few distinct shapes, so few compilations). Small batches run in one round.
+    """
+    n = z0.shape[0]
+    z, damping = np.array(z0), np.full((n,), 1e-3, z0.dtype)
+    iters, conv = np.zeros(n, np.int64), np.zeros(n, bool)
+    rounds = ROUND_ITERATIONS if n > 64 else (max_iter,)
+    active = np.arange(n)
+    for budget in rounds:
+        budget = min(budget, max_iter - int(iters[active].max()) if active.size else 0)
+        if active.size == 0 or budget <= 0:
+            break
+        size = n if active.size == n else min(int(2 ** np.ceil(np.log2(max(active.size, 16)))), n)
+        rows = np.concatenate([active, np.repeat(active[:1], size - active.size)])
+        sub = jax.tree_util.tree_map(lambda a: a[rows], data)
+        res = jax.device_get(_solve(jnp.asarray(z[rows]), jnp.asarray(damping[rows]), sub, model, asymmetric, budget))
+        k = active.size
+        z[active], damping[active] = np.asarray(res.z)[:k], np.asarray(res.damping)[:k]
+        iters[active] += np.asarray(res.iterations)[:k]
+        conv[active] = np.asarray(res.converged)[:k]
+        active = active[~conv[active] & (np.asarray(res.iterations)[:k] == budget) & (damping[active] <= 1e12)]
+    return z, iters, conv
+
+
+def _group(series: Sequence[Series]) -> list[list[Series]]:
+    by_segment: dict[int, list[Series]] = {}
+    for s in series:
+        by_segment.setdefault(s.segment, []).append(s)
+    return list(by_segment.values())
+
+
+def fit_segments(series: Sequence[Series], *, model: str = "step", asymmetric: bool = False,
+                 max_iter: int = 100) -> list[SegmentFit]:
+    """Fit every segment in ``series`` (all its experiments jointly), all segments in one batch.
+
+    Args:
+        series: validated series (:func:`segment.split_series`), any number per segment.
+        model: ``"step"`` (eq. 2-3, step inputs only) or ``"output-error"`` (any input).
+        asymmetric: separate gains for positive and negative input.
+        max_iter: Levenberg-Marquardt iteration limit.
+
+    Returns:
+        One :class:`SegmentFit` per segment, in order of first appearance.
+    """
+    if model not in MODELS:
+        raise ValueError(f"unknown model {model!r}; choose from {', '.join(MODELS)}")
+    if not series:
+        raise TraceError("no data to fit")
+    groups = _group(series)
+    batch = _pad(groups)
+    with jax.enable_x64(True):
+        mask = jnp.asarray(batch.mask)
+        if model == "step":
+            features = [[step_features(s) for s in group] for group in groups]
+            z0, step_time, step_size = _step_init(features, asymmetric)
+            data = tuple(jnp.asarray(a) for a in (batch.t, batch.x, batch.mask, step_time, step_size))
+        else:
+            data = tuple(jnp.asarray(a) for a in (batch.u, batch.x, batch.mask, batch.dt))
+            delay0, coef = jax.vmap(functools.partial(_oe_grid, asymmetric=asymmetric))(*data)
+            n_gain = 2 if asymmetric else 1
+            gains = np.maximum(np.asarray(coef[:, :n_gain]), 1e-3)
+            z0 = np.concatenate([
+                np.log(np.full((len(groups), 2), [A1_DEFAULT, A2_DEFAULT])),
+                np.log(gains), _inverse_softplus_delay(np.asarray(delay0))[:, None],
+                np.asarray(coef[:, n_gain:])], 1)
+        # Iterate in float32 (half the memory traffic, which is what bounds this on a CPU),
+        # then take the covariance in float64 at that optimum.
+        data32 = tuple(jnp.asarray(a, jnp.float32) for a in data)
+        z, iterations, converged = _solve_in_rounds(np.asarray(z0, np.float32), data32, model, asymmetric, max_iter)
+        phys, std, sigma2 = jax.device_get(_uncertainty(jnp.asarray(z, jnp.float64), data, jnp.sum(mask, (1, 2)), model,
+                                                         asymmetric))
+    fits = []
+    for i, group in enumerate(groups):
+        steps = [f.step_size for f in features[i]] if model == "step" else None
+        fits.append(_segment_fit(group, model, asymmetric, phys[i], std[i], float(sigma2[i]),
+                                 int(batch.mask[i].sum()), int(iterations[i]), bool(converged[i]), batch, i, steps))
+    return fits
+
+
+def _segment_fit(group, model, asymmetric, phys, std, sigma2, n_samples, iterations, converged, batch, i, steps):
+    values = dict(zip(PHYSICAL, (float(v) for v in phys), strict=True))
+    stds = dict(zip(PHYSICAL, (float(v) for v in std), strict=True))
+    c0 = c1 = c2 = float("nan")
+    if model == "step":
+        du = steps[int(np.argmax(np.abs(steps)))]
+        c0 = du * (values["dc_gain"] if du >= 0 else values["dc_gain_neg"])
+        c1, c2 = (float(c) for c in step_coefficients(values["tau1"], values["tau2"], c0))
+    dt = float(np.max(batch.dt[i, : len(group)]))
+    fit = SegmentFit(
+        segment=int(group[0].segment), model=model, asymmetric=asymmetric,
+        a1=values["a1"], a2=values["a2"], b=values["b"], b_neg=values["b_neg"], delay_s=values["delay_s"],
+        tau1=values["tau1"], tau2=values["tau2"], dc_gain=values["dc_gain"], dc_gain_neg=values["dc_gain_neg"],
+        c0=c0, c1=c1, c2=c2, std=stds, rms=float(np.sqrt(sigma2)), n_samples=n_samples,
+        experiments=len(group), sample_dt=dt, iterations=iterations, converged=converged, warnings=())
+    return fit._replace(warnings=identifiability_warnings(fit))
+
+
+def identifiability_warnings(fit: SegmentFit) -> tuple:
+    """Warnings for parameters the data do not determine, and for a fit that did not converge."""
+    out = []
+    if not fit.converged:
+        out.append(f"the fit did not converge in {fit.iterations} iterations")
+    if np.isfinite(fit.tau2) and fit.tau2 < fit.sample_dt:
+        out.append(
+            f"the fast pole tau2 = {fit.tau2 * 1e3:.2g} ms is shorter than the {fit.sample_dt * 1e3:.3g} ms sample "
+            f"interval, so a1 = 1/(tau1 tau2) and a2 are not identified from this data; only tau1 = "
+            f"{fit.tau1 * 1e3:.4g} ms and the DC gain b/a1 = {fit.dc_gain:.4g} rad/duty are. Record at 1 kHz.")
+    names = ("a1", "a2", "b") + (("b_neg",) if fit.asymmetric else ())
+    for name in names:
+        value, std = getattr(fit, name), fit.std[name]
+        rel = std / abs(value) if value else np.inf
+        if not np.isfinite(rel) or rel > REL_STD_WARN:
+            out.append(f"{name} is poorly determined: standard error {rel * 100:.3g} % of its value")
+    if fit.std["delay_s"] > 5.0 * fit.sample_dt:
+        out.append(f"the dead time is poorly determined: standard error {fit.std['delay_s'] * 1e3:.3g} ms")
+    return tuple(out)
+
+
+class ReferenceRecommendation(NamedTuple):
+    """A reference model every fitted segment can follow (a1m [1/s^2], a2m [1/s], b_m)."""
+
+    a1m: float
+    a2m: float
+    bm: float
+    limiting_segment: int
+    reasons: tuple
+
+    def to_json(self) -> dict:
+        return {"a1m": self.a1m, "a2m": self.a2m, "bm": self.bm, "limiting_segment": self.limiting_segment,
+                "reasons": list(self.reasons)}
+
+
+#: Fraction of the weakest segment's full-scale angle the model may demand (headroom for theta).
+BM_HEADROOM = 0.8
+
+
+def recommend_reference_model(fits: Sequence[SegmentFit], a1m: float = 4000.0, a2m: float = 460.0,
+                              headroom: float = BM_HEADROOM) -> ReferenceRecommendation:
+    """Choose ``b_m`` so that every segment can follow the model at full nominal input.
+
+    The model's steady angle at ``u_c = 30`` is ``b_m 30 / a1m``; segment ``i`` reaches
+    at most ``K_i 30`` with ``K_i = min(b, b_neg) / a1`` (its weaker chamber) at the
+    duty clamp, i.e. theta = 1. ``b_m = headroom * a1m * min_i K_i`` (rounded down to
+    a multiple of 5) leaves theta room to adapt; a model demanding more makes theta
+    run to its bound on the weakest segment (the paper's reason for b_m = 80). The
+    poles stay the paper's (a1m = 4000, a2m = 460) unless given: the MIT rule adapts a
+    gain, not the poles, so the model's slow pole must not be much faster than the
+    slowest segment's, and this is checked.
+    """
+    if not fits:
+        raise ValueError("no fitted segments to recommend a reference model for")
+    gains = [min(f.dc_gain, f.dc_gain_neg) for f in fits]
+    weakest = int(np.argmin(gains))
+    bm = float(np.floor(headroom * a1m * gains[weakest] / 5.0) * 5.0)
+    tau_model = float(2.0 / (a2m - np.sqrt(a2m**2 - 4.0 * a1m))) if a2m**2 > 4 * a1m else float("nan")
+    reach_deg = gains[weakest] * UC_LIMIT * DEG_PER_RAD
+    reasons = [
+        f"segment {fits[weakest].segment} is the weakest: DC gain {gains[weakest]:.4g} rad/duty "
+        f"({'weaker chamber, ' if fits[weakest].asymmetric else ''}full scale {reach_deg:.3g} deg at u = {UC_LIMIT:g})",
+        f"b_m = {bm:g} puts the model's full scale at {bm * UC_LIMIT / a1m * DEG_PER_RAD:.3g} deg, "
+        f"{headroom:.0%} of that segment's, so theta can adapt without running into the duty clamp",
+    ]
+    slow = [f for f in fits if np.isfinite(f.tau1) and np.isfinite(tau_model) and f.tau1 > 1.5 * tau_model]
+    if slow:
+        reasons.append(f"warning: segment(s) {', '.join(str(f.segment) for f in slow)} are more than 1.5x slower "
+                       f"(tau1) than the model ({tau_model * 1e3:.3g} ms); MRAC adapts a gain, not poles: lower a1m, a2m")
+    return ReferenceRecommendation(a1m, a2m, bm, fits[weakest].segment, tuple(reasons))

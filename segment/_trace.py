@@ -1,0 +1,244 @@
+"""The one trace schema shared by simulation, deployment and fitting.
+
+A trace is a long table, one row per sample:
+
+==============  ======================================================  =========
+column          meaning                                                 unit
+==============  ======================================================  =========
+``t``           sample time, strictly increasing within one experiment  s
+``u``           valve input in *shifted duty units*: ``duty - 50``,     duty units
+                -30 .. 30 (a ``duty`` column in % is accepted instead)
+``x``           measured bending angle                                  rad
+``segment``     segment (actuator) id                                   integer
+``experiment``  experiment id within the segment (optional, default 0)  integer
+==============  ======================================================  =========
+
+Files: CSV with a header naming the columns (any order, extra columns ignored) or
+NPZ with one array per column. ``u`` is the command the segment applied at time
+``t`` (zero-order hold until the next sample); ``x`` is what the sensor read at ``t``.
+:func:`read_trace` reads either, :func:`write_trace` writes either; simulations and
+the deployment telemetry logger write the same columns.
+"""
+
+from __future__ import annotations
+
+import csv
+from collections.abc import Iterable
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+
+from ._units import DEG_PER_RAD, DUTY_CENTER, UC_LIMIT
+
+COLUMNS = ("t", "u", "x", "segment", "experiment")
+REQUIRED = ("t", "x", "segment")
+#: Fewest samples one (segment, experiment) series may have.
+MIN_SAMPLES = 20
+#: Largest relative deviation of one sampling interval from the median interval.
+IRREGULAR_TOLERANCE = 0.01
+#: A bending angle beyond this [rad] is taken as a sign that the file holds degrees.
+MAX_PLAUSIBLE_ANGLE_RAD = np.pi
+
+
+class TraceError(ValueError):
+    """A trace that does not follow the schema (the message says where and why)."""
+
+
+class SegmentTrace(NamedTuple):
+    """A trace in the schema, as flat NumPy arrays of equal length ``(S,)``.
+
+    Attributes:
+        t: time [s], float64.
+        u: shifted valve input [duty units], float64.
+        x: measured angle [rad], float64.
+        segment: segment id, int64.
+        experiment: experiment id, int64.
+    """
+
+    t: np.ndarray
+    u: np.ndarray
+    x: np.ndarray
+    segment: np.ndarray
+    experiment: np.ndarray
+
+
+class Series(NamedTuple):
+    """One (segment, experiment) series, validated: uniform tick ``dt`` [s]."""
+
+    segment: int
+    experiment: int
+    t: np.ndarray
+    u: np.ndarray
+    x: np.ndarray
+    dt: float
+
+
+def make_trace(t, u, x, segment, experiment=0, source: str = "trace") -> SegmentTrace:
+    """Build and check a :class:`SegmentTrace` from column arrays (scalars broadcast)."""
+    t = np.asarray(t, np.float64).ravel()
+    n = t.size
+    cols = {"t": t}
+    for name, value in (("u", u), ("x", x)):
+        cols[name] = np.broadcast_to(np.asarray(value, np.float64), (n,)).ravel() if np.ndim(value) == 0 \
+            else np.asarray(value, np.float64).ravel()
+    for name, value in (("segment", segment), ("experiment", experiment)):
+        arr = np.asarray(value)
+        if arr.ndim == 0:
+            arr = np.full(n, arr)
+        arr = arr.ravel()
+        if arr.size and not np.all(np.isfinite(arr.astype(np.float64))):
+            raise TraceError(f"{source}: column {name!r} has a non-finite id")
+        if arr.size and np.any(arr.astype(np.float64) != np.round(arr.astype(np.float64))):
+            raise TraceError(f"{source}: column {name!r} must hold integer ids")
+        cols[name] = arr.astype(np.int64)
+    for name, arr in cols.items():
+        if arr.size != n:
+            raise TraceError(f"{source}: column {name!r} has {arr.size} values, column 't' has {n}")
+    trace = SegmentTrace(**cols)
+    check_trace(trace, source)
+    return trace
+
+
+def check_trace(trace: SegmentTrace, source: str = "trace") -> None:
+    """Reject a trace that breaks the schema: empty, NaN, degrees, duty % in ``u``."""
+    if trace.t.size == 0:
+        raise TraceError(f"{source}: the trace has no samples")
+    for name in ("t", "u", "x"):
+        bad = np.flatnonzero(~np.isfinite(getattr(trace, name)))
+        if bad.size:
+            raise TraceError(f"{source}: column {name!r} is not finite (NaN or inf) at row {bad[0] + 1}"
+                             f"{f' and {bad.size - 1} more' if bad.size > 1 else ''}")
+    peak = float(np.max(np.abs(trace.x)))
+    if peak > MAX_PLAUSIBLE_ANGLE_RAD:
+        raise TraceError(
+            f"{source}: |x| reaches {peak:.4g}, beyond pi: the angles look like degrees. The schema wants "
+            f"radians (divide by {DEG_PER_RAD:.4f}, or read with angle_unit='deg' / tentacle fit --degrees)")
+    u_min, u_max = float(np.min(trace.u)), float(np.max(trace.u))
+    if u_min >= 0.0 and u_max > 1.5 * UC_LIMIT and u_max <= 100.0:
+        raise TraceError(
+            f"{source}: u spans {u_min:g}..{u_max:g}, which looks like duty in %: name the column 'duty' "
+            f"(u = duty - {DUTY_CENTER:g} is the schema's shifted input)")
+    if u_max > 2.0 * UC_LIMIT or u_min < -2.0 * UC_LIMIT:
+        raise TraceError(f"{source}: u spans {u_min:g}..{u_max:g}, outside the shifted-duty range "
+                         f"-{UC_LIMIT:g}..{UC_LIMIT:g} (duty 20..80 %)")
+
+
+def split_series(trace: SegmentTrace, source: str = "trace") -> list[Series]:
+    """Split a trace into validated (segment, experiment) series, in order of first appearance.
+
+    Each series must have at least :data:`MIN_SAMPLES` samples, strictly increasing
+    time and a uniform interval (within :data:`IRREGULAR_TOLERANCE` of its median).
+    """
+    check_trace(trace, source)
+    keys = np.stack([trace.segment, trace.experiment], 1)
+    _, first, inverse = np.unique(keys, axis=0, return_index=True, return_inverse=True)
+    out = []
+    for group in np.argsort(first):
+        rows = np.flatnonzero(inverse.ravel() == group)
+        seg, exp = int(trace.segment[rows[0]]), int(trace.experiment[rows[0]])
+        where = f"{source}: segment {seg}, experiment {exp}"
+        if rows.size < MIN_SAMPLES:
+            raise TraceError(f"{where} has {rows.size} samples; at least {MIN_SAMPLES} are needed to fit")
+        t = trace.t[rows]
+        dts = np.diff(t)
+        back = np.flatnonzero(dts <= 0.0)
+        if back.size:
+            raise TraceError(f"{where}: time is not strictly increasing at row {rows[back[0] + 1] + 1} "
+                             f"(t = {t[back[0]]:.6g} then {t[back[0] + 1]:.6g})")
+        dt = float(np.median(dts))
+        off = np.flatnonzero(np.abs(dts - dt) > IRREGULAR_TOLERANCE * dt)
+        if off.size:
+            raise TraceError(f"{where}: irregular sampling at row {rows[off[0] + 1] + 1} (interval "
+                             f"{dts[off[0]]:.6g} s, median {dt:.6g} s); resample to a uniform tick first")
+        out.append(Series(seg, exp, t, trace.u[rows], trace.x[rows], dt))
+    return out
+
+
+def _from_columns(columns: dict, source: str, angle_unit: str) -> SegmentTrace:
+    missing = [c for c in REQUIRED if c not in columns]
+    if "u" not in columns and "duty" not in columns:
+        missing.insert(1, "u (or duty)")
+    if missing:
+        raise TraceError(f"{source}: missing column(s) {', '.join(missing)}; the schema is "
+                         f"t [s], u [shifted duty] or duty [%], x [rad], segment, optional experiment")
+    if "u" in columns and "duty" in columns:
+        raise TraceError(f"{source}: give either 'u' (shifted duty) or 'duty' (%), not both")
+    u = np.asarray(columns["u"], np.float64) if "u" in columns else np.asarray(columns["duty"], np.float64) - DUTY_CENTER
+    if angle_unit not in ("rad", "deg"):
+        raise TraceError(f"angle_unit must be 'rad' or 'deg', not {angle_unit!r}")
+    x = np.asarray(columns["x"], np.float64)
+    if angle_unit == "deg":
+        x = x / DEG_PER_RAD
+    return make_trace(columns["t"], u, x, columns["segment"], columns.get("experiment", 0), source)
+
+
+def _read_csv(path: Path) -> dict:
+    with path.open(newline="") as f:
+        reader = csv.reader(f)
+        try:
+            header = [h.strip() for h in next(reader)]
+        except StopIteration:
+            raise TraceError(f"{path}: the file is empty") from None
+        wanted = {name: header.index(name) for name in (*COLUMNS, "duty") if name in header}
+        values = {name: [] for name in wanted}
+        for line_no, row in enumerate(reader, start=2):
+            if not row or all(not cell.strip() for cell in row):
+                continue
+            for name, col in wanted.items():
+                cell = row[col].strip() if col < len(row) else ""
+                if not cell:
+                    raise TraceError(f"{path}: line {line_no}: empty value in column {name!r}")
+                try:
+                    values[name].append(float(cell))
+                except ValueError:
+                    raise TraceError(f"{path}: line {line_no}: column {name!r} holds {cell!r}, not a number") from None
+    return {name: np.asarray(v) for name, v in values.items()}
+
+
+def read_trace(path, *, angle_unit: str = "rad") -> SegmentTrace:
+    """Read a trace from CSV or NPZ (by extension). ``angle_unit='deg'`` converts x."""
+    path = Path(path)
+    if not path.is_file():
+        raise TraceError(f"{path}: no such file")
+    suffix = path.suffix.lower()
+    if suffix == ".csv":
+        columns = _read_csv(path)
+    elif suffix == ".npz":
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                columns = {k: np.asarray(data[k]) for k in data.files}
+        except (OSError, ValueError) as exc:
+            raise TraceError(f"{path}: not a readable NPZ file ({exc})") from None
+    else:
+        raise TraceError(f"{path}: unknown trace format {suffix!r}; use .csv or .npz")
+    return _from_columns(columns, str(path), angle_unit)
+
+
+def concat_traces(traces: Iterable[SegmentTrace]) -> SegmentTrace:
+    """Join traces row-wise (series keep their own segment and experiment ids)."""
+    traces = list(traces)
+    if not traces:
+        raise TraceError("no traces to join")
+    return SegmentTrace(*(np.concatenate(cols) for cols in zip(*traces, strict=True)))
+
+
+def write_trace(path, trace: SegmentTrace) -> Path:
+    """Write a trace as CSV or NPZ (by extension), atomically (a temporary file, then rename)."""
+    path = Path(path)
+    check_trace(trace, str(path))
+    tmp = path.with_name(path.name + ".part")
+    suffix = path.suffix.lower()
+    if suffix == ".npz":
+        with tmp.open("wb") as f:
+            np.savez(f, **trace._asdict())
+    elif suffix == ".csv":
+        with tmp.open("w", newline="") as f:
+            writer = csv.writer(f)
+            writer.writerow(COLUMNS)
+            for row in zip(*(c.tolist() for c in trace), strict=True):
+                writer.writerow([f"{row[0]:.9g}", f"{row[1]:.9g}", f"{row[2]:.9g}", row[3], row[4]])
+    else:
+        raise TraceError(f"{path}: unknown trace format {suffix!r}; use .csv or .npz")
+    tmp.replace(path)
+    return path
