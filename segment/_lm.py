@@ -58,8 +58,8 @@ def levenberg_marquardt(residual: Callable, z0, *, max_iter: int = 100, ftol: fl
     """Minimize ``0.5 ||residual(z)||^2`` from ``z0`` (P,).
 
     Converged (SciPy's ``least_squares`` criteria) when an accepted step lowers the
-    cost by less than ``ftol`` relative, or moves ``z`` by less than
-    ``xtol (xtol + ||z||)``, or when the scaled gradient ``|J^T r|_inf / cost``
+    cost by less than ``ftol`` relative, or a step (taken or, as the damping grows,
+    refused) is shorter than ``xtol (xtol + ||z||)``, or when the scaled gradient ``|J^T r|_inf / cost``
     falls below ``gtol``. Gives up after ``max_iter`` iterations or once the
     damping exceeds 1e12 (no descent direction left), with ``converged`` false.
     """
@@ -90,7 +90,7 @@ def levenberg_marquardt(residual: Callable, z0, *, max_iter: int = 100, ftol: fl
         pick = lambda new, old: jnp.where(accept, new, old)  # noqa: E731
         return _State(pick(z_new, s.z), pick(jtj_new, s.jtj), pick(grad_new, s.grad), pick(cost_new, s.cost),
                       jnp.where(accept, s.damping * 0.3, s.damping * 4.0), s.it + 1,
-                      (accept & (small_f | small_x)) | small_g, s.damping > 1e12)
+                      (accept & small_f) | small_x | small_g, s.damping > 1e12)
 
     jtj0, grad0, cost0 = _normal_equations(residual, z0)
     s = lax.while_loop(cond, body, _State(z0, jtj0, grad0, cost0, jnp.asarray(damping0, z0.dtype),

@@ -28,8 +28,8 @@ standard error exceeds :data:`REL_STD_WARN`, or a fast pole shorter than the
 sample interval, earns an identifiability warning.
 
 Iterations run in float32 (the fit is bound by memory traffic on a CPU) to a
-relative cost change of 1e-6; the covariance is then taken in float64
-(``jax.enable_x64`` scoped to the call).
+relative cost change of 1e-6, then polish in float64 to SciPy's tolerances
+(1e-8); the covariance is taken in float64 (``jax.enable_x64`` scoped to the call).
 """
 
 from __future__ import annotations
@@ -62,6 +62,13 @@ DELAY_GRID_S = np.arange(0.0, 0.128, 0.004)
 #: Smallest input step [duty units] the step model accepts.
 MIN_STEP = 1.0
 PHYSICAL = ("a1", "a2", "b", "b_neg", "delay_s", "tau1", "tau2", "dc_gain", "dc_gain_neg")
+
+
+class _Variant(NamedTuple):
+    """Static model options: separate negative-input gain; estimated dead time."""
+
+    asymmetric: bool
+    delay: bool
 
 
 class SegmentFit(NamedTuple):
@@ -222,26 +229,26 @@ def step_features(s: Series) -> _StepFeatures:
 
 # ---------------------------------------------------------------------------- step model
 
-def _step_unpack(z, n_exp: int, asymmetric: bool):
+def _step_unpack(z, n_exp: int, variant: _Variant):
     tau1 = jnp.exp(z[0])
     tau2 = tau1 * MAX_POLE_RATIO * jax.nn.sigmoid(z[1])
     k_pos = jnp.exp(z[2])
-    k_neg = jnp.exp(z[3]) if asymmetric else k_pos
-    i = 4 if asymmetric else 3
-    delay = _softplus_delay(z[i])
+    k_neg = jnp.exp(z[3]) if variant.asymmetric else k_pos
+    i = 4 if variant.asymmetric else 3
+    delay = _softplus_delay(z[i]) if variant.delay else 0.0 * z[i]
     offsets = z[i + 1:i + 1 + n_exp]
     return tau1, tau2, k_pos, k_neg, delay, offsets
 
 
-def _step_physical(z, n_exp: int, asymmetric: bool):
-    tau1, tau2, k_pos, k_neg, delay, _ = _step_unpack(z, n_exp, asymmetric)
+def _step_physical(z, n_exp: int, variant: _Variant):
+    tau1, tau2, k_pos, k_neg, delay, _ = _step_unpack(z, n_exp, variant)
     a1, a2, b = params_from_time_constants(tau1, tau2, k_pos, 1.0)
     return jnp.stack([a1, a2, b, a1 * k_neg, delay, tau1, tau2, k_pos, k_neg])
 
 
-def _step_residual(z, data, asymmetric: bool):
+def _step_residual(z, data, variant: _Variant):
     t, x, mask, step_time, step_size = data
-    tau1, tau2, k_pos, k_neg, delay, offsets = _step_unpack(z, x.shape[0], asymmetric)
+    tau1, tau2, k_pos, k_neg, delay, offsets = _step_unpack(z, x.shape[0], variant)
     c0 = step_size * jnp.where(step_size >= 0.0, k_pos, k_neg)
     model = offsets[:, None] + step_response(t - step_time[:, None] - delay, tau1, tau2, c0[:, None])
     return ((model - x) * mask).ravel()
@@ -272,15 +279,16 @@ def _step_init(features: list[list[_StepFeatures]], asymmetric: bool) -> tuple[n
 
 # --------------------------------------------------------------------- output-error model
 
-def _oe_unpack(z, n_exp: int, asymmetric: bool):
+def _oe_unpack(z, n_exp: int, variant: _Variant):
     a1, a2, b_pos = jnp.exp(z[0]), jnp.exp(z[1]), jnp.exp(z[2])
-    b_neg = jnp.exp(z[3]) if asymmetric else b_pos
-    i = 4 if asymmetric else 3
-    return a1, a2, b_pos, b_neg, _softplus_delay(z[i]), z[i + 1:i + 1 + n_exp]
+    b_neg = jnp.exp(z[3]) if variant.asymmetric else b_pos
+    i = 4 if variant.asymmetric else 3
+    delay = _softplus_delay(z[i]) if variant.delay else 0.0 * z[i]
+    return a1, a2, b_pos, b_neg, delay, z[i + 1:i + 1 + n_exp]
 
 
-def _oe_physical(z, n_exp: int, asymmetric: bool):
-    a1, a2, b_pos, b_neg, delay, _ = _oe_unpack(z, n_exp, asymmetric)
+def _oe_physical(z, n_exp: int, variant: _Variant):
+    a1, a2, b_pos, b_neg, delay, _ = _oe_unpack(z, n_exp, variant)
     disc = jnp.sqrt(jnp.maximum(a2**2 - 4.0 * a1, 0.0))
     real = a2**2 > 4.0 * a1
     tau1 = jnp.where(real, 2.0 / (a2 - disc), jnp.nan)
@@ -324,22 +332,22 @@ def simulate_output(a1, a2, gain_pos, gain_neg, delay_s, u, dt):
     return xs.T
 
 
-def _oe_residual(z, data, asymmetric: bool):
+def _oe_residual(z, data, variant: _Variant):
     u, x, mask, dt = data
-    a1, a2, b_pos, b_neg, delay, offsets = _oe_unpack(z, x.shape[0], asymmetric)
+    a1, a2, b_pos, b_neg, delay, offsets = _oe_unpack(z, x.shape[0], variant)
     model = offsets[:, None] + simulate_output(a1, a2, b_pos, b_neg, delay, u, dt)
     return ((model - x) * mask).ravel()
 
 
-@functools.partial(jax.jit, static_argnames=("asymmetric",))
-def _oe_grid(u, x, mask, dt, asymmetric: bool):
+@functools.partial(jax.jit, static_argnames=("variant",))
+def _oe_grid(u, x, mask, dt, variant: _Variant):
     """Per segment: the grid dead time whose linear least-squares gains and offsets fit best."""
     n_exp = x.shape[0]
 
     def at_delay(delay):
         unit_pos = simulate_output(A1_DEFAULT, A2_DEFAULT, 1.0, 0.0, delay, u, dt)
         unit_neg = simulate_output(A1_DEFAULT, A2_DEFAULT, 0.0, 1.0, delay, u, dt)
-        gains = [unit_pos, unit_neg] if asymmetric else [unit_pos + unit_neg]
+        gains = [unit_pos, unit_neg] if variant.asymmetric else [unit_pos + unit_neg]
         offsets = [jnp.zeros_like(x).at[e].set(1.0) for e in range(n_exp)]
         cols = jnp.stack([(c * mask).ravel() for c in gains + offsets], 1)
         coef, *_ = jnp.linalg.lstsq(cols, (x * mask).ravel())
@@ -377,13 +385,13 @@ def _on_devices(fn, *args):
     return jax.tree_util.tree_map(lambda a: a[:n], out)
 
 
-@functools.partial(jax.jit, static_argnames=("model", "asymmetric", "max_iter"))
-def _solve(z0, damping0, data, model: str, asymmetric: bool, max_iter: int):
+@functools.partial(jax.jit, static_argnames=("model", "variant", "max_iter"))
+def _solve(z0, damping0, data, model: str, variant: _Variant, max_iter: int):
     residual_of, _ = _functions(model)
 
     def batch(z0, damping0, data):
         def one(z0, damping0, data):
-            residual = functools.partial(residual_of, data=data, asymmetric=asymmetric)
+            residual = functools.partial(residual_of, data=data, variant=variant)
             # float32 cannot resolve a relative cost change below ~1e-7: stop at 1e-6 there.
             tol = 1e-6 if z0.dtype == jnp.float32 else 1e-8
             return levenberg_marquardt(residual, z0, max_iter=max_iter, damping0=damping0, ftol=tol, xtol=tol)
@@ -392,14 +400,14 @@ def _solve(z0, damping0, data, model: str, asymmetric: bool, max_iter: int):
     return _on_devices(batch, z0, damping0, data)
 
 
-@functools.partial(jax.jit, static_argnames=("model", "asymmetric"))
-def _uncertainty(z, data, n_effective, model: str, asymmetric: bool):
+@functools.partial(jax.jit, static_argnames=("model", "variant"))
+def _uncertainty(z, data, n_effective, model: str, variant: _Variant):
     residual_of, physical_of = _functions(model)
 
     def one(z, data, n_eff):
-        residual = functools.partial(residual_of, data=data, asymmetric=asymmetric)
+        residual = functools.partial(residual_of, data=data, variant=variant)
         cov, sigma2 = gauss_newton_covariance(residual, z, n_eff)
-        to_physical = functools.partial(physical_of, n_exp=data[1].shape[0], asymmetric=asymmetric)
+        to_physical = functools.partial(physical_of, n_exp=data[1].shape[0], variant=variant)
         jac = jax.jacfwd(to_physical)(z)
         return to_physical(z), jnp.sqrt(jnp.maximum(jnp.diag(jac @ cov @ jac.T), 0.0)), sigma2
 
@@ -407,11 +415,13 @@ def _uncertainty(z, data, n_effective, model: str, asymmetric: bool):
     return jax.vmap(one)(z, data, n_effective)
 
 
+#: float64 iterations after the float32 ones (most segments need one or two).
+POLISH_ITERATIONS = 30
 #: Iterations per round: after each round only the unconverged segments continue.
 ROUND_ITERATIONS = (10, 10, 20, 60)
 
 
-def _solve_in_rounds(z0, data, model: str, asymmetric: bool, max_iter: int):
+def _solve_in_rounds(z0, data, model: str, variant: _Variant, max_iter: int, rounds=ROUND_ITERATIONS):
     """Levenberg-Marquardt over the batch, re-batching the stragglers.
 
     A batched while loop runs until its slowest problem is done. Most segments
@@ -423,7 +433,7 @@ def _solve_in_rounds(z0, data, model: str, asymmetric: bool, max_iter: int):
     n = z0.shape[0]
     z, damping = np.array(z0), np.full((n,), 1e-3, z0.dtype)
     iters, conv = np.zeros(n, np.int64), np.zeros(n, bool)
-    rounds = ROUND_ITERATIONS if n > 64 else (max_iter,)
+    rounds = rounds if n > 64 else (max_iter,)
     active = np.arange(n)
     for budget in rounds:
         budget = min(budget, max_iter - int(iters[active].max()) if active.size else 0)
@@ -431,8 +441,8 @@ def _solve_in_rounds(z0, data, model: str, asymmetric: bool, max_iter: int):
             break
         size = n if active.size == n else min(int(2 ** np.ceil(np.log2(max(active.size, 16)))), n)
         rows = np.concatenate([active, np.repeat(active[:1], size - active.size)])
-        sub = jax.tree_util.tree_map(lambda a: a[rows], data)
-        res = jax.device_get(_solve(jnp.asarray(z[rows]), jnp.asarray(damping[rows]), sub, model, asymmetric, budget))
+        sub = tuple(a[rows] for a in data)
+        res = jax.device_get(_solve(jnp.asarray(z[rows]), jnp.asarray(damping[rows]), sub, model, variant, budget))
         k = active.size
         z[active], damping[active] = np.asarray(res.z)[:k], np.asarray(res.damping)[:k]
         iters[active] += np.asarray(res.iterations)[:k]
@@ -449,13 +459,14 @@ def _group(series: Sequence[Series]) -> list[list[Series]]:
 
 
 def fit_segments(series: Sequence[Series], *, model: str = "step", asymmetric: bool = False,
-                 max_iter: int = 100) -> list[SegmentFit]:
+                 estimate_delay: bool = True, max_iter: int = 100) -> list[SegmentFit]:
     """Fit every segment in ``series`` (all its experiments jointly), all segments in one batch.
 
     Args:
         series: validated series (:func:`segment.split_series`), any number per segment.
         model: ``"step"`` (eq. 2-3, step inputs only) or ``"output-error"`` (any input).
         asymmetric: separate gains for positive and negative input.
+        estimate_delay: fit the dead time; ``False`` holds it at 0 (eq. 2 as printed).
         max_iter: Levenberg-Marquardt iteration limit.
 
     Returns:
@@ -467,6 +478,7 @@ def fit_segments(series: Sequence[Series], *, model: str = "step", asymmetric: b
         raise TraceError("no data to fit")
     groups = _group(series)
     batch = _pad(groups)
+    variant = _Variant(bool(asymmetric), bool(estimate_delay))
     with jax.enable_x64(True):
         mask = jnp.asarray(batch.mask)
         if model == "step":
@@ -475,7 +487,7 @@ def fit_segments(series: Sequence[Series], *, model: str = "step", asymmetric: b
             data = tuple(jnp.asarray(a) for a in (batch.t, batch.x, batch.mask, step_time, step_size))
         else:
             data = tuple(jnp.asarray(a) for a in (batch.u, batch.x, batch.mask, batch.dt))
-            delay0, coef = jax.vmap(functools.partial(_oe_grid, asymmetric=asymmetric))(*data)
+            delay0, coef = jax.vmap(functools.partial(_oe_grid, variant=variant))(*data)
             n_gain = 2 if asymmetric else 1
             gains = np.maximum(np.asarray(coef[:, :n_gain]), 1e-3)
             z0 = np.concatenate([
@@ -483,11 +495,14 @@ def fit_segments(series: Sequence[Series], *, model: str = "step", asymmetric: b
                 np.log(gains), _inverse_softplus_delay(np.asarray(delay0))[:, None],
                 np.asarray(coef[:, n_gain:])], 1)
         # Iterate in float32 (half the memory traffic, which is what bounds this on a CPU),
-        # then take the covariance in float64 at that optimum.
+        # polish in float64 (one or two iterations for most), then the covariance in float64.
         data32 = tuple(jnp.asarray(a, jnp.float32) for a in data)
-        z, iterations, converged = _solve_in_rounds(np.asarray(z0, np.float32), data32, model, asymmetric, max_iter)
-        phys, std, sigma2 = jax.device_get(_uncertainty(jnp.asarray(z, jnp.float64), data, jnp.sum(mask, (1, 2)), model,
-                                                         asymmetric))
+        z, iterations, _ = _solve_in_rounds(np.asarray(z0, np.float32), data32, model, variant, max_iter)
+        z, polish, converged = _solve_in_rounds(np.asarray(z, np.float64), data, model, variant, POLISH_ITERATIONS,
+                                                rounds=(3, POLISH_ITERATIONS - 3))
+        iterations = iterations + polish
+        phys, std, sigma2 = jax.device_get(
+            _uncertainty(jnp.asarray(z, jnp.float64), data, jnp.sum(mask, (1, 2)), model, variant))
     fits = []
     for i, group in enumerate(groups):
         steps = [f.step_size for f in features[i]] if model == "step" else None
@@ -523,13 +538,18 @@ def identifiability_warnings(fit: SegmentFit) -> tuple:
         out.append(
             f"the fast pole tau2 = {fit.tau2 * 1e3:.2g} ms is shorter than the {fit.sample_dt * 1e3:.3g} ms sample "
             f"interval, so a1 = 1/(tau1 tau2) and a2 are not identified from this data; only tau1 = "
-            f"{fit.tau1 * 1e3:.4g} ms and the DC gain b/a1 = {fit.dc_gain:.4g} rad/duty are. Record at 1 kHz.")
+            f"{fit.tau1 * 1e3:.4g} ms and the DC gain b/a1 = {fit.dc_gain:.4g} rad/duty are"
+            + (". Record at 1 kHz." if fit.sample_dt > 1.5e-3 else "."))
     names = ("a1", "a2", "b") + (("b_neg",) if fit.asymmetric else ())
     for name in names:
         value, std = getattr(fit, name), fit.std[name]
         rel = std / abs(value) if value else np.inf
         if not np.isfinite(rel) or rel > REL_STD_WARN:
             out.append(f"{name} is poorly determined: standard error {rel * 100:.3g} % of its value")
+    if fit.std["tau2"] > REL_STD_WARN * fit.tau2 and not any(w.startswith("the fast pole") for w in out):
+        out.append(f"the fast pole tau2 = {fit.tau2 * 1e3:.3g} +/- {fit.std['tau2'] * 1e3:.2g} ms is not resolved (it "
+                   f"trades off against the dead time); a1 and a2 inherit its uncertainty, while tau1 = "
+                   f"{fit.tau1 * 1e3:.4g} +/- {fit.std['tau1'] * 1e3:.2g} ms and b/a1 are well determined")
     if fit.std["delay_s"] > 5.0 * fit.sample_dt:
         out.append(f"the dead time is poorly determined: standard error {fit.std['delay_s'] * 1e3:.3g} ms")
     return tuple(out)

@@ -1,4 +1,4 @@
-"""The ``tentacle`` command line: experiments, the main simulation job, benchmarks."""
+"""The ``tentacle`` command line: experiments, the main simulation job, system identification, benchmarks."""
 
 from __future__ import annotations
 
@@ -79,9 +79,81 @@ def _progress_bar(stream=sys.stderr):
     return show
 
 
+def _print_fit(report, json_out: bool, extra: dict | None = None) -> None:
+    from tentacle._fit import fit_table_rows
+
+    if json_out:
+        print(_dump({**report.to_json(), **(extra or {})}))
+        return
+    rows = fit_table_rows(report)
+    print(_table(rows, [(k, k, "{}") for k in rows[0]]))
+    for f in report.fits:
+        for w in f.warnings:
+            print(f"segment {f.segment}: warning: {w}")
+    rec = report.recommendation
+    print(f"recommended reference model: a1m = {rec.a1m:g}, a2m = {rec.a2m:g}, b_m = {rec.bm:g}")
+    for reason in rec.reasons:
+        print(f"  - {reason}")
+
+
+def _cmd_fit(args) -> int:
+    from tentacle._fit import fit_files, plot_fit, write_segment_config
+
+    t0 = time.perf_counter()
+    report = fit_files(args.files, model=args.model, estimate_delay=args.delay, asymmetric=args.asymmetric,
+                       angle_unit="deg" if args.degrees else "rad")
+    elapsed = time.perf_counter() - t0
+    written = []
+    if args.plot:
+        written.append(str(plot_fit(report, args.plot)))
+    if args.write_config:
+        written.append(str(write_segment_config(report, args.write_config)))
+    if not args.json:
+        print(f"fitted {len(report.fits)} segment(s) ({args.model} model, dead time "
+              f"{'estimated' if args.delay else 'held at 0: pass --delay to fit it'}) in {elapsed:.1f} s")
+    _print_fit(report, args.json, {"elapsed_s": elapsed, "written": written})
+    if not args.json:
+        for path in written:
+            print(f"wrote {path}")
+    return 0
+
+
+def _cmd_ident(args) -> int:
+    """The paper's Sec. III identification, in simulation: an 8 psi (u = 30) step per actuator, then the fit."""
+    import numpy as np
+
+    import segment
+    import sims
+    from tentacle._fit import fit_files
+
+    names = [a.strip() for a in (args.actuators or "1,2,3").split(",") if a.strip()]
+    plants = sims.named_actuators(names)
+    duration = 3.0 if args.duration is None else args.duration
+    trace = sims.rollout(segment.mrac(), segment.controller_params(gamma_paper=0.0), plants, sims.step(30.0, 0.1),
+                         duration, seed=args.seed, full_rate=True, pwm=args.pwm)
+    out = Path(args.out or DEFAULT_OUT)
+    out.mkdir(parents=True, exist_ok=True)
+    path = segment.write_trace(out / "ident-steps.csv", trace.to_segment_trace(np.arange(len(names))))
+    report = fit_files([path], model="step", estimate_delay=True)
+    truth = [{"segment": i, "actuator": n, "a1": float(plants.a1_stiffness[i]), "a2": float(plants.a2_damping[i]),
+              "b_positive_chamber": float(plants.b_gain[i] * plants.gain_pos[i]), "delay_s": float(plants.delay_s[i])}
+             for i, n in enumerate(names)]
+    if not args.json:
+        print(f"stepped actuators {', '.join(names)} to u = 30 (80 % duty) for {duration:g} s at 1 kHz; "
+              f"wrote {path}\ntrue plants (the simulation's; the fit sees only the trace):")
+        print(_table(truth, [("actuator", "actuator", "{}"), ("a1", "a1", "{:.1f}"), ("a2", "a2", "{:.2f}"),
+                             ("b_positive_chamber", "b (pos.)", "{:.2f}"), ("delay_s", "delay [s]", "{:.3f}")]))
+        print("fit (eq. 2-3, dead time estimated):")
+    _print_fit(report, args.json, {"truth": truth, "trace": str(path)})
+    return 0
+
+
 def _cmd_experiment(args) -> int:
     import sims
     from tentacle._figures import FIGURES
+
+    if args.name == "ident":
+        return _cmd_ident(args)
 
     kwargs = dict(seed=args.seed, pwm=args.pwm)
     if args.duration is not None:
@@ -142,6 +214,20 @@ def _cmd_sim(args) -> int:
 
 
 def _cmd_bench(args) -> int:
+    if args.what == "fit":
+        from tentacle._bench_fit import bench_fit
+
+        report = bench_fit(n=args.n, seed=0, scipy_n=args.scipy_n, repeats=args.repeats)
+        if args.json:
+            print(_dump(report))
+        else:
+            err = report["median_abs_error"]
+            print(f"{report['n_segments']} segments x {report['samples_per_segment']} samples: JAX "
+                  f"{report['jax_fit_s']:.2f} s (compile {report['compile_s']:.1f} s), SciPy loop "
+                  f"{report['scipy_fit_s']:.2f} s, speedup {report['speedup']:.1f}x")
+            for k in err["jax"]:
+                print(f"  median |error| {k}: JAX {err['jax'][k]:.4g}, SciPy {err['scipy'][k]:.4g}")
+        return 0
     from tentacle._bench import bench_sim
 
     sizes = tuple(int(s) for s in args.sizes.split(","))
@@ -166,7 +252,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     exp = sub.add_parser("experiment", help="reproduce one of the paper's experiments in simulation")
-    exp.add_argument("name", choices=["sine", "theta", "step", "knob"])
+    exp.add_argument("name", choices=["sine", "theta", "step", "knob", "ident"],
+                     help="ident: the Sec. III step identification (writes ident-steps.csv into --out)")
     exp.add_argument("--json", action="store_true", help="print machine-readable results")
     exp.add_argument("--out", metavar="DIR", help="write PNG figures into DIR")
     exp.add_argument("--seed", type=int, default=0)
@@ -187,13 +274,27 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--no-progress", action="store_true")
     sim.set_defaults(func=_cmd_sim)
 
+    fit = sub.add_parser("fit", help="fit a1, a2, b (and dead time) per segment from trace files")
+    fit.add_argument("files", nargs="+", metavar="FILE", help="traces: CSV or NPZ with t,u,x,segment[,experiment]")
+    fit.add_argument("--model", choices=["step", "output-error"], default="step",
+                     help="step: eq. 2-3 on step responses (the paper's); output-error: any input (default step)")
+    fit.add_argument("--delay", action="store_true", help="estimate the dead time (default: held at 0, as eq. 2)")
+    fit.add_argument("--asymmetric", action="store_true", help="separate gains for positive and negative input")
+    fit.add_argument("--degrees", action="store_true", help="the x column is in degrees (converted on reading)")
+    fit.add_argument("--plot", metavar="PNG", help="plot data against the fitted responses")
+    fit.add_argument("--write-config", metavar="TOML", help="write fitted plants + reference model as TOML")
+    fit.add_argument("--json", action="store_true")
+    fit.set_defaults(func=_cmd_fit)
+
     bench = sub.add_parser("bench", help="benchmarks (JSON with --json)")
-    bench.add_argument("what", choices=["sim"])
+    bench.add_argument("what", choices=["sim", "fit"])
     bench.add_argument("--json", action="store_true")
     bench.add_argument("--sizes", default="1,64,1024,8192")
     bench.add_argument("--duration", type=float, default=30.0, help="JAX simulated seconds (default 30)")
     bench.add_argument("--numpy-duration", type=float, default=3.0, help="NumPy simulated seconds (default 3)")
     bench.add_argument("--repeats", type=int, default=3)
+    bench.add_argument("--n", type=int, default=1024, help="fit: segments (default 1024)")
+    bench.add_argument("--scipy-n", type=int, help="fit: segments SciPy fits, its time scaled to all (default all)")
     bench.set_defaults(func=_cmd_bench)
     return parser
 

@@ -1,0 +1,165 @@
+"""``tentacle fit``: read traces, fit every segment, recommend a reference model, write it back.
+
+The numerics live in :mod:`segment` (:func:`segment.fit_segments`); this is the
+front end: files in, a table or JSON out, an optional plot of data against the
+fitted response, and an optional segment configuration (TOML) holding the fitted
+plants and the recommended reference model, which :func:`read_segment_config`
+turns back into :class:`sims.PlantParams` for simulation.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+
+import segment
+import sims
+from segment import DEG_PER_RAD
+
+
+class FitReport(NamedTuple):
+    """Fits of every segment in some files, and the reference model they can all follow."""
+
+    fits: list
+    recommendation: segment.ReferenceRecommendation
+    series: list
+
+    def to_json(self) -> dict:
+        return {"segments": [f.to_json() for f in self.fits], "reference_model": self.recommendation.to_json()}
+
+
+def fit_files(paths, *, model: str = "step", estimate_delay: bool = False, asymmetric: bool = False,
+              angle_unit: str = "rad") -> FitReport:
+    """Read trace files (CSV/NPZ, :mod:`segment._trace` schema) and fit each segment across all of them.
+
+    A segment id that appears in several files is one segment: its experiments are
+    fitted jointly. (Experiment ids are made distinct per file.)
+    """
+    if not paths:
+        raise ValueError("give at least one trace file")
+    traces = []
+    for k, path in enumerate(paths):
+        trace = segment.read_trace(path, angle_unit=angle_unit)
+        traces.append(trace._replace(experiment=trace.experiment + 1_000_000 * k))
+    series = segment.split_series(segment.concat_traces(traces), source=", ".join(str(p) for p in paths))
+    fits = segment.fit_segments(series, model=model, asymmetric=asymmetric, estimate_delay=estimate_delay)
+    return FitReport(fits, segment.recommend_reference_model(fits), series)
+
+
+def _pm(value, std, scale=1.0, digits=4) -> str:
+    if not math.isfinite(value):
+        return "n/a"
+    return f"{value * scale:.{digits}g} +/- {std * scale:.2g}" if math.isfinite(std) else f"{value * scale:.{digits}g}"
+
+
+def fit_table_rows(report: FitReport) -> list[dict]:
+    """Rows for the CLI table: one per segment, values with their standard errors."""
+    rows = []
+    for f in report.fits:
+        rows.append({
+            "segment": f.segment,
+            "a1 [1/s^2]": _pm(f.a1, f.std["a1"]),
+            "a2 [1/s]": _pm(f.a2, f.std["a2"]),
+            "b": _pm(f.b, f.std["b"]),
+            **({"b_neg": _pm(f.b_neg, f.std["b_neg"])} if f.asymmetric else {}),
+            "delay [ms]": _pm(f.delay_s, f.std["delay_s"], 1e3, 3),
+            "tau1 [ms]": _pm(f.tau1, f.std["tau1"], 1e3),
+            "rms [deg]": f"{f.rms * DEG_PER_RAD:.3g}",
+            "warnings": len(f.warnings),
+        })
+    return rows
+
+
+def fitted_response(fit: segment.SegmentFit, s: segment.Series) -> np.ndarray:
+    """The fitted model's angle [rad] on one series' samples, offset to its first sample's level."""
+    import jax
+    import jax.numpy as jnp
+
+    with jax.enable_x64(True):
+        dt = jnp.asarray([s.dt])
+        x = np.asarray(segment.simulate_output(fit.a1, fit.a2, fit.b, fit.b_neg, fit.delay_s,
+                                               jnp.asarray(s.u[None]), dt))[0]
+    # simulate_output starts at the first input's equilibrium; align the level to the data's start.
+    return x - x[0] + float(np.mean(s.x[: max(1, min(20, s.x.size))]))
+
+
+def plot_fit(report: FitReport, path, max_series: int = 12) -> Path:
+    """Data against the fitted responses, one panel per segment (up to ``max_series``)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    by_segment = {f.segment: f for f in report.fits}
+    shown = report.series[:max_series]
+    fig, axes = plt.subplots(len(shown), 1, figsize=(8, 2.2 * len(shown)), squeeze=False, sharex=True)
+    for ax, s in zip(axes[:, 0], shown, strict=True):
+        fit = by_segment[s.segment]
+        ax.plot(s.t - s.t[0], s.x * DEG_PER_RAD, ".", ms=2, color="0.5", label="data")
+        ax.plot(s.t - s.t[0], fitted_response(fit, s) * DEG_PER_RAD, "-", color="C3",
+                label=f"fit: a1={fit.a1:.0f}, a2={fit.a2:.0f}, b={fit.b:.1f}, delay={fit.delay_s * 1e3:.0f} ms")
+        ax.set_ylabel(f"seg {s.segment}\nangle [deg]")
+        ax.legend(loc="lower right", fontsize=7)
+    axes[-1, 0].set_xlabel("time [s]")
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def write_segment_config(report: FitReport, path) -> Path:
+    """Write the fitted plants and the recommended reference model as TOML (atomically).
+
+    ``[reference_model]`` holds a1m, a2m, bm; ``[segments.<id>]`` holds the fitted
+    :class:`sims.PlantParams` fields (a1_stiffness, a2_damping, b_gain, delay_s,
+    gain_neg relative to the positive gain) and their standard errors.
+    """
+    rec = report.recommendation
+    lines = ["# Written by `tentacle fit`: fitted segment plants and a reference model they can all follow.",
+             "[reference_model]", f"a1m = {rec.a1m!r}", f"a2m = {rec.a2m!r}", f"bm = {rec.bm!r}", ""]
+    for f in report.fits:
+        values = {"a1_stiffness": f.a1, "a2_damping": f.a2, "b_gain": f.b, "delay_s": f.delay_s,
+                  "gain_pos": 1.0, "gain_neg": f.b_neg / f.b}
+        stds = {"a1_stiffness_std": f.std["a1"], "a2_damping_std": f.std["a2"], "b_gain_std": f.std["b"],
+                "delay_s_std": f.std["delay_s"]}
+        lines.append(f"[segments.{f.segment}]")
+        lines += [f"{k} = {float(v)!r}" for k, v in values.items()]
+        lines += [f"{k} = {float(v)!r}" if math.isfinite(v) else f"{k} = inf" for k, v in stds.items()]
+        lines.append(f"rms_rad = {f.rms!r}")
+        lines.append(f"warnings = {len(f.warnings)}")
+        lines.append("")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".part")
+    tmp.write_text("\n".join(lines))
+    tmp.replace(path)
+    return path
+
+
+def read_segment_config(path) -> tuple[list[int], sims.PlantParams, dict]:
+    """Read a segment configuration: ``(segment ids, PlantParams (N,), reference model dict)``."""
+    path = Path(path)
+    try:
+        config = tomllib.loads(path.read_text())
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise ValueError(f"{path}: not a readable segment configuration ({exc})") from None
+    segments = config.get("segments")
+    if not isinstance(segments, dict) or not segments:
+        raise ValueError(f"{path}: no [segments.<id>] tables")
+    fields = ("a1_stiffness", "a2_damping", "b_gain", "delay_s", "gain_pos", "gain_neg")
+    ids, columns = [], {k: [] for k in fields}
+    for key, table in segments.items():
+        missing = [k for k in fields[:4] if k not in table]
+        if missing:
+            raise ValueError(f"{path}: segment {key} lacks {', '.join(missing)}")
+        ids.append(int(key))
+        for k in fields:
+            columns[k].append(float(table.get(k, 1.0)))
+    plants = sims.plant_params(**{k: np.asarray(v) for k, v in columns.items()})
+    return ids, plants, dict(config.get("reference_model", {}))
