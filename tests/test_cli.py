@@ -142,3 +142,71 @@ def test_killed_sim_keeps_what_it_recorded(tmp_path):
             rows += chunk.num_rows
     assert rows >= 200 and rows % 200 == 0  # whole 5 s chunks at 40 Hz
     assert rows < 600 * 40
+
+
+def test_fit_csv_json_plot_and_config(tmp_path):
+    import numpy as np
+
+    import segment
+    import sims
+
+    plants = sims.plant_params(a1_stiffness=np.array([4221.8, 4750.0]), a2_damping=np.array([476.49, 520.0]),
+                               b_gain=np.array([117.74, 122.0]), delay_s=np.array([0.05, 0.04]),
+                               moment_limit=1000.0, noise_std_rad=float(np.deg2rad(0.05)))
+    trace = sims.rollout(segment.mrac(), segment.controller_params(gamma_paper=0.0), plants, sims.step(30.0, 0.1), 3.0,
+                         full_rate=True)
+    csv = tmp_path / "steps.csv"
+    st = trace.to_segment_trace([4, 9])
+    lines = ["t,u,x,segment"] + [f"{t:.6f},{u:.6g},{x:.9g},{s}" for t, u, x, s in zip(st.t, st.u, st.x, st.segment)]
+    csv.write_text("\n".join(lines))  # exactly the four columns, as a user would write them
+    proc = run("fit", str(csv), "--delay", "--json", "--plot", str(tmp_path / "fit.png"),
+               "--write-config", str(tmp_path / "segments.toml"))
+    assert proc.returncode == 0, proc.stderr
+    payload = json.loads(proc.stdout)
+    keys = {"segment", "a1", "a1_std", "a2", "a2_std", "b", "b_std", "delay_s", "delay_s_std", "rms", "warnings"}
+    assert [row["segment"] for row in payload["segments"]] == [4, 9]
+    for row, a1, delay in zip(payload["segments"], (4221.8, 4750.0), (0.05, 0.04), strict=True):
+        assert keys <= set(row)
+        assert abs(row["a1"] - a1) < 3 * row["a1_std"] and abs(row["delay_s"] - delay) < 1e-3
+    assert payload["reference_model"]["bm"] > 0
+    assert (tmp_path / "fit.png").stat().st_size > 10_000
+
+    from tentacle._fit import read_segment_config
+
+    ids, fitted, model = read_segment_config(tmp_path / "segments.toml")
+    assert ids == [4, 9] and model["bm"] == payload["reference_model"]["bm"]
+    assert float(fitted.a1_stiffness[1]) == pytest.approx(payload["segments"][1]["a1"], rel=1e-6)
+
+    table = run("fit", str(csv), "--delay")
+    assert table.returncode == 0 and "recommended reference model" in table.stdout and "a1 [1/s^2]" in table.stdout
+
+
+def test_fit_bad_files_exit_2_with_a_message(tmp_path):
+    missing = tmp_path / "m.csv"
+    missing.write_text("t,x,segment\n0,0,1\n")
+    degrees = tmp_path / "deg.csv"
+    degrees.write_text("t,u,x,segment\n" + "\n".join(f"{k / 1000},30,{40 + k * 0.01},1" for k in range(50)))
+    for path, message in ((missing, "missing column"), (degrees, "look like degrees"),
+                          (tmp_path / "none.csv", "no such file")):
+        proc = run("fit", str(path))
+        assert proc.returncode == 2 and message in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_experiment_ident_writes_a_trace_and_fits_it(tmp_path):
+    proc = run("experiment", "ident", "--json", "--out", str(tmp_path), "--actuators", "1,2")
+    assert proc.returncode == 0, proc.stderr
+    payload = json.loads(proc.stdout)
+    assert len(payload["segments"]) == 2 and len(payload["truth"]) == 2
+    for row, truth in zip(payload["segments"], payload["truth"], strict=True):
+        assert abs(row["delay_s"] - truth["delay_s"]) < 3e-3
+    assert (tmp_path / "ident-steps.csv").stat().st_size > 0
+
+
+def test_bench_fit_json_small():
+    proc = run("bench", "fit", "--json", "--n", "64", "--scipy-n", "8", "--repeats", "1")
+    assert proc.returncode == 0, proc.stderr
+    report = json.loads(proc.stdout)
+    assert report["n_segments"] == 64 and report["samples_per_segment"] == 3000
+    assert report["jax_fit_s"] > 0 and report["scipy_fit_s"] > 0 and report["speedup"] > 0
+    for fitter in ("jax", "scipy"):
+        assert set(report["median_abs_error"][fitter]) == {"a1", "a2", "b", "delay_s"}

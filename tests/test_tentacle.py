@@ -76,3 +76,23 @@ def test_configure_host_devices_respects_an_explicit_count(monkeypatch):
     assert sims.configure_host_devices(4) == 4
     assert "--xla_force_host_platform_device_count=4" in os.environ["XLA_FLAGS"]
     assert "--foo=1" in os.environ["XLA_FLAGS"]
+
+
+def test_bench_fit_numpy_residual_matches_the_jax_step_model():
+    import jax
+    import jax.numpy as jnp
+
+    import segment
+    from segment import _sysid
+    from tentacle import _bench_fit
+
+    series, _ = _bench_fit.step_population(4, seed=3)
+    features = [[segment.step_features(s)] for s in series]
+    z0, step_time, step_size = _sysid._step_init(features, asymmetric=False)
+    s = series[2]
+    with jax.enable_x64(True):
+        data = (jnp.asarray((s.t - s.t[0])[None]), jnp.asarray(s.x[None]), jnp.ones((1, s.t.size)),
+                jnp.asarray(step_time[2]), jnp.asarray(step_size[2]))
+        jax_r = np.asarray(_sysid._step_residual(jnp.asarray(z0[2]), data, _sysid._Variant(False, True)))
+    np_r = _bench_fit._numpy_step_residual(z0[2], s.t - s.t[0], s.x, step_time[2, 0], step_size[2, 0])
+    np.testing.assert_allclose(np_r, jax_r, rtol=1e-9, atol=1e-12)
