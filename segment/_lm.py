@@ -46,8 +46,8 @@ def _linearize(residual: Callable, z):
 
 
 def _normal_equations(residual: Callable, z):
-    """``(J^T J, J^T r, cost)`` at ``z``; sums of products, so XLA fuses them with the
-    Jacobian's computation instead of storing the (M, P) Jacobian."""
+    """``(J^T J, J^T r, cost)`` at ``z``, as sums of elementwise products (measured
+    faster on CPU than a batched ``J.T @ J`` dot for these tall, narrow Jacobians)."""
     r, jac = _linearize(residual, z)
     jtj = jnp.sum(jac[:, :, None] * jac[:, None, :], axis=0)
     return jtj, jnp.sum(jac * r[:, None], axis=0), 0.5 * jnp.sum(r * r)

@@ -44,7 +44,7 @@ import numpy as np
 from jax import lax
 
 from ._lm import gauss_newton_covariance, levenberg_marquardt
-from ._model import params_from_time_constants, step_coefficients, step_response, zoh_matrices
+from ._model import params_from_time_constants, step_coefficients, step_response, time_constants, zoh_matrices
 from ._trace import Series, TraceError
 from ._units import DEG_PER_RAD, UC_LIMIT
 
@@ -147,10 +147,6 @@ class _Batch(NamedTuple):
     x: np.ndarray  # (S, E, T)
     mask: np.ndarray  # (S, E, T) 1 for a real sample
     dt: np.ndarray  # (S, E)
-    step_time: np.ndarray  # (S, E) step model: time of the input step
-    step_size: np.ndarray  # (S, E) step model: du
-    segments: list
-    experiments: np.ndarray  # (S,) real experiments per segment
 
 
 def _pad(groups: list[list[Series]]) -> _Batch:
@@ -172,8 +168,7 @@ def _pad(groups: list[list[Series]]) -> _Batch:
             x[i, j, :k], x[i, j, k:] = s.x, s.x[-1]
             mask[i, j, :k] = 1.0 if j < len(group) else 0.0
             dt[i, j] = s.dt
-    return _Batch(t, u, x, mask, dt, np.zeros((n_seg, n_exp)), np.zeros((n_seg, n_exp)),
-                  [g[0].segment for g in groups], np.array([len(g) for g in groups]))
+    return _Batch(t, u, x, mask, dt)
 
 
 def _noise_std(x) -> float:
@@ -289,10 +284,7 @@ def _oe_unpack(z, n_exp: int, variant: _Variant):
 
 def _oe_physical(z, n_exp: int, variant: _Variant):
     a1, a2, b_pos, b_neg, delay, _ = _oe_unpack(z, n_exp, variant)
-    disc = jnp.sqrt(jnp.maximum(a2**2 - 4.0 * a1, 0.0))
-    real = a2**2 > 4.0 * a1
-    tau1 = jnp.where(real, 2.0 / (a2 - disc), jnp.nan)
-    tau2 = jnp.where(real, 2.0 / (a2 + disc), jnp.nan)
+    tau1, tau2 = time_constants(a1, a2)  # NaN for complex poles
     return jnp.stack([a1, a2, b_pos, b_neg, delay, tau1, tau2, b_pos / a1, b_neg / a1])
 
 
