@@ -43,6 +43,7 @@ from ._sysid import (
     recommend_reference_model,
     simulate_output,
     step_features,
+    step_features_many,
 )
 from ._trace import (
     COLUMNS,
@@ -98,6 +99,7 @@ __all__ = [
     "split_series",
     "step_coefficients",
     "step_features",
+    "step_features_many",
     "step_response",
     "time_constants",
     "write_trace",

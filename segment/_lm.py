@@ -13,6 +13,7 @@ the Fisher information ``J^T J / s^2`` (``s^2`` the residual variance).
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -53,9 +54,13 @@ def _normal_equations(residual: Callable, z):
     return jtj, jnp.sum(jac * r[:, None], axis=0), 0.5 * jnp.sum(r * r)
 
 
-def levenberg_marquardt(residual: Callable, z0, *, max_iter: int = 100, ftol: float = 1e-8,
-                        xtol: float = 1e-8, gtol: float = 1e-8, damping0=1e-3) -> LMResult:
+def levenberg_marquardt(residual: Callable | None, z0, *, max_iter: int = 100, ftol: float = 1e-8,
+                        xtol: float = 1e-8, gtol: float = 1e-8, damping0=1e-3,
+                        normal_equations: Callable | None = None) -> LMResult:
     """Minimize ``0.5 ||residual(z)||^2`` from ``z0`` (P,).
+
+    ``normal_equations(z) -> (J^T J, J^T r, cost)``, if given, replaces the
+    forward-mode linearization of ``residual`` (a model with a closed form for them).
 
     Converged (SciPy's ``least_squares`` criteria) when an accepted step lowers the
     cost by less than ``ftol`` relative, or a step (taken or, as the damping grows,
@@ -64,6 +69,10 @@ def levenberg_marquardt(residual: Callable, z0, *, max_iter: int = 100, ftol: fl
     damping exceeds 1e12 (no descent direction left), with ``converged`` false.
     """
     z0 = jnp.asarray(z0)
+    if normal_equations is None:
+        if residual is None:
+            raise ValueError("give a residual or its normal equations")
+        normal_equations = functools.partial(_normal_equations, residual)
 
     class _State(NamedTuple):
         z: jnp.ndarray
@@ -82,7 +91,7 @@ def levenberg_marquardt(residual: Callable, z0, *, max_iter: int = 100, ftol: fl
         scale = jnp.diag(s.jtj) + 1e-12 * jnp.max(jnp.diag(s.jtj)) + 1e-30
         step = -jnp.linalg.solve(s.jtj + s.damping * jnp.diag(scale), s.grad)
         z_new = s.z + step
-        jtj_new, grad_new, cost_new = _normal_equations(residual, z_new)
+        jtj_new, grad_new, cost_new = normal_equations(z_new)
         accept = jnp.isfinite(cost_new) & (cost_new <= s.cost)
         small_f = (s.cost - cost_new) <= ftol * s.cost
         small_x = jnp.linalg.norm(step) <= xtol * (xtol + jnp.linalg.norm(s.z))
@@ -92,7 +101,7 @@ def levenberg_marquardt(residual: Callable, z0, *, max_iter: int = 100, ftol: fl
                       jnp.where(accept, s.damping * 0.3, s.damping * 4.0), s.it + 1,
                       (accept & small_f) | small_x | small_g, s.damping > 1e12)
 
-    jtj0, grad0, cost0 = _normal_equations(residual, z0)
+    jtj0, grad0, cost0 = normal_equations(z0)
     s = lax.while_loop(cond, body, _State(z0, jtj0, grad0, cost0, jnp.asarray(damping0, z0.dtype),
                                           jnp.asarray(0), jnp.asarray(False), jnp.asarray(False)))
     return LMResult(s.z, s.cost, s.damping, s.it, s.converged)
@@ -101,15 +110,23 @@ def levenberg_marquardt(residual: Callable, z0, *, max_iter: int = 100, ftol: fl
 def gauss_newton_covariance(residual: Callable, z, n_effective):
     """Covariance of ``z`` at a least-squares optimum, ``s^2 (J^T J)^-1``, and ``s^2``.
 
-    ``s^2 = ||r||^2 / (n_effective - P)``. ``J^T J`` is inverted on Jacobi-scaled
-    columns through its eigen-decomposition, with eigenvalues floored at 1e-14 of
-    the largest: a direction the data do not determine gets a huge (finite) variance
-    instead of NaN, which is what the identifiability check needs to see.
+    ``J`` by forward-mode linearization of ``residual``; see
+    :func:`covariance_from_normal_equations`.
     """
     r, jac = _linearize(residual, z)
-    n_params = z.shape[0]
-    sigma2 = jnp.sum(r * r) / jnp.maximum(n_effective - n_params, 1.0)
-    jtj = jac.T @ jac
+    return covariance_from_normal_equations(jac.T @ jac, jnp.sum(r * r), n_effective)
+
+
+def covariance_from_normal_equations(jtj, rss, n_effective):
+    """``s^2 (J^T J)^-1`` and ``s^2 = rss / (n_effective - P)`` from ``J^T J`` (P, P).
+
+    ``J^T J`` is inverted on Jacobi-scaled columns through its eigen-decomposition,
+    with eigenvalues floored at 1e-14 of the largest: a direction the data do not
+    determine gets a huge (finite) variance instead of NaN, which is what the
+    identifiability check needs to see.
+    """
+    n_params = jtj.shape[0]
+    sigma2 = rss / jnp.maximum(n_effective - n_params, 1.0)
     col = jnp.sqrt(jnp.maximum(jnp.diag(jtj), 1e-300))
     scaled = jtj / (col[:, None] * col[None, :])
     evals, evecs = jnp.linalg.eigh(scaled)

@@ -43,7 +43,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from ._lm import gauss_newton_covariance, levenberg_marquardt
+from ._lm import covariance_from_normal_equations, gauss_newton_covariance, levenberg_marquardt
 from ._model import params_from_time_constants, step_coefficients, step_response, time_constants, zoh_matrices
 from ._trace import Series, TraceError
 from ._units import DEG_PER_RAD, UC_LIMIT
@@ -59,6 +59,8 @@ MAX_POLE_RATIO = 0.95
 _DELAY_SCALE = 0.004
 #: Dead-time grid of the output-error initialization [s].
 DELAY_GRID_S = np.arange(0.0, 0.128, 0.004)
+#: Samples per row of the step model's running sums (series are padded to a multiple).
+_LANES = 8
 #: Smallest input step [duty units] the step model accepts.
 MIN_STEP = 1.0
 PHYSICAL = ("a1", "a2", "b", "b_neg", "delay_s", "tau1", "tau2", "dc_gain", "dc_gain_neg")
@@ -152,7 +154,7 @@ class _Batch(NamedTuple):
 def _pad(groups: list[list[Series]]) -> _Batch:
     n_seg = len(groups)
     n_exp = max(len(g) for g in groups)
-    n_t = max(s.t.size for g in groups for s in g)
+    n_t = -(-max(s.t.size for g in groups for s in g) // _LANES) * _LANES  # masked padding to whole rows
     t = np.zeros((n_seg, n_exp, n_t))
     u = np.zeros_like(t)
     x = np.zeros_like(t)
@@ -171,11 +173,13 @@ def _pad(groups: list[list[Series]]) -> _Batch:
     return _Batch(t, u, x, mask, dt)
 
 
-def _noise_std(x) -> float:
-    """Robust white-noise level of a series from its second differences (their median
-    absolute value; second differences of white noise have variance 6 sigma^2)."""
-    d2 = np.diff(x, 2)
-    return float(1.4826 * np.median(np.abs(d2)) / np.sqrt(6.0)) if d2.size else 0.0
+def _noise_std(x) -> np.ndarray:
+    """Robust white-noise level of series ``x`` (..., T) from their second differences
+    (the median absolute value; second differences of white noise have variance 6 sigma^2)."""
+    d2 = np.diff(x, 2, axis=-1)
+    if d2.shape[-1] == 0:
+        return np.zeros(x.shape[:-1])
+    return 1.4826 * np.median(np.abs(d2), axis=-1) / np.sqrt(6.0)
 
 
 class _StepFeatures(NamedTuple):
@@ -195,31 +199,69 @@ def step_features(s: Series) -> _StepFeatures:
     Onset: the first sample beyond ``max(4 noise, 5 % of the final change)``; the
     slow time constant: from onset to 63 % of the final change.
     """
-    where = f"segment {s.segment}, experiment {s.experiment}"
-    moved = np.flatnonzero(np.abs(s.u - s.u[0]) > MIN_STEP)
-    if moved.size == 0:
-        raise TraceError(f"{where}: the input has no step (it never moves by more than {MIN_STEP} duty units); "
-                         "fit other inputs with --model output-error")
-    k = int(moved[0])
-    after = s.u[k:]
-    level = float(np.median(after))
-    if np.max(np.abs(after - level)) > max(0.02 * abs(level - s.u[0]), 0.5):
-        raise TraceError(f"{where}: the input is not a single step (it keeps changing after t = {s.t[k]:.4g} s); "
-                         "fit it with --model output-error")
-    du = level - float(np.mean(s.u[:k]))
-    x_before = float(np.mean(s.x[:k])) if k >= 1 else float(s.x[0])
-    tail = max(s.t.size // 10, 1)
-    c0 = float(np.mean(s.x[-tail:])) - x_before
-    noise = _noise_std(s.x)
-    rel = s.x[k:] - x_before
-    onset_rows = np.flatnonzero(np.abs(rel) > max(4.0 * noise, 0.05 * abs(c0)))
-    onset = float(s.t[k + onset_rows[0]] - s.t[k]) if onset_rows.size else 0.0
-    rise_rows = np.flatnonzero(np.abs(rel) >= 0.632 * abs(c0))
-    rise = float(s.t[k + rise_rows[0]] - s.t[k]) if rise_rows.size else 0.3 * float(s.t[-1] - s.t[k])
-    tau1 = max(rise - onset, 2.0 * s.dt, 1e-3)
+    return step_features_many([s])[0]
+
+
+def _first(flags) -> tuple[np.ndarray, np.ndarray]:
+    """Per row: the index of the first true entry, and whether there is one."""
+    return np.argmax(flags, axis=1), flags.any(axis=1)
+
+
+def step_features_many(series: Sequence[Series]) -> list[_StepFeatures]:
+    """:func:`step_features` of many series, vectorized over the series of each length."""
+    out: list[_StepFeatures | None] = [None] * len(series)
+    by_length: dict[int, list[int]] = {}
+    for i, s in enumerate(series):
+        by_length.setdefault(s.t.size, []).append(i)
+    for rows in by_length.values():
+        for i, f in zip(rows, _step_features_block([series[i] for i in rows])):
+            out[i] = f
+    return out
+
+
+def _step_features_block(series: list[Series]) -> list[_StepFeatures]:
+    t = np.stack([s.t for s in series])
+    u = np.stack([s.u for s in series])
+    x = np.stack([s.x for s in series])
+    dt = np.array([s.dt for s in series])
+    n, n_t = u.shape
+    col = np.arange(n_t)[None, :]
+    k, moved = _first(np.abs(u - u[:, :1]) > MIN_STEP)
+    for i in np.flatnonzero(~moved):
+        s = series[i]
+        raise TraceError(f"segment {s.segment}, experiment {s.experiment}: the input has no step (it never moves "
+                         f"by more than {MIN_STEP} duty units); fit other inputs with --model output-error")
+    after = col >= k[:, None]
+    # The median of each row's samples from k on: sort with the earlier samples pushed to
+    # the front (-inf), then take the middle of the rest.
+    ranked = np.sort(np.where(after, u, -np.inf), axis=1)
+    count = n_t - k
+    lo, hi = k + (count - 1) // 2, k + count // 2
+    level = 0.5 * (np.take_along_axis(ranked, lo[:, None], 1) + np.take_along_axis(ranked, hi[:, None], 1))[:, 0]
+    before = ~after
+    n_before = np.maximum(k, 1)
+    u_before = np.sum(np.where(before, u, 0.0), axis=1) / n_before
+    spread = np.max(np.where(after, np.abs(u - level[:, None]), 0.0), axis=1)
+    for i in np.flatnonzero(spread > np.maximum(0.02 * np.abs(level - u[:, 0]), 0.5)):
+        s = series[i]
+        raise TraceError(f"segment {s.segment}, experiment {s.experiment}: the input is not a single step (it keeps "
+                         f"changing after t = {s.t[k[i]]:.4g} s); fit it with --model output-error")
+    du = level - u_before
+    x_before = np.where(k >= 1, np.sum(np.where(before, x, 0.0), axis=1) / n_before, x[:, 0])
+    tail = max(n_t // 10, 1)
+    c0 = np.mean(x[:, -tail:], axis=1) - x_before
+    noise = _noise_std(x)
+    rel = np.abs(x - x_before[:, None])
+    t_step = np.take_along_axis(t, k[:, None], 1)[:, 0]
+    onset_row, has_onset = _first(after & (rel > np.maximum(4.0 * noise, 0.05 * np.abs(c0))[:, None]))
+    onset = np.where(has_onset, t[np.arange(n), onset_row] - t_step, 0.0)
+    rise_row, has_rise = _first(after & (rel >= 0.632 * np.abs(c0)[:, None]))
+    rise = np.where(has_rise, t[np.arange(n), rise_row] - t_step, 0.3 * (t[:, -1] - t_step))
+    tau1 = np.maximum(np.maximum(rise - onset, 2.0 * dt), 1e-3)
     # A first-order lag reaches 5 % after 0.05 tau1; the rest of the onset is dead time.
-    delay = max(onset - 0.05 * tau1 - s.dt, 0.0)
-    return _StepFeatures(float(s.t[k] - s.t[0]), du, x_before, c0, delay, tau1)
+    delay = np.maximum(onset - 0.05 * tau1 - dt, 0.0)
+    return [_StepFeatures(float(t_step[i] - t[i, 0]), float(du[i]), float(x_before[i]), float(c0[i]),
+                          float(delay[i]), float(tau1[i])) for i in range(n)]
 
 
 # ---------------------------------------------------------------------------- step model
@@ -247,6 +289,88 @@ def _step_residual(z, data, variant: _Variant):
     c0 = step_size * jnp.where(step_size >= 0.0, k_pos, k_neg)
     model = offsets[:, None] + step_response(t - step_time[:, None] - delay, tau1, tau2, c0[:, None])
     return ((model - x) * mask).ravel()
+
+
+def _step_normal_equations(z, data, variant: _Variant):
+    """``(J^T J, J^T r, cost)`` of :func:`_step_residual` in closed form, without forming J.
+
+    Per experiment, the model ``o + c0 on (1 - A e1 + B e2)`` (eq. 2, ``A = tau1 /
+    (tau1 - tau2)``, ``B = tau2 / (tau1 - tau2)``, ``e_i = exp(-t'/tau_i)``, ``t'`` the
+    time since the delayed step) and every derivative of it lie in the span of six
+    basis signals ``phi = [1, on, e1, e2, t' e1, t' e2]`` (masked). So ``J = Phi C``
+    with a (6, P) coefficient matrix ``C`` per experiment and
+
+        ``J^T J = sum_e C_e^T (Phi_e^T Phi_e) C_e``,  ``J^T r = sum_e C_e^T (Phi_e^T r_e)``.
+
+    Per sample that is two exponentials and 23 running sums in one pass, instead of
+    a forward-mode Jacobian of five or more columns: measured 7x faster in float32
+    (9.6 ms against 73 ms for 512 segments x 3000 samples on one core). The residual
+    and the cost are still summed sample by sample (no cancellation in float32).
+    ``tests/test_sysid.py`` checks it against the forward-mode Jacobian.
+    """
+    t, x, mask, step_time, step_size = data
+    n_exp = x.shape[0]
+    tau1, tau2, k_pos, k_neg, delay, offsets = _step_unpack(z, n_exp, variant)
+    rate1, rate2 = 1.0 / tau1, 1.0 / tau2
+    inv_span = 1.0 / (tau1 - tau2)
+    big_a, big_b = tau1 * inv_span, tau2 * inv_span
+    since = t - step_time[:, None] - delay
+    on = jnp.where(since > 0.0, mask, 0.0)
+    tp = jnp.maximum(since, 0.0)
+    e1 = jnp.exp(-tp * rate1) * on
+    e2 = jnp.exp(-tp * rate2) * on
+    phi = (mask, on, e1, e2, tp * e1, tp * e2)  # each (E, T)
+    positive = step_size >= 0.0
+    c0 = step_size * jnp.where(positive, k_pos, k_neg)  # (E,)
+    r = (offsets[:, None] * mask + c0[:, None] * (on - big_a * e1 + big_b * e2)) - x * mask
+
+    zero = jnp.zeros_like(c0)
+    one = jnp.ones_like(c0)
+
+    def coef(*entries):  # (E, 6) basis coefficients of one derivative
+        return jnp.stack([jnp.broadcast_to(e, c0.shape) for e in entries], axis=1)
+
+    d_c0 = coef(zero, one, -big_a * one, big_b * one, zero, zero)
+    d_tau1 = -(c0 * inv_span)[:, None] * coef(zero, zero, -big_b * one, big_b * one, rate1 * one, zero)
+    d_tau2 = -(c0 * inv_span)[:, None] * coef(zero, zero, big_a * one, -big_a * one, zero, -rate2 * one)
+    columns = [tau1 * d_tau1 + tau2 * d_tau2,  # d/d log tau1 (tau2 = ratio tau1 follows)
+               tau2 * (1.0 - jax.nn.sigmoid(z[1])) * d_tau2,  # d/d logit ratio
+               (jnp.where(positive, c0, 0.0) if variant.asymmetric else c0)[:, None] * d_c0]  # d/d log K(_pos)
+    i = 3
+    if variant.asymmetric:
+        columns.append(jnp.where(positive, 0.0, c0)[:, None] * d_c0)
+        i = 4
+    d_delay = (c0 * inv_span)[:, None] * coef(zero, zero, -one, one, zero, zero)
+    slope = jax.nn.sigmoid(z[i] / _DELAY_SCALE) if variant.delay else 0.0
+    columns.append(slope * d_delay)
+    offset_basis = coef(one, zero, zero, zero, zero, zero)
+    eye = jnp.eye(n_exp, dtype=z.dtype)
+    coefs = jnp.concatenate([jnp.stack(columns, axis=2),
+                             offset_basis[:, :, None] * eye[:, None, :]], axis=2)  # (E, 6, P)
+    # Every basis signal but the first carries ``on`` (and ``on * mask = on``), so the Gram
+    # matrix needs only 16 sums: sum(mask), sum(on), the four plain sums of the
+    # exponential signals and their ten pairwise products; then the six projections of
+    # r and r.r. All 23 in one pass over the samples: a variadic reduction, which XLA
+    # emits as one loop with the exponentials computed once, over rows of _LANES
+    # samples so that the running sums vectorize.
+    decaying = phi[2:]
+    pairs = [(k, m) for k in range(4) for m in range(k, 4)]
+    terms = [mask, on, *decaying, *(decaying[k] * decaying[m] for k, m in pairs), *(p * r for p in phi), r * r]
+    terms = tuple(a.reshape(n_exp, -1, _LANES) for a in terms)
+    sums = lax.reduce(terms, tuple(jnp.zeros((), r.dtype) for _ in terms),
+                      lambda a, b: tuple(u + w for u, w in zip(a, b)), (1,))
+    sums = [a.sum(axis=-1) for a in sums]  # each (E,)
+    n_mask, n_on, plain, products = sums[0], sums[1], sums[2:6], sums[6:16]
+    inner = jnp.zeros((4, 4, n_exp), r.dtype).at[tuple(zip(*pairs))].set(jnp.stack(products))
+    inner = inner + jnp.swapaxes(inner, 0, 1) * (1.0 - jnp.eye(4, dtype=r.dtype))[:, :, None]
+    edge = jnp.stack([n_on, n_on, *plain])  # (6, E): row/column 1, and row/column 0 but its corner
+    gram = jnp.zeros((6, 6, n_exp), r.dtype).at[2:, 2:].set(inner)
+    gram = gram.at[1, :].set(edge).at[:, 1].set(edge).at[0, 1:].set(edge[1:]).at[1:, 0].set(edge[1:])
+    gram = jnp.moveaxis(gram.at[0, 0].set(n_mask), 2, 0)  # (E, 6, 6)
+    phi_r = jnp.stack(sums[16:22], axis=1)
+    jtj = jnp.einsum("ekp,ekl,elq->pq", coefs, gram, coefs)
+    grad = jnp.einsum("ekp,ek->p", coefs, phi_r)
+    return jtj, grad, 0.5 * jnp.sum(sums[22])
 
 
 def _step_init(features: list[list[_StepFeatures]], asymmetric: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -357,6 +481,24 @@ def _functions(model: str):
     return (_step_residual, _step_physical) if model == "step" else (_oe_residual, _oe_physical)
 
 
+def _batch_devices(n: int) -> int:
+    """How many host devices a batch of ``n`` problems is split over (small ones stay on one)."""
+    count = len(jax.devices())
+    return count if n >= 16 * count else 1
+
+
+def _placed(arrays):
+    """``arrays`` with the leading axis already split over the devices :func:`_on_devices`
+    uses, so that the rounds of a fit do not copy the data to the devices every time."""
+    n = arrays[0].shape[0]
+    n_dev = _batch_devices(n)
+    if n_dev == 1 or n % n_dev:
+        return tuple(jnp.asarray(a) for a in arrays)
+    mesh = jax.sharding.Mesh(np.array(jax.devices()[:n_dev]), ("batch",))
+    return tuple(jax.device_put(a, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch")))
+                 for a in arrays)
+
+
 def _on_devices(fn, *args):
     """Run a batched ``fn`` with its leading axis split over the host's devices (one core each).
 
@@ -366,7 +508,7 @@ def _on_devices(fn, *args):
     """
     devices = jax.devices()
     n = jax.tree_util.tree_leaves(args)[0].shape[0]
-    n_dev = len(devices) if n >= 16 * len(devices) else 1
+    n_dev = _batch_devices(n)
     if n_dev == 1:
         return fn(*args)
     padded = -(-n // n_dev) * n_dev
@@ -377,16 +519,18 @@ def _on_devices(fn, *args):
     return jax.tree_util.tree_map(lambda a: a[:n], out)
 
 
-@functools.partial(jax.jit, static_argnames=("model", "variant", "max_iter"))
-def _solve(z0, damping0, data, model: str, variant: _Variant, max_iter: int):
+@functools.partial(jax.jit, static_argnames=("model", "variant"))
+def _solve(z0, damping0, data, model: str, variant: _Variant, max_iter):
     residual_of, _ = _functions(model)
 
     def batch(z0, damping0, data):
         def one(z0, damping0, data):
             residual = functools.partial(residual_of, data=data, variant=variant)
+            normal = None if model != "step" else functools.partial(_step_normal_equations, data=data, variant=variant)
             # float32 cannot resolve a relative cost change below ~1e-7: stop at 1e-6 there.
             tol = 1e-6 if z0.dtype == jnp.float32 else 1e-8
-            return levenberg_marquardt(residual, z0, max_iter=max_iter, damping0=damping0, ftol=tol, xtol=tol)
+            return levenberg_marquardt(residual, z0, max_iter=max_iter, damping0=damping0, ftol=tol, xtol=tol,
+                                       normal_equations=normal)
         return jax.vmap(one)(z0, damping0, data)
 
     return _on_devices(batch, z0, damping0, data)
@@ -397,8 +541,11 @@ def _uncertainty(z, data, n_effective, model: str, variant: _Variant):
     residual_of, physical_of = _functions(model)
 
     def one(z, data, n_eff):
-        residual = functools.partial(residual_of, data=data, variant=variant)
-        cov, sigma2 = gauss_newton_covariance(residual, z, n_eff)
+        if model == "step":
+            jtj, _, cost = _step_normal_equations(z, data, variant)
+            cov, sigma2 = covariance_from_normal_equations(jtj, 2.0 * cost, n_eff)
+        else:
+            cov, sigma2 = gauss_newton_covariance(functools.partial(residual_of, data=data, variant=variant), z, n_eff)
         to_physical = functools.partial(physical_of, n_exp=data[1].shape[0], variant=variant)
         jac = jax.jacfwd(to_physical)(z)
         return to_physical(z), jnp.sqrt(jnp.maximum(jnp.diag(jac @ cov @ jac.T), 0.0)), sigma2
@@ -407,10 +554,13 @@ def _uncertainty(z, data, n_effective, model: str, variant: _Variant):
     return jax.vmap(one)(z, data, n_effective)
 
 
-#: float64 iterations after the float32 ones (most segments need one or two).
+#: float64 iterations after the float32 ones (most segments need one or two), and
+#: their rounds (chosen, like :data:`ROUND_ITERATIONS`, from the iteration counts of
+#: ``tentacle bench fit``'s population, to waste few iterations on converged segments).
 POLISH_ITERATIONS = 30
+POLISH_ROUNDS = (2, 3, 6, 19)
 #: Iterations per round: after each round only the unconverged segments continue.
-ROUND_ITERATIONS = (10, 10, 20, 60)
+ROUND_ITERATIONS = (8, 4, 4, 8, 16, 60)
 
 
 def _solve_in_rounds(z0, data, model: str, variant: _Variant, max_iter: int, rounds=ROUND_ITERATIONS):
@@ -423,6 +573,7 @@ def _solve_in_rounds(z0, data, model: str, variant: _Variant, max_iter: int, rou
     (few distinct shapes, so few compilations). Small batches run in one round.
     """
     n = z0.shape[0]
+    host = None  # a host copy of the data, gathered from for the later (smaller) rounds
     z, damping = np.array(z0), np.full((n,), 1e-3, z0.dtype)
     iters, conv = np.zeros(n, np.int64), np.zeros(n, bool)
     rounds = rounds if n > 64 else (max_iter,)
@@ -433,8 +584,14 @@ def _solve_in_rounds(z0, data, model: str, variant: _Variant, max_iter: int, rou
             break
         size = n if active.size == n else min(int(2 ** np.ceil(np.log2(max(active.size, 16)))), n)
         rows = np.concatenate([active, np.repeat(active[:1], size - active.size)])
-        sub = tuple(a[rows] for a in data)
-        res = jax.device_get(_solve(jnp.asarray(z[rows]), jnp.asarray(damping[rows]), sub, model, variant, budget))
+        if size == n and active.size == n:
+            sub = data  # the first round takes the batch where it already is
+        else:
+            host = jax.device_get(data) if host is None else host
+            sub = tuple(a[rows] for a in host)
+        # The budget is traced: one compilation per batch size, whatever the rounds.
+        res = jax.device_get(_solve(jnp.asarray(z[rows]), jnp.asarray(damping[rows]), sub, model, variant,
+                                    jnp.int32(budget)))
         k = active.size
         z[active], damping[active] = np.asarray(res.z)[:k], np.asarray(res.damping)[:k]
         iters[active] += np.asarray(res.iterations)[:k]
@@ -474,7 +631,9 @@ def fit_segments(series: Sequence[Series], *, model: str = "step", asymmetric: b
     with jax.enable_x64(True):
         mask = jnp.asarray(batch.mask)
         if model == "step":
-            features = [[step_features(s) for s in group] for group in groups]
+            flat = step_features_many([s for group in groups for s in group])
+            sizes = np.cumsum([0] + [len(g) for g in groups])
+            features = [flat[a:b] for a, b in zip(sizes[:-1], sizes[1:])]
             z0, step_time, step_size = _step_init(features, asymmetric)
             data = tuple(jnp.asarray(a) for a in (batch.t, batch.x, batch.mask, step_time, step_size))
         else:
@@ -488,10 +647,11 @@ def fit_segments(series: Sequence[Series], *, model: str = "step", asymmetric: b
                 np.asarray(coef[:, n_gain:])], 1)
         # Iterate in float32 (half the memory traffic, which is what bounds this on a CPU),
         # polish in float64 (one or two iterations for most), then the covariance in float64.
-        data32 = tuple(jnp.asarray(a, jnp.float32) for a in data)
+        data32 = _placed([np.asarray(a, np.float32) for a in data])
         z, iterations, _ = _solve_in_rounds(np.asarray(z0, np.float32), data32, model, variant, max_iter)
-        z, polish, converged = _solve_in_rounds(np.asarray(z, np.float64), data, model, variant, POLISH_ITERATIONS,
-                                                rounds=(3, POLISH_ITERATIONS - 3))
+        z, polish, converged = _solve_in_rounds(np.asarray(z, np.float64), _placed(data), model, variant,
+                                                POLISH_ITERATIONS,
+                                                rounds=POLISH_ROUNDS)
         iterations = iterations + polish
         phys, std, sigma2 = jax.device_get(
             _uncertainty(jnp.asarray(z, jnp.float64), data, jnp.sum(mask, (1, 2)), model, variant))

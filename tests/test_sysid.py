@@ -1,5 +1,7 @@
 """System identification (segment._sysid, _lm, _model) and the trace schema (segment._trace)."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -140,6 +142,40 @@ def test_levenberg_marquardt_solves_a_known_problem():
     res = segment.levenberg_marquardt(lambda z: z[0] * jnp.exp(-z[1] * t) - y, jnp.array([1.0, 1.0]))
     assert bool(res.converged)
     np.testing.assert_allclose(res.z, [2.0, 3.0], rtol=1e-5)
+
+
+@pytest.mark.parametrize("asymmetric", [False, True])
+@pytest.mark.parametrize("delay", [False, True])
+def test_step_closed_form_normal_equations_match_the_forward_mode_jacobian(asymmetric, delay):
+    from segment import _lm, _sysid
+
+    plants = linear_plants(noise_std_rad=NOISE_LOW)
+    up = step_series(plants, seed=3, level=30.0)
+    down = [s._replace(experiment=1, t=s.t[:1777], u=s.u[:1777], x=s.x[:1777])  # a shorter second experiment
+            for s in step_series(plants, seed=4, level=-20.0)]
+    groups = [[a, b] for a, b in zip(up, down)]
+    batch = _sysid._pad(groups)
+    z0, step_time, step_size = _sysid._step_init([[segment.step_features(s) for s in g] for g in groups], asymmetric)
+    variant = _sysid._Variant(asymmetric, delay)
+    with jax.enable_x64(True):
+        data = tuple(jnp.asarray(a) for a in (batch.t, batch.x, batch.mask, step_time, step_size))
+        for i in range(len(groups)):
+            one = tuple(a[i] for a in data)
+            z = jnp.asarray(z0[i]) + 0.02 * jnp.arange(z0.shape[1])  # off the optimum: r is not noise alone
+            residual = functools.partial(_sysid._step_residual, data=one, variant=variant)
+            expected = _lm._normal_equations(residual, z)
+            got = _sysid._step_normal_equations(z, one, variant)
+            for e, g in zip(expected, got):
+                np.testing.assert_allclose(g, e, rtol=1e-9, atol=1e-12 * float(jnp.max(jnp.abs(e))))
+
+
+def test_vectorized_step_features_equal_one_series_at_a_time():
+    plants = linear_plants(noise_std_rad=NOISE_LOW)
+    series = step_series(plants, seed=5) + [s._replace(experiment=1, t=s.t[:900], u=-s.u[:900], x=-s.x[:900])
+                                            for s in step_series(plants, seed=6)]
+    many = segment.step_features_many(series)
+    assert many == [segment.step_features(s) for s in series]
+    assert len({f.step_size for f in many}) == 2 and many[0].delay > 0.02
 
 
 # ------------------------------------------------------------------------------ recovery
