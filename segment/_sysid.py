@@ -152,6 +152,9 @@ class _Batch(NamedTuple):
 
 
 def _pad(groups: list[list[Series]]) -> _Batch:
+    """Stack the series into (S, E, T) arrays. A segment with fewer experiments repeats
+    its last ones, fully masked; a shorter series holds its last value, masked, and its
+    time runs on at its own tick (shapes stay valid and the padding never counts)."""
     n_seg = len(groups)
     n_exp = max(len(g) for g in groups)
     n_t = -(-max(s.t.size for g in groups for s in g) // _LANES) * _LANES  # masked padding to whole rows
@@ -160,16 +163,26 @@ def _pad(groups: list[list[Series]]) -> _Batch:
     x = np.zeros_like(t)
     mask = np.zeros_like(t)
     dt = np.ones((n_seg, n_exp)) * 1e-3
+    # Fill all cells of one series length at once (usually there is one length).
+    cells: dict[int, list[tuple[int, int, Series]]] = {}
     for i, group in enumerate(groups):
         for j in range(n_exp):
-            s = group[j % len(group)]  # pad with a repeat, fully masked (keeps shapes valid)
-            k = s.t.size
-            t[i, j, :k] = s.t - s.t[0]
-            t[i, j, k:] = t[i, j, k - 1] + s.dt * np.arange(1, n_t - k + 1)
-            u[i, j, :k], u[i, j, k:] = s.u, s.u[-1]
-            x[i, j, :k], x[i, j, k:] = s.x, s.x[-1]
-            mask[i, j, :k] = 1.0 if j < len(group) else 0.0
-            dt[i, j] = s.dt
+            s = group[j % len(group)]
+            cells.setdefault(s.t.size, []).append((i, j, s))
+    for k, items in cells.items():
+        rows = np.array([i for i, _, _ in items])
+        cols = np.array([j for _, j, _ in items])
+        step = np.array([s.dt for _, _, s in items])
+        ts = np.stack([s.t for _, _, s in items])
+        ts = ts - ts[:, :1]
+        t[rows, cols, :k] = ts
+        t[rows, cols, k:] = ts[:, -1:] + step[:, None] * np.arange(1, n_t - k + 1)
+        for out, key in ((u, "u"), (x, "x")):
+            values = np.stack([getattr(s, key) for _, _, s in items])
+            out[rows, cols, :k] = values
+            out[rows, cols, k:] = values[:, -1:]
+        mask[rows, cols, :k] = (cols < np.array([len(groups[i]) for i in rows]))[:, None]
+        dt[rows, cols] = step
     return _Batch(t, u, x, mask, dt)
 
 
@@ -208,60 +221,61 @@ def _first(flags) -> tuple[np.ndarray, np.ndarray]:
 
 
 def step_features_many(series: Sequence[Series]) -> list[_StepFeatures]:
-    """:func:`step_features` of many series, vectorized over the series of each length."""
+    """:func:`step_features` of many series, vectorized over the series that have the
+    same length and step at the same sample (usually all of them)."""
     out: list[_StepFeatures | None] = [None] * len(series)
     by_length: dict[int, list[int]] = {}
     for i, s in enumerate(series):
         by_length.setdefault(s.t.size, []).append(i)
     for rows in by_length.values():
-        for i, f in zip(rows, _step_features_block([series[i] for i in rows])):
-            out[i] = f
+        u = np.stack([series[i].u for i in rows])
+        k, moved = _first(np.abs(u - u[:, :1]) > MIN_STEP)
+        for r in np.flatnonzero(~moved):
+            s = series[rows[r]]
+            raise TraceError(f"segment {s.segment}, experiment {s.experiment}: the input has no step (it never "
+                             f"moves by more than {MIN_STEP} duty units); fit other inputs with --model output-error")
+        for step_at in np.unique(k):
+            block = np.flatnonzero(k == step_at)
+            picked = [series[rows[r]] for r in block]
+            for r, f in zip(block, _step_features_block(picked, u[block], int(step_at))):
+                out[rows[r]] = f
     return out
 
 
-def _step_features_block(series: list[Series]) -> list[_StepFeatures]:
-    t = np.stack([s.t for s in series])
-    u = np.stack([s.u for s in series])
+def _step_features_block(series: list[Series], u: np.ndarray, k: int) -> list[_StepFeatures]:
+    """Features of series of one length whose input steps at sample ``k``; ``u`` (n, T)."""
     x = np.stack([s.x for s in series])
     dt = np.array([s.dt for s in series])
     n, n_t = u.shape
-    col = np.arange(n_t)[None, :]
-    k, moved = _first(np.abs(u - u[:, :1]) > MIN_STEP)
-    for i in np.flatnonzero(~moved):
-        s = series[i]
-        raise TraceError(f"segment {s.segment}, experiment {s.experiment}: the input has no step (it never moves "
-                         f"by more than {MIN_STEP} duty units); fit other inputs with --model output-error")
-    after = col >= k[:, None]
-    # The median of each row's samples from k on: sort with the earlier samples pushed to
-    # the front (-inf), then take the middle of the rest.
-    ranked = np.sort(np.where(after, u, -np.inf), axis=1)
-    count = n_t - k
-    lo, hi = k + (count - 1) // 2, k + count // 2
-    level = 0.5 * (np.take_along_axis(ranked, lo[:, None], 1) + np.take_along_axis(ranked, hi[:, None], 1))[:, 0]
-    before = ~after
-    n_before = np.maximum(k, 1)
-    u_before = np.sum(np.where(before, u, 0.0), axis=1) / n_before
-    spread = np.max(np.where(after, np.abs(u - level[:, None]), 0.0), axis=1)
+    after = u[:, k:]
+    level = after[:, 0].copy()
+    varying = np.flatnonzero(np.any(after != level[:, None], axis=1))
+    if varying.size:  # a constant input needs no median
+        level[varying] = np.median(after[varying], axis=1)
+    spread = np.max(np.abs(after - level[:, None]), axis=1)
     for i in np.flatnonzero(spread > np.maximum(0.02 * np.abs(level - u[:, 0]), 0.5)):
         s = series[i]
         raise TraceError(f"segment {s.segment}, experiment {s.experiment}: the input is not a single step (it keeps "
-                         f"changing after t = {s.t[k[i]]:.4g} s); fit it with --model output-error")
-    du = level - u_before
-    x_before = np.where(k >= 1, np.sum(np.where(before, x, 0.0), axis=1) / n_before, x[:, 0])
+                         f"changing after t = {s.t[k]:.4g} s); fit it with --model output-error")
+    du = level - np.mean(u[:, :k], axis=1)
+    x_before = np.mean(x[:, :k], axis=1)
     tail = max(n_t // 10, 1)
     c0 = np.mean(x[:, -tail:], axis=1) - x_before
-    noise = _noise_std(x)
-    rel = np.abs(x - x_before[:, None])
-    t_step = np.take_along_axis(t, k[:, None], 1)[:, 0]
-    onset_row, has_onset = _first(after & (rel > np.maximum(4.0 * noise, 0.05 * np.abs(c0))[:, None]))
-    onset = np.where(has_onset, t[np.arange(n), onset_row] - t_step, 0.0)
-    rise_row, has_rise = _first(after & (rel >= 0.632 * np.abs(c0)[:, None]))
-    rise = np.where(has_rise, t[np.arange(n), rise_row] - t_step, 0.3 * (t[:, -1] - t_step))
+    rel = np.abs(x[:, k:] - x_before[:, None])
+    onset_row, has_onset = _first(rel > np.maximum(4.0 * _noise_std(x), 0.05 * np.abs(c0))[:, None])
+    rise_row, has_rise = _first(rel >= 0.632 * np.abs(c0)[:, None])
+
+    def since_step(rows):  # time from the step to sample k + rows[i] of series i
+        return np.array([s.t[k + j] - s.t[k] for s, j in zip(series, rows)])
+
+    onset = np.where(has_onset, since_step(onset_row), 0.0)
+    rest = np.array([s.t[-1] - s.t[k] for s in series])
+    rise = np.where(has_rise, since_step(rise_row), 0.3 * rest)
     tau1 = np.maximum(np.maximum(rise - onset, 2.0 * dt), 1e-3)
     # A first-order lag reaches 5 % after 0.05 tau1; the rest of the onset is dead time.
     delay = np.maximum(onset - 0.05 * tau1 - dt, 0.0)
-    return [_StepFeatures(float(t_step[i] - t[i, 0]), float(du[i]), float(x_before[i]), float(c0[i]),
-                          float(delay[i]), float(tau1[i])) for i in range(n)]
+    return [_StepFeatures(float(s.t[k] - s.t[0]), float(du[i]), float(x_before[i]), float(c0[i]),
+                          float(delay[i]), float(tau1[i])) for i, s in enumerate(series)]
 
 
 # ---------------------------------------------------------------------------- step model
@@ -573,7 +587,7 @@ def _solve_in_rounds(z0, data, model: str, variant: _Variant, max_iter: int, rou
     (few distinct shapes, so few compilations). Small batches run in one round.
     """
     n = z0.shape[0]
-    host = None  # a host copy of the data, gathered from for the later (smaller) rounds
+    host, placed = data, _placed(data)  # later (smaller) rounds gather from the host copy
     z, damping = np.array(z0), np.full((n,), 1e-3, z0.dtype)
     iters, conv = np.zeros(n, np.int64), np.zeros(n, bool)
     rounds = rounds if n > 64 else (max_iter,)
@@ -584,11 +598,7 @@ def _solve_in_rounds(z0, data, model: str, variant: _Variant, max_iter: int, rou
             break
         size = n if active.size == n else min(int(2 ** np.ceil(np.log2(max(active.size, 16)))), n)
         rows = np.concatenate([active, np.repeat(active[:1], size - active.size)])
-        if size == n and active.size == n:
-            sub = data  # the first round takes the batch where it already is
-        else:
-            host = jax.device_get(data) if host is None else host
-            sub = tuple(a[rows] for a in host)
+        sub = placed if size == n and active.size == n else tuple(a[rows] for a in host)
         # The budget is traced: one compilation per batch size, whatever the rounds.
         res = jax.device_get(_solve(jnp.asarray(z[rows]), jnp.asarray(damping[rows]), sub, model, variant,
                                     jnp.int32(budget)))
@@ -629,16 +639,15 @@ def fit_segments(series: Sequence[Series], *, model: str = "step", asymmetric: b
     batch = _pad(groups)
     variant = _Variant(bool(asymmetric), bool(estimate_delay))
     with jax.enable_x64(True):
-        mask = jnp.asarray(batch.mask)
         if model == "step":
             flat = step_features_many([s for group in groups for s in group])
             sizes = np.cumsum([0] + [len(g) for g in groups])
             features = [flat[a:b] for a, b in zip(sizes[:-1], sizes[1:])]
             z0, step_time, step_size = _step_init(features, asymmetric)
-            data = tuple(jnp.asarray(a) for a in (batch.t, batch.x, batch.mask, step_time, step_size))
+            data = (batch.t, batch.x, batch.mask, step_time, step_size)
         else:
-            data = tuple(jnp.asarray(a) for a in (batch.u, batch.x, batch.mask, batch.dt))
-            delay0, coef = jax.vmap(functools.partial(_oe_grid, variant=variant))(*data)
+            data = (batch.u, batch.x, batch.mask, batch.dt)
+            delay0, coef = jax.vmap(functools.partial(_oe_grid, variant=variant))(*(jnp.asarray(a) for a in data))
             n_gain = 2 if asymmetric else 1
             gains = np.maximum(np.asarray(coef[:, :n_gain]), 1e-3)
             z0 = np.concatenate([
@@ -647,14 +656,13 @@ def fit_segments(series: Sequence[Series], *, model: str = "step", asymmetric: b
                 np.asarray(coef[:, n_gain:])], 1)
         # Iterate in float32 (half the memory traffic, which is what bounds this on a CPU),
         # polish in float64 (one or two iterations for most), then the covariance in float64.
-        data32 = _placed([np.asarray(a, np.float32) for a in data])
+        data32 = tuple(a.astype(np.float32) for a in data)
         z, iterations, _ = _solve_in_rounds(np.asarray(z0, np.float32), data32, model, variant, max_iter)
-        z, polish, converged = _solve_in_rounds(np.asarray(z, np.float64), _placed(data), model, variant,
-                                                POLISH_ITERATIONS,
-                                                rounds=POLISH_ROUNDS)
+        z, polish, converged = _solve_in_rounds(np.asarray(z, np.float64), data, model, variant,
+                                                POLISH_ITERATIONS, rounds=POLISH_ROUNDS)
         iterations = iterations + polish
         phys, std, sigma2 = jax.device_get(
-            _uncertainty(jnp.asarray(z, jnp.float64), data, jnp.sum(mask, (1, 2)), model, variant))
+            _uncertainty(jnp.asarray(z, jnp.float64), data, batch.mask.sum((1, 2)), model, variant))
     fits = []
     for i, group in enumerate(groups):
         steps = [f.step_size for f in features[i]] if model == "step" else None
