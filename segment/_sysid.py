@@ -61,6 +61,8 @@ _DELAY_SCALE = 0.004
 DELAY_GRID_S = np.arange(0.0, 0.128, 0.004)
 #: Samples per row of the step model's running sums (series are padded to a multiple).
 _LANES = 8
+#: Samples at rest before a step from which its noise level is estimated (fewer: the whole series).
+MIN_REST_SAMPLES = 20
 #: Smallest input step [duty units] the step model accepts.
 MIN_STEP = 1.0
 PHYSICAL = ("a1", "a2", "b", "b_neg", "delay_s", "tau1", "tau2", "dc_gain", "dc_gain_neg")
@@ -209,8 +211,10 @@ def step_features(s: Series) -> _StepFeatures:
 
     The step is the first sample whose input differs from the first by more than
     :data:`MIN_STEP`; the input must then stay constant (it is a step, not a signal).
-    Onset: the first sample beyond ``max(4 noise, 5 % of the final change)``; the
-    slow time constant: from onset to 63 % of the final change.
+    Onset: the first sample beyond ``max(4 noise, 5 % of the final change)``, the noise
+    level from the second differences of the samples at rest before the step (of the
+    whole series if there are fewer than :data:`MIN_REST_SAMPLES`); the slow time
+    constant: from onset to 63 % of the final change.
     """
     return step_features_many([s])[0]
 
@@ -262,7 +266,10 @@ def _step_features_block(series: list[Series], u: np.ndarray, k: int) -> list[_S
     tail = max(n_t // 10, 1)
     c0 = np.mean(x[:, -tail:], axis=1) - x_before
     rel = np.abs(x[:, k:] - x_before[:, None])
-    onset_row, has_onset = _first(rel > np.maximum(4.0 * _noise_std(x), 0.05 * np.abs(c0))[:, None])
+    # The noise from the samples at rest before the step when there are enough (cheap, and
+    # free of the transient), else from the whole series.
+    noise = _noise_std(x[:, :k] if k >= MIN_REST_SAMPLES else x)
+    onset_row, has_onset = _first(rel > np.maximum(4.0 * noise, 0.05 * np.abs(c0))[:, None])
     rise_row, has_rise = _first(rel >= 0.632 * np.abs(c0)[:, None])
 
     def since_step(rows):  # time from the step to sample k + rows[i] of series i
