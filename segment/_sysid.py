@@ -578,8 +578,8 @@ def _uncertainty(z, data, n_effective, model: str, variant: _Variant):
 #: float64 iterations after the float32 ones (most segments need one or two), and
 #: their rounds (chosen, like :data:`ROUND_ITERATIONS`, from the iteration counts of
 #: ``tentacle bench fit``'s population, to waste few iterations on converged segments).
-POLISH_ITERATIONS = 30
-POLISH_ROUNDS = (2, 3, 6, 19)
+POLISH_ITERATIONS = 70
+POLISH_ROUNDS = (2, 3, 6, 19, 40)
 #: Iterations per round: after each round only the unconverged segments continue.
 ROUND_ITERATIONS = (8, 4, 4, 8, 16, 60)
 
