@@ -43,12 +43,15 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from ._lm import covariance_from_normal_equations, gauss_newton_covariance, levenberg_marquardt
+from ._lm import _linearize, covariance_from_normal_equations, levenberg_marquardt
 from ._model import params_from_time_constants, step_coefficients, step_response, time_constants, zoh_matrices
+from ._robust import HUBER_K, TRIM_K, huber_variance_factor, minimize_huber, robust_scale
 from ._trace import Series, TraceError
 from ._units import DEG_PER_RAD, UC_LIMIT
 
 MODELS = ("step", "output-error")
+#: Losses: least squares, or Huber's (robust to outliers; :mod:`segment._robust`).
+LOSSES = ("squared", "huber")
 #: Defaults the output-error fit starts from (the paper's identified model, Sec. III).
 A1_DEFAULT, A2_DEFAULT, B_DEFAULT = 4221.8, 476.4912, 117.74
 #: A relative standard error above this makes a parameter "poorly determined".
@@ -63,6 +66,8 @@ DELAY_GRID_S = np.arange(0.0, 0.128, 0.004)
 _LANES = 8
 #: Samples at rest before a step from which its noise level is estimated (fewer: the whole series).
 MIN_REST_SAMPLES = 20
+#: Running-median width [samples] of the despiked step features (robust fits).
+DESPIKE_SAMPLES = 5
 #: Smallest input step [duty units] the step model accepts.
 MIN_STEP = 1.0
 PHYSICAL = ("a1", "a2", "b", "b_neg", "delay_s", "tau1", "tau2", "dc_gain", "dc_gain_neg")
@@ -91,6 +96,7 @@ class SegmentFit(NamedTuple):
         rms: RMS residual [rad]; ``n_samples``: samples fitted; ``experiments``: their count.
         iterations, converged: of the optimizer.
         warnings: identifiability and convergence warnings (strings).
+        loss: ``"squared"`` or ``"huber"`` (see :func:`fit_segments`).
     """
 
     segment: int
@@ -116,10 +122,11 @@ class SegmentFit(NamedTuple):
     iterations: int
     converged: bool
     warnings: tuple
+    loss: str = "squared"
 
     def to_json(self) -> dict:
         """The ``tentacle fit --json`` row."""
-        row = {"segment": self.segment, "model": self.model}
+        row = {"segment": self.segment, "model": self.model, "loss": self.loss}
         for name in ("a1", "a2", "b"):
             row[name] = getattr(self, name)
             row[f"{name}_std"] = self.std[name]
@@ -224,9 +231,13 @@ def _first(flags) -> tuple[np.ndarray, np.ndarray]:
     return np.argmax(flags, axis=1), flags.any(axis=1)
 
 
-def step_features_many(series: Sequence[Series]) -> list[_StepFeatures]:
+def step_features_many(series: Sequence[Series], despike: bool = False) -> list[_StepFeatures]:
     """:func:`step_features` of many series, vectorized over the series that have the
-    same length and step at the same sample (usually all of them)."""
+    same length and step at the same sample (usually all of them).
+
+    ``despike``: read the response through a running median of :data:`DESPIKE_SAMPLES`
+    samples first, so that isolated glitches cannot fake the onset or the rise.
+    """
     out: list[_StepFeatures | None] = [None] * len(series)
     by_length: dict[int, list[int]] = {}
     for i, s in enumerate(series):
@@ -241,14 +252,18 @@ def step_features_many(series: Sequence[Series]) -> list[_StepFeatures]:
         for step_at in np.unique(k):
             block = np.flatnonzero(k == step_at)
             picked = [series[rows[r]] for r in block]
-            for r, f in zip(block, _step_features_block(picked, u[block], int(step_at))):
+            for r, f in zip(block, _step_features_block(picked, u[block], int(step_at), despike)):
                 out[rows[r]] = f
     return out
 
 
-def _step_features_block(series: list[Series], u: np.ndarray, k: int) -> list[_StepFeatures]:
+def _step_features_block(series: list[Series], u: np.ndarray, k: int, despike: bool) -> list[_StepFeatures]:
     """Features of series of one length whose input steps at sample ``k``; ``u`` (n, T)."""
     x = np.stack([s.x for s in series])
+    if despike and x.shape[1] >= DESPIKE_SAMPLES:
+        half = DESPIKE_SAMPLES // 2
+        padded = np.pad(x, ((0, 0), (half, half)), mode="edge")
+        x = np.median(np.lib.stride_tricks.sliding_window_view(padded, DESPIKE_SAMPLES, axis=1), axis=-1)
     dt = np.array([s.dt for s in series])
     n, n_t = u.shape
     after = u[:, k:]
@@ -558,21 +573,46 @@ def _solve(z0, damping0, data, model: str, variant: _Variant, max_iter):
 
 
 @functools.partial(jax.jit, static_argnames=("model", "variant"))
-def _uncertainty(z, data, n_effective, model: str, variant: _Variant):
+def _uncertainty(z, data, n_effective, delta, model: str, variant: _Variant):
+    """Physical parameters, their standard errors and the residual variance per segment.
+
+    ``delta`` > 0 (a robust fit): Huber's M-estimator covariance; otherwise Gauss-Newton's.
+    """
     residual_of, physical_of = _functions(model)
 
-    def one(z, data, n_eff):
+    def one(z, data, n_eff, delta):
+        residual = functools.partial(residual_of, data=data, variant=variant)
         if model == "step":
             jtj, _, cost = _step_normal_equations(z, data, variant)
-            cov, sigma2 = covariance_from_normal_equations(jtj, 2.0 * cost, n_eff)
+            r = residual(z)
         else:
-            cov, sigma2 = gauss_newton_covariance(functools.partial(residual_of, data=data, variant=variant), z, n_eff)
+            r, jac = _linearize(residual, z)
+            jtj, cost = jac.T @ jac, 0.5 * jnp.sum(r * r)
+        dof = jnp.maximum(n_eff - z.shape[0], 1.0)
+        robust_rss = huber_variance_factor(r, data[2].ravel(), delta, z.shape[0]) * dof
+        cov, _ = covariance_from_normal_equations(jtj, jnp.where(delta > 0, robust_rss, 2.0 * cost), n_eff)
         to_physical = functools.partial(physical_of, n_exp=data[1].shape[0], variant=variant)
-        jac = jax.jacfwd(to_physical)(z)
-        return to_physical(z), jnp.sqrt(jnp.maximum(jnp.diag(jac @ cov @ jac.T), 0.0)), sigma2
+        jac_phys = jax.jacfwd(to_physical)(z)
+        std = jnp.sqrt(jnp.maximum(jnp.diag(jac_phys @ cov @ jac_phys.T), 0.0))
+        return to_physical(z), std, 2.0 * cost / dof
 
     # One device: eigh (LAPACK) under shard_map across host devices deadlocked here.
-    return jax.vmap(one)(z, data, n_effective)
+    return jax.vmap(one)(z, data, n_effective, delta)
+
+
+@functools.partial(jax.jit, static_argnames=("model", "variant"))
+def _huber_refine(z, data, model: str, variant: _Variant):
+    """From the least-squares optimum, minimize the Huber loss (:mod:`segment._robust`)
+    with ``delta = HUBER_K`` times the robust scale of the least-squares residuals."""
+    residual_of, _ = _functions(model)
+
+    def one(z, data):
+        residual = functools.partial(residual_of, data=data, variant=variant)
+        delta = jnp.maximum(HUBER_K * robust_scale(residual(z), data[2].ravel()), 1e-12)
+        res = minimize_huber(residual, z, delta)
+        return res.z, res.iterations, res.converged, delta
+
+    return jax.vmap(one)(z, data)
 
 
 #: float64 iterations after the float32 ones (most segments need one or two), and
@@ -617,6 +657,30 @@ def _solve_in_rounds(z0, data, model: str, variant: _Variant, max_iter: int, rou
     return z, iters, conv
 
 
+def _least_squares(z0, data, model: str, variant: _Variant, max_iter: int):
+    """Levenberg-Marquardt in float32 (half the memory traffic, which bounds this on a
+    CPU), then polished in float64 (one or two iterations for most): ``(z, iterations,
+    converged)``."""
+    data32 = tuple(a.astype(np.float32) for a in data)
+    z, iterations, _ = _solve_in_rounds(np.asarray(z0, np.float32), data32, model, variant, max_iter)
+    z, polish, converged = _solve_in_rounds(np.asarray(z, np.float64), data, model, variant,
+                                            POLISH_ITERATIONS, rounds=POLISH_ROUNDS)
+    return z, iterations + polish, converged
+
+
+@functools.partial(jax.jit, static_argnames=("model", "variant"))
+def _inliers(z, data, model: str, variant: _Variant):
+    """The mask without the samples beyond ``TRIM_K`` robust standard deviations of the residual."""
+    residual_of, _ = _functions(model)
+
+    def one(z, data):
+        mask = data[2].ravel()
+        r = residual_of(z, data, variant)
+        return mask * (jnp.abs(r) <= TRIM_K * robust_scale(r, mask))
+
+    return jax.vmap(one)(z, data)
+
+
 def _group(series: Sequence[Series]) -> list[list[Series]]:
     by_segment: dict[int, list[Series]] = {}
     for s in series:
@@ -625,7 +689,7 @@ def _group(series: Sequence[Series]) -> list[list[Series]]:
 
 
 def fit_segments(series: Sequence[Series], *, model: str = "step", asymmetric: bool = False,
-                 estimate_delay: bool = True, max_iter: int = 100) -> list[SegmentFit]:
+                 estimate_delay: bool = True, max_iter: int = 100, loss: str = "squared") -> list[SegmentFit]:
     """Fit every segment in ``series`` (all its experiments jointly), all segments in one batch.
 
     Args:
@@ -634,12 +698,17 @@ def fit_segments(series: Sequence[Series], *, model: str = "step", asymmetric: b
         asymmetric: separate gains for positive and negative input.
         estimate_delay: fit the dead time; ``False`` holds it at 0 (eq. 2 as printed).
         max_iter: Levenberg-Marquardt iteration limit.
+        loss: ``"squared"`` (least squares) or ``"huber"``: robust to sensor glitches;
+            the least-squares optimum is refined on the Huber loss with ``optax.lbfgs``
+            (:mod:`segment._robust`), and the standard errors are Huber's.
 
     Returns:
         One :class:`SegmentFit` per segment, in order of first appearance.
     """
     if model not in MODELS:
         raise ValueError(f"unknown model {model!r}; choose from {', '.join(MODELS)}")
+    if loss not in LOSSES:
+        raise ValueError(f"unknown loss {loss!r}; choose from {', '.join(LOSSES)}")
     if not series:
         raise TraceError("no data to fit")
     groups = _group(series)
@@ -661,20 +730,29 @@ def fit_segments(series: Sequence[Series], *, model: str = "step", asymmetric: b
                 np.log(np.full((len(groups), 2), [A1_DEFAULT, A2_DEFAULT])),
                 np.log(gains), _inverse_softplus_delay(np.asarray(delay0))[:, None],
                 np.asarray(coef[:, n_gain:])], 1)
-        # Iterate in float32 (half the memory traffic, which is what bounds this on a CPU),
-        # polish in float64 (one or two iterations for most), then the covariance in float64.
-        data32 = tuple(a.astype(np.float32) for a in data)
-        z, iterations, _ = _solve_in_rounds(np.asarray(z0, np.float32), data32, model, variant, max_iter)
-        z, polish, converged = _solve_in_rounds(np.asarray(z, np.float64), data, model, variant,
-                                                POLISH_ITERATIONS, rounds=POLISH_ROUNDS)
-        iterations = iterations + polish
+        z, iterations, converged = _least_squares(z0, data, model, variant, max_iter)
+        delta = np.zeros(len(groups))
+        if loss == "huber":
+            # Glitches can pull least squares into a degenerate optimum (a vanishing pole,
+            # or a wrong onset from a glitch), so the Huber fit starts from least squares
+            # on the samples within TRIM_K robust standard deviations.
+            keep = np.asarray(_inliers(jnp.asarray(z, jnp.float64), data, model, variant))
+            trimmed = data[:2] + (keep.reshape(data[2].shape),) + data[3:]
+            if model == "step":  # and from features read through a running median
+                flat = step_features_many([s for group in groups for s in group], despike=True)
+                z0 = _step_init([flat[a:b] for a, b in zip(sizes[:-1], sizes[1:])], asymmetric)[0]
+            z, trim_iters, _ = _least_squares(z0, trimmed, model, variant, max_iter)
+            z, robust_iters, robust_ok, delta = jax.device_get(_huber_refine(jnp.asarray(z, jnp.float64), data,
+                                                                             model, variant))
+            iterations, converged = iterations + trim_iters + robust_iters, robust_ok
         phys, std, sigma2 = jax.device_get(
-            _uncertainty(jnp.asarray(z, jnp.float64), data, batch.mask.sum((1, 2)), model, variant))
+            _uncertainty(jnp.asarray(z, jnp.float64), data, batch.mask.sum((1, 2)), delta, model, variant))
     fits = []
     for i, group in enumerate(groups):
         steps = [f.step_size for f in features[i]] if model == "step" else None
-        fits.append(_segment_fit(group, model, asymmetric, phys[i], std[i], float(sigma2[i]),
-                                 int(batch.mask[i].sum()), int(iterations[i]), bool(converged[i]), batch, i, steps))
+        fit = _segment_fit(group, model, asymmetric, phys[i], std[i], float(sigma2[i]),
+                           int(batch.mask[i].sum()), int(iterations[i]), bool(converged[i]), batch, i, steps)
+        fits.append(fit._replace(loss=loss))
     return fits
 
 

@@ -33,7 +33,7 @@ class FitReport(NamedTuple):
 
 
 def fit_files(paths, *, model: str = "step", estimate_delay: bool = False, asymmetric: bool = False,
-              angle_unit: str = "rad") -> FitReport:
+              angle_unit: str = "rad", loss: str = "squared") -> FitReport:
     """Read trace files (CSV/NPZ, :mod:`segment._trace` schema) and fit each segment across all of them.
 
     A segment id that appears in several files is one segment: its experiments are
@@ -46,7 +46,7 @@ def fit_files(paths, *, model: str = "step", estimate_delay: bool = False, asymm
         trace = segment.read_trace(path, angle_unit=angle_unit)
         traces.append(trace._replace(experiment=trace.experiment + 1_000_000 * k))
     series = segment.split_series(segment.concat_traces(traces), source=", ".join(str(p) for p in paths))
-    fits = segment.fit_segments(series, model=model, asymmetric=asymmetric, estimate_delay=estimate_delay)
+    fits = segment.fit_segments(series, model=model, asymmetric=asymmetric, estimate_delay=estimate_delay, loss=loss)
     return FitReport(fits, segment.recommend_reference_model(fits), series)
 
 

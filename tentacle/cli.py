@@ -101,7 +101,7 @@ def _cmd_fit(args) -> int:
 
     t0 = time.perf_counter()
     report = fit_files(args.files, model=args.model, estimate_delay=args.delay, asymmetric=args.asymmetric,
-                       angle_unit="deg" if args.degrees else "rad")
+                       angle_unit="deg" if args.degrees else "rad", loss=args.loss)
     elapsed = time.perf_counter() - t0
     written = []
     if args.plot:
@@ -280,6 +280,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="step: eq. 2-3 on step responses (the paper's); output-error: any input (default step)")
     fit.add_argument("--delay", action="store_true", help="estimate the dead time (default: held at 0, as eq. 2)")
     fit.add_argument("--asymmetric", action="store_true", help="separate gains for positive and negative input")
+    fit.add_argument("--loss", choices=["squared", "huber"], default="squared",
+                     help="huber: robust to sensor glitches (optax L-BFGS on the Huber loss; default squared)")
     fit.add_argument("--degrees", action="store_true", help="the x column is in degrees (converted on reading)")
     fit.add_argument("--plot", metavar="PNG", help="plot data against the fitted responses")
     fit.add_argument("--write-config", metavar="TOML", help="write fitted plants + reference model as TOML")

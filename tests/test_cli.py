@@ -180,6 +180,20 @@ def test_fit_csv_json_plot_and_config(tmp_path):
     table = run("fit", str(csv), "--delay")
     assert table.returncode == 0 and "recommended reference model" in table.stdout and "a1 [1/s^2]" in table.stdout
 
+    # The same data with sensor glitches (2 % of samples off by 0.3 rad), fitted robustly.
+    rng = np.random.default_rng(1)
+    x = st.x.copy()
+    hit = rng.choice(x.size, x.size // 50, replace=False)
+    x[hit] += rng.choice([-0.3, 0.3], hit.size)
+    glitchy = tmp_path / "glitchy.csv"
+    glitchy.write_text("\n".join(["t,u,x,segment"] + [f"{t:.6f},{u:.6g},{v:.9g},{s}"
+                                                      for t, u, v, s in zip(st.t, st.u, x, st.segment)]))
+    proc = run("fit", str(glitchy), "--delay", "--loss", "huber", "--json")
+    assert proc.returncode == 0, proc.stderr
+    for row, a1, delay in zip(json.loads(proc.stdout)["segments"], (4221.8, 4750.0), (0.05, 0.04), strict=True):
+        assert row["loss"] == "huber" and row["converged"]
+        assert abs(row["a1"] - a1) < 3 * row["a1_std"] and abs(row["delay_s"] - delay) < 1e-3
+
 
 def test_fit_bad_files_exit_2_with_a_message(tmp_path):
     missing = tmp_path / "m.csv"

@@ -268,6 +268,38 @@ def test_population_of_1000_converges_from_the_defaults():
     assert np.median(np.abs(delay - np.asarray(plants.delay_s))) < 2e-3
 
 
+def glitched(series, fraction=0.02, size=0.3, seed=0):
+    """Sensor glitches: ``fraction`` of the samples of each series jump by +/- ``size`` rad."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for s in series:
+        x = s.x.copy()
+        idx = rng.choice(x.size, int(x.size * fraction), replace=False)
+        x[idx] += rng.choice([-1.0, 1.0], idx.size) * size
+        out.append(s._replace(x=x))
+    return out
+
+
+@pytest.mark.parametrize("model", ["step", "output-error"])
+def test_huber_loss_fit_shrugs_off_sensor_glitches(model):
+    plants = linear_plants(noise_std_rad=NOISE_LOW)
+    bad = glitched(step_series(plants, seed=7))
+    squared = segment.fit_segments(bad, model=model)
+    robust = segment.fit_segments(bad, model=model, loss="huber")
+    for i, (ls, hub) in enumerate(zip(squared, robust)):
+        truth = {"a1": float(plants.a1_stiffness[i]), "b": float(plants.b_gain[i])}
+        assert hub.converged and hub.loss == "huber" and hub.to_json()["loss"] == "huber"
+        for name, value in truth.items():
+            assert abs(getattr(hub, name) - value) <= 3.0 * hub.std[name]  # Huber's standard errors cover the truth
+            # Glitches cost least squares its precision (symmetric ones leave it unbiased).
+            assert hub.std[name] < 0.5 * ls.std[name]
+        assert hub.std["tau1"] < 0.1 * ls.std["tau1"]  # measured ~45x
+        assert abs(hub.delay_s - float(plants.delay_s[i])) <= 1e-3
+        assert hub.dc_gain == pytest.approx(truth["b"] / truth["a1"], rel=0.01)
+    with pytest.raises(ValueError, match="unknown loss"):
+        segment.fit_segments(bad, loss="absolute")
+
+
 def test_step_model_rejects_inputs_that_are_not_steps():
     t = np.arange(200) * 1e-3
     flat = segment.split_series(segment.make_trace(t, 0.0, 0.0, 0))
