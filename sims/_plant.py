@@ -141,7 +141,7 @@ def _hash32(x):
     return x ^ (x >> 16)
 
 
-_NOISE_SCALE = 1.0 / np.sqrt(6.0 + 1.0 / 12.0)
+_NOISE_SCALE = float(1.0 / np.sqrt(6.0 + 1.0 / 12.0))  # a Python float: weakly typed, stays float32
 
 
 def sensor_noise(seed, tick):

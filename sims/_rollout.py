@@ -219,6 +219,14 @@ def _pad_batch(tree, n: int, n_padded: int):
     return jax.tree.map(pad, tree)
 
 
+def _as_float32(tree):
+    """Floating leaves as float32 (integer leaves, such as step counts, stay as they are)."""
+    def cast(leaf):
+        leaf = jnp.asarray(leaf)
+        return leaf.astype(jnp.float32) if jnp.issubdtype(leaf.dtype, jnp.floating) else leaf
+    return jax.tree.map(cast, tree)
+
+
 def _check_shared_or_batched(ctrl_params, n: int) -> None:
     """Controller fields are scalars (shared by the batch) or one value per actuator."""
     for path, leaf in jax.tree_util.tree_leaves_with_path(ctrl_params):
@@ -309,6 +317,8 @@ def rollout(
             sizes, an unknown reference type or PWM mode.
     """
     dt = _check_inputs(controller, ctrl_params, plant_params, reference, duration_s, record_hz, pwm)
+    # The loop runs in float32 whatever jax_enable_x64 says (one precision, one compiled program).
+    ctrl_params, plant_params, reference = (_as_float32(tree) for tree in (ctrl_params, plant_params, reference))
     n = leading_size(plant_params)
     _check_shared_or_batched(ctrl_params, n)
     reference = batch_reference(reference, n)

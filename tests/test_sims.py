@@ -266,6 +266,16 @@ def test_runs_are_deterministic_for_a_seed():
     assert not np.array_equal(a.x, c.x)
 
 
+def test_rollout_runs_in_float32_under_jax_enable_x64():
+    plants, ctrl, ref = setup(4)
+    a = sims.rollout(segment.inverse_dynamics_mrac(), ctrl, plants, ref, 0.5, seed=3)
+    with jax.enable_x64(True):  # system identification users often switch x64 on globally
+        plants64 = jax.tree.map(lambda leaf: np.asarray(leaf, np.float64), plants)
+        b = sims.rollout(segment.inverse_dynamics_mrac(), ctrl, plants64, ref, 0.5, seed=3)
+    assert b.x.dtype == np.float32
+    np.testing.assert_array_equal(a.x, b.x)
+
+
 def test_chunked_run_equals_single_chunk():
     plants, ctrl, ref = setup(3)
     seen = []
