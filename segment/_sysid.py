@@ -181,16 +181,19 @@ def _pad(groups: list[list[Series]]) -> _Batch:
     for k, items in cells.items():
         rows = np.array([i for i, _, _ in items])
         cols = np.array([j for _, j, _ in items])
+        if rows.size == n_seg and np.all(cols == cols[0]) and np.all(rows == np.arange(n_seg)):
+            rows, cols = slice(None), int(cols[0])  # one experiment of every segment: plain slices
         step = np.array([s.dt for _, _, s in items])
         ts = np.stack([s.t for _, _, s in items])
-        ts = ts - ts[:, :1]
+        ts -= ts[:, :1]
         t[rows, cols, :k] = ts
         t[rows, cols, k:] = ts[:, -1:] + step[:, None] * np.arange(1, n_t - k + 1)
         for out, key in ((u, "u"), (x, "x")):
             values = np.stack([getattr(s, key) for _, _, s in items])
             out[rows, cols, :k] = values
             out[rows, cols, k:] = values[:, -1:]
-        mask[rows, cols, :k] = (cols < np.array([len(groups[i]) for i in rows]))[:, None]
+        real = np.array([j < len(groups[i]) for i, j, _ in items])
+        mask[rows, cols, :k] = real[:, None]
         dt[rows, cols] = step
     return _Batch(t, u, x, mask, dt)
 
