@@ -21,6 +21,8 @@ the truth, for both.
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import time
 
 import numpy as np
@@ -68,6 +70,18 @@ def _numpy_physical(z):
     return {"a1": a1, "a2": a2, "b": b, "delay_s": _sysid._DELAY_SCALE * np.logaddexp(0.0, z[3] / _sysid._DELAY_SCALE)}
 
 
+@contextlib.contextmanager
+def _collector_paused():
+    """Collect garbage, then keep the cyclic collector off inside a timed region (as
+    ``timeit`` does), for both sides alike."""
+    gc.collect()
+    gc.disable()
+    try:
+        yield
+    finally:
+        gc.enable()
+
+
 def _errors(estimates: dict, truth: dict) -> dict:
     return {k: float(np.median(np.abs(np.asarray(estimates[k]) / truth[k] - 1.0))) if k != "delay_s"
             else float(np.median(np.abs(np.asarray(estimates[k]) - truth[k]))) for k in PARAMS}
@@ -93,25 +107,28 @@ def bench_fit(n: int = 1024, seed: int = 0, scipy_n: int | None = None, repeats:
 
     # SciPy first, on the same initial points the JAX fit uses.
     z0, step_time, step_size = _sysid._step_init([[segment.step_features(s)] for s in series], asymmetric=False)
-    t0 = time.perf_counter()
     scipy_est = {k: [] for k in PARAMS}
     scipy_ok = 0
-    for i in range(scipy_n):
-        s = series[i]
-        res = least_squares(_numpy_step_residual, z0[i], args=(s.t - s.t[0], s.x, step_time[i, 0], step_size[i, 0]))
-        scipy_ok += bool(res.success)
-        for k, v in _numpy_physical(res.x).items():
-            scipy_est[k].append(float(v))
-    scipy_s = (time.perf_counter() - t0) * n / scipy_n
+    with _collector_paused():
+        t0 = time.perf_counter()
+        for i in range(scipy_n):
+            s = series[i]
+            res = least_squares(_numpy_step_residual, z0[i],
+                                args=(s.t - s.t[0], s.x, step_time[i, 0], step_size[i, 0]))
+            scipy_ok += bool(res.success)
+            for k, v in _numpy_physical(res.x).items():
+                scipy_est[k].append(float(v))
+        scipy_s = (time.perf_counter() - t0) * n / scipy_n
 
     t0 = time.perf_counter()
     segment.fit_segments(series, model="step")
     first_s = time.perf_counter() - t0
     times = []
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        fits = segment.fit_segments(series, model="step")
-        times.append(time.perf_counter() - t0)
+        with _collector_paused():
+            t0 = time.perf_counter()
+            fits = segment.fit_segments(series, model="step")
+            times.append(time.perf_counter() - t0)
     jax_s = float(np.median(times))
     jax_est = {k: np.array([getattr(f, k) for f in fits]) for k in PARAMS}
     sub_truth = {k: v[:scipy_n] for k, v in truth.items()}
@@ -123,6 +140,7 @@ def bench_fit(n: int = 1024, seed: int = 0, scipy_n: int | None = None, repeats:
         "samples_per_segment": int(series[0].t.size),
         "sample_hz": float(1.0 / series[0].dt),
         "jax_fit_s": jax_s,
+        "jax_fit_s_each": [float(t) for t in times],
         "jax_first_call_s": first_s,
         "compile_s": max(first_s - jax_s, 0.0),
         "scipy_fit_s": scipy_s,
