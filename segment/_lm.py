@@ -2,7 +2,8 @@
 
 Minimizes ``0.5 ||r(z)||^2`` over an unconstrained parameter vector ``z`` (P,) for a
 residual ``r(z)`` (M,). Each iteration linearizes once (forward mode: P tangents,
-cheap for the handful of parameters a segment has), solves the damped normal
+cheap for the handful of parameters a segment has; or a model's closed-form normal
+equations, ``normal_equations=``), solves the damped normal
 equations with Marquardt's diagonal scaling and accepts the step if the cost falls.
 Under ``vmap`` every problem keeps its own damping and stops on its own criterion;
 the batch loop runs until the slowest is done, the others frozen in place.
@@ -40,7 +41,8 @@ class LMResult(NamedTuple):
     converged: jnp.ndarray
 
 
-def _linearize(residual: Callable, z):
+def linearize_residual(residual: Callable, z):
+    """``(r, J)`` at ``z``: the residual (M,) and its forward-mode Jacobian (M, P)."""
     r, jvp = jax.linearize(residual, z)
     jac = jax.vmap(jvp, out_axes=1)(jnp.eye(z.shape[0], dtype=z.dtype))
     return r, jac
@@ -49,7 +51,7 @@ def _linearize(residual: Callable, z):
 def _normal_equations(residual: Callable, z):
     """``(J^T J, J^T r, cost)`` at ``z``, as sums of elementwise products (measured
     faster on CPU than a batched ``J.T @ J`` dot for these tall, narrow Jacobians)."""
-    r, jac = _linearize(residual, z)
+    r, jac = linearize_residual(residual, z)
     jtj = jnp.sum(jac[:, :, None] * jac[:, None, :], axis=0)
     return jtj, jnp.sum(jac * r[:, None], axis=0), 0.5 * jnp.sum(r * r)
 
@@ -113,7 +115,7 @@ def gauss_newton_covariance(residual: Callable, z, n_effective):
     ``J`` by forward-mode linearization of ``residual``; see
     :func:`covariance_from_normal_equations`.
     """
-    r, jac = _linearize(residual, z)
+    r, jac = linearize_residual(residual, z)
     return covariance_from_normal_equations(jac.T @ jac, jnp.sum(r * r), n_effective)
 
 

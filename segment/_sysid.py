@@ -43,7 +43,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from ._lm import _linearize, covariance_from_normal_equations, levenberg_marquardt
+from ._lm import covariance_from_normal_equations, levenberg_marquardt, linearize_residual
 from ._model import params_from_time_constants, step_coefficients, step_response, time_constants, zoh_matrices
 from ._robust import HUBER_K, TRIM_K, huber_variance_factor, minimize_huber, robust_scale
 from ._trace import Series, TraceError
@@ -589,7 +589,7 @@ def _uncertainty(z, data, n_effective, delta, model: str, variant: _Variant):
             jtj, _, cost = _step_normal_equations(z, data, variant)
             r = residual(z)
         else:
-            r, jac = _linearize(residual, z)
+            r, jac = linearize_residual(residual, z)
             jtj, cost = jac.T @ jac, 0.5 * jnp.sum(r * r)
         dof = jnp.maximum(n_eff - z.shape[0], 1.0)
         robust_rss = huber_variance_factor(r, data[2].ravel(), delta, z.shape[0]) * dof
