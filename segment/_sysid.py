@@ -684,6 +684,22 @@ def _inliers(z, data, model: str, variant: _Variant):
     return jax.vmap(one)(z, data)
 
 
+def _huber_fit(z_ls, z0, data, model: str, variant: _Variant, max_iter: int):
+    """The robust fit: ``(z, iterations, converged, delta)``.
+
+    Glitches can pull least squares into a degenerate optimum (a vanishing pole, or a
+    wrong onset), so the Huber loss is minimized from a least-squares fit, from ``z0``,
+    of only the samples within ``TRIM_K`` robust standard deviations of the first
+    least-squares fit ``z_ls``; the Huber loss itself counts every sample.
+    """
+    keep = np.asarray(_inliers(jnp.asarray(z_ls, jnp.float64), data, model, variant))
+    trimmed = data[:2] + (keep.reshape(data[2].shape),) + data[3:]
+    z, trim_iters, _ = _least_squares(z0, trimmed, model, variant, max_iter)
+    z, huber_iters, converged, delta = jax.device_get(_huber_refine(jnp.asarray(z, jnp.float64), data,
+                                                                    model, variant))
+    return z, trim_iters + huber_iters, converged, delta
+
+
 def _group(series: Sequence[Series]) -> list[list[Series]]:
     by_segment: dict[int, list[Series]] = {}
     for s in series:
@@ -701,9 +717,9 @@ def fit_segments(series: Sequence[Series], *, model: str = "step", asymmetric: b
         asymmetric: separate gains for positive and negative input.
         estimate_delay: fit the dead time; ``False`` holds it at 0 (eq. 2 as printed).
         max_iter: Levenberg-Marquardt iteration limit.
-        loss: ``"squared"`` (least squares) or ``"huber"``: robust to sensor glitches;
-            the least-squares optimum is refined on the Huber loss with ``optax.lbfgs``
-            (:mod:`segment._robust`), and the standard errors are Huber's.
+        loss: ``"squared"`` (least squares) or ``"huber"``: robust to sensor glitches
+            (:func:`_huber_fit`; the Huber loss minimized with ``optax.lbfgs``, Huber's
+            standard errors).
 
     Returns:
         One :class:`SegmentFit` per segment, in order of first appearance.
@@ -736,18 +752,11 @@ def fit_segments(series: Sequence[Series], *, model: str = "step", asymmetric: b
         z, iterations, converged = _least_squares(z0, data, model, variant, max_iter)
         delta = np.zeros(len(groups))
         if loss == "huber":
-            # Glitches can pull least squares into a degenerate optimum (a vanishing pole,
-            # or a wrong onset from a glitch), so the Huber fit starts from least squares
-            # on the samples within TRIM_K robust standard deviations.
-            keep = np.asarray(_inliers(jnp.asarray(z, jnp.float64), data, model, variant))
-            trimmed = data[:2] + (keep.reshape(data[2].shape),) + data[3:]
-            if model == "step":  # and from features read through a running median
+            if model == "step":  # the robust start reads the responses through a running median
                 flat = step_features_many([s for group in groups for s in group], despike=True)
                 z0 = _step_init([flat[a:b] for a, b in zip(sizes[:-1], sizes[1:])], asymmetric)[0]
-            z, trim_iters, _ = _least_squares(z0, trimmed, model, variant, max_iter)
-            z, robust_iters, robust_ok, delta = jax.device_get(_huber_refine(jnp.asarray(z, jnp.float64), data,
-                                                                             model, variant))
-            iterations, converged = iterations + trim_iters + robust_iters, robust_ok
+            z, robust_iters, converged, delta = _huber_fit(z, z0, data, model, variant, max_iter)
+            iterations = iterations + robust_iters
         phys, std, sigma2 = jax.device_get(
             _uncertainty(jnp.asarray(z, jnp.float64), data, batch.mask.sum((1, 2)), delta, model, variant))
     fits = []
