@@ -178,6 +178,22 @@ def test_vectorized_step_features_equal_one_series_at_a_time():
     assert len({f.step_size for f in many}) == 2 and many[0].delay > 0.02
 
 
+def test_huber_loss_hand_values_and_lbfgs_ignores_an_outlier():
+    from segment import _robust
+
+    # rho(0.5) = 0.125 (quadratic), rho(-3) = 1 * (3 - 0.5) = 2.5 (linear), delta = 1
+    assert float(_robust.huber_loss(jnp.array([0.5, -3.0]), 1.0)) == pytest.approx(2.625)
+    with jax.enable_x64(True):
+        t = jnp.linspace(0.0, 1.0, 41)
+        y = 2.0 * t + 1.0 + 0.01 * jnp.sin(37.0 * t)
+        y = y.at[20].add(50.0)  # one wild sample
+        res = _robust.minimize_huber(lambda z: z[0] * t + z[1] - y, jnp.array([0.0, 0.0]), 0.05)
+        assert bool(res.converged)
+        np.testing.assert_allclose(res.z, [2.0, 1.0], atol=0.02)  # least squares is off by ~1.2 in the offset
+        scale = _robust.robust_scale(jnp.array([1.0, -1.0, 2.0, 100.0]), jnp.array([1.0, 1.0, 1.0, 0.0]))
+        assert float(scale) == pytest.approx(1.4826)  # median |r| of the unmasked samples
+
+
 # ------------------------------------------------------------------------------ recovery
 
 @pytest.mark.parametrize("model", ["step", "output-error"])
