@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -301,12 +302,40 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+#: Where compiled XLA programs are kept between runs; ``TENTACLE_JAX_CACHE=off`` disables it.
+CACHE_ENV = "TENTACLE_JAX_CACHE"
+
+
+def compilation_cache_dir() -> Path | None:
+    """The persistent compilation cache directory: ``$TENTACLE_JAX_CACHE``, else
+    ``$XDG_CACHE_HOME/tentacle/jax`` (``~/.cache/tentacle/jax``); ``None`` when set to ``off``."""
+    value = os.environ.get(CACHE_ENV)
+    if value is not None:
+        return None if value.strip().lower() in ("", "off", "0", "none") else Path(value)
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "tentacle" / "jax"
+
+
+def _use_compilation_cache() -> None:
+    """Keep compiled programs on disk, so a second ``tentacle fit`` does not recompile
+    (measured: the first fit of 256 segments took 15 s in a fresh process, 4 s with the
+    cache warm). Not for ``bench``, whose compile times must be real."""
+    import jax
+
+    path = compilation_cache_dir()
+    if path is None:
+        return
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+
 def main(argv=None) -> int:
     from sims import configure_host_devices
 
     configure_host_devices()  # one XLA CPU device per core; must precede any JAX computation
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.func is not _cmd_bench:
+        _use_compilation_cache()
     try:
         return args.func(args)
     except ValueError as exc:

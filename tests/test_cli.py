@@ -13,8 +13,8 @@ import rerun as rr
 EXPECTED_SINE_KEYS = {"actuator", "freq_hz", "gamma_paper", "rms_deg_mean", "rms_deg_std"}
 
 
-def run(*args, timeout=300):
-    env = dict(os.environ, JAX_PLATFORMS="cpu", RERUN_ANALYTICS="0")
+def run(*args, timeout=300, env=None):
+    env = dict(os.environ, JAX_PLATFORMS="cpu", RERUN_ANALYTICS="0", **(env or {}))
     return subprocess.run([sys.executable, "-m", "tentacle", *args], capture_output=True, text=True,
                           timeout=timeout, env=env)
 
@@ -193,6 +193,24 @@ def test_fit_csv_json_plot_and_config(tmp_path):
     for row, a1, delay in zip(json.loads(proc.stdout)["segments"], (4221.8, 4750.0), (0.05, 0.04), strict=True):
         assert row["loss"] == "huber" and row["converged"]
         assert abs(row["a1"] - a1) < 3 * row["a1_std"] and abs(row["delay_s"] - delay) < 1e-3
+
+
+def test_fit_keeps_compiled_programs_between_runs_and_off_disables_it(tmp_path):
+    proc = run("experiment", "ident", "--out", str(tmp_path), "--json")
+    assert proc.returncode == 0, proc.stderr
+    csv = str(tmp_path / "ident-steps.csv")
+    cache = tmp_path / "cache"
+    env = {"TENTACLE_JAX_CACHE": str(cache)}
+    first = run("fit", csv, "--delay", "--json", env=env)
+    assert first.returncode == 0, first.stderr
+    entries = set(p.name for p in cache.iterdir())
+    assert entries  # the fit's programs are on disk
+    second = run("fit", csv, "--delay", "--json", env=env)
+    assert second.returncode == 0, second.stderr
+    assert json.loads(second.stdout)["segments"] == json.loads(first.stdout)["segments"]  # same numbers
+    off = tmp_path / "off"
+    assert run("fit", csv, "--json", env={"TENTACLE_JAX_CACHE": "off", "XDG_CACHE_HOME": str(off)}).returncode == 0
+    assert not off.exists()
 
 
 def test_fit_bad_files_exit_2_with_a_message(tmp_path):
