@@ -48,7 +48,7 @@ def linearize_residual(residual: Callable, z):
     return r, jac
 
 
-def _normal_equations(residual: Callable, z):
+def residual_normal_equations(residual: Callable, z):
     """``(J^T J, J^T r, cost)`` at ``z``, as sums of elementwise products (measured
     faster on CPU than a batched ``J.T @ J`` dot for these tall, narrow Jacobians)."""
     r, jac = linearize_residual(residual, z)
@@ -74,7 +74,7 @@ def levenberg_marquardt(residual: Callable | None, z0, *, max_iter: int = 100, f
     if normal_equations is None:
         if residual is None:
             raise ValueError("give a residual or its normal equations")
-        normal_equations = functools.partial(_normal_equations, residual)
+        normal_equations = functools.partial(residual_normal_equations, residual)
 
     class _State(NamedTuple):
         z: jnp.ndarray

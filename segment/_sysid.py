@@ -43,9 +43,9 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from ._lm import covariance_from_normal_equations, levenberg_marquardt, linearize_residual
+from ._lm import covariance_from_normal_equations, levenberg_marquardt, residual_normal_equations
 from ._model import params_from_time_constants, step_coefficients, step_response, time_constants, zoh_matrices
-from ._robust import HUBER_K, TRIM_K, huber_variance_factor, minimize_huber, robust_scale
+from ._robust import HUBER_K, MAD_TO_STD, TRIM_K, huber_variance_factor, minimize_huber, robust_scale
 from ._trace import Series, TraceError
 from ._units import DEG_PER_RAD, UC_LIMIT
 
@@ -181,8 +181,6 @@ def _pad(groups: list[list[Series]]) -> _Batch:
     for k, items in cells.items():
         rows = np.array([i for i, _, _ in items])
         cols = np.array([j for _, j, _ in items])
-        if rows.size == n_seg and np.all(cols == cols[0]) and np.all(rows == np.arange(n_seg)):
-            rows, cols = slice(None), int(cols[0])  # one experiment of every segment: plain slices
         step = np.array([s.dt for _, _, s in items])
         ts = np.stack([s.t for _, _, s in items])
         ts -= ts[:, :1]
@@ -204,7 +202,7 @@ def _noise_std(x) -> np.ndarray:
     d2 = np.diff(x, 2, axis=-1)
     if d2.shape[-1] == 0:
         return np.zeros(x.shape[:-1])
-    return 1.4826 * np.median(np.abs(d2), axis=-1) / np.sqrt(6.0)
+    return MAD_TO_STD * np.median(np.abs(d2), axis=-1) / np.sqrt(6.0)
 
 
 class _StepFeatures(NamedTuple):
@@ -520,6 +518,14 @@ def _functions(model: str):
     return (_step_residual, _step_physical) if model == "step" else (_oe_residual, _oe_physical)
 
 
+def _normal_equations_of(model: str, data, variant: _Variant):
+    """``z -> (J^T J, J^T r, cost)`` for one segment: closed form for the step model,
+    forward-mode linearization of the residual for output-error."""
+    if model == "step":
+        return functools.partial(_step_normal_equations, data=data, variant=variant)
+    return functools.partial(residual_normal_equations, functools.partial(_oe_residual, data=data, variant=variant))
+
+
 def _batch_devices(n: int) -> int:
     """How many host devices a batch of ``n`` problems is split over (small ones stay on one)."""
     count = len(jax.devices())
@@ -560,16 +566,12 @@ def _on_devices(fn, *args):
 
 @functools.partial(jax.jit, static_argnames=("model", "variant"))
 def _solve(z0, damping0, data, model: str, variant: _Variant, max_iter):
-    residual_of, _ = _functions(model)
-
     def batch(z0, damping0, data):
         def one(z0, damping0, data):
-            residual = functools.partial(residual_of, data=data, variant=variant)
-            normal = None if model != "step" else functools.partial(_step_normal_equations, data=data, variant=variant)
             # float32 cannot resolve a relative cost change below ~1e-7: stop at 1e-6 there.
             tol = 1e-6 if z0.dtype == jnp.float32 else 1e-8
-            return levenberg_marquardt(residual, z0, max_iter=max_iter, damping0=damping0, ftol=tol, xtol=tol,
-                                       normal_equations=normal)
+            return levenberg_marquardt(None, z0, max_iter=max_iter, damping0=damping0, ftol=tol, xtol=tol,
+                                       normal_equations=_normal_equations_of(model, data, variant))
         return jax.vmap(one)(z0, damping0, data)
 
     return _on_devices(batch, z0, damping0, data)
@@ -584,13 +586,8 @@ def _uncertainty(z, data, n_effective, delta, model: str, variant: _Variant):
     residual_of, physical_of = _functions(model)
 
     def one(z, data, n_eff, delta):
-        residual = functools.partial(residual_of, data=data, variant=variant)
-        if model == "step":
-            jtj, _, cost = _step_normal_equations(z, data, variant)
-            r = residual(z)
-        else:
-            r, jac = linearize_residual(residual, z)
-            jtj, cost = jac.T @ jac, 0.5 * jnp.sum(r * r)
+        jtj, _, cost = _normal_equations_of(model, data, variant)(z)
+        r = residual_of(z, data, variant)
         dof = jnp.maximum(n_eff - z.shape[0], 1.0)
         robust_rss = huber_variance_factor(r, data[2].ravel(), delta, z.shape[0]) * dof
         cov, _ = covariance_from_normal_equations(jtj, jnp.where(delta > 0, robust_rss, 2.0 * cost), n_eff)
@@ -605,8 +602,8 @@ def _uncertainty(z, data, n_effective, delta, model: str, variant: _Variant):
 
 @functools.partial(jax.jit, static_argnames=("model", "variant"))
 def _huber_refine(z, data, model: str, variant: _Variant):
-    """From the least-squares optimum, minimize the Huber loss (:mod:`segment._robust`)
-    with ``delta = HUBER_K`` times the robust scale of the least-squares residuals."""
+    """From ``z`` (a least-squares fit), minimize the Huber loss (:mod:`segment._robust`)
+    with ``delta = HUBER_K`` times the robust scale of the residuals at ``z``."""
     residual_of, _ = _functions(model)
 
     def one(z, data):

@@ -163,7 +163,7 @@ def test_step_closed_form_normal_equations_match_the_forward_mode_jacobian(asymm
             one = tuple(a[i] for a in data)
             z = jnp.asarray(z0[i]) + 0.02 * jnp.arange(z0.shape[1])  # off the optimum: r is not noise alone
             residual = functools.partial(_sysid._step_residual, data=one, variant=variant)
-            expected = _lm._normal_equations(residual, z)
+            expected = _lm.residual_normal_equations(residual, z)
             got = _sysid._step_normal_equations(z, one, variant)
             for e, g in zip(expected, got):
                 np.testing.assert_allclose(g, e, rtol=1e-9, atol=1e-12 * float(jnp.max(jnp.abs(e))))
