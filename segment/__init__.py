@@ -2,8 +2,10 @@
 
 Reference model (eq. 6-8), MIT-rule MRAC (eq. 4-5, errata sign), inverse-dynamic
 feedforward (eq. 9-10, horizon k) and the three controllers built from them.
-System identification (eq. 2-3 step fits and output-error fits with standard
-errors) and the shared trace schema live here too. Everything is SI (seconds,
+System identification (:mod:`segment.sysid`: eq. 2-3 step fits and output-error
+fits with standard errors), the choice of a reference model from its fits
+(:mod:`segment._design`), the paper's numbers (:mod:`segment._paper`) and the shared
+trace schema live here too. Everything is SI (seconds,
 radians); see :mod:`segment._units` for the one place where the paper's degrees, duty percent and gamma are converted.
 """
 
@@ -21,6 +23,7 @@ from ._controller import (
     inverse_dynamics_mrac,
     mrac,
 )
+from ._design import ReferenceRecommendation, recommend_reference_model
 from ._laws import (
     ReferenceModelParams,
     ReferenceModelState,
@@ -30,20 +33,15 @@ from ._laws import (
     reference_model_step,
     saturate_uc,
 )
-from ._lm import LMResult, gauss_newton_covariance, levenberg_marquardt
 from ._model import params_from_time_constants, step_coefficients, step_response, time_constants, zoh_matrices
-from ._sysid import (
-    MODELS,
-    REL_STD_WARN,
-    ReferenceRecommendation,
-    SegmentFit,
-    delayed_input,
-    fit_segments,
-    identifiability_warnings,
-    recommend_reference_model,
-    simulate_output,
-    step_features,
-    step_features_many,
+from ._paper import (
+    A1_IDENTIFIED,
+    A1M_PAPER,
+    A2_IDENTIFIED,
+    A2M_PAPER,
+    B_IDENTIFIED,
+    BM_SINE_PAPER,
+    BM_STEP_PAPER,
 )
 from ._trace import (
     COLUMNS,
@@ -73,10 +71,35 @@ from ._units import (
     rad_to_deg,
     shifted_to_duty,
 )
+from .sysid import (
+    LOSSES,
+    MODELS,
+    REL_STD_WARN,
+    FitModel,
+    LMResult,
+    SegmentFit,
+    delayed_input,
+    fit_segments,
+    gauss_newton_covariance,
+    identifiability_warnings,
+    levenberg_marquardt,
+    simulate_output,
+    step_features,
+    step_features_many,
+)
 
 __all__ = [
+    "A1M_PAPER",
+    "A1_IDENTIFIED",
+    "A2M_PAPER",
+    "A2_IDENTIFIED",
+    "BM_SINE_PAPER",
+    "BM_STEP_PAPER",
+    "B_IDENTIFIED",
     "COLUMNS",
+    "FitModel",
     "LMResult",
+    "LOSSES",
     "MODELS",
     "REL_STD_WARN",
     "ReferenceRecommendation",

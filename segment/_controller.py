@@ -45,6 +45,7 @@ from ._laws import (
     reference_model_step,
     saturate_uc,
 )
+from ._paper import A1M_PAPER, A2M_PAPER, BM_SINE_PAPER
 from ._units import DT_PAPER_S, DUTY_CENTER, DUTY_MAX, DUTY_MIN, UC_LIMIT, gamma_from_paper
 
 #: The paper's inverse-dynamics horizon: 10 ticks, i.e. 0.01 s at 1 kHz (Sec. VI-B).
@@ -173,16 +174,6 @@ def _make_step(horizon_ticks: int, adaptive: bool):
     return step
 
 
-def _check_horizon(horizon_ticks) -> int:
-    try:
-        ok = int(horizon_ticks) == horizon_ticks and horizon_ticks >= 1
-    except (TypeError, ValueError, OverflowError):
-        ok = False
-    if not ok:
-        raise ValueError(f"horizon_ticks must be a positive integer number of ticks, got {horizon_ticks!r}")
-    return int(horizon_ticks)
-
-
 @functools.cache
 def mrac() -> SegmentController:
     """MRAC alone on a given u_c (Fig. 2-4): ``obs.reference`` is u_c [duty units]."""
@@ -201,12 +192,12 @@ def inverse_dynamics(horizon_ticks: int = HORIZON_TICKS_PAPER) -> SegmentControl
 
     ``obs.reference`` is x_d [rad]; ``horizon_ticks`` is k in eq. (9).
     """
-    return _inverse(_check_horizon(horizon_ticks), False)
+    return _inverse(v.check_positive_int("horizon_ticks", horizon_ticks), False)
 
 
 def inverse_dynamics_mrac(horizon_ticks: int = HORIZON_TICKS_PAPER) -> SegmentController:
     """Inverse dynamics + MRAC (Fig. 6-9): ``obs.reference`` is x_d [rad]."""
-    return _inverse(_check_horizon(horizon_ticks), True)
+    return _inverse(v.check_positive_int("horizon_ticks", horizon_ticks), True)
 
 
 CONTROLLERS = {"mrac": mrac, "inverse_dynamics": inverse_dynamics, "inverse_dynamics_mrac": inverse_dynamics_mrac}
@@ -223,9 +214,9 @@ def controller_params(
     *,
     gamma_paper=None,
     gamma_si=None,
-    a1m=4000.0,
-    a2m=460.0,
-    bm=80.0,
+    a1m=A1M_PAPER,
+    a2m=A2M_PAPER,
+    bm=BM_SINE_PAPER,
     hold_s=0.05,
     uc_limit=UC_LIMIT,
     theta_init=1.0,
@@ -246,6 +237,19 @@ def controller_params(
     Raises:
         ValueError: NaN/inf, ``dt <= 0``, ``gamma < 0``, non-positive model
             coefficients, or inconsistent bounds.
+
+    Example: the paper's gamma in SI units (errata section 3), one setting per segment.
+
+    >>> import segment
+    >>> p = segment.controller_params(gamma_paper=0.005, bm=segment.BM_SINE_PAPER)
+    >>> round(float(p.gamma), 2), float(p.model.a1m), float(p.model.bm)  # 0.005 (180/pi)^2
+    (16.41, 4000.0, 80.0)
+    >>> segment.controller_params(gamma_paper=[0.0, 0.01, 0.02]).gamma.shape  # one gain per segment
+    (3,)
+    >>> segment.controller_params(gamma_paper=-1.0)
+    Traceback (most recent call last):
+    ...
+    ValueError: gamma_paper must be >= 0, got min -1
     """
     if gamma_paper is not None and gamma_si is not None:
         raise ValueError("give gamma_paper or gamma_si, not both")

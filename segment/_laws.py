@@ -27,17 +27,17 @@ class ReferenceModelParams(NamedTuple):
     """Reference model ``x_m'' = -a1m x_m - a2m x_m' + b_m u_c`` (eq. 6).
 
     Attributes (scalars for one segment, ``(N,)`` when batched):
-        a1m_stiffness: a1m [1/s^2]; the paper uses 4000.
-        a2m_damping: a2m [1/s]; the paper uses 460.
-        bm_gain: b_m [rad/(s^2 duty unit)]; 80 (sine), 100 (steps), 117.74 (identified).
+        a1m: the model's stiffness a1m [1/s^2]; the paper uses 4000 (:data:`segment.A1M_PAPER`).
+        a2m: the model's damping a2m [1/s]; the paper uses 460 (:data:`segment.A2M_PAPER`).
+        bm: the model's input gain b_m [rad/(s^2 duty unit)]; 80 (sine), 100 (steps).
         hold_s: start hold [s]; the acceleration is held at zero while
             ``t < hold_s`` to match the plant's dead time (Sec. VI; 0.05 s).
         uc_limit: bound on u_c [duty units]; 30 (Sec. IV).
     """
 
-    a1m_stiffness: jnp.ndarray
-    a2m_damping: jnp.ndarray
-    bm_gain: jnp.ndarray
+    a1m: jnp.ndarray
+    a2m: jnp.ndarray
+    bm: jnp.ndarray
     hold_s: jnp.ndarray
     uc_limit: jnp.ndarray
 
@@ -69,7 +69,7 @@ def reference_model_step(params: ReferenceModelParams, state: ReferenceModelStat
     """
     u_c = saturate_uc(u_c, params.uc_limit)
     accel = (
-        -params.a1m_stiffness * state.x_m - params.a2m_damping * state.v_m + params.bm_gain * u_c
+        -params.a1m * state.x_m - params.a2m * state.v_m + params.bm * u_c
     )
     accel = jnp.where(t < params.hold_s, 0.0, accel)
     x_next = state.x_m + state.v_m * dt + 0.5 * accel * dt * dt
@@ -126,5 +126,5 @@ def inverse_dynamics_uc(params: ReferenceModelParams, x_desired, x_m, v_m, x_m_p
     accel_required = (x_desired - 2.0 * x_m + x_m_past) * (1.0 / (horizon_s * horizon_s))
     # A true division, not a reciprocal product: XLA's fusion then computes u_c once per
     # tick and shares it, instead of recomputing the whole law in each of its consumers.
-    u_c = (accel_required + params.a1m_stiffness * x_m + params.a2m_damping * v_m) / params.bm_gain
+    u_c = (accel_required + params.a1m * x_m + params.a2m * v_m) / params.bm
     return saturate_uc(u_c, params.uc_limit)

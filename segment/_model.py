@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 
 
-def zoh_matrices(a1_stiffness, a2_damping, b_gain, dt):
+def zoh_matrices(a1, a2, b, dt):
     """Exact zero-order-hold discretization of eq. 1 at tick ``dt`` [s]; any batch shape.
 
     ``expm([[A, B], [0, 0]] dt)`` with ``A = [[0, 1], [-a1, -a2]]``, ``B = [0, b]``
@@ -34,7 +34,7 @@ def zoh_matrices(a1_stiffness, a2_damping, b_gain, dt):
         ``(phi, gam)``: Phi flattened as (xx, xv, vx, vv), shape ``(4,) + batch``, and
         Gamma as (x, v), shape ``(2,) + batch`` (component axis first).
     """
-    a1, a2, b = jnp.broadcast_arrays(a1_stiffness, a2_damping, b_gain)
+    a1, a2, b = jnp.broadcast_arrays(a1, a2, b)
     dt = jnp.asarray(dt, a1.dtype)
     zero = jnp.zeros_like(a1)
     one = zero + 1.0
@@ -56,10 +56,10 @@ def params_from_time_constants(tau1_s, tau2_s, c0_rad, u_step):
     return a1, a2, a1 * c0_rad / u_step
 
 
-def time_constants(a1_stiffness, a2_damping):
+def time_constants(a1, a2):
     """The inverse of eq. 3: ``(tau1, tau2)`` [s], slow first, of two real poles (NaN if complex)."""
-    disc = jnp.sqrt(a2_damping**2 - 4.0 * a1_stiffness)
-    return 2.0 / (a2_damping - disc), 2.0 / (a2_damping + disc)
+    disc = jnp.sqrt(a2**2 - 4.0 * a1)
+    return 2.0 / (a2 - disc), 2.0 / (a2 + disc)
 
 
 def step_coefficients(tau1_s, tau2_s, c0_rad):

@@ -29,7 +29,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ._units import DEG_PER_RAD, DUTY_CENTER, UC_LIMIT
+from ._units import DEG_PER_RAD, DUTY_CENTER, UC_LIMIT, duty_to_shifted
 
 COLUMNS = ("t", "u", "x", "segment", "experiment")
 REQUIRED = ("t", "x", "segment")
@@ -164,7 +164,7 @@ def _from_columns(columns: dict, source: str, angle_unit: str) -> SegmentTrace:
                          f"t [s], u [shifted duty] or duty [%], x [rad], segment, optional experiment")
     if "u" in columns and "duty" in columns:
         raise TraceError(f"{source}: give either 'u' (shifted duty) or 'duty' (%), not both")
-    u = np.asarray(columns["u"], np.float64) if "u" in columns else np.asarray(columns["duty"], np.float64) - DUTY_CENTER
+    u = np.asarray(columns["u"], np.float64) if "u" in columns else duty_to_shifted(np.asarray(columns["duty"], np.float64))
     if angle_unit not in ("rad", "deg"):
         raise TraceError(f"angle_unit must be 'rad' or 'deg', not {angle_unit!r}")
     x = np.asarray(columns["x"], np.float64)

@@ -39,6 +39,33 @@ def check_range(name: str, value, low: float, high: float) -> np.ndarray:
     return arr
 
 
+def check_positive_int(name: str, value) -> int:
+    """``value`` as an ``int`` >= 1; raises ``ValueError`` naming ``name`` for anything else
+    (fractions, NaN, inf, booleans, non-numbers)."""
+    try:
+        ok = not isinstance(value, bool) and int(value) == value and int(value) >= 1
+    except (TypeError, ValueError, OverflowError):
+        ok = False
+    if not ok:
+        raise ValueError(f"{name} must be a positive integer, got {value!r}")
+    return int(value)
+
+
+#: Seeds are 32-bit: JAX's PRNG keys and the sensor-noise hash take 0 .. 2**32 - 1.
+SEED_MAX = 2**32 - 1
+
+
+def check_seed(value, name: str = "seed") -> int:
+    """``value`` as a seed ``0 <= seed <= 2**32 - 1``; ``ValueError`` naming ``name`` otherwise."""
+    try:
+        ok = not isinstance(value, bool) and int(value) == value and 0 <= int(value) <= SEED_MAX
+    except (TypeError, ValueError, OverflowError):
+        ok = False
+    if not ok:
+        raise ValueError(f"{name} must be an integer in 0..{SEED_MAX} (32 bits), got {value!r}")
+    return int(value)
+
+
 def leading_size(tree) -> int:
     """The common leading dimension of every leaf of a batched pytree.
 

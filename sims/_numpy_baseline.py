@@ -84,7 +84,7 @@ def simulate(ctrl, plant, knob, n_ticks: int, noise_seeds, horizon_ticks: int = 
     seeds = np.asarray(noise_seeds, np.uint32)
     n = seeds.size
     dt = float(c["dt_s"].reshape(-1)[0])
-    phi, gam = (a.astype(dtype) for a in discretize(p["a1_stiffness"], p["a2_damping"], p["b_gain"], dt))
+    phi, gam = (a.astype(dtype) for a in discretize(p["a1"], p["a2"], p["b"], dt))
     delay = np.clip(np.round(p["delay_s"] / dt), 0, DELAY_LINE_LEN - 1).astype(np.int64)
     drift_alpha = -np.expm1(-dt / p["drift_tau_s"])
     knee = MOMENT_KNEE * p["moment_limit"]
@@ -109,7 +109,7 @@ def simulate(ctrl, plant, knob, n_ticks: int, noise_seeds, horizon_ticks: int = 
         history[tick % (horizon_ticks + 1)] = x_m
         x_past = history[(tick + 1) % (horizon_ticks + 1)]
         accel_req = (x_d - 2.0 * x_m + x_past) / horizon_s**2
-        u_c = np.clip((accel_req + m["a1m_stiffness"] * x_m + m["a2m_damping"] * v_m) / m["bm_gain"],
+        u_c = np.clip((accel_req + m["a1m"] * x_m + m["a2m"] * v_m) / m["bm"],
                       -m["uc_limit"], m["uc_limit"])
         # eq. (5), errata sign, and eq. (4)
         theta = np.clip(theta + c["gamma"] * (x_m - y) * x_m * dt, c["theta_min"], c["theta_max"])
@@ -118,7 +118,7 @@ def simulate(ctrl, plant, knob, n_ticks: int, noise_seeds, horizon_ticks: int = 
             for key, val in (("x", y), ("x_m", x_m), ("theta", theta), ("duty", duty)):
                 records[key].append(val.copy())
         # eq. (6)-(8): reference model, held for hold_s
-        accel = np.where(t < m["hold_s"], 0.0, -m["a1m_stiffness"] * x_m - m["a2m_damping"] * v_m + m["bm_gain"] * u_c)
+        accel = np.where(t < m["hold_s"], 0.0, -m["a1m"] * x_m - m["a2m"] * v_m + m["bm"] * u_c)
         x_m, v_m = x_m + v_m * dt + 0.5 * accel * dt * dt, v_m + accel * dt
         # plant: valve clamp, dead time, asymmetry + bias, moment limit, drift, ZOH core
         line[tick % DELAY_LINE_LEN] = np.clip(duty, DUTY_MIN, DUTY_MAX)

@@ -49,9 +49,9 @@ class PlantParams(NamedTuple):
     """Physical parameters of one actuator (scalars; ``(N,)`` when batched).
 
     Attributes:
-        a1_stiffness: a1 [1/s^2]. Identified: 4221.8.
-        a2_damping: a2 [1/s]. Identified: 476.4912.
-        b_gain: b [rad/(s^2 duty unit)]. Identified: 117.74.
+        a1: stiffness a1 [1/s^2] (:data:`segment.A1_IDENTIFIED` for the identified actuator).
+        a2: damping a2 [1/s] (:data:`segment.A2_IDENTIFIED`).
+        b: input gain b [rad/(s^2 duty unit)] (:data:`segment.B_IDENTIFIED`).
         delay_s: pneumatic dead time [s], rounded to whole ticks, 0 .. 127 ticks.
         gain_pos: input gain while bending positive (u >= 0) [-].
         gain_neg: input gain while bending negative [-].
@@ -63,9 +63,9 @@ class PlantParams(NamedTuple):
         pwm_hz: valve PWM frequency [Hz] (60).
     """
 
-    a1_stiffness: jnp.ndarray
-    a2_damping: jnp.ndarray
-    b_gain: jnp.ndarray
+    a1: jnp.ndarray
+    a2: jnp.ndarray
+    b: jnp.ndarray
     delay_s: jnp.ndarray
     gain_pos: jnp.ndarray
     gain_neg: jnp.ndarray
@@ -114,7 +114,7 @@ def discretize(params: PlantParams, dt) -> PlantModel:
     differentiable in a1, a2, b), component axis first: ``(4,) + batch``.
     """
     dt = jnp.asarray(dt, jnp.float32)
-    phi, gam = zoh_matrices(params.a1_stiffness, params.a2_damping, params.b_gain, dt)
+    phi, gam = zoh_matrices(params.a1, params.a2, params.b, dt)
     delay_ticks = jnp.clip(jnp.round(params.delay_s / dt), 0, MAX_DELAY_TICKS).astype(jnp.int32)
     drift_alpha = -jnp.expm1(-dt / params.drift_tau_s)
     return PlantModel(params, phi, gam, delay_ticks, drift_alpha, dt)
@@ -122,7 +122,7 @@ def discretize(params: PlantParams, dt) -> PlantModel:
 
 def init(model: PlantModel, noise_seed) -> PlantState:
     """At rest: x = v = 0, drift gain 1, the dead-time buffer full of 50 % duty."""
-    zero = jnp.zeros_like(model.params.a1_stiffness)
+    zero = jnp.zeros_like(model.params.a1)
     return PlantState(
         x=zero,
         v=zero,

@@ -1,7 +1,7 @@
 """Populations of fabricated actuators, and the three named stand-ins for the paper's.
 
-Every actuator's traits are drawn around the identified model (Sec. III):
-a1 = 4221.8 1/s^2, a2 = 476.4912 1/s, b = 117.74 rad/(s^2 duty unit).
+Every actuator's traits are drawn around the identified model of Sec. III
+(:data:`segment.A1_IDENTIFIED`, :data:`segment.A2_IDENTIFIED`, :data:`segment.B_IDENTIFIED`).
 """
 
 from __future__ import annotations
@@ -12,20 +12,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from segment import deg_to_rad
-from segment._validate import as_float_array, check_nonnegative, check_positive, check_range
+from segment import A1_IDENTIFIED, A2_IDENTIFIED, B_IDENTIFIED, deg_to_rad
+from segment.internal import as_float_array, check_nonnegative, check_positive, check_positive_int, check_range, check_seed
 
 from ._plant import MAX_DELAY_TICKS, PlantParams
 
-#: The identified model of Sec. III (errata section 1 ordering).
-A1_IDENTIFIED = 4221.8
-A2_IDENTIFIED = 476.4912
-B_IDENTIFIED = 117.74
-
 _NOMINAL = dict(
-    a1_stiffness=A1_IDENTIFIED,
-    a2_damping=A2_IDENTIFIED,
-    b_gain=B_IDENTIFIED,
+    a1=A1_IDENTIFIED,
+    a2=A2_IDENTIFIED,
+    b=B_IDENTIFIED,
     delay_s=0.05,
     gain_pos=1.0,
     gain_neg=1.0,
@@ -46,9 +41,9 @@ NAMED_ACTUATORS = {
     "1": dict(_NOMINAL, gain_neg=0.9, bias_duty=-1.0, drift_gain=1.04, drift_tau_s=15.0),
     "2": dict(
         _NOMINAL,
-        a1_stiffness=4750.0,
-        a2_damping=520.0,
-        b_gain=122.0,
+        a1=4750.0,
+        a2=520.0,
+        b=122.0,
         delay_s=0.04,
         gain_neg=1.05,
         bias_duty=0.6,
@@ -58,9 +53,9 @@ NAMED_ACTUATORS = {
     ),
     "3": dict(
         _NOMINAL,
-        a1_stiffness=3900.0,
-        a2_damping=450.0,
-        b_gain=108.0,
+        a1=3900.0,
+        a2=450.0,
+        b=108.0,
         delay_s=0.06,
         gain_neg=0.8,
         bias_duty=-0.5,
@@ -73,7 +68,7 @@ NAMED_ACTUATORS = {
 
 
 def _validated(values: dict) -> dict:
-    for name in ("a1_stiffness", "a2_damping", "b_gain", "gain_pos", "gain_neg", "moment_limit",
+    for name in ("a1", "a2", "b", "gain_pos", "gain_neg", "moment_limit",
                  "drift_gain", "drift_tau_s", "pwm_hz"):
         check_positive(name, values[name])
     check_nonnegative("noise_std_rad", values["noise_std_rad"])
@@ -96,11 +91,6 @@ def plant_params(**values) -> PlantParams:
     shape = np.broadcast_shapes(*(np.shape(v) for v in merged.values()))
     return PlantParams(**{k: jnp.asarray(np.broadcast_to(merged[k], shape), jnp.float32)
                           for k in PlantParams._fields})
-
-
-def nominal_plant() -> PlantParams:
-    """The identified actuator with no asymmetry, bias or drift (scalars)."""
-    return plant_params()
 
 
 def named_actuators(names=("1", "2", "3")) -> PlantParams:
@@ -147,10 +137,8 @@ def sample_population(n: int, seed: int = 0, spread: FabricationSpread = Fabrica
 
     Returns :class:`PlantParams` with leading axis ``(n,)``.
     """
-    if int(n) != n or n < 1:
-        raise ValueError(f"population size must be a positive integer, got {n!r}")
-    n = int(n)
-    keys = jax.random.split(jax.random.key(int(seed)), 10)
+    n = check_positive_int("population size", n)
+    keys = jax.random.split(jax.random.key(check_seed(seed)), 10)
 
     def normal(i):
         return np.asarray(jax.random.normal(keys[i], (n,)), np.float64)
@@ -160,9 +148,9 @@ def sample_population(n: int, seed: int = 0, spread: FabricationSpread = Fabrica
 
     asym = np.exp(spread.asymmetry_sigma * normal(3))
     return plant_params(
-        a1_stiffness=A1_IDENTIFIED * np.exp(spread.a1_sigma * normal(0)),
-        a2_damping=A2_IDENTIFIED * np.exp(spread.a2_sigma * normal(1)),
-        b_gain=B_IDENTIFIED * np.exp(spread.b_sigma * normal(2)),
+        a1=A1_IDENTIFIED * np.exp(spread.a1_sigma * normal(0)),
+        a2=A2_IDENTIFIED * np.exp(spread.a2_sigma * normal(1)),
+        b=B_IDENTIFIED * np.exp(spread.b_sigma * normal(2)),
         delay_s=np.round(uniform(4, spread.delay_range_s), 3),
         gain_pos=np.sqrt(1.0 / asym),
         gain_neg=np.sqrt(asym),
@@ -177,8 +165,8 @@ def sample_population(n: int, seed: int = 0, spread: FabricationSpread = Fabrica
 def trial_variation(params: PlantParams, seed: int, gain_sigma: float = 0.02, bias_sigma_duty: float = 0.3) -> PlantParams:
     """The same actuators on another trial: a small run-to-run change of chamber
     gains and rest bias (temperature, tube seating). Leading axis preserved."""
-    shape = np.shape(params.b_gain)
-    k1, k2, k3 = jax.random.split(jax.random.key(int(seed)), 3)
+    shape = np.shape(params.b)
+    k1, k2, k3 = jax.random.split(jax.random.key(check_seed(seed)), 3)
     return params._replace(
         gain_pos=params.gain_pos * jnp.exp(gain_sigma * jax.random.normal(k1, shape)),
         gain_neg=params.gain_neg * jnp.exp(gain_sigma * jax.random.normal(k2, shape)),

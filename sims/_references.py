@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from segment._validate import as_float_array, check_nonnegative, check_positive
+from segment.internal import as_float_array, check_nonnegative, check_positive, check_seed
 
 
 class Sine(NamedTuple):
@@ -181,7 +181,7 @@ def knob(seed: int, duration_s: float, limit, knot_dt_s: float = 0.4, n: int | N
     count = int(np.ceil(duration_s / knot_dt_s)) + 3
     batch = () if n is None else (int(n),)
     shape = (count,) + batch
-    k_step, k_hold = jax.random.split(jax.random.key(int(seed)), 2)
+    k_step, k_hold = jax.random.split(jax.random.key(check_seed(seed)), 2)
     increments = 0.35 * np.asarray(jax.random.normal(k_step, shape))
     hold = np.asarray(jax.random.uniform(k_hold, shape)) < 0.25
     increments = np.where(hold, 0.0, increments)

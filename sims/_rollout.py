@@ -30,16 +30,16 @@ from jax.sharding import Mesh
 from jax.sharding import PartitionSpec as P
 
 from segment import (
-    DUTY_CENTER,
     RECORD_HZ_PAPER,
     ControllerParams,
     ControllerState,
     SegmentController,
     SegmentObs,
     SegmentTrace,
+    duty_to_shifted,
     make_trace,
 )
-from segment._validate import as_float_array, check_positive, leading_size
+from segment.internal import as_float_array, check_positive, check_positive_int, check_seed, leading_size
 
 from . import _plant
 from ._plant import PWM_MODES, PlantParams
@@ -100,7 +100,7 @@ class Trace(NamedTuple):
         if ids.shape != (n,):
             raise ValueError(f"segments must have {n} ids, got shape {ids.shape}")
         exp = np.broadcast_to(np.asarray(experiment), (n,))
-        return make_trace(np.tile(self.t, n), (self.duty - DUTY_CENTER).ravel(), self.x.ravel(),
+        return make_trace(np.tile(self.t, n), duty_to_shifted(self.duty).ravel(), self.x.ravel(),
                           np.repeat(ids, r), np.repeat(exp, r), source="simulated trace")
 
 
@@ -122,6 +122,49 @@ def _tick(controller: SegmentController, switched: bool, ctrl_params, model, ref
     return _Carry(ctrl, plant), (r, y, out.x_m, out.u_c, out.duty, out.theta)
 
 
+#: The tick counter is int32 (shared by the batch); a run must end before it wraps.
+MAX_TICKS = 2**31 - 1
+#: Bytes a recorded sample of one actuator costs: the trace's float32 fields, on the device
+#: and again on the host.
+RECORD_BYTES = 2 * 4 * len(TRACE_FIELDS)
+
+
+def tick_count(duration_s, dt) -> int:
+    """The ticks a run of ``duration_s`` [s] takes at ``dt`` [s]; ``ValueError`` for less than
+    one tick or more than the int32 tick counter holds (:data:`MAX_TICKS`)."""
+    duration_s = float(as_float_array("duration_s", duration_s))
+    n_ticks = round(duration_s / float(dt))
+    if n_ticks < 1:
+        raise ValueError(f"duration_s = {duration_s:g} s is shorter than one tick (dt = {float(dt):g} s)")
+    if n_ticks > MAX_TICKS:
+        raise ValueError(f"duration_s = {duration_s:g} s is {n_ticks} ticks; the tick counter holds at most "
+                         f"{MAX_TICKS} ({MAX_TICKS * float(dt) / 86400:.1f} days at dt = {float(dt):g} s)")
+    return int(n_ticks)
+
+
+def available_memory_bytes() -> int | None:
+    """Memory the system has available now [bytes] (``None`` where it cannot say)."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
+
+
+def check_trace_memory(n: int, n_records: int) -> None:
+    """``ValueError`` before allocating when the records of ``n`` actuators x ``n_records``
+    samples need more memory than the machine has available."""
+    need = RECORD_BYTES * int(n) * int(n_records)
+    have = available_memory_bytes()
+    if have is not None and need > have:
+        raise ValueError(f"recording {n} actuators x {n_records} samples needs about {need / 2**30:.3g} GiB, "
+                         f"and this machine has {have / 2**30:.3g} GiB available: shorten the run, record at a "
+                         f"lower rate or simulate fewer actuators")
+
+
 def noise_seeds(seed, n: int):
     """The per-actuator sensor-noise seeds (uint32, ``(n,)``) a rollout with ``seed`` uses."""
     return jax.random.bits(jax.random.key(seed), (n,), jnp.uint32)
@@ -129,7 +172,7 @@ def noise_seeds(seed, n: int):
 
 @functools.partial(jax.jit, static_argnames=("controller",))
 def _prepare(controller: SegmentController, ctrl_params, plant_params, seed):
-    n = plant_params.a1_stiffness.shape[0]
+    n = plant_params.a1.shape[0]
     models = _plant.discretize(plant_params, jnp.broadcast_to(ctrl_params.dt_s, (n,)))
     batched = ctrl_params._replace(theta_init=jnp.broadcast_to(ctrl_params.theta_init, (n,)))
     return models, _Carry(controller.init(batched), _plant.init(models, noise_seeds(seed, n)))
@@ -210,9 +253,10 @@ def _compiled_chunk(controller, switched: bool, every: int, blocks: int, n_shard
 def _shard_count(n: int, shards: int | None) -> int:
     devices = len(jax.local_devices())
     if shards is not None:
-        if int(shards) != shards or not 1 <= shards <= devices:
+        shards = check_positive_int("shards", shards)
+        if shards > devices:
             raise ValueError(f"shards must be an integer in 1..{devices} (the CPU devices JAX sees), got {shards!r}")
-        return min(int(shards), n)
+        return min(shards, n)
     return max(1, min(devices, n // MIN_ACTUATORS_PER_SHARD))
 
 
@@ -324,6 +368,17 @@ def rollout(
     Returns:
         A :class:`Trace`.
 
+    Example: three fabricated actuators follow a 20 deg step under inverse dynamics + MRAC.
+
+    >>> import numpy as np, segment, sims
+    >>> plants = sims.sample_population(3, seed=0)
+    >>> ctrl = segment.controller_params(gamma_paper=0.02, bm=segment.BM_STEP_PAPER)
+    >>> trace = sims.rollout(segment.inverse_dynamics_mrac(), ctrl, plants, sims.step(segment.deg_to_rad(20.0)), 4.0)
+    >>> trace.x.shape, trace.n_ticks  # 4 s at 1 kHz, recorded at 40 Hz
+    ((3, 160), 4000)
+    >>> bool(np.all(np.abs(segment.rad_to_deg(trace.x[:, -1]) - 20.0) < 1.0))  # within 1 deg after 4 s
+    True
+
     Raises:
         ValueError: NaN/inf anywhere, ``dt <= 0``, ``gamma < 0``, mismatched batch
             sizes, an unknown reference type or PWM mode.
@@ -338,16 +393,15 @@ def rollout(
         raise ValueError(f"mismatched batch sizes: {n} actuators but the reference has batch "
                          f"{tuple(reference.batch_shape)}")
 
-    n_ticks = int(round(duration_s / dt))
-    if n_ticks < 1:
-        raise ValueError(f"duration_s = {duration_s:g} s is shorter than one tick (dt = {dt:g} s)")
+    n_ticks = tick_count(duration_s, dt)
     every = 1 if full_rate else max(1, int(round(1.0 / (record_hz * dt))))
     total_blocks = -(-n_ticks // every)
+    check_trace_memory(n, total_blocks)
     chunk_blocks = n_ticks // every
     if chunk_s is not None:
         chunk_blocks = max(1, min(chunk_blocks, int(round(check_positive("chunk_s", chunk_s) / (every * dt)))))
 
-    models, carry = _prepare(controller, ctrl_params, plant_params, jnp.uint32(seed))
+    models, carry = _prepare(controller, ctrl_params, plant_params, jnp.uint32(check_seed(seed)))
     n_shards = _shard_count(n, shards)
     n_padded = -(-n // n_shards) * n_shards
     fixed, carry = _pad_batch(((ctrl_params, models, reference, jnp.float32(dt)), carry), n, n_padded)

@@ -19,15 +19,15 @@ import numpy as np
 
 import segment
 import sims
-from sims import _numpy_baseline
-from sims._rollout import noise_seeds
+from segment.internal import check_positive_int
+from sims.internal import noise_seeds, numpy_baseline
 
 from ._compile import CompileCounter
 
 
 def _setup(n: int, duration_s: float, seed: int):
     plants = sims.sample_population(n, seed=seed)
-    ctrl = segment.controller_params(gamma_paper=0.005, bm=100.0)  # shared settings, heterogeneous plants
+    ctrl = segment.controller_params(gamma_paper=0.005, bm=segment.BM_STEP_PAPER)  # shared settings, heterogeneous plants
     ref = sims.knob(seed, duration_s, segment.deg_to_rad(30.0), n=n)
     return plants, ctrl, ref
 
@@ -44,8 +44,8 @@ def bench_sim(sizes=(1, 64, 1024, 8192), duration_s: float = 30.0, numpy_duratio
     ratio of those medians, and ``round_ratios`` lists each round's own ratio.
     ``peak_rss_mb`` is the process's peak resident set after the row.
     """
-    if int(repeats) != repeats or repeats < 1:
-        raise ValueError(f"repeats must be a positive integer, got {repeats!r}")
+    repeats = check_positive_int("repeats", repeats)
+    sizes = tuple(check_positive_int("--sizes entries", n) for n in sizes)
     for name, value in (("duration_s", duration_s), ("numpy_duration_s", numpy_duration_s)):
         if not value >= 0.01:  # also rejects NaN
             raise ValueError(f"{name} must be at least 0.01 s (10 ticks), got {value!r}")
@@ -60,7 +60,7 @@ def bench_sim(sizes=(1, 64, 1024, 8192), duration_s: float = 30.0, numpy_duratio
         np_rates, jax_rates, jax_times = [], [], []
         for _ in range(repeats):
             t0 = time.perf_counter()
-            _numpy_baseline.simulate(ctrl, plants, ref, np_ticks, seeds,
+            numpy_baseline.simulate(ctrl, plants, ref, np_ticks, seeds,
                                      dtype=np.float32)  # the precision JAX runs at: like against like
             np_rates.append(n * np_ticks / (time.perf_counter() - t0))
             t0 = time.perf_counter()

@@ -29,9 +29,12 @@ import numpy as np
 
 import segment
 import sims
-from segment import _sysid
+from segment import sysid
+from segment.internal import check_positive_int
 
 PARAMS = ("a1", "a2", "b", "delay_s")
+#: The bench's model options: symmetric gains, the dead time estimated (``fit_segments``' defaults).
+VARIANT = sysid.Variant(asymmetric=False, delay=True)
 
 
 def step_population(n: int, seed: int = 0, duration_s: float = 3.0, level: float = 30.0, at_s: float = 0.1):
@@ -42,32 +45,29 @@ def step_population(n: int, seed: int = 0, duration_s: float = 3.0, level: float
     trace = sims.rollout(segment.mrac(), segment.controller_params(gamma_paper=0.0), plants, sims.step(level, at_s),
                          duration_s, seed=seed, full_rate=True)
     truth = {
-        "a1": np.asarray(plants.a1_stiffness, np.float64),
-        "a2": np.asarray(plants.a2_damping, np.float64),
-        "b": np.asarray(plants.b_gain * plants.gain_pos, np.float64),
+        "a1": np.asarray(plants.a1, np.float64),
+        "a2": np.asarray(plants.a2, np.float64),
+        "b": np.asarray(plants.b * plants.gain_pos, np.float64),
         "delay_s": np.round(np.asarray(plants.delay_s, np.float64) / 1e-3) * 1e-3,
     }
     return segment.split_series(trace.to_segment_trace()), truth
 
 
 def _numpy_step_residual(z, t, x, step_time, step_size):
-    """The step model's residual in NumPy: the same eq. 2-3 and parameterization as JAX's."""
-    tau1 = np.exp(z[0])
-    tau2 = tau1 * _sysid.MAX_POLE_RATIO / (1.0 + np.exp(-z[1]))
-    gain = np.exp(z[2])
-    delay = _sysid._DELAY_SCALE * np.logaddexp(0.0, z[3] / _sysid._DELAY_SCALE)
+    """The step model's residual in NumPy: eq. 2-3 as :data:`segment.sysid.STEP` states them,
+    on the same parameterization (:func:`segment.sysid.step_unpack` evaluated in NumPy)."""
+    tau1, tau2, gain, _, delay, offsets = sysid.step_unpack(z, 1, VARIANT, xp=np)
     c0 = step_size * gain
     span = tau1 - tau2
     tp = np.maximum(t - step_time - delay, 0.0)
     model = c0 - c0 * tau1 / span * np.exp(-tp / tau1) + c0 * tau2 / span * np.exp(-tp / tau2)
-    return z[4] + np.where(t - step_time - delay > 0.0, model, 0.0) - x
+    return offsets[0] + np.where(t - step_time - delay > 0.0, model, 0.0) - x
 
 
 def _numpy_physical(z):
-    tau1 = np.exp(z[0])
-    tau2 = tau1 * _sysid.MAX_POLE_RATIO / (1.0 + np.exp(-z[1]))
-    a1, a2, b = segment.params_from_time_constants(tau1, tau2, np.exp(z[2]), 1.0)
-    return {"a1": a1, "a2": a2, "b": b, "delay_s": _sysid._DELAY_SCALE * np.logaddexp(0.0, z[3] / _sysid._DELAY_SCALE)}
+    tau1, tau2, gain, _, delay, _ = sysid.step_unpack(z, 1, VARIANT, xp=np)
+    a1, a2, b = segment.params_from_time_constants(tau1, tau2, gain, 1.0)
+    return {"a1": a1, "a2": a2, "b": b, "delay_s": delay}
 
 
 @contextlib.contextmanager
@@ -96,17 +96,15 @@ def bench_fit(n: int = 1024, seed: int = 0, scipy_n: int | None = None, repeats:
     """
     from scipy.optimize import least_squares
 
-    if int(n) != n or n < 1:
-        raise ValueError(f"n must be a positive integer, got {n!r}")
-    if int(repeats) != repeats or repeats < 1:
-        raise ValueError(f"repeats must be a positive integer, got {repeats!r}")
+    n, repeats = check_positive_int("n", n), check_positive_int("repeats", repeats)
     scipy_n = n if scipy_n is None else int(scipy_n)
     if not 1 <= scipy_n <= n:
         raise ValueError(f"scipy_n must be in 1..{n}, got {scipy_n}")
     series, truth = step_population(n, seed)
 
     # SciPy first, on the same initial points the JAX fit uses.
-    z0, step_time, step_size = _sysid._step_init([[segment.step_features(s)] for s in series], asymmetric=False)
+    z0, step_time, step_size = sysid.step_initial_point([[segment.step_features(s)] for s in series],
+                                                        asymmetric=VARIANT.asymmetric)
     scipy_est = {k: [] for k in PARAMS}
     scipy_ok = 0
     with _collector_paused():
@@ -121,13 +119,13 @@ def bench_fit(n: int = 1024, seed: int = 0, scipy_n: int | None = None, repeats:
         scipy_s = (time.perf_counter() - t0) * n / scipy_n
 
     t0 = time.perf_counter()
-    segment.fit_segments(series, model="step")
+    segment.fit_segments(series, model="step", estimate_delay=VARIANT.delay)
     first_s = time.perf_counter() - t0
     times = []
     for _ in range(repeats):
         with _collector_paused():
             t0 = time.perf_counter()
-            fits = segment.fit_segments(series, model="step")
+            fits = segment.fit_segments(series, model="step", estimate_delay=VARIANT.delay)
             times.append(time.perf_counter() - t0)
     jax_s = float(np.median(times))
     jax_est = {k: np.array([getattr(f, k) for f in fits]) for k in PARAMS}

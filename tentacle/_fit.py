@@ -32,7 +32,7 @@ class FitReport(NamedTuple):
         return {"segments": [f.to_json() for f in self.fits], "reference_model": self.recommendation.to_json()}
 
 
-def fit_files(paths, *, model: str = "step", estimate_delay: bool = False, asymmetric: bool = False,
+def fit_files(paths, *, model: str = "step", estimate_delay: bool = True, asymmetric: bool = False,
               angle_unit: str = "rad", loss: str = "squared") -> FitReport:
     """Read trace files (CSV/NPZ, :mod:`segment._trace` schema) and fit each segment across all of them.
 
@@ -117,16 +117,17 @@ def write_segment_config(report: FitReport, path) -> Path:
     """Write the fitted plants and the recommended reference model as TOML (atomically).
 
     ``[reference_model]`` holds a1m, a2m, bm; ``[segments.<id>]`` holds the fitted
-    :class:`sims.PlantParams` fields (a1_stiffness, a2_damping, b_gain, delay_s,
-    gain_neg relative to the positive gain) and their standard errors.
+    :class:`sims.PlantParams` fields (a1, a2, b, delay_s, gain_pos = 1 and gain_neg
+    relative to the positive gain; the names ``tentacle fit --json`` uses) and their
+    standard errors.
     """
     rec = report.recommendation
     lines = ["# Written by `tentacle fit`: fitted segment plants and a reference model they can all follow.",
              "[reference_model]", f"a1m = {rec.a1m!r}", f"a2m = {rec.a2m!r}", f"bm = {rec.bm!r}", ""]
     for f in report.fits:
-        values = {"a1_stiffness": f.a1, "a2_damping": f.a2, "b_gain": f.b, "delay_s": f.delay_s,
+        values = {"a1": f.a1, "a2": f.a2, "b": f.b, "delay_s": f.delay_s,
                   "gain_pos": 1.0, "gain_neg": f.b_neg / f.b}
-        stds = {"a1_stiffness_std": f.std["a1"], "a2_damping_std": f.std["a2"], "b_gain_std": f.std["b"],
+        stds = {"a1_std": f.std["a1"], "a2_std": f.std["a2"], "b_std": f.std["b"],
                 "delay_s_std": f.std["delay_s"]}
         lines.append(f"[segments.{f.segment}]")
         lines += [f"{k} = {float(v)!r}" for k, v in values.items()]
@@ -152,7 +153,7 @@ def read_segment_config(path) -> tuple[list[int], sims.PlantParams, dict]:
     segments = config.get("segments")
     if not isinstance(segments, dict) or not segments:
         raise ValueError(f"{path}: no [segments.<id>] tables")
-    fields = ("a1_stiffness", "a2_damping", "b_gain", "delay_s", "gain_pos", "gain_neg")
+    fields = ("a1", "a2", "b", "delay_s", "gain_pos", "gain_neg")
     ids, columns = [], {k: [] for k in fields}
     for key, table in segments.items():
         missing = [k for k in fields[:4] if k not in table]

@@ -19,17 +19,23 @@ class TraceRecorder:
 
     Entities: ``actuators/<label>/<signal>`` on the ``sim_time`` timeline [s]. Angles
     are written in degrees for reading; the reference too when it is an angle, else
-    in duty units. Each :meth:`append` is flushed to disk, so a run that is killed
-    keeps every chunk recorded before it. Use as a context manager.
+    in duty units. Use as a context manager.
+
+    The recording grows in ``<path>.part``, each :meth:`append` flushed to disk, so a
+    process that is killed keeps every chunk recorded before it there. Leaving the
+    block normally, or by Ctrl-C / SIGTERM (a ``BaseException`` that is not an
+    ``Exception``), closes it and renames it to ``path``; an error leaves the ``.part``
+    so that a failed run never replaces a good recording under the final name.
     """
 
     def __init__(self, path, labels, *, reference_is_angle: bool = True, application_id: str = "tentacle"):
         self.path = Path(path)
+        self.partial_path = self.path.with_name(self.path.name + ".part")
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.labels = [str(label) for label in labels]
         self.reference_is_angle = reference_is_angle
         self._rec = rr.RecordingStream(application_id)
-        self._rec.save(str(self.path))
+        self._rec.save(str(self.partial_path))
         for label in self.labels:
             for name, _, _ in _SIGNALS:
                 self._rec.log(f"actuators/{label}/{name}", rr.SeriesLines(names=name), static=True)
@@ -48,15 +54,18 @@ class TraceRecorder:
                                        columns=rr.Scalars.columns(scalars=row))
         self._rec.flush()
 
-    def close(self) -> None:
+    def close(self, keep: bool = True) -> None:
+        """Flush and close; ``keep``: move the recording to its final name."""
         self._rec.flush()
         self._rec.disconnect()
+        if keep:
+            self.partial_path.replace(self.path)
 
     def __enter__(self):
         return self
 
-    def __exit__(self, *exc):
-        self.close()
+    def __exit__(self, exc_type, exc, tb):
+        self.close(keep=exc_type is None or not issubclass(exc_type, Exception))
         return False
 
 

@@ -8,6 +8,7 @@ import numpy as np
 
 import segment
 import sims
+from segment.internal import check_positive_int
 
 
 class SimResult(NamedTuple):
@@ -19,18 +20,45 @@ class SimResult(NamedTuple):
     parameters: dict
 
 
-def run_sim(n: int = 64, duration_s: float = 60.0, gamma_paper: float = 0.005, bm: float = 100.0,
-            seed: int = 0, limit_deg: float = 30.0, pwm: str = "averaged", progress=None, on_chunk=None) -> SimResult:
+class SimPlan(NamedTuple):
+    """A validated ``tentacle sim`` run, built before any output is opened."""
+
+    plants: sims.PlantParams
+    ctrl: segment.ControllerParams
+    reference: sims.Knob
+    parameters: dict
+
+
+def plan_sim(n: int = 64, duration_s: float = 60.0, gamma_paper: float = 0.005, bm: float = segment.BM_STEP_PAPER,
+             seed: int = 0, limit_deg: float = 30.0, pwm: str = sims.PWM_MODES[0]) -> SimPlan:
+    """Check every argument and draw the population and references; ``ValueError`` for bad ones."""
+    n = check_positive_int("population size", n)
+    if pwm not in sims.PWM_MODES:
+        raise ValueError(f"unknown PWM mode {pwm!r}; choose from {', '.join(sims.PWM_MODES)}")
+    ctrl = segment.controller_params(gamma_paper=gamma_paper, bm=bm)
+    n_ticks = sims.tick_count(duration_s, float(ctrl.dt_s))
+    sims.check_trace_memory(n, -(-n_ticks // round(1.0 / (segment.RECORD_HZ_PAPER * float(ctrl.dt_s)))))
+    plants = sims.sample_population(n, seed=seed)
+    ref = sims.knob(seed, duration_s, segment.deg_to_rad(limit_deg), n=n)
+    params = dict(n=int(n), duration_s=float(duration_s), gamma_paper=float(gamma_paper), bm=float(bm),
+                  seed=int(seed), limit_deg=float(limit_deg), pwm=pwm, controller="inverse_dynamics_mrac")
+    return SimPlan(plants, ctrl, ref, params)
+
+
+def run_sim(n: int = 64, duration_s: float = 60.0, gamma_paper: float = 0.005, bm: float = segment.BM_STEP_PAPER,
+            seed: int = 0, limit_deg: float = 30.0, pwm: str = sims.PWM_MODES[0], progress=None,
+            on_chunk=None, plan: SimPlan | None = None) -> SimResult:
     """Simulate ``n`` actuators drawn from ``seed`` following independent knob signals.
 
     Rows: actuator index, its dead time, RMS(x - x_m) and RMS(x - x_d) [deg], theta's
     recorded range, and the fraction of samples with the duty at a clamp. The run is
     chunked (5 s) so that ``progress`` and ``on_chunk`` (see :func:`sims.rollout`)
-    are called as it goes.
+    are called as it goes. ``plan`` (from :func:`plan_sim`) replaces the other arguments.
     """
-    plants = sims.sample_population(n, seed=seed)
-    ctrl = segment.controller_params(gamma_paper=gamma_paper, bm=bm)
-    ref = sims.knob(seed, duration_s, segment.deg_to_rad(limit_deg), n=n)
+    if plan is None:
+        plan = plan_sim(n, duration_s, gamma_paper, bm, seed, limit_deg, pwm)
+    plants, ctrl, ref, params = plan
+    n, duration_s, seed, pwm = params["n"], params["duration_s"], params["seed"], params["pwm"]
     trace = sims.rollout(segment.inverse_dynamics_mrac(), ctrl, plants, ref, duration_s, seed=seed, pwm=pwm,
                          chunk_s=min(5.0, duration_s), progress=progress, on_chunk=on_chunk)
     delay = np.asarray(plants.delay_s)
@@ -40,6 +68,4 @@ def run_sim(n: int = 64, duration_s: float = 60.0, gamma_paper: float = 0.005, b
                  theta_min=float(trace.theta_range[i, 0]), theta_max=float(trace.theta_range[i, 1]),
                  duty_saturated=float(trace.duty_saturated[i]))
             for i in range(n)]
-    params = dict(n=int(n), duration_s=float(duration_s), gamma_paper=float(gamma_paper), bm=float(bm),
-                  seed=int(seed), limit_deg=float(limit_deg), pwm=pwm, controller="inverse_dynamics_mrac")
     return SimResult(trace, plants, rows, params)

@@ -6,9 +6,13 @@ import argparse
 import json
 import math
 import os
+import signal
 import sys
 import time
 from pathlib import Path
+
+import segment
+import sims
 
 DEFAULT_OUT = "tentacle-out"
 
@@ -80,6 +84,29 @@ def _progress_bar(stream=sys.stderr):
     return show
 
 
+def _output_dir(path) -> Path:
+    """``path`` as a directory the run can write into, made if needed, checked before any work."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise ValueError(f"{path}: the output directory is an existing file")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot create the output directory ({_describe(exc, with_file=False)})") from None
+    if not os.access(path, os.W_OK | os.X_OK):
+        raise ValueError(f"{path}: the output directory is not writable")
+    return path
+
+
+def _output_file(path) -> Path:
+    """``path`` as a file the run can write (its directory checked as :func:`_output_dir`)."""
+    path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"{path}: the output is an existing directory; give a file name")
+    _output_dir(path.parent)
+    return path
+
+
 def _print_fit(report, json_out: bool, extra: dict | None = None) -> None:
     from tentacle._fit import fit_table_rows
 
@@ -100,6 +127,9 @@ def _print_fit(report, json_out: bool, extra: dict | None = None) -> None:
 def _cmd_fit(args) -> int:
     from tentacle._fit import fit_files, plot_fit, write_segment_config
 
+    for path in (args.plot, args.write_config):
+        if path:
+            _output_file(path)
     t0 = time.perf_counter()
     report = fit_files(args.files, model=args.model, estimate_delay=args.delay, asymmetric=args.asymmetric,
                        angle_unit="deg" if args.degrees else "rad", loss=args.loss)
@@ -111,7 +141,7 @@ def _cmd_fit(args) -> int:
         written.append(str(write_segment_config(report, args.write_config)))
     if not args.json:
         print(f"fitted {len(report.fits)} segment(s) ({args.model} model, dead time "
-              f"{'estimated' if args.delay else 'held at 0: pass --delay to fit it'}) in {elapsed:.1f} s")
+              f"{'estimated' if args.delay else 'held at 0 (--no-delay)'}) in {elapsed:.1f} s")
     _print_fit(report, args.json, {"elapsed_s": elapsed, "written": written})
     if not args.json:
         for path in written:
@@ -124,7 +154,6 @@ def _cmd_ident(args) -> int:
     import numpy as np
 
     import segment
-    import sims
     from tentacle._fit import fit_files
 
     names = [a.strip() for a in (args.actuators or "1,2,3").split(",") if a.strip()]
@@ -132,12 +161,11 @@ def _cmd_ident(args) -> int:
     duration = 3.0 if args.duration is None else args.duration
     trace = sims.rollout(segment.mrac(), segment.controller_params(gamma_paper=0.0), plants, sims.step(30.0, 0.1),
                          duration, seed=args.seed, full_rate=True, pwm=args.pwm)
-    out = Path(args.out or DEFAULT_OUT)
-    out.mkdir(parents=True, exist_ok=True)
+    out = _output_dir(args.out or DEFAULT_OUT)
     path = segment.write_trace(out / "ident-steps.csv", trace.to_segment_trace(np.arange(len(names))))
     report = fit_files([path], model="step", estimate_delay=True)
-    truth = [{"segment": i, "actuator": n, "a1": float(plants.a1_stiffness[i]), "a2": float(plants.a2_damping[i]),
-              "b_positive_chamber": float(plants.b_gain[i] * plants.gain_pos[i]), "delay_s": float(plants.delay_s[i])}
+    truth = [{"segment": i, "actuator": n, "a1": float(plants.a1[i]), "a2": float(plants.a2[i]),
+              "b_positive_chamber": float(plants.b[i] * plants.gain_pos[i]), "delay_s": float(plants.delay_s[i])}
              for i, n in enumerate(names)]
     if not args.json:
         print(f"stepped actuators {', '.join(names)} to u = 30 (80 % duty) for {duration:g} s at 1 kHz; "
@@ -150,9 +178,10 @@ def _cmd_ident(args) -> int:
 
 
 def _cmd_experiment(args) -> int:
-    import sims
     from tentacle._figures import FIGURES
 
+    if args.out:
+        _output_dir(args.out)
     if args.name == "ident":
         return _cmd_ident(args)
 
@@ -187,20 +216,32 @@ def _cmd_experiment(args) -> int:
 def _cmd_sim(args) -> int:
     from tentacle._figures import sim_figure
     from tentacle._rerun import TraceRecorder
-    from tentacle._sim import run_sim
+    from tentacle._sim import plan_sim, run_sim
 
-    if int(args.n) != args.n or args.n < 1:
-        raise ValueError(f"population size must be a positive integer, got {args.n!r}")
+    # Every argument is checked before an output is touched: a rejected run loses nothing.
+    plan = plan_sim(n=args.n, duration_s=args.duration, gamma_paper=args.gamma, bm=args.bm, seed=args.seed,
+                    pwm=args.pwm)
     progress = None if (args.json or args.no_progress) else _progress_bar()
-    out = Path(args.out)
+    out = _output_dir(args.out)
+    stale_png = out / "sim.png"
     t0 = time.perf_counter()
-    # The recording grows chunk by chunk: a run stopped early keeps what it simulated.
+    # The recording grows chunk by chunk in sim.rrd.part (a killed run keeps what it simulated
+    # there); it becomes sim.rrd when the run ends, or is interrupted.
     with TraceRecorder(out / "sim.rrd", range(args.n)) as recorder:
-        result = run_sim(n=args.n, duration_s=args.duration, gamma_paper=args.gamma, bm=args.bm, seed=args.seed,
-                         pwm=args.pwm, progress=progress, on_chunk=recorder.append)
+        _INTERRUPT_NOTE[:] = [f"0.0 s of {args.duration:g} s simulated; {out / 'sim.rrd'} holds no samples yet, "
+                              "no PNG was written"]
+        stale_png.unlink(missing_ok=True)  # it belongs to the recording this run replaces
+
+        def record(t, fields):
+            recorder.append(t, fields)
+            _INTERRUPT_NOTE[:] = [f"{float(t[-1]) + 1.0 / segment.RECORD_HZ_PAPER:.1f} s of {args.duration:g} s "
+                                  f"simulated; {out / 'sim.rrd'} holds them, no PNG was written"]
+
+        result = run_sim(plan=plan, progress=progress, on_chunk=record)
+    _INTERRUPT_NOTE.clear()
     elapsed = time.perf_counter() - t0
     rrd = recorder.path
-    png = sim_figure(result.trace, out / "sim.png")
+    png = sim_figure(result.trace, stale_png)
     if args.json:
         print(_dump(dict(parameters=result.parameters, elapsed_s=elapsed, rrd=str(rrd), png=str(png),
                          actuators=result.rows)))
@@ -214,26 +255,37 @@ def _cmd_sim(args) -> int:
     return 0
 
 
-def _cmd_bench(args) -> int:
-    if args.what == "fit":
-        from tentacle._bench_fit import bench_fit
+def _cmd_bench_fit(args) -> int:
+    from tentacle._bench_fit import bench_fit
 
-        report = bench_fit(n=args.n, seed=0, scipy_n=args.scipy_n, repeats=args.repeats)
-        if args.json:
-            print(_dump(report))
-        else:
-            err = report["median_abs_error"]
-            print(f"{report['n_segments']} segments x {report['samples_per_segment']} samples: JAX "
-                  f"{report['jax_fit_s']:.2f} s (compile {report['compile_s']:.1f} s), SciPy loop "
-                  f"{report['scipy_fit_s']:.2f} s, speedup {report['speedup']:.1f}x")
-            for k in err["jax"]:
-                print(f"  median |error| {k}: JAX {err['jax'][k]:.4g}, SciPy {err['scipy'][k]:.4g}")
+    report = bench_fit(n=args.n, seed=0, scipy_n=args.scipy_n, repeats=args.repeats)
+    if args.json:
+        print(_dump(report))
         return 0
+    err = report["median_abs_error"]
+    print(f"{report['n_segments']} segments x {report['samples_per_segment']} samples: JAX "
+          f"{report['jax_fit_s']:.2f} s (compile {report['compile_s']:.1f} s), SciPy loop "
+          f"{report['scipy_fit_s']:.2f} s, speedup {report['speedup']:.1f}x")
+    for k in err["jax"]:
+        print(f"  median |error| {k}: JAX {err['jax'][k]:.4g}, SciPy {err['scipy'][k]:.4g}")
+    return 0
+
+
+def _int_list(flag: str, text: str) -> tuple:
+    """``"1,64,1024"`` -> ``(1, 64, 1024)``; a clear error naming ``flag`` otherwise."""
+    from segment.internal import check_positive_int
+
+    try:
+        values = tuple(int(part) for part in text.split(","))
+    except ValueError:
+        raise ValueError(f"{flag} must be comma-separated positive integers, got {text!r}") from None
+    return tuple(check_positive_int(f"{flag} entries", v) for v in values)
+
+
+def _cmd_bench_sim(args) -> int:
     from tentacle._bench import bench_sim
 
-    sizes = tuple(int(s) for s in args.sizes.split(","))
-    if any(s < 1 for s in sizes):
-        raise ValueError(f"--sizes must be positive integers, got {args.sizes!r}")
+    sizes = _int_list("--sizes", args.sizes)
 
     def show(row):
         if not args.json:
@@ -248,40 +300,62 @@ def _cmd_bench(args) -> int:
     return 0
 
 
+def _bench_sim_args(p) -> None:
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.add_argument("--sizes", default="1,64,1024,8192", help="comma-separated population sizes")
+    p.add_argument("--duration", type=float, default=30.0, help="JAX simulated seconds (default 30)")
+    p.add_argument("--numpy-duration", type=float, default=3.0, help="NumPy simulated seconds (default 3)")
+    p.add_argument("--repeats", type=int, default=3, help="interleaved rounds (default 3)")
+    p.set_defaults(func=_cmd_bench_sim)
+
+
+def _bench_fit_args(p) -> None:
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.add_argument("--n", type=int, default=1024, help="segments (default 1024)")
+    p.add_argument("--scipy-n", type=int, help="segments SciPy fits, its time scaled to all (default all)")
+    p.add_argument("--repeats", type=int, default=3, help="timed JAX fits (default 3)")
+    p.set_defaults(func=_cmd_bench_fit)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="tentacle", description=__doc__)
+    import segment
+
+    # No abbreviations: `bench sim --n 3` must not silently mean --numpy-duration 3.
+    parser = argparse.ArgumentParser(prog="tentacle", description=__doc__, allow_abbrev=False)
     sub = parser.add_subparsers(dest="command", required=True)
 
-    exp = sub.add_parser("experiment", help="reproduce one of the paper's experiments in simulation")
-    exp.add_argument("name", choices=["sine", "theta", "step", "knob", "ident"],
+    exp = sub.add_parser("experiment", help="reproduce one of the paper's experiments in simulation", allow_abbrev=False)
+    exp.add_argument("name", choices=[*sims.EXPERIMENTS, "ident"],
                      help="ident: the Sec. III step identification (writes ident-steps.csv into --out)")
     exp.add_argument("--json", action="store_true", help="print machine-readable results")
     exp.add_argument("--out", metavar="DIR", help="write PNG figures into DIR")
     exp.add_argument("--seed", type=int, default=0)
     exp.add_argument("--duration", type=float, help="seconds per run (default: the experiment's)")
     exp.add_argument("--actuators", help="comma-separated named actuators, e.g. 1,2,3")
-    exp.add_argument("--pwm", choices=["averaged", "switched"], default="averaged")
+    exp.add_argument("--pwm", choices=sims.PWM_MODES, default=sims.PWM_MODES[0])
     exp.set_defaults(func=_cmd_experiment)
 
-    sim = sub.add_parser("sim", help="simulate a heterogeneous population (the main job)")
+    sim = sub.add_parser("sim", help="simulate a heterogeneous population (the main job)", allow_abbrev=False)
     sim.add_argument("--n", type=int, default=64, help="number of actuators (default 64)")
     sim.add_argument("--duration", type=float, default=60.0, help="simulated seconds (default 60)")
     sim.add_argument("--gamma", type=float, default=0.005, help="paper gamma, 1/(deg^2 s) (default 0.005)")
-    sim.add_argument("--bm", type=float, default=100.0, help="reference-model gain b_m (default 100)")
+    sim.add_argument("--bm", type=float, default=segment.BM_STEP_PAPER,
+                     help=f"reference-model gain b_m (default {segment.BM_STEP_PAPER:g})")
     sim.add_argument("--seed", type=int, default=0)
-    sim.add_argument("--pwm", choices=["averaged", "switched"], default="averaged")
+    sim.add_argument("--pwm", choices=sims.PWM_MODES, default=sims.PWM_MODES[0])
     sim.add_argument("--out", default=DEFAULT_OUT, metavar="DIR", help=f"output directory (default {DEFAULT_OUT})")
     sim.add_argument("--json", action="store_true")
     sim.add_argument("--no-progress", action="store_true")
     sim.set_defaults(func=_cmd_sim)
 
-    fit = sub.add_parser("fit", help="fit a1, a2, b (and dead time) per segment from trace files")
+    fit = sub.add_parser("fit", help="fit a1, a2, b (and dead time) per segment from trace files", allow_abbrev=False)
     fit.add_argument("files", nargs="+", metavar="FILE", help="traces: CSV or NPZ with t,u,x,segment[,experiment]")
-    fit.add_argument("--model", choices=["step", "output-error"], default="step",
+    fit.add_argument("--model", choices=list(segment.MODELS), default="step",
                      help="step: eq. 2-3 on step responses (the paper's); output-error: any input (default step)")
-    fit.add_argument("--delay", action="store_true", help="estimate the dead time (default: held at 0, as eq. 2)")
+    fit.add_argument("--delay", action=argparse.BooleanOptionalAction, default=True,
+                     help="estimate the dead time (default); --no-delay holds it at 0, as eq. 2 is printed")
     fit.add_argument("--asymmetric", action="store_true", help="separate gains for positive and negative input")
-    fit.add_argument("--loss", choices=["squared", "huber"], default="squared",
+    fit.add_argument("--loss", choices=segment.LOSSES, default=segment.LOSSES[0],
                      help="huber: robust to sensor glitches (optax L-BFGS on the Huber loss; default squared)")
     fit.add_argument("--degrees", action="store_true", help="the x column is in degrees (converted on reading)")
     fit.add_argument("--plot", metavar="PNG", help="plot data against the fitted responses")
@@ -289,16 +363,12 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument("--json", action="store_true")
     fit.set_defaults(func=_cmd_fit)
 
-    bench = sub.add_parser("bench", help="benchmarks (JSON with --json)")
-    bench.add_argument("what", choices=["sim", "fit"])
-    bench.add_argument("--json", action="store_true")
-    bench.add_argument("--sizes", default="1,64,1024,8192")
-    bench.add_argument("--duration", type=float, default=30.0, help="JAX simulated seconds (default 30)")
-    bench.add_argument("--numpy-duration", type=float, default=3.0, help="NumPy simulated seconds (default 3)")
-    bench.add_argument("--repeats", type=int, default=3)
-    bench.add_argument("--n", type=int, default=1024, help="fit: segments (default 1024)")
-    bench.add_argument("--scipy-n", type=int, help="fit: segments SciPy fits, its time scaled to all (default all)")
-    bench.set_defaults(func=_cmd_bench)
+    bench = sub.add_parser("bench", help="benchmarks (JSON with --json)", allow_abbrev=False)
+    which = bench.add_subparsers(dest="what", required=True)
+    _bench_sim_args(which.add_parser("sim", help="closed-loop throughput: JAX against NumPy, side by side",
+                                     allow_abbrev=False))
+    _bench_fit_args(which.add_parser("fit", help="the batched step fit against SciPy's loop, side by side",
+                                     allow_abbrev=False))
     return parser
 
 
@@ -317,8 +387,8 @@ def compilation_cache_dir() -> Path | None:
 
 def _use_compilation_cache() -> None:
     """Keep compiled programs on disk, so a second ``tentacle fit`` does not recompile
-    (measured: the first fit of 256 segments took 15 s in a fresh process, 4 s with the
-    cache warm). Not for ``bench``, whose compile times must be real."""
+    (``docs/benchmarks.md`` has the measured saving). Not for ``bench``, whose compile
+    times must be real."""
     import jax
 
     path = compilation_cache_dir()
@@ -328,19 +398,48 @@ def _use_compilation_cache() -> None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 
+#: What an interrupted command has done so far (set as it goes; printed after "interrupted").
+_INTERRUPT_NOTE: list = []
+
+
+class Terminated(Exception):
+    """SIGTERM, raised in the main thread so that outputs are closed as on Ctrl-C."""
+
+
+def _on_sigterm(signum, frame):
+    raise Terminated()
+
+
+def _describe(exc: Exception, with_file: bool = True) -> str:
+    """One line for a user error; an ``OSError`` names its file and the reason."""
+    if isinstance(exc, OSError) and exc.strerror:
+        where = f"{exc.filename}: " if exc.filename and with_file else ""
+        return f"{where}{exc.strerror[0].lower()}{exc.strerror[1:]}"
+    return str(exc)
+
+
 def main(argv=None) -> int:
     from sims import configure_host_devices
 
     configure_host_devices()  # one XLA CPU device per core; must precede any JAX computation
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.func is not _cmd_bench:
+    if args.command != "bench":
         _use_compilation_cache()
+    previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    _INTERRUPT_NOTE.clear()
     try:
         return args.func(args)
-    except ValueError as exc:
-        print(f"tentacle: error: {exc}", file=sys.stderr)
+    except (ValueError, OSError) as exc:
+        print(f"tentacle: error: {_describe(exc)}", file=sys.stderr)
         return 2
+    except (KeyboardInterrupt, Terminated) as exc:
+        what = "interrupted" if isinstance(exc, KeyboardInterrupt) else "terminated"
+        note = f" after {_INTERRUPT_NOTE[0]}" if _INTERRUPT_NOTE else ""
+        print(f"\ntentacle: {what}{note}", file=sys.stderr)
+        return 130 if isinstance(exc, KeyboardInterrupt) else 143
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

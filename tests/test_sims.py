@@ -1,5 +1,7 @@
 """Plants, populations, references and batched rollouts."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -7,9 +9,8 @@ import pytest
 
 import segment
 import sims
-from sims import _numpy_baseline
-from sims._rollout import noise_seeds
-from tentacle._compile import CompileCounter
+from sims.internal import noise_seeds, numpy_baseline
+from tests.helpers import CompileCounter
 
 
 def quiet(plants, **kw):
@@ -18,13 +19,24 @@ def quiet(plants, **kw):
 
 # --- plant --------------------------------------------------------------------------
 
+@functools.partial(jax.jit, static_argnames="n_ticks")
+def _settle(model, duty, n_ticks):
+    def tick(state, n):
+        return sims.plant_step(model, state, duty, n), None
+
+    state, _ = jax.lax.scan(tick, sims.plant_init(model, 1), jnp.arange(n_ticks))
+    return state.x
+
+
+def settled_angle(model, duty, n_ticks=3000) -> float:
+    """The plant's angle [rad] after ``n_ticks`` at a constant ``duty`` [%], from rest (one scan)."""
+    return float(_settle(model, duty, n_ticks))
+
+
 def test_plant_dc_gain_and_exact_discretization():
-    p = sims.plant_params(delay_s=0.0, noise_std_rad=0.0)
-    model = sims.discretize(p, 1e-3)
-    state = sims.plant_init(model, 1)
-    for tick in range(3000):
-        state = sims.plant_step(model, state, 65.0, tick)
-    assert float(state.x) == pytest.approx(117.74 * 15.0 / 4221.8, rel=2e-3)  # b u / a1, a1 is stiffness
+    model = sims.discretize(sims.plant_params(delay_s=0.0, noise_std_rad=0.0), 1e-3)
+    # b u / a1 with u = 65 - 50: a1 is the stiffness (errata section 1)
+    assert settled_angle(model, 65.0) == pytest.approx(segment.B_IDENTIFIED * 15.0 / segment.A1_IDENTIFIED, rel=2e-3)
 
 
 def test_dead_time_is_exact_in_ticks():
@@ -68,18 +80,10 @@ def test_switched_pwm_has_the_averaged_mean_and_ripple():
 def test_chamber_asymmetry_and_bias():
     p = sims.plant_params(delay_s=0.0, noise_std_rad=0.0, gain_neg=0.5, bias_duty=0.0)
     model = sims.discretize(p, 1e-3)
-    finals = []
-    for duty in (60.0, 40.0):
-        state = sims.plant_init(model, 1)
-        for tick in range(3000):
-            state = sims.plant_step(model, state, duty, tick)
-        finals.append(float(state.x))
+    finals = [settled_angle(model, duty) for duty in (60.0, 40.0)]
     assert finals[1] == pytest.approx(-0.5 * finals[0], rel=1e-3)
     biased = sims.discretize(sims.plant_params(delay_s=0.0, bias_duty=-2.0), 1e-3)
-    state = sims.plant_init(biased, 1)
-    for tick in range(3000):
-        state = sims.plant_step(biased, state, 50.0, tick)
-    assert float(state.x) < -0.05  # not at rest at 50 % duty
+    assert settled_angle(biased, 50.0) < -0.05  # not at rest at 50 % duty
 
 
 def test_soft_limit_is_linear_below_knee_and_bounded():
@@ -98,7 +102,7 @@ def test_sensor_noise_is_unit_variance_and_deterministic():
     n = np.asarray(jax.vmap(lambda k: sims.sensor_noise(seeds, k))(jnp.arange(100)))
     assert abs(n.mean()) < 0.01 and n.std() == pytest.approx(1.0, abs=0.01)
     np.testing.assert_array_equal(n[3], np.asarray(sims.sensor_noise(seeds, 3)))
-    np.testing.assert_allclose(n[7], _numpy_baseline.sensor_noise(np.arange(4096, dtype=np.uint32), 7), atol=1e-6)
+    np.testing.assert_allclose(n[7], numpy_baseline.sensor_noise(np.arange(4096, dtype=np.uint32), 7), atol=1e-6)
 
 
 # --- populations --------------------------------------------------------------------
@@ -107,8 +111,8 @@ def test_population_is_reproducible_and_heterogeneous():
     a, b, c = sims.sample_population(256, seed=4), sims.sample_population(256, seed=4), sims.sample_population(256, 5)
     for fa, fb in zip(a, b):
         np.testing.assert_array_equal(np.asarray(fa), np.asarray(fb))
-    assert not np.array_equal(np.asarray(a.a1_stiffness), np.asarray(c.a1_stiffness))
-    assert np.median(np.asarray(a.a1_stiffness)) == pytest.approx(sims.A1_IDENTIFIED, rel=0.05)
+    assert not np.array_equal(np.asarray(a.a1), np.asarray(c.a1))
+    assert np.median(np.asarray(a.a1)) == pytest.approx(segment.A1_IDENTIFIED, rel=0.05)
     delays = np.asarray(a.delay_s)
     assert delays.min() >= 0.02 and delays.max() <= 0.08 and np.ptp(delays) > 0.04
     assert np.ptp(np.asarray(a.gain_neg) / np.asarray(a.gain_pos)) > 0.2
@@ -116,14 +120,14 @@ def test_population_is_reproducible_and_heterogeneous():
 
 def test_named_actuators_are_distinct_and_unknown_names_rejected():
     named = sims.named_actuators(["1", "2", "3"])
-    assert len({float(v) for v in named.a1_stiffness}) == 3
+    assert len({float(v) for v in named.a1}) == 3
     assert float(named.gain_neg[2]) == pytest.approx(0.8)
     with pytest.raises(ValueError, match="unknown actuator '4'"):
         sims.named_actuators(["1", "4"])
 
 
 @pytest.mark.parametrize("kwargs, message", [
-    (dict(a1_stiffness=-1.0), "a1_stiffness must be > 0"),
+    (dict(a1=-1.0), "a1 must be > 0"),
     (dict(delay_s=0.5), "delay_s must lie in"),
     (dict(noise_std_rad=float("nan")), "must be finite"),
     (dict(stiffness=1.0), "unknown plant parameter"),
@@ -218,11 +222,11 @@ def test_jit_and_grad_are_finite_through_1000_ticks():
     x_d = ref.value(jnp.arange(1000) * 1e-3)[:, 0]
 
     def loss(a1, a2, b, gamma):
-        p = one._replace(a1_stiffness=a1, a2_damping=a2, b_gain=b)
+        p = one._replace(a1=a1, a2=a2, b=b)
         y, theta, duty = single_run(c1._replace(gamma=gamma), p, x_d, jnp.uint32(3))
         return jnp.mean((y - x_d) ** 2)
 
-    args = (one.a1_stiffness, one.a2_damping, one.b_gain, c1.gamma)
+    args = (one.a1, one.a2, one.b, c1.gamma)
     value, grads = jax.jit(jax.value_and_grad(loss, argnums=(0, 1, 2, 3)))(*args)
     assert np.isfinite(float(value))
     assert all(np.isfinite(float(g)) for g in grads)
@@ -249,7 +253,7 @@ def test_duty_never_leaves_valve_limits():
 
 
 def test_theta_diverges_when_the_actuator_cannot_follow_a_high_bm():
-    weak = sims.plant_params(moment_limit=np.array([18.0, 18.0]), a1_stiffness=4221.8)
+    weak = sims.plant_params(moment_limit=np.array([18.0, 18.0]), a1=4221.8)
     ctrl = segment.controller_params(gamma_paper=0.02, bm=np.array([117.74, 80.0]), theta_max=10.0)
     trace = sims.rollout(segment.mrac(), ctrl, weak, sims.sine(30.0, 0.25), 30.0)
     assert trace.theta_range[0, 1] >= 9.9  # ran to its guard bound
@@ -327,9 +331,9 @@ def test_no_recompilation_when_gamma_plant_or_amplitude_change():
     controller = segment.inverse_dynamics_mrac()
     sims.rollout(controller, ctrl, plants, ref, 1.0)
     # Build the changed inputs first: eager array arithmetic compiles small kernels of its own.
-    faster = ctrl._replace(gamma=ctrl.gamma * 3.0, model=ctrl.model._replace(bm_gain=ctrl.model.bm_gain * 0.8))
+    faster = ctrl._replace(gamma=ctrl.gamma * 3.0, model=ctrl.model._replace(bm=ctrl.model.bm * 0.8))
     others = sims.sample_population(8, seed=99)
-    stiffer = plants._replace(a1_stiffness=plants.a1_stiffness * 1.1)
+    stiffer = plants._replace(a1=plants.a1 * 1.1)
     smaller = ref._replace(knots=ref.knots * 0.5, limit=ref.limit * 0.5)
     with CompileCounter() as counter:
         sims.rollout(controller, faster, plants, ref, 1.0)
@@ -345,7 +349,7 @@ def test_no_recompilation_when_gamma_plant_or_amplitude_change():
 def test_numpy_baseline_matches_rollout():
     plants, ctrl, ref = setup(6, gamma=0.01, duration=1.5)
     trace = sims.rollout(segment.inverse_dynamics_mrac(), ctrl, plants, ref, 1.5, seed=5)
-    out = _numpy_baseline.simulate(ctrl, plants, ref, 1500, np.asarray(noise_seeds(jnp.uint32(5), 6)))
+    out = numpy_baseline.simulate(ctrl, plants, ref, 1500, np.asarray(noise_seeds(jnp.uint32(5), 6)))
     for key in ("x", "x_m", "theta", "duty"):
         np.testing.assert_allclose(getattr(trace, key), out[key], atol=2e-3 if key == "duty" else 2e-4)
 

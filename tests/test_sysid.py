@@ -1,4 +1,4 @@
-"""System identification (segment._sysid, _lm, _model) and the trace schema (segment._trace)."""
+"""System identification (segment.sysid, segment._model) and the trace schema (segment._trace)."""
 
 import functools
 
@@ -9,25 +9,8 @@ import pytest
 
 import segment
 import sims
-from segment import TraceError
-
-NOISE_LOW = float(np.deg2rad(0.05))  # a good encoder: the fast pole is resolvable at 1 kHz
-
-
-def linear_plants(n=None, **overrides):
-    """Plants with no bias, drift or moment limit: eq. 1 plus dead time, asymmetry and noise."""
-    values = dict(a1_stiffness=[4221.8, 4750.0, 3900.0], a2_damping=[476.49, 520.0, 450.0],
-                  b_gain=[117.74, 122.0, 108.0], delay_s=[0.05, 0.04, 0.062], moment_limit=1000.0,
-                  noise_std_rad=0.0)
-    values.update(overrides)
-    return sims.plant_params(**{k: np.asarray(v, np.float64) for k, v in values.items()})
-
-
-def step_series(plants, *, seed=0, level=30.0, duration=3.0, record_hz=None):
-    trace = sims.rollout(segment.mrac(), segment.controller_params(gamma_paper=0.0), plants, sims.step(level, 0.1),
-                         duration, seed=seed, full_rate=record_hz is None, record_hz=record_hz or 40.0)
-    return segment.split_series(trace.to_segment_trace())
-
+from segment import TraceError, sysid
+from tests.helpers import NOISE_LOW, linear_plants, step_series
 
 # ------------------------------------------------------------------------------ trace schema
 
@@ -147,24 +130,25 @@ def test_levenberg_marquardt_solves_a_known_problem():
 @pytest.mark.parametrize("asymmetric", [False, True])
 @pytest.mark.parametrize("delay", [False, True])
 def test_step_closed_form_normal_equations_match_the_forward_mode_jacobian(asymmetric, delay):
-    from segment import _lm, _sysid
+    from segment.sysid import _lm
 
     plants = linear_plants(noise_std_rad=NOISE_LOW)
     up = step_series(plants, seed=3, level=30.0)
     down = [s._replace(experiment=1, t=s.t[:1777], u=s.u[:1777], x=s.x[:1777])  # a shorter second experiment
             for s in step_series(plants, seed=4, level=-20.0)]
     groups = [[a, b] for a, b in zip(up, down)]
-    batch = _sysid._pad(groups)
-    z0, step_time, step_size = _sysid._step_init([[segment.step_features(s) for s in g] for g in groups], asymmetric)
-    variant = _sysid._Variant(asymmetric, delay)
+    batch = sysid.pad_series(groups)
+    z0, step_time, step_size = sysid.step_initial_point([[segment.step_features(s) for s in g] for g in groups],
+                                                        asymmetric)
+    variant = sysid.Variant(asymmetric, delay)
     with jax.enable_x64(True):
-        data = tuple(jnp.asarray(a) for a in (batch.t, batch.x, batch.mask, step_time, step_size))
+        data = jax.tree.map(jnp.asarray, sysid.StepData(batch.t, batch.x, batch.mask, step_time, step_size))
         for i in range(len(groups)):
-            one = tuple(a[i] for a in data)
+            one = jax.tree.map(lambda a, i=i: a[i], data)
             z = jnp.asarray(z0[i]) + 0.02 * jnp.arange(z0.shape[1])  # off the optimum: r is not noise alone
-            residual = functools.partial(_sysid._step_residual, data=one, variant=variant)
+            residual = functools.partial(sysid.STEP.residual, data=one, variant=variant)
             expected = _lm.residual_normal_equations(residual, z)
-            got = _sysid._step_normal_equations(z, one, variant)
+            got = sysid.STEP.normal_equations(z, one, variant)
             for e, g in zip(expected, got):
                 np.testing.assert_allclose(g, e, rtol=1e-9, atol=1e-12 * float(jnp.max(jnp.abs(e))))
 
@@ -179,7 +163,7 @@ def test_vectorized_step_features_equal_one_series_at_a_time():
 
 
 def test_huber_loss_hand_values_and_lbfgs_ignores_an_outlier():
-    from segment import _robust
+    from segment.sysid import _robust
 
     # rho(0.5) = 0.125 (quadratic), rho(-3) = 1 * (3 - 0.5) = 2.5 (linear), delta = 1
     assert float(_robust.huber_loss(jnp.array([0.5, -3.0]), 1.0)) == pytest.approx(2.625)
@@ -202,9 +186,9 @@ def test_recovers_known_parameters_without_noise(model):
     fits = segment.fit_segments(step_series(plants), model=model)
     for i, f in enumerate(fits):
         assert f.converged
-        assert f.a1 == pytest.approx(float(plants.a1_stiffness[i]), rel=5e-3)
-        assert f.a2 == pytest.approx(float(plants.a2_damping[i]), rel=5e-3)
-        assert f.b == pytest.approx(float(plants.b_gain[i]), rel=5e-3)
+        assert f.a1 == pytest.approx(float(plants.a1[i]), rel=5e-3)
+        assert f.a2 == pytest.approx(float(plants.a2[i]), rel=5e-3)
+        assert f.b == pytest.approx(float(plants.b[i]), rel=5e-3)
         assert abs(f.delay_s - float(plants.delay_s[i])) < 1e-3  # within one tick at 1 kHz
         assert f.warnings == ()
 
@@ -212,7 +196,7 @@ def test_recovers_known_parameters_without_noise(model):
 def test_noisy_fit_within_three_standard_errors_and_silent_at_1khz():
     plants = linear_plants(noise_std_rad=NOISE_LOW)
     fits = segment.fit_segments(step_series(plants, seed=4), model="step")
-    truth = {"a1": plants.a1_stiffness, "a2": plants.a2_damping, "b": plants.b_gain, "delay_s": plants.delay_s}
+    truth = {"a1": plants.a1, "a2": plants.a2, "b": plants.b, "delay_s": plants.delay_s}
     for i, f in enumerate(fits):
         for name, values in truth.items():
             assert abs(getattr(f, name) - float(values[i])) < 3.0 * f.std[name], (i, name, getattr(f, name), f.std[name])
@@ -237,6 +221,7 @@ def test_fit_without_delay_holds_it_at_zero():
     assert fits[0].a1 == pytest.approx(4221.8, rel=5e-3)
 
 
+@pytest.mark.slow
 def test_output_error_fit_of_closed_loop_mrac_simulation_recovers_the_plant():
     plants = linear_plants(noise_std_rad=NOISE_LOW, gain_neg=[0.8, 1.1, 0.9])
     ctrl = segment.controller_params(gamma_paper=0.005, bm=80.0)
@@ -247,13 +232,13 @@ def test_output_error_fit_of_closed_loop_mrac_simulation_recovers_the_plant():
                                 asymmetric=True)
     for i, f in enumerate(fits):
         assert f.converged and f.rms == pytest.approx(NOISE_LOW, rel=0.1)
-        tau1, _ = segment.time_constants(plants.a1_stiffness[i], plants.a2_damping[i])
+        tau1, _ = segment.time_constants(plants.a1[i], plants.a2[i])
         assert f.tau1 == pytest.approx(float(tau1), rel=0.01)
-        k_true = float(plants.b_gain[i] / plants.a1_stiffness[i])
+        k_true = float(plants.b[i] / plants.a1[i])
         assert f.dc_gain == pytest.approx(k_true, rel=0.02)
         assert f.dc_gain_neg == pytest.approx(k_true * float(plants.gain_neg[i]), rel=0.02)
         assert abs(f.delay_s - float(plants.delay_s[i])) < 1e-3
-        for name, true in (("a1", plants.a1_stiffness[i]), ("a2", plants.a2_damping[i]), ("b", plants.b_gain[i])):
+        for name, true in (("a1", plants.a1[i]), ("a2", plants.a2[i]), ("b", plants.b[i])):
             assert abs(getattr(f, name) - float(true)) < 3.0 * f.std[name]
         # The slow knob barely excites the 2 ms pole: the fit must say a1 is not pinned down.
         assert any(w.startswith("a1 is poorly determined") for w in f.warnings)
@@ -266,10 +251,11 @@ def test_several_experiments_per_segment_fit_jointly():
     fits = segment.fit_segments(up + down, model="step", asymmetric=True)
     assert [f.experiments for f in fits] == [2, 2, 2]
     for i, f in enumerate(fits):
-        k_true = float(plants.b_gain[i] / plants.a1_stiffness[i])  # symmetric chambers here
+        k_true = float(plants.b[i] / plants.a1[i])  # symmetric chambers here
         assert f.dc_gain == pytest.approx(k_true, rel=0.01) and f.dc_gain_neg == pytest.approx(k_true, rel=0.01)
 
 
+@pytest.mark.slow
 def test_population_of_1000_converges_from_the_defaults():
     plants = sims.sample_population(1000, seed=11)
     ones = np.ones(1000, np.float32)
@@ -278,7 +264,7 @@ def test_population_of_1000_converges_from_the_defaults():
     converged = np.array([f.converged for f in fits])
     assert converged.mean() >= 0.99
     tau1 = np.array([f.tau1 for f in fits])
-    true_tau1 = np.asarray(segment.time_constants(plants.a1_stiffness, plants.a2_damping)[0])
+    true_tau1 = np.asarray(segment.time_constants(plants.a1, plants.a2)[0])
     assert np.median(np.abs(tau1 / true_tau1 - 1.0)) < 0.01
     delay = np.array([f.delay_s for f in fits])
     assert np.median(np.abs(delay - np.asarray(plants.delay_s))) < 2e-3
@@ -303,7 +289,7 @@ def test_huber_loss_fit_shrugs_off_sensor_glitches(model):
     squared = segment.fit_segments(bad, model=model)
     robust = segment.fit_segments(bad, model=model, loss="huber")
     for i, (ls, hub) in enumerate(zip(squared, robust)):
-        truth = {"a1": float(plants.a1_stiffness[i]), "b": float(plants.b_gain[i])}
+        truth = {"a1": float(plants.a1[i]), "b": float(plants.b[i])}
         assert hub.converged and hub.loss == "huber" and hub.to_json()["loss"] == "huber"
         for name, value in truth.items():
             assert abs(getattr(hub, name) - value) <= 3.0 * hub.std[name]  # Huber's standard errors cover the truth

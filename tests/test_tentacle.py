@@ -11,9 +11,9 @@ import rerun as rr
 import segment
 import sims
 from tentacle import run_sim
-from tentacle._compile import CompileCounter
 from tentacle._figures import sim_figure
 from tentacle._rerun import write_trace_rrd
+from tests.helpers import CompileCounter
 
 
 def test_run_sim_rows_cover_every_actuator():
@@ -83,16 +83,16 @@ def test_bench_fit_numpy_residual_matches_the_jax_step_model():
     import jax.numpy as jnp
 
     import segment
-    from segment import _sysid
+    from segment import sysid
     from tentacle import _bench_fit
 
     series, _ = _bench_fit.step_population(4, seed=3)
     features = [[segment.step_features(s)] for s in series]
-    z0, step_time, step_size = _sysid._step_init(features, asymmetric=False)
+    z0, step_time, step_size = sysid.step_initial_point(features, asymmetric=False)
     s = series[2]
     with jax.enable_x64(True):
-        data = (jnp.asarray((s.t - s.t[0])[None]), jnp.asarray(s.x[None]), jnp.ones((1, s.t.size)),
-                jnp.asarray(step_time[2]), jnp.asarray(step_size[2]))
-        jax_r = np.asarray(_sysid._step_residual(jnp.asarray(z0[2]), data, _sysid._Variant(False, True)))
+        data = sysid.StepData(jnp.asarray((s.t - s.t[0])[None]), jnp.asarray(s.x[None]), jnp.ones((1, s.t.size)),
+                              jnp.asarray(step_time[2]), jnp.asarray(step_size[2]))
+        jax_r = np.asarray(sysid.STEP.residual(jnp.asarray(z0[2]), data, sysid.Variant(False, True)))
     np_r = _bench_fit._numpy_step_residual(z0[2], s.t - s.t[0], s.x, step_time[2, 0], step_size[2, 0])
     np.testing.assert_allclose(np_r, jax_r, rtol=1e-9, atol=1e-12)

@@ -1,4 +1,4 @@
-"""Outlier-robust refinement: a Huber loss minimized with optax's L-BFGS, written to be ``vmap``-ed.
+"""Outlier-robust fits: a Huber loss minimized with optax's L-BFGS, written to be ``vmap``-ed.
 
 Curvature sensors glitch (a dropped bit, a loose connector): a few samples far off
 the response pull a least-squares fit. The Huber loss is quadratic for residuals
@@ -22,12 +22,18 @@ residual ``clip(r, -delta, delta)`` and ``psi'`` the indicator ``|r| <= delta``.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from jax import lax
+
+from ._interface import FitModel, Variant
+from ._solve import least_squares
 
 #: Huber's tuning constant: 95 % asymptotic efficiency at Gaussian noise.
 HUBER_K = 1.345
@@ -36,6 +42,8 @@ HUBER_K = 1.345
 TRIM_K = 3.0
 #: Median absolute deviation to standard deviation, for Gaussian noise.
 MAD_TO_STD = 1.4826
+#: Smallest Huber threshold [rad] (a noise-free fit has a zero residual scale).
+MIN_DELTA = 1e-12
 
 
 def huber_loss(r, delta):
@@ -101,3 +109,46 @@ def huber_variance_factor(r, mask, delta, n_params: int):
     inliers = jnp.sum((jnp.abs(r) <= delta) * mask) / jnp.maximum(n, 1.0)
     return jnp.sum(psi * psi) / jnp.maximum(n - n_params, 1.0) / jnp.maximum(inliers, 1e-3) ** 2
 
+
+
+# ------------------------------------------------------------------ the robust fit of a batch
+
+@functools.partial(jax.jit, static_argnames=("model", "variant"))
+def _refine(z, data, model: FitModel, variant: Variant):
+    """From ``z`` (a least-squares fit), minimize the Huber loss with ``delta = HUBER_K``
+    times the robust scale of the residuals at ``z``."""
+
+    def one(z, data):
+        residual = functools.partial(model.residual, data=data, variant=variant)
+        delta = jnp.maximum(HUBER_K * robust_scale(residual(z), data.mask.ravel()), MIN_DELTA)
+        res = minimize_huber(residual, z, delta)
+        return res.z, res.iterations, res.converged, delta
+
+    return jax.vmap(one)(z, data)
+
+
+@functools.partial(jax.jit, static_argnames=("model", "variant"))
+def _inliers(z, data, model: FitModel, variant: Variant):
+    """The mask without the samples beyond ``TRIM_K`` robust standard deviations of the residual."""
+
+    def one(z, data):
+        mask = data.mask.ravel()
+        r = model.residual(z, data, variant)
+        return mask * (jnp.abs(r) <= TRIM_K * robust_scale(r, mask))
+
+    return jax.vmap(one)(z, data)
+
+
+def huber_fit(z_ls, z0, data, model: FitModel, variant: Variant, max_iter: int):
+    """The robust fit of a batch: ``(z, iterations, converged, delta)``.
+
+    Glitches can pull least squares into a degenerate optimum (a vanishing pole, or a
+    wrong onset), so the Huber loss is minimized from a least-squares fit, from ``z0``,
+    of only the samples within ``TRIM_K`` robust standard deviations of the first
+    least-squares fit ``z_ls``; the Huber loss itself counts every sample.
+    """
+    keep = np.asarray(_inliers(jnp.asarray(z_ls, jnp.float64), data, model, variant))
+    trimmed = data._replace(mask=keep.reshape(data.mask.shape))
+    z, trim_iters, _ = least_squares(z0, trimmed, model, variant, max_iter)
+    z, huber_iters, converged, delta = jax.device_get(_refine(jnp.asarray(z, jnp.float64), data, model, variant))
+    return z, trim_iters + huber_iters, converged, delta

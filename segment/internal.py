@@ -1,0 +1,26 @@
+"""Semi-public: what the sibling packages (``sims``, ``tentacle``, ``transport``) and the
+tests share with ``segment`` beyond its public API, as ``equinox.internal`` is for
+equinox. Not for users: names here may change without notice.
+
+* Argument validation at API boundaries (clear ``ValueError``\\ s before anything is traced).
+"""
+
+from ._validate import (
+    as_float_array,
+    check_nonnegative,
+    check_positive,
+    check_positive_int,
+    check_range,
+    check_seed,
+    leading_size,
+)
+
+__all__ = [
+    "as_float_array",
+    "check_nonnegative",
+    "check_positive",
+    "check_positive_int",
+    "check_range",
+    "check_seed",
+    "leading_size",
+]

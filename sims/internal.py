@@ -1,0 +1,12 @@
+"""Semi-public: what ``tentacle`` (the benchmarks) and the tests share with ``sims``
+beyond its public API, as ``equinox.internal`` is for equinox. Not for users.
+
+* :func:`noise_seeds`: the per-actuator sensor-noise seeds a rollout draws from its seed.
+* :mod:`numpy_baseline`: the closed loop in plain NumPy (the benchmark's other side and
+  a parity reference for :func:`sims.rollout`).
+"""
+
+from . import _numpy_baseline as numpy_baseline
+from ._rollout import noise_seeds
+
+__all__ = ["noise_seeds", "numpy_baseline"]

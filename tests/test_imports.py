@@ -1,0 +1,71 @@
+"""The architecture, checked on the source: imports go downward and never into another package's privates."""
+
+import ast
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+PACKAGES = ("segment", "sims", "tentacle", "transport")
+#: What each package may import from the others (design: tentacle -> sims, transport -> segment).
+ALLOWED = {"segment": set(), "sims": {"segment"}, "transport": {"segment"}, "tentacle": {"segment", "sims", "transport"}}
+#: The package each test file examines from the inside (it may read that package's private modules).
+TESTED = {"test_segment.py": "segment", "test_sysid.py": "segment", "test_sims.py": "sims",
+          "test_tentacle.py": "tentacle", "test_cli.py": "tentacle", "test_transport.py": "transport"}
+#: The only modules that may import rerun (visualization).
+RERUN_MODULES = {"tentacle/_rerun.py"}
+
+
+def imported_modules(path: Path):
+    """Every absolute module an import statement in ``path`` names (``from a import b`` gives ``a`` and ``a.b``)."""
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            for alias in node.names:
+                yield node.lineno, alias.name
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            yield node.lineno, node.module
+            for alias in node.names:
+                yield node.lineno, f"{node.module}.{alias.name}"
+
+
+def private_part(module: str) -> bool:
+    """Whether a dotted name reaches below its package's public surface (a ``_name`` component)."""
+    return any(part.startswith("_") and not part.startswith("__") for part in module.split(".")[1:])
+
+
+def sources():
+    for package in PACKAGES:
+        yield from ((package, p) for p in sorted((ROOT / package).rglob("*.py")))
+
+
+@pytest.mark.parametrize("package, path", list(sources()), ids=lambda v: str(v).rsplit("/", 2)[-1])
+def test_packages_import_downward_and_only_public_names_of_others(package, path):
+    for line, module in imported_modules(path):
+        root = module.split(".")[0]
+        if root not in PACKAGES or root == package:
+            continue
+        where = f"{path.relative_to(ROOT)}:{line} imports {module}"
+        assert root in ALLOWED[package], f"{where}: {package} may import only {sorted(ALLOWED[package])}"
+        assert not private_part(module), f"{where}: another package's private module (use its public or internal API)"
+
+
+def test_tests_read_privates_only_of_the_package_they_test():
+    for path in sorted((ROOT / "tests").glob("*.py")):
+        own = TESTED.get(path.name)
+        for line, module in imported_modules(path):
+            root = module.split(".")[0]
+            if root in PACKAGES and root != own:
+                assert not private_part(module), f"tests/{path.name}:{line} imports {module}"
+
+
+def test_rerun_is_imported_only_by_visualization_code():
+    for _, path in sources():
+        rel = str(path.relative_to(ROOT))
+        if rel not in RERUN_MODULES:
+            assert all(m.split(".")[0] != "rerun" for _, m in imported_modules(path)), rel
+
+
+def test_the_scan_sees_a_private_import():
+    """The checks above can fail: a private import of another package is found."""
+    assert private_part("segment._validate") and private_part("sims._rollout.noise_seeds")
+    assert not private_part("segment.internal") and not private_part("segment.sysid.STEP")
