@@ -282,9 +282,11 @@ def controller_params(
         shapes = {k: np.shape(a) for k, a in fields.items() if np.ndim(a)}
         raise ValueError(f"controller parameters do not broadcast together: {shapes}") from None
 
+    given = {"gamma": f"gamma_paper = {gamma_paper!r}" if gamma_paper is not None else None}
+
     def f32(key):
         # Scalars stay scalars: a setting shared by the whole batch costs nothing per tick.
-        return jnp.asarray(fields[key], jnp.float32)
+        return jnp.asarray(v.check_float32(key, fields[key], given.get(key)), jnp.float32)
 
     return ControllerParams(
         model=ReferenceModelParams(f32("a1m"), f32("a2m"), f32("bm"), f32("hold_s"), f32("uc_limit")),

@@ -20,7 +20,10 @@ SLOW_SEGMENT_FACTOR = 1.5
 
 
 class ReferenceRecommendation(NamedTuple):
-    """A reference model every fitted segment can follow (a1m [1/s^2], a2m [1/s], bm)."""
+    """A reference model every fitted segment can follow (a1m [1/s^2], a2m [1/s], bm).
+
+    ``bm`` is NaN when no model can be recommended (``reasons`` says why); never <= 0.
+    """
 
     a1m: float
     a2m: float
@@ -51,6 +54,11 @@ def recommend_reference_model(fits: Sequence[SegmentFit], a1m: float = A1M_PAPER
     gains = [min(f.dc_gain, f.dc_gain_neg) for f in fits]
     weakest = int(np.argmin(gains))
     bm = float(np.floor(headroom * a1m * gains[weakest] / BM_STEP) * BM_STEP)
+    if not bm > 0.0:  # also NaN
+        why = (f"segment {fits[weakest].segment}'s DC gain is {gains[weakest]:.3g} rad/duty, so a model it can "
+               f"follow would need b_m = {headroom * a1m * gains[weakest]:.3g}, below the smallest step of "
+               f"{BM_STEP:g}: no reference model can be recommended; check that segment's data and fit")
+        return ReferenceRecommendation(a1m, a2m, float("nan"), fits[weakest].segment, (why,))
     tau_model = float(2.0 / (a2m - np.sqrt(a2m**2 - 4.0 * a1m))) if a2m**2 > 4 * a1m else float("nan")
     reach_deg = gains[weakest] * UC_LIMIT * DEG_PER_RAD
     reasons = [

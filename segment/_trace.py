@@ -22,7 +22,9 @@ the deployment telemetry logger write the same columns.
 
 from __future__ import annotations
 
+import codecs
 import csv
+import zipfile
 from collections.abc import Iterable
 from pathlib import Path
 from typing import NamedTuple
@@ -173,27 +175,68 @@ def _from_columns(columns: dict, source: str, angle_unit: str) -> SegmentTrace:
     return make_trace(columns["t"], u, x, columns["segment"], columns.get("experiment", 0), source)
 
 
+def _csv_lines(path: Path):
+    """The text lines of a UTF-8 CSV (a byte-order mark is accepted); a clear error naming the
+    line for bytes that are not UTF-8."""
+    with path.open("rb") as f:
+        for line_no, raw in enumerate(f, start=1):
+            if line_no == 1 and raw.startswith(codecs.BOM_UTF8):
+                raw = raw[len(codecs.BOM_UTF8):]
+            try:
+                yield raw.decode("utf-8")
+            except UnicodeDecodeError as exc:
+                raise TraceError(f"{path}: line {line_no}: not UTF-8 text (byte {raw[exc.start]:#04x} at column "
+                                 f"{exc.start + 1}); save the CSV as UTF-8") from None
+
+
 def _read_csv(path: Path) -> dict:
-    with path.open(newline="") as f:
-        reader = csv.reader(f)
-        try:
-            header = [h.strip() for h in next(reader)]
-        except StopIteration:
-            raise TraceError(f"{path}: the file is empty") from None
-        wanted = {name: header.index(name) for name in (*COLUMNS, "duty") if name in header}
-        values = {name: [] for name in wanted}
-        for line_no, row in enumerate(reader, start=2):
-            if not row or all(not cell.strip() for cell in row):
-                continue
-            for name, col in wanted.items():
-                cell = row[col].strip() if col < len(row) else ""
-                if not cell:
-                    raise TraceError(f"{path}: line {line_no}: empty value in column {name!r}")
-                try:
-                    values[name].append(float(cell))
-                except ValueError:
-                    raise TraceError(f"{path}: line {line_no}: column {name!r} holds {cell!r}, not a number") from None
+    reader = csv.reader(_csv_lines(path))
+    try:
+        header = [h.strip() for h in next(reader)]
+    except StopIteration:
+        raise TraceError(f"{path}: the file is empty") from None
+    repeated = sorted({h for h in header if h and header.count(h) > 1})
+    if repeated:
+        raise TraceError(f"{path}: line 1: column(s) {', '.join(map(repr, repeated))} appear more than once")
+    wanted = {name: header.index(name) for name in (*COLUMNS, "duty") if name in header}
+    values = {name: [] for name in wanted}
+    for line_no, row in enumerate(reader, start=2):
+        if not row or all(not cell.strip() for cell in row):
+            continue
+        for name, col in wanted.items():
+            cell = row[col].strip() if col < len(row) else ""
+            if not cell:
+                raise TraceError(f"{path}: line {line_no}: empty value in column {name!r}")
+            try:
+                values[name].append(float(cell))
+            except ValueError:
+                raise TraceError(f"{path}: line {line_no}: column {name!r} holds {cell!r}, not a number") from None
     return {name: np.asarray(v) for name, v in values.items()}
+
+
+def _read_npz(path: Path) -> dict:
+    """The columns of an NPZ archive: plain real numeric arrays, one per column."""
+    if not zipfile.is_zipfile(path):
+        with path.open("rb") as f:
+            head = f.read(6)
+        what = "a .npy array renamed .npz" if head == b"\x93NUMPY" else "not a zip archive (truncated or another format)"
+        raise TraceError(f"{path}: not a readable NPZ file: {what}; write one with numpy.savez")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            columns = {k: np.asarray(data[k]) for k in data.files}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+        raise TraceError(f"{path}: not a readable NPZ file ({exc})") from None
+    for name, arr in columns.items():
+        if name not in (*COLUMNS, "duty"):
+            continue
+        if arr.dtype.names is not None or not (np.issubdtype(arr.dtype, np.number) or arr.dtype == bool):
+            raise TraceError(f"{path}: column {name!r} is a {arr.dtype} array; give plain numbers (one array per "
+                             f"column)")
+        if np.iscomplexobj(arr):
+            raise TraceError(f"{path}: column {name!r} is complex ({arr.dtype}); give real numbers")
+        if arr.ndim != 1:
+            raise TraceError(f"{path}: column {name!r} has shape {arr.shape}; give one value per sample (1-D)")
+    return columns
 
 
 def read_trace(path, *, angle_unit: str = "rad") -> SegmentTrace:
@@ -205,11 +248,7 @@ def read_trace(path, *, angle_unit: str = "rad") -> SegmentTrace:
     if suffix == ".csv":
         columns = _read_csv(path)
     elif suffix == ".npz":
-        try:
-            with np.load(path, allow_pickle=False) as data:
-                columns = {k: np.asarray(data[k]) for k in data.files}
-        except (OSError, ValueError) as exc:
-            raise TraceError(f"{path}: not a readable NPZ file ({exc})") from None
+        columns = _read_npz(path)
     else:
         raise TraceError(f"{path}: unknown trace format {suffix!r}; use .csv or .npz")
     return _from_columns(columns, str(path), angle_unit)

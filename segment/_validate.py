@@ -18,6 +18,25 @@ def as_float_array(name: str, value) -> np.ndarray:
     return arr
 
 
+#: The largest magnitude the float32 loops hold.
+FLOAT32_MAX = float(np.finfo(np.float32).max)
+
+
+def check_float32(name: str, value, given: str | None = None) -> np.ndarray:
+    """``value`` (already finite) also fits float32, the precision the loops run at.
+
+    ``given`` names the value as the user gave it, when ``value`` was derived from it
+    (``gamma`` from ``gamma_paper``), so the message speaks of what the user typed.
+    """
+    arr = as_float_array(name, value)
+    if np.any(np.abs(arr) > FLOAT32_MAX):
+        worst = float(arr.flat[int(np.argmax(np.abs(arr)))])
+        source = f" (from {given})" if given else ""
+        raise ValueError(f"{name} = {worst:.3g}{source} is too large: the loop runs in float32, which holds "
+                         f"magnitudes up to {FLOAT32_MAX:.3g}")
+    return arr
+
+
 def check_positive(name: str, value) -> np.ndarray:
     arr = as_float_array(name, value)
     if np.any(arr <= 0):

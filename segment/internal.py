@@ -7,6 +7,7 @@ equinox. Not for users: names here may change without notice.
 
 from ._validate import (
     as_float_array,
+    check_float32,
     check_nonnegative,
     check_positive,
     check_positive_int,
@@ -17,6 +18,7 @@ from ._validate import (
 
 __all__ = [
     "as_float_array",
+    "check_float32",
     "check_nonnegative",
     "check_positive",
     "check_positive_int",

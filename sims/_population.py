@@ -13,7 +13,15 @@ import jax.numpy as jnp
 import numpy as np
 
 from segment import A1_IDENTIFIED, A2_IDENTIFIED, B_IDENTIFIED, deg_to_rad
-from segment.internal import as_float_array, check_nonnegative, check_positive, check_positive_int, check_range, check_seed
+from segment.internal import (
+    as_float_array,
+    check_float32,
+    check_nonnegative,
+    check_positive,
+    check_positive_int,
+    check_range,
+    check_seed,
+)
 
 from ._plant import MAX_DELAY_TICKS, PlantParams
 
@@ -89,7 +97,7 @@ def plant_params(**values) -> PlantParams:
         raise ValueError(f"unknown plant parameter(s) {sorted(unknown)}; known: {list(PlantParams._fields)}")
     merged = _validated({**_NOMINAL, **values})
     shape = np.broadcast_shapes(*(np.shape(v) for v in merged.values()))
-    return PlantParams(**{k: jnp.asarray(np.broadcast_to(merged[k], shape), jnp.float32)
+    return PlantParams(**{k: jnp.asarray(np.broadcast_to(check_float32(k, merged[k]), shape), jnp.float32)
                           for k in PlantParams._fields})
 
 

@@ -20,6 +20,9 @@ import segment
 import sims
 from segment import DEG_PER_RAD
 
+#: Experiment ids of the k-th file are offset by k times this, so files never share an experiment.
+EXPERIMENT_ID_STRIDE = 1_000_000
+
 
 class FitReport(NamedTuple):
     """Fits of every segment in some files, and the reference model they can all follow."""
@@ -37,14 +40,24 @@ def fit_files(paths, *, model: str = "step", estimate_delay: bool = True, asymme
     """Read trace files (CSV/NPZ, :mod:`segment._trace` schema) and fit each segment across all of them.
 
     A segment id that appears in several files is one segment: its experiments are
-    fitted jointly. (Experiment ids are made distinct per file.)
+    fitted jointly. (Experiment ids are made distinct per file.) The same file given
+    twice is an error (its samples would count double and shrink the standard errors).
     """
     if not paths:
         raise ValueError("give at least one trace file")
+    seen = {}
+    for path in paths:
+        key = Path(path).resolve()
+        if key in seen:
+            raise ValueError(f"{path}: the same file is given twice (as {seen[key]} too); its data would count double")
+        seen[key] = path
     traces = []
     for k, path in enumerate(paths):
         trace = segment.read_trace(path, angle_unit=angle_unit)
-        traces.append(trace._replace(experiment=trace.experiment + 1_000_000 * k))
+        if trace.experiment.size and np.max(np.abs(trace.experiment)) >= EXPERIMENT_ID_STRIDE:
+            raise ValueError(f"{path}: experiment ids must stay below {EXPERIMENT_ID_STRIDE} (ids of different "
+                             f"files are kept apart by adding multiples of it), got {int(np.max(trace.experiment))}")
+        traces.append(trace._replace(experiment=trace.experiment + EXPERIMENT_ID_STRIDE * k))
     series = segment.split_series(segment.concat_traces(traces), source=", ".join(str(p) for p in paths))
     fits = segment.fit_segments(series, model=model, asymmetric=asymmetric, estimate_delay=estimate_delay, loss=loss)
     return FitReport(fits, segment.recommend_reference_model(fits), series)
@@ -123,7 +136,12 @@ def write_segment_config(report: FitReport, path) -> Path:
     """
     rec = report.recommendation
     lines = ["# Written by `tentacle fit`: fitted segment plants and a reference model they can all follow.",
-             "[reference_model]", f"a1m = {rec.a1m!r}", f"a2m = {rec.a2m!r}", f"bm = {rec.bm!r}", ""]
+             "[reference_model]", f"a1m = {rec.a1m!r}", f"a2m = {rec.a2m!r}"]
+    if math.isnan(rec.bm):  # TOML has no null: leave b_m out, and say why
+        lines += [f"# no b_m: {reason}" for reason in rec.reasons]
+    else:
+        lines.append(f"bm = {rec.bm!r}")
+    lines.append("")
     for f in report.fits:
         values = {"a1": f.a1, "a2": f.a2, "b": f.b, "delay_s": f.delay_s,
                   "gain_pos": 1.0, "gain_neg": f.b_neg / f.b}

@@ -119,7 +119,10 @@ def _print_fit(report, json_out: bool, extra: dict | None = None) -> None:
         for w in f.warnings:
             print(f"segment {f.segment}: warning: {w}")
     rec = report.recommendation
-    print(f"recommended reference model: a1m = {rec.a1m:g}, a2m = {rec.a2m:g}, b_m = {rec.bm:g}")
+    if math.isnan(rec.bm):
+        print("no reference model can be recommended:")
+    else:
+        print(f"recommended reference model: a1m = {rec.a1m:g}, a2m = {rec.a2m:g}, b_m = {rec.bm:g}")
     for reason in rec.reasons:
         print(f"  - {reason}")
 
@@ -402,8 +405,10 @@ def _use_compilation_cache() -> None:
 _INTERRUPT_NOTE: list = []
 
 
-class Terminated(Exception):
-    """SIGTERM, raised in the main thread so that outputs are closed as on Ctrl-C."""
+class Terminated(BaseException):
+    """SIGTERM, raised in the main thread so that outputs are closed as on Ctrl-C. A
+    ``BaseException`` like ``KeyboardInterrupt``: libraries that catch ``Exception`` (rerun's
+    logging calls do) must not swallow it."""
 
 
 def _on_sigterm(signum, frame):

@@ -1,6 +1,8 @@
 import os
 import tempfile
 
+import pytest
+
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("RERUN_ANALYTICS", "0")
 # Two host devices, as the CLI configures on a 2-core machine, so the tests exercise the
@@ -8,3 +10,30 @@ os.environ.setdefault("RERUN_ANALYTICS", "0")
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
 # Compiled programs cached for the CLI subprocesses of this test session only (not in ~/.cache).
 os.environ.setdefault("TENTACLE_JAX_CACHE", tempfile.mkdtemp(prefix="tentacle-jax-cache-"))
+
+
+class Result:
+    """What a command left: its exit status and its output."""
+
+    def __init__(self, returncode, out, err):
+        self.returncode, self.stdout, self.stderr = returncode, out, err
+
+
+@pytest.fixture
+def cli(capsys, monkeypatch):
+    """The command in this process (``cli.main``): the same parser, handlers and exit codes,
+    without a fresh interpreter and JAX start per case. argparse's own errors exit 2 too."""
+    monkeypatch.setenv("TENTACLE_JAX_CACHE", "off")  # keep the session's JAX config untouched
+
+    def call(*args):
+        capsys.readouterr()
+        try:
+            from tentacle.cli import main
+
+            code = main(list(args))
+        except SystemExit as exc:
+            code = exc.code
+        out, err = capsys.readouterr()
+        return Result(code, out, err)
+
+    return call

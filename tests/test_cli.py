@@ -1,48 +1,10 @@
-"""End to end: the ``tentacle`` command the way a user runs it."""
+"""The ``tentacle`` command in this process (``cli.main``): results, tables and every user error."""
 
 import json
-import os
-import subprocess
-import sys
-import time
-import warnings
 
 import pytest
-import rerun as rr
-
-from tentacle.cli import main
 
 EXPECTED_SINE_KEYS = {"actuator", "freq_hz", "gamma_paper", "rms_deg_mean", "rms_deg_std"}
-
-
-def run(*args, timeout=300, env=None):
-    """The command as a user runs it: a fresh process."""
-    env = dict(os.environ, JAX_PLATFORMS="cpu", RERUN_ANALYTICS="0", **(env or {}))
-    return subprocess.run([sys.executable, "-m", "tentacle", *args], capture_output=True, text=True,
-                          timeout=timeout, env=env)
-
-
-class Result:
-    def __init__(self, returncode, out, err):
-        self.returncode, self.stdout, self.stderr = returncode, out, err
-
-
-@pytest.fixture
-def cli(capsys, monkeypatch):
-    """The command in this process (``cli.main``): the same parser, handlers and exit codes,
-    without a fresh interpreter and JAX start per case. argparse's own errors exit 2 too."""
-    monkeypatch.setenv("TENTACLE_JAX_CACHE", "off")  # keep the session's JAX config untouched
-
-    def call(*args):
-        capsys.readouterr()
-        try:
-            code = main(list(args))
-        except SystemExit as exc:
-            code = exc.code
-        out, err = capsys.readouterr()
-        return Result(code, out, err)
-
-    return call
 
 
 def test_experiment_sine_full_grid_json(cli, tmp_path):
@@ -88,25 +50,6 @@ def test_experiment_theta_and_knob(cli, name, tmp_path):
     assert any(p.suffix == ".png" for p in tmp_path.iterdir())
 
 
-@pytest.mark.slow
-def test_sim_main_job_writes_rrd_and_png(tmp_path):
-    proc = run("sim", "--n", "8", "--duration", "6", "--out", str(tmp_path))
-    assert proc.returncode == 0, proc.stderr
-    assert "RMS x-x_m [deg]" in proc.stdout and "theta min" in proc.stdout
-    assert "s simulated" in proc.stderr  # the progress bar
-    rrd, png = tmp_path / "sim.rrd", tmp_path / "sim.png"
-    assert png.stat().st_size > 10_000
-    verify = subprocess.run([os.path.join(os.path.dirname(sys.executable), "rerun"), "rrd", "verify", str(rrd)],
-                            capture_output=True, text=True, timeout=120)
-    assert verify.returncode == 0, verify.stderr
-    rows = {}
-    for chunk in rr.chunk.RrdReader(str(rrd)).stream():
-        if not chunk.is_static and str(chunk.entity_path).startswith("/actuators"):
-            rows[str(chunk.entity_path)] = rows.get(str(chunk.entity_path), 0) + chunk.num_rows
-    assert len(rows) == 8 * 5  # 8 actuators x (x, x_m, reference, theta, duty)
-    assert rows["/actuators/0/theta"] == 6 * 40  # 6 s at the 40 Hz recording rate
-
-
 def test_sim_json_summary(cli, tmp_path):
     proc = cli("sim", "--n", "4", "--duration", "3", "--json", "--out", str(tmp_path))
     assert proc.returncode == 0, proc.stderr
@@ -144,6 +87,14 @@ def test_bench_sim_json_keys(cli):
     (("sim", "--duration", "0.0004"), "shorter than one tick"),
     (("experiment", "theta", "--duration", "0.001"), "duration_s must be at least"),
     (("experiment", "sine", "--actuators", ","), "no actuators given"),
+    (("sim", "--seed", "-1"), "seed must be an integer in 0..4294967295 (32 bits), got -1"),
+    (("sim", "--seed", "4294967296"), "seed must be an integer in 0..4294967295"),
+    (("experiment", "knob", "--seed", "-5"), "seed must be an integer in 0..4294967295"),
+    (("sim", "--gamma", "1e39"), "gamma = 3.28e+42 (from gamma_paper = 1e+39) is too large"),
+    (("sim", "--bm", "1e39"), "bm = 1e+39 is too large"),
+    (("sim", "--duration", "inf"), "duration_s must be finite"),
+    (("sim", "--duration", "1e12"), "the tick counter holds at most 2147483647"),
+    (("sim", "--n", "100000000"), "GiB, and this machine has"),
 ])
 def test_cli_rejects_bad_input_with_a_clear_error(cli, args, message):
     proc = cli(*args)
@@ -152,103 +103,15 @@ def test_cli_rejects_bad_input_with_a_clear_error(cli, args, message):
     assert "Traceback" not in proc.stderr
 
 
-@pytest.mark.slow
-def test_killed_sim_keeps_what_it_recorded(tmp_path):
-    """SIGKILL in the middle of a long run: the chunks recorded so far stay readable."""
-    env = dict(os.environ, JAX_PLATFORMS="cpu", RERUN_ANALYTICS="0")
-    proc = subprocess.Popen([sys.executable, "-m", "tentacle", "sim", "--n", "256", "--duration", "600",
-                             "--no-progress", "--out", str(tmp_path)], env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    rrd = tmp_path / "sim.rrd"
-    try:
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline and (not rrd.exists() or rrd.stat().st_size < 20_000_000):
-            time.sleep(0.05)
-        assert proc.poll() is None, "the run finished before it could be killed"
-    finally:
-        proc.kill()
-        proc.wait()
-    rows = 0
-    with warnings.catch_warnings():  # a killed writer leaves no footer; the reader scans the file
-        warnings.simplefilter("ignore")
-        chunks = list(rr.chunk.RrdReader(str(rrd)).stream())
-    for chunk in chunks:
-        if str(chunk.entity_path) == "/actuators/0/theta" and not chunk.is_static:
-            rows += chunk.num_rows
-    assert rows >= 200 and rows % 200 == 0  # whole 5 s chunks at 40 Hz
-    assert rows < 600 * 40
-
-
-@pytest.mark.slow
-def test_fit_csv_json_plot_and_config(cli, tmp_path):
-    import numpy as np
-
-    import segment
-    import sims
-
-    plants = sims.plant_params(a1=np.array([4221.8, 4750.0]), a2=np.array([476.49, 520.0]),
-                               b=np.array([117.74, 122.0]), delay_s=np.array([0.05, 0.04]),
-                               moment_limit=1000.0, noise_std_rad=float(np.deg2rad(0.05)))
-    trace = sims.rollout(segment.mrac(), segment.controller_params(gamma_paper=0.0), plants, sims.step(30.0, 0.1), 3.0,
-                         full_rate=True)
-    csv = tmp_path / "steps.csv"
-    st = trace.to_segment_trace([4, 9])
-    lines = ["t,u,x,segment"] + [f"{t:.6f},{u:.6g},{x:.9g},{s}" for t, u, x, s in zip(st.t, st.u, st.x, st.segment)]
-    csv.write_text("\n".join(lines))  # exactly the four columns, as a user would write them
-    proc = run("fit", str(csv), "--json", "--plot", str(tmp_path / "fit.png"),
-               "--write-config", str(tmp_path / "segments.toml"))
-    assert proc.returncode == 0, proc.stderr
-    payload = json.loads(proc.stdout)
-    keys = {"segment", "a1", "a1_std", "a2", "a2_std", "b", "b_std", "delay_s", "delay_s_std", "rms", "warnings"}
-    assert [row["segment"] for row in payload["segments"]] == [4, 9]
-    for row, a1, delay in zip(payload["segments"], (4221.8, 4750.0), (0.05, 0.04), strict=True):
-        assert keys <= set(row)
-        assert abs(row["a1"] - a1) < 3 * row["a1_std"] and abs(row["delay_s"] - delay) < 1e-3
-    assert payload["reference_model"]["bm"] > 0
-    assert (tmp_path / "fit.png").stat().st_size > 10_000
-
-    from tentacle._fit import read_segment_config
-
-    ids, fitted, model = read_segment_config(tmp_path / "segments.toml")
-    assert ids == [4, 9] and model["bm"] == payload["reference_model"]["bm"]
-    assert float(fitted.a1[1]) == pytest.approx(payload["segments"][1]["a1"], rel=1e-6)
-
-    table = cli("fit", str(csv))
-    assert table.returncode == 0 and "recommended reference model" in table.stdout and "a1 [1/s^2]" in table.stdout
-
-    # The same data with sensor glitches (2 % of samples off by 0.3 rad), fitted robustly.
-    rng = np.random.default_rng(1)
-    x = st.x.copy()
-    hit = rng.choice(x.size, x.size // 50, replace=False)
-    x[hit] += rng.choice([-0.3, 0.3], hit.size)
-    glitchy = tmp_path / "glitchy.csv"
-    glitchy.write_text("\n".join(["t,u,x,segment"] + [f"{t:.6f},{u:.6g},{v:.9g},{s}"
-                                                      for t, u, v, s in zip(st.t, st.u, x, st.segment)]))
-    proc = cli("fit", str(glitchy), "--loss", "huber", "--json")
-    assert proc.returncode == 0, proc.stderr
-    for row, a1, delay in zip(json.loads(proc.stdout)["segments"], (4221.8, 4750.0), (0.05, 0.04), strict=True):
-        assert row["loss"] == "huber" and row["converged"]
-        assert abs(row["a1"] - a1) < 3 * row["a1_std"] and abs(row["delay_s"] - delay) < 1e-3
-
-
-@pytest.mark.slow
-def test_fit_keeps_compiled_programs_between_runs_and_off_disables_it(cli, tmp_path, monkeypatch):
-    proc = cli("experiment", "ident", "--out", str(tmp_path), "--json", "--actuators", "1")
-    assert proc.returncode == 0, proc.stderr
-    csv = str(tmp_path / "ident-steps.csv")
-    cache = tmp_path / "cache"
-    env = {"TENTACLE_JAX_CACHE": str(cache)}
-    first = run("fit", csv, "--json", env=env)
-    assert first.returncode == 0, first.stderr
-    entries = set(p.name for p in cache.iterdir())
-    assert entries  # the fit's programs are on disk
-    second = run("fit", csv, "--json", env=env)
-    assert second.returncode == 0, second.stderr
-    assert json.loads(second.stdout)["segments"] == json.loads(first.stdout)["segments"]  # same numbers
-    off = tmp_path / "off"
-    monkeypatch.setenv("XDG_CACHE_HOME", str(off))
-    assert cli("fit", csv, "--json").returncode == 0  # the fixture sets TENTACLE_JAX_CACHE=off
-    assert not off.exists()
+def test_a_rejected_run_leaves_the_previous_outputs_alone(cli, tmp_path):
+    (tmp_path / "sim.rrd").write_bytes(b"the previous run")
+    (tmp_path / "sim.png").write_bytes(b"its figure")
+    for args in (("--duration", "0"), ("--n", "0"), ("--gamma", "nan"), ("--seed", "-1"), ("--duration", "inf")):
+        proc = cli("sim", *args, "--out", str(tmp_path))
+        assert proc.returncode == 2 and proc.stderr.startswith("tentacle: error: "), (args, proc.stderr)
+    assert (tmp_path / "sim.rrd").read_bytes() == b"the previous run"
+    assert (tmp_path / "sim.png").read_bytes() == b"its figure"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["sim.png", "sim.rrd"]
 
 
 def test_fit_bad_files_exit_2_with_a_message(cli, tmp_path):
@@ -305,8 +168,12 @@ def test_an_unwritable_output_is_a_one_line_error(cli, tmp_path):
         assert out in proc.stderr
 
 
-def test_bad_input_from_a_real_process_is_one_line_and_status_2():
-    """The user's real path for errors: a fresh process prints one line, no traceback."""
-    proc = run("sim", "--n", "0")
-    assert proc.returncode == 2
-    assert proc.stderr == "tentacle: error: population size must be a positive integer, got 0\n"
+def test_fit_refuses_the_same_file_twice_and_colliding_experiment_ids(cli, tmp_path):
+    lines = ["t,u,x,segment,experiment"] + [f"{k * 1e-3},{30.0 if k > 10 else 0.0},{0.01 * (k > 20)},3,2000000"
+                                             for k in range(40)]
+    csv = tmp_path / "a.csv"
+    csv.write_text("\n".join(lines))
+    proc = cli("fit", str(csv), str(tmp_path / "." / "a.csv"))
+    assert proc.returncode == 2 and "the same file is given twice" in proc.stderr
+    proc = cli("fit", str(csv))
+    assert proc.returncode == 2 and "experiment ids must stay below 1000000" in proc.stderr

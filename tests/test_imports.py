@@ -10,8 +10,9 @@ PACKAGES = ("segment", "sims", "tentacle", "transport")
 #: What each package may import from the others (design: tentacle -> sims, transport -> segment).
 ALLOWED = {"segment": set(), "sims": {"segment"}, "transport": {"segment"}, "tentacle": {"segment", "sims", "transport"}}
 #: The package each test file examines from the inside (it may read that package's private modules).
-TESTED = {"test_segment.py": "segment", "test_sysid.py": "segment", "test_sims.py": "sims",
-          "test_tentacle.py": "tentacle", "test_cli.py": "tentacle", "test_transport.py": "transport"}
+TESTED = {"test_segment.py": "segment", "test_sysid.py": "segment", "test_trace.py": "segment",
+          "test_sims.py": "sims", "test_tentacle.py": "tentacle", "test_cli.py": "tentacle", "test_e2e.py": "tentacle",
+          "test_transport.py": "transport"}
 #: The only modules that may import rerun (visualization).
 RERUN_MODULES = {"tentacle/_rerun.py"}
 

@@ -1,4 +1,4 @@
-"""System identification (segment.sysid, segment._model) and the trace schema (segment._trace)."""
+"""System identification (segment.sysid, segment._design, segment._model)."""
 
 import functools
 
@@ -11,78 +11,6 @@ import segment
 import sims
 from segment import TraceError, sysid
 from tests.helpers import NOISE_LOW, linear_plants, step_series
-
-# ------------------------------------------------------------------------------ trace schema
-
-def write_csv(path, text):
-    path.write_text(text)
-    return path
-
-
-def simple_trace(n=50, dt=1e-3):
-    t = np.arange(n) * dt
-    return segment.make_trace(t, np.where(t > 0.01, 30.0, 0.0), 0.1 * (t > 0.02), 7)
-
-
-def test_trace_csv_and_npz_round_trip(tmp_path):
-    trace = simple_trace()
-    for name in ("a.csv", "a.npz"):
-        back = segment.read_trace(segment.write_trace(tmp_path / name, trace))
-        for a, b in zip(trace, back, strict=True):
-            np.testing.assert_allclose(a, b, rtol=1e-8)
-    assert not list(tmp_path.glob("*.part"))
-
-
-def test_trace_minimal_csv_columns_fit_as_they_are(tmp_path):
-    lines = ["t,u,x,segment"] + [f"{k * 1e-3},{30.0 if k > 10 else 0.0},{0.01 * (k > 20)},3" for k in range(40)]
-    trace = segment.read_trace(write_csv(tmp_path / "m.csv", "\n".join(lines)))
-    (s,) = segment.split_series(trace)
-    assert s.segment == 3 and s.experiment == 0 and s.dt == pytest.approx(1e-3)
-
-
-def test_trace_duty_column_is_shifted_and_degrees_option_converts(tmp_path):
-    lines = ["segment,t,duty,x"] + [f"1,{k * 1e-3},80,{10.0}" for k in range(30)]
-    trace = segment.read_trace(write_csv(tmp_path / "d.csv", "\n".join(lines)), angle_unit="deg")
-    assert np.all(trace.u == 30.0) and np.allclose(trace.x, np.deg2rad(10.0))
-
-
-@pytest.mark.parametrize("text, message", [
-    ("t,x,segment\n0,0,1\n", "missing column"),
-    ("t,u,segment\n0,0,1\n", "missing column(s) x"),
-    ("t,u,x,segment\n0,0,nan,1\n", "not finite"),
-    ("t,u,x,segment\n0,0,,1\n", "empty value in column 'x'"),
-    ("t,u,x,segment\n0,0,abc,1\n", "not a number"),
-    ("", "the file is empty"),
-    ("t,u,x,segment\n", "no samples"),
-    ("t,u,x,segment\n0,0,45,1\n", "look like degrees"),
-    ("t,u,x,segment\n0,20,0,1\n0.001,80,0,1\n", "looks like duty in %"),
-    ("t,u,x,segment\n0,0,0,1.5\n", "integer ids"),
-])
-def test_trace_bad_files_get_clear_errors(tmp_path, text, message):
-    with pytest.raises(TraceError, match=message.replace("(", r"\(").replace(")", r"\)")):
-        segment.read_trace(write_csv(tmp_path / "bad.csv", text))
-
-
-def test_trace_series_checks_time_and_length():
-    t = np.arange(40) * 1e-3
-    with pytest.raises(TraceError, match="not strictly increasing"):
-        segment.split_series(segment.make_trace(np.r_[t[:20], t[19], t[21:]], 0.0, 0.0, 1))
-    with pytest.raises(TraceError, match="irregular sampling"):
-        segment.split_series(segment.make_trace(np.r_[t[:20], t[20:] + 5e-4], 0.0, 0.0, 1))
-    few = segment.make_trace(np.r_[t, t[:3]], 0.0, 0.0, np.r_[np.ones(40), 2 * np.ones(3)])
-    with pytest.raises(TraceError, match="segment 2, experiment 0 has 3 samples"):
-        segment.split_series(few)
-
-
-def test_trace_unknown_format_and_missing_file(tmp_path):
-    with pytest.raises(TraceError, match="unknown trace format"):
-        segment.read_trace(write_csv(tmp_path / "a.txt", "t,u,x,segment\n"))
-    with pytest.raises(TraceError, match="no such file"):
-        segment.read_trace(tmp_path / "none.csv")
-    (tmp_path / "broken.npz").write_bytes(b"not a zip")
-    with pytest.raises(TraceError, match="not a readable NPZ"):
-        segment.read_trace(tmp_path / "broken.npz")
-
 
 # ------------------------------------------------------------------------------ model (eq. 1-3)
 
@@ -141,14 +69,18 @@ def test_step_closed_form_normal_equations_match_the_forward_mode_jacobian(asymm
     z0, step_time, step_size = sysid.step_initial_point([[segment.step_features(s) for s in g] for g in groups],
                                                         asymmetric)
     variant = sysid.Variant(asymmetric, delay)
+
+    @jax.jit
+    def both(z, one):  # (forward-mode reference, closed form), compiled once for every segment
+        residual = functools.partial(sysid.STEP.residual, data=one, variant=variant)
+        return _lm.residual_normal_equations(residual, z), sysid.STEP.normal_equations(z, one, variant)
+
     with jax.enable_x64(True):
         data = jax.tree.map(jnp.asarray, sysid.StepData(batch.t, batch.x, batch.mask, step_time, step_size))
         for i in range(len(groups)):
             one = jax.tree.map(lambda a, i=i: a[i], data)
             z = jnp.asarray(z0[i]) + 0.02 * jnp.arange(z0.shape[1])  # off the optimum: r is not noise alone
-            residual = functools.partial(sysid.STEP.residual, data=one, variant=variant)
-            expected = _lm.residual_normal_equations(residual, z)
-            got = sysid.STEP.normal_equations(z, one, variant)
+            expected, got = both(z, one)
             for e, g in zip(expected, got):
                 np.testing.assert_allclose(g, e, rtol=1e-9, atol=1e-12 * float(jnp.max(jnp.abs(e))))
 
@@ -211,7 +143,8 @@ def test_identifiability_warning_fires_on_40hz_data():
     for f in fits:
         assert f.sample_dt == pytest.approx(0.025, rel=1e-3)
         assert any("a1" in w and ("not identified" in w or "poorly determined" in w) for w in f.warnings), f.warnings
-        assert f.tau1 == pytest.approx(f.tau1, rel=0.05)  # the slow pole is still identified
+        true_tau1, _ = segment.time_constants(plants.a1[f.segment], plants.a2[f.segment])
+        assert f.tau1 == pytest.approx(float(true_tau1), rel=0.05)  # the slow pole is still identified
         assert f.std["tau1"] < 0.05 * f.tau1
 
 
@@ -242,6 +175,38 @@ def test_output_error_fit_of_closed_loop_mrac_simulation_recovers_the_plant():
             assert abs(getattr(f, name) - float(true)) < 3.0 * f.std[name]
         # The slow knob barely excites the 2 ms pole: the fit must say a1 is not pinned down.
         assert any(w.startswith("a1 is poorly determined") for w in f.warnings)
+
+
+@pytest.mark.slow
+def test_output_error_fit_from_a_start_far_from_the_truth():
+    """Knob data determine tau1 and the DC gains, not a1, a2, b: recovered from a start a
+    wrong answer cannot pass for, and honest about what stays at the start."""
+    # Truths away from the fit's start (the identified plant): tau1 12 % slower, 5 % faster, 12 % slower.
+    plants = linear_plants(a1=[3000.0, 5600.0, 2600.0], a2=[380.0, 600.0, 330.0], noise_std_rad=NOISE_LOW,
+                           gain_neg=[0.8, 1.1, 0.9])
+    start_tau1, _ = segment.time_constants(segment.A1_IDENTIFIED, segment.A2_IDENTIFIED)
+    ctrl = segment.controller_params(gamma_paper=0.005, bm=80.0)
+    trace = sims.rollout(segment.inverse_dynamics_mrac(), ctrl, plants,
+                         sims.knob(2, 12.0, segment.deg_to_rad(30.0), n=3), 12.0, seed=1, full_rate=True)
+    fits = segment.fit_segments(segment.split_series(trace.to_segment_trace()), model="output-error",
+                                asymmetric=True)
+    for i, f in enumerate(fits):
+        assert f.converged and f.rms == pytest.approx(NOISE_LOW, rel=0.1)
+        tau1, _ = segment.time_constants(plants.a1[i], plants.a2[i])
+        assert abs(float(tau1) / float(start_tau1) - 1.0) > 0.04  # the start cannot pass the next line
+        assert f.tau1 == pytest.approx(float(tau1), rel=0.01)
+        k_true = float(plants.b[i] / plants.a1[i])
+        assert f.dc_gain == pytest.approx(k_true, rel=0.02)
+        assert f.dc_gain_neg == pytest.approx(k_true * float(plants.gain_neg[i]), rel=0.02)
+        # The dead time trades off against the unresolved fast pole (here by up to 1.2 ms).
+        assert abs(f.delay_s - float(plants.delay_s[i])) < 2e-3
+        # a1, a2, b stay near the start whatever the truth: the fit must say so, with errors
+        # as large as its ignorance, and log-scale intervals that cover the truth.
+        assert any(w.startswith("a1 is poorly determined") for w in f.warnings)
+        for name, true in (("a1", plants.a1[i]), ("a2", plants.a2[i]), ("b", plants.b[i])):
+            assert f.std[name] > 0.5 * getattr(f, name)
+            low, high = f.interval(name)
+            assert 0 < low < float(true) < high
 
 
 def test_several_experiments_per_segment_fit_jointly():
@@ -322,3 +287,99 @@ def test_recommended_reference_model_follows_the_weakest_segment():
     assert rec.bm == np.floor(0.8 * 4000.0 * weakest.dc_gain / 5.0) * 5.0
     assert rec.bm * 30.0 / rec.a1m <= weakest.dc_gain * 30.0
     assert any("weakest" in r for r in rec.reasons)
+
+
+# ------------------------------------------------------------------------------ honesty
+
+def ar1(n, phi, seed=0):
+    rng = np.random.default_rng(seed)
+    e = rng.standard_normal(n)
+    out = np.empty(n)
+    out[0] = e[0]
+    for k in range(1, n):
+        out[k] = phi * out[k - 1] + e[k]
+    return out
+
+
+def test_ljung_box_passes_white_noise_and_rejects_correlated_residuals():
+    from segment.sysid import _residuals
+
+    white = np.random.default_rng(3).standard_normal(3000)
+    correlated = ar1(3000, 0.3)
+    ljung_box = jax.jit(_residuals.ljung_box, static_argnames="lags")
+    q = [float(ljung_box(jnp.asarray(r), jnp.ones(r.size))) for r in (white, correlated)]
+    p = _residuals.ljung_box_p(q, [1.0, 1.0])
+    assert p[0] > 0.01 and p[1] < 1e-10
+    # By hand, lag by lag, on a short series: Q = n (n + 2) sum rho_k^2 / (n - k)
+    r = ar1(60, 0.5, seed=1)
+    c = r - r.mean()
+    rho = [np.dot(c[k:], c[:-k]) / np.dot(c, c) for k in range(1, 6)]
+    by_hand = 60 * 62 * sum(rk**2 / (60 - k) for k, rk in enumerate(rho, start=1))
+    with jax.enable_x64(True):
+        assert float(ljung_box(jnp.asarray(r), jnp.ones(60), lags=5)) == pytest.approx(by_hand, rel=1e-9)
+
+
+def test_newey_west_variance_of_a_mean_under_ar1_noise():
+    """The mean of AR(1) noise (phi = 0.8) has a long-run variance (1 + phi) / (1 - phi) = 9 times
+    the white-noise formula; Newey-West finds it, Fisher does not."""
+    from segment.sysid import _residuals
+
+    ratios = []
+    for seed in range(4):
+        r = ar1(20000, 0.8, seed=seed)
+        r = r - r.mean()
+        jac = np.ones((r.size, 1))
+        hac = _residuals.newey_west_covariance(jac, r, r.size)[0, 0]
+        fisher = np.dot(r, r) / (r.size - 1) / r.size
+        ratios.append(hac / fisher)
+    assert np.median(ratios) == pytest.approx(9.0, rel=0.25)
+
+
+@pytest.mark.slow
+def test_nonlinear_plant_fit_warns_and_widens_its_errors():
+    """The plant of `tentacle experiment ident` (moment limit, drift, bias, asymmetry): the linear
+    model does not capture it, and the fit says so in words."""
+    plants = sims.named_actuators(["1", "3"])
+    trace = sims.rollout(segment.mrac(), segment.controller_params(gamma_paper=0.0), plants, sims.step(30.0, 0.1),
+                         3.0, full_rate=True)
+    fits = segment.fit_segments(segment.split_series(trace.to_segment_trace()), model="step")
+    for f in fits:
+        assert f.whiteness_p < 1e-3 and f.std_kind == "newey-west"
+        assert any(w.startswith("residuals are correlated") and "biased beyond their standard errors" in w
+                   for w in f.warnings)
+    # ...and it still finds what the data do determine: the slow pole and the dead time.
+    for i, f in enumerate(fits):
+        tau1, _ = segment.time_constants(plants.a1[i], plants.a2[i])
+        assert f.tau1 == pytest.approx(float(tau1), rel=0.05)
+        assert abs(f.delay_s - float(plants.delay_s[i])) < 3e-3
+
+
+def test_log_scale_interval_stays_positive_where_the_delta_method_would_not():
+    fits = segment.fit_segments(step_series(linear_plants(noise_std_rad=NOISE_LOW), seed=4, record_hz=40.0))
+    f = fits[0]
+    low, high = f.interval("a1")
+    assert 0 < low < f.a1 < high
+    assert f.a1 - 1.96 * f.std["a1"] < 0  # 40 Hz data: the symmetric interval reaches below zero
+    assert high / f.a1 == pytest.approx(f.a1 / low, rel=1e-9)  # symmetric in log a1
+
+
+@pytest.mark.parametrize("change, model, expected", [
+    (dict(t=1000.0), "step", "is the t column in milliseconds"),
+    (dict(x=-1.0), "step", "x moves against u"),
+    (dict(x=0.0), "step", "the sensor never moves"),
+    (dict(x=1.0 / 57.29577951308232), "step", "are the angles in radians read as degrees"),
+])
+def test_plausibility_warnings_name_the_likely_cause(change, model, expected):
+    series = step_series(linear_plants(noise_std_rad=NOISE_LOW), seed=5)[:1]
+    s = series[0]
+    scaled = s._replace(t=s.t * change.get("t", 1.0), dt=s.dt * change.get("t", 1.0), x=s.x * change.get("x", 1.0))
+    (f,) = segment.fit_segments([scaled], model=model)
+    assert any(expected in w for w in f.warnings), f.warnings
+
+
+def test_no_reference_model_is_recommended_for_a_segment_that_barely_moves():
+    (f,) = segment.fit_segments(step_series(linear_plants(noise_std_rad=NOISE_LOW), seed=6)[:1])
+    weak = f._replace(dc_gain=1e-6, dc_gain_neg=1e-6)
+    rec = segment.recommend_reference_model([f, weak])
+    assert np.isnan(rec.bm) and "no reference model can be recommended" in rec.reasons[0]
+    assert segment.recommend_reference_model([f]).bm > 0

@@ -10,12 +10,14 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from scipy.stats import norm
 
 from .._trace import Series, TraceError
-from .._units import DEG_PER_RAD
+from .._units import DEG_PER_RAD, UC_LIMIT
 from ._interface import PHYSICAL, FitModel, Variant, group_by_segment, pad_series
 from ._lm import covariance_from_normal_equations
 from ._output_error import OUTPUT_ERROR
+from ._residuals import LJUNG_BOX_ALPHA, LJUNG_BOX_LAGS, ljung_box, ljung_box_p, newey_west_covariance, scores
 from ._robust import huber_fit, huber_variance_factor
 from ._solve import least_squares, normal_equations_of
 from ._step import STEP
@@ -32,6 +34,13 @@ DELAY_STD_WARN_SAMPLES = 5.0
 SLOW_SAMPLING_S = 1.5e-3
 #: Levenberg-Marquardt iteration limit of a fit.
 MAX_ITERATIONS = 100
+#: A slow time constant beyond this [s] is implausible for a soft bending actuator (the
+#: identified one has 0.11 s): the time column is likely in milliseconds.
+TAU1_IMPLAUSIBLE_S = 10.0
+#: Full-scale angles (DC gain x 30 duty units) outside this range [rad] suggest a unit mix-up.
+FULL_SCALE_PLAUSIBLE_RAD = (0.02, 2.0 * math.pi)
+#: A sensor whose readings span less than this [rad] never moved.
+STILL_SENSOR_RAD = 1e-4
 
 
 class SegmentFit(NamedTuple):
@@ -46,11 +55,15 @@ class SegmentFit(NamedTuple):
         tau1, tau2: slow and fast time constants [s] (NaN for complex poles).
         dc_gain, dc_gain_neg: ``b / a1`` [rad/duty unit].
         c0, c1, c2: eq. 2 coefficients [rad] of the largest step (step model; NaN otherwise).
-        std: standard errors, a dict keyed like :data:`PHYSICAL`.
+        std: standard errors, a dict keyed like :data:`PHYSICAL`: Fisher's (``s^2 (J^T J)^-1``)
+            for white residuals, the larger of those and Newey-West's when a Ljung-Box test
+            finds the residuals correlated, Huber's for a robust fit (``std_kind`` says which).
         rms: RMS residual [rad]; ``n_samples``: samples fitted; ``experiments``: their count.
         iterations, converged: of the optimizer.
         warnings: identifiability and convergence warnings (strings).
         loss: ``"squared"`` or ``"huber"`` (see :func:`fit_segments`).
+        std_kind: ``"fisher"``, ``"newey-west"`` or ``"huber"``.
+        whiteness_p: the residuals' Ljung-Box p-value (small: correlated, the model misses something).
     """
 
     segment: int
@@ -77,6 +90,20 @@ class SegmentFit(NamedTuple):
     converged: bool
     warnings: tuple
     loss: str = "squared"
+    std_kind: str = "fisher"
+    whiteness_p: float = float("nan")
+
+    def interval(self, name: str, level: float = 0.95) -> tuple[float, float]:
+        """A ``level`` interval of a positive parameter (a1, a2, b, b_neg, tau1, tau2, ...) on the
+        log scale: ``value exp(+/- z std / value)``. It stays positive and respects products
+        such as ``a1 = 1 / (tau1 tau2)`` when tau2 is poorly determined, where the delta
+        method's symmetric ``value +/- z std`` would reach below zero."""
+        value, std = getattr(self, name), self.std[name]
+        z = float(norm.ppf(0.5 + level / 2.0))
+        if not (np.isfinite(value) and value > 0 and np.isfinite(std)):
+            return float("nan"), float("nan")
+        spread = math.exp(min(z * std / value, 700.0))  # beyond e^700 the interval is [0, inf) in float64
+        return value / spread, value * spread
 
     def to_json(self) -> dict:
         """The ``tentacle fit --json`` row (c0, c1, c2 only where the model has them)."""
@@ -90,14 +117,18 @@ class SegmentFit(NamedTuple):
         row.update(tau1=self.tau1, tau1_std=self.std["tau1"], tau2=self.tau2, tau2_std=self.std["tau2"])
         if not math.isnan(self.c0):
             row.update(c0=self.c0, c1=self.c1, c2=self.c2)
-        row.update(rms=self.rms, rms_deg=self.rms * DEG_PER_RAD, n_samples=self.n_samples,
-                   experiments=self.experiments, converged=self.converged, warnings=list(self.warnings))
+        for name in ("a1", "a2", "b") + (("b_neg",) if self.asymmetric else ()):
+            row[f"{name}_ci95"] = list(self.interval(name))
+        row.update(std_kind=self.std_kind, whiteness_p=self.whiteness_p, rms=self.rms, rms_deg=self.rms * DEG_PER_RAD,
+                   n_samples=self.n_samples, experiments=self.experiments, converged=self.converged,
+                   warnings=list(self.warnings))
         return row
 
 
 @functools.partial(jax.jit, static_argnames=("model", "variant"))
 def _uncertainty(z, data, n_effective, delta, model: FitModel, variant: Variant):
-    """Physical parameters, their standard errors and the residual variance per segment.
+    """Per segment: physical parameters, their standard errors, the residual variance, the
+    Jacobian of the physical parameters (P_phys, P) and the residuals' Ljung-Box statistic.
 
     ``delta`` > 0 (a robust fit): Huber's M-estimator covariance; otherwise Gauss-Newton's
     Fisher information ``s^2 (J^T J)^-1``. Mapped to the physical parameters by the
@@ -113,7 +144,10 @@ def _uncertainty(z, data, n_effective, delta, model: FitModel, variant: Variant)
         to_physical = functools.partial(model.physical, n_exp=data.x.shape[0], variant=variant)
         jac_phys = jax.jacfwd(to_physical)(z)
         std = jnp.sqrt(jnp.maximum(jnp.diag(jac_phys @ cov @ jac_phys.T), 0.0))
-        return to_physical(z), std, 2.0 * cost / dof
+        mask = data.mask.ravel()
+        # Whiteness of what least squares sees (Huber's clipped residuals for a robust fit).
+        seen = jnp.where(delta > 0, jnp.clip(r, -delta, delta), r)
+        return to_physical(z), std, 2.0 * cost / dof, jac_phys, ljung_box(seen, mask)
 
     # One device: eigh (LAPACK) under shard_map across host devices deadlocked here.
     return jax.vmap(one)(z, data, n_effective, delta)
@@ -176,8 +210,10 @@ def fit_segments(series: Sequence[Series], *, model: str | FitModel = "step", as
             z0 = fit_model.robust_start(groups, padded, variant, start)
             z, robust_iters, converged, delta = huber_fit(z, z0, data, fit_model, variant, max_iter)
             iterations = iterations + robust_iters
-        phys, std, sigma2 = jax.device_get(
+        phys, std, sigma2, jac_phys, q = jax.device_get(
             _uncertainty(jnp.asarray(z, jnp.float64), data, padded.mask.sum((1, 2)), delta, fit_model, variant))
+        p_white = ljung_box_p(q, np.sqrt(sigma2))
+        std, std_kind = _honest_std(z, data, fit_model, variant, std, jac_phys, p_white, loss, padded)
     fits = []
     for i, group in enumerate(groups):
         values = dict(zip(PHYSICAL, (float(v) for v in phys[i]), strict=True))
@@ -189,9 +225,77 @@ def fit_segments(series: Sequence[Series], *, model: str | FitModel = "step", as
             tau1=values["tau1"], tau2=values["tau2"], dc_gain=values["dc_gain"], dc_gain_neg=values["dc_gain_neg"],
             c0=c0, c1=c1, c2=c2, std=stds, rms=float(np.sqrt(sigma2[i])), n_samples=int(padded.mask[i].sum()),
             experiments=len(group), sample_dt=float(np.max(padded.dt[i, :len(group)])),
-            iterations=int(iterations[i]), converged=bool(converged[i]), warnings=(), loss=loss)
-        fits.append(fit._replace(warnings=identifiability_warnings(fit)))
+            iterations=int(iterations[i]), converged=bool(converged[i]), warnings=(), loss=loss,
+            std_kind=std_kind[i], whiteness_p=float(p_white[i]))
+        warnings = (data_warnings(padded, i) + plausibility_warnings(fit) + residual_warnings(fit)
+                    + identifiability_warnings(fit))
+        fits.append(fit._replace(warnings=warnings))
     return fits
+
+
+def _honest_std(z, data, model: FitModel, variant: Variant, std, jac_phys, p_white, loss: str, padded):
+    """Standard errors ``(S, P_phys)`` and their kind per segment: Fisher's (or Huber's) where
+    the residuals are white, else the larger of those and Newey-West's (least squares only:
+    a robust fit keeps Huber's and warns)."""
+    kind = np.array(["huber" if loss == "huber" else "fisher"] * len(std), dtype=object)
+    correlated = np.flatnonzero(p_white < LJUNG_BOX_ALPHA)
+    if loss == "huber" or correlated.size == 0:
+        return std, list(kind)
+    std = np.array(std, copy=True)
+    sub = jax.tree.map(lambda a: jnp.asarray(a[correlated]), data)
+    r, jac = jax.device_get(scores(jnp.asarray(z[correlated], jnp.float64), sub, model, variant))
+    for k, i in enumerate(correlated):
+        cov = newey_west_covariance(np.asarray(jac[k]), np.asarray(r[k]), int(padded.mask[i].sum()))
+        with np.errstate(invalid="ignore", over="ignore"):  # an unidentified direction: inf, kept by fmax
+            hac = np.sqrt(np.maximum(np.diag(jac_phys[i] @ cov @ jac_phys[i].T), 0.0))
+        std[i] = np.fmax(std[i], hac)
+        kind[i] = "newey-west"
+    return std, list(kind)
+
+
+def residual_warnings(fit: SegmentFit) -> tuple:
+    """A plain warning when the residuals are correlated (the model does not capture the data)."""
+    if not fit.whiteness_p < LJUNG_BOX_ALPHA:
+        return ()
+    return (f"residuals are correlated (Ljung-Box p = {fit.whiteness_p:.2g} over {LJUNG_BOX_LAGS} lags): the linear "
+            f"model does not capture these data (a nonlinear plant, drift, a wrong dead time?), so a1, a2, b may be "
+            f"biased beyond their standard errors"
+            + ("; the standard errors given are Newey-West's (autocorrelation-consistent), not Fisher's"
+               if fit.std_kind == "newey-west" else ""),)
+
+
+def data_warnings(padded, i: int) -> tuple:
+    """Warnings about segment ``i``'s data themselves: a sensor that never moves, and an angle
+    that moves against the input (a sign flip), whatever the model."""
+    mask = padded.mask[i] > 0
+    x, u = padded.x[i][mask], padded.u[i][mask]
+    span = float(np.ptp(x)) if x.size else 0.0
+    if span < STILL_SENSOR_RAD:
+        return (f"the sensor never moves (x spans {span:.2g} rad over {x.size} samples): check the sensor, its "
+                f"wiring and which column holds x",)
+    if float(np.sum((u - u.mean()) * (x - x.mean()))) < 0.0:
+        return ("x moves against u (they are negatively correlated): the sign of u or of x is flipped, or the "
+                "valves are swapped; the fitted gains assume a positive one",)
+    return ()
+
+
+def plausibility_warnings(fit: SegmentFit) -> tuple:
+    """Warnings for values no soft bending actuator has, naming the likely cause."""
+    out = []
+    if np.isfinite(fit.tau1) and fit.tau1 > TAU1_IMPLAUSIBLE_S:
+        out.append(f"tau1 = {fit.tau1:.3g} s is implausibly slow for a soft bending actuator (the paper's has "
+                   f"0.11 s), with a {fit.sample_dt * 1e3:.3g} ms sample interval: is the t column in milliseconds? "
+                   f"Give t in seconds")
+    full_scale = min(fit.dc_gain, fit.dc_gain_neg) * UC_LIMIT
+    low, high = FULL_SCALE_PLAUSIBLE_RAD
+    if np.isfinite(full_scale) and full_scale > high:
+        out.append(f"the full-scale angle b/a1 x {UC_LIMIT:g} = {full_scale:.3g} rad is more than a turn: are the "
+                   f"angles in degrees read as radians? (pass --degrees)")
+    elif np.isfinite(full_scale) and full_scale < low:
+        out.append(f"the full-scale angle b/a1 x {UC_LIMIT:g} = {full_scale:.3g} rad ({full_scale * DEG_PER_RAD:.2g} "
+                   f"deg) is tiny: are the angles in radians read as degrees (drop --degrees), or is the sensor "
+                   f"barely moving?")
+    return tuple(out)
 
 
 def identifiability_warnings(fit: SegmentFit) -> tuple:

@@ -61,4 +61,5 @@ def delay_slope(z):
 def delay_free(delay_s):
     """The free parameter of a dead time [s] (NumPy; at least :data:`MIN_DELAY_START_S`)."""
     d = np.maximum(np.asarray(delay_s, np.float64), MIN_DELAY_START_S)
-    return DELAY_SCALE * np.log(np.expm1(d / DELAY_SCALE))
+    # softplus(y) = y to float64 precision beyond y = 40: no expm1 overflow for long delays.
+    return np.where(d / DELAY_SCALE > 40.0, d, DELAY_SCALE * np.log(np.expm1(np.minimum(d / DELAY_SCALE, 40.0))))
