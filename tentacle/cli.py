@@ -156,15 +156,14 @@ def _cmd_ident(args) -> int:
     """The paper's Sec. III identification, in simulation: an 8 psi (u = 30) step per actuator, then the fit."""
     import numpy as np
 
-    import segment
     from tentacle._fit import fit_files
 
     names = [a.strip() for a in (args.actuators or "1,2,3").split(",") if a.strip()]
     plants = sims.named_actuators(names)
     duration = 3.0 if args.duration is None else args.duration
+    out = _output_dir(args.out or DEFAULT_OUT)
     trace = sims.rollout(segment.mrac(), segment.controller_params(gamma_paper=0.0), plants, sims.step(30.0, 0.1),
                          duration, seed=args.seed, full_rate=True, pwm=args.pwm)
-    out = _output_dir(args.out or DEFAULT_OUT)
     path = segment.write_trace(out / "ident-steps.csv", trace.to_segment_trace(np.arange(len(names))))
     report = fit_files([path], model="step", estimate_delay=True)
     truth = [{"segment": i, "actuator": n, "a1": float(plants.a1[i]), "a2": float(plants.a2[i]),
@@ -321,8 +320,6 @@ def _bench_fit_args(p) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    import segment
-
     # No abbreviations: `bench sim --n 3` must not silently mean --numpy-duration 3.
     parser = argparse.ArgumentParser(prog="tentacle", description=__doc__, allow_abbrev=False)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -424,9 +421,7 @@ def _describe(exc: Exception, with_file: bool = True) -> str:
 
 
 def main(argv=None) -> int:
-    from sims import configure_host_devices
-
-    configure_host_devices()  # one XLA CPU device per core; must precede any JAX computation
+    sims.configure_host_devices()  # one XLA CPU device per core; must precede any JAX computation
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command != "bench":

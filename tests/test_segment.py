@@ -98,6 +98,17 @@ def test_theta_guard_nonfinite_measurement_and_bounds():
     assert float(segment.mit_rule_update(0.01, 1e6, 1e3, 65.0, 1e-3, 0.0, 10.0)) == 0.0
 
 
+def test_saturation_safe_output_and_the_end_of_the_start_hold():
+    assert float(segment.saturate_uc(jnp.nan, 30.0)) == 0.0 and float(segment.saturate_uc(-jnp.inf, 30.0)) == 0.0
+    assert float(segment.saturate_uc(45.0, 30.0)) == 30.0 and float(segment.saturate_uc(-45.0, 30.0)) == -30.0
+    p = segment.ReferenceModelParams(*(jnp.float32(v) for v in (4000.0, 460.0, 80.0, 0.05, 30.0)))
+    rest = ReferenceModelState(jnp.float32(0.0), jnp.float32(0.0))
+    held = segment.reference_model_step(p, rest, 20.0, jnp.float32(0.049), 1e-3)
+    moving = segment.reference_model_step(p, rest, 20.0, jnp.float32(0.05), 1e-3)  # t = hold_s: the hold is over
+    assert float(held.v_m) == 0.0
+    assert float(moving.v_m) == pytest.approx(80.0 * 20.0 * 1e-3, rel=1e-5)
+
+
 def test_controller_step_order_and_open_loop():
     params = segment.controller_params(gamma_paper=0.02, bm=100.0, hold_s=0.0)
     for ctrl in (segment.inverse_dynamics(), segment.inverse_dynamics_mrac()):

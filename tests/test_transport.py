@@ -92,6 +92,35 @@ def test_wire_rejects_bad_arguments():
             transport.decode(data)
 
 
+def test_wire_edges_of_every_range():
+    """The boundaries themselves: the smallest frame, ids 0 and 0xFFFF, and what lies just beyond."""
+    empty = transport.encode(transport.KIND_SETPOINT, 0, 0, [])
+    assert len(empty) == 12 + 4  # header + CRC: the shortest valid frame
+    frame = transport.decode(empty)
+    assert (frame.segment_id, frame.seq, frame.samples.size) == (0, 0, 0)
+    with pytest.raises(WireError, match=r"frame too short: 15 bytes, need at least 16"):
+        transport.decode(empty[:-1])
+    assert transport.decode(transport.encode(transport.KIND_SETPOINT, 0xFFFF, 2**32 + 5, [])).seq == 5  # seq wraps
+    with pytest.raises(WireError, match=r"segment id must be an integer in 0\.\.65535, got 65536"):
+        transport.encode(transport.KIND_SETPOINT, 0x10000, 0, [])
+    with pytest.raises(WireError, match=r"unknown frame kind 1\.0"):
+        transport.encode(1.0, 1, 0, [])  # a float that equals a kind is still not a kind
+    with pytest.raises(WireError, match=r"samples must be one-dimensional, got shape \(1, 1\)"):
+        transport.encode(transport.KIND_SETPOINT, 1, 0, np.zeros((1, 1), transport.SETPOINT_DTYPE))
+    with pytest.raises(WireError, match=r"a frame is bytes, got NoneType"):
+        transport.decode(None)
+    with pytest.raises(WireError, match=r"a frame is bytes, got str"):
+        transport.decode("TN")
+    full = np.zeros(transport.MAX_SAMPLES, transport.SETPOINT_DTYPE)
+    assert transport.decode(transport.encode(transport.KIND_SETPOINT, 1, 0, full)).samples.size == 65535
+    with pytest.raises(WireError, match=r"^65536 samples exceed the frame limit of 65535$"):
+        transport.encode(transport.KIND_SETPOINT, 1, 0, np.zeros(65536, transport.SETPOINT_DTYPE))
+    corrupted = bytearray(empty)
+    corrupted[-1] ^= 1
+    with pytest.raises(WireError, match=r"^CRC mismatch: frame corrupted in transit$"):
+        transport.decode(bytes(corrupted))
+
+
 def test_session_config_rejects_bad_mode():
     with pytest.raises(ValueError, match="zenoh mode"):
         transport.session_config(mode="mesh")

@@ -8,6 +8,7 @@ from ._session import MODES, session_config
 from ._wire import (
     KIND_SETPOINT,
     KIND_TELEMETRY,
+    MAX_SAMPLES,
     SETPOINT_DTYPE,
     TELEMETRY_DTYPE,
     Frame,
@@ -20,6 +21,7 @@ __all__ = [
     "CHANNELS",
     "KIND_SETPOINT",
     "KIND_TELEMETRY",
+    "MAX_SAMPLES",
     "MODES",
     "SETPOINT_DTYPE",
     "TELEMETRY_DTYPE",
