@@ -31,6 +31,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from ._files import atomic_path
 from ._units import DEG_PER_RAD, DUTY_CENTER, UC_LIMIT, duty_to_shifted
 
 COLUMNS = ("t", "u", "x", "segment", "experiment")
@@ -266,18 +267,17 @@ def write_trace(path, trace: SegmentTrace) -> Path:
     """Write a trace as CSV or NPZ (by extension), atomically (a temporary file, then rename)."""
     path = Path(path)
     check_trace(trace, str(path))
-    tmp = path.with_name(path.name + ".part")
     suffix = path.suffix.lower()
-    if suffix == ".npz":
-        with tmp.open("wb") as f:
-            np.savez(f, **trace._asdict())
-    elif suffix == ".csv":
-        with tmp.open("w", newline="") as f:
-            writer = csv.writer(f)
-            writer.writerow(COLUMNS)
-            for row in zip(*(c.tolist() for c in trace), strict=True):
-                writer.writerow([f"{row[0]:.9g}", f"{row[1]:.9g}", f"{row[2]:.9g}", row[3], row[4]])
-    else:
+    if suffix not in (".npz", ".csv"):
         raise TraceError(f"{path}: unknown trace format {suffix!r}; use .csv or .npz")
-    tmp.replace(path)
+    with atomic_path(path) as tmp:
+        if suffix == ".npz":
+            with tmp.open("wb") as f:
+                np.savez(f, **trace._asdict())
+        else:
+            with tmp.open("w", newline="") as f:
+                writer = csv.writer(f)
+                writer.writerow(COLUMNS)
+                for row in zip(*(c.tolist() for c in trace), strict=True):
+                    writer.writerow([f"{row[0]:.9g}", f"{row[1]:.9g}", f"{row[2]:.9g}", row[3], row[4]])
     return path

@@ -3,8 +3,10 @@ tests share with ``segment`` beyond its public API, as ``equinox.internal`` is f
 equinox. Not for users: names here may change without notice.
 
 * Argument validation at API boundaries (clear ``ValueError``\\ s before anything is traced).
+* :func:`atomic_path`: outputs written to a ``.part`` file, then renamed.
 """
 
+from ._files import atomic_path
 from ._validate import (
     as_float_array,
     check_float32,
@@ -17,6 +19,7 @@ from ._validate import (
 )
 
 __all__ = [
+    "atomic_path",
     "as_float_array",
     "check_float32",
     "check_nonnegative",

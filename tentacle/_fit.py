@@ -19,6 +19,7 @@ import numpy as np
 import segment
 import sims
 from segment import DEG_PER_RAD
+from segment.internal import atomic_path
 
 #: Experiment ids of the k-th file are offset by k times this, so files never share an experiment.
 EXPERIMENT_ID_STRIDE = 1_000_000
@@ -121,7 +122,8 @@ def plot_fit(report: FitReport, path, max_series: int = 12) -> Path:
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
     plt.close(fig)
     return path
 
@@ -155,9 +157,8 @@ def write_segment_config(report: FitReport, path) -> Path:
         lines.append("")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".part")
-    tmp.write_text("\n".join(lines))
-    tmp.replace(path)
+    with atomic_path(path) as tmp:
+        tmp.write_text("\n".join(lines))
     return path
 
 

@@ -284,8 +284,10 @@ def test_recommended_reference_model_follows_the_weakest_segment():
     rec = segment.recommend_reference_model(fits)
     weakest = min(fits, key=lambda f: f.dc_gain)
     assert rec.limiting_segment == weakest.segment
-    assert rec.bm == np.floor(0.8 * 4000.0 * weakest.dc_gain / 5.0) * 5.0
-    assert rec.bm * 30.0 / rec.a1m <= weakest.dc_gain * 30.0
+    # The property, not the formula: the model's full scale stays within 80 % of the weakest
+    # segment's, and the next multiple of 5 would not.
+    reach = 0.8 * weakest.dc_gain * 30.0
+    assert rec.bm % 5.0 == 0.0 and rec.bm * 30.0 / rec.a1m <= reach < (rec.bm + 5.0) * 30.0 / rec.a1m
     assert any("weakest" in r for r in rec.reasons)
 
 

@@ -112,3 +112,17 @@ def test_trace_csv_with_a_utf8_byte_order_mark_is_read(tmp_path):
     assert s.segment == 3 and s.t.size == 40
 
 
+
+
+def test_an_interrupted_write_leaves_the_previous_file_and_no_part(tmp_path):
+    from segment.internal import atomic_path
+
+    path = segment.write_trace(tmp_path / "a.csv", segment.make_trace(np.arange(30) * 1e-3, 0.0, 0.0, 1))
+    before = path.read_bytes()
+    with pytest.raises(KeyboardInterrupt), atomic_path(path) as tmp:
+        tmp.write_text("half a file")
+        raise KeyboardInterrupt
+    assert path.read_bytes() == before and sorted(p.name for p in tmp_path.iterdir()) == ["a.csv"]
+    with pytest.raises(TraceError, match="unknown trace format"):
+        segment.write_trace(tmp_path / "a.txt", segment.make_trace(np.arange(30) * 1e-3, 0.0, 0.0, 1))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.csv"]
