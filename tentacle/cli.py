@@ -273,6 +273,54 @@ def _cmd_bench_fit(args) -> int:
     return 0
 
 
+def _float_list(flag: str, text: str) -> list:
+    """``"10,-5.5,0"`` -> ``[10.0, -5.5, 0.0]`` (finite); a clear error naming ``flag`` otherwise."""
+    try:
+        values = [float(part) for part in text.split(",")]
+    except ValueError:
+        raise ValueError(f"{flag} must be comma-separated numbers, got {text!r}") from None
+    if not all(math.isfinite(v) for v in values):
+        raise ValueError(f"{flag} must be finite numbers, got {text!r}")
+    return values
+
+
+def _cmd_kin(args) -> int:
+    """Forward kinematics of a tentacle description at the given bending angles."""
+    import jax
+    import numpy as np
+
+    from tentacle._description import read_tentacle
+    from tentacle._kinematics import segment_frames
+
+    tentacle = read_tentacle(args.config)
+    angles_deg = np.asarray(_float_list("--angles", args.angles))
+    n = tentacle.lengths_m.size
+    if angles_deg.size != n:
+        raise ValueError(f"--angles gives {angles_deg.size} angles; {tentacle.source} has {n} segments")
+    q = np.radians(angles_deg)
+    low, high = tentacle.ranges_rad.T
+    outside = np.flatnonzero((q < low - 1e-12) | (q > high + 1e-12))
+    if outside.size:
+        i = int(outside[0])
+        raise ValueError(f"--angles: segment {i} at {angles_deg[i]:g} deg is outside its range "
+                         f"[{np.degrees(low[i]):g}, {np.degrees(high[i]):g}] deg")
+    with jax.enable_x64(True):
+        frames = np.asarray(segment_frames(q, tentacle.lengths_m, tentacle.twists_rad))
+    payload = {"points": frames[:, :3, 3].tolist(),
+               "tip_pose": {"position": frames[-1, :3, 3].tolist(), "rotation": frames[-1, :3, :3].tolist()},
+               "angles_deg": angles_deg.tolist(), "lengths_m": tentacle.lengths_m.tolist(),
+               "twists_rad": tentacle.twists_rad.tolist(), "config": tentacle.source}
+    if args.json:
+        print(_dump(payload))
+    else:
+        tip = ", ".join(f"{v * 1e3:.1f}" for v in payload["tip_pose"]["position"])
+        print(f"{tentacle.name}: {n} segments; tip at ({tip}) mm")
+        for i, point in enumerate(payload["points"]):
+            label = "base" if i == 0 else f"end of segment {i - 1}"
+            print(f"  {label:>18}: ({', '.join(f'{v * 1e3:8.1f}' for v in point)}) mm")
+    return 0
+
+
 def _int_list(flag: str, text: str) -> tuple:
     """``"1,64,1024"`` -> ``(1, 64, 1024)``; a clear error naming ``flag`` otherwise."""
     from segment.internal import check_positive_int
@@ -363,6 +411,13 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument("--json", action="store_true")
     fit.set_defaults(func=_cmd_fit)
 
+    kin = sub.add_parser("kin", help="forward kinematics (PCC) of a tentacle at given bending angles",
+                         allow_abbrev=False)
+    kin.add_argument("--config", metavar="TOML", help="tentacle description (default: the shipped tentacle8)")
+    kin.add_argument("--angles", required=True, metavar="DEG,DEG,...", help="one bending angle per segment [deg]")
+    kin.add_argument("--json", action="store_true")
+    kin.set_defaults(func=_cmd_kin)
+
     bench = sub.add_parser("bench", help="benchmarks (JSON with --json)", allow_abbrev=False)
     which = bench.add_subparsers(dest="what", required=True)
     _bench_sim_args(which.add_parser("sim", help="closed-loop throughput: JAX against NumPy, side by side",
@@ -430,7 +485,7 @@ def main(argv=None) -> int:
     _INTERRUPT_NOTE.clear()
     try:
         return args.func(args)
-    except (ValueError, OSError) as exc:
+    except (ValueError, OSError) as exc:  # TraceError, DescriptionError and WireError are ValueErrors
         print(f"tentacle: error: {_describe(exc)}", file=sys.stderr)
         return 2
     except (KeyboardInterrupt, Terminated) as exc:
