@@ -321,6 +321,46 @@ def _cmd_kin(args) -> int:
     return 0
 
 
+def _cmd_ik(args) -> int:
+    """Inverse kinematics of a tentacle description for one tip goal."""
+    import jax
+    import numpy as np
+
+    from tentacle._description import read_tentacle
+    from tentacle._ik import solve_ik
+
+    tentacle = read_tentacle(args.config)
+    goal = np.asarray(_float_list("--tip", args.tip))
+    if goal.size != 3:
+        raise ValueError(f"--tip takes X,Y,Z [m], got {goal.size} numbers")
+    direction = None
+    if args.direction:
+        direction = np.asarray(_float_list("--direction", args.direction))
+        if direction.size != 3 or not np.linalg.norm(direction) > 0:
+            raise ValueError(f"--direction takes a nonzero X,Y,Z, got {args.direction!r}")
+    low, high = tentacle.ranges_rad.T
+    with jax.enable_x64(True):
+        result = jax.device_get(jax.jit(solve_ik)(goal, tentacle.lengths_m, tentacle.twists_rad, low, high,
+                                                  direction=direction))
+    active = ([{"segment": int(i), "limit": "low"} for i in np.flatnonzero(result.at_low)]
+              + [{"segment": int(i), "limit": "high"} for i in np.flatnonzero(result.at_high)])
+    payload = {"angles_deg": np.degrees(result.angles).tolist(), "residual_m": float(result.residual_m),
+               "reachable": bool(result.reachable), "active_limits": sorted(active, key=lambda a: a["segment"]),
+               "tip_m": goal.tolist(), "config": tentacle.source}
+    if direction is not None:
+        payload["direction_error"] = float(result.direction_error)
+    if args.json:
+        print(_dump(payload))
+        return 0
+    verdict = "reached" if payload["reachable"] else "UNREACHABLE: the closest pose is"
+    print(f"{tentacle.name}: tip goal ({', '.join(f'{v * 1e3:.1f}' for v in goal)}) mm {verdict} "
+          f"{payload['residual_m'] * 1e3:.2f} mm away")
+    print("angles [deg]: " + ", ".join(f"{a:.2f}" for a in payload["angles_deg"]))
+    for a in payload["active_limits"]:
+        print(f"  segment {a['segment']} is at its {a['limit']} limit")
+    return 0
+
+
 def _int_list(flag: str, text: str) -> tuple:
     """``"1,64,1024"`` -> ``(1, 64, 1024)``; a clear error naming ``flag`` otherwise."""
     from segment.internal import check_positive_int
@@ -414,9 +454,19 @@ def build_parser() -> argparse.ArgumentParser:
     kin = sub.add_parser("kin", help="forward kinematics (PCC) of a tentacle at given bending angles",
                          allow_abbrev=False)
     kin.add_argument("--config", metavar="TOML", help="tentacle description (default: the shipped tentacle8)")
-    kin.add_argument("--angles", required=True, metavar="DEG,DEG,...", help="one bending angle per segment [deg]")
+    kin.add_argument("--angles", required=True, metavar="DEG,DEG,...",
+                     help="one bending angle per segment [deg]; write --angles=-10,20,... when the first is negative")
     kin.add_argument("--json", action="store_true")
     kin.set_defaults(func=_cmd_kin)
+
+    ik = sub.add_parser("ik", help="inverse kinematics: bending angles that put the tip at a goal",
+                        allow_abbrev=False)
+    ik.add_argument("--config", metavar="TOML", help="tentacle description (default: the shipped tentacle8)")
+    ik.add_argument("--tip", required=True, metavar="X,Y,Z",
+                    help="tip goal [m], in the frame `tentacle kin` uses (--tip=-0.1,0,0.5 for a negative X)")
+    ik.add_argument("--direction", metavar="X,Y,Z", help="optional goal for the tip's tangent (any length)")
+    ik.add_argument("--json", action="store_true")
+    ik.set_defaults(func=_cmd_ik)
 
     bench = sub.add_parser("bench", help="benchmarks (JSON with --json)", allow_abbrev=False)
     which = bench.add_subparsers(dest="what", required=True)

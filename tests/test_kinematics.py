@@ -160,3 +160,64 @@ def test_kin_command_prints_points_and_the_tip_pose(cli):
                           (("kin", "--angles", "0", "--config", "/nope.toml"), "cannot read the tentacle description")):
         proc = cli(*args)
         assert proc.returncode == 2 and message in proc.stderr, proc.stderr
+
+
+def _tentacle_arrays():
+    t = read_tentacle()
+    return t, jnp.asarray(t.lengths_m), jnp.asarray(t.twists_rad), jnp.asarray(t.ranges_rad[:, 0]), \
+        jnp.asarray(t.ranges_rad[:, 1])
+
+
+def test_ik_round_trip_on_reachable_goals_within_a_millimetre():
+    from tentacle._ik import solve_ik
+
+    _, lengths, twists, low, high = _tentacle_arrays()
+    goals, _ = sample_workspace(jax.random.key(3), 24, lengths, twists, low, high)
+    solve = jax.jit(jax.vmap(solve_ik, in_axes=(0, None, None, None, None)))
+    result = solve(goals, lengths, twists, low, high)
+    assert bool(jnp.all(result.reachable)), np.asarray(result.residual_m)
+    tips = jax.vmap(tip_position, in_axes=(0, None, None))(result.angles, lengths, twists)
+    assert float(jnp.max(jnp.linalg.norm(tips - goals, axis=1))) < 1e-3  # checked by forward kinematics
+    assert bool(jnp.all((result.angles >= low - 1e-12) & (result.angles <= high + 1e-12)))
+    at_limit = (result.angles <= low + 1e-6) | (result.angles >= high - 1e-6)
+    assert bool(jnp.all(at_limit == (result.at_low | result.at_high)))
+
+
+def test_ik_flags_unreachable_goals():
+    from tentacle._ik import solve_ik
+
+    t, lengths, twists, low, high = _tentacle_arrays()
+    reach = float(t.lengths_m.sum())
+    for goal in ([0.0, 0.0, 2.0], [0.0, 0.0, -0.8], [0.6, 0.0, 0.6]):  # all beyond the 0.75 m of arc
+        result = solve_ik(jnp.asarray(goal), lengths, twists, low, high)
+        assert not bool(result.reachable) and float(result.residual_m) > 1e-3
+        tip = np.asarray(tip_position(result.angles, lengths, twists))
+        assert float(result.residual_m) == pytest.approx(np.linalg.norm(tip - goal), rel=1e-9)  # the real gap
+    beyond = solve_ik(jnp.asarray([0.0, 0.0, 2.0]), lengths, twists, low, high)
+    assert float(beyond.residual_m) == pytest.approx(2.0 - reach, abs=1e-6)  # straight, as close as it gets
+
+
+def test_ik_along_a_circle_is_warm_started_and_continuous():
+    from tentacle._ik import solve_ik_trajectory
+
+    _, lengths, twists, low, high = _tentacle_arrays()
+    phase = jnp.linspace(0.0, 2 * jnp.pi, 60)
+    goals = jnp.stack([0.15 * jnp.cos(phase), 0.15 * jnp.sin(phase), jnp.full_like(phase, 0.55)], axis=1)
+    result = jax.jit(solve_ik_trajectory)(goals, lengths, twists, low, high)
+    assert bool(jnp.all(result.reachable))
+    steps = np.abs(np.diff(np.degrees(np.asarray(result.angles)), axis=0))
+    assert steps[1:].max() < 15.0  # no jumps between branches from one goal to the next (6 deg of arc apart)
+
+
+def test_ik_command_reports_reachability(cli):
+    proc = cli("ik", "--tip", "0.2,0.1,0.5", "--json")
+    assert proc.returncode == 0, proc.stderr
+    payload = json.loads(proc.stdout)
+    assert payload["reachable"] and payload["residual_m"] < 1e-3 and len(payload["angles_deg"]) == 8
+    angles = ",".join(f"{a:.12g}" for a in payload["angles_deg"])
+    tip = json.loads(cli("kin", f"--angles={angles}", "--json").stdout)["tip_pose"]["position"]  # = : may start with -
+    np.testing.assert_allclose(tip, [0.2, 0.1, 0.5], atol=1e-3)  # the same frame as `tentacle kin`
+    far = json.loads(cli("ik", "--tip", "0,0,2", "--json").stdout)
+    assert far["reachable"] is False and far["residual_m"] > 1.0
+    bad = cli("ik", "--tip", "1,2")
+    assert bad.returncode == 2 and "--tip takes X,Y,Z" in bad.stderr
