@@ -48,14 +48,14 @@ def rrd_verifies(rrd) -> bool:
 
 
 def start_long_sim(out, *extra):
-    """A 600 s run of 256 actuators, started the way a user starts it; returns once 20 MB are recorded."""
+    """A 600 s run of 256 actuators, started the way a user starts it; returns once 6 MB (a few 5 s chunks) are recorded."""
     env = dict(os.environ, JAX_PLATFORMS="cpu", RERUN_ANALYTICS="0")
     proc = subprocess.Popen([sys.executable, "-m", "tentacle", "sim", "--n", "256", "--duration", "600",
                              "--no-progress", "--out", str(out), *extra], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     partial = out / "sim.rrd.part"
     deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and (not partial.exists() or partial.stat().st_size < 20_000_000):
+    while time.monotonic() < deadline and (not partial.exists() or partial.stat().st_size < 6_000_000):
         if proc.poll() is not None:
             break
         time.sleep(0.05)

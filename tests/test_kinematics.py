@@ -188,12 +188,13 @@ def test_ik_flags_unreachable_goals():
 
     t, lengths, twists, low, high = _tentacle_arrays()
     reach = float(t.lengths_m.sum())
+    solve = jax.jit(solve_ik)
     for goal in ([0.0, 0.0, 2.0], [0.0, 0.0, -0.8], [0.6, 0.0, 0.6]):  # all beyond the 0.75 m of arc
-        result = solve_ik(jnp.asarray(goal), lengths, twists, low, high)
+        result = solve(jnp.asarray(goal), lengths, twists, low, high)
         assert not bool(result.reachable) and float(result.residual_m) > 1e-3
         tip = np.asarray(tip_position(result.angles, lengths, twists))
         assert float(result.residual_m) == pytest.approx(np.linalg.norm(tip - goal), rel=1e-9)  # the real gap
-    beyond = solve_ik(jnp.asarray([0.0, 0.0, 2.0]), lengths, twists, low, high)
+    beyond = solve(jnp.asarray([0.0, 0.0, 2.0]), lengths, twists, low, high)
     assert float(beyond.residual_m) == pytest.approx(2.0 - reach, abs=1e-6)  # straight, as close as it gets
 
 

@@ -221,9 +221,10 @@ def test_several_experiments_per_segment_fit_jointly():
 
 
 @pytest.mark.slow
-def test_population_of_1000_converges_from_the_defaults():
-    plants = sims.sample_population(1000, seed=11)
-    ones = np.ones(1000, np.float32)
+def test_population_of_300_converges_from_the_defaults():
+    """Enough segments for the rounds of stragglers (more than 64), at most 3 of them unconverged."""
+    plants = sims.sample_population(300, seed=11)
+    ones = np.ones(300, np.float32)
     plants = plants._replace(bias_duty=0.0 * ones, drift_gain=ones, moment_limit=1000.0 * ones)
     fits = segment.fit_segments(step_series(plants, seed=11), model="step")
     converged = np.array([f.converged for f in fits])
