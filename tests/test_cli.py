@@ -177,3 +177,12 @@ def test_fit_refuses_the_same_file_twice_and_colliding_experiment_ids(cli, tmp_p
     assert proc.returncode == 2 and "the same file is given twice" in proc.stderr
     proc = cli("fit", str(csv))
     assert proc.returncode == 2 and "experiment ids must stay below 1000000" in proc.stderr
+
+
+def test_file_outputs_that_are_directories_are_refused_before_the_fit(cli, tmp_path):
+    lines = ["t,u,x,segment"] + [f"{k * 1e-3},{30.0 if k > 10 else 0.0},{0.01 * (k > 20)},3" for k in range(40)]
+    (tmp_path / "a.csv").write_text("\n".join(lines))
+    for flag in ("--plot", "--write-config"):
+        proc = cli("fit", str(tmp_path / "a.csv"), flag, str(tmp_path))
+        assert proc.returncode == 2 and "the output is an existing directory" in proc.stderr, proc.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.csv"]
