@@ -29,8 +29,10 @@ from ._lm import linearize_residual
 
 #: Lags the Ljung-Box statistic sums over.
 LJUNG_BOX_LAGS = 20
-#: Residuals whose Ljung-Box p-value falls below this are "correlated" (one false alarm per 1000 white fits).
-LJUNG_BOX_ALPHA = 1e-3
+#: Residuals whose Ljung-Box p-value falls below this are "correlated": one false alarm per 100
+#: white fits, the price of catching the nonlinear plants whose bias shows only weakly in the
+#: residuals (p ~ 0.005 for an actuator of `tentacle experiment ident --seed 1`).
+LJUNG_BOX_ALPHA = 0.01
 #: Residuals below this RMS [rad] are rounding, not tested for whiteness: a noise-free float32
 #: simulation leaves ~1.3e-6 rad, while a 16-bit encoder over a full turn resolves 1e-4 rad.
 ROUNDING_RMS_RAD = 1e-5
