@@ -189,14 +189,17 @@ def test_file_outputs_that_are_directories_are_refused_before_the_fit(cli, tmp_p
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("seed", ["0", "1"])
-def test_ident_never_misses_by_many_standard_errors_without_saying_so(cli, tmp_path, seed):
-    """`experiment ident` fits a linear model to a nonlinear plant: wherever a1 lands more than
-    3 standard errors from the truth, the fit says its estimates may be biased beyond them."""
-    proc = cli("experiment", "ident", "--json", "--seed", seed, "--out", str(tmp_path))
+def test_ident_never_misses_by_many_standard_errors_without_saying_so(cli, tmp_path):
+    """`experiment ident --seed 1` fits a linear model to a nonlinear plant: actuator 2's a1 lands
+    10.9 standard errors from the truth. Wherever a1 lands more than 3 standard errors off, the
+    fit must say its estimates may be biased beyond them."""
+    proc = cli("experiment", "ident", "--json", "--seed", "1", "--out", str(tmp_path))
     assert proc.returncode == 0, proc.stderr
     payload = json.loads(proc.stdout)
+    missed = 0
     for row, truth in zip(payload["segments"], payload["truth"], strict=True):
         if abs(row["a1"] - truth["a1"]) > 3.0 * row["a1_std"]:
+            missed += 1
             assert any("biased beyond their standard errors" in w for w in row["warnings"]), row
             assert row["std_kind"] == "newey-west"
+    assert missed >= 1  # the case the test is about is still in the data
