@@ -237,20 +237,24 @@ def _honest_std(z, data, model: FitModel, variant: Variant, std, jac_phys, p_whi
     """Standard errors ``(S, P_phys)`` and their kind per segment: Fisher's (or Huber's) where
     the residuals are white, else the larger of those and Newey-West's (least squares only:
     a robust fit keeps Huber's and warns)."""
-    kind = np.array(["huber" if loss == "huber" else "fisher"] * len(std), dtype=object)
+    kind = ["huber" if loss == "huber" else "fisher"] * len(std)
     correlated = np.flatnonzero(p_white < LJUNG_BOX_ALPHA)
     if loss == "huber" or correlated.size == 0:
-        return std, list(kind)
+        return std, kind
     std = np.array(std, copy=True)
-    sub = jax.tree.map(lambda a: jnp.asarray(a[correlated]), data)
-    r, jac = jax.device_get(scores(jnp.asarray(z[correlated], jnp.float64), sub, model, variant))
+    # Padded to a power of two (repeating the first), as the solver's rounds are: few
+    # distinct batch shapes, so few compilations of the scores, however many are flagged.
+    size = min(1 << int(np.ceil(np.log2(correlated.size))), len(std))
+    rows = np.concatenate([correlated, np.repeat(correlated[:1], max(size - correlated.size, 0))])
+    sub = jax.tree.map(lambda a: jnp.asarray(a[rows]), data)
+    r, jac = jax.device_get(scores(jnp.asarray(z[rows], jnp.float64), sub, model, variant))
     for k, i in enumerate(correlated):
         cov = newey_west_covariance(np.asarray(jac[k]), np.asarray(r[k]), int(padded.mask[i].sum()))
         with np.errstate(invalid="ignore", over="ignore"):  # an unidentified direction: inf, kept by fmax
             hac = np.sqrt(np.maximum(np.diag(jac_phys[i] @ cov @ jac_phys[i].T), 0.0))
         std[i] = np.fmax(std[i], hac)
         kind[i] = "newey-west"
-    return std, list(kind)
+    return std, kind
 
 
 def residual_warnings(fit: SegmentFit) -> tuple:
