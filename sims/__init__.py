@@ -28,6 +28,8 @@ from ._plant import (
     soft_limit,
     valve_input,
 )
+from ._plant import actuate as plant_actuate
+from ._plant import core_step as plant_core_step
 from ._plant import init as plant_init
 from ._plant import step as plant_step
 from ._population import (
@@ -76,6 +78,8 @@ __all__ = [
     "knob",
     "measure",
     "named_actuators",
+    "plant_actuate",
+    "plant_core_step",
     "plant_init",
     "plant_params",
     "plant_step",

@@ -224,8 +224,14 @@ def delay(line, signal, delay_ticks, tick):
     return delayed, line
 
 
-def step(model: PlantModel, state: PlantState, duty, tick, switched: bool = False) -> PlantState:
-    """Advance one tick under the duty command ``duty`` [%] issued at tick ``tick``."""
+def actuate(model: PlantModel, state: PlantState, duty, tick, switched: bool = False):
+    """The plant chain up to the core for the duty ``duty`` [%] issued at tick ``tick``:
+    clamp, dead time, valves, chamber asymmetry and bias, moment limit, drift.
+
+    Returns:
+        ``(moment, delay_line, drift)``: the core's effective input m [duty units] this
+        tick, and the updated dead-time line and drift gain.
+    """
     p = model.params
     duty = jnp.clip(duty, DUTY_MIN, DUTY_MAX)
     delayed, line = delay(state.delay_line, duty, model.delay_ticks, tick)
@@ -233,8 +239,18 @@ def step(model: PlantModel, state: PlantState, duty, tick, switched: bool = Fals
     u = valve_input(delayed, t, p.pwm_hz, model.dt_s, switched)
     u = jnp.where(u >= 0.0, p.gain_pos, p.gain_neg) * u + p.bias_duty
     drift = state.drift + (p.drift_gain - state.drift) * model.drift_alpha
-    moment = drift * soft_limit(u, p.moment_limit)
+    return drift * soft_limit(u, p.moment_limit), line, drift
+
+
+def core_step(model: PlantModel, x, v, moment):
+    """One exact zero-order-hold tick of ``x'' + a2 x' + a1 x = b m``: ``(x, v)`` next."""
     phi, gam = model.phi, model.gam
-    x = phi[0] * state.x + phi[1] * state.v + gam[0] * moment
-    v = phi[2] * state.x + phi[3] * state.v + gam[1] * moment
+    return (phi[0] * x + phi[1] * v + gam[0] * moment,
+            phi[2] * x + phi[3] * v + gam[1] * moment)
+
+
+def step(model: PlantModel, state: PlantState, duty, tick, switched: bool = False) -> PlantState:
+    """Advance one tick under the duty command ``duty`` [%] issued at tick ``tick``."""
+    moment, line, drift = actuate(model, state, duty, tick, switched)
+    x, v = core_step(model, state.x, state.v, moment)
     return PlantState(x, v, drift, line, state.noise_seed)

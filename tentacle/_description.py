@@ -7,7 +7,8 @@ the base frame, whose backbone starts along +z), ``tip_payload_kg``, and one
     [[segment]]
     length_m = 0.12          # arc length [m], > 0
     twist_deg = 90.0         # bending plane about the backbone, relative to the previous segment's
-    mass_kg = 0.035          # > 0
+    mass_kg = 0.035          # > 0; lumped at the previous segment's tip (its connector)
+    stiffness_nm_per_rad = 0.4   # optional, > 0: bending stiffness (default: tentacle._dynamics.default_stiffness)
     range_deg = [-90, 90]    # bending range (the sensor reads at most +/- 180 deg)
     plant = { population_seed = 3 }          # or explicit a1, a2, b, delay_s, ... (sims.PlantParams names),
                                              # or { fit_file = "segments.toml", fit_segment = 4 }
@@ -32,10 +33,12 @@ import numpy as np
 import segment
 import sims
 
+from ._dynamics import default_stiffness
+
 #: The description shipped with the package (8 heterogeneous segments).
 DEFAULT_DESCRIPTION = Path(__file__).parent / "data" / "tentacle8.toml"
 TOP_KEYS = {"name", "gravity_m_s2", "tip_payload_kg", "segment"}
-SEGMENT_KEYS = {"length_m", "twist_deg", "mass_kg", "range_deg", "plant", "controller"}
+SEGMENT_KEYS = {"length_m", "twist_deg", "mass_kg", "stiffness_nm_per_rad", "range_deg", "plant", "controller"}
 REQUIRED_SEGMENT_KEYS = ("length_m", "mass_kg", "range_deg")
 PLANT_KEYS = set(sims.PlantParams._fields)
 PLANT_SOURCE_KEYS = {"population_seed", "population_index", "fit_file", "fit_segment"}
@@ -55,6 +58,8 @@ class Tentacle(NamedTuple):
     Attributes:
         name: its name.
         lengths_m, twists_rad, masses_kg: geometry and mass per segment.
+        stiffness_nm_per_rad: bending stiffness per segment [N m/rad] (given, or
+            :func:`tentacle._dynamics.default_stiffness`).
         ranges_rad: bending range per segment, ``(S, 2)``.
         plants: :class:`sims.PlantParams` with leading axis ``(S,)``.
         controllers: :class:`segment.ControllerParams` with leading axis ``(S,)``.
@@ -66,6 +71,7 @@ class Tentacle(NamedTuple):
     lengths_m: np.ndarray
     twists_rad: np.ndarray
     masses_kg: np.ndarray
+    stiffness_nm_per_rad: np.ndarray
     ranges_rad: np.ndarray
     plants: sims.PlantParams
     controllers: segment.ControllerParams
@@ -155,6 +161,8 @@ def read_tentacle(path=None) -> Tentacle:
         length = r.number(seg, "length_m", where, i, positive=True)
         mass = r.number(seg, "mass_kg", where, i, positive=True)
         twist = r.number(seg, "twist_deg", where, i, default=0.0)
+        stiffness = (r.number(seg, "stiffness_nm_per_rad", where, i, positive=True)
+                     if "stiffness_nm_per_rad" in seg else math.nan)
         rng = seg["range_deg"]
         if not (isinstance(rng, list) and len(rng) == 2 and all(
                 isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in rng)):
@@ -162,18 +170,47 @@ def read_tentacle(path=None) -> Tentacle:
         if not -MAX_RANGE_DEG <= rng[0] < rng[1] <= MAX_RANGE_DEG:
             r.fail(where, i, "range_deg", f"must satisfy -{MAX_RANGE_DEG:g} <= low < high <= {MAX_RANGE_DEG:g} "
                                           f"(the sensor reads at most +/- 180 deg), got {rng!r}")
-        rows.append((length, math.radians(twist), mass, math.radians(rng[0]), math.radians(rng[1])))
+        rows.append((length, math.radians(twist), mass, stiffness, math.radians(rng[0]), math.radians(rng[1])))
         plants.append(_plant(r, seg.get("plant", {}), where, i))
         controls.append(_controller(r, seg.get("controller", {}), where, i))
-    lengths, twists, masses, low, high = (np.array(c) for c in zip(*rows))
+    lengths, twists, masses, stiffness, low, high = (np.array(c) for c in zip(*rows))
     plant_params = sims.plant_params(**{k: np.array([p[k] for p in plants]) for k in sims.PlantParams._fields})
+    for i, (plant, control) in enumerate(zip(plants, controls)):
+        reach = static_reach_rad(plant, control)
+        if rows[i][4] < -reach[0] - 1e-9 or rows[i][5] > reach[1] + 1e-9:
+            r.fail(f"segment {i}: ", i, "range_deg", f"[{math.degrees(rows[i][4]):g}, {math.degrees(rows[i][5]):g}] "
+                                                   f"deg goes beyond what the segment can hold: "
+                                                   f"[{-math.degrees(reach[0]):.1f}, {math.degrees(reach[1]):.1f}] deg "
+                                                   "(its plant at the duty clamp, and its reference model at the u_c "
+                                                   "limit, whichever is less)")
+    given = np.isfinite(stiffness)
+    stiffness = np.where(given, stiffness, default_stiffness(lengths, masses, payload, np.asarray(plant_params.a1),
+                                                             gravity))
     fields = {k: np.array([c[k] for c in controls]) for k in controls[0]}
     try:
         controllers = segment.controller_params(**fields)
     except ValueError as exc:
         raise DescriptionError(f"{path}: controller: {exc}") from None
-    return Tentacle(name, lengths, twists, masses, np.stack([low, high], 1), plant_params, controllers,
+    return Tentacle(name, lengths, twists, masses, stiffness, np.stack([low, high], 1), plant_params, controllers,
                     np.asarray(gravity, float), payload, str(path))
+
+
+def static_reach_rad(plant: dict, control: dict) -> tuple[float, float]:
+    """The largest steady bend [rad] a segment holds (negative side, positive side), unloaded:
+    its plant at the duty clamp (``b m / a1``, ``m`` through the chamber gains, bias and
+    moment limit), and its reference model at the u_c limit (``b_m u_c,max / a1m``),
+    whichever is less."""
+    import jax.numpy as jnp
+
+    span = segment.DUTY_MAX - segment.DUTY_CENTER
+    sides = []
+    for sign, gain, duty in ((-1.0, plant["gain_neg"], control["duty_min"]), (1.0, plant["gain_pos"],
+                                                                             control["duty_max"])):
+        u = gain * min(span, abs(duty - segment.DUTY_CENTER)) * sign + plant["bias_duty"]
+        moment = float(sims.soft_limit(jnp.float32(u), jnp.float32(plant["moment_limit"])))
+        model = control["bm"] * segment.UC_LIMIT / control["a1m"]
+        sides.append(min(max(sign * moment, 0.0) * plant["b"] / plant["a1"], model))
+    return sides[0], sides[1]
 
 
 def _plant(r: _Reader, table, where: str, i: int) -> dict:

@@ -131,3 +131,43 @@ def sim_figure(trace, path, max_lines: int = 8) -> Path:
 
 
 FIGURES = {"sine": sine_figures, "theta": theta_figures, "step": step_figures, "knob": knob_figures}
+
+
+def tentacle_figure(t, backbones, tips, goal, q, x_d, path, instants: int = 5) -> Path:
+    """The report figure of a tentacle run: its shape at a few instants (side and top views),
+    the tip path against the goal, and each segment's tracking error ``q - x_d`` [deg].
+
+    ``backbones`` ``(R, S, P, 3)``, ``tips`` and ``goal`` ``(R, 3)`` [m], ``q`` and ``x_d``
+    ``(R, S)`` [rad], at times ``t`` ``(R,)``.
+    """
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.6))
+    shape_ax, path_ax, err_ax = axes
+    n_seg = backbones.shape[1]
+    colors = plt.get_cmap("tab10")(np.arange(n_seg) % 10)
+    picks = np.linspace(0, len(t) - 1, instants).round().astype(int)
+    for k, r in enumerate(picks):
+        alpha = 0.35 + 0.65 * k / max(1, instants - 1)
+        for i in range(n_seg):
+            pts = backbones[r, i]
+            shape_ax.plot(pts[:, 0], -pts[:, 2], color=colors[i], alpha=alpha, lw=2)
+        shape_ax.annotate(f"{t[r]:.0f} s", (tips[r, 0], -tips[r, 2]), fontsize=7)
+    shape_ax.set_aspect("equal")
+    shape_ax.set_xlabel("x [m]")
+    shape_ax.set_ylabel("-z [m] (hanging down)")
+    shape_ax.set_title("shape at a few instants (side view)")
+    ok = np.all(np.isfinite(goal), axis=1)
+    path_ax.plot(goal[ok, 0] * 1e3, goal[ok, 1] * 1e3, color="0.5", lw=2, label="goal")
+    path_ax.plot(tips[:, 0] * 1e3, tips[:, 1] * 1e3, color="C1", lw=1, label="tip")
+    path_ax.set_aspect("equal")
+    path_ax.set_xlabel("x [mm]")
+    path_ax.set_ylabel("y [mm]")
+    path_ax.set_title("tip path against the goal (top view)")
+    path_ax.legend(fontsize=8)
+    for i in range(n_seg):
+        err_ax.plot(t, rad_to_deg(q[:, i] - x_d[:, i]), color=colors[i], lw=0.8, label=f"segment {i}")
+    err_ax.set_xlabel("t [s]")
+    err_ax.set_ylabel("q - x_d [deg]")
+    err_ax.set_title("tracking error per segment")
+    err_ax.legend(fontsize=6, ncol=2)
+    fig.tight_layout()
+    return _save(fig, path)

@@ -33,6 +33,10 @@ ITERATIONS = 120
 RANDOM_STARTS = 7
 #: Weight of a tip-direction error against a position error [m per unit of direction].
 DIRECTION_WEIGHT_M = 0.05
+#: A descent stops early once the tip error is below this [m].
+CONVERGED_M = 1e-6
+#: Along a trajectory, the warm start's steps before the random starts are tried.
+WARM_ITERATIONS = 30
 #: An angle within this of its bound [rad] counts as at the limit.
 AT_LIMIT_RAD = 1e-6
 
@@ -57,21 +61,28 @@ def _errors(q, goal, direction, use_direction, lengths, twists):
     return jnp.concatenate([position, DIRECTION_WEIGHT_M * heading])
 
 
-def _descend(q0, goal, direction, use_direction, lengths, twists, low, high):
+def _descend(q0, goal, direction, use_direction, lengths, twists, low, high, iterations=ITERATIONS):
+    """Projected damped least squares from ``q0``: at most ``iterations`` steps, stopping early
+    once the error is below :data:`CONVERGED_M` (float32 rounding of the tip)."""
     residual = lambda q: _errors(q, goal, direction, use_direction, lengths, twists)  # noqa: E731
 
-    def step(_, carry):
-        q, e, damping = carry
+    def step(carry):
+        q, e, damping, i = carry
         jac = -jax.jacfwd(residual)(q)  # d tip / d q (the residual is goal minus tip)
         lhs = jac @ jac.T + damping**2 * jnp.eye(jac.shape[0], dtype=q.dtype)
         q_new = jnp.clip(q + jac.T @ jnp.linalg.solve(lhs, e), low, high)
         e_new = residual(q_new)
         better = jnp.sum(e_new**2) < jnp.sum(e**2)
         return (jnp.where(better, q_new, q), jnp.where(better, e_new, e),
-                jnp.where(better, damping * 0.5, damping * 3.0))
+                jnp.where(better, damping * 0.5, damping * 3.0), i + 1)
 
-    start = (jnp.clip(q0, low, high), residual(jnp.clip(q0, low, high)), jnp.asarray(0.01, q0.dtype))
-    q, e, _ = jax.lax.fori_loop(0, ITERATIONS, step, start)
+    def going(carry):
+        _, e, damping, i = carry
+        return (i < iterations) & (jnp.sum(e**2) > CONVERGED_M**2) & (damping < 1e6)
+
+    q_start = jnp.clip(q0, low, high)
+    start = (q_start, residual(q_start), jnp.asarray(0.01, q0.dtype), jnp.int32(0))
+    q, e, _, _ = jax.lax.while_loop(going, step, start)
     return q, e
 
 
@@ -101,12 +112,26 @@ def solve_ik(goal, lengths, twists, low, high, q0=None, direction=None, *, key=N
 
 
 def solve_ik_trajectory(goals, lengths, twists, low, high, q0=None, *, key=None) -> IKResult:
-    """:func:`solve_ik` along ``goals`` (T, 3) [m], each warm-started from the previous solution."""
+    """:func:`solve_ik` along ``goals`` (T, 3) [m], each warm-started from the previous solution.
+
+    The warm start alone runs first (at most :data:`WARM_ITERATIONS` steps); the random
+    starts are tried only for a goal it does not reach, so a smooth path costs a few
+    steps per goal.
+    """
     key = jax.random.key(0) if key is None else key
+    direction = jnp.zeros(3, lengths.dtype)
 
     def step(q, inputs):
         goal, k = inputs
-        result = solve_ik(goal, lengths, twists, low, high, q, key=k)
+        q_warm, e_warm = _descend(q, goal, direction, False, lengths, twists, low, high, WARM_ITERATIONS)
+        residual = jnp.linalg.norm(e_warm[:3])
+
+        def warm(_):
+            return IKResult(q_warm, residual, jnp.zeros((), q.dtype), residual <= TOLERANCE_M,
+                            q_warm <= low + AT_LIMIT_RAD, q_warm >= high - AT_LIMIT_RAD)
+
+        result = jax.lax.cond(residual <= TOLERANCE_M, warm,
+                              lambda _: solve_ik(goal, lengths, twists, low, high, q, key=k), None)
         return result.angles, result
 
     q_start = jnp.zeros(lengths.shape[0], jnp.result_type(lengths, float)) if q0 is None else q0

@@ -78,3 +78,69 @@ def write_trace_rrd(trace, path, *, labels=None, reference_is_angle: bool = True
     with TraceRecorder(path, labels, reference_is_angle=reference_is_angle) as recorder:
         recorder.append(trace.t, {field: getattr(trace, field) for _, field, _ in _SIGNALS})
     return Path(path)
+
+
+#: Per-segment colors (RGB), cycled: the 3D view and the time series use the same one.
+SEGMENT_COLORS = ((31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
+                  (140, 86, 75), (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207))
+#: Signals written per segment of the tentacle view: (entity name, what it is).
+TENTACLE_SIGNALS = ("x_deg", "x_m_deg", "x_d_deg", "theta", "duty_pct")
+
+
+def write_tentacle_rrd(path, t, backbones, tips, goal, signals: dict, *, frame_every: int = 2,
+                       application_id: str = "tentacle") -> Path:
+    """A tentacle over time, headless, in ``path`` (written as ``<path>.part``, renamed at the end).
+
+    Args:
+        t: sample times [s] ``(R,)``.
+        backbones: points along each segment ``(R, S, P, 3)`` [m]: one line strip per
+            segment (``tentacle/segments/<i>``), drawn every ``frame_every``-th sample.
+        tips: the tip ``(R, 3)`` [m] (``tentacle/tip``, and its path so far as
+            ``tentacle/tip_path``); ``goal``: the goal ``(R, 3)`` (``tentacle/goal``, NaN where none).
+        signals: ``x``, ``x_m``, ``x_d`` [rad], ``theta`` [-], ``duty`` [%], each ``(R, S)``,
+            sent as ``segments/<i>/<signal>`` with one ``send_columns`` call per signal.
+    """
+    path = Path(path)
+    partial = path.with_name(path.name + ".part")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    rec = rr.RecordingStream(application_id)
+    rec.save(str(partial))
+    try:
+        n_seg = backbones.shape[1]
+        frames = np.arange(0, len(t), max(1, int(frame_every)))
+        frame_time = [rr.TimeColumn("sim_time", duration=np.asarray(t, np.float64)[frames])]
+        ones = [1] * len(frames)
+        for i in range(n_seg):
+            color = SEGMENT_COLORS[i % len(SEGMENT_COLORS)]
+            rec.log(f"tentacle/segments/{i}", rr.LineStrips3D.from_fields(colors=[color], radii=[0.004]),
+                    static=True)
+            strips = rr.LineStrips3D.columns(strips=list(np.asarray(backbones[frames, i], np.float32)))
+            rec.send_columns(f"tentacle/segments/{i}", indexes=frame_time, columns=strips.partition(ones))
+        rec.send_columns("tentacle/tip", indexes=frame_time,
+                         columns=rr.Points3D.columns(positions=np.asarray(tips[frames], np.float32)).partition(ones))
+        has_goal = np.all(np.isfinite(goal[frames]), axis=1)
+        if np.any(has_goal):
+            goal_time = [rr.TimeColumn("sim_time", duration=np.asarray(t, np.float64)[frames[has_goal]])]
+            rec.log("tentacle/goal", rr.Points3D.from_fields(colors=[(255, 255, 255)], radii=[0.008]), static=True)
+            rec.send_columns("tentacle/goal", indexes=goal_time, columns=rr.Points3D.columns(
+                positions=np.asarray(goal[frames[has_goal]], np.float32)).partition([1] * int(has_goal.sum())))
+            rec.log("tentacle/goal_path", rr.LineStrips3D([np.asarray(goal[np.all(np.isfinite(goal), axis=1)],
+                                                                     np.float32)], colors=[(200, 200, 200)]),
+                    static=True)
+        rec.log("tentacle/tip_path", rr.LineStrips3D([np.asarray(tips, np.float32)], colors=[(255, 215, 0)]),
+                static=True)
+        times = [rr.TimeColumn("sim_time", duration=np.asarray(t, np.float64))]
+        values = {"x_deg": rad_to_deg(signals["x"]), "x_m_deg": rad_to_deg(signals["x_m"]),
+                  "x_d_deg": rad_to_deg(signals["x_d"]), "theta": signals["theta"], "duty_pct": signals["duty"]}
+        for i in range(n_seg):
+            color = SEGMENT_COLORS[i % len(SEGMENT_COLORS)]
+            for name in TENTACLE_SIGNALS:
+                entity = f"segments/{i}/{name}"
+                rec.log(entity, rr.SeriesLines(names=name, colors=[color]), static=True)
+                rec.send_columns(entity, indexes=times,
+                                 columns=rr.Scalars.columns(scalars=np.asarray(values[name][:, i], np.float64)))
+        rec.flush()
+    finally:
+        rec.disconnect()
+    partial.replace(path)
+    return path

@@ -15,6 +15,7 @@ import segment
 import sims
 
 from ._cli_kinematics import add_kinematics_commands
+from ._cli_tentacle import add_bench_tentacle, add_tentacle_sim_args, add_view_command
 from ._output import dump as _dump
 
 DEFAULT_OUT = "tentacle-out"
@@ -198,10 +199,28 @@ def _cmd_experiment(args) -> int:
 
 
 def _cmd_sim(args) -> int:
+    if args.actuators is None:
+        from tentacle._cli_tentacle import run_tentacle_command
+
+        return run_tentacle_command(args, _output_dir, _output_file, _progress_bar, _INTERRUPT_NOTE)
+    return _cmd_sim_actuators(args)
+
+
+def _cmd_sim_actuators(args) -> int:
+    """``tentacle sim --actuators N``: N independent actuators, each on its own knob."""
     from tentacle._figures import sim_figure
     from tentacle._rerun import TraceRecorder
     from tentacle._sim import plan_sim, run_sim
 
+    for flag, value in (("--config", args.config), ("--segments", args.segments), ("--batch", args.batch),
+                        ("--coupling", args.coupling), ("--trajectory", args.trajectory),
+                        ("--angles-csv", args.angles_csv), ("--controller", args.controller),
+                        ("--rrd", args.rrd), ("--png", args.png)):
+        if value is not None:
+            raise ValueError(f"{flag} is for the tentacle; --actuators simulates independent actuators")
+    args.n = args.actuators
+    args.duration = 60.0 if args.duration is None else args.duration
+    args.gamma = 0.005 if args.gamma is None else args.gamma
     # Every argument is checked before an output is touched: a rejected run loses nothing.
     plan = plan_sim(n=args.n, duration_s=args.duration, gamma_paper=args.gamma, bm=args.bm, seed=args.seed,
                     pwm=args.pwm)
@@ -317,12 +336,17 @@ def build_parser() -> argparse.ArgumentParser:
     exp.add_argument("--pwm", choices=sims.PWM_MODES, default=sims.PWM_MODES[0])
     exp.set_defaults(func=_cmd_experiment)
 
-    sim = sub.add_parser("sim", help="simulate a heterogeneous population (the main job)", allow_abbrev=False)
-    sim.add_argument("--n", type=int, default=64, help="number of actuators (default 64)")
-    sim.add_argument("--duration", type=float, default=60.0, help="simulated seconds (default 60)")
-    sim.add_argument("--gamma", type=float, default=0.005, help="paper gamma, 1/(deg^2 s) (default 0.005)")
+    sim = sub.add_parser("sim", help="simulate the tentacle (the main job), or --actuators N independent ones",
+                         allow_abbrev=False)
+    add_tentacle_sim_args(sim)
+    sim.add_argument("--actuators", type=int, metavar="N",
+                     help="simulate N independent actuators on knob references instead (the population job)")
+    sim.add_argument("--duration", type=float, help="simulated seconds (default 20 for the tentacle, 60 with "
+                                                    "--actuators)")
+    sim.add_argument("--gamma", type=float, help="paper gamma, 1/(deg^2 s) (default: the description's; 0.005 "
+                                                 "with --actuators)")
     sim.add_argument("--bm", type=float, default=segment.BM_STEP_PAPER,
-                     help=f"reference-model gain b_m (default {segment.BM_STEP_PAPER:g})")
+                     help=f"--actuators: reference-model gain b_m (default {segment.BM_STEP_PAPER:g})")
     sim.add_argument("--seed", type=int, default=0)
     sim.add_argument("--pwm", choices=sims.PWM_MODES, default=sims.PWM_MODES[0])
     sim.add_argument("--out", default=DEFAULT_OUT, metavar="DIR", help=f"output directory (default {DEFAULT_OUT})")
@@ -346,6 +370,7 @@ def build_parser() -> argparse.ArgumentParser:
     fit.set_defaults(func=_cmd_fit)
 
     add_kinematics_commands(sub)
+    add_view_command(sub)
 
     bench = sub.add_parser("bench", help="benchmarks (JSON with --json)", allow_abbrev=False)
     which = bench.add_subparsers(dest="what", required=True)
@@ -353,6 +378,7 @@ def build_parser() -> argparse.ArgumentParser:
                                      allow_abbrev=False))
     _bench_fit_args(which.add_parser("fit", help="the batched step fit against SciPy's loop, side by side",
                                      allow_abbrev=False))
+    add_bench_tentacle(which)
     return parser
 
 

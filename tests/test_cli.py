@@ -51,7 +51,7 @@ def test_experiment_theta_and_knob(cli, name, tmp_path):
 
 
 def test_sim_json_summary(cli, tmp_path):
-    proc = cli("sim", "--n", "4", "--duration", "3", "--json", "--out", str(tmp_path))
+    proc = cli("sim", "--actuators", "4", "--duration", "3", "--json", "--out", str(tmp_path))
     assert proc.returncode == 0, proc.stderr
     payload = json.loads(proc.stdout)
     assert len(payload["actuators"]) == 4 and payload["parameters"]["controller"] == "inverse_dynamics_mrac"
@@ -76,25 +76,25 @@ def test_bench_sim_json_keys(cli):
     (("experiment", "sine", "--actuators", "1,4"), "unknown actuator '4'"),
     (("experiment", "theta", "--actuators", "1,2"), "takes one actuator"),
     (("experiment", "sine", "--duration", "-1"), "duration_s must be at least"),
-    (("sim", "--n", "0"), "population size must be a positive integer"),
-    (("sim", "--gamma", "-0.1"), "gamma_paper must be >= 0"),
-    (("sim", "--duration", "nan"), "must be finite"),
+    (("sim", "--actuators", "0"), "population size must be a positive integer"),
+    (("sim", "--actuators", "4", "--gamma", "-0.1"), "gamma_paper must be >= 0"),
+    (("sim", "--actuators", "4", "--duration", "nan"), "must be finite"),
     (("bench", "sim", "--sizes", "0"), "--sizes entries must be a positive integer"),
     (("bench", "sim", "--sizes", "abc"), "--sizes must be comma-separated positive integers"),
     (("bench", "fit", "--n", "0"), "n must be a positive integer"),
     (("bench", "sim", "--sizes", "1", "--repeats", "0"), "repeats must be a positive integer"),
     (("bench", "sim", "--sizes", "1", "--numpy-duration", "0"), "numpy_duration_s must be at least"),
-    (("sim", "--duration", "0.0004"), "shorter than one tick"),
+    (("sim", "--actuators", "4", "--duration", "0.0004"), "shorter than one tick"),
     (("experiment", "theta", "--duration", "0.001"), "duration_s must be at least"),
     (("experiment", "sine", "--actuators", ","), "no actuators given"),
-    (("sim", "--seed", "-1"), "seed must be an integer in 0..4294967295 (32 bits), got -1"),
-    (("sim", "--seed", "4294967296"), "seed must be an integer in 0..4294967295"),
+    (("sim", "--actuators", "4", "--seed", "-1"), "seed must be an integer in 0..4294967295 (32 bits), got -1"),
+    (("sim", "--actuators", "4", "--seed", "4294967296"), "seed must be an integer in 0..4294967295"),
     (("experiment", "knob", "--seed", "-5"), "seed must be an integer in 0..4294967295"),
-    (("sim", "--gamma", "1e39"), "gamma = 3.28e+42 (from gamma_paper = 1e+39) is too large"),
-    (("sim", "--bm", "1e39"), "bm = 1e+39 is too large"),
-    (("sim", "--duration", "inf"), "duration_s must be finite"),
-    (("sim", "--duration", "1e12"), "the tick counter holds at most 2147483647"),
-    (("sim", "--n", "100000000"), "GiB, and this machine has"),
+    (("sim", "--actuators", "4", "--gamma", "1e39"), "gamma = 3.28e+42 (from gamma_paper = 1e+39) is too large"),
+    (("sim", "--actuators", "4", "--bm", "1e39"), "bm = 1e+39 is too large"),
+    (("sim", "--actuators", "4", "--duration", "inf"), "duration_s must be finite"),
+    (("sim", "--actuators", "4", "--duration", "1e12"), "the tick counter holds at most 2147483647"),
+    (("sim", "--actuators", "100000000"), "GiB, and this machine has"),
 ])
 def test_cli_rejects_bad_input_with_a_clear_error(cli, args, message):
     proc = cli(*args)
@@ -104,14 +104,18 @@ def test_cli_rejects_bad_input_with_a_clear_error(cli, args, message):
 
 
 def test_a_rejected_run_leaves_the_previous_outputs_alone(cli, tmp_path):
-    (tmp_path / "sim.rrd").write_bytes(b"the previous run")
-    (tmp_path / "sim.png").write_bytes(b"its figure")
-    for args in (("--duration", "0"), ("--n", "0"), ("--gamma", "nan"), ("--seed", "-1"), ("--duration", "inf")):
+    names = ("sim.png", "sim.rrd", "tentacle.png", "tentacle.rrd")
+    for name in names:
+        (tmp_path / name).write_bytes(b"the previous run")
+    for args in (("--actuators", "4", "--duration", "0"), ("--actuators", "0"), ("--actuators", "4", "--gamma", "nan"),
+                 ("--actuators", "4", "--seed", "-1"), ("--duration", "inf"), ("--duration", "1.5"),
+                 ("--batch", "0"), ("--segments", "0"), ("--gamma", "-1"), ("--config", str(tmp_path / "none.toml")),
+                 ("--angles-csv", str(tmp_path / "sim.png")), ("--actuators", "4", "--coupling", "full")):
         proc = cli("sim", *args, "--out", str(tmp_path))
         assert proc.returncode == 2 and proc.stderr.startswith("tentacle: error: "), (args, proc.stderr)
-    assert (tmp_path / "sim.rrd").read_bytes() == b"the previous run"
-    assert (tmp_path / "sim.png").read_bytes() == b"its figure"
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["sim.png", "sim.rrd"]
+    for name in names:
+        assert (tmp_path / name).read_bytes() == b"the previous run"
+    assert sorted(p.name for p in tmp_path.iterdir()) == list(names)
 
 
 def test_fit_bad_files_exit_2_with_a_message(cli, tmp_path):

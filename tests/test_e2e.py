@@ -16,7 +16,7 @@ from tests.helpers import run
 
 @pytest.mark.slow
 def test_sim_main_job_writes_rrd_and_png(tmp_path):
-    proc = run("sim", "--n", "8", "--duration", "6", "--out", str(tmp_path))
+    proc = run("sim", "--actuators", "8", "--duration", "6", "--out", str(tmp_path))
     assert proc.returncode == 0, proc.stderr
     assert "RMS x-x_m [deg]" in proc.stdout and "theta min" in proc.stdout
     assert "s simulated" in proc.stderr  # the progress bar
@@ -50,7 +50,7 @@ def rrd_verifies(rrd) -> bool:
 def start_long_sim(out, *extra):
     """A 600 s run of 256 actuators, started the way a user starts it; returns once 6 MB (a few 5 s chunks) are recorded."""
     env = dict(os.environ, JAX_PLATFORMS="cpu", RERUN_ANALYTICS="0")
-    proc = subprocess.Popen([sys.executable, "-m", "tentacle", "sim", "--n", "256", "--duration", "600",
+    proc = subprocess.Popen([sys.executable, "-m", "tentacle", "sim", "--actuators", "256", "--duration", "600",
                              "--no-progress", "--out", str(out), *extra], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     partial = out / "sim.rrd.part"
@@ -172,6 +172,6 @@ def test_fit_keeps_compiled_programs_between_runs_and_off_disables_it(cli, tmp_p
 
 def test_bad_input_from_a_real_process_is_one_line_and_status_2():
     """The user's real path for errors: a fresh process prints one line, no traceback."""
-    proc = run("sim", "--n", "0")
+    proc = run("sim", "--actuators", "0")
     assert proc.returncode == 2
     assert proc.stderr == "tentacle: error: population size must be a positive integer, got 0\n"

@@ -203,7 +203,7 @@ def test_ik_along_a_circle_is_warm_started_and_continuous():
 
     _, lengths, twists, low, high = _tentacle_arrays()
     phase = jnp.linspace(0.0, 2 * jnp.pi, 60)
-    goals = jnp.stack([0.15 * jnp.cos(phase), 0.15 * jnp.sin(phase), jnp.full_like(phase, 0.55)], axis=1)
+    goals = jnp.stack([0.15 * jnp.cos(phase), 0.15 * jnp.sin(phase), jnp.full_like(phase, 0.64)], axis=1)
     result = jax.jit(solve_ik_trajectory)(goals, lengths, twists, low, high)
     assert bool(jnp.all(result.reachable))
     steps = np.abs(np.diff(np.degrees(np.asarray(result.angles)), axis=0))
@@ -211,13 +211,13 @@ def test_ik_along_a_circle_is_warm_started_and_continuous():
 
 
 def test_ik_command_reports_reachability(cli):
-    proc = cli("ik", "--tip", "0.2,0.1,0.5", "--json")
+    proc = cli("ik", "--tip", "0.1,0.05,0.65", "--json")
     assert proc.returncode == 0, proc.stderr
     payload = json.loads(proc.stdout)
     assert payload["reachable"] and payload["residual_m"] < 1e-3 and len(payload["angles_deg"]) == 8
     angles = ",".join(f"{a:.12g}" for a in payload["angles_deg"])
     tip = json.loads(cli("kin", f"--angles={angles}", "--json").stdout)["tip_pose"]["position"]  # = : may start with -
-    np.testing.assert_allclose(tip, [0.2, 0.1, 0.5], atol=1e-3)  # the same frame as `tentacle kin`
+    np.testing.assert_allclose(tip, [0.1, 0.05, 0.65], atol=1e-3)  # the same frame as `tentacle kin`
     far = json.loads(cli("ik", "--tip", "0,0,2", "--json").stdout)
     assert far["reachable"] is False and far["residual_m"] > 1.0
     bad = cli("ik", "--tip", "1,2")

@@ -1,0 +1,237 @@
+"""Setpoint planning, the coordinator's core without transport: trajectories -> x_d -> u_c.
+
+1. A source gives what the tentacle should do over time, sampled at the coordinator's rate
+   (100 Hz by default): a tip path (:func:`figure_eight`, :func:`circle`, :func:`waypoints`)
+   or per-segment angles (:func:`knob_angles`, :func:`read_angles_csv`).
+2. A tip path goes through inverse kinematics (:func:`tentacle._ik.solve_ik_trajectory`,
+   warm-started along the path) to per-segment desired angles ``x_d`` ``(T_c, S)``. The
+   first :data:`RAMP_S` seconds blend from rest into the path, in angle space.
+3. :func:`plan_setpoints`: per segment, the inverse-dynamic law (eq. 9-10, horizon = one
+   coordinator period, 10 ms at 100 Hz as in the paper) on a mirror of the segment's
+   reference model (eq. 6-8, the same :func:`segment.reference_model_step` the segment
+   runs), giving the u_c that the segment's MRAC loop follows until the next update.
+
+The same :func:`plan_setpoints` serves simulation (:mod:`tentacle._rollout`) and
+deployment (the coordinator, which re-syncs its mirror from telemetry).
+"""
+
+from __future__ import annotations
+
+import csv
+import functools
+import math
+from pathlib import Path
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import segment
+import sims
+
+from ._ik import solve_ik_trajectory
+from ._kinematics import segment_frames
+
+#: The coordinator's setpoint rate [Hz] (eq. 9's 10 ms horizon is one period).
+COORDINATOR_HZ = 100.0
+#: Seconds over which a plan blends from rest (straight) into its first pose.
+RAMP_S = 2.0
+TRAJECTORIES = ("figure-eight", "circle", "knob")
+
+
+class Plan(NamedTuple):
+    """A plan at the coordinator's rate.
+
+    Attributes:
+        t: times [s], ``(T_c,)``; ``dt_s``: their spacing.
+        x_d: desired angles [rad], ``(T_c, S)``.
+        tip_goal: the tip path [m], ``(T_c, 3)`` (NaN for angle plans).
+        ik_residual_m: IK's tip error per sample [m] (0 for angle plans), ``(T_c,)``.
+        unreachable: samples whose goal IK could not reach.
+    """
+
+    t: np.ndarray
+    dt_s: float
+    x_d: np.ndarray
+    tip_goal: np.ndarray
+    ik_residual_m: np.ndarray
+    unreachable: int
+
+
+def _times(duration_s: float, rate_hz: float) -> np.ndarray:
+    n = int(round(float(duration_s) * float(rate_hz)))
+    if n < 2:
+        raise ValueError(f"a plan of {duration_s:g} s at {rate_hz:g} Hz has fewer than two samples")
+    return np.arange(n) / float(rate_hz)
+
+
+def figure_eight(t, center, width_m: float, height_m: float, period_s: float) -> np.ndarray:
+    """A lemniscate of Gerono about ``center`` (3,) in the base frame's x-y plane [m], ``(T, 3)``:
+    ``x = w/2 sin(w t)``, ``y = h/2 sin(2 w t) / 2``... one figure-eight per ``period_s``."""
+    phase = 2.0 * np.pi * np.asarray(t) / period_s
+    out = np.tile(np.asarray(center, float), (len(phase), 1))
+    out[:, 0] += 0.5 * width_m * np.sin(phase)
+    out[:, 1] += 0.5 * height_m * np.sin(2.0 * phase)
+    return out
+
+
+def circle(t, center, radius_m: float, period_s: float) -> np.ndarray:
+    """A circle of ``radius_m`` about ``center`` in the x-y plane, one turn per ``period_s``."""
+    phase = 2.0 * np.pi * np.asarray(t) / period_s
+    out = np.tile(np.asarray(center, float), (len(phase), 1))
+    out[:, 0] += radius_m * np.cos(phase)
+    out[:, 1] += radius_m * np.sin(phase)
+    return out
+
+
+def waypoints(t, times_s, points) -> np.ndarray:
+    """Timed tip waypoints ``points`` (K, 3) at ``times_s`` (K,), joined by smoothstep blends
+    (zero velocity at each waypoint), held after the last; ``(T, 3)``."""
+    times_s, points = np.asarray(times_s, float), np.asarray(points, float)
+    if points.ndim != 2 or points.shape[1] != 3 or times_s.shape != (points.shape[0],):
+        raise ValueError(f"waypoints need K times and K x 3 points, got {times_s.shape} and {points.shape}")
+    if np.any(np.diff(times_s) <= 0):
+        raise ValueError("waypoint times must increase")
+    t = np.clip(np.asarray(t, float), times_s[0], times_s[-1])
+    k = np.clip(np.searchsorted(times_s, t, side="right") - 1, 0, len(times_s) - 2)
+    f = (t - times_s[k]) / (times_s[k + 1] - times_s[k])
+    f = f * f * (3.0 - 2.0 * f)
+    return points[k] + f[:, None] * (points[k + 1] - points[k])
+
+
+def knob_angles(seed: int, t, ranges_rad) -> np.ndarray:
+    """Smooth random angles within 80 % of each segment's range (``sims.knob``), ``(T, S)``."""
+    ranges_rad = np.asarray(ranges_rad, float)
+    center = ranges_rad.mean(axis=1)
+    half = 0.8 * 0.5 * (ranges_rad[:, 1] - ranges_rad[:, 0])
+    ref = sims.knob(seed, float(t[-1]) + 1e-3, half, n=ranges_rad.shape[0])
+    return center + np.asarray(jax.vmap(ref.value)(jnp.asarray(t, jnp.float32)), float)
+
+
+def read_angles_csv(path) -> tuple[np.ndarray, np.ndarray]:
+    """A CSV of ``t`` [s] and one column per segment in degrees -> ``(t, angles_rad (T, S))``.
+
+    The header is ``t,<any names>``; rows must have increasing times and finite numbers.
+    """
+    path = Path(path)
+    try:
+        with path.open(newline="", encoding="utf-8") as f:
+            rows = list(csv.reader(f))
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{path}: cannot read the angle trajectory ({exc})") from None
+    if len(rows) < 3 or not rows[0] or rows[0][0].strip() != "t":
+        raise ValueError(f"{path}: expected a header 't,<segment columns in degrees>' and at least two rows")
+    width = len(rows[0])
+    values = []
+    for line, row in enumerate(rows[1:], start=2):
+        if len(row) != width:
+            raise ValueError(f"{path}, line {line}: {len(row)} fields, the header has {width}")
+        try:
+            numbers = [float(v) for v in row]
+        except ValueError:
+            raise ValueError(f"{path}, line {line}: not a number in {row!r}") from None
+        if not all(math.isfinite(v) for v in numbers):
+            raise ValueError(f"{path}, line {line}: NaN or inf in {row!r}")
+        values.append(numbers)
+    table = np.asarray(values)
+    if np.any(np.diff(table[:, 0]) <= 0):
+        raise ValueError(f"{path}: the t column must increase")
+    return table[:, 0], np.radians(table[:, 1:])
+
+
+def resample(t_src, values, t) -> np.ndarray:
+    """``values`` (T_src, S) sampled at ``t_src``, linearly interpolated at ``t`` (held at the ends)."""
+    values = np.asarray(values, float)
+    return np.stack([np.interp(t, t_src, values[:, i]) for i in range(values.shape[1])], axis=1)
+
+
+def _ramp_in(t, x_d):
+    """Blend from rest (0) into ``x_d`` over :data:`RAMP_S` (smoothstep in time)."""
+    f = np.clip(np.asarray(t) / RAMP_S, 0.0, 1.0)
+    return (f * f * (3.0 - 2.0 * f))[:, None] * x_d
+
+
+@jax.jit
+def _ik_path(goals, lengths, twists, low, high):
+    return solve_ik_trajectory(goals, lengths, twists, low, high)
+
+
+def plan_tip_path(t, goals, lengths, twists, ranges_rad) -> Plan:
+    """IK along a tip path ``goals`` (T, 3) [m] at times ``t``, then the blend from rest."""
+    ranges_rad = np.asarray(ranges_rad, float)
+    result = _ik_path(jnp.asarray(goals, jnp.float32), jnp.asarray(lengths, jnp.float32),
+                      jnp.asarray(twists, jnp.float32), jnp.asarray(ranges_rad[:, 0], jnp.float32),
+                      jnp.asarray(ranges_rad[:, 1], jnp.float32))
+    angles = np.asarray(result.angles, float)
+    residual = np.asarray(result.residual_m, float)
+    return Plan(np.asarray(t), float(t[1] - t[0]), _ramp_in(t, angles), np.asarray(goals, float), residual,
+                int(np.sum(~np.asarray(result.reachable))))
+
+
+def plan_angles(t, angles) -> Plan:
+    """A plan straight from per-segment angles (T, S) [rad], blended in from rest."""
+    angles = np.asarray(angles, float)
+    nan = np.full((len(t), 3), np.nan)
+    return Plan(np.asarray(t), float(t[1] - t[0]), _ramp_in(t, angles), nan, np.zeros(len(t)), 0)
+
+
+def default_path(kind: str, t, lengths, duration_s: float) -> np.ndarray:
+    """The built-in tip paths for a tentacle hanging along +z: a figure-eight or a circle
+    below the base, sized to its length, two loops over the run (at least 5 s per loop)."""
+    total = float(np.sum(lengths))
+    center = (0.0, 0.0, 0.85 * total)
+    period = max(5.0, (float(duration_s) - RAMP_S) / 2.0)
+    if kind == "figure-eight":
+        return figure_eight(t, center, 0.5 * total, 0.3 * total, period)
+    if kind == "circle":
+        return circle(t, center, 0.2 * total, period)
+    raise ValueError(f"unknown trajectory {kind!r}; choose one of {', '.join(TRAJECTORIES)}")
+
+
+@functools.partial(jax.jit, static_argnames=("every",))
+def _mirror(model: segment.ReferenceModelParams, targets, every: int, dt):
+    def coordinator_tick(carry, target):
+        state, x_m_past, tick = carry
+        u_c = segment.inverse_dynamics_uc(model, target, state.x_m, state.v_m, x_m_past, every * dt)
+
+        def one(i, st):
+            return segment.reference_model_step(model, st, u_c, (tick + i).astype(jnp.float32) * dt, dt)
+
+        nxt = jax.lax.fori_loop(0, every, one, state)
+        return (nxt, state.x_m, tick + every), (u_c, state.x_m)
+
+    zero = jnp.zeros_like(targets[0])
+    start = (segment.ReferenceModelState(zero, zero), zero, jnp.int32(0))
+    _, (u_c, x_m) = jax.lax.scan(coordinator_tick, start, targets)
+    return u_c, x_m
+
+
+def plan_setpoints(model: segment.ReferenceModelParams, x_d, every: int, dt: float):
+    """The coordinator's u_c per update from desired angles, eq. (9)-(10) on a mirrored
+    reference model.
+
+    Row ``c`` of ``x_d`` (``(T_c, S)`` [rad], or any batch after the time axis) is the
+    desired angle at update ``c`` (tick ``c * every``). The setpoint sent at update ``c``
+    aims the reference model at ``x_d[c + 1]`` one horizon (``every`` ticks) ahead:
+    ``a_R = (x_d[c+1] - 2 x_m(n) + x_m(n - k)) / (k dt)^2``, ``u_c = (a_R + a1m x_m + a2m
+    v_m) / b_m`` (saturated), and the mirror then runs the segment's own reference model
+    for ``k`` ticks on that u_c, as the segment will.
+
+    Returns:
+        ``(u_c, x_m)``: the setpoints [duty units] and the mirrored x_m at each update
+        [rad], both shaped like ``x_d``.
+    """
+    x_d = jnp.asarray(x_d, jnp.float32)
+    targets = jnp.concatenate([x_d[1:], x_d[-1:]], axis=0)
+    model = jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), model)
+    u_c, x_m = _mirror(model, targets, int(every), jnp.float32(dt))
+    return np.asarray(u_c), np.asarray(x_m)
+
+
+def tip_path(lengths, twists, q):
+    """The tip [m] of configurations ``q`` (T, S) [rad], ``(T, 3)``."""
+    frames = jax.vmap(segment_frames, in_axes=(0, None, None))(jnp.asarray(q, jnp.float32),
+                                                               jnp.asarray(lengths, jnp.float32),
+                                                               jnp.asarray(twists, jnp.float32))
+    return np.asarray(frames[:, -1, :3, 3], float)

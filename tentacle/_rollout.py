@@ -1,0 +1,242 @@
+"""Closed-loop rollouts of B tentacles x S segments on the coupled plant: one ``lax.scan``.
+
+Per 1 kHz tick n, for every segment of every tentacle at once (arrays ``(S, B)``)::
+
+    u_c(n) = setpoints[n // every]                 (the coordinator's, held between updates)
+    y(n) = q(n) + noise;  output, ctrl = controller.step(ctrl_params, ctrl, SegmentObs(u_c, y))
+    m = sims.plant_actuate(...)                     (valves, PWM, dead time, ... per segment)
+    m += tick_coupling(geometry, q, q', ...)            (the coupling as an input correction)
+    (q, q') = sims.plant_core_step(model, q, q', m)    (exact ZOH core)
+
+The controllers are :mod:`segment`'s (MRAC on the coordinator's u_c, as a deployed
+segment runs), the plant chain is :mod:`sims`' unchanged, and the coupling is
+:mod:`tentacle._dynamics`. Recording is decimated (40 Hz by default, as the paper logged);
+long runs are cut into equal chunks that reuse one compiled program (a progress bar).
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh
+from jax.sharding import PartitionSpec as P
+
+import segment
+import sims
+import sims.internal
+from segment.internal import check_positive, check_seed
+
+from ._dynamics import COUPLINGS, Geometry, tick_coupling
+
+#: Signals recorded per segment, each ``(R, S, B)``: measured angle, true angle, model
+#: angle, u_c, duty, theta.
+RECORDED = ("x", "q", "x_m", "u_c", "duty", "theta")
+#: Below this many tentacles per CPU device the batch is not split over devices.
+MIN_TENTACLES_PER_SHARD = 64
+
+
+class TentacleTrace(NamedTuple):
+    """What :func:`tentacle_rollout` returns (NumPy arrays).
+
+    Attributes:
+        t: sample times [s], ``(R,)``.
+        x, q, x_m, u_c, duty, theta: ``(R, S, B)``: measured angle [rad], true angle [rad],
+            reference-model angle [rad], nominal input [duty units], duty [%], theta [-].
+        n_ticks, dt, record_every: ticks simulated, tick [s], decimation.
+    """
+
+    t: np.ndarray
+    x: np.ndarray
+    q: np.ndarray
+    x_m: np.ndarray
+    u_c: np.ndarray
+    duty: np.ndarray
+    theta: np.ndarray
+    n_ticks: int
+    dt: float
+    record_every: int
+
+
+class _Fixed(NamedTuple):
+    """Loop invariants; per-segment pytrees are tuples of S (one per segment, leaves ``(B,)``)."""
+
+    ctrl_params: tuple
+    models: tuple
+    geometry: Geometry
+    setpoints: jnp.ndarray  # (T_c, S, B)
+
+
+def _tick(controller, coupling: str, switched: bool, every: int, fixed: _Fixed, carry, noise):
+    """One tick of every segment of every tentacle. ``carry`` is a tuple of S
+    ``(ControllerState, PlantState)`` pairs: per-segment arrays, never stacked inside the
+    loop (see :func:`tentacle._dynamics.coupling_terms`)."""
+    n_seg = len(carry)
+    tick = carry[0][0].tick
+    row = jnp.minimum(tick // every, fixed.setpoints.shape[0] - 1)
+    u_rows = jax.lax.dynamic_index_in_dim(fixed.setpoints, row, 0, keepdims=False)
+    outs, ctrls, moments, lines, drifts = [], [], [], [], []
+    for i in range(n_seg):
+        ctrl_state, plant_state = carry[i]
+        model = fixed.models[i]
+        y = plant_state.x + model.params.noise_std_rad * noise[i]
+        out, ctrl = controller.step(fixed.ctrl_params[i], ctrl_state, segment.SegmentObs(u_rows[i], y))
+        moment, line, drift = sims.plant_actuate(model, plant_state, out.duty, tick, switched)
+        outs.append((y, plant_state.x, out.x_m, out.u_c, out.duty, out.theta))
+        ctrls.append(ctrl)
+        moments.append(moment)
+        lines.append(line)
+        drifts.append(drift)
+    q = [c[1].x for c in carry]
+    v = [c[1].v for c in carry]
+    if coupling != "none":
+        free = [sims.plant_core_step(fixed.models[i], q[i], v[i], moments[i])[1] for i in range(n_seg)]
+        gain_v = [fixed.models[i].gam[1] for i in range(n_seg)]
+        b = [fixed.models[i].params.b for i in range(n_seg)]
+        dt = fixed.models[0].dt_s
+        correction = tick_coupling(fixed.geometry, q, v, free, gain_v, b, dt, coupling)
+        moments = [moments[i] + correction[i] for i in range(n_seg)]
+    new = []
+    for i in range(n_seg):
+        model = fixed.models[i]
+        x_next, v_next = sims.plant_core_step(model, q[i], v[i], moments[i])
+        new.append((ctrls[i], sims.PlantState(x_next, v_next, drifts[i], lines[i], carry[i][1].noise_seed)))
+    signals = tuple(jnp.stack([o[k] for o in outs]) for k in range(len(RECORDED)))
+    return tuple(new), signals
+
+
+def _chunk(controller, coupling, switched, setpoint_every, every, blocks, fixed, carry):
+    """``blocks`` blocks of ``every`` ticks, the first tick of each recorded; the sensor noise
+    of a block is drawn in one vectorized pass (see :mod:`sims._rollout`)."""
+    tick_fn = functools.partial(_tick, controller, coupling, switched, setpoint_every, fixed)
+    offsets = jnp.arange(every, dtype=jnp.int32)
+    seeds = jnp.stack([c[1].noise_seed for c in carry])  # (S, B), fixed for the run
+
+    def block(c, _):
+        ticks = c[0][0].tick + offsets
+        noise = sims.sensor_noise(seeds, ticks[:, None, None])
+        c, signals = tick_fn(c, noise[0])
+        if every > 1:
+            c, _ = jax.lax.scan(lambda c, n: (tick_fn(c, n)[0], None), c, noise[1:])
+        return c, signals
+
+    return jax.lax.scan(block, carry, None, length=blocks)
+
+
+def _spec(ndim: int):
+    return P() if ndim == 0 else P(*([None] * (ndim - 1)), "batch")
+
+
+@functools.lru_cache(maxsize=32)
+def _compiled(controller, coupling, switched, setpoint_every, every, blocks, n_shards, treedef, ndims):
+    def body(fixed, carry):
+        return _chunk(controller, coupling, switched, setpoint_every, every, blocks, fixed, carry)
+
+    options = sims.internal.CPU_COMPILER_OPTIONS if jax.default_backend() == "cpu" else None
+    if n_shards == 1:
+        return jax.jit(body, donate_argnums=1, compiler_options=options)
+    mesh = Mesh(np.array(jax.local_devices()[:n_shards]), ("batch",))
+    fixed_specs, carry_specs = jax.tree.unflatten(treedef, [_spec(nd) for nd in ndims])
+    out_specs = (carry_specs, tuple(P(None, None, "batch") for _ in RECORDED))
+    mapped = jax.shard_map(body, mesh=mesh, in_specs=(fixed_specs, carry_specs), out_specs=out_specs,
+                           check_vma=False)
+    return jax.jit(mapped, donate_argnums=1, compiler_options=options)
+
+
+def _full(tree, shape):
+    """Every leaf broadcast to ``shape`` (the ``(S, B)`` batch), as float32."""
+    return jax.tree.map(lambda a: jnp.broadcast_to(jnp.asarray(a, jnp.float32), shape), tree)
+
+
+@functools.partial(jax.jit, static_argnames=("controller",))
+def _prepare(controller, ctrl_params, plant_params, seed):
+    models = sims.discretize(plant_params, ctrl_params.dt_s)
+    n = plant_params.a1.size
+    seeds = sims.internal.noise_seeds(seed, n).reshape(plant_params.a1.shape)
+    return models, (controller.init(ctrl_params), sims.plant_init(models, seeds))
+
+
+def tentacle_rollout(ctrl_params: segment.ControllerParams, plant_params: sims.PlantParams, geometry: Geometry,
+                     setpoints, setpoint_every: int, duration_s: float, *, coupling: str = "full", seed: int = 0,
+                     record_hz: float = segment.RECORD_HZ_PAPER, pwm: str = "averaged", chunk_s: float | None = None,
+                     shards: int | None = None, progress=None) -> TentacleTrace:
+    """Simulate B tentacles of S segments under MRAC on the coordinator's setpoints.
+
+    Args:
+        ctrl_params, plant_params: per segment and tentacle, each leaf ``(S, B)`` or
+            broadcastable to it (``(S, 1)``, scalars).
+        geometry: :class:`tentacle._dynamics.Geometry`, leaves ``(S, B)`` (gravity ``(3,)``).
+        setpoints: u_c [duty units], ``(T_c, S)`` or ``(T_c, S, B)``, one row per coordinator
+            update, held for ``setpoint_every`` ticks (the last row after the end).
+        duration_s: simulated time [s]; ``coupling``: ``full``, ``gravity`` or ``none``.
+        shards: CPU devices to split the tentacles over (default: one per
+            :data:`MIN_TENTACLES_PER_SHARD` tentacles, up to the devices JAX sees).
+        progress: called as ``progress(done_s, total_s)`` after each chunk.
+    """
+    if coupling not in COUPLINGS:
+        raise ValueError(f"unknown coupling {coupling!r}; choose one of {', '.join(COUPLINGS)}")
+    if pwm not in sims.PWM_MODES:
+        raise ValueError(f"pwm must be one of {sims.PWM_MODES}, got {pwm!r}")
+    dt = float(np.asarray(ctrl_params.dt_s).reshape(-1)[0])
+    n_ticks = sims.tick_count(duration_s, dt)
+    every = max(1, int(round(1.0 / (check_positive("record_hz", record_hz) * dt))))
+    setpoints = jnp.asarray(setpoints, jnp.float32)
+    n_seg = setpoints.shape[1]
+    per_segment = jax.tree.leaves((ctrl_params, plant_params, geometry._replace(gravity=0.0)))
+    n_batch = int(np.broadcast_shapes(*(np.shape(a) for a in per_segment), (n_seg, 1),
+                                      setpoints.shape[1:] if setpoints.ndim == 3 else ())[-1])
+    shape = (n_seg, n_batch)
+    if setpoints.ndim == 2:
+        setpoints = setpoints[:, :, None]
+    setpoints = jnp.broadcast_to(setpoints, setpoints.shape[:2] + (n_batch,))
+    ctrl_params, plant_params = _full(ctrl_params, shape), _full(plant_params, shape)
+    gravity = jnp.asarray(geometry.gravity, jnp.float32)
+    gravity = jnp.broadcast_to(gravity.reshape((3,) + (1,) * (gravity.ndim == 1)), (3, n_batch))  # batch last
+    geometry = geometry._replace(**{f: _full(getattr(geometry, f), shape) for f in Geometry._fields
+                                    if f != "gravity"}, gravity=gravity)
+    controller = segment.mrac()
+    models, (ctrl_state, plant_state) = _prepare(controller, ctrl_params, plant_params, jnp.uint32(check_seed(seed)))
+
+    def split(tree, i):
+        # Leaves are (S, B), or (k, S, B) with a component or time axis first (Phi, Gamma,
+        # the dead-time and x_m rings), or shared scalars (the tick counter).
+        return jax.tree.map(lambda a: {2: lambda: a[i], 3: lambda: a[:, i]}.get(jnp.ndim(a), lambda: jnp.array(a))(), tree)
+
+    carry = tuple((split(ctrl_state, i), split(plant_state, i)) for i in range(n_seg))
+    fixed = _Fixed(tuple(split(ctrl_params, i) for i in range(n_seg)), tuple(split(models, i) for i in range(n_seg)),
+                   geometry, setpoints)
+    devices = len(jax.local_devices())
+    n_shards = shards or max(1, min(devices, n_batch // MIN_TENTACLES_PER_SHARD))
+    if n_batch % n_shards:
+        n_shards = 1
+    leaves, treedef = jax.tree.flatten((fixed, carry))
+    ndims = tuple(jnp.ndim(leaf) for leaf in leaves)
+    total_blocks = -(-n_ticks // every)
+    chunk_blocks = n_ticks // every or 1
+    if chunk_s is not None:
+        chunk_blocks = max(1, min(chunk_blocks, int(round(check_positive("chunk_s", chunk_s) / (every * dt)))))
+    plan = _plan(n_ticks, every, chunk_blocks)
+    pieces, done = [], 0
+    for tick_every, n_blocks in plan:
+        run = _compiled(controller, coupling, pwm == "switched", int(setpoint_every), tick_every, n_blocks,
+                        n_shards, treedef, ndims)
+        carry, records = run(fixed, carry)
+        pieces.append(records)
+        done += tick_every * n_blocks
+        if progress is not None:
+            progress(done * dt, n_ticks * dt)
+    fields = [np.concatenate([np.asarray(p[k]) for p in pieces], axis=0) for k in range(len(RECORDED))]
+    del total_blocks
+    return TentacleTrace(np.arange(fields[0].shape[0]) * every * dt, *fields, n_ticks=n_ticks, dt=dt,
+                         record_every=every)
+
+
+def _plan(n_ticks: int, every: int, chunk_blocks: int) -> list:
+    """``[(ticks per block, blocks), ...]`` covering exactly ``n_ticks`` ticks."""
+    whole, rest = divmod(n_ticks, every)
+    full, left = divmod(whole, chunk_blocks)
+    plan = [(every, chunk_blocks)] * full + ([(every, left)] if left else [])
+    return plan + ([(rest, 1)] if rest else [])

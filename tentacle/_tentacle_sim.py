@@ -1,0 +1,194 @@
+"""``tentacle sim``: the main job: a tentacle's tip follows a path under inverse dynamics + MRAC.
+
+The run: read the description (default: the shipped 8-segment tentacle), draw ``batch``
+tentacles (the first as described, the others with fabrication variance per segment),
+plan the path (IK, then the coordinator's u_c per 10 ms, :mod:`tentacle._plan`), and
+simulate them on the coupled plant (:mod:`tentacle._rollout`) twice in one batch: with
+MRAC (the description's gamma, or ``gamma_paper``) and without it (gamma = 0: the
+inverse-dynamic feedforward alone, theta held at 1). The summary compares their tip
+errors, as RMS over the run after the blend from rest.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import numpy as np
+
+import segment
+import segment.internal
+import sims
+from segment.internal import check_positive, check_positive_int
+
+from . import _plan
+from ._description import Tentacle, read_tentacle
+from ._dynamics import COUPLINGS, Geometry, geometry
+from ._rollout import TentacleTrace, tentacle_rollout
+
+#: Controllers ``tentacle sim --controller`` shows (the other always runs beside it).
+SIM_CONTROLLERS = ("inverse_dynamics_mrac", "inverse_dynamics")
+
+
+class TentacleSimPlan(NamedTuple):
+    """A validated run, built before any output is opened."""
+
+    tentacle: Tentacle
+    plan: _plan.Plan
+    setpoints: np.ndarray  # u_c (T_c, S)
+    plants: sims.PlantParams  # (S, 2B): the batch twice, with and without MRAC
+    ctrl: segment.ControllerParams  # (S, 2B)
+    geometry: Geometry
+    parameters: dict
+
+
+class TentacleSimResult(NamedTuple):
+    """The trace, the tips [m] ``(R, 3, 2B)``, the goal ``(R, 3)`` and the summary."""
+
+    trace: TentacleTrace
+    tips: np.ndarray
+    goal: np.ndarray
+    summary: dict
+
+
+def resize(tentacle: Tentacle, n_segments: int, seed: int = 0) -> Tentacle:
+    """The first ``n_segments`` of ``tentacle``; more than it has repeat its last segment
+    (geometry, mass, stiffness, range, controller), with plants drawn from the fabrication
+    population (``seed``)."""
+    n = check_positive_int("--segments", n_segments)
+    s = len(tentacle.lengths_m)
+    pick = np.minimum(np.arange(n), s - 1)
+
+    def take(a):
+        return np.asarray(a)[pick]
+
+    plants = jax.tree.map(take, tentacle.plants)
+    if n > s:
+        drawn = sims.sample_population(n, seed=seed)
+        plants = jax.tree.map(lambda a, d: np.where(np.arange(n) < s, np.asarray(a), np.asarray(d)), plants, drawn)
+    return tentacle._replace(lengths_m=take(tentacle.lengths_m), twists_rad=take(tentacle.twists_rad),
+                             masses_kg=take(tentacle.masses_kg),
+                             stiffness_nm_per_rad=take(tentacle.stiffness_nm_per_rad),
+                             ranges_rad=take(tentacle.ranges_rad), plants=plants,
+                             controllers=jax.tree.map(take, tentacle.controllers))
+
+
+def batch_plants(tentacle: Tentacle, batch: int, seed: int) -> sims.PlantParams:
+    """``(S, batch)`` plants: tentacle 0 as described; the others with each segment's a1, a2
+    and b scaled by a fabrication draw (:func:`sims.sample_population`, relative to the
+    identified actuator) and its other traits (dead time, asymmetry, bias, moment limit,
+    drift, noise) drawn from the same population."""
+    s = len(tentacle.lengths_m)
+    nominal = jax.tree.map(lambda a: np.repeat(np.asarray(a, float)[:, None], batch, 1), tentacle.plants)
+    if batch == 1:
+        return sims.plant_params(**nominal._asdict())
+    drawn = jax.tree.map(lambda a: np.asarray(a, float).reshape(s, batch), sims.sample_population(s * batch, seed))
+    fields = dict(drawn._asdict())
+    for key, ref in (("a1", segment.A1_IDENTIFIED), ("a2", segment.A2_IDENTIFIED), ("b", segment.B_IDENTIFIED)):
+        fields[key] = getattr(nominal, key) * getattr(drawn, key) / ref
+    fields = {k: np.where(np.arange(batch)[None, :] == 0, getattr(nominal, k), v) for k, v in fields.items()}
+    return sims.plant_params(**fields)
+
+
+def plan_tentacle_sim(config=None, *, segments: int | None = None, batch: int = 1, coupling: str = "full",
+                      trajectory: str = "figure-eight", duration_s: float = 20.0,
+                      controller: str = "inverse_dynamics_mrac", gamma_paper: float | None = None, seed: int = 0,
+                      angles_csv=None) -> TentacleSimPlan:
+    """Check every argument, read the description and plan the path; ``ValueError`` for bad ones."""
+    batch = check_positive_int("--batch", batch)
+    duration_s = float(check_positive("--duration", duration_s))
+    if coupling not in COUPLINGS:
+        raise ValueError(f"unknown coupling {coupling!r}; choose one of {', '.join(COUPLINGS)}")
+    if controller not in SIM_CONTROLLERS:
+        raise ValueError(f"unknown controller {controller!r}; choose one of {', '.join(SIM_CONTROLLERS)}")
+    if duration_s <= _plan.RAMP_S:
+        raise ValueError(f"--duration must be longer than the {_plan.RAMP_S:g} s blend from rest, got {duration_s:g}")
+    tentacle = read_tentacle(config)
+    if segments is not None:
+        tentacle = resize(tentacle, segments, seed)
+    ctrl = tentacle.controllers
+    if gamma_paper is not None:
+        ctrl = ctrl._replace(gamma=np.broadcast_to(segment.gamma_from_paper(segment.internal.check_nonnegative(
+            "--gamma", gamma_paper)), np.shape(ctrl.gamma)).astype(np.float32))
+    dt = float(np.asarray(ctrl.dt_s).reshape(-1)[0])
+    every = int(round(1.0 / (_plan.COORDINATOR_HZ * dt)))
+    sims.check_trace_memory(len(tentacle.lengths_m) * 2 * batch, int(duration_s * segment.RECORD_HZ_PAPER) + 1)
+    t = _plan._times(duration_s, _plan.COORDINATOR_HZ)
+    if angles_csv is not None:
+        t_src, angles = _plan.read_angles_csv(angles_csv)
+        if angles.shape[1] != len(tentacle.lengths_m):
+            raise ValueError(f"{angles_csv}: {angles.shape[1]} angle columns for {len(tentacle.lengths_m)} segments")
+        low, high = tentacle.ranges_rad[:, 0], tentacle.ranges_rad[:, 1]
+        if np.any(angles < low - 1e-9) or np.any(angles > high + 1e-9):
+            raise ValueError(f"{angles_csv}: angles outside the segments' ranges")
+        plan = _plan.plan_angles(t, _plan.resample(t_src, angles, t))
+        trajectory = "csv"
+    elif trajectory == "knob":
+        plan = _plan.plan_angles(t, _plan.knob_angles(seed, t, tentacle.ranges_rad))
+    else:
+        goals = _plan.default_path(trajectory, t, tentacle.lengths_m, duration_s)
+        plan = _plan.plan_tip_path(t, goals, tentacle.lengths_m, tentacle.twists_rad, tentacle.ranges_rad)
+    setpoints, _ = _plan.plan_setpoints(ctrl.model, plan.x_d, every, dt)
+    plants = batch_plants(tentacle, batch, seed)
+    plants = jax.tree.map(lambda a: np.concatenate([a, a], axis=1), plants)
+    with_mrac = np.concatenate([np.ones(batch), np.zeros(batch)])[None, :]
+    ctrl = jax.tree.map(lambda a: np.asarray(a)[:, None] if np.ndim(a) == 1 else np.asarray(a), ctrl)
+    ctrl = ctrl._replace(gamma=np.asarray(ctrl.gamma) * with_mrac)
+    a1 = np.asarray(plants.a1)
+    geo = geometry(tentacle.lengths_m[:, None], tentacle.twists_rad[:, None], tentacle.masses_kg[:, None],
+                   tentacle.tip_payload_kg, tentacle.stiffness_nm_per_rad[:, None], a1, tentacle.gravity_m_s2)
+    parameters = dict(config=tentacle.source, segments=len(tentacle.lengths_m), batch=batch, coupling=coupling,
+                      trajectory=trajectory, duration_s=duration_s, controller=controller, seed=int(seed),
+                      gamma_paper=None if gamma_paper is None else float(gamma_paper),
+                      coordinator_hz=_plan.COORDINATOR_HZ, unreachable_goals=plan.unreachable)
+    return TentacleSimPlan(tentacle, plan, setpoints, plants, ctrl, geo, parameters)
+
+
+def _distribution(values) -> dict:
+    v = np.asarray(values, float)
+    return dict(mean=float(v.mean()), std=float(v.std()), p10=float(np.percentile(v, 10)),
+                p50=float(np.median(v)), p90=float(np.percentile(v, 90)), max=float(v.max()))
+
+
+def run_tentacle_sim(plan: TentacleSimPlan, progress=None) -> TentacleSimResult:
+    """Simulate the planned batch and summarize it (see the module docstring)."""
+    p = plan.parameters
+    batch = p["batch"]
+    trace = tentacle_rollout(plan.ctrl, plan.plants, plan.geometry, plan.setpoints,
+                             int(round(1.0 / (_plan.COORDINATOR_HZ * trace_dt(plan)))), p["duration_s"],
+                             coupling=p["coupling"], seed=p["seed"], chunk_s=min(5.0, p["duration_s"]),
+                             progress=progress)
+    tentacle = plan.tentacle
+    r, s, nb = trace.q.shape
+    q_flat = np.moveaxis(trace.q, 2, 1).reshape(r * nb, s)
+    tips = _plan.tip_path(tentacle.lengths_m, tentacle.twists_rad, q_flat).reshape(r, nb, 3).transpose(0, 2, 1)
+    x_d = _plan.resample(plan.plan.t, plan.plan.x_d, trace.t)
+    if np.all(np.isfinite(plan.plan.tip_goal)):
+        goal = _plan.resample(plan.plan.t, plan.plan.tip_goal, trace.t)
+        goal = np.where((trace.t < _plan.RAMP_S)[:, None], np.nan, goal)
+    else:
+        goal = _plan.tip_path(tentacle.lengths_m, tentacle.twists_rad, x_d)
+    after = trace.t >= _plan.RAMP_S
+    err = np.linalg.norm(tips[after] - goal[after][:, :, None], axis=1)  # (R', 2B)
+    tip_rms_mm = 1e3 * np.sqrt(np.mean(err**2, axis=0))
+    mrac, open_loop = tip_rms_mm[:batch], tip_rms_mm[batch:]
+    shown = 0 if p["controller"] == "inverse_dynamics_mrac" else batch
+    rows = []
+    for i in range(s):
+        x, x_m, theta = trace.x[after, i, shown], trace.x_m[after, i, shown], trace.theta[:, i, shown]
+        duty = trace.duty[:, i, shown]
+        rows.append(dict(segment=i, rms_deg=float(np.degrees(np.sqrt(np.mean((trace.q[after, i, shown]
+                                                                               - x_d[after, i]) ** 2)))),
+                         rms_model_deg=float(np.degrees(np.sqrt(np.mean((x - x_m) ** 2)))),
+                         theta_min=float(theta.min()), theta_max=float(theta.max()),
+                         duty_saturated=float(np.mean((duty <= segment.DUTY_MIN) | (duty >= segment.DUTY_MAX)))))
+    summary = dict(parameters=p, tip_rms_mm=dict(mrac=float(np.median(mrac)), open_loop=float(np.median(open_loop))),
+                   segments=rows)
+    if batch > 1:
+        summary["tip_rms_mm_distribution"] = dict(mrac=_distribution(mrac), open_loop=_distribution(open_loop),
+                                                  mrac_better_fraction=float(np.mean(mrac < open_loop)))
+    return TentacleSimResult(trace, tips, goal, summary)
+
+
+def trace_dt(plan: TentacleSimPlan) -> float:
+    return float(np.asarray(plan.ctrl.dt_s).reshape(-1)[0])
