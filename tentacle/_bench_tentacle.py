@@ -26,7 +26,7 @@ from sims.internal import noise_seeds, numpy_baseline
 from . import _plan
 from ._compile import CompileCounter
 from ._description import read_tentacle
-from ._dynamics import Geometry, coupling_terms, geometry
+from ._dynamics import Geometry, geometry, tick_coupling
 from ._rollout import tentacle_rollout
 from ._tentacle_sim import batch_plants
 
@@ -94,9 +94,9 @@ def numpy_tentacles(ctrl, plants, geo: Geometry, setpoints, n_ticks: int, coupli
         drift = drift + (p["drift_gain"] - drift) * drift_alpha
         moment = drift * np.sign(u) * np.minimum(mag, knee + span * z / (1.0 + z))
         if coupling != "none":
-            core = p["b"] * moment - p["a1"] * x - p["a2"] * v
-            delta = np.stack(coupling_terms(g, list(x), list(v), list(core), coupling, xp=np))
-            moment = moment + delta / p["b"]
+            free = phi[2] * x + phi[3] * v + gam[1] * moment
+            moment = moment + np.stack(tick_coupling(g, list(x), list(v), list(free), list(gam[1]), list(p["b"]),
+                                                     f32(dt), coupling, xp=np))
         x, v = phi[0] * x + phi[1] * v + gam[0] * moment, phi[2] * x + phi[3] * v + gam[1] * moment
     return x
 

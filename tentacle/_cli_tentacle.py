@@ -46,7 +46,7 @@ def run_tentacle_command(args, output_dir, output_file, progress_bar, interrupt_
     from tentacle._tentacle_sim import plan_tentacle_sim, run_tentacle_sim
     from tentacle.cli import _table
 
-    plan = plan_tentacle_sim(args.config, segments=args.segments, batch=args.batch or 1,
+    plan = plan_tentacle_sim(args.config, segments=args.segments, batch=1 if args.batch is None else args.batch,
                              coupling=args.coupling or "full", trajectory=args.trajectory or "figure-eight",
                              duration_s=20.0 if args.duration is None else args.duration,
                              controller=args.controller or "inverse_dynamics_mrac", gamma_paper=args.gamma,

@@ -47,6 +47,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -136,6 +137,28 @@ def _cross(a, b):
 
 
 _ZERO = (0.0, 0.0, 0.0)
+
+
+def _materialize(tree, token):
+    """Make XLA compute ``tree`` once, here, and store it.
+
+    XLA's CPU fusion copies a cheap elementwise producer into every consumer; along this
+    unrolled chain (frames, the mass matrix, the Cholesky factor, each read many times)
+    the copies multiply until compile and run times explode (measured: minutes to
+    compile, and 1 s per call at 1000 tentacles). ``jax.lax.optimization_barrier`` does
+    not stop it (XLA drops it before fusion); the branches of a conditional are never
+    fused into their users. ``token`` is a traced boolean that is always true (the
+    rollout passes ``tick >= 0``); ``None`` leaves ``tree`` as it is.
+    """
+    if token is None:
+        return tree
+    leaves, treedef = jax.tree.flatten(tree)
+    index = [i for i, leaf in enumerate(leaves) if isinstance(leaf, jax.Array)]
+    arrays = [leaves[i] for i in index]
+    kept = jax.lax.cond(token, lambda a: a, lambda a: [jnp.zeros_like(x) for x in a], arrays)
+    for i, a in zip(index, kept):
+        leaves[i] = a
+    return jax.tree.unflatten(treedef, leaves)
 
 
 _SERIES_TERMS = 6
@@ -274,7 +297,7 @@ def carried_mass_matrix(g: Geometry, frames: _Pass):
     return m
 
 
-def _cholesky_solve(m, rhs, xp=jnp):
+def _cholesky_solve(m, rhs, xp=jnp, token=None):
     """Solve ``m x = rhs`` for symmetric positive definite ``m`` (upper triangle given),
     unrolled over the S x S entries and elementwise over the batch."""
     n = len(rhs)
@@ -285,6 +308,7 @@ def _cholesky_solve(m, rhs, xp=jnp):
         inv_diag[j] = 1.0 / xp.sqrt(d)
         for i in range(j + 1, n):
             low[i][j] = (m[j][i] - sum((low[i][p] * low[j][p] for p in range(j)), 0.0)) * inv_diag[j]
+    low, inv_diag = _materialize((low, inv_diag), token)
     y = [None] * n
     for i in range(n):
         y[i] = (rhs[i] - sum((low[i][p] * y[p] for p in range(i)), 0.0)) * inv_diag[i]
@@ -331,7 +355,7 @@ def coupling_acceleration(g: Geometry, q, qd, core_accel, coupling: str):
     return jnp.stack(coupling_terms(g, q, qd, core_accel, coupling))
 
 
-def tick_coupling(g: Geometry, q, qd, qd_free, gain_v, b, dt, coupling: str, xp=jnp) -> list:
+def tick_coupling(g: Geometry, q, qd, qd_free, gain_v, b, dt, coupling: str, xp=jnp, token=None) -> list:
     """The input correction [duty units] per segment (a list of S batch arrays) that makes
     one exact-ZOH tick of each identified core a tick of the coupled model.
 
@@ -354,14 +378,14 @@ def tick_coupling(g: Geometry, q, qd, qd_free, gain_v, b, dt, coupling: str, xp=
     if coupling == "none":
         return [xp.zeros_like(q[i]) for i in range(n_seg)]
     if coupling == "gravity":
-        frames = _outward(g, q, xp=xp)
+        frames = _outward(g, q, xp=xp)  # short enough that XLA's copies cost less than a barrier
         forces = _generalized_forces(g, frames, with_inertia=False)
         return [-forces[i] / (b[i] * g.inertia[i]) for i in range(n_seg)]
     if coupling != "full":
         raise ValueError(f"unknown coupling {coupling!r}; choose one of {', '.join(COUPLINGS)}")
-    frames = _outward(g, q, qd, [0.0] * n_seg, xp=xp)
+    frames = _materialize(_outward(g, q, qd, [0.0] * n_seg, xp=xp), token)
     forces = _generalized_forces(g, frames, with_inertia=True)  # C q' + G
-    m = carried_mass_matrix(g, frames)
+    m = _materialize(carried_mass_matrix(g, frames), token)
     diag = [b[i] * g.inertia[i] * dt / gain_v[i] for i in range(n_seg)]
     rhs = []
     for i in range(n_seg):
@@ -369,7 +393,7 @@ def tick_coupling(g: Geometry, q, qd, qd_free, gain_v, b, dt, coupling: str, xp=
         rhs.append(diag[i] * qd_free[i] + carried - dt * forces[i])
     for i in range(n_seg):
         m[i][i] = m[i][i] + diag[i]
-    rate = _cholesky_solve(m, rhs, xp)
+    rate = _cholesky_solve(m, rhs, xp, token)
     return [(rate[i] - qd_free[i]) / gain_v[i] for i in range(n_seg)]
 
 

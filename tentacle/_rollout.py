@@ -97,7 +97,7 @@ def _tick(controller, coupling: str, switched: bool, every: int, fixed: _Fixed, 
         gain_v = [fixed.models[i].gam[1] for i in range(n_seg)]
         b = [fixed.models[i].params.b for i in range(n_seg)]
         dt = fixed.models[0].dt_s
-        correction = tick_coupling(fixed.geometry, q, v, free, gain_v, b, dt, coupling)
+        correction = tick_coupling(fixed.geometry, q, v, free, gain_v, b, dt, coupling, token=tick >= 0)
         moments = [moments[i] + correction[i] for i in range(n_seg)]
     new = []
     for i in range(n_seg):

@@ -93,13 +93,13 @@ tip_payload_kg = 0.01
 [[segment]]
 length_m = 0.1
 mass_kg = 0.03
-range_deg = [-60, 60]
+range_deg = [-35, 35]
 
 [[segment]]
 length_m = 0.08
 twist_deg = 90
 mass_kg = 0.02
-range_deg = [-60, 60]
+range_deg = [-35, 35]
 controller = { bm = 90.0 }
 """
 
@@ -110,8 +110,11 @@ controller = { bm = 90.0 }
     ("length_m = 0.08", "length_m = -0.08", r"line 10: segment 1: length_m: must be > 0, got -0.08"),
     ("mass_kg = 0.03", 'mass_kg = "light"', r"line 6: segment 0: mass_kg: must be a number, got str"),
     ("bm = 90.0 }", "bm = 90.0, duty_max = 90.0 }", r"line 14: segment 1: controller.duty_max: must lie within"),
-    ("range_deg = [-60, 60]\n\n[[segment]]", "range_deg = [-200, 60]\n\n[[segment]]",
+    ("range_deg = [-35, 35]\n\n[[segment]]", "range_deg = [-200, 60]\n\n[[segment]]",
      r"line 7: segment 0: range_deg: must satisfy -180 <= low < high <= 180"),
+    ("range_deg = [-35, 35]\n\n[[segment]]", "range_deg = [-35, 60]\n\n[[segment]]",
+     r"line 7: segment 0: range_deg: \[-35, 60\] deg goes beyond what the segment can hold: \[-4\d\.\d, 4\d\.\d\] deg"),
+    ("mass_kg = 0.03", "mass_kg = 0.03\nstiffness_nm_per_rad = -1", r"line 7: segment 0: stiffness_nm_per_rad: must be > 0"),
     ('name = "two"', "name = [", "not valid TOML"),
     ("tip_payload_kg = 0.01", "tip_payload_kg = -1.0", r"tip_payload_kg: must be >= 0"),
 ])
@@ -134,11 +137,11 @@ def test_a_fitted_config_is_used_as_the_segments_plants(tmp_path):
                        converged=True, warnings=())]
     write_segment_config(FitReport(fits, segment.recommend_reference_model(fits), []), tmp_path / "fit.toml")
     path = tmp_path / "t.toml"
-    path.write_text(GOOD.replace("range_deg = [-60, 60]\n\n", 'range_deg = [-60, 60]\nplant = { fit_file = "fit.toml", '
+    path.write_text(GOOD.replace("range_deg = [-35, 35]\n\n", 'range_deg = [-35, 35]\nplant = { fit_file = "fit.toml", '
                                                               'fit_segment = 4 }\n\n', 1))
     t = read_tentacle(path)
     assert float(t.plants.a1[0]) == 4500.0 and float(t.plants.delay_s[0]) == pytest.approx(0.05)
-    path.write_text(GOOD.replace("range_deg = [-60, 60]\n\n", 'range_deg = [-60, 60]\nplant = { fit_file = "fit.toml", '
+    path.write_text(GOOD.replace("range_deg = [-35, 35]\n\n", 'range_deg = [-35, 35]\nplant = { fit_file = "fit.toml", '
                                                               'fit_segment = 7 }\n\n', 1))
     with pytest.raises(DescriptionError, match=r"fit_segment: give one of the fitted segments \[4\]"):
         read_tentacle(path)

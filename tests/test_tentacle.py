@@ -96,3 +96,77 @@ def test_bench_fit_numpy_residual_matches_the_jax_step_model():
         jax_r = np.asarray(sysid.STEP.residual(jnp.asarray(z0[2]), data, sysid.Variant(False, True)))
     np_r = _bench_fit._numpy_step_residual(z0[2], s.t - s.t[0], s.x, step_time[2, 0], step_size[2, 0])
     np.testing.assert_allclose(np_r, jax_r, rtol=1e-9, atol=1e-12)
+
+
+#: One batch shape for the tentacle runs below, so they share one compiled program.
+TENTACLE_RUN = dict(batch=3, duration_s=5.0)
+
+
+def test_mrac_beats_feedforward_alone_on_the_coupled_tentacle_over_a_population():
+    from tentacle._tentacle_sim import plan_tentacle_sim, run_tentacle_sim
+
+    result = run_tentacle_sim(plan_tentacle_sim(coupling="full", seed=2, **TENTACLE_RUN))
+    dist = result.summary["tip_rms_mm_distribution"]
+    assert dist["mrac_better_fraction"] == 1.0, dist
+    assert result.summary["tip_rms_mm"]["mrac"] < 0.8 * result.summary["tip_rms_mm"]["open_loop"]
+    assert np.isfinite(result.tips).all() and result.tips.shape == (200, 3, 6)
+    assert len(result.summary["segments"]) == 8
+
+
+def test_tentacle_sim_command_writes_a_readable_rrd_and_png(cli, tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    proc = cli("sim", "--json", "--batch", "3", "--duration", "5", "--out", str(tmp_path), "--trajectory", "circle")
+    assert proc.returncode == 0, proc.stderr
+    payload = __import__("json").loads(proc.stdout)
+    assert set(payload["tip_rms_mm"]) == {"mrac", "open_loop"} and len(payload["segments"]) == 8
+    assert payload["parameters"]["trajectory"] == "circle" and "tip_rms_mm_distribution" in payload
+    rrd, png = tmp_path / "tentacle.rrd", tmp_path / "tentacle.png"
+    assert png.stat().st_size > 20_000
+    rows = {}
+    for chunk in rr.chunk.RrdReader(str(rrd)).stream():
+        if not chunk.is_static:
+            rows[str(chunk.entity_path)] = rows.get(str(chunk.entity_path), 0) + chunk.num_rows
+    assert {f"/tentacle/segments/{i}" for i in range(8)} | {"/tentacle/tip", "/tentacle/goal"} <= set(rows)
+    assert rows["/tentacle/segments/0"] == 100  # 5 s at 40 Hz, every second sample drawn
+    for i in range(8):
+        for name in ("x_deg", "x_m_deg", "x_d_deg", "theta", "duty_pct"):
+            assert rows[f"/segments/{i}/{name}"] == 200  # every recorded sample, one send_columns call
+    verify = subprocess.run([str(Path(sys.executable).parent / "rerun"), "rrd", "verify", str(rrd)],
+                            capture_output=True, text=True, timeout=120)
+    assert verify.returncode == 0, verify.stderr
+
+
+def test_view_says_clearly_when_there_is_no_display(cli, tmp_path, monkeypatch):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    missing = cli("view", str(tmp_path / "none.rrd"))
+    assert missing.returncode == 2 and "no such recording" in missing.stderr
+    (tmp_path / "a.rrd").write_bytes(b"x")
+    proc = cli("view", str(tmp_path / "a.rrd"))
+    assert proc.returncode == 2 and "no display here" in proc.stderr and "rerun a.rrd" in proc.stderr
+
+
+def test_bench_tentacle_json_has_every_column(cli):
+    proc = cli("bench", "tentacle", "--json", "--batches", "2", "--couplings", "gravity", "--duration", "0.05",
+               "--numpy-duration", "0.02", "--repeats", "1")
+    assert proc.returncode == 0, proc.stderr
+    (row,) = __import__("json").loads(proc.stdout)["results"]
+    assert {"coupling", "n_tentacles", "n_segments", "segment_steps_per_s", "numpy_segment_steps_per_s", "ratio",
+            "compile_s"} <= set(row)
+    assert row["finite"] and row["n_segments"] == 8 and row["segment_steps_per_s"] > 0
+
+
+def test_numpy_tentacles_match_the_jax_rollout():
+    """The benchmark's NumPy side runs the same loop: its final angles match the JAX rollout's."""
+    from tentacle._bench_tentacle import EVERY, _setup, numpy_tentacles
+    from tentacle._rollout import tentacle_rollout
+
+    ctrl, plants, geo, setpoints = _setup(2, 0.15)
+    for coupling in ("gravity", "full"):
+        trace = tentacle_rollout(ctrl, plants, geo, setpoints, EVERY, 0.15, coupling=coupling)
+        last = trace.q[-1]  # recorded at tick 125 (40 Hz): the angle after 125 ticks
+        assert trace.t[-1] == pytest.approx(0.125) and np.abs(last).max() > 0.01
+        np.testing.assert_allclose(numpy_tentacles(ctrl, plants, geo, setpoints, 125, coupling), last, atol=2e-5)
