@@ -437,6 +437,10 @@ def main(argv=None) -> int:
     if args.command != "bench":
         _use_compilation_cache()
     previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    # Python leaves SIGINT ignored when its parent ignored it (a shell's background job, a
+    # test runner's worker): then Ctrl-C or `kill -INT PID` would do nothing and the run
+    # would go on. Stopping on it is this command's documented behaviour, so install it.
+    previous_int = signal.signal(signal.SIGINT, signal.default_int_handler)
     _INTERRUPT_NOTE.clear()
     try:
         return args.func(args)
@@ -450,6 +454,7 @@ def main(argv=None) -> int:
         return 130 if isinstance(exc, KeyboardInterrupt) else 143
     finally:
         signal.signal(signal.SIGTERM, previous)
+        signal.signal(signal.SIGINT, previous_int)
 
 
 if __name__ == "__main__":
