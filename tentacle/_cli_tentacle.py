@@ -55,11 +55,12 @@ def run_tentacle_command(args, output_dir, output_file, progress_bar, interrupt_
     rrd = output_file(args.rrd) if args.rrd else out / "tentacle.rrd"
     png = output_file(args.png) if args.png else out / "tentacle.png"
     progress = None if (args.json or args.no_progress) else progress_bar()
-    interrupt_note[:] = ["the simulation; nothing was written"]
+    interrupt_note[:] = ["starting the tentacle run; nothing was written"]
     t0 = time.perf_counter()
     result = run_tentacle_sim(plan, progress=progress)
     elapsed = time.perf_counter() - t0
-    interrupt_note[:] = [f"the simulation; {rrd} and {png} may be incomplete"]
+    interrupt_note[:] = [f"the simulation finished; {rrd} and {png} were not both written (a recording cut "
+                         f"short stays in {rrd.name}.part)"]
     trace, tentacle = result.trace, plan.tentacle
     shown = 0 if plan.parameters["controller"] == "inverse_dynamics_mrac" else plan.parameters["batch"]
     q = trace.q[:, :, shown]

@@ -214,7 +214,6 @@ def tentacle_rollout(ctrl_params: segment.ControllerParams, plant_params: sims.P
         n_shards = 1
     leaves, treedef = jax.tree.flatten((fixed, carry))
     ndims = tuple(jnp.ndim(leaf) for leaf in leaves)
-    total_blocks = -(-n_ticks // every)
     chunk_blocks = n_ticks // every or 1
     if chunk_s is not None:
         chunk_blocks = max(1, min(chunk_blocks, int(round(check_positive("chunk_s", chunk_s) / (every * dt)))))
@@ -229,7 +228,6 @@ def tentacle_rollout(ctrl_params: segment.ControllerParams, plant_params: sims.P
         if progress is not None:
             progress(done * dt, n_ticks * dt)
     fields = [np.concatenate([np.asarray(p[k]) for p in pieces], axis=0) for k in range(len(RECORDED))]
-    del total_blocks
     return TentacleTrace(np.arange(fields[0].shape[0]) * every * dt, *fields, n_ticks=n_ticks, dt=dt,
                          record_every=every)
 

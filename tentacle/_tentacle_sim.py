@@ -155,7 +155,7 @@ def run_tentacle_sim(plan: TentacleSimPlan, progress=None) -> TentacleSimResult:
     p = plan.parameters
     batch = p["batch"]
     trace = tentacle_rollout(plan.ctrl, plan.plants, plan.geometry, plan.setpoints,
-                             int(round(1.0 / (_plan.COORDINATOR_HZ * trace_dt(plan)))), p["duration_s"],
+                             _updates_every(plan), p["duration_s"],
                              coupling=p["coupling"], seed=p["seed"], chunk_s=min(5.0, p["duration_s"]),
                              progress=progress)
     tentacle = plan.tentacle
@@ -190,5 +190,6 @@ def run_tentacle_sim(plan: TentacleSimPlan, progress=None) -> TentacleSimResult:
     return TentacleSimResult(trace, tips, goal, summary)
 
 
-def trace_dt(plan: TentacleSimPlan) -> float:
-    return float(np.asarray(plan.ctrl.dt_s).reshape(-1)[0])
+def _updates_every(plan: TentacleSimPlan) -> int:
+    """Ticks per coordinator update (10 at 1 kHz and 100 Hz)."""
+    return int(round(1.0 / (_plan.COORDINATOR_HZ * float(np.asarray(plan.ctrl.dt_s).reshape(-1)[0]))))
