@@ -308,6 +308,8 @@ def _cholesky_solve(m, rhs, xp=jnp, token=None):
         inv_diag[j] = 1.0 / xp.sqrt(d)
         for i in range(j + 1, n):
             low[i][j] = (m[j][i] - sum((low[i][p] * low[j][p] for p in range(j)), 0.0)) * inv_diag[j]
+        if j % 2 == 1:  # every other column: measured faster than every column or none
+            low, inv_diag = _materialize((low, inv_diag), token)
     low, inv_diag = _materialize((low, inv_diag), token)
     y = [None] * n
     for i in range(n):
@@ -385,7 +387,7 @@ def tick_coupling(g: Geometry, q, qd, qd_free, gain_v, b, dt, coupling: str, xp=
         raise ValueError(f"unknown coupling {coupling!r}; choose one of {', '.join(COUPLINGS)}")
     frames = _materialize(_outward(g, q, qd, [0.0] * n_seg, xp=xp), token)
     forces = _generalized_forces(g, frames, with_inertia=True)  # C q' + G
-    m = _materialize(carried_mass_matrix(g, frames), token)
+    m, forces = _materialize((carried_mass_matrix(g, frames), forces), token)
     diag = [b[i] * g.inertia[i] * dt / gain_v[i] for i in range(n_seg)]
     rhs = []
     for i in range(n_seg):
