@@ -60,7 +60,8 @@ def resize(tentacle: Tentacle, n_segments: int, seed: int = 0) -> Tentacle:
     pick = np.minimum(np.arange(n), s - 1)
 
     def take(a):
-        return np.asarray(a)[pick]
+        a = np.asarray(a)
+        return a[pick] if a.ndim else a  # shared settings (the tick dt) stay scalars
 
     plants = jax.tree.map(take, tentacle.plants)
     if n > s:

@@ -170,3 +170,36 @@ def test_numpy_tentacles_match_the_jax_rollout():
         last = trace.q[-1]  # recorded at tick 125 (40 Hz): the angle after 125 ticks
         assert trace.t[-1] == pytest.approx(0.125) and np.abs(last).max() > 0.01
         np.testing.assert_allclose(numpy_tentacles(ctrl, plants, geo, setpoints, 125, coupling), last, atol=2e-5)
+
+
+def test_resize_keeps_the_first_segments_and_repeats_the_last_with_drawn_plants():
+    from tentacle._description import read_tentacle
+    from tentacle._tentacle_sim import resize
+
+    t = read_tentacle()
+    short = resize(t, 3)
+    assert short.lengths_m.shape == (3,) and np.asarray(short.plants.a1).shape == (3,)
+    np.testing.assert_array_equal(short.lengths_m, t.lengths_m[:3])
+    long = resize(t, 10, seed=5)
+    np.testing.assert_array_equal(long.lengths_m[8:], [t.lengths_m[-1]] * 2)
+    np.testing.assert_array_equal(np.asarray(long.plants.a1)[:8], np.asarray(t.plants.a1))
+    assert np.asarray(long.plants.a1)[8] != np.asarray(long.plants.a1)[9]  # the extra plants are drawn, not copied
+    assert np.ndim(long.controllers.dt_s) == 0  # shared settings stay shared
+    with pytest.raises(ValueError, match="--segments must be a positive integer"):
+        resize(t, 0)
+
+
+def test_an_angle_csv_plan_is_checked_against_the_tentacle(tmp_path):
+    from tentacle._tentacle_sim import plan_tentacle_sim
+
+    good = tmp_path / "angles.csv"
+    good.write_text("t,s0,s1,s2\n0,0,0,0\n5,10,-10,20\n")
+    plan = plan_tentacle_sim(segments=3, duration_s=4.0, angles_csv=good)
+    assert plan.parameters["trajectory"] == "csv" and plan.setpoints.shape == (400, 3)
+    np.testing.assert_allclose(plan.plan.x_d[-1], np.deg2rad([8.0, -8.0, 16.0]), atol=np.deg2rad(0.05))
+    with pytest.raises(ValueError, match="3 angle columns for 8 segments"):
+        plan_tentacle_sim(duration_s=4.0, angles_csv=good)
+    wide = tmp_path / "wide.csv"
+    wide.write_text("t,s0,s1,s2\n0,0,0,0\n5,10,-10,60\n")
+    with pytest.raises(ValueError, match="angles outside the segments' ranges"):
+        plan_tentacle_sim(segments=3, duration_s=4.0, angles_csv=wide)
