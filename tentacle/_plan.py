@@ -176,11 +176,13 @@ def plan_angles(t, angles) -> Plan:
     return Plan(np.asarray(t), float(t[1] - t[0]), _ramp_in(t, angles), nan, np.zeros(len(t)), 0)
 
 
-def default_path(kind: str, t, lengths, duration_s: float) -> np.ndarray:
+def default_path(kind: str, t, lengths, duration_s: float, scale: float = 1.0) -> np.ndarray:
     """The built-in tip paths for a tentacle hanging along +z: a figure-eight or a circle
-    below the base, sized to its length, two loops over the run (at least 5 s per loop)."""
+    below the base, sized to its length (times ``scale``), two loops over the run (at least
+    5 s per loop). The center sits where the tip of a tentacle bent by the path's size is."""
     total = float(np.sum(lengths))
-    center = (0.0, 0.0, 0.85 * total)
+    center = (0.0, 0.0, total * (1.0 - 0.15 * scale))
+    total = total * scale
     period = max(5.0, (float(duration_s) - RAMP_S) / 2.0)
     if kind == "figure-eight":
         return figure_eight(t, center, 0.5 * total, 0.3 * total, period)

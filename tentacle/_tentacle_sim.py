@@ -26,6 +26,8 @@ from ._description import Tentacle, read_tentacle
 from ._dynamics import COUPLINGS, Geometry, geometry
 from ._rollout import TentacleTrace, tentacle_rollout
 
+#: Sizes tried for a built-in path, largest first, until inverse kinematics reaches all of it.
+PATH_SCALES = (1.0, 0.8, 0.64, 0.5, 0.4, 0.3)
 #: Controllers ``tentacle sim --controller`` shows (the other always runs beside it).
 SIM_CONTROLLERS = ("inverse_dynamics_mrac", "inverse_dynamics")
 
@@ -115,6 +117,7 @@ def plan_tentacle_sim(config=None, *, segments: int | None = None, batch: int = 
     every = int(round(1.0 / (_plan.COORDINATOR_HZ * dt)))
     sims.check_trace_memory(len(tentacle.lengths_m) * 2 * batch, int(duration_s * segment.RECORD_HZ_PAPER) + 1)
     t = _plan._times(duration_s, _plan.COORDINATOR_HZ)
+    scale = None
     if angles_csv is not None:
         t_src, angles = _plan.read_angles_csv(angles_csv)
         if angles.shape[1] != len(tentacle.lengths_m):
@@ -127,8 +130,13 @@ def plan_tentacle_sim(config=None, *, segments: int | None = None, batch: int = 
     elif trajectory == "knob":
         plan = _plan.plan_angles(t, _plan.knob_angles(seed, t, tentacle.ranges_rad))
     else:
-        goals = _plan.default_path(trajectory, t, tentacle.lengths_m, duration_s)
-        plan = _plan.plan_tip_path(t, goals, tentacle.lengths_m, tentacle.twists_rad, tentacle.ranges_rad)
+        # The built-in shapes are sized to the tentacle's length; one that its ranges cannot
+        # reach (a short or stiff-ranged tentacle) is shrunk until IK reaches all of it.
+        for scale in PATH_SCALES:
+            goals = _plan.default_path(trajectory, t, tentacle.lengths_m, duration_s, scale)
+            plan = _plan.plan_tip_path(t, goals, tentacle.lengths_m, tentacle.twists_rad, tentacle.ranges_rad)
+            if plan.unreachable == 0:
+                break
     setpoints, _ = _plan.plan_setpoints(ctrl.model, plan.x_d, every, dt)
     plants = batch_plants(tentacle, batch, seed)
     plants = jax.tree.map(lambda a: np.concatenate([a, a], axis=1), plants)
@@ -141,7 +149,8 @@ def plan_tentacle_sim(config=None, *, segments: int | None = None, batch: int = 
     parameters = dict(config=tentacle.source, segments=len(tentacle.lengths_m), batch=batch, coupling=coupling,
                       trajectory=trajectory, duration_s=duration_s, controller=controller, seed=int(seed),
                       gamma_paper=None if gamma_paper is None else float(gamma_paper),
-                      coordinator_hz=_plan.COORDINATOR_HZ, unreachable_goals=plan.unreachable)
+                      coordinator_hz=_plan.COORDINATOR_HZ, unreachable_goals=plan.unreachable,
+                      path_scale=scale if trajectory in ("figure-eight", "circle") else None)
     return TentacleSimPlan(tentacle, plan, setpoints, plants, ctrl, geo, parameters)
 
 
