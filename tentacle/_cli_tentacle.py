@@ -23,6 +23,8 @@ def add_tentacle_sim_args(p) -> None:
                    help="tip path (figure-eight, circle) or random per-segment angles (knob); default figure-eight")
     p.add_argument("--angles-csv", metavar="CSV", help="per-segment angles to follow: t [s], one column per "
                                                         "segment [deg]")
+    p.add_argument("--waypoints", metavar="CSV", help="timed tip waypoints to pass through: t [s], x, y, z [m] in "
+                                                       "the base frame (smoothstep between them)")
     p.add_argument("--controller", choices=("inverse_dynamics_mrac", "inverse_dynamics"),
                    help="the run recorded and tabulated (both always run, for the comparison)")
     p.add_argument("--rrd", metavar="FILE", help="the rerun recording (default OUT/tentacle.rrd)")
@@ -50,7 +52,8 @@ def run_tentacle_command(args, output_dir, output_file, progress_bar, interrupt_
                              coupling=args.coupling or "full", trajectory=args.trajectory or "figure-eight",
                              duration_s=20.0 if args.duration is None else args.duration,
                              controller=args.controller or "inverse_dynamics_mrac", gamma_paper=args.gamma,
-                             seed=args.seed, angles_csv=args.angles_csv)
+                             seed=args.seed, angles_csv=args.angles_csv,
+                             waypoints_csv=args.waypoints)
     out = output_dir(args.out)
     rrd = output_file(args.rrd) if args.rrd else out / "tentacle.rrd"
     png = output_file(args.png) if args.png else out / "tentacle.png"

@@ -109,19 +109,16 @@ def knob_angles(seed: int, t, ranges_rad) -> np.ndarray:
     return center + np.asarray(jax.vmap(ref.value)(jnp.asarray(t, jnp.float32)), float)
 
 
-def read_angles_csv(path) -> tuple[np.ndarray, np.ndarray]:
-    """A CSV of ``t`` [s] and one column per segment in degrees -> ``(t, angles_rad (T, S))``.
-
-    The header is ``t,<any names>``; rows must have increasing times and finite numbers.
-    """
+def _read_table(path, what: str, header_hint: str) -> np.ndarray:
+    """A CSV with a header starting ``t`` and rows of finite numbers, ``t`` increasing."""
     path = Path(path)
     try:
         with path.open(newline="", encoding="utf-8") as f:
             rows = list(csv.reader(f))
     except (OSError, UnicodeDecodeError) as exc:
-        raise ValueError(f"{path}: cannot read the angle trajectory ({exc})") from None
+        raise ValueError(f"{path}: cannot read the {what} ({exc})") from None
     if len(rows) < 3 or not rows[0] or rows[0][0].strip() != "t":
-        raise ValueError(f"{path}: expected a header 't,<segment columns in degrees>' and at least two rows")
+        raise ValueError(f"{path}: expected a header '{header_hint}' and at least two rows")
     width = len(rows[0])
     values = []
     for line, row in enumerate(rows[1:], start=2):
@@ -137,7 +134,24 @@ def read_angles_csv(path) -> tuple[np.ndarray, np.ndarray]:
     table = np.asarray(values)
     if np.any(np.diff(table[:, 0]) <= 0):
         raise ValueError(f"{path}: the t column must increase")
+    return table
+
+
+def read_angles_csv(path) -> tuple[np.ndarray, np.ndarray]:
+    """A CSV of ``t`` [s] and one column per segment in degrees -> ``(t, angles_rad (T, S))``.
+
+    The header is ``t,<any names>``; rows must have increasing times and finite numbers.
+    """
+    table = _read_table(path, "angle trajectory", "t,<segment columns in degrees>")
     return table[:, 0], np.radians(table[:, 1:])
+
+
+def read_waypoints_csv(path) -> tuple[np.ndarray, np.ndarray]:
+    """Timed tip waypoints: a CSV ``t,x,y,z`` ([s], [m] in the base frame) -> ``(times, points (K, 3))``."""
+    table = _read_table(path, "waypoints", "t,x,y,z")
+    if table.shape[1] != 4:
+        raise ValueError(f"{path}: waypoints need the columns t,x,y,z (seconds, metres), got {table.shape[1]}")
+    return table[:, 0], table[:, 1:]
 
 
 def resample(t_src, values, t) -> np.ndarray:

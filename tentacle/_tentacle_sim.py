@@ -96,7 +96,7 @@ def batch_plants(tentacle: Tentacle, batch: int, seed: int) -> sims.PlantParams:
 def plan_tentacle_sim(config=None, *, segments: int | None = None, batch: int = 1, coupling: str = "full",
                       trajectory: str = "figure-eight", duration_s: float = 20.0,
                       controller: str = "inverse_dynamics_mrac", gamma_paper: float | None = None, seed: int = 0,
-                      angles_csv=None) -> TentacleSimPlan:
+                      angles_csv=None, waypoints_csv=None) -> TentacleSimPlan:
     """Check every argument, read the description and plan the path; ``ValueError`` for bad ones."""
     batch = check_positive_int("--batch", batch)
     duration_s = float(check_positive("--duration", duration_s))
@@ -118,6 +118,8 @@ def plan_tentacle_sim(config=None, *, segments: int | None = None, batch: int = 
     sims.check_trace_memory(len(tentacle.lengths_m) * 2 * batch, int(duration_s * segment.RECORD_HZ_PAPER) + 1)
     t = _plan._times(duration_s, _plan.COORDINATOR_HZ)
     scale = None
+    if angles_csv is not None and waypoints_csv is not None:
+        raise ValueError("give --angles-csv or --waypoints, not both")
     if angles_csv is not None:
         t_src, angles = _plan.read_angles_csv(angles_csv)
         if angles.shape[1] != len(tentacle.lengths_m):
@@ -127,6 +129,11 @@ def plan_tentacle_sim(config=None, *, segments: int | None = None, batch: int = 
             raise ValueError(f"{angles_csv}: angles outside the segments' ranges")
         plan = _plan.plan_angles(t, _plan.resample(t_src, angles, t))
         trajectory = "csv"
+    elif waypoints_csv is not None:
+        times, points = _plan.read_waypoints_csv(waypoints_csv)
+        goals = _plan.waypoints(t, times, points)
+        plan = _plan.plan_tip_path(t, goals, tentacle.lengths_m, tentacle.twists_rad, tentacle.ranges_rad)
+        trajectory = "waypoints"
     elif trajectory == "knob":
         plan = _plan.plan_angles(t, _plan.knob_angles(seed, t, tentacle.ranges_rad))
     else:

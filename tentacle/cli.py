@@ -214,7 +214,8 @@ def _cmd_sim_actuators(args) -> int:
 
     for flag, value in (("--config", args.config), ("--segments", args.segments), ("--batch", args.batch),
                         ("--coupling", args.coupling), ("--trajectory", args.trajectory),
-                        ("--angles-csv", args.angles_csv), ("--controller", args.controller),
+                        ("--angles-csv", args.angles_csv), ("--waypoints", args.waypoints),
+                        ("--controller", args.controller),
                         ("--rrd", args.rrd), ("--png", args.png)):
         if value is not None:
             raise ValueError(f"{flag} is for the tentacle; --actuators simulates independent actuators")

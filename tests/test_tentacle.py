@@ -203,3 +203,20 @@ def test_an_angle_csv_plan_is_checked_against_the_tentacle(tmp_path):
     wide.write_text("t,s0,s1,s2\n0,0,0,0\n5,10,-10,60\n")
     with pytest.raises(ValueError, match="angles outside the segments' ranges"):
         plan_tentacle_sim(segments=3, duration_s=4.0, angles_csv=wide)
+
+
+def test_a_waypoint_plan_passes_through_its_waypoints(tmp_path):
+    from tentacle._tentacle_sim import plan_tentacle_sim
+
+    path = tmp_path / "waypoints.csv"
+    path.write_text("t,x,y,z\n0,0,0,0.75\n2,0.1,0,0.7\n4,0.1,0.1,0.68\n")
+    plan = plan_tentacle_sim(duration_s=5.0, waypoints_csv=path)
+    assert plan.parameters["trajectory"] == "waypoints" and plan.plan.unreachable == 0
+    np.testing.assert_allclose(plan.plan.tip_goal[200], [0.1, 0.0, 0.7], atol=1e-9)  # on the waypoint at 2 s
+    np.testing.assert_allclose(plan.plan.tip_goal[-1], [0.1, 0.1, 0.68], atol=1e-9)  # held after the last
+    bad = tmp_path / "bad.csv"
+    bad.write_text("t,x,y\n0,0,0\n1,0,0\n")
+    with pytest.raises(ValueError, match="waypoints need the columns t,x,y,z"):
+        plan_tentacle_sim(duration_s=5.0, waypoints_csv=bad)
+    with pytest.raises(ValueError, match="not both"):
+        plan_tentacle_sim(duration_s=5.0, waypoints_csv=path, angles_csv=path)
