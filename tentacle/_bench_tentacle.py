@@ -27,7 +27,7 @@ from . import _plan
 from ._compile import CompileCounter
 from ._description import read_tentacle
 from ._dynamics import Geometry, geometry, tick_coupling
-from ._rollout import tentacle_rollout
+from ._rollout import segment_columns, tentacle_rollout
 from ._tentacle_sim import batch_plants
 
 EVERY = 10  # ticks per coordinator update (100 Hz at 1 kHz)
@@ -40,7 +40,7 @@ def _setup(batch: int, duration_s: float, seed: int = 0):
     x_d = _plan.plan_angles(t, _plan.knob_angles(seed, t, tentacle.ranges_rad)).x_d
     setpoints, _ = _plan.plan_setpoints(tentacle.controllers.model, x_d, EVERY, dt)
     plants = batch_plants(tentacle, batch, seed)
-    ctrl = jax.tree.map(lambda a: np.asarray(a)[:, None] if np.ndim(a) == 1 else np.asarray(a), tentacle.controllers)
+    ctrl = segment_columns(tentacle.controllers)
     geo = geometry(tentacle.lengths_m[:, None], tentacle.twists_rad[:, None], tentacle.masses_kg[:, None],
                    tentacle.tip_payload_kg, tentacle.stiffness_nm_per_rad[:, None], np.asarray(plants.a1),
                    tentacle.gravity_m_s2)

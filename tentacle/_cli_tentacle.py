@@ -43,7 +43,6 @@ def run_tentacle_command(args, output_dir, output_file, progress_bar, interrupt_
 
     from tentacle._figures import tentacle_figure
     from tentacle._kinematics import backbone_points
-    from tentacle._plan import resample
     from tentacle._rerun import write_tentacle_rrd
     from tentacle._tentacle_sim import plan_tentacle_sim, run_tentacle_sim
     from tentacle.cli import _table
@@ -70,7 +69,7 @@ def run_tentacle_command(args, output_dir, output_file, progress_bar, interrupt_
     backbones = np.asarray(jax.vmap(backbone_points, in_axes=(0, None, None))(
         jnp.asarray(q, jnp.float32), jnp.asarray(tentacle.lengths_m, jnp.float32),
         jnp.asarray(tentacle.twists_rad, jnp.float32)))
-    x_d = resample(plan.plan.t, plan.plan.x_d, trace.t)
+    x_d = result.x_d
     write_tentacle_rrd(rrd, trace.t, backbones, result.tips[:, :, shown], result.goal,
                        dict(x=trace.x[:, :, shown], x_m=trace.x_m[:, :, shown], x_d=x_d,
                             theta=trace.theta[:, :, shown], duty=trace.duty[:, :, shown]))

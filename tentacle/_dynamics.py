@@ -329,11 +329,12 @@ def coupling_terms(g: Geometry, q, qd, core_accel, coupling: str, xp=jnp) -> lis
       everything beyond each segment (no inertial coupling).
     * ``none``: zeros (independent actuators).
 
-    ``q``, ``qd``, ``core_accel``: ``(S,) + batch`` arrays or lists of S batch arrays. A
-    list, not a stacked array, is what the 1 kHz loop uses: XLA on CPU fuses a stack of
-    these S long expressions into one loop that branches per element (measured 18x
-    slower for the gravity terms at 1000 tentacles). ``xp`` is the array namespace
-    (``jax.numpy``, or ``numpy`` for the benchmark's NumPy side: the same equations).
+    This is the continuous-time model (the tests' RK4 reference and energy check); the
+    1 kHz loop uses :func:`tick_coupling`. ``q``, ``qd``, ``core_accel``: ``(S,) + batch``
+    arrays or lists of S batch arrays (lists, not stacked arrays, in a loop: XLA on CPU
+    fuses a stack of these S long expressions into one loop that branches per element,
+    measured 18x slower for the gravity terms at 1000 tentacles). ``xp`` is the array
+    namespace (``jax.numpy``, or ``numpy``: the same equations).
     """
     n_seg = len(q)
     if coupling == "none":
@@ -380,9 +381,10 @@ def tick_coupling(g: Geometry, q, qd, qd_free, gain_v, b, dt, coupling: str, xp=
     if coupling == "none":
         return [xp.zeros_like(q[i]) for i in range(n_seg)]
     if coupling == "gravity":
-        frames = _outward(g, q, xp=xp)  # short enough that XLA's copies cost less than a barrier
-        forces = _generalized_forces(g, frames, with_inertia=False)
-        return [-forces[i] / (b[i] * g.inertia[i]) for i in range(n_seg)]
+        # -G / B: the gravity acceleration -G / J in duty units. Short enough that XLA's
+        # copies cost less than a barrier would.
+        accel = coupling_terms(g, q, qd, None, "gravity", xp)
+        return [accel[i] / b[i] for i in range(n_seg)]
     if coupling != "full":
         raise ValueError(f"unknown coupling {coupling!r}; choose one of {', '.join(COUPLINGS)}")
     frames = _materialize(_outward(g, q, qd, [0.0] * n_seg, xp=xp), token)

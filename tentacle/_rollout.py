@@ -146,6 +146,12 @@ def _compiled(controller, coupling, switched, setpoint_every, every, blocks, n_s
     return jax.jit(mapped, donate_argnums=1, compiler_options=options)
 
 
+def segment_columns(tree):
+    """Per-segment leaves ``(S,)`` as columns ``(S, 1)``, shared by every tentacle of a batch
+    (scalars stay scalars): the form :func:`tentacle_rollout` broadcasts to ``(S, B)``."""
+    return jax.tree.map(lambda a: np.asarray(a)[:, None] if np.ndim(a) == 1 else np.asarray(a), tree)
+
+
 def _full(tree, shape):
     """Every leaf broadcast to ``shape`` (the ``(S, B)`` batch), as float32."""
     return jax.tree.map(lambda a: jnp.broadcast_to(jnp.asarray(a, jnp.float32), shape), tree)

@@ -24,7 +24,7 @@ from segment.internal import check_positive, check_positive_int
 from . import _plan
 from ._description import Tentacle, read_tentacle
 from ._dynamics import COUPLINGS, Geometry, geometry
-from ._rollout import TentacleTrace, tentacle_rollout
+from ._rollout import TentacleTrace, segment_columns, tentacle_rollout
 
 #: Sizes tried for a built-in path, largest first, until inverse kinematics reaches all of it.
 PATH_SCALES = (1.0, 0.8, 0.64, 0.5, 0.4, 0.3)
@@ -38,6 +38,7 @@ class TentacleSimPlan(NamedTuple):
     tentacle: Tentacle
     plan: _plan.Plan
     setpoints: np.ndarray  # u_c (T_c, S)
+    setpoint_every: int  # ticks per coordinator update
     plants: sims.PlantParams  # (S, 2B): the batch twice, with and without MRAC
     ctrl: segment.ControllerParams  # (S, 2B)
     geometry: Geometry
@@ -45,11 +46,13 @@ class TentacleSimPlan(NamedTuple):
 
 
 class TentacleSimResult(NamedTuple):
-    """The trace, the tips [m] ``(R, 3, 2B)``, the goal ``(R, 3)`` and the summary."""
+    """The trace, the tips [m] ``(R, 3, 2B)``, the goal ``(R, 3)``, the desired angles at the
+    recorded times ``(R, S)`` [rad] and the summary."""
 
     trace: TentacleTrace
     tips: np.ndarray
     goal: np.ndarray
+    x_d: np.ndarray
     summary: dict
 
 
@@ -148,7 +151,7 @@ def plan_tentacle_sim(config=None, *, segments: int | None = None, batch: int = 
     plants = batch_plants(tentacle, batch, seed)
     plants = jax.tree.map(lambda a: np.concatenate([a, a], axis=1), plants)
     with_mrac = np.concatenate([np.ones(batch), np.zeros(batch)])[None, :]
-    ctrl = jax.tree.map(lambda a: np.asarray(a)[:, None] if np.ndim(a) == 1 else np.asarray(a), ctrl)
+    ctrl = segment_columns(ctrl)
     ctrl = ctrl._replace(gamma=np.asarray(ctrl.gamma) * with_mrac)
     a1 = np.asarray(plants.a1)
     geo = geometry(tentacle.lengths_m[:, None], tentacle.twists_rad[:, None], tentacle.masses_kg[:, None],
@@ -158,7 +161,7 @@ def plan_tentacle_sim(config=None, *, segments: int | None = None, batch: int = 
                       gamma_paper=None if gamma_paper is None else float(gamma_paper),
                       coordinator_hz=_plan.COORDINATOR_HZ, unreachable_goals=plan.unreachable,
                       path_scale=scale if trajectory in ("figure-eight", "circle") else None)
-    return TentacleSimPlan(tentacle, plan, setpoints, plants, ctrl, geo, parameters)
+    return TentacleSimPlan(tentacle, plan, setpoints, every, plants, ctrl, geo, parameters)
 
 
 def _distribution(values) -> dict:
@@ -172,7 +175,7 @@ def run_tentacle_sim(plan: TentacleSimPlan, progress=None) -> TentacleSimResult:
     p = plan.parameters
     batch = p["batch"]
     trace = tentacle_rollout(plan.ctrl, plan.plants, plan.geometry, plan.setpoints,
-                             _updates_every(plan), p["duration_s"],
+                             plan.setpoint_every, p["duration_s"],
                              coupling=p["coupling"], seed=p["seed"], chunk_s=min(5.0, p["duration_s"]),
                              progress=progress)
     tentacle = plan.tentacle
@@ -204,9 +207,4 @@ def run_tentacle_sim(plan: TentacleSimPlan, progress=None) -> TentacleSimResult:
     if batch > 1:
         summary["tip_rms_mm_distribution"] = dict(mrac=_distribution(mrac), open_loop=_distribution(open_loop),
                                                   mrac_better_fraction=float(np.mean(mrac < open_loop)))
-    return TentacleSimResult(trace, tips, goal, summary)
-
-
-def _updates_every(plan: TentacleSimPlan) -> int:
-    """Ticks per coordinator update (10 at 1 kHz and 100 Hz)."""
-    return int(round(1.0 / (_plan.COORDINATOR_HZ * float(np.asarray(plan.ctrl.dt_s).reshape(-1)[0]))))
+    return TentacleSimResult(trace, tips, goal, x_d, summary)

@@ -213,9 +213,9 @@ def test_one_segment_alone_is_its_identified_model():
 
 def jax_tree_add_axis(tree):
     """Per-segment leaves ``(S,)`` as ``(S, 1)``: one column, broadcast over the batch."""
-    import jax
+    from tentacle._rollout import segment_columns
 
-    return jax.tree.map(lambda a: np.asarray(a)[:, None] if np.ndim(a) == 1 else np.asarray(a), tree)
+    return segment_columns(tree)
 
 
 def test_default_stiffness_holds_the_carried_weight_three_times():
