@@ -24,6 +24,9 @@ from ._controller import (
     mrac,
 )
 from ._design import ReferenceRecommendation, recommend_reference_model
+from ._embedded import DEFAULT_WATCHDOG_S, SAMPLE_FIELDS, EmbeddedLoop, Scheduler, lower_timer_slack, request_realtime
+from ._embedded import MODES as LOOP_MODES
+from ._hardware import HardwareAdapter
 from ._laws import (
     ReferenceModelParams,
     ReferenceModelState,
@@ -43,6 +46,7 @@ from ._paper import (
     BM_SINE_PAPER,
     BM_STEP_PAPER,
 )
+from ._serial import SerialHardware
 from ._trace import (
     COLUMNS,
     SegmentTrace,
@@ -89,6 +93,15 @@ from .sysid import (
 )
 
 __all__ = [
+    "LOOP_MODES",
+    "DEFAULT_WATCHDOG_S",
+    "SAMPLE_FIELDS",
+    "EmbeddedLoop",
+    "HardwareAdapter",
+    "SerialHardware",
+    "Scheduler",
+    "lower_timer_slack",
+    "request_realtime",
     "A1M_PAPER",
     "A1_IDENTIFIED",
     "A2M_PAPER",

@@ -6,6 +6,11 @@ the same formulas. All angles are radians, all times seconds, inputs are the
 paper's shifted duty units (``u = duty - 50``). Every function works on scalars
 for one segment; batch with ``jax.vmap``.
 
+The same functions run on NumPy arrays: given no JAX array (nor tracer) they compute
+with NumPy (:func:`array_namespace`). The segment node's 1 kHz loop uses that, because
+one JAX dispatch per tick costs more than the tick's whole arithmetic in NumPy; the
+equations stay in one place.
+
 Conventions that differ from the printed paper (see ``README.md``, "Errata"):
 
 * ``a1`` is stiffness and ``a2`` damping: ``x'' + a2 x' + a1 x = b u``.
@@ -18,7 +23,9 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ._units import DUTY_CENTER, DUTY_MAX, DUTY_MIN
 
@@ -49,10 +56,28 @@ class ReferenceModelState(NamedTuple):
     v_m: jnp.ndarray
 
 
+class _NumpyOps:
+    """The NumPy side of :func:`array_namespace`: ``np.clip`` costs about 5 us on a small
+    array, ``minimum(maximum())`` a third of that, with the same result (NaN stays NaN)."""
+
+    where = staticmethod(np.where)
+    isfinite = staticmethod(np.isfinite)
+
+    @staticmethod
+    def clip(a, low, high):
+        return np.minimum(np.maximum(a, low), high)
+
+
+def array_namespace(*values):
+    """``jax.numpy`` if any value is a JAX array or tracer, else NumPy (``where``, ``isfinite``, ``clip``)."""
+    return jnp if any(isinstance(v, jax.Array) for v in values) else _NumpyOps
+
+
 def saturate_uc(u_c, uc_limit):
     """``clip(u_c, -uc_limit, uc_limit)``; a non-finite u_c becomes 0 (safe output)."""
-    u_c = jnp.where(jnp.isfinite(u_c), u_c, 0.0)
-    return jnp.clip(u_c, -uc_limit, uc_limit)
+    xp = array_namespace(u_c, uc_limit)
+    u_c = xp.where(xp.isfinite(u_c), u_c, 0.0)
+    return xp.clip(u_c, -uc_limit, uc_limit)
 
 
 def reference_model_step(params: ReferenceModelParams, state: ReferenceModelState, u_c, t, dt):
@@ -71,7 +96,7 @@ def reference_model_step(params: ReferenceModelParams, state: ReferenceModelStat
     accel = (
         -params.a1m * state.x_m - params.a2m * state.v_m + params.bm * u_c
     )
-    accel = jnp.where(t < params.hold_s, 0.0, accel)
+    accel = array_namespace(accel, t).where(t < params.hold_s, 0.0, accel)
     x_next = state.x_m + state.v_m * dt + 0.5 * accel * dt * dt
     v_next = state.v_m + accel * dt
     return ReferenceModelState(x_next, v_next)
@@ -94,8 +119,10 @@ def mit_rule_update(theta, x_measured, x_m, gamma, dt, theta_min, theta_max):
         The new theta. A non-finite measurement leaves theta unchanged.
     """
     increment = gamma * (x_m - x_measured) * x_m * dt
-    increment = jnp.where(jnp.isfinite(increment), increment, 0.0)
-    return jnp.clip(theta + increment, theta_min, theta_max)
+    xp = array_namespace(increment, theta)
+    with np.errstate(invalid="ignore", over="ignore"):  # NumPy: a NaN reading is handled right here
+        increment = xp.where(xp.isfinite(increment), increment, 0.0)
+    return xp.clip(theta + increment, theta_min, theta_max)
 
 
 def mrac_duty(u_c, theta, duty_center=DUTY_CENTER, duty_min=DUTY_MIN, duty_max=DUTY_MAX):
@@ -104,8 +131,9 @@ def mrac_duty(u_c, theta, duty_center=DUTY_CENTER, duty_min=DUTY_MIN, duty_max=D
     A non-finite product falls back to ``duty_center`` (both valves at 50 %).
     """
     duty = u_c * theta + duty_center
-    duty = jnp.where(jnp.isfinite(duty), duty, duty_center)
-    return jnp.clip(duty, duty_min, duty_max)
+    xp = array_namespace(duty)
+    duty = xp.where(xp.isfinite(duty), duty, duty_center)
+    return xp.clip(duty, duty_min, duty_max)
 
 
 def inverse_dynamics_uc(params: ReferenceModelParams, x_desired, x_m, v_m, x_m_past, horizon_s):

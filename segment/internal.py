@@ -3,9 +3,11 @@ tests share with ``segment`` beyond its public API, as ``equinox.internal`` is f
 equinox. Not for users: names here may change without notice.
 
 * Argument validation at API boundaries (clear ``ValueError``\\ s before anything is traced).
+* :class:`RingStats`: a window of timings for percentiles (the node and the coordinator).
 * :func:`atomic_path`: outputs written to a ``.part`` file, then renamed.
 """
 
+from ._embedded import RingStats
 from ._files import atomic_path
 from ._validate import (
     as_float_array,
@@ -19,6 +21,7 @@ from ._validate import (
 )
 
 __all__ = [
+    "RingStats",
     "atomic_path",
     "as_float_array",
     "check_float32",

@@ -14,6 +14,7 @@ from ._experiments import (
     step_metrics,
     theta_experiment,
 )
+from ._hardware import SimulatedHardware
 from ._plant import (
     DELAY_LINE_LEN,
     MAX_DELAY_TICKS,
@@ -44,6 +45,7 @@ from ._references import Knob, Samples, Sine, Steps, batch_reference, knob, samp
 from ._rollout import MAX_TICKS, TRACE_FIELDS, Trace, check_trace_memory, rollout, tick_count
 
 __all__ = [
+    "SimulatedHardware",
     "EXPERIMENTS",
     "PAPER_ACTUATORS",
     "PAPER_FREQS_HZ",

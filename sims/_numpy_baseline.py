@@ -63,6 +63,48 @@ def discretize(a1, a2, b, dt):
     return phi, gam
 
 
+class NumpyPlant:
+    """NumPy twin of :func:`sims.plant_step` and :func:`sims.measure` for ``N`` actuators
+    (averaged PWM): valve clamp, dead time, asymmetry and bias, moment limit, drift, the ZOH
+    core and sensor noise. :func:`simulate` steps it, and :class:`sims.SimulatedHardware`
+    runs it behind the segment node (one JAX dispatch per 1 kHz tick would cost more than
+    the whole tick in NumPy)."""
+
+    def __init__(self, plant, dt: float, noise_seeds, dtype=np.float64):
+        p = {k: np.atleast_1d(np.asarray(v, dtype)) for k, v in plant._asdict().items()}
+        self.p, self.dtype, self.dt = p, dtype, float(dt)
+        self.seeds = np.asarray(noise_seeds, np.uint32)
+        n = self.seeds.size
+        self.phi, self.gam = (a.astype(dtype) for a in discretize(p["a1"], p["a2"], p["b"], self.dt))
+        self.delay = np.clip(np.round(p["delay_s"] / self.dt), 0, DELAY_LINE_LEN - 1).astype(np.int64)
+        self.drift_alpha = -np.expm1(-self.dt / p["drift_tau_s"])
+        self.knee = MOMENT_KNEE * p["moment_limit"]
+        self.span = p["moment_limit"] - self.knee
+        self.cols = np.arange(n)
+        self.x = np.zeros(n, dtype)
+        self.v = np.zeros(n, dtype)
+        self.drift = np.ones(n, dtype)
+        self.line = np.full((DELAY_LINE_LEN, n), DUTY_CENTER, dtype)
+
+    def measure(self, tick: int):
+        """y(n) = x(n) + noise_std * noise(seed, n) [rad]."""
+        return self.x + self.p["noise_std_rad"] * sensor_noise(self.seeds, tick)
+
+    def step(self, duty, tick: int) -> None:
+        """Advance one tick under ``duty`` [%] issued at ``tick``."""
+        p = self.p
+        self.line[tick % DELAY_LINE_LEN] = np.clip(duty, DUTY_MIN, DUTY_MAX)
+        u = self.line[(tick - self.delay) % DELAY_LINE_LEN, self.cols] - DUTY_CENTER
+        u = np.where(u >= 0.0, p["gain_pos"], p["gain_neg"]) * u + p["bias_duty"]
+        mag = np.abs(u)
+        z = np.maximum(mag - self.knee, 0.0) / self.span
+        moment = np.sign(u) * np.minimum(mag, self.knee + self.span * z / (1.0 + z))
+        self.drift = self.drift + (p["drift_gain"] - self.drift) * self.drift_alpha
+        force = self.drift * moment
+        phi, gam, x, v = self.phi, self.gam, self.x, self.v
+        self.x, self.v = phi[0] * x + phi[1] * v + gam[0] * force, phi[2] * x + phi[3] * v + gam[1] * force
+
+
 def simulate(ctrl, plant, knob, n_ticks: int, noise_seeds, horizon_ticks: int = 10, record_every: int = 25,
              dtype=np.float64):
     """Inverse dynamics + MRAC over ``n_ticks`` for all actuators at once.
@@ -79,32 +121,22 @@ def simulate(ctrl, plant, knob, n_ticks: int, noise_seeds, horizon_ticks: int = 
     """
     c = {k: np.asarray(v, dtype) for k, v in ctrl._asdict().items() if k != "model"}
     m = {k: np.asarray(v, dtype) for k, v in ctrl.model._asdict().items()}
-    p = {k: np.asarray(v, dtype) for k, v in plant._asdict().items()}
     knots, knot_dt, limit = np.asarray(knob.knots, dtype), float(knob.knot_dt_s), np.asarray(knob.limit, dtype)
     seeds = np.asarray(noise_seeds, np.uint32)
     n = seeds.size
     dt = float(c["dt_s"].reshape(-1)[0])
-    phi, gam = (a.astype(dtype) for a in discretize(p["a1"], p["a2"], p["b"], dt))
-    delay = np.clip(np.round(p["delay_s"] / dt), 0, DELAY_LINE_LEN - 1).astype(np.int64)
-    drift_alpha = -np.expm1(-dt / p["drift_tau_s"])
-    knee = MOMENT_KNEE * p["moment_limit"]
-    span = p["moment_limit"] - knee
-    cols = np.arange(n)
+    plant_twin = NumpyPlant(plant, dt, seeds, dtype)
 
     x_m = np.zeros(n, dtype)
     v_m = np.zeros(n, dtype)
     theta = np.broadcast_to(c["theta_init"], (n,)).astype(dtype)
     history = np.zeros((horizon_ticks + 1, n), dtype)
-    x = np.zeros(n, dtype)
-    v = np.zeros(n, dtype)
-    drift = np.ones(n, dtype)
-    line = np.full((DELAY_LINE_LEN, n), DUTY_CENTER, dtype)
     records = {k: [] for k in ("x", "x_m", "theta", "duty")}
     horizon_s = horizon_ticks * dt
     for tick in range(n_ticks):
         t = tick * dt
         x_d = knob_value(knots, knot_dt, limit, t)
-        y = x + p["noise_std_rad"] * sensor_noise(seeds, tick)
+        y = plant_twin.measure(tick)
         # eq. (9)-(10): inverse dynamics from x_m(n), v_m(n), x_m(n-k)
         history[tick % (horizon_ticks + 1)] = x_m
         x_past = history[(tick + 1) % (horizon_ticks + 1)]
@@ -120,14 +152,5 @@ def simulate(ctrl, plant, knob, n_ticks: int, noise_seeds, horizon_ticks: int = 
         # eq. (6)-(8): reference model, held for hold_s
         accel = np.where(t < m["hold_s"], 0.0, -m["a1m"] * x_m - m["a2m"] * v_m + m["bm"] * u_c)
         x_m, v_m = x_m + v_m * dt + 0.5 * accel * dt * dt, v_m + accel * dt
-        # plant: valve clamp, dead time, asymmetry + bias, moment limit, drift, ZOH core
-        line[tick % DELAY_LINE_LEN] = np.clip(duty, DUTY_MIN, DUTY_MAX)
-        u = line[(tick - delay) % DELAY_LINE_LEN, cols] - DUTY_CENTER
-        u = np.where(u >= 0.0, p["gain_pos"], p["gain_neg"]) * u + p["bias_duty"]
-        mag = np.abs(u)
-        z = np.maximum(mag - knee, 0.0) / span
-        moment = np.sign(u) * np.minimum(mag, knee + span * z / (1.0 + z))
-        drift = drift + (p["drift_gain"] - drift) * drift_alpha
-        force = drift * moment
-        x, v = phi[0] * x + phi[1] * v + gam[0] * force, phi[2] * x + phi[3] * v + gam[1] * force
+        plant_twin.step(duty, tick)
     return {k: np.stack(val, axis=1) for k, val in records.items()}

@@ -144,3 +144,53 @@ def write_tentacle_rrd(path, t, backbones, tips, goal, signals: dict, *, frame_e
         rec.disconnect()
     partial.replace(path)
     return path
+
+
+#: Deployed telemetry written per segment: (entity name, telemetry field, is an angle).
+_TELEMETRY_SIGNALS = (("x_deg", "x", True), ("x_m_deg", "x_m", True), ("u_c", "u_c", False),
+                      ("theta", "theta", False), ("duty_pct", "duty", False))
+
+
+class TelemetryRecorder:
+    """Deployed segments' telemetry into a ``.rrd`` file (the coordinator's ``--rrd``).
+
+    Entities ``segments/<id>/<signal>`` on the ``tick_time`` timeline (each segment's own
+    tick times [s]). Batches are buffered and sent with ``send_columns`` on :meth:`flush`
+    (the coordinator flushes twice a second): one call per signal and flush, not per tick.
+    Written to ``<path>.part`` and renamed to ``path`` on :meth:`close`.
+    """
+
+    def __init__(self, path, dt: float, application_id: str = "tentacle-deploy"):
+        self.path = Path(path)
+        self.partial_path = self.path.with_name(self.path.name + ".part")
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.dt = float(dt)
+        self._rec = rr.RecordingStream(application_id)
+        self._rec.save(str(self.partial_path))
+        self._pending: dict[int, list] = {}
+
+    def log(self, segment_id: int, first_tick: int, samples) -> None:
+        if segment_id not in self._pending:
+            self._pending[segment_id] = []
+            for name, _, _ in _TELEMETRY_SIGNALS:
+                self._rec.log(f"segments/{segment_id}/{name}", rr.SeriesLines(names=name), static=True)
+        self._pending[segment_id].append((first_tick, samples))
+
+    def flush(self) -> None:
+        for sid, batches in self._pending.items():
+            if not batches:
+                continue
+            t = np.concatenate([(first + np.arange(s.size)) * self.dt for first, s in batches])
+            samples = np.concatenate([s for _, s in batches])
+            times = [rr.TimeColumn("tick_time", duration=t)]
+            for name, field, is_angle in _TELEMETRY_SIGNALS:
+                values = np.asarray(samples[field], np.float64)
+                self._rec.send_columns(f"segments/{sid}/{name}", indexes=times,
+                                       columns=rr.Scalars.columns(scalars=rad_to_deg(values) if is_angle else values))
+            batches.clear()
+        self._rec.flush()
+
+    def close(self) -> None:
+        self.flush()
+        self._rec.disconnect()
+        self.partial_path.replace(self.path)

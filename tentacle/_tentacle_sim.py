@@ -96,29 +96,10 @@ def batch_plants(tentacle: Tentacle, batch: int, seed: int) -> sims.PlantParams:
     return sims.plant_params(**fields)
 
 
-def plan_tentacle_sim(config=None, *, segments: int | None = None, batch: int = 1, coupling: str = "full",
-                      trajectory: str = "figure-eight", duration_s: float = 20.0,
-                      controller: str = "inverse_dynamics_mrac", gamma_paper: float | None = None, seed: int = 0,
-                      angles_csv=None, waypoints_csv=None) -> TentacleSimPlan:
-    """Check every argument, read the description and plan the path; ``ValueError`` for bad ones."""
-    batch = check_positive_int("--batch", batch)
-    duration_s = float(check_positive("--duration", duration_s))
-    if coupling not in COUPLINGS:
-        raise ValueError(f"unknown coupling {coupling!r}; choose one of {', '.join(COUPLINGS)}")
-    if controller not in SIM_CONTROLLERS:
-        raise ValueError(f"unknown controller {controller!r}; choose one of {', '.join(SIM_CONTROLLERS)}")
-    if duration_s <= _plan.RAMP_S:
-        raise ValueError(f"--duration must be longer than the {_plan.RAMP_S:g} s blend from rest, got {duration_s:g}")
-    tentacle = read_tentacle(config)
-    if segments is not None:
-        tentacle = resize(tentacle, segments, seed)
-    ctrl = tentacle.controllers
-    if gamma_paper is not None:
-        ctrl = ctrl._replace(gamma=np.broadcast_to(segment.gamma_from_paper(segment.internal.check_nonnegative(
-            "--gamma", gamma_paper)), np.shape(ctrl.gamma)).astype(np.float32))
-    dt = float(np.asarray(ctrl.dt_s).reshape(-1)[0])
-    every = int(round(1.0 / (_plan.COORDINATOR_HZ * dt)))
-    sims.check_trace_memory(len(tentacle.lengths_m) * 2 * batch, int(duration_s * segment.RECORD_HZ_PAPER) + 1)
+def plan_path(tentacle: Tentacle, trajectory: str, duration_s: float, seed: int = 0, angles_csv=None,
+              waypoints_csv=None):
+    """The plan at the coordinator's rate from a built-in path, ``--angles-csv`` or ``--waypoints``
+    (simulation and deployment share it); returns ``(plan, trajectory name, path scale)``."""
     t = _plan._times(duration_s, _plan.COORDINATOR_HZ)
     scale = None
     if angles_csv is not None and waypoints_csv is not None:
@@ -147,6 +128,33 @@ def plan_tentacle_sim(config=None, *, segments: int | None = None, batch: int = 
             plan = _plan.plan_tip_path(t, goals, tentacle.lengths_m, tentacle.twists_rad, tentacle.ranges_rad)
             if plan.unreachable == 0:
                 break
+    return plan, trajectory, scale
+
+
+def plan_tentacle_sim(config=None, *, segments: int | None = None, batch: int = 1, coupling: str = "full",
+                      trajectory: str = "figure-eight", duration_s: float = 20.0,
+                      controller: str = "inverse_dynamics_mrac", gamma_paper: float | None = None, seed: int = 0,
+                      angles_csv=None, waypoints_csv=None) -> TentacleSimPlan:
+    """Check every argument, read the description and plan the path; ``ValueError`` for bad ones."""
+    batch = check_positive_int("--batch", batch)
+    duration_s = float(check_positive("--duration", duration_s))
+    if coupling not in COUPLINGS:
+        raise ValueError(f"unknown coupling {coupling!r}; choose one of {', '.join(COUPLINGS)}")
+    if controller not in SIM_CONTROLLERS:
+        raise ValueError(f"unknown controller {controller!r}; choose one of {', '.join(SIM_CONTROLLERS)}")
+    if duration_s <= _plan.RAMP_S:
+        raise ValueError(f"--duration must be longer than the {_plan.RAMP_S:g} s blend from rest, got {duration_s:g}")
+    tentacle = read_tentacle(config)
+    if segments is not None:
+        tentacle = resize(tentacle, segments, seed)
+    ctrl = tentacle.controllers
+    if gamma_paper is not None:
+        ctrl = ctrl._replace(gamma=np.broadcast_to(segment.gamma_from_paper(segment.internal.check_nonnegative(
+            "--gamma", gamma_paper)), np.shape(ctrl.gamma)).astype(np.float32))
+    dt = float(np.asarray(ctrl.dt_s).reshape(-1)[0])
+    every = int(round(1.0 / (_plan.COORDINATOR_HZ * dt)))
+    sims.check_trace_memory(len(tentacle.lengths_m) * 2 * batch, int(duration_s * segment.RECORD_HZ_PAPER) + 1)
+    plan, trajectory, scale = plan_path(tentacle, trajectory, duration_s, seed, angles_csv, waypoints_csv)
     setpoints, _ = _plan.plan_setpoints(ctrl.model, plan.x_d, every, dt)
     plants = batch_plants(tentacle, batch, seed)
     plants = jax.tree.map(lambda a: np.concatenate([a, a], axis=1), plants)

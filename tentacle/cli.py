@@ -14,6 +14,7 @@ from pathlib import Path
 import segment
 import sims
 
+from ._cli_deploy import add_deploy_commands
 from ._cli_kinematics import add_kinematics_commands
 from ._cli_tentacle import add_bench_tentacle, add_tentacle_sim_args, add_view_command
 from ._output import dump as _dump
@@ -380,6 +381,7 @@ def build_parser() -> argparse.ArgumentParser:
     _bench_fit_args(which.add_parser("fit", help="the batched step fit against SciPy's loop, side by side",
                                      allow_abbrev=False))
     add_bench_tentacle(which)
+    add_deploy_commands(sub, which)
     return parser
 
 

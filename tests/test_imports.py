@@ -13,7 +13,9 @@ ALLOWED = {"segment": set(), "sims": {"segment"}, "transport": {"segment"}, "ten
 TESTED = {"test_segment.py": "segment", "test_sysid.py": "segment", "test_trace.py": "segment",
           "test_sims.py": "sims", "test_tentacle.py": "tentacle", "test_cli.py": "tentacle", "test_e2e.py": "tentacle",
           "test_transport.py": "transport", "test_kinematics.py": "tentacle",
-          "test_dynamics.py": "tentacle", "test_plan.py": "tentacle"}
+          "test_dynamics.py": "tentacle", "test_plan.py": "tentacle", "test_serial.py": "segment",
+          "test_embedded.py": "segment", "test_node.py": "tentacle", "test_deploy.py": "tentacle",
+          "test_protocol.py": "transport", "test_security.py": "transport"}
 #: The only modules that may import rerun (visualization).
 RERUN_MODULES = {"tentacle/_rerun.py"}
 

@@ -1,15 +1,22 @@
-"""Keys, the wire format, and a real zenoh session on loopback."""
+"""Keys, wire format v2 (hex vectors, every rejection reason, a 100 000-frame fuzz), sessions on loopback."""
 
 import socket
+import struct
 import threading
 import zlib
+from pathlib import Path
 
 import numpy as np
 import pytest
 import zenoh
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 import transport
 from transport import WireError
+from transport import _vectors as vectors_module
+
+VECTORS = Path(transport.__file__).with_name("vectors.txt")
 
 
 def test_keys_roundtrip_and_validation():
@@ -17,6 +24,8 @@ def test_keys_roundtrip_and_validation():
     assert key == "tentacle/arm/segment/3/telemetry"
     assert transport.parse_segment_key(key) == ("arm", 3, "telemetry")
     assert transport.all_segments("arm", "alive") == "tentacle/arm/segment/*/alive"
+    assert transport.segment_key("arm", 0, "config") == "tentacle/arm/segment/0/config"
+    assert transport.coordinator_key("arm") == "tentacle/arm/coordinator/alive"
     for bad in ("tentacle/arm/segment/x/telemetry", "foo/arm/segment/1/telemetry", "tentacle/arm/segment/1/nope"):
         with pytest.raises(ValueError, match="not a tentacle segment key"):
             transport.parse_segment_key(bad)
@@ -26,106 +35,181 @@ def test_keys_roundtrip_and_validation():
         transport.segment_key("arm", 70000, "setpoint")
 
 
-def telemetry(n=25):
+def rows(n=10):
     arr = np.zeros(n, transport.TELEMETRY_DTYPE)
-    arr["tick"] = np.arange(n)
     arr["x"] = np.linspace(0, 0.5, n)
     arr["x_m"] = arr["x"] * 1.01
+    arr["v_m"] = 0.3
     arr["theta"] = 0.9
+    arr["u_c"] = 4.0
     arr["duty"] = 55.0
     return arr
 
 
-def test_wire_roundtrip():
-    frame = transport.decode(transport.encode(transport.KIND_TELEMETRY, 7, 41, telemetry()))
-    assert (frame.kind, frame.segment_id, frame.seq) == (transport.KIND_TELEMETRY, 7, 41)
-    np.testing.assert_array_equal(frame.samples, telemetry())
-    sp = transport.decode(transport.encode(transport.KIND_SETPOINT, 1, 0, [(0.01, 0.25)]))
-    assert sp.samples["x_desired"][0] == pytest.approx(0.25)
+def test_every_message_round_trips():
+    sp = transport.decode(transport.encode_setpoint(7, 41, 123456789, transport.MODE_UC, 10, 3.25))
+    assert (sp.type, sp.segment_id, sp.seq, sp.stamp_ns) == (transport.SETPOINT, 7, 41, 123456789)
+    assert sp.body == transport.Setpoint(transport.MODE_UC, 10, 3.25)
+    tel = transport.decode(transport.encode_telemetry(7, 2, 99, 1000, transport.FLAG_SAFE, 41, 990, rows()))
+    assert (tel.body.first_tick, tel.body.flags, tel.body.last_setpoint_seq, tel.body.applied_tick) == (1000, 1, 41, 990)
+    np.testing.assert_array_equal(tel.body.samples, rows())
+    cfg = transport.Config(transport.CONFIG_WRITE, 250, 16.0, 4000.0, 460.0, 100.0, 0.05, 30.0, 20.0, 80.0, 0.0, 10.0)
+    assert transport.decode(transport.encode_config(1, 0, 0, cfg)).body == pytest.approx(cfg)  # float32 on the wire
+    assert transport.decode(transport.config_read_request(5)).body.op == transport.CONFIG_READ
+    diag = transport.Diagnostics(10, 1, 2, 3, 40.0, 300.0, 900.0, -1.0, -1.0, transport.STATE_SAFE,
+                                 tuple(range(len(transport.REJECT_REASONS))))
+    assert transport.decode(transport.encode_diagnostics(1, 0, 0, diag)).body == diag
+    # sizes a microcontroller budgets for: header 20 + payload + CRC 4
+    assert len(transport.encode_setpoint(1, 0, 0, transport.MODE_UC, 10, 0.0)) == 32
+    assert len(transport.encode_telemetry(1, 0, 0, 0, 0, 0, 0, rows(10))) == 20 + 16 + 240 + 4
 
 
-def test_wire_rejects_malformed_frames():
-    good = transport.encode(transport.KIND_TELEMETRY, 7, 1, telemetry())
-    cases = {
-        "too short": good[:10],
-        "bad magic": b"XX" + good[2:],
-        "unsupported wire version": good[:2] + bytes([9]) + good[3:],
-        "does not match": good[:-8] + good[-4:],
-        "CRC mismatch": good[:20] + bytes([good[20] ^ 1]) + good[21:],
-    }
-    for message, data in cases.items():
-        with pytest.raises(WireError, match=message):
-            transport.decode(data)
-    body = bytearray(good[:-4])
-    body[3] = 9
-    with pytest.raises(WireError, match="unknown frame kind"):
-        transport.decode(bytes(body) + zlib.crc32(bytes(body)).to_bytes(4, "little"))
+def test_hex_vectors_file_matches_the_encoder_and_decodes_as_listed():
+    assert VECTORS.read_text() == vectors_module.render(), "regenerate: python -m transport._vectors > transport/vectors.txt"
+    seen = set()
+    for line in VECTORS.read_text().splitlines():
+        if line.startswith("#"):
+            continue
+        name, expect, hexdata, *fields = line.split()
+        frame = bytes.fromhex(hexdata)
+        decoder = transport.Decoder()
+        got = decoder.feed(frame)
+        if expect == "ok":
+            assert got is not None, f"{name}: {decoder.last_error}"
+            want = dict(f.split("=", 1) for f in fields)
+            assert int(want["type"]) == got.type and int(want["segment"]) == got.segment_id
+            if got.type == transport.SETPOINT:
+                assert float(want["value"]) == pytest.approx(got.body.value, rel=0, abs=0)
+                assert int(want["horizon"]) == got.body.horizon_ticks
+        else:
+            assert got is None and decoder.counts[expect] == 1, f"{name}: {decoder.counts}"
+            seen.add(expect)
+    assert seen == set(transport.REJECT_REASONS) - {"stale", "segment", "mode"}  # those three need context
 
 
-def test_wire_never_carries_nan():
-    bad = telemetry()
-    bad["x"][3] = np.nan
-    with pytest.raises(WireError, match="non-finite x"):
-        transport.encode(transport.KIND_TELEMETRY, 1, 0, bad)
-    # a NaN smuggled in with a valid CRC is still refused on decode
-    good = bytearray(transport.encode(transport.KIND_TELEMETRY, 1, 0, telemetry(1)))
-    good[12 + 4:12 + 8] = np.float32(np.nan).tobytes()
-    body = bytes(good[:-4])
-    with pytest.raises(WireError, match="non-finite x"):
-        transport.decode(body + zlib.crc32(body).to_bytes(4, "little"))
+def test_decoder_counts_each_reason_and_never_raises():
+    good = transport.encode_setpoint(3, 5, 0, transport.MODE_UC, 10, 1.0)
+    d = transport.Decoder(transport.SETPOINT, segment_id=3)
+    assert d.feed(good) is not None
+    assert d.feed(good) is None and d.counts["stale"] == 1  # a replay
+    assert d.feed(transport.encode_setpoint(3, 4, 0, transport.MODE_UC, 10, 1.0)) is None  # older
+    assert d.feed(transport.encode_setpoint(4, 9, 0, transport.MODE_UC, 10, 1.0)) is None  # another segment's
+    assert d.feed(transport.encode_telemetry(3, 9, 0, 0, 0, 0, 0, rows(1))) is None  # wrong message type
+    for junk in (None, "text", 5, b"", b"TN", bytes(100)):
+        assert d.feed(junk) is None
+    assert d.counts["stale"] == 2 and d.counts["segment"] == 1 and d.counts["type"] == 1
+    assert d.accepted == 1
+    # after resync (the watchdog tripped), a new sender may start anywhere
+    d.resync()
+    assert d.feed(transport.encode_setpoint(3, 0, 0, transport.MODE_UC, 10, 1.0)) is not None
+    # sequence numbers wrap (RFC 1982 serial arithmetic)
+    assert transport.seq_newer(0, 0xFFFFFFFF) and not transport.seq_newer(0xFFFFFFFF, 0)
+    assert not transport.seq_newer(0x80000000, 0)
 
 
-def test_wire_rejects_bad_arguments():
-    for args, message in [
-        ((9, 1, 0, telemetry()), "unknown frame kind"),
-        ((transport.KIND_TELEMETRY, 3.7, 0, telemetry()), "segment id must be an integer"),
-        ((transport.KIND_TELEMETRY, None, 0, telemetry()), "segment id must be an integer"),
-        ((transport.KIND_TELEMETRY, 1, None, telemetry()), "sequence number"),
-        ((transport.KIND_TELEMETRY, 1, 0, np.zeros((3, 2))), "fields"),
-        ((transport.KIND_TELEMETRY, 1, 0, [(2**40, 0.0, 0.0, 1.0, 50.0)]), "do not fit"),
-        ((transport.KIND_SETPOINT, 1, 0, [(0.0,)]), "do not fit"),
+def test_encoders_refuse_what_decoders_would_reject():
+    for call, message in [
+        (lambda: transport.encode_setpoint(1, 0, 0, transport.MODE_UC, 10, float("nan")), "non-finite"),
+        (lambda: transport.encode_setpoint(1, 0, 0, transport.MODE_UC, 10, 101.0), "outside"),
+        (lambda: transport.encode_setpoint(1, 0, 0, transport.MODE_XD, 10, 3.5), "outside"),
+        (lambda: transport.encode_setpoint(1, 0, 0, 9, 10, 0.0), "mode"),
+        (lambda: transport.encode_setpoint(1, 0, 0, transport.MODE_UC, 0, 0.0), "horizon"),
+        (lambda: transport.encode_setpoint(70000, 0, 0, transport.MODE_UC, 10, 0.0), "segment id"),
+        (lambda: transport.encode_setpoint(1, None, 0, transport.MODE_UC, 10, 0.0), "sequence number"),
+        (lambda: transport.encode_setpoint(1, 0, -1, transport.MODE_UC, 10, 0.0), "timestamp"),
+        (lambda: transport.encode_telemetry(1, 0, 0, 0, 0, 0, 0, rows(0)), "1..1000 samples"),
+        (lambda: transport.encode_telemetry(1, 0, 0, 0, 0x100, 0, 0, rows(1)), "unknown telemetry flags"),
+        (lambda: transport.encode_telemetry(1, 0, 0, 0, 0, 0, 0, np.zeros(2)), "do not fit"),
     ]:
         with pytest.raises(WireError, match=message):
-            transport.encode(*args)
-    for data in (None, "abc", 5):
-        with pytest.raises(WireError, match="a frame is bytes"):
-            transport.decode(data)
+            call()
+    bad = rows(3)
+    bad["theta"][1] = np.inf
+    with pytest.raises(WireError, match="non-finite theta"):
+        transport.encode_telemetry(1, 0, 0, 0, 0, 0, 0, bad)
+    cfg = transport.Config(transport.CONFIG_WRITE, 100, 1.0, 4000.0, 460.0, 100.0, 0.05, 30.0, 20.0, 80.0, 0.0, 10.0)
+    for field, value, message in [("uc_limit", 0.0, "uc_limit"), ("duty_max", 101.0, "duty_max"),
+                                  ("watchdog_ms", 0, "watchdog"), ("a1m", float("inf"), "non-finite")]:
+        with pytest.raises(WireError, match=message):
+            transport.encode_config(1, 0, 0, cfg._replace(**{field: value}))
 
 
-def test_wire_edges_of_every_range():
-    """The boundaries themselves: the smallest frame, ids 0 and 0xFFFF, and what lies just beyond."""
-    empty = transport.encode(transport.KIND_SETPOINT, 0, 0, [])
-    assert len(empty) == 12 + 4  # header + CRC: the shortest valid frame
-    frame = transport.decode(empty)
-    assert (frame.segment_id, frame.seq, frame.samples.size) == (0, 0, 0)
-    with pytest.raises(WireError, match=r"frame too short: 15 bytes, need at least 16"):
-        transport.decode(empty[:-1])
-    assert transport.decode(transport.encode(transport.KIND_SETPOINT, 0xFFFF, 2**32 + 5, [])).seq == 5  # seq wraps
-    with pytest.raises(WireError, match=r"segment id must be an integer in 0\.\.65535, got 65536"):
-        transport.encode(transport.KIND_SETPOINT, 0x10000, 0, [])
-    with pytest.raises(WireError, match=r"unknown frame kind 1\.0"):
-        transport.encode(1.0, 1, 0, [])  # a float that equals a kind is still not a kind
-    with pytest.raises(WireError, match=r"samples must be one-dimensional, got shape \(1, 1\)"):
-        transport.encode(transport.KIND_SETPOINT, 1, 0, np.zeros((1, 1), transport.SETPOINT_DTYPE))
-    with pytest.raises(WireError, match=r"a frame is bytes, got NoneType"):
-        transport.decode(None)
-    with pytest.raises(WireError, match=r"a frame is bytes, got str"):
-        transport.decode("TN")
-    full = np.zeros(transport.MAX_SAMPLES, transport.SETPOINT_DTYPE)
-    assert transport.decode(transport.encode(transport.KIND_SETPOINT, 1, 0, full)).samples.size == 65535
-    with pytest.raises(WireError, match=r"^65536 samples exceed the frame limit of 65535$"):
-        transport.encode(transport.KIND_SETPOINT, 1, 0, np.zeros(65536, transport.SETPOINT_DTYPE))
-    corrupted = bytearray(empty)
-    corrupted[-1] ^= 1
-    with pytest.raises(WireError, match=r"^CRC mismatch: frame corrupted in transit$"):
-        transport.decode(bytes(corrupted))
+def _valid_frames():
+    cfg = transport.Config(transport.CONFIG_WRITE, 100, 1.0, 4000.0, 460.0, 100.0, 0.05, 30.0, 20.0, 80.0, 0.0, 10.0)
+    return [transport.encode_setpoint(3, 100, 5, transport.MODE_UC, 10, 2.5),
+            transport.encode_setpoint(3, 101, 5, transport.MODE_XD, 10, 0.3),
+            transport.encode_telemetry(3, 7, 5, 10, 0, 100, 5, rows(10)),
+            transport.encode_config(3, 0, 0, cfg),
+            transport.encode_diagnostics(3, 0, 0, transport.Diagnostics(1, 0, 0, 0, 1.0, 1.0, 1.0, -1.0, -1.0, 1,
+                                                                        (0,) * len(transport.REJECT_REASONS)))]
 
 
-def test_session_config_rejects_bad_mode():
+def _mutate(rng: np.random.Generator, frame: bytes) -> bytes:
+    data = bytearray(frame)
+    kind = rng.integers(6)
+    if kind == 0:  # flip 1..8 bits
+        for _ in range(rng.integers(1, 9)):
+            i = rng.integers(len(data))
+            data[i] ^= 1 << rng.integers(8)
+    elif kind == 1:  # truncate
+        data = data[: rng.integers(len(data))]
+    elif kind == 2:  # extend with garbage
+        data += rng.integers(0, 256, rng.integers(1, 40), dtype=np.uint8).tobytes()
+    elif kind == 3:  # overwrite a field and re-seal the CRC: structurally valid, semantically hostile
+        i = rng.integers(len(data) - 4)
+        width = min(int(rng.choice([1, 2, 4, 8])), len(data) - 4 - i)
+        data[i:i + width] = rng.integers(0, 256, width, dtype=np.uint8).tobytes()
+        data[-4:] = struct.pack("<I", zlib.crc32(bytes(data[:-4])))
+    elif kind == 4:  # a float field set to NaN/inf/huge, CRC re-sealed
+        i = 20 + 4 * rng.integers(max(1, (len(data) - 24) // 4))
+        data[i:i + 4] = struct.pack("<f", float(rng.choice([np.nan, np.inf, -np.inf, 1e30, -1e30])))
+        data[-4:] = struct.pack("<I", zlib.crc32(bytes(data[:-4])))
+    else:  # random bytes of a random length
+        data = bytearray(rng.integers(0, 256, rng.integers(0, 300), dtype=np.uint8).tobytes())
+    return bytes(data)
+
+
+@settings(max_examples=100, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 2**32 - 1))
+def test_fuzz_100k_mutated_frames_never_raise_nor_smuggle_anything(seed):
+    """100 examples x 1000 frames: mutated valid frames of every type and random bytes."""
+    rng = np.random.default_rng(seed)
+    originals = _valid_frames()
+    decoder = transport.Decoder(sequenced=False)
+    for _ in range(1000):
+        frame = _mutate(rng, originals[rng.integers(len(originals))])
+        got = decoder.feed(frame)
+        if got is None:
+            continue
+        # Anything accepted is a well-formed frame whose fields are all within their ranges.
+        if got.type == transport.SETPOINT:
+            bound = transport._wire.UC_BOUND if got.body.mode == transport.MODE_UC else transport._wire.ANGLE_BOUND
+            assert np.isfinite(got.body.value) and abs(got.body.value) <= bound
+            assert 1 <= got.body.horizon_ticks <= 1000
+        elif got.type == transport.TELEMETRY:
+            flat = got.body.samples.view(np.float32)
+            assert np.all(np.isfinite(flat)) and np.all((got.body.samples["duty"] >= 0) & (got.body.samples["duty"] <= 100))
+        elif got.type == transport.CONFIG:
+            assert all(np.isfinite(getattr(got.body, f)) for f in transport.CONFIG_FIELDS)
+    assert sum(decoder.counts.values()) + decoder.accepted == 1000
+
+
+@settings(max_examples=2000, deadline=None, derandomize=True)
+@given(st.binary(max_size=400))
+def test_fuzz_arbitrary_bytes(data):
+    decoder = transport.Decoder()
+    assert decoder.feed(data) is None or data[:2] == b"TN"
+
+
+def test_session_config_rejects_bad_arguments():
     with pytest.raises(ValueError, match="zenoh mode"):
         transport.session_config(mode="mesh")
     with pytest.raises(ValueError, match="lease_ms"):
         transport.session_config(lease_ms=0)
+    with pytest.raises(ValueError, match="user and a password"):
+        transport.session_config(mode="client", user="segment")
+    with pytest.raises(ValueError, match="TLS certificate"):
+        transport.session_config(mode="router", tls_certificate="a.pem")
 
 
 def free_port():
@@ -149,10 +233,10 @@ def test_telemetry_over_real_zenoh_loopback():
         sub = hub.declare_subscriber(transport.all_segments("test", "telemetry"), on_sample)
         pub = node.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
         for attempt in range(200):  # the route takes a moment to establish
-            pub.put(transport.encode(transport.KIND_TELEMETRY, 2, attempt, telemetry()))
+            pub.put(transport.encode_telemetry(2, attempt, 0, 10 * attempt, 0, 0, 0, rows()))
             if done.wait(0.02):
                 break
         sub.undeclare()
     assert done.is_set()
     assert all(f.segment_id == 2 for f in got)
-    np.testing.assert_array_equal(got[0].samples, telemetry())
+    np.testing.assert_array_equal(got[0].body.samples, rows())

@@ -1,36 +1,60 @@
-"""zenoh transport: key expressions, the wire format of setpoints and telemetry, session config.
+"""zenoh transport: key expressions, the wire format (v2, ``docs/protocol.md``), session config.
 
-The coordinator and the segment nodes build on these (see the deployment issue).
+The segment nodes (:mod:`tentacle._node`) and the coordinator (:mod:`tentacle._coordinator`)
+build on these.
 """
 
-from ._keys import CHANNELS, all_segments, parse_segment_key, segment_key
-from ._session import MODES, session_config
+from ._keys import CHANNELS, all_segments, coordinator_key, parse_segment_key, segment_key
+from ._security import COORDINATOR_USER, SEGMENT_USER, access_control, read_password, write_credentials
+from ._session import MODES, RETRY, session_config
 from ._wire import (
-    KIND_SETPOINT,
-    KIND_TELEMETRY,
-    MAX_SAMPLES,
-    SETPOINT_DTYPE,
+    CONFIG,
+    CONFIG_APPLIED,
+    CONFIG_FIELDS,
+    CONFIG_READ,
+    CONFIG_WRITE,
+    DIAGNOSTICS,
+    FLAG_SAFE,
+    FLAG_SENSOR_FAULT,
+    FLAG_SETPOINT_REJECTED,
+    FLAG_WATCHDOG_TRIPPED,
+    MAX_TELEMETRY_SAMPLES,
+    MESSAGE_TYPES,
+    MODE_UC,
+    MODE_XD,
+    REJECT_REASONS,
+    SETPOINT,
+    SETPOINT_MODES,
+    STATE_RUNNING,
+    STATE_SAFE,
+    STATE_WAITING,
+    TELEMETRY,
     TELEMETRY_DTYPE,
+    VERSION,
+    Config,
+    Decoder,
+    Diagnostics,
     Frame,
+    Setpoint,
+    Telemetry,
     WireError,
+    config_read_request,
     decode,
-    encode,
+    encode_config,
+    encode_diagnostics,
+    encode_setpoint,
+    encode_telemetry,
+    merge_counts,
+    seq_newer,
 )
 
 __all__ = [
-    "CHANNELS",
-    "KIND_SETPOINT",
-    "KIND_TELEMETRY",
-    "MAX_SAMPLES",
-    "MODES",
-    "SETPOINT_DTYPE",
-    "TELEMETRY_DTYPE",
-    "Frame",
-    "WireError",
-    "all_segments",
-    "decode",
-    "encode",
-    "parse_segment_key",
-    "segment_key",
-    "session_config",
+    "CHANNELS", "COORDINATOR_USER", "RETRY", "SEGMENT_USER", "access_control", "read_password",
+    "write_credentials", "CONFIG", "CONFIG_APPLIED", "CONFIG_FIELDS", "CONFIG_READ", "CONFIG_WRITE", "DIAGNOSTICS",
+    "FLAG_SAFE", "FLAG_SENSOR_FAULT", "FLAG_SETPOINT_REJECTED", "FLAG_WATCHDOG_TRIPPED", "MAX_TELEMETRY_SAMPLES",
+    "MESSAGE_TYPES", "MODES", "MODE_UC", "MODE_XD", "REJECT_REASONS", "SETPOINT", "SETPOINT_MODES",
+    "STATE_RUNNING", "STATE_SAFE", "STATE_WAITING", "TELEMETRY", "TELEMETRY_DTYPE", "VERSION", "Config",
+    "Decoder", "Diagnostics", "Frame", "Setpoint", "Telemetry", "WireError", "all_segments", "config_read_request",
+    "coordinator_key", "decode", "encode_config", "encode_diagnostics", "encode_setpoint", "encode_telemetry",
+    "merge_counts", "parse_segment_key", "segment_key", "seq_newer", "session_config",
 ]

@@ -3,6 +3,9 @@
     tentacle/<tentacle>/segment/<id>/setpoint    coordinator -> segment (inverse-dynamic setpoints)
     tentacle/<tentacle>/segment/<id>/telemetry   segment -> coordinator (batched samples)
     tentacle/<tentacle>/segment/<id>/alive       liveliness token of a running segment node
+    tentacle/<tentacle>/segment/<id>/config      queryable: read or change a segment's settings
+    tentacle/<tentacle>/segment/<id>/diagnostics segment -> anyone (tick lateness, rejections, 1 Hz)
+    tentacle/<tentacle>/coordinator/alive        liveliness token of the coordinator
 """
 
 from __future__ import annotations
@@ -10,7 +13,7 @@ from __future__ import annotations
 import re
 
 _NAME = re.compile(r"^[A-Za-z0-9_\-]+$")
-CHANNELS = ("setpoint", "telemetry", "alive")
+CHANNELS = ("setpoint", "telemetry", "alive", "config", "diagnostics")
 
 
 def _check_name(tentacle: str) -> str:
@@ -48,3 +51,8 @@ def parse_segment_key(key: str) -> tuple:
         return _check_name(parts[1]), _check_segment(int(parts[3])), parts[4]
     except ValueError as exc:
         raise ValueError(f"not a tentacle segment key: {key!r} ({exc})") from None
+
+
+def coordinator_key(tentacle: str) -> str:
+    """The coordinator's liveliness key."""
+    return f"tentacle/{_check_name(tentacle)}/coordinator/alive"

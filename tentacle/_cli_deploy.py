@@ -1,0 +1,209 @@
+"""``tentacle segment``, ``tentacle coordinator``, ``tentacle demo``, ``tentacle keys`` and ``tentacle bench link``."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+
+import zenoh
+
+import segment
+import transport
+
+from ._output import dump
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+def _zenoh_args(p, *, connect_default=None) -> None:
+    g = p.add_argument_group("zenoh (the default: a peer on loopback, no credentials)")
+    g.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help=f"endpoint to connect to, repeatable (default {connect_default or 'none'})")
+    g.add_argument("--listen", action="append", metavar="ENDPOINT", help="endpoint to listen on, repeatable")
+    g.add_argument("--zenoh-mode", choices=transport.MODES, default=None,
+                   help="peer (default), client (production segments) or router (the production coordinator)")
+    g.add_argument("--user", help="zenoh user name (production: 'segment' or 'coordinator')")
+    g.add_argument("--password-file", metavar="FILE", help="a file holding the user's password")
+    g.add_argument("--tls-ca", metavar="PEM", help="CA certificate to verify a tls/... router with")
+
+
+def _segment_config(args, connect_default):
+    from ._node import ZenohOptions
+
+    if (args.user is None) != (args.password_file is None):
+        raise ValueError("give --user and --password-file together")
+    connect = tuple(args.connect or ([connect_default] if connect_default else []))
+    mode = args.zenoh_mode or ("client" if args.user else "peer")
+    return ZenohOptions(mode, connect, tuple(args.listen or ()), args.user, args.password_file, args.tls_ca)
+
+
+def _cmd_segment(args) -> int:
+    from ._node import parse_ids, run_segment_node
+
+    stop = threading.Event()
+    from ._deploy import stop_on_signals
+
+    options = _segment_config(args, DEFAULT_ENDPOINT)
+    with stop_on_signals(stop):
+        stats = run_segment_node(args.config, parse_ids(args.ids), options, tentacle_name=args.tentacle,
+                                 mode=args.setpoint_mode, watchdog_s=args.watchdog_ms * 1e-3,
+                                 telemetry_hz=args.telemetry_hz, duration_s=args.duration, stats_path=args.stats,
+                                 seed=args.seed, serial_port=args.serial, resize_to=args.resize,
+                                 spin_s=args.spin_us * 1e-6, realtime=args.realtime, stop=stop)
+    if args.json:
+        print(dump(stats))
+    return 0
+
+
+def _cmd_coordinator(args) -> int:
+    from ._coordinator import Coordinator, log
+    from ._deploy import link_statistics, stop_on_signals
+    from ._description import read_tentacle
+    from ._tentacle_sim import plan_path, resize
+
+    segment.internal.check_positive("--duration", args.duration)
+    tentacle = read_tentacle(args.config)
+    if args.resize is not None:
+        tentacle = resize(tentacle, args.resize, args.seed)
+    plan, _, _ = plan_path(tentacle, args.trajectory, args.duration + 2.0, args.seed, args.angles_csv, args.waypoints)
+    router = args.zenoh_mode == "router"
+    if router and not args.listen:
+        raise ValueError("a router coordinator needs --listen ENDPOINT (e.g. tls/0.0.0.0:7447)")
+    if (args.tls_cert is None) != (args.tls_key is None):
+        raise ValueError("give --tls-cert and --tls-key together")
+    password = None if args.password_file is None else transport.read_password(args.password_file)
+    conf = transport.session_config(args.zenoh_mode or "peer", listen=args.listen or [DEFAULT_ENDPOINT],
+                                    connect=args.connect or [], user=args.user, password=password,
+                                    users_file=args.users, tls_root_ca=args.tls_ca, tls_certificate=args.tls_cert,
+                                    tls_private_key=args.tls_key, acl=router and args.users is not None)
+    coordinator = Coordinator(tentacle, plan, name=args.tentacle, trace_path=args.trace, rrd_path=args.rrd,
+                              mode=args.setpoint_mode)
+    expected = len(tentacle.lengths_m) if args.wait is None else args.wait
+    stop = threading.Event()
+    with stop_on_signals(stop), zenoh.open(conf) as session:
+        coordinator.start(session)
+        try:
+            log(f"waiting for {expected} segments of {coordinator.name!r} (up to {args.wait_timeout:g} s)")
+            if not coordinator.wait_for_segments(expected, args.wait_timeout, stop) and not stop.is_set():
+                raise ValueError(f"only {sum(link.present for link in coordinator.links)} of {expected} segments "
+                                 f"came up within {args.wait_timeout:g} s")
+            t0 = time.monotonic()
+            coordinator.run(stop, args.duration)
+            log(f"drove {coordinator.updates} updates in {time.monotonic() - t0:.1f} s")
+        finally:
+            coordinator.close()
+    report = {"segments": coordinator.summary(), "link": link_statistics(coordinator, [])}
+    print(dump(report) if args.json else _summary_table(report))
+    return 0
+
+
+def _summary_table(report) -> str:
+    lines = ["segment  rms x-x_d [deg]  rms x-x_m [deg]  watchdog trips  setpoints  telemetry lost"]
+    for row in report["segments"]:
+        lines.append(f"{row['segment']:>7}  {row['rms_deg']:>15.2f}  {row['model_rms_deg']:>15.2f}  "
+                     f"{row['watchdog_trips']:>14}  {row['setpoints_sent']:>9}  {row['telemetry_lost']:>14}")
+    link = report["link"]
+    lines.append("link: " + ", ".join(f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}" for k, v in link.items()))
+    return "\n".join(lines)
+
+
+def _cmd_demo(args) -> int:
+    from ._deploy import run_demo
+
+    report = run_demo(segments=args.segments, duration_s=args.duration, out=args.out, config=args.config,
+                      trajectory=args.trajectory, seed=args.seed, segments_per_node=args.segments_per_node,
+                      rrd=not args.no_rrd)
+    print(dump(report) if args.json else _summary_table(report) + f"\ntrace: {report['trace']}  rrd: {report['rrd']}")
+    return 130 if report["interrupted"] else 0
+
+
+def _cmd_keys(args) -> int:
+    paths = transport.write_credentials(args.out, hosts=tuple(args.host or ("localhost", "127.0.0.1")))
+    print(json.dumps(paths, indent=2))
+    return 0
+
+
+def _cmd_bench_link(args) -> int:
+    from ._deploy import bench_link
+
+    sizes = [int(s) for s in str(args.sizes).split(",") if s.strip()]
+    report = bench_link(sizes, args.duration, args.out)
+    print(dump(report) if args.json else "\n".join(json.dumps(r) for r in report["results"]))
+    return 0
+
+
+def add_deploy_commands(sub, bench_which) -> None:
+    seg = sub.add_parser("segment", help="run segment nodes: the 1 kHz MIT-rule loop on zenoh", allow_abbrev=False)
+    seg.add_argument("--ids", default="0", help="the segments this process hosts, e.g. 0-7 (default 0)")
+    seg.add_argument("--config", metavar="TOML", help="tentacle description (default: the shipped tentacle8)")
+    seg.add_argument("--resize", type=int, metavar="N", help="use the description resized to N segments")
+    seg.add_argument("--tentacle", help="tentacle name in the keys (default: the description's)")
+    seg.add_argument("--setpoint-mode", choices=sorted(segment.LOOP_MODES), default="u_c",
+                     help="u_c: MRAC on the coordinator's u_c (default); x_d: inverse dynamics on the segment")
+    seg.add_argument("--watchdog-ms", type=float, default=segment.DEFAULT_WATCHDOG_S * 1e3,
+                     help="safe state after this long without a valid setpoint (default 100)")
+    seg.add_argument("--telemetry-hz", type=float, default=100.0, help="telemetry batches per second (default 100)")
+    seg.add_argument("--duration", type=float, help="stop after this many seconds (default: run until stopped)")
+    seg.add_argument("--stats", metavar="JSON", help="write the node's timing and link counters here at exit")
+    seg.add_argument("--serial", metavar="PORT", help="drive a valve/sensor board on this serial port "
+                                                      "instead of the simulated plant")
+    seg.add_argument("--seed", type=int, default=0, help="sensor-noise seed of the simulated plant")
+    seg.add_argument("--realtime", action="store_true",
+                     help="run the loop thread SCHED_FIFO (needs CAP_SYS_NICE; logs what it got)")
+    seg.add_argument("--spin-us", type=float, default=0.0,
+                     help="busy-wait the last SPIN microseconds before each tick: on time to ~50 us instead "
+                          "of ~0.5 ms (p99) on a VM, for SPIN/1000 of a core (default 0)")
+    seg.add_argument("--json", action="store_true", help="print the stats as JSON at exit")
+    _zenoh_args(seg, connect_default=DEFAULT_ENDPOINT)
+    seg.set_defaults(func=_cmd_segment)
+
+    co = sub.add_parser("coordinator", help="drive segment nodes with inverse-dynamic setpoints at 100 Hz",
+                        allow_abbrev=False)
+    co.add_argument("--config", metavar="TOML", help="tentacle description (default: the shipped tentacle8)")
+    co.add_argument("--resize", type=int, metavar="N", help="use the description resized to N segments")
+    co.add_argument("--seed", type=int, default=0)
+    co.add_argument("--tentacle", help="tentacle name in the keys (default: the description's)")
+    co.add_argument("--trajectory", choices=("figure-eight", "circle", "knob"), default="figure-eight")
+    co.add_argument("--angles-csv", metavar="CSV", help="per-segment angles t,q0..q(S-1) [s, rad]")
+    co.add_argument("--waypoints", metavar="CSV", help="timed tip waypoints t,x,y,z [s, m]")
+    co.add_argument("--duration", type=float, default=20.0, help="seconds to drive (default 20)")
+    co.add_argument("--wait", type=int, metavar="N", help="segments to wait for before driving (default: all)")
+    co.add_argument("--wait-timeout", type=float, default=60.0, help="seconds to wait for them (default 60)")
+    co.add_argument("--setpoint-mode", choices=sorted(segment.LOOP_MODES), default="u_c")
+    co.add_argument("--trace", metavar="CSV", help="append telemetry to this trace file (the fit reads it)")
+    co.add_argument("--rrd", metavar="FILE", help="stream telemetry into this rerun recording")
+    co.add_argument("--users", metavar="FILE", help="router: user:password file; enables the access-control list")
+    co.add_argument("--tls-cert", metavar="PEM", help="router: certificate for tls/... listen endpoints")
+    co.add_argument("--tls-key", metavar="PEM", help="router: its private key")
+    co.add_argument("--json", action="store_true")
+    _zenoh_args(co)
+    co.set_defaults(func=_cmd_coordinator)
+
+    demo = sub.add_parser("demo", help="the deploy path end to end on loopback: nodes, coordinator, trace, rrd",
+                          allow_abbrev=False)
+    demo.add_argument("--segments", type=int, default=8, help="segments, one node process each (default 8)")
+    demo.add_argument("--segments-per-node", type=int, default=1, help="segments one node process hosts (default 1)")
+    demo.add_argument("--duration", type=float, default=20.0, help="seconds to drive (default 20)")
+    demo.add_argument("--config", metavar="TOML", help="tentacle description (default: the shipped tentacle8)")
+    demo.add_argument("--trajectory", choices=("figure-eight", "circle", "knob"), default="figure-eight")
+    demo.add_argument("--seed", type=int, default=0)
+    demo.add_argument("--out", default="tentacle-out/demo", metavar="DIR", help="output directory")
+    demo.add_argument("--no-rrd", action="store_true", help="do not write the rerun recording")
+    demo.add_argument("--json", action="store_true")
+    demo.set_defaults(func=_cmd_demo)
+
+    keys = sub.add_parser("keys", help="make a CA, a router certificate and user passwords for production",
+                          allow_abbrev=False)
+    keys.add_argument("--out", required=True, metavar="DIR")
+    keys.add_argument("--host", action="append", help="router host name or IP for its certificate, repeatable")
+    keys.set_defaults(func=_cmd_keys)
+
+    link = bench_which.add_parser("link", help="setpoint latency, loss and loop lateness over real zenoh",
+                                  allow_abbrev=False)
+    link.add_argument("--sizes", default="8,64", help="segments per run, comma-separated (default 8,64)")
+    link.add_argument("--duration", type=float, default=60.0, help="seconds per run (default 60)")
+    link.add_argument("--out", default="tentacle-out/bench-link", metavar="DIR")
+    link.add_argument("--json", action="store_true")
+    link.set_defaults(func=_cmd_bench_link)
+

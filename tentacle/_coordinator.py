@@ -1,0 +1,393 @@
+"""The coordinator: inverse-dynamic setpoints at 100 Hz for the segments it finds (``tentacle coordinator``).
+
+* Discovery: a liveliness subscriber on ``tentacle/<name>/segment/*/alive``. A segment
+  whose token goes (its process died: about 2 ms after a SIGKILL, when its socket closes)
+  is marked gone at once and no longer driven; the others go on. One that comes back is
+  re-synced from its first telemetry and driven again from the plan's current time.
+* The law, per segment and update c (10 ms): eq. (9)-(10) aiming the segment's reference
+  model at ``x_d[c + 1]`` one horizon ahead, on a mirror of that model
+  (:func:`segment.reference_model_step`, the segment's own function) re-synced from the
+  newest telemetry: the mirror starts from the reported ``x_m, v_m`` at the last reported
+  tick and runs forward, with the u_c the segment is applying, to the tick the new
+  setpoint will be applied at. So a late, lost or duplicated setpoint, a watchdog trip or a
+  restarted segment never lets the mirror drift from the segment.
+* Telemetry goes to disk in the trace schema (:mod:`segment._trace`: ``t,u,x,segment,
+  experiment`` plus ``x_m,theta,u_c,duty``), append-only and flushed every 0.5 s with one
+  ``write`` per flush, so a SIGKILL leaves every flushed row readable and ``tentacle fit``
+  reads the file as it is. ``t`` is the segment's own tick time; a gap (lost telemetry) or
+  a restart starts a new experiment, so every series is uniformly sampled.
+* Optionally streams the telemetry to rerun (a ``.rrd`` file) from the same writer thread.
+"""
+
+from __future__ import annotations
+
+import functools
+import io
+import os
+import queue
+import sys
+import threading
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import zenoh
+
+import segment
+import transport
+
+from ._description import Tentacle
+
+#: Longest stretch [ticks] the mirror runs forward from the newest telemetry.
+MAX_PROPAGATION_TICKS = 64
+#: Ticks of reported x_m kept per segment (eq. 9 needs x_m(n - k)).
+HISTORY_TICKS = 256
+#: The trace file's columns: the schema's, then what the fit ignores.
+TRACE_HEADER = "t,u,x,segment,experiment,x_m,theta,u_c,duty\n"
+FLUSH_S = 0.5
+
+
+def log(message: str) -> None:
+    print(f"tentacle coordinator: {message}", file=sys.stderr, flush=True)
+
+
+@functools.partial(jax.jit, static_argnames=("horizon",))
+def _mirror_update(model: segment.ReferenceModelParams, x_m0, v_m0, u_c_reported, u_c_sent, switch, steps, tick0,
+                   x_m_past_reported, target, dt, horizon: int):
+    """Eq. (9)-(10) for every segment from its newest telemetry (arrays ``(S,)``).
+
+    From ``(x_m0, v_m0)`` at tick ``tick0``, the mirror runs ``steps`` ticks: step j uses
+    ``u_c_sent`` from ``j >= switch`` on and ``u_c_reported`` before. ``x_m(n_a - k)`` comes
+    from the run when ``n_a - k >= tick0``, else from ``x_m_past_reported``. Returns u_c.
+    """
+    def one(j, carry):
+        state, xs = carry
+        u = jnp.where(j >= switch, u_c_sent, u_c_reported)
+        nxt = segment.reference_model_step(model, state, u, (tick0 + j).astype(jnp.float32) * dt, dt)
+        keep = j < steps
+        state = jax.tree.map(lambda a, b: jnp.where(keep, a, b), nxt, state)
+        return state, xs.at[j + 1].set(state.x_m)
+
+    xs = jnp.zeros((MAX_PROPAGATION_TICKS + 1,) + x_m0.shape, jnp.float32).at[0].set(x_m0)
+    state, xs = jax.lax.fori_loop(0, MAX_PROPAGATION_TICKS, one, (segment.ReferenceModelState(x_m0, v_m0), xs))
+    back = steps - horizon
+    from_run = jnp.take_along_axis(xs, jnp.clip(back, 0, MAX_PROPAGATION_TICKS)[None], 0)[0]
+    x_m_past = jnp.where(back >= 0, from_run, x_m_past_reported)
+    return segment.inverse_dynamics_uc(model, target, state.x_m, state.v_m, x_m_past, horizon * dt)
+
+
+class SegmentLink:
+    """What the coordinator knows of one segment."""
+
+    def __init__(self, segment_id: int):
+        self.segment_id = segment_id
+        self.present = False
+        self.joins = 0
+        self.left_ns = None
+        self.joined_ns = None
+        self.tick = -1  # last reported tick
+        self.x_m = self.v_m = self.u_c = 0.0
+        self.received_ns = 0
+        self.last_applied_seq = -1
+        self.history = np.zeros(HISTORY_TICKS, np.float32)  # x_m by tick % HISTORY_TICKS
+        self.sent_seq = 0
+        self.sent_u_c = 0.0
+        self.sent_ns = 0
+        self.sent = 0
+        self.expected_tick = None
+        self.experiment = -1
+        self.telemetry_frames = 0
+        self.telemetry_lost = 0
+        self.last_telemetry_seq = None
+        self.watchdog_trips = 0
+        self.safe = True
+        self.sq_error = 0.0
+        self.sq_model_error = 0.0
+        self.samples = 0
+
+
+class Coordinator:
+    """Drives the segments of ``tentacle`` along ``plan`` (a :class:`tentacle._plan.Plan`).
+
+    Attach it to an open session with :meth:`start`, then call :meth:`run` (blocking, until
+    the plan ends, ``duration_s`` passes or ``stop`` is set) and :meth:`close`.
+    """
+
+    def __init__(self, tentacle: Tentacle, plan, *, name: str | None = None, trace_path=None, rrd_path=None,
+                 mode: str = "u_c"):
+        self.tentacle = tentacle
+        self.name = name or tentacle.name
+        self.plan = plan
+        self.mode = mode
+        self.wire_mode = transport.MODE_UC if mode == "u_c" else transport.MODE_XD
+        s = len(tentacle.lengths_m)
+        self.links = [SegmentLink(i) for i in range(s)]
+        self.model = jax.tree.map(lambda a: jnp.broadcast_to(jnp.asarray(a, jnp.float32), (s,)),
+                                  tentacle.controllers.model)
+        self.dt = float(np.asarray(tentacle.controllers.dt_s).reshape(-1)[0])
+        self.dt_ns = int(round(self.dt * 1e9))
+        self.every = int(round(plan.dt_s / self.dt))
+        self.decoder = transport.Decoder(transport.TELEMETRY)
+        self.diagnostics_decoder = transport.Decoder(transport.DIAGNOSTICS, sequenced=False)
+        self.diagnostics: dict[int, transport.Diagnostics] = {}
+        self.telemetry_age_ns = segment.internal.RingStats(1 << 18)
+        self._lock = threading.Lock()
+        self._queue: queue.Queue = queue.Queue()
+        self._writer = None
+        self._declared = []
+        self._pubs = {}
+        self.trace_path = None if trace_path is None else Path(trace_path)
+        self.rrd_path = rrd_path
+        self.start_ns = None
+        self.updates = 0
+        self.driving = threading.Event()
+
+    # -- session ----------------------------------------------------------------------------
+    def start(self, session: zenoh.Session) -> None:
+        self.session = session
+        key = lambda channel: transport.all_segments(self.name, channel)
+        for sid in range(len(self.links)):
+            self._pubs[sid] = session.declare_publisher(
+                transport.segment_key(self.name, sid, "setpoint"), congestion_control=zenoh.CongestionControl.BLOCK,
+                priority=zenoh.Priority.REAL_TIME)
+        # Telemetry in a callback: its arrival time is what the mirror's re-sync and the
+        # telemetry age are measured from (a channel drained at 100 Hz would add up to 10 ms).
+        self._declared = [
+            session.declare_subscriber(key("telemetry"), self._on_telemetry),
+            session.declare_subscriber(key("diagnostics"), self._on_diagnostics),
+            session.liveliness().declare_token(transport.coordinator_key(self.name)),
+            *self._pubs.values(),
+        ]
+        self._declared.append(session.liveliness().declare_subscriber(key("alive"), self._on_alive, history=True))
+        self._writer = threading.Thread(target=self._write_loop, name="telemetry-writer", daemon=True)
+        self._writer.start()
+
+    def close(self) -> None:
+        for entity in reversed(self._declared):
+            try:
+                entity.undeclare()
+            except zenoh.ZError:
+                pass
+        self._declared = []
+        if self._writer is not None:
+            self._queue.put(None)
+            self._writer.join(timeout=10)
+            self._writer = None
+
+    # -- callbacks (zenoh threads) ----------------------------------------------------------
+    def _on_alive(self, sample) -> None:
+        try:
+            _, sid, _ = transport.parse_segment_key(str(sample.key_expr))
+        except ValueError:
+            return
+        if sid >= len(self.links):
+            log(f"segment {sid} is alive but the description has {len(self.links)} segments; ignored")
+            return
+        link = self.links[sid]
+        now = time.monotonic_ns()
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT and not link.present:
+                link.present, link.joined_ns, link.joins = True, now, link.joins + 1
+                link.tick = -1  # re-sync from its first telemetry
+                link.expected_tick = None
+                log(f"segment {sid} joined" + (" again" if link.joins > 1 else ""))
+            elif sample.kind == zenoh.SampleKind.DELETE and link.present:
+                link.present, link.left_ns = False, now
+                log(f"segment {sid} gone; driving the others")
+
+    def _on_diagnostics(self, sample) -> None:
+        frame = self.diagnostics_decoder.feed(sample.payload.to_bytes())
+        if frame is not None and frame.segment_id < len(self.links):
+            self.diagnostics[frame.segment_id] = frame.body
+
+    def _on_telemetry(self, sample) -> None:
+        now = time.monotonic_ns()
+        try:
+            _, key_sid, _ = transport.parse_segment_key(str(sample.key_expr))
+        except ValueError:
+            return
+        frame = self.decoder.feed(sample.payload.to_bytes())
+        if frame is None:
+            return
+        if frame.segment_id != key_sid or key_sid >= len(self.links):
+            self.decoder.reject("segment", f"telemetry of segment {frame.segment_id} on segment {key_sid}'s key")
+            return
+        tel = frame.body
+        link = self.links[key_sid]
+        n = tel.samples.size
+        last_tick = tel.first_tick + n - 1
+        with self._lock:
+            if link.last_telemetry_seq is not None:
+                link.telemetry_lost += ((frame.seq - link.last_telemetry_seq) & 0xFFFFFFFF) - 1
+            link.last_telemetry_seq = frame.seq
+            if link.expected_tick != tel.first_tick:
+                link.experiment += 1  # a gap or a restart: a new uniformly sampled series
+            link.expected_tick = last_tick + 1
+            ticks = np.arange(tel.first_tick, last_tick + 1)
+            link.history[ticks % HISTORY_TICKS] = tel.samples["x_m"]
+            last = tel.samples[-1]
+            link.tick, link.x_m, link.v_m, link.u_c = last_tick, float(last["x_m"]), float(last["v_m"]), float(last["u_c"])
+            link.received_ns = now
+            link.last_applied_seq = tel.last_setpoint_seq
+            link.telemetry_frames += 1
+            link.safe = bool(tel.flags & transport.FLAG_SAFE)
+            if self.driving.is_set():
+                link.watchdog_trips += bool(tel.flags & transport.FLAG_WATCHDOG_TRIPPED)
+                self._score(link, tel, now)
+            experiment = link.experiment
+        if self.driving.is_set():
+            self.telemetry_age_ns.add(now - frame.stamp_ns)
+        self._queue.put((key_sid, experiment, tel.first_tick, tel.samples))
+
+    def _score(self, link: SegmentLink, tel: transport.Telemetry, now: int) -> None:
+        """Tracking error against the plan: sample j ran about ``(n - 1 - j)`` ticks before receipt."""
+        if link.safe or self.start_ns is None:
+            return
+        n = tel.samples.size
+        t = (now - self.start_ns) / 1e9 - (n - 1 - np.arange(n)) * self.dt
+        x_d = np.interp(t, self.plan.t, self.plan.x_d[:, link.segment_id])
+        x = tel.samples["x"]
+        link.sq_error += float(np.sum((x - x_d) ** 2))
+        link.sq_model_error += float(np.sum((x - tel.samples["x_m"]) ** 2))
+        link.samples += n
+
+    # -- the 100 Hz loop --------------------------------------------------------------------
+    def wait_for_segments(self, count: int, timeout_s: float, stop: threading.Event | None = None,
+                          give_up=lambda: False) -> bool:
+        """Wait until ``count`` segments are present and reporting telemetry (or ``give_up()``)."""
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end and not (stop is not None and stop.is_set()) and not give_up():
+            with self._lock:
+                ready = sum(1 for link in self.links if link.present and link.tick >= 0)
+            if ready >= count:
+                return True
+            time.sleep(0.01)
+        return False
+
+    def run(self, stop: threading.Event, duration_s: float | None = None) -> None:
+        duration_s = float(self.plan.t[-1]) if duration_s is None else float(duration_s)
+        sched = segment.Scheduler(self.plan.dt_s)
+        self.start_ns = time.monotonic_ns()
+        self.driving.set()
+        updates = int(round(duration_s / self.plan.dt_s))
+        try:
+            for c in range(updates):
+                if stop.is_set():
+                    break
+                sched.wait()
+                self.update(min(c + 1, len(self.plan.t) - 1))
+                self.updates += 1
+        finally:
+            self.driving.clear()
+        self.scheduler = sched
+
+    def update(self, target_row: int) -> None:
+        """Compute and send every present segment's setpoint aiming at plan row ``target_row``."""
+        now = time.monotonic_ns()
+        s = len(self.links)
+        arrays = {k: np.zeros(s, np.float32) for k in ("x_m0", "v_m0", "u_rep", "u_sent", "past")}
+        switch, steps, tick0 = (np.zeros(s, np.int32) for _ in range(3))
+        active = []
+        with self._lock:
+            for link in self.links:
+                i = link.segment_id
+                if not link.present or link.tick < 0:
+                    continue
+                active.append(i)
+                now_tick = link.tick + 1 + (now - link.received_ns) // self.dt_ns
+                apply_tick = now_tick + 1
+                steps[i] = int(np.clip(apply_tick - link.tick, 1, MAX_PROPAGATION_TICKS))
+                if link.last_applied_seq == link.sent_seq or link.sent == 0 or link.safe:
+                    switch[i] = MAX_PROPAGATION_TICKS + 1  # the reported u_c is the one in force
+                else:
+                    lag = (link.sent_ns + 300_000 - link.received_ns) // self.dt_ns + 2
+                    switch[i] = int(np.clip(lag, 1, steps[i]))
+                arrays["x_m0"][i], arrays["v_m0"][i], arrays["u_rep"][i] = link.x_m, link.v_m, link.u_c
+                arrays["u_sent"][i] = link.sent_u_c
+                tick0[i] = link.tick
+                arrays["past"][i] = link.history[(link.tick + steps[i] - self.every) % HISTORY_TICKS]
+        if not active:
+            return
+        target = np.asarray(self.plan.x_d[target_row], np.float32)
+        if self.mode == "u_c":
+            values = np.asarray(_mirror_update(self.model, arrays["x_m0"], arrays["v_m0"], arrays["u_rep"],
+                                               arrays["u_sent"], switch, steps, tick0, arrays["past"], target,
+                                               np.float32(self.dt), horizon=self.every))
+        else:
+            values = target
+        for i in active:
+            link = self.links[i]
+            link.sent_seq = (link.sent_seq + 1) & 0xFFFFFFFF
+            stamp = time.monotonic_ns()
+            frame = transport.encode_setpoint(i, link.sent_seq, stamp, self.wire_mode, self.every, float(values[i]))
+            self._pubs[i].put(frame)
+            link.sent_u_c, link.sent_ns = float(values[i]), stamp
+            link.sent += 1
+
+    # -- the writer thread ------------------------------------------------------------------
+    def _write_loop(self) -> None:
+        fd = None
+        recorder = None
+        try:
+            if self.trace_path is not None:
+                new = not self.trace_path.exists() or self.trace_path.stat().st_size == 0
+                fd = os.open(self.trace_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+                if new:
+                    os.write(fd, TRACE_HEADER.encode())
+            if self.rrd_path is not None:
+                from ._rerun import TelemetryRecorder
+
+                recorder = TelemetryRecorder(self.rrd_path, self.dt)
+            buffer = io.StringIO()
+            last_flush = time.monotonic()
+            done = False
+            while not done:
+                try:
+                    item = self._queue.get(timeout=FLUSH_S)
+                except queue.Empty:
+                    item = ()
+                if item is None:
+                    done = True
+                elif item:
+                    sid, experiment, first_tick, samples = item
+                    if fd is not None:
+                        _format_rows(buffer, sid, experiment, first_tick, samples, self.dt)
+                    if recorder is not None:
+                        recorder.log(sid, first_tick, samples)
+                if done or time.monotonic() - last_flush >= FLUSH_S:
+                    data = buffer.getvalue().encode()
+                    if fd is not None and data:
+                        os.write(fd, data)  # one write per flush: a kill cannot split a row
+                    if recorder is not None:
+                        recorder.flush()
+                    buffer = io.StringIO()
+                    last_flush = time.monotonic()
+        finally:
+            if fd is not None:
+                os.close(fd)
+            if recorder is not None:
+                recorder.close()
+
+    # -- results ----------------------------------------------------------------------------
+    def summary(self) -> list:
+        rows = []
+        for link in self.links:
+            if link.joins == 0:
+                continue
+            rms = np.sqrt(link.sq_error / link.samples) if link.samples else float("nan")
+            rms_model = np.sqrt(link.sq_model_error / link.samples) if link.samples else float("nan")
+            rows.append({"segment": link.segment_id, "rms_deg": float(np.degrees(rms)),
+                         "model_rms_deg": float(np.degrees(rms_model)), "watchdog_trips": int(link.watchdog_trips),
+                         "setpoints_sent": link.sent, "telemetry_frames": link.telemetry_frames,
+                         "telemetry_lost": int(link.telemetry_lost), "joins": link.joins, "present": link.present})
+        return rows
+
+
+def _format_rows(buffer, sid: int, experiment: int, first_tick: int, samples, dt: float) -> None:
+    t = (first_tick + np.arange(samples.size)) * dt
+    for j in range(samples.size):
+        row = samples[j]
+        buffer.write(f"{t[j]:.6f},{row['duty'] - 50.0:.5g},{row['x']:.7g},{sid},{experiment},{row['x_m']:.7g},"
+                     f"{row['theta']:.6g},{row['u_c']:.6g},{row['duty']:.5g}\n")

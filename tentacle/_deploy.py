@@ -1,0 +1,260 @@
+"""The deploy path end to end: node processes, the coordinator, ``tentacle demo`` and ``bench link``.
+
+Every process started here is a child of this one, stopped by its own PID (SIGTERM, then
+SIGKILL after a grace period) in a ``finally`` block, so none is left behind on success, on
+error or on Ctrl-C. All traffic is on 127.0.0.1 with multicast scouting off.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import resource
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+import segment
+import transport
+
+from ._coordinator import Coordinator, log
+from ._description import read_tentacle
+from ._tentacle_sim import plan_path, resize
+
+#: Seconds a node process gets to stop after SIGTERM before it is killed.
+STOP_GRACE_S = 10.0
+
+
+class DeployError(ValueError):
+    """A deployment that could not start or run (a node that did not come up, ...)."""
+
+
+def _cpu_s() -> float:
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    return usage.ru_utime + usage.ru_stime
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def node_command(ids, endpoint: str, *, config=None, resize_to: int | None = None, seed: int = 0,
+                 stats_path=None, extra=()) -> list:
+    """The ``tentacle segment`` command line of a node process."""
+    cmd = [sys.executable, "-m", "tentacle", "segment", "--ids", ",".join(str(i) for i in ids),
+           "--connect", endpoint, "--seed", str(seed)]
+    if config is not None:
+        cmd += ["--config", str(config)]
+    if resize_to is not None:
+        cmd += ["--resize", str(resize_to)]
+    if stats_path is not None:
+        cmd += ["--stats", str(stats_path)]
+    return cmd + list(extra)
+
+
+def start_process(cmd, log_path) -> subprocess.Popen:
+    """Start ``cmd`` with its output in ``log_path``, in its own session (so that a Ctrl-C
+    in the terminal reaches it only through us, in order)."""
+    with open(log_path, "wb") as out:
+        return subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                start_new_session=True)
+
+
+def stop_processes(procs, grace_s: float = STOP_GRACE_S) -> list:
+    """SIGTERM every process by PID, wait up to ``grace_s``, SIGKILL what is left; returns exit codes."""
+    for p in procs:
+        if p.poll() is None:
+            try:
+                os.kill(p.pid, signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+    end = time.monotonic() + grace_s
+    for p in procs:
+        try:
+            p.wait(timeout=max(0.0, end - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            os.kill(p.pid, signal.SIGKILL)
+            p.wait()
+    return [p.returncode for p in procs]
+
+
+@contextmanager
+def stop_on_signals(stop: threading.Event):
+    """SIGINT and SIGTERM set ``stop`` (and are restored after): loops end at their next tick,
+    sessions are closed, children stopped. A second signal stops at once."""
+    def handler(signum, frame):
+        if stop.is_set():
+            raise KeyboardInterrupt
+        stop.set()
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+
+
+def _percentiles(values, qs=(50, 99)) -> dict:
+    values = np.asarray(values, float)
+    return {q: (float(np.percentile(values, q)) if values.size else float("nan")) for q in qs}
+
+
+def link_statistics(coordinator: Coordinator, node_stats: list) -> dict:
+    """Link figures from the coordinator's view and the nodes' own stats files."""
+    sent = sum(link.sent for link in coordinator.links)
+    accepted = sum(sum(s["accepted_setpoints"]) for s in node_stats)
+    latency_p50 = [s["setpoint_latency_p50_ms"] for s in node_stats if s["setpoint_latency_p50_ms"] >= 0]
+    latency_p99 = [s["setpoint_latency_p99_ms"] for s in node_stats if s["setpoint_latency_p99_ms"] >= 0]
+    age = coordinator.telemetry_age_ns
+    rejected = transport.merge_counts(coordinator.decoder.counts, *(s["rejected"] for s in node_stats))
+    return {
+        "setpoint_latency_p50_ms": float(np.median(latency_p50)) if latency_p50 else -1.0,
+        "setpoint_latency_p99_ms": float(np.max(latency_p99)) if latency_p99 else -1.0,
+        "telemetry_age_p50_ms": age.percentile_us(50) / 1e3,
+        "telemetry_age_p99_ms": age.percentile_us(99) / 1e3,
+        "sent_setpoints": sent,
+        "lost_setpoints": max(0, sent - accepted) if node_stats else -1,
+        "telemetry_frames": sum(link.telemetry_frames for link in coordinator.links),
+        "lost_telemetry": int(sum(link.telemetry_lost for link in coordinator.links)),
+        "lateness_p99_ms": max((s["lateness_p99_ms"] for s in node_stats), default=-1.0),
+        "missed_ticks": sum(s["missed_ticks"] for s in node_stats),
+        "watchdog_trips": sum(link.watchdog_trips for link in coordinator.links),
+        "rejected_frames": {k: v for k, v in rejected.items() if v},
+        "node_cpu_s": sum(s["cpu_s"] for s in node_stats),
+    }
+
+
+def _read_stats(paths) -> list:
+    stats = []
+    for path in paths:
+        try:
+            stats.append(json.loads(Path(path).read_text()))
+        except (OSError, ValueError):
+            log(f"{path}: a node left no stats (it was killed or failed; see its log)")
+    return stats
+
+
+def run_demo(*, segments: int = 8, duration_s: float = 20.0, out="tentacle-out/demo", config=None,
+             trajectory: str = "figure-eight", seed: int = 0, segments_per_node: int = 1,
+             rrd: bool = True, startup_timeout_s: float = 120.0, stop: threading.Event | None = None) -> dict:
+    """``tentacle demo``: N segment nodes as processes, the coordinator here, on loopback."""
+    segments = segment.internal.check_positive_int("--segments", segments)
+    per_node = segment.internal.check_positive_int("--segments-per-node", segments_per_node)
+    duration_s = float(segment.internal.check_positive("--duration", duration_s))
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    tentacle = resize(read_tentacle(config), segments, seed)
+    plan, _, _ = plan_path(tentacle, trajectory, duration_s + 2.0, seed)
+    trace_path = out / "trace.csv"
+    trace_path.unlink(missing_ok=True)
+    stop = stop if stop is not None else threading.Event()
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    groups = [list(range(i, min(i + per_node, segments))) for i in range(0, segments, per_node)]
+    stats_paths = [out / f"node-{g[0]}.json" for g in groups]
+    for p in stats_paths:
+        p.unlink(missing_ok=True)
+    coordinator = Coordinator(tentacle, plan, trace_path=trace_path, rrd_path=out / "demo.rrd" if rrd else None)
+    procs = []
+    t_start = time.monotonic()
+    with stop_on_signals(stop), zenoh.open(transport.session_config(listen=[endpoint])) as session:
+        coordinator.start(session)
+        try:
+            for g, stats_path in zip(groups, stats_paths):
+                procs.append(start_process(node_command(g, endpoint, config=config, resize_to=segments, seed=seed,
+                                                        stats_path=stats_path), out / f"node-{g[0]}.log"))
+            log(f"started {len(procs)} segment node processes (PIDs {[p.pid for p in procs]}) on {endpoint}")
+            if not coordinator.wait_for_segments(segments, startup_timeout_s, stop,
+                                                 give_up=lambda: any(p.poll() is not None for p in procs)):
+                dead = [p.pid for p in procs if p.poll() is not None]
+                raise DeployError(f"only some of {segments} segments came up within {startup_timeout_s:g} s"
+                                   + (f"; node processes {dead} exited (see their logs in {out})" if dead else ""))
+            log(f"all {segments} segments up after {time.monotonic() - t_start:.1f} s; driving for {duration_s:g} s")
+            coordinator.run(stop, duration_s)
+        finally:
+            codes = stop_processes(procs)
+            coordinator.close()
+    node_stats = _read_stats(stats_paths)
+    link = link_statistics(coordinator, node_stats)
+    link["node_exit_codes"] = codes
+    report = {"segments": coordinator.summary(), "link": link, "interrupted": stop.is_set(),
+              "duration_s": duration_s, "trace": str(trace_path), "rrd": str(out / "demo.rrd") if rrd else None}
+    (out / "summary.json").write_text(json.dumps(report, indent=2) + "\n")
+    return report
+
+
+def telemetry_hz(n_segments: int) -> float:
+    """The bench's telemetry rate per segment: 100 Hz up to 16 segments, then lower so that
+    one node process publishes at most 1600 frames/s (25 Hz at 64 segments)."""
+    return min(100.0, 1600.0 / n_segments)
+
+
+#: The bench's node busy-waits this long before each tick (see ``tentacle segment --spin-us``).
+BENCH_SPIN_US = 250.0
+
+
+def bench_link(sizes=(8, 64), duration_s: float = 60.0, out="tentacle-out/bench-link", stop=None,
+               spin_us: float = BENCH_SPIN_US) -> dict:
+    """``tentacle bench link``: one node process hosting N segments, the coordinator here.
+
+    Setpoint latency is the node's (coordinator send -> applied at a tick boundary, both on
+    this host's monotonic clock); telemetry age is the coordinator's (received - last tick).
+    """
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    stop = stop if stop is not None else threading.Event()
+    results = []
+    for n in sizes:
+        n = segment.internal.check_positive_int("--sizes", n)
+        tentacle = resize(read_tentacle(None), n, 0)
+        plan, _, _ = plan_path(tentacle, "knob", duration_s + 2.0, 0)
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
+        stats_path = out / f"node-{n}.json"
+        stats_path.unlink(missing_ok=True)
+        coordinator = Coordinator(tentacle, plan)
+        with stop_on_signals(stop), zenoh.open(transport.session_config(listen=[endpoint])) as session:
+            coordinator.start(session)
+            proc = start_process(node_command(range(n), endpoint, resize_to=n, stats_path=stats_path,
+                                              extra=["--spin-us", str(spin_us), "--telemetry-hz",
+                                                     str(telemetry_hz(n))]),
+                                 out / f"node-{n}.log")
+            try:
+                if not coordinator.wait_for_segments(n, 120.0, stop, give_up=lambda p=proc: p.poll() is not None):
+                    raise DeployError(f"the {n}-segment node did not come up; see {out / f'node-{n}.log'}")
+                time.sleep(0.5)  # let the node's first telemetry settle before timing
+                cpu0 = _cpu_s()
+                coordinator.run(stop, duration_s)
+                coordinator_cpu = _cpu_s() - cpu0
+                time.sleep(0.2)  # the last setpoints arrive before the node is stopped
+            finally:
+                stop_processes([proc])
+                coordinator.close()
+        node = _read_stats([stats_path])
+        link = link_statistics(coordinator, node)
+        cpu = node[0]["cpu_s"] if node else float("nan")
+        results.append({"n_segments": n, "duration_s": duration_s, "telemetry_hz": telemetry_hz(n),
+                        "setpoint_latency_p50_ms": link["setpoint_latency_p50_ms"],
+                        "setpoint_latency_p99_ms": link["setpoint_latency_p99_ms"],
+                        "telemetry_age_p50_ms": link["telemetry_age_p50_ms"],
+                        "telemetry_age_p99_ms": link["telemetry_age_p99_ms"],
+                        "sent_setpoints": link["sent_setpoints"], "lost_setpoints": link["lost_setpoints"],
+                        "lost_telemetry": link["lost_telemetry"], "lateness_p99_ms": link["lateness_p99_ms"],
+                        "lateness_max_ms": node[0]["lateness_max_ms"] if node else -1.0,
+                        "missed_ticks": link["missed_ticks"], "node_cpu_pct": 100.0 * cpu / duration_s,
+                        "coordinator_cpu_pct": 100.0 * coordinator_cpu / duration_s})
+        if stop.is_set():
+            break
+    return {"results": results, "machine": {"cpus": os.cpu_count()}}
