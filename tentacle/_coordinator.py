@@ -12,7 +12,7 @@
   setpoint will be applied at. So a late, lost or duplicated setpoint, a watchdog trip or a
   restarted segment never lets the mirror drift from the segment.
 * Telemetry goes to disk in the trace schema (:mod:`segment._trace`: ``t,u,x,segment,
-  experiment`` plus ``x_m,theta,u_c,duty``), append-only and flushed every 0.5 s with one
+  experiment`` plus ``x_m,theta,u_c,duty_pct``), append-only and flushed every 0.5 s with one
   ``write`` per flush, so a SIGKILL leaves every flushed row readable and ``tentacle fit``
   reads the file as it is. ``t`` is the segment's own tick time; a gap (lost telemetry) or
   a restart starts a new experiment, so every series is uniformly sampled.
@@ -45,7 +45,7 @@ MAX_PROPAGATION_TICKS = 64
 #: Ticks of reported x_m kept per segment (eq. 9 needs x_m(n - k)).
 HISTORY_TICKS = 256
 #: The trace file's columns: the schema's, then what the fit ignores.
-TRACE_HEADER = "t,u,x,segment,experiment,x_m,theta,u_c,duty\n"
+TRACE_HEADER = "t,u,x,segment,experiment,x_m,theta,u_c,duty_pct\n"
 FLUSH_S = 0.5
 
 

@@ -110,7 +110,7 @@ class SegmentNode:
         self.every = max(1, int(round(1.0 / (telemetry_hz * dt))))
         if self.every > transport.MAX_TELEMETRY_SAMPLES:
             raise ValueError(f"--telemetry-hz {telemetry_hz:g} batches more than {transport.MAX_TELEMETRY_SAMPLES} ticks")
-        self.decoders = [transport.Decoder(transport.SETPOINT, sid) for sid in self.ids]
+        self.decoders = [transport.Decoder(transport.SETPOINT, sid, check=self._check_mode) for sid in self.ids]
         self.config_decoder = transport.Decoder(transport.CONFIG, sequenced=False)
         self.rejected_since_report = np.zeros(len(self.ids), bool)
         self.seq_gaps = np.zeros(len(self.ids), np.int64)
@@ -133,14 +133,15 @@ class SegmentNode:
         if frame is None:
             self.rejected_since_report[i] = True
             return
-        if frame.body.mode != self.wire_mode:
-            decoder.reject("mode", f"a {transport.SETPOINT_MODES[frame.body.mode]} setpoint on a "
-                                   f"{transport.SETPOINT_MODES[self.wire_mode]} segment")
-            self.rejected_since_report[i] = True
-            return
         if last is not None:
             self.seq_gaps[i] += ((frame.seq - last) & 0xFFFFFFFF) - 1
         self.loop.offer_setpoint(i, frame.body.value, frame.seq, frame.stamp_ns)
+
+    def _check_mode(self, frame):
+        if frame.body.mode != self.wire_mode:
+            return "mode", (f"a {transport.SETPOINT_MODES[frame.body.mode]} setpoint on a "
+                            f"{transport.SETPOINT_MODES[self.wire_mode]} segment")
+        return None
 
     def on_config(self, i: int, query) -> None:
         try:
@@ -235,6 +236,7 @@ class SegmentNode:
             log(f"loop thread: {segment.request_realtime()}")
         # zenoh's callbacks run on other threads and need the GIL: hand it back to the loop
         # within 0.2 ms instead of Python's default 5 ms, or a tick waits behind them.
+        switch_interval = sys.getswitchinterval()
         sys.setswitchinterval(2e-4)
         # The loop allocates no reference cycles; a generational collection in the middle of
         # a tick would cost milliseconds. Collected once here, frozen, and off while it runs.
@@ -247,28 +249,31 @@ class SegmentNode:
         timing = self._timing()
         end_tick = None if duration_s is None else int(round(duration_s / self.loop.dt))
         batch_flags = np.zeros(n, np.uint16)
-        while not stop.is_set() and (end_tick is None or self.loop.tick_index < end_tick):
-            sched.wait()
-            for i, sub in enumerate(subs):
-                while (sample := sub.try_recv()) is not None:
-                    self.on_setpoint(i, sample)
-            self._apply_config()
-            tick = self.loop.tick_index
-            sample, trips = self.loop.tick()
-            for i in np.flatnonzero(trips):
-                self.decoders[i].resync()  # a new coordinator may start its sequence anywhere
-            self._ring[tick % self._ring.shape[0]] = sample
-            batch_flags |= np.where(trips, transport.FLAG_WATCHDOG_TRIPPED, 0).astype(np.uint16)
-            due = np.flatnonzero((tick - np.arange(n)) % self.every == self.every - 1)
-            if due.size:
-                self._publish(pubs, due, tick, batch_flags)
-            phase = tick % DIAGNOSTICS_EVERY
-            if phase == 0:
-                timing = self._timing()
-            if phase < n:  # spread over the ticks after it: no tick pays for every segment
-                diag_pubs[phase].put(transport.encode_diagnostics(self.ids[phase], 0, time.monotonic_ns(),
-                                                                  self.diagnostics(phase, timing)))
-        gc.enable()
+        try:
+            while not stop.is_set() and (end_tick is None or self.loop.tick_index < end_tick):
+                sched.wait()
+                for i, sub in enumerate(subs):
+                    while (sample := sub.try_recv()) is not None:
+                        self.on_setpoint(i, sample)
+                self._apply_config()
+                tick = self.loop.tick_index
+                sample, trips = self.loop.tick()
+                for i in np.flatnonzero(trips):
+                    self.decoders[i].resync()  # a new coordinator may start its sequence anywhere
+                self._ring[tick % self._ring.shape[0]] = sample
+                batch_flags |= np.where(trips, transport.FLAG_WATCHDOG_TRIPPED, 0).astype(np.uint16)
+                due = np.flatnonzero((tick - np.arange(n)) % self.every == self.every - 1)
+                if due.size:
+                    self._publish(pubs, due, tick, batch_flags)
+                phase = tick % DIAGNOSTICS_EVERY
+                if phase == 0:
+                    timing = self._timing()
+                if phase < n:  # spread over the ticks after it: no tick pays for every segment
+                    diag_pubs[phase].put(transport.encode_diagnostics(self.ids[phase], 0, time.monotonic_ns(),
+                                                                      self.diagnostics(phase, timing)))
+        finally:
+            gc.enable()
+            sys.setswitchinterval(switch_interval)
         return self.stats()
 
     def _publish(self, pubs, due, tick: int, batch_flags) -> None:
@@ -358,7 +363,6 @@ def run_segment_node(tentacle_path, ids, zenoh_options: ZenohOptions, *, tentacl
     node = SegmentNode(tentacle_name or tentacle.name, ids, plants, controllers, mode=mode, watchdog_s=watchdog_s,
                        telemetry_hz=telemetry_hz, adapter=adapter, seed=seed, spin_s=spin_s,
                        realtime=realtime)
-    node.loop.tick()  # compile the loop before the first deadline (the tick runs in the safe state)
     stop = stop if stop is not None else threading.Event()
     try:
         with zenoh.open(zenoh_options.config()) as session:

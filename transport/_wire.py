@@ -363,13 +363,17 @@ class Decoder:
     another segment than ``segment_id`` (when given), or, with ``sequenced``, does not come
     after the last accepted sequence number (a stale, duplicated or replayed frame).
     :meth:`resync` accepts the next sequence number whatever it is (a new sender after
-    the watchdog tripped).
+    the watchdog tripped). ``check(frame)`` may refuse a well-formed frame for the receiver's
+    own reasons, returning ``(reason, message)``; it runs before the sequence number is taken,
+    so a refused frame cannot make a later valid one look stale.
     """
 
-    def __init__(self, message_type: int | None = None, segment_id: int | None = None, sequenced: bool = True):
+    def __init__(self, message_type: int | None = None, segment_id: int | None = None, sequenced: bool = True,
+                 check=None):
         self.message_type = message_type
         self.segment_id = segment_id
         self.sequenced = sequenced
+        self.check = check
         self.counts: dict[str, int] = dict.fromkeys(REJECT_REASONS, 0)
         self.accepted = 0
         self.last_seq: dict[int, int] = {}
@@ -401,6 +405,11 @@ class Decoder:
         if self.segment_id is not None and frame.segment_id != self.segment_id:
             self.reject("segment", f"frame for segment {frame.segment_id} on segment {self.segment_id}'s key")
             return None
+        if self.check is not None:
+            refused = self.check(frame)
+            if refused is not None:
+                self.reject(*refused)
+                return None
         if self.sequenced:
             last = self.last_seq.get(frame.segment_id)
             if last is not None and not seq_newer(frame.seq, last):

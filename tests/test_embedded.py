@@ -1,0 +1,167 @@
+"""The embedded 1 kHz loop: the same laws as the JAX controller, tick-boundary setpoints, watchdog, safe state."""
+
+import time
+
+import jax
+import numpy as np
+import pytest
+
+import segment
+import sims
+from segment._embedded import LoopState, RingStats, loop_step
+
+
+class RecordingHardware:
+    """A hardware adapter that holds the angle it is told and records every duty written."""
+
+    def __init__(self, n):
+        self.n_segments = n
+        self.angle = np.zeros(n, np.float32)
+        self.duties = []
+        self.safe_calls = 0
+
+    def read_sensor(self, tick):
+        return self.angle.copy()
+
+    def write_duty(self, tick, duty):
+        self.duties.append(np.array(duty))
+
+    def safe_state(self):
+        self.safe_calls += 1
+
+    def close(self):
+        self.safe_state()
+
+
+def _params(n):
+    return segment.controller_params(gamma_paper=np.linspace(0.0, 0.02, n), bm=100.0,
+                                     theta_init=np.linspace(0.8, 1.2, n))
+
+
+@pytest.mark.parametrize("mode", ["u_c", "x_d"])
+def test_numpy_loop_step_equals_the_jax_controller(mode):
+    """One source of the laws: the loop's NumPy step and segment's JAX step agree tick for tick,
+    NaN readings included."""
+    n, ticks = 5, 600
+    params = _params(n)
+    controller = segment.get_controller(segment.LOOP_MODES[mode])
+    k = controller.horizon_ticks
+    rng = np.random.default_rng(0)
+    reference = (rng.normal(0, 10, (ticks, n)) if mode == "u_c" else rng.normal(0, 0.3, (ticks, n))).astype(np.float32)
+    measured = rng.normal(0, 0.2, (ticks, n)).astype(np.float32)
+    measured[100:105, 2] = np.nan
+    np_params = jax.tree.map(lambda a: np.array(np.broadcast_to(np.asarray(a, np.float32), (n,))), params)
+    state = LoopState(np.zeros(n, np.float32), np.zeros(n, np.float32), np_params.theta_init.copy(),
+                      np.zeros((k + 1, n), np.float32))
+    jax_state = controller.init(jax.tree.map(lambda a: np.broadcast_to(np.asarray(a, np.float32), (n,)), params))
+    step = jax.jit(controller.step)
+    safe = np.zeros(n, bool)
+    for tick in range(ticks):
+        sample, state = loop_step(np_params, state, tick, reference[tick], measured[tick], safe, k)
+        out, jax_state = step(params, jax_state, segment.SegmentObs(reference[tick], measured[tick]))
+        np.testing.assert_allclose(sample[0], out.x_m, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(sample[2], out.theta, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(sample[3], out.u_c, rtol=1e-5, atol=1e-4)
+        np.testing.assert_allclose(sample[4], out.duty, rtol=1e-5, atol=1e-4)
+    assert np.all(np.isfinite(state.theta))
+
+
+def test_the_loop_on_a_simulated_plant_equals_a_sims_rollout():
+    """The node's loop (EmbeddedLoop + SimulatedHardware) reproduces sims.rollout on the same
+    heterogeneous plants and setpoints, within float32 tolerance."""
+    n, ticks = 8, 3000
+    plants = sims.sample_population(n, seed=1)
+    params = segment.controller_params(gamma_paper=0.005, bm=100.0)
+    loop = segment.EmbeddedLoop(params, sims.SimulatedHardware(plants, 0.001, seed=3), mode="u_c")
+    u_c = (10 * np.sin(np.arange(ticks) / 200.0)[:, None] * np.linspace(0.5, 1.5, n)).astype(np.float32)
+    rows = []
+    for tick in range(ticks):
+        if tick % 10 == 0:
+            for i in range(n):
+                loop.offer_setpoint(i, u_c[tick, i], tick, time.monotonic_ns())
+        sample, _ = loop.tick()
+        rows.append(sample)
+    rows = np.array(rows)
+    held = np.repeat(u_c[::10], 10, axis=0)
+    trace = sims.rollout(segment.mrac(), params, plants, sims.samples(held, 0.001), ticks * 0.001, seed=3,
+                         full_rate=True)
+    np.testing.assert_allclose(rows[:, 0, :].T, np.asarray(trace.x), atol=1e-4)
+    np.testing.assert_allclose(rows[:, 5, :].T, np.asarray(trace.duty), atol=1e-3)
+    np.testing.assert_allclose(rows[:, 3, :].T, np.asarray(trace.theta), atol=1e-4)
+    assert np.abs(np.asarray(trace.x)).max() > 0.05  # the plants really moved
+
+
+def test_setpoints_apply_at_the_next_tick_boundary_newest_wins():
+    hw = RecordingHardware(2)
+    loop = segment.EmbeddedLoop(_params(2), hw)
+    loop.offer_setpoint(0, 5.0, 1, time.monotonic_ns())
+    loop.offer_setpoint(0, 7.0, 2, time.monotonic_ns())  # arrives before the boundary: replaces 5
+    sample, _ = loop.tick()
+    assert sample[4, 0] == pytest.approx(7.0) and loop.last_seq[0] == 2 and loop.applied[0] == 1
+    assert sample[5, 1] == 50.0 and loop.safe[1]  # segment 1 never got a setpoint: waiting, valves at 50 %
+    assert loop.latency_ns.count == 1
+
+
+def test_watchdog_trips_to_the_safe_state_and_resumes():
+    hw = RecordingHardware(1)
+    loop = segment.EmbeddedLoop(_params(1), hw, watchdog_s=0.02)
+    hw.angle[:] = 0.05
+    loop.offer_setpoint(0, 10.0, 1, 0)
+    for _ in range(20):  # within the timeout: driven, adapting
+        sample, trips = loop.tick()
+        assert not trips[0]
+    assert sample[5, 0] != 50.0
+    theta_at_trip = None
+    tripped_at = None
+    for tick in range(20, 40):
+        sample, trips = loop.tick()
+        if trips[0]:
+            tripped_at, theta_at_trip = tick, sample[3, 0]
+        if tripped_at is not None:
+            assert sample[5, 0] == 50.0 and sample[3, 0] == theta_at_trip  # valves at 50 %, theta frozen
+    assert tripped_at == 21  # the 21st tick without a setpoint (20 ms at 1 kHz) is the first safe one
+    assert loop.trips[0] == 1  # one trip, however long it lasts
+    loop.offer_setpoint(0, -5.0, 2, 0)
+    sample, _ = loop.tick()
+    assert not loop.safe[0] and sample[5, 0] != 50.0 and sample[4, 0] == pytest.approx(-5.0)
+
+
+def test_a_failed_sensor_read_keeps_theta_and_is_flagged():
+    hw = RecordingHardware(1)
+    loop = segment.EmbeddedLoop(_params(1), hw)
+    loop.offer_setpoint(0, 10.0, 1, 0)
+    for _ in range(5):
+        hw.angle[:] = 0.01
+        sample, _ = loop.tick()
+    theta = sample[3, 0]
+    hw.angle[:] = np.nan
+    sample, _ = loop.tick()
+    assert sample[3, 0] == pytest.approx(theta) and sample[0, 0] == pytest.approx(0.01)  # last good x reported
+    assert loop.sensor_fault[0] and np.isfinite(sample).all()
+
+
+def test_bad_arguments_are_refused():
+    with pytest.raises(ValueError, match="loop mode"):
+        segment.EmbeddedLoop(_params(1), RecordingHardware(1), mode="torque")
+    with pytest.raises(ValueError, match="watchdog"):
+        segment.EmbeddedLoop(_params(1), RecordingHardware(1), watchdog_s=0.0)
+
+
+def test_scheduler_counts_late_and_missed_ticks():
+    sched = segment.Scheduler(0.001, spin_s=0.0002)
+    for n in range(30):
+        sched.wait()
+        if n == 10:
+            time.sleep(0.004)  # an overrun: the next ticks start late
+    assert sched.missed >= 2
+    late = sched.lateness_ns.window()
+    assert late.size == 30 and late.max() > 1_000_000
+
+
+def test_ring_stats_windows():
+    ring = RingStats(4)
+    assert ring.percentile_us(50) == -1.0
+    for v in range(1, 7):
+        ring.add(v * 1000)
+    assert sorted(ring.window().tolist()) == [3000, 4000, 5000, 6000]
+    assert sorted(ring.recent(2).tolist()) == [5000, 6000] and ring.max_us() == 6.0

@@ -1,0 +1,192 @@
+"""The segment node and the coordinator on real zenoh sessions (loopback, in this process)."""
+
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+import segment
+import sims
+import transport
+from tentacle import _plan
+from tentacle._coordinator import Coordinator
+from tentacle._description import read_tentacle
+from tentacle._node import SegmentNode, hosted_params, parse_ids
+from tentacle._tentacle_sim import plan_path, resize
+
+NAME = "nodetest"
+
+
+def free_endpoint():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+def wait_until(predicate, timeout=5.0):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if predicate():
+            return True
+        time.sleep(0.005)
+    return predicate()
+
+
+class RunningNode:
+    """A SegmentNode on its own session and thread; stopped and closed on exit."""
+
+    def __init__(self, endpoint, ids=(0, 1), **kwargs):
+        tentacle = resize(read_tentacle(None), max(ids) + 1, 0)
+        plants, ctrl = hosted_params(tentacle, list(ids))
+        self.node = SegmentNode(NAME, list(ids), plants, ctrl, **kwargs)
+        self.endpoint = endpoint
+        self.stop = threading.Event()
+        self.stats = None
+
+    def __enter__(self):
+        self.session = zenoh.open(transport.session_config(connect=[self.endpoint]))
+        self.thread = threading.Thread(target=self._run)
+        self.thread.start()
+        return self
+
+    def _run(self):
+        self.stats = self.node.run(self.session, self.stop)
+
+    def __exit__(self, *exc):
+        self.stop.set()
+        self.thread.join(10)
+        self.session.close()
+        return False
+
+
+@pytest.fixture
+def hub():
+    endpoint = free_endpoint()
+    with zenoh.open(transport.session_config(listen=[endpoint])) as session:
+        yield endpoint, session
+
+
+def test_parse_ids_and_hosted_params():
+    assert parse_ids("0-3,7") == [0, 1, 2, 3, 7]
+    for bad in ("a", "", "3-x"):
+        with pytest.raises(ValueError, match="--ids"):
+            parse_ids(bad)
+    tentacle = read_tentacle(None)
+    plants, ctrl = hosted_params(tentacle, [2, 5])
+    assert np.asarray(plants.a1).shape == (2,) and float(plants.a1[1]) == float(tentacle.plants.a1[5])
+    with pytest.raises(ValueError, match="segment ids must be in 0..7"):
+        hosted_params(tentacle, [8])
+    with pytest.raises(ValueError, match="repeat"):
+        hosted_params(tentacle, [1, 1])
+
+
+def test_node_applies_setpoints_reports_telemetry_and_survives_garbage(hub):
+    endpoint, session = hub
+    frames, alive = [], []
+    tel = session.declare_subscriber(transport.all_segments(NAME, "telemetry"),
+                                     lambda s: frames.append(transport.decode(s.payload.to_bytes())))
+    live = session.liveliness().declare_subscriber(transport.all_segments(NAME, "alive"),
+                                                   lambda s: alive.append((str(s.key_expr), s.kind)), history=True)
+    pub = session.declare_publisher(transport.segment_key(NAME, 0, "setpoint"))
+    try:
+        with RunningNode(endpoint) as running:
+            node = running.node
+            assert wait_until(lambda: len(alive) == 2 and len(frames) > 4)
+            assert all(f.body.flags & transport.FLAG_SAFE for f in frames[:2])  # waiting: safe until a setpoint
+            # garbage of every kind on the setpoint key: nothing applied
+            good = transport.encode_setpoint(0, 10, time.monotonic_ns(), transport.MODE_UC, 10, 8.0)
+            for junk in (b"", b"garbage", good[:-1] + b"\x00", transport.encode_setpoint(1, 11, 0, transport.MODE_UC,
+                                                                                       10, 8.0),
+                         transport.encode_setpoint(0, 12, 0, transport.MODE_XD, 10, 0.1)):
+                pub.put(junk)
+            time.sleep(0.1)
+            assert node.loop.applied[0] == 0 and node.loop.safe[0]
+            counts = node.decoders[0].counts
+            assert counts["short"] == 2 and counts["crc"] == 1 and counts["segment"] == 1 and counts["mode"] == 1
+            # a valid setpoint is applied at a tick boundary; a replay of it is refused
+            pub.put(good)
+            assert wait_until(lambda: node.loop.applied[0] == 1)
+            pub.put(good)
+            assert wait_until(lambda: counts["stale"] == 1)
+            assert node.loop.applied[0] == 1 and float(node.loop.reference[0]) == pytest.approx(8.0)
+            seen = len(frames)
+            assert wait_until(lambda: any(f.segment_id == 0 and f.body.last_setpoint_seq == 10 and
+                                          not f.body.flags & transport.FLAG_SAFE for f in frames[seen:]))
+            # no more setpoints: the watchdog puts it back in the safe state within 100 ms (+ a batch)
+            assert wait_until(lambda: node.loop.safe[0], timeout=0.5)
+            assert node.loop.trips[0] == 1
+        # telemetry batches of one segment are contiguous ticks
+        zero = [f.body for f in frames if f.segment_id == 0]
+        firsts = np.array([b.first_tick for b in zero])
+        assert np.all(np.diff(firsts) == 10)
+        assert running.stats["watchdog_trips"] == [1, 0]
+        assert wait_until(lambda: any(kind == zenoh.SampleKind.DELETE for _, kind in alive))  # token gone at exit
+    finally:
+        tel.undeclare()
+        live.undeclare()
+        pub.undeclare()
+
+
+def test_config_queryable_reads_validates_and_applies(hub):
+    endpoint, session = hub
+    key = transport.segment_key(NAME, 1, "config")
+
+    def ask(payload=None):
+        for _ in range(100):  # the queryable takes a moment to be routed
+            replies = list(session.get(key, payload=payload, timeout=2.0))
+            if replies:
+                return replies[0]
+            time.sleep(0.02)
+        raise AssertionError("no reply")
+
+    with RunningNode(endpoint) as running:
+        reply = ask()
+        applied = transport.decode(reply.ok.payload.to_bytes()).body
+        assert applied.op == transport.CONFIG_APPLIED and applied.watchdog_ms == 100
+        assert applied.a1m == pytest.approx(4000.0)
+        wanted = applied._replace(op=transport.CONFIG_WRITE, gamma=33.0, watchdog_ms=250, uc_limit=20.0)
+        reply = ask(transport.encode_config(1, 0, 0, wanted))
+        now = transport.decode(reply.ok.payload.to_bytes()).body
+        assert now.gamma == pytest.approx(33.0) and now.watchdog_ms == 250 and now.uc_limit == pytest.approx(20.0)
+        assert float(running.node.loop.params.gamma[1]) == pytest.approx(33.0)
+        assert float(running.node.loop.params.gamma[0]) != pytest.approx(33.0)  # only segment 1 changed
+        # inconsistent settings (duty_min above the 50 % center) are refused, nothing changes
+        reply = ask(transport.encode_config(1, 0, 0, wanted._replace(duty_min=60.0, gamma=1.0)))
+        assert reply.err is not None and "duty bounds" in reply.err.payload.to_string()
+        assert float(running.node.loop.params.gamma[1]) == pytest.approx(33.0)
+        reply = ask(b"\x00garbage")
+        assert reply.err is not None and "rejected config frame" in reply.err.payload.to_string()
+
+
+def test_coordinator_drives_nodes_and_writes_a_fittable_trace(hub, tmp_path):
+    endpoint, session = hub
+    tentacle = resize(read_tentacle(None), 2, 0)
+    plan, _, _ = plan_path(tentacle, "knob", 6.0, 0)
+    trace = tmp_path / "trace.csv"
+    coordinator = Coordinator(tentacle, plan, name=NAME, trace_path=trace)
+    coordinator.start(session)
+    try:
+        with RunningNode(endpoint):
+            assert coordinator.wait_for_segments(2, 10.0)
+            coordinator.run(threading.Event(), 3.0)
+    finally:
+        coordinator.close()
+    rows = coordinator.summary()
+    assert [r["segment"] for r in rows] == [0, 1]
+    # The same plants and plan simulated with perfect timing (plan_setpoints + sims.rollout):
+    # the deployed loop over zenoh must track as well, up to the jitter of real time.
+    plants, ctrl = hosted_params(tentacle, [0, 1])
+    u_c, _ = _plan.plan_setpoints(ctrl.model, plan.x_d, 10, 0.001)
+    sim = sims.rollout(segment.mrac(), ctrl, plants, sims.samples(np.repeat(u_c[:300], 10, axis=0), 0.001), 3.0,
+                       full_rate=True)
+    sim_model_rms = np.degrees(np.sqrt(np.mean((np.asarray(sim.x) - np.asarray(sim.x_m)) ** 2, axis=1)))
+    for r, expected in zip(rows, sim_model_rms):
+        assert r["setpoints_sent"] == 300 and r["watchdog_trips"] == 0 and r["telemetry_lost"] == 0
+        assert abs(r["model_rms_deg"] - expected) < 0.4, (r, expected)
+        assert r["rms_deg"] < expected + 1.0
+    data = segment.read_trace(trace)
+    assert set(np.unique(data.segment)) == {0, 1} and data.t.size > 5000
+    assert len(segment.split_series(data)) >= 2  # uniformly sampled series, as the fit needs
