@@ -5,7 +5,9 @@ from __future__ import annotations
 import json
 import threading
 import time
+from pathlib import Path
 
+import numpy as np
 import zenoh
 
 import segment
@@ -58,7 +60,7 @@ def _cmd_segment(args) -> int:
 
 def _cmd_coordinator(args) -> int:
     from ._coordinator import Coordinator, log
-    from ._deploy import link_statistics, stop_on_signals
+    from ._deploy import link_statistics, record_command, start_process, stop_on_signals, stop_processes
     from ._description import read_tentacle
     from ._tentacle_sim import plan_path, resize
 
@@ -66,7 +68,10 @@ def _cmd_coordinator(args) -> int:
     tentacle = read_tentacle(args.config)
     if args.resize is not None:
         tentacle = resize(tentacle, args.resize, args.seed)
-    plan, _, _ = plan_path(tentacle, args.trajectory, args.duration + 2.0, args.seed, args.angles_csv, args.waypoints)
+    plan, used, _ = plan_path(tentacle, args.trajectory, args.duration + 2.0, args.seed, args.angles_csv, args.waypoints,
+                              knob_if_unreachable=True)
+    if used != args.trajectory and args.angles_csv is None and args.waypoints is None:
+        log(f"the tentacle cannot reach the {args.trajectory} path at any scale; driving the knob instead")
     router = args.zenoh_mode == "router"
     if router and not args.listen:
         raise ValueError("a router coordinator needs --listen ENDPOINT (e.g. tls/0.0.0.0:7447)")
@@ -77,13 +82,20 @@ def _cmd_coordinator(args) -> int:
                                     connect=args.connect or [], user=args.user, password=password,
                                     users_file=args.users, tls_root_ca=args.tls_ca, tls_certificate=args.tls_cert,
                                     tls_private_key=args.tls_key, acl=router and args.users is not None)
-    coordinator = Coordinator(tentacle, plan, name=args.tentacle, trace_path=args.trace, rrd_path=args.rrd,
-                              mode=args.setpoint_mode)
+    coordinator = Coordinator(tentacle, plan, name=args.tentacle, trace_path=args.trace, mode=args.setpoint_mode)
     expected = len(tentacle.lengths_m) if args.wait is None else args.wait
     stop = threading.Event()
+    recorder = []
     with stop_on_signals(stop), zenoh.open(conf) as session:
         coordinator.start(session)
         try:
+            if args.rrd is not None:
+                if args.users is not None:
+                    raise ValueError("--rrd starts an unauthenticated recorder; with --users run `tentacle record` "
+                                     "with the coordinator's credentials instead")
+                endpoint = (args.listen or [DEFAULT_ENDPOINT])[0].replace("0.0.0.0", "127.0.0.1")
+                recorder.append(start_process(record_command(endpoint, args.rrd, coordinator.name),
+                                              Path(args.rrd).with_suffix(".log")))
             log(f"waiting for {expected} segments of {coordinator.name!r} (up to {args.wait_timeout:g} s)")
             if not coordinator.wait_for_segments(expected, args.wait_timeout, stop) and not stop.is_set():
                 raise ValueError(f"only {sum(link.present for link in coordinator.links)} of {expected} segments "
@@ -92,6 +104,7 @@ def _cmd_coordinator(args) -> int:
             coordinator.run(stop, args.duration)
             log(f"drove {coordinator.updates} updates in {time.monotonic() - t0:.1f} s")
         finally:
+            stop_processes(recorder)
             coordinator.close()
     report = {"segments": coordinator.summary(), "link": link_statistics(coordinator, [])}
     print(dump(report) if args.json else _summary_table(report))
@@ -115,7 +128,22 @@ def _cmd_demo(args) -> int:
                       trajectory=args.trajectory, seed=args.seed, segments_per_node=args.segments_per_node,
                       rrd=not args.no_rrd)
     print(dump(report) if args.json else _summary_table(report) + f"\ntrace: {report['trace']}  rrd: {report['rrd']}")
-    return 130 if report["interrupted"] else 0
+    return 128 + report["signal"] if report["interrupted"] and report["signal"] else 0
+
+
+def _cmd_record(args) -> int:
+    from ._coordinator import log, record_telemetry
+    from ._deploy import stop_on_signals
+    from ._description import read_tentacle
+
+    tentacle = read_tentacle(args.config)
+    dt = float(np.asarray(tentacle.controllers.dt_s).reshape(-1)[0])
+    options = _segment_config(args, DEFAULT_ENDPOINT)
+    stop = threading.Event()
+    with stop_on_signals(stop), zenoh.open(options.config()) as session:
+        frames = record_telemetry(session, args.tentacle or tentacle.name, dt, args.rrd, stop, args.duration)
+    log(f"recorded {frames} telemetry frames into {args.rrd}")
+    return 0
 
 
 def _cmd_keys(args) -> int:
@@ -172,7 +200,8 @@ def add_deploy_commands(sub, bench_which) -> None:
     co.add_argument("--wait-timeout", type=float, default=60.0, help="seconds to wait for them (default 60)")
     co.add_argument("--setpoint-mode", choices=sorted(segment.LOOP_MODES), default="u_c")
     co.add_argument("--trace", metavar="CSV", help="append telemetry to this trace file (the fit reads it)")
-    co.add_argument("--rrd", metavar="FILE", help="stream telemetry into this rerun recording")
+    co.add_argument("--rrd", metavar="FILE", help="stream telemetry into this rerun recording (a `tentacle record` "
+                                                 "process beside this one)")
     co.add_argument("--users", metavar="FILE", help="router: user:password file; enables the access-control list")
     co.add_argument("--tls-cert", metavar="PEM", help="router: certificate for tls/... listen endpoints")
     co.add_argument("--tls-key", metavar="PEM", help="router: its private key")
@@ -192,6 +221,15 @@ def add_deploy_commands(sub, bench_which) -> None:
     demo.add_argument("--no-rrd", action="store_true", help="do not write the rerun recording")
     demo.add_argument("--json", action="store_true")
     demo.set_defaults(func=_cmd_demo)
+
+    rec = sub.add_parser("record", help="stream the segments' telemetry into a rerun recording (its own process)",
+                         allow_abbrev=False)
+    rec.add_argument("--rrd", required=True, metavar="FILE", help="the recording to write")
+    rec.add_argument("--config", metavar="TOML", help="tentacle description (default: the shipped tentacle8)")
+    rec.add_argument("--tentacle", help="tentacle name in the keys (default: the description's)")
+    rec.add_argument("--duration", type=float, help="stop after this many seconds (default: until stopped)")
+    _zenoh_args(rec, connect_default=DEFAULT_ENDPOINT)
+    rec.set_defaults(func=_cmd_record)
 
     keys = sub.add_parser("keys", help="make a CA, a router certificate and user passwords for production",
                           allow_abbrev=False)

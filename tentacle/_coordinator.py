@@ -16,7 +16,9 @@
   ``write`` per flush, so a SIGKILL leaves every flushed row readable and ``tentacle fit``
   reads the file as it is. ``t`` is the segment's own tick time; a gap (lost telemetry) or
   a restart starts a new experiment, so every series is uniformly sampled.
-* Optionally streams the telemetry to rerun (a ``.rrd`` file) from the same writer thread.
+* Rerun streaming is a separate process (:func:`record_telemetry`, ``tentacle record``) that
+  subscribes to the same telemetry: rerun's logging calls hold the GIL for 100-200 ms at
+  times, which in this process would stall the 100 Hz loop past the segments' watchdog.
 """
 
 from __future__ import annotations
@@ -115,8 +117,7 @@ class Coordinator:
     the plan ends, ``duration_s`` passes or ``stop`` is set) and :meth:`close`.
     """
 
-    def __init__(self, tentacle: Tentacle, plan, *, name: str | None = None, trace_path=None, rrd_path=None,
-                 mode: str = "u_c"):
+    def __init__(self, tentacle: Tentacle, plan, *, name: str | None = None, trace_path=None, mode: str = "u_c"):
         self.tentacle = tentacle
         self.name = name or tentacle.name
         self.plan = plan
@@ -139,10 +140,17 @@ class Coordinator:
         self._declared = []
         self._pubs = {}
         self.trace_path = None if trace_path is None else Path(trace_path)
-        self.rrd_path = rrd_path
         self.start_ns = None
         self.updates = 0
+        self.update_ms = segment.internal.RingStats(1 << 16)  # how long each 100 Hz update took [ns]
         self.driving = threading.Event()
+        self._mirror(np.zeros(s, np.float32), np.zeros(s, np.int32), np.ones(s, np.int32), np.zeros(s, np.int32),
+                     np.zeros(s, np.float32))  # compiled now: a first update must not stall the segments
+
+    def _mirror(self, zeros_or_state, switch, steps, tick0, target, arrays=None):
+        a = arrays or {k: zeros_or_state for k in ("x_m0", "v_m0", "u_rep", "u_sent", "past")}
+        return np.asarray(_mirror_update(self.model, a["x_m0"], a["v_m0"], a["u_rep"], a["u_sent"], switch, steps,
+                                         tick0, a["past"], target, np.float32(self.dt), horizon=self.every))
 
     # -- session ----------------------------------------------------------------------------
     def start(self, session: zenoh.Session) -> None:
@@ -192,6 +200,8 @@ class Coordinator:
                 link.present, link.joined_ns, link.joins = True, now, link.joins + 1
                 link.tick = -1  # re-sync from its first telemetry
                 link.expected_tick = None
+                link.last_telemetry_seq = None
+                self.decoder.resync(sid)  # a restarted node numbers its telemetry from 1 again
                 log(f"segment {sid} joined" + (" again" if link.joins > 1 else ""))
             elif sample.kind == zenoh.SampleKind.DELETE and link.present:
                 link.present, link.left_ns = False, now
@@ -276,8 +286,16 @@ class Coordinator:
             for c in range(updates):
                 if stop.is_set():
                     break
-                sched.wait()
+                woke = sched.wait()
+                late_ms = (woke - sched.start_ns - (sched.n - 1) * sched.period_ns) / 1e6
+                if late_ms > 50:
+                    log(f"update {c} started {late_ms:.0f} ms late")
+                began = time.monotonic_ns()
                 self.update(min(c + 1, len(self.plan.t) - 1))
+                took_ms = (time.monotonic_ns() - began) / 1e6
+                self.update_ms.add(int(took_ms * 1e6))
+                if took_ms > 0.5 * self.plan.dt_s * 1e3 * 10:
+                    log(f"update {c} took {took_ms:.0f} ms (segments time out after 100 ms without setpoints)")
                 self.updates += 1
         finally:
             self.driving.clear()
@@ -312,9 +330,7 @@ class Coordinator:
             return
         target = np.asarray(self.plan.x_d[target_row], np.float32)
         if self.mode == "u_c":
-            values = np.asarray(_mirror_update(self.model, arrays["x_m0"], arrays["v_m0"], arrays["u_rep"],
-                                               arrays["u_sent"], switch, steps, tick0, arrays["past"], target,
-                                               np.float32(self.dt), horizon=self.every))
+            values = self._mirror(None, switch, steps, tick0, target, arrays)
         else:
             values = target
         for i in active:
@@ -329,17 +345,12 @@ class Coordinator:
     # -- the writer thread ------------------------------------------------------------------
     def _write_loop(self) -> None:
         fd = None
-        recorder = None
         try:
             if self.trace_path is not None:
                 new = not self.trace_path.exists() or self.trace_path.stat().st_size == 0
                 fd = os.open(self.trace_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
                 if new:
                     os.write(fd, TRACE_HEADER.encode())
-            if self.rrd_path is not None:
-                from ._rerun import TelemetryRecorder
-
-                recorder = TelemetryRecorder(self.rrd_path, self.dt)
             buffer = io.StringIO()
             last_flush = time.monotonic()
             done = False
@@ -354,21 +365,15 @@ class Coordinator:
                     sid, experiment, first_tick, samples = item
                     if fd is not None:
                         _format_rows(buffer, sid, experiment, first_tick, samples, self.dt)
-                    if recorder is not None:
-                        recorder.log(sid, first_tick, samples)
                 if done or time.monotonic() - last_flush >= FLUSH_S:
                     data = buffer.getvalue().encode()
                     if fd is not None and data:
                         os.write(fd, data)  # one write per flush: a kill cannot split a row
-                    if recorder is not None:
-                        recorder.flush()
                     buffer = io.StringIO()
                     last_flush = time.monotonic()
         finally:
             if fd is not None:
                 os.close(fd)
-            if recorder is not None:
-                recorder.close()
 
     # -- results ----------------------------------------------------------------------------
     def summary(self) -> list:
@@ -391,3 +396,30 @@ def _format_rows(buffer, sid: int, experiment: int, first_tick: int, samples, dt
         row = samples[j]
         buffer.write(f"{t[j]:.6f},{row['duty'] - 50.0:.5g},{row['x']:.7g},{sid},{experiment},{row['x_m']:.7g},"
                      f"{row['theta']:.6g},{row['u_c']:.6g},{row['duty']:.5g}\n")
+
+
+def record_telemetry(session: zenoh.Session, name: str, dt: float, rrd_path, stop: threading.Event,
+                     duration_s: float | None = None) -> int:
+    """``tentacle record``: every segment's telemetry into a rerun recording until ``stop``
+    (or ``duration_s``); returns the number of frames recorded. Run it in its own process."""
+    from ._rerun import TelemetryRecorder
+
+    decoder = transport.Decoder(transport.TELEMETRY, sequenced=False)
+    recorder = TelemetryRecorder(rrd_path, dt)
+    frames = 0
+    end = None if duration_s is None else time.monotonic() + duration_s
+    sub = session.declare_subscriber(transport.all_segments(name, "telemetry"), zenoh.handlers.FifoChannel(1 << 16))
+    log(f"recording the telemetry of {name!r} into {rrd_path}")
+    try:
+        while not stop.is_set() and (end is None or time.monotonic() < end):
+            time.sleep(FLUSH_S)
+            while (sample := sub.try_recv()) is not None:
+                frame = decoder.feed(sample.payload.to_bytes())
+                if frame is not None:
+                    recorder.log(frame.segment_id, frame.body.first_tick, frame.body.samples)
+                    frames += 1
+            recorder.flush()
+    finally:
+        sub.undeclare()
+        recorder.close()
+    return frames

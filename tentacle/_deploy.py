@@ -62,6 +62,12 @@ def node_command(ids, endpoint: str, *, config=None, resize_to: int | None = Non
     return cmd + list(extra)
 
 
+def record_command(endpoint: str, rrd_path, name: str) -> list:
+    """The ``tentacle record`` command line: telemetry into a rerun recording, in its own process."""
+    return [sys.executable, "-m", "tentacle", "record", "--connect", endpoint, "--rrd", str(rrd_path),
+            "--tentacle", name]
+
+
 def start_process(cmd, log_path) -> subprocess.Popen:
     """Start ``cmd`` with its output in ``log_path``, in its own session (so that a Ctrl-C
     in the terminal reaches it only through us, in order)."""
@@ -95,6 +101,7 @@ def stop_on_signals(stop: threading.Event):
     def handler(signum, frame):
         if stop.is_set():
             raise KeyboardInterrupt
+        stop.signum = signum  # the command exits with 128 + signum, as the shell expects
         stop.set()
 
     if threading.current_thread() is not threading.main_thread():
@@ -138,6 +145,18 @@ def link_statistics(coordinator: Coordinator, node_stats: list) -> dict:
     }
 
 
+def _wait_for_line(path, text: str, timeout_s: float, stop, proc) -> bool:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end and not stop.is_set() and proc.poll() is None:
+        try:
+            if text in Path(path).read_text():
+                return True
+        except OSError:
+            pass
+        time.sleep(0.05)
+    return False
+
+
 def _read_stats(paths) -> list:
     stats = []
     for path in paths:
@@ -158,7 +177,6 @@ def run_demo(*, segments: int = 8, duration_s: float = 20.0, out="tentacle-out/d
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     tentacle = resize(read_tentacle(config), segments, seed)
-    plan, _, _ = plan_path(tentacle, trajectory, duration_s + 2.0, seed)
     trace_path = out / "trace.csv"
     trace_path.unlink(missing_ok=True)
     stop = stop if stop is not None else threading.Event()
@@ -167,30 +185,46 @@ def run_demo(*, segments: int = 8, duration_s: float = 20.0, out="tentacle-out/d
     stats_paths = [out / f"node-{g[0]}.json" for g in groups]
     for p in stats_paths:
         p.unlink(missing_ok=True)
-    coordinator = Coordinator(tentacle, plan, trace_path=trace_path, rrd_path=out / "demo.rrd" if rrd else None)
     procs = []
     t_start = time.monotonic()
+    coordinator = None
     with stop_on_signals(stop), zenoh.open(transport.session_config(listen=[endpoint])) as session:
-        coordinator.start(session)
         try:
+            # The nodes start (import, first tick) while the coordinator plans the path.
             for g, stats_path in zip(groups, stats_paths):
                 procs.append(start_process(node_command(g, endpoint, config=config, resize_to=segments, seed=seed,
                                                         stats_path=stats_path), out / f"node-{g[0]}.log"))
             log(f"started {len(procs)} segment node processes (PIDs {[p.pid for p in procs]}) on {endpoint}")
+            recorder_log = out / "record.log"
+            if rrd:
+                procs.append(start_process(record_command(endpoint, out / "demo.rrd", tentacle.name), recorder_log))
+            plan, used, _ = plan_path(tentacle, trajectory, duration_s + 2.0, seed, knob_if_unreachable=True)
+            if used != trajectory:
+                log(f"{segments} segments cannot reach the {trajectory} path at any scale; driving the knob instead")
+            coordinator = Coordinator(tentacle, plan, trace_path=trace_path)
+            coordinator.start(session)
             if not coordinator.wait_for_segments(segments, startup_timeout_s, stop,
-                                                 give_up=lambda: any(p.poll() is not None for p in procs)):
+                                                 give_up=lambda: any(p.poll() is not None for p in procs)) \
+                    and not stop.is_set():
                 dead = [p.pid for p in procs if p.poll() is not None]
                 raise DeployError(f"only some of {segments} segments came up within {startup_timeout_s:g} s"
                                    + (f"; node processes {dead} exited (see their logs in {out})" if dead else ""))
+            if rrd and not _wait_for_line(recorder_log, "recording", startup_timeout_s, stop, procs[-1]):
+                if not stop.is_set():
+                    raise DeployError(f"the rerun recorder did not start; see {recorder_log}")
             log(f"all {segments} segments up after {time.monotonic() - t_start:.1f} s; driving for {duration_s:g} s")
             coordinator.run(stop, duration_s)
+            if not stop.is_set():
+                time.sleep(0.2)  # the last setpoints reach the nodes before they are stopped
         finally:
             codes = stop_processes(procs)
-            coordinator.close()
+            if coordinator is not None:
+                coordinator.close()
     node_stats = _read_stats(stats_paths)
     link = link_statistics(coordinator, node_stats)
-    link["node_exit_codes"] = codes
+    link["node_exit_codes"] = codes[:len(groups)]
     report = {"segments": coordinator.summary(), "link": link, "interrupted": stop.is_set(),
+              "signal": getattr(stop, "signum", None),
               "duration_s": duration_s, "trace": str(trace_path), "rrd": str(out / "demo.rrd") if rrd else None}
     (out / "summary.json").write_text(json.dumps(report, indent=2) + "\n")
     return report

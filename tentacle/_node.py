@@ -260,6 +260,8 @@ class SegmentNode:
                 sample, trips = self.loop.tick()
                 for i in np.flatnonzero(trips):
                     self.decoders[i].resync()  # a new coordinator may start its sequence anywhere
+                    log(f"segment {self.ids[i]}: watchdog tripped at tick {tick} (no setpoint since tick "
+                        f"{self.loop.last_rx_tick[i]}): safe state")
                 self._ring[tick % self._ring.shape[0]] = sample
                 batch_flags |= np.where(trips, transport.FLAG_WATCHDOG_TRIPPED, 0).astype(np.uint16)
                 due = np.flatnonzero((tick - np.arange(n)) % self.every == self.every - 1)

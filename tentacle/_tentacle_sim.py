@@ -97,9 +97,13 @@ def batch_plants(tentacle: Tentacle, batch: int, seed: int) -> sims.PlantParams:
 
 
 def plan_path(tentacle: Tentacle, trajectory: str, duration_s: float, seed: int = 0, angles_csv=None,
-              waypoints_csv=None):
+              waypoints_csv=None, knob_if_unreachable: bool = False):
     """The plan at the coordinator's rate from a built-in path, ``--angles-csv`` or ``--waypoints``
-    (simulation and deployment share it); returns ``(plan, trajectory name, path scale)``."""
+    (simulation and deployment share it); returns ``(plan, trajectory name, path scale)``.
+
+    ``knob_if_unreachable`` (deployment): a built-in tip path that the tentacle cannot reach
+    at any scale (a tentacle of one or two segments) becomes the knob trajectory in angle
+    space, instead of a path IK can only approximate."""
     t = _plan._times(duration_s, _plan.COORDINATOR_HZ)
     scale = None
     if angles_csv is not None and waypoints_csv is not None:
@@ -123,11 +127,17 @@ def plan_path(tentacle: Tentacle, trajectory: str, duration_s: float, seed: int 
     else:
         # The built-in shapes are sized to the tentacle's length; one that its ranges cannot
         # reach (a short or stiff-ranged tentacle) is shrunk until IK reaches all of it.
+        # Each scale is tried on every 20th sample first (IK on a path it cannot reach runs to
+        # its iteration limit on every sample); the full path is solved once, at the chosen scale.
+        args = (tentacle.lengths_m, tentacle.twists_rad, tentacle.ranges_rad)
         for scale in PATH_SCALES:
             goals = _plan.default_path(trajectory, t, tentacle.lengths_m, duration_s, scale)
-            plan = _plan.plan_tip_path(t, goals, tentacle.lengths_m, tentacle.twists_rad, tentacle.ranges_rad)
-            if plan.unreachable == 0:
+            if _plan.plan_tip_path(t[::20], goals[::20], *args).unreachable == 0:
                 break
+        else:
+            if knob_if_unreachable:
+                return _plan.plan_angles(t, _plan.knob_angles(seed, t, tentacle.ranges_rad)), "knob", None
+        plan = _plan.plan_tip_path(t, goals, *args)
     return plan, trajectory, scale
 
 

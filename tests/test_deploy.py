@@ -1,0 +1,225 @@
+"""Reliability with real processes on real zenoh (loopback): kills, restarts, signals, the demo end to end."""
+
+import json
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+import transport
+from tentacle._coordinator import Coordinator
+from tentacle._deploy import stop_processes
+from tentacle._description import read_tentacle
+from tentacle._tentacle_sim import plan_path, resize
+
+pytestmark = pytest.mark.slow
+NAME = "tentacle8"  # the shipped description's name: the keys the processes use
+
+
+def endpoint():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+def tentacle_cmd(*args):
+    return [sys.executable, "-m", "tentacle", *args]
+
+
+def spawn(args, log_path):
+    out = open(log_path, "wb")
+    proc = subprocess.Popen(tentacle_cmd(*args), stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                            start_new_session=True)
+    out.close()
+    return proc
+
+
+def wait_until(predicate, timeout):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if predicate():
+            return True
+        time.sleep(0.005)
+    return predicate()
+
+
+class Observer:
+    """The test's own session, connected to a node's listen endpoint: it sees the node's
+    telemetry whatever happens to the coordinator."""
+
+    def __init__(self, node_endpoint):
+        self.session = zenoh.open(transport.session_config(connect=[node_endpoint]))
+        self.frames = []  # (receive ns, frame)
+        self.lock = threading.Lock()
+        self.sub = self.session.declare_subscriber(transport.all_segments(NAME, "telemetry"), self._on)
+
+    def _on(self, sample):
+        frame = transport.decode(sample.payload.to_bytes())
+        with self.lock:
+            self.frames.append((time.monotonic_ns(), frame))
+
+    def since(self, t_ns):
+        with self.lock:
+            return [f for t, f in self.frames if t >= t_ns]
+
+    def close(self):
+        self.sub.undeclare()
+        self.session.close()
+
+
+def safe_entry_ns(frame, dt_ns=1_000_000):
+    """When a segment entered its safe state: the watchdog trips at applied_tick + 101 (100 ms)."""
+    tel = frame.body
+    last_tick = tel.first_tick + tel.samples.size - 1
+    trip_tick = tel.applied_tick + 101
+    return frame.stamp_ns - (last_tick - trip_tick) * dt_ns
+
+
+def test_sigkill_of_the_coordinator_puts_segments_safe_within_the_watchdog_and_they_resume(tmp_path):
+    coord_ep, node_ep = endpoint(), endpoint()
+    coordinator_args = ["coordinator", "--resize", "2", "--listen", coord_ep, "--duration", "60", "--trajectory",
+                        "knob"]
+    node = spawn(["segment", "--ids", "0-1", "--resize", "2", "--connect", coord_ep, "--listen", node_ep],
+                 tmp_path / "node.log")
+    coordinator = spawn(coordinator_args, tmp_path / "coordinator-1.log")
+    procs = [node, coordinator]
+    observer = None
+    try:
+        observer = Observer(node_ep)
+        driving = lambda frames: [f for f in frames if not f.body.flags & transport.FLAG_SAFE]
+        assert wait_until(lambda: len(driving(observer.since(0))) > 20, 90), (tmp_path / "node.log").read_text()
+        kill_ns = time.monotonic_ns()
+        os.kill(coordinator.pid, signal.SIGKILL)
+        coordinator.wait()
+        assert wait_until(lambda: {f.segment_id for f in observer.since(kill_ns)
+                                   if f.body.flags & transport.FLAG_SAFE} == {0, 1}, 2.0)
+        for sid in (0, 1):
+            first_safe = next(f for f in observer.since(kill_ns) if f.segment_id == sid and
+                              f.body.flags & transport.FLAG_SAFE)
+            assert np.all(first_safe.body.samples["duty"][-1] == 50.0)
+            entered_ms = (safe_entry_ns(first_safe) - kill_ns) / 1e6
+            assert entered_ms <= 100 + 20, f"segment {sid} safe {entered_ms:.1f} ms after the kill"
+        # a new coordinator on the same endpoint: the node reconnects by itself and resumes
+        back_ns = time.monotonic_ns()
+        procs.append(spawn(coordinator_args, tmp_path / "coordinator-2.log"))
+        assert wait_until(lambda: {f.segment_id for f in driving(observer.since(back_ns))} == {0, 1}, 90), \
+            (tmp_path / "node.log").read_text()
+        log = (tmp_path / "node.log").read_text()
+        assert "coordinator gone" in log and "coordinator is back" in log
+    finally:
+        if observer is not None:
+            observer.close()
+        stop_processes(procs)
+
+
+def test_sigkill_of_one_segment_is_seen_within_50_ms_and_the_others_keep_going(tmp_path):
+    ep = endpoint()
+    tentacle = resize(read_tentacle(None), 2, 0)
+    plan, _, _ = plan_path(tentacle, "knob", 60.0, 0)
+    procs = [spawn(["segment", "--ids", str(i), "--resize", "2", "--connect", ep], tmp_path / f"node-{i}.log")
+             for i in (0, 1)]
+    stop = threading.Event()
+    with zenoh.open(transport.session_config(listen=[ep])) as session:
+        coordinator = Coordinator(tentacle, plan, name=NAME)
+        coordinator.start(session)
+        driver = threading.Thread(target=coordinator.run, args=(stop, 60.0))
+        try:
+            assert coordinator.wait_for_segments(2, 90.0), (tmp_path / "node-1.log").read_text()
+            driver.start()
+            time.sleep(1.0)
+            kill_ns = time.monotonic_ns()
+            os.kill(procs[1].pid, signal.SIGKILL)
+            assert wait_until(lambda: not coordinator.links[1].present, 1.0)
+            gone_ms = (coordinator.links[1].left_ns - kill_ns) / 1e6
+            assert gone_ms <= 50.0, f"segment 1 marked gone {gone_ms:.1f} ms after the kill"
+            sent = coordinator.links[0].sent
+            sent_1 = coordinator.links[1].sent
+            time.sleep(0.5)
+            assert coordinator.links[0].sent >= sent + 40  # segment 0 is still driven at 100 Hz
+            assert coordinator.links[1].sent == sent_1  # the dead one is not
+        finally:
+            stop.set()
+            if driver.is_alive():
+                driver.join(5)
+            stop_processes(procs)
+            coordinator.close()
+
+
+def _child_pids(log_text):
+    match = re.search(r"\(PIDs \[([0-9, ]+)\]\)", log_text)
+    return [int(p) for p in match.group(1).split(",")] if match else []
+
+
+def _alive(pid):
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:  # a zombie (not yet reaped by its parent) has exited
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.parametrize("signum, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_the_demo_stops_cleanly_on_a_signal_and_leaves_no_process(tmp_path, signum, code):
+    log = tmp_path / "demo.log"
+    demo = spawn(["demo", "--segments", "2", "--duration", "60", "--out", str(tmp_path / "out"), "--no-rrd"], log)
+    try:
+        assert wait_until(lambda: "driving for" in log.read_text(), 120), log.read_text()
+        children = _child_pids(log.read_text())
+        assert len(children) == 2
+        demo.send_signal(signum)
+        assert demo.wait(timeout=30) == code
+        assert not [p for p in children if _alive(p)], "a node process outlived the demo"
+        summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+        assert summary["interrupted"] is True and summary["link"]["node_exit_codes"] == [0, 0]
+    finally:
+        stop_processes([demo])
+
+
+def test_a_segment_node_stops_on_sigterm_and_writes_its_stats(tmp_path):
+    stats = tmp_path / "stats.json"
+    node = spawn(["segment", "--ids", "0", "--connect", endpoint(), "--stats", str(stats)], tmp_path / "node.log")
+    try:
+        assert wait_until(lambda: "running segments" in (tmp_path / "node.log").read_text(), 60)
+        time.sleep(0.3)
+        node.send_signal(signal.SIGTERM)
+        assert node.wait(timeout=20) == 0
+        data = json.loads(stats.read_text())
+        assert data["ticks"] > 100 and data["segments"] == [0]
+    finally:
+        stop_processes([node])
+
+
+def test_demo_json_end_to_end_and_the_fit_reads_its_trace(tmp_path):
+    out = tmp_path / "demo"
+    result = subprocess.run(tentacle_cmd("demo", "--segments", "2", "--duration", "4", "--out", str(out), "--json"),
+                            capture_output=True, text=True, timeout=240)
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout)
+    assert [s["segment"] for s in report["segments"]] == [0, 1]
+    logs = "".join(p.read_text() for p in sorted(out.glob("node-*.log"))) + result.stderr
+    for s in report["segments"]:
+        assert np.isfinite(s["rms_deg"]) and s["rms_deg"] < 5.0 and s["watchdog_trips"] == 0, logs
+    link = report["link"]
+    assert link["lost_setpoints"] == 0 and link["sent_setpoints"] == 800
+    assert 0 < link["setpoint_latency_p50_ms"] < 20
+    assert (out / "demo.rrd").stat().st_size > 0 and (out / "trace.csv").stat().st_size > 0
+    rrd = subprocess.run([os.path.join(os.path.dirname(sys.executable), "rerun"), "rrd", "verify", str(out / "demo.rrd")],
+                         capture_output=True, text=True, timeout=60)
+    assert rrd.returncode == 0, rrd.stderr
+    fit = subprocess.run(tentacle_cmd("fit", str(out / "trace.csv"), "--model", "output-error", "--json"),
+                         capture_output=True, text=True, timeout=240)
+    assert fit.returncode == 0, fit.stderr
+    fitted = json.loads(fit.stdout)
+    assert fitted  # one fit per (segment, experiment) series of the deployed trace
