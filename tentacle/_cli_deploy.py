@@ -52,7 +52,8 @@ def _cmd_segment(args) -> int:
                                  mode=args.setpoint_mode, watchdog_s=args.watchdog_ms * 1e-3,
                                  telemetry_hz=args.telemetry_hz, duration_s=args.duration, stats_path=args.stats,
                                  seed=args.seed, serial_port=args.serial, resize_to=args.resize,
-                                 spin_s=args.spin_us * 1e-6, realtime=args.realtime, stop=stop)
+                                 spin_s=args.spin_us * 1e-6, realtime=args.realtime, cpu=args.cpu,
+                                 stop=stop)
     if args.json:
         print(dump(stats))
     return 0
@@ -177,6 +178,7 @@ def add_deploy_commands(sub, bench_which) -> None:
     seg.add_argument("--serial", metavar="PORT", help="drive a valve/sensor board on this serial port "
                                                       "instead of the simulated plant")
     seg.add_argument("--seed", type=int, default=0, help="sensor-noise seed of the simulated plant")
+    seg.add_argument("--cpu", type=int, help="pin the loop thread to this CPU (the coordinator on another)")
     seg.add_argument("--realtime", action="store_true",
                      help="run the loop thread SCHED_FIFO (needs CAP_SYS_NICE; logs what it got)")
     seg.add_argument("--spin-us", type=float, default=0.0,

@@ -241,7 +241,7 @@ BENCH_SPIN_US = 250.0
 
 
 def bench_link(sizes=(8, 64), duration_s: float = 60.0, out="tentacle-out/bench-link", stop=None,
-               spin_us: float = BENCH_SPIN_US) -> dict:
+               spin_us: float = BENCH_SPIN_US, pin: bool = True) -> dict:
     """``tentacle bench link``: one node process hosting N segments, the coordinator here.
 
     Setpoint latency is the node's (coordinator send -> applied at a tick boundary, both on
@@ -251,6 +251,13 @@ def bench_link(sizes=(8, 64), duration_s: float = 60.0, out="tentacle-out/bench-
     out.mkdir(parents=True, exist_ok=True)
     stop = stop if stop is not None else threading.Event()
     results = []
+    cpus = sorted(os.sched_getaffinity(0))
+    # With two or more CPUs the node's loop gets the last one and this process (the
+    # coordinator) the others: a loop that wakes on the core it slept on wakes on time.
+    pin_node = ["--cpu", str(cpus[-1])] if pin and len(cpus) > 1 else []
+    previous_affinity = set(cpus)
+    if pin_node:
+        os.sched_setaffinity(0, set(cpus[:-1]))
     for n in sizes:
         n = segment.internal.check_positive_int("--sizes", n)
         tentacle = resize(read_tentacle(None), n, 0)
@@ -263,7 +270,7 @@ def bench_link(sizes=(8, 64), duration_s: float = 60.0, out="tentacle-out/bench-
             coordinator.start(session)
             proc = start_process(node_command(range(n), endpoint, resize_to=n, stats_path=stats_path,
                                               extra=["--spin-us", str(spin_us), "--telemetry-hz",
-                                                     str(telemetry_hz(n))]),
+                                                     str(telemetry_hz(n))] + pin_node),
                                  out / f"node-{n}.log")
             try:
                 if not coordinator.wait_for_segments(n, 120.0, stop, give_up=lambda p=proc: p.poll() is not None):
@@ -291,4 +298,6 @@ def bench_link(sizes=(8, 64), duration_s: float = 60.0, out="tentacle-out/bench-
                         "coordinator_cpu_pct": 100.0 * coordinator_cpu / duration_s})
         if stop.is_set():
             break
-    return {"results": results, "machine": {"cpus": os.cpu_count()}}
+    os.sched_setaffinity(0, previous_affinity)
+    return {"results": results, "machine": {"cpus": os.cpu_count(), "node_pinned": bool(pin_node),
+                                            "spin_us": spin_us}}

@@ -97,7 +97,7 @@ class SegmentNode:
 
     def __init__(self, tentacle_name: str, ids, plants, controllers, *, mode: str = "u_c",
                  watchdog_s: float = segment.DEFAULT_WATCHDOG_S, telemetry_hz: float = 100.0,
-                 adapter=None, seed: int = 0, spin_s: float = 0.0, realtime: bool = False):
+                 adapter=None, seed: int = 0, spin_s: float = 0.0, realtime: bool = False, cpu: int | None = None):
         self.name = tentacle_name
         self.ids = [int(i) for i in ids]
         self.index = {sid: i for i, sid in enumerate(self.ids)}
@@ -122,6 +122,9 @@ class SegmentNode:
         self.coordinator_present = False
         self.spin_s = float(spin_s)
         self.realtime = bool(realtime)
+        if cpu is not None and not 0 <= cpu < (os.cpu_count() or 1):
+            raise ValueError(f"--cpu must be a CPU number in 0..{(os.cpu_count() or 1) - 1}, got {cpu}")
+        self.cpu = cpu
         if not 0.0 <= self.spin_s < self.loop.dt:
             raise ValueError(f"--spin-us must be in [0, {self.loop.dt * 1e6:g}), got {self.spin_s * 1e6:g}")
 
@@ -234,6 +237,9 @@ class SegmentNode:
         segment.lower_timer_slack()
         if self.realtime:
             log(f"loop thread: {segment.request_realtime()}")
+        if self.cpu is not None:
+            os.sched_setaffinity(0, {self.cpu})
+            log(f"loop thread pinned to CPU {self.cpu}")
         # zenoh's callbacks run on other threads and need the GIL: hand it back to the loop
         # within 0.2 ms instead of Python's default 5 ms, or a tick waits behind them.
         switch_interval = sys.getswitchinterval()
@@ -350,7 +356,7 @@ def run_segment_node(tentacle_path, ids, zenoh_options: ZenohOptions, *, tentacl
                      mode: str = "u_c", watchdog_s: float = segment.DEFAULT_WATCHDOG_S,
                      telemetry_hz: float = 100.0, duration_s: float | None = None, stats_path=None, seed: int = 0,
                      serial_port: str | None = None, resize_to: int | None = None, spin_s: float = 0.0,
-                     realtime: bool = False,
+                     realtime: bool = False, cpu: int | None = None,
                      stop: threading.Event | None = None) -> dict:
     """``tentacle segment``: host segments ``ids`` of a description until stopped."""
     tentacle = read_tentacle(tentacle_path)
@@ -364,7 +370,7 @@ def run_segment_node(tentacle_path, ids, zenoh_options: ZenohOptions, *, tentacl
         adapter = segment.SerialHardware(serial_port, len(ids))
     node = SegmentNode(tentacle_name or tentacle.name, ids, plants, controllers, mode=mode, watchdog_s=watchdog_s,
                        telemetry_hz=telemetry_hz, adapter=adapter, seed=seed, spin_s=spin_s,
-                       realtime=realtime)
+                       realtime=realtime, cpu=cpu)
     stop = stop if stop is not None else threading.Event()
     try:
         with zenoh.open(zenoh_options.config()) as session:
