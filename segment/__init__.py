@@ -59,6 +59,7 @@ from ._trace import (
     split_series,
     write_trace,
 )
+from ._trace import MIN_SAMPLES as TRACE_MIN_SAMPLES
 from ._units import (
     DEG_PER_RAD,
     DT_PAPER_S,
@@ -110,6 +111,7 @@ __all__ = [
     "BM_STEP_PAPER",
     "B_IDENTIFIED",
     "COLUMNS",
+    "TRACE_MIN_SAMPLES",
     "FitModel",
     "LMResult",
     "LOSSES",

@@ -140,6 +140,9 @@ class Coordinator:
         self._declared = []
         self._pubs = {}
         self.trace_path = None if trace_path is None else Path(trace_path)
+        first_experiment = _next_experiment(self.trace_path)
+        for link in self.links:
+            link.experiment = first_experiment - 1
         self.start_ns = None
         self.updates = 0
         self.update_ms = segment.internal.RingStats(1 << 16)  # how long each 100 Hz update took [ns]
@@ -249,7 +252,8 @@ class Coordinator:
             experiment = link.experiment
         if self.driving.is_set():
             self.telemetry_age_ns.add(now - frame.stamp_ns)
-        self._queue.put((key_sid, experiment, tel.first_tick, tel.samples))
+        if self.trace_path is not None:
+            self._queue.put((key_sid, experiment, tel.first_tick, tel.samples))
 
     def _score(self, link: SegmentLink, tel: transport.Telemetry, now: int) -> None:
         """Tracking error against the plan: sample j ran about ``(n - 1 - j)`` ticks before receipt."""
@@ -354,6 +358,9 @@ class Coordinator:
             buffer = io.StringIO()
             last_flush = time.monotonic()
             done = False
+            # A series (segment, experiment) reaches the file only once it has the fewest samples
+            # the fit accepts, so that a gap right after a start never leaves an unfittable stub.
+            held: dict[int, tuple] = {}
             while not done:
                 try:
                     item = self._queue.get(timeout=FLUSH_S)
@@ -363,8 +370,19 @@ class Coordinator:
                     done = True
                 elif item:
                     sid, experiment, first_tick, samples = item
-                    if fd is not None:
+                    if held.get(sid, (None,))[0] != experiment:
+                        held[sid] = (experiment, [], 0)  # a new series: held back until it is long enough
+                    exp, pending, count = held[sid]
+                    if count >= segment.TRACE_MIN_SAMPLES:
                         _format_rows(buffer, sid, experiment, first_tick, samples, self.dt)
+                    else:
+                        pending.append((first_tick, samples))
+                        count += samples.size
+                        if count >= segment.TRACE_MIN_SAMPLES:
+                            for first, rows in pending:
+                                _format_rows(buffer, sid, experiment, first, rows, self.dt)
+                            pending = []
+                        held[sid] = (exp, pending, count)
                 if done or time.monotonic() - last_flush >= FLUSH_S:
                     data = buffer.getvalue().encode()
                     if fd is not None and data:
@@ -388,6 +406,22 @@ class Coordinator:
                          "setpoints_sent": link.sent, "telemetry_frames": link.telemetry_frames,
                          "telemetry_lost": int(link.telemetry_lost), "joins": link.joins, "present": link.present})
         return rows
+
+
+def _next_experiment(path) -> int:
+    """The first experiment id free in an existing trace file (0 for a new one): a second run
+    appended to the same file continues its numbering, so every series stays one run."""
+    if path is None or not path.exists() or path.stat().st_size in (0, len(TRACE_HEADER)):
+        return 0
+    with open(path) as f:
+        header = f.readline()
+    if header != TRACE_HEADER:
+        raise ValueError(f"{path}: exists and is not a deployment trace (header {header.strip()!r}); "
+                         f"give another --trace file")
+    try:
+        return int(segment.read_trace(path).experiment.max()) + 1
+    except segment.TraceError:
+        raise ValueError(f"{path}: exists but cannot be read as a trace; give another --trace file") from None
 
 
 def _format_rows(buffer, sid: int, experiment: int, first_tick: int, samples, dt: float) -> None:

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import zenoh
 
+import segment
 import transport
 from tentacle._coordinator import Coordinator
 from tentacle._deploy import stop_processes
@@ -85,8 +86,9 @@ def safe_entry_ns(frame, dt_ns=1_000_000):
 
 def test_sigkill_of_the_coordinator_puts_segments_safe_within_the_watchdog_and_they_resume(tmp_path):
     coord_ep, node_ep = endpoint(), endpoint()
+    trace = tmp_path / "trace.csv"
     coordinator_args = ["coordinator", "--resize", "2", "--listen", coord_ep, "--duration", "60", "--trajectory",
-                        "knob"]
+                        "knob", "--trace", str(trace)]
     node = spawn(["segment", "--ids", "0-1", "--resize", "2", "--connect", coord_ep, "--listen", node_ep],
                  tmp_path / "node.log")
     coordinator = spawn(coordinator_args, tmp_path / "coordinator-1.log")
@@ -96,6 +98,9 @@ def test_sigkill_of_the_coordinator_puts_segments_safe_within_the_watchdog_and_t
         observer = Observer(node_ep)
         driving = lambda frames: [f for f in frames if not f.body.flags & transport.FLAG_SAFE]
         assert wait_until(lambda: len(driving(observer.since(0))) > 20, 90), (tmp_path / "node.log").read_text()
+        time.sleep(1.0)  # the trace is flushed every 0.5 s
+        flushed = trace.read_bytes()
+        assert flushed.count(b"\n") > 100
         kill_ns = time.monotonic_ns()
         os.kill(coordinator.pid, signal.SIGKILL)
         coordinator.wait()
@@ -114,6 +119,17 @@ def test_sigkill_of_the_coordinator_puts_segments_safe_within_the_watchdog_and_t
             (tmp_path / "node.log").read_text()
         log = (tmp_path / "node.log").read_text()
         assert "coordinator gone" in log and "coordinator is back" in log
+        time.sleep(1.0)
+        os.kill(procs[-1].pid, signal.SIGKILL)  # the second coordinator dies too, mid-write
+        procs[-1].wait()
+        # Both runs' telemetry is in the one append-only file up to their last flush, as
+        # separate series, and the fit reads the file as it is.
+        assert trace.read_bytes().startswith(flushed)  # nothing recorded before the kill was lost
+        data = segment.read_trace(trace)
+        assert {int(e) for e in np.unique(data.experiment)} >= {0, 1} and set(np.unique(data.segment)) == {0, 1}
+        fit = subprocess.run(tentacle_cmd("fit", str(trace), "--model", "output-error", "--json"),
+                             capture_output=True, text=True, timeout=240)
+        assert fit.returncode == 0, fit.stderr
     finally:
         if observer is not None:
             observer.close()
