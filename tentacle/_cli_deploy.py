@@ -213,8 +213,10 @@ def add_deploy_commands(sub, bench_which) -> None:
 
     demo = sub.add_parser("demo", help="the deploy path end to end on loopback: nodes, coordinator, trace, rrd",
                           allow_abbrev=False)
-    demo.add_argument("--segments", type=int, default=8, help="segments, one node process each (default 8)")
-    demo.add_argument("--segments-per-node", type=int, default=1, help="segments one node process hosts (default 1)")
+    demo.add_argument("--segments", type=int, default=8, help="segments (default 8)")
+    demo.add_argument("--segments-per-node", type=int,
+                      help="segments one node process hosts (default: one process per CPU core; 1 = a process per "
+                           "segment)")
     demo.add_argument("--duration", type=float, default=20.0, help="seconds to drive (default 20)")
     demo.add_argument("--config", metavar="TOML", help="tentacle description (default: the shipped tentacle8)")
     demo.add_argument("--trajectory", choices=("figure-eight", "circle", "knob"), default="figure-eight")

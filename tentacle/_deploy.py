@@ -168,10 +168,18 @@ def _read_stats(paths) -> list:
 
 
 def run_demo(*, segments: int = 8, duration_s: float = 20.0, out="tentacle-out/demo", config=None,
-             trajectory: str = "figure-eight", seed: int = 0, segments_per_node: int = 1,
+             trajectory: str = "figure-eight", seed: int = 0, segments_per_node: int | None = None,
              rrd: bool = True, startup_timeout_s: float = 120.0, stop: threading.Event | None = None) -> dict:
-    """``tentacle demo``: N segment nodes as processes, the coordinator here, on loopback."""
+    """``tentacle demo``: segment node processes, the coordinator here, on loopback.
+
+    By default one node process per CPU core, each hosting its share of the segments: eight
+    1 kHz Python processes on two cores took 42 s to start and ran up to 39 ms late (p99);
+    two of four segments each, 5 s and 4.7 ms (``docs/benchmarks.md``). ``segments_per_node=1``
+    gives one process per segment, as one microcontroller per segment would be.
+    """
     segments = segment.internal.check_positive_int("--segments", segments)
+    if segments_per_node is None:
+        segments_per_node = -(-segments // max(1, len(os.sched_getaffinity(0))))
     per_node = segment.internal.check_positive_int("--segments-per-node", segments_per_node)
     duration_s = float(segment.internal.check_positive("--duration", duration_s))
     out = Path(out)

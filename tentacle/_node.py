@@ -100,7 +100,6 @@ class SegmentNode:
                  adapter=None, seed: int = 0, spin_s: float = 0.0, realtime: bool = False, cpu: int | None = None):
         self.name = tentacle_name
         self.ids = [int(i) for i in ids]
-        self.index = {sid: i for i, sid in enumerate(self.ids)}
         dt = float(np.asarray(controllers.dt_s).reshape(-1)[0])
         self.adapter = adapter if adapter is not None else sims.SimulatedHardware(plants, dt, seed)
         if self.adapter.n_segments != len(self.ids):
@@ -120,6 +119,7 @@ class SegmentNode:
         self.telemetry_seq = np.zeros(len(self.ids), np.int64)
         self.scheduler = None
         self.coordinator_present = False
+        self._coordinator_seen = False  # once: a later appearance is a return, and is logged as one
         self.spin_s = float(spin_s)
         self.realtime = bool(realtime)
         if cpu is not None and not 0 <= cpu < (os.cpu_count() or 1):
@@ -159,10 +159,10 @@ class SegmentNode:
                     query.reply_err(f"config frame for segment {frame.segment_id} sent to segment {self.ids[i]}")
                     return
                 if frame.body.op == transport.CONFIG_WRITE:
-                    params = self._validated(i, frame.body)
+                    row = self._validated(i, frame.body)
                     done = threading.Event()
                     with self._config_lock:
-                        self._config_pending[i] = (params, frame.body.watchdog_ms, done)
+                        self._config_pending[i] = (row, frame.body.watchdog_ms, done)
                     if not done.wait(1.0):
                         query.reply_err("the loop did not apply the config within 1 s")
                         return
@@ -171,14 +171,13 @@ class SegmentNode:
             query.reply_err(f"config not applied: {exc}")
 
     def _validated(self, i: int, c: transport.Config) -> segment.ControllerParams:
-        """The hosted segments' params with row ``i`` from ``c``, checked as any params are."""
-        row = segment.controller_params(gamma_si=c.gamma, a1m=c.a1m, a2m=c.a2m, bm=c.bm, hold_s=c.hold_s,
+        """Segment ``i``'s new settings from ``c``, checked as any controller params are."""
+        return segment.controller_params(gamma_si=c.gamma, a1m=c.a1m, a2m=c.a2m, bm=c.bm, hold_s=c.hold_s,
                                         uc_limit=c.uc_limit, duty_min=c.duty_min, duty_max=c.duty_max,
                                         theta_min=c.theta_min, theta_max=c.theta_max,
                                         theta_init=float(np.clip(1.0, c.theta_min, c.theta_max)),
                                         duty_center=float(self.loop.params.duty_center[i]),
                                         dt=float(self.loop.params.dt_s[i]))
-        return _replace_row(self.loop.params, row, i)
 
     def config(self, i: int) -> transport.Config:
         p = self.loop.params
@@ -190,18 +189,17 @@ class SegmentNode:
     def _apply_config(self) -> None:
         with self._config_lock:
             pending, self._config_pending = self._config_pending, {}
-        for i, (params, watchdog_ms, done) in pending.items():
-            self.loop.set_params(params)
+        for i, (row, watchdog_ms, done) in pending.items():
+            self.loop.set_params(_replace_row(self.loop.params, row, i))
             self.loop.watchdog_ticks[i] = max(1, int(round(watchdog_ms * 1e-3 / self.loop.dt)))
             done.set()
 
     def on_coordinator(self, sample) -> None:
         alive = sample.kind == zenoh.SampleKind.PUT
-        self.coordinator_seen = getattr(self, "coordinator_seen_once", False)
-        self.coordinator_seen_once = self.coordinator_seen or alive
         if alive != self.coordinator_present:
             self.coordinator_present = alive
-            log("coordinator is back; resuming on its setpoints" if alive and self.coordinator_seen
+            returning, self._coordinator_seen = self._coordinator_seen, self._coordinator_seen or alive
+            log("coordinator is back; resuming on its setpoints" if alive and returning
                 else "coordinator present" if alive
                 else f"coordinator gone; segments enter the safe state after {self.loop.watchdog_s * 1e3:g} ms "
                      "without setpoints and reconnect by themselves")

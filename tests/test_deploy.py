@@ -161,6 +161,11 @@ def test_sigkill_of_one_segment_is_seen_within_50_ms_and_the_others_keep_going(t
             time.sleep(0.5)
             assert coordinator.links[0].sent >= sent + 40  # segment 0 is still driven at 100 Hz
             assert coordinator.links[1].sent == sent_1  # the dead one is not
+            # it comes back (a new process: its ticks and telemetry sequence start again) and is driven again
+            frames_1 = coordinator.links[1].telemetry_frames
+            procs.append(spawn(["segment", "--ids", "1", "--resize", "2", "--connect", ep], tmp_path / "node-1b.log"))
+            assert wait_until(lambda: coordinator.links[1].present and coordinator.links[1].sent > sent_1 + 50, 90)
+            assert coordinator.links[1].joins == 2 and coordinator.links[1].telemetry_frames > frames_1 + 50
         finally:
             stop.set()
             if driver.is_alive():
