@@ -203,7 +203,9 @@ def add_deploy_commands(sub, bench_which) -> None:
     co.add_argument("--setpoint-mode", choices=sorted(segment.LOOP_MODES), default="u_c")
     co.add_argument("--trace", metavar="CSV", help="append telemetry to this trace file (the fit reads it)")
     co.add_argument("--rrd", metavar="FILE", help="stream telemetry into this rerun recording (a `tentacle record` "
-                                                 "process beside this one)")
+                                                 "process beside this one; as a peer it reaches nodes that listen "
+                                                 "on an endpoint, e.g. --listen tcp/127.0.0.1:0, or any node when "
+                                                 "the coordinator is the router)")
     co.add_argument("--users", metavar="FILE", help="router: user:password file; enables the access-control list")
     co.add_argument("--tls-cert", metavar="PEM", help="router: certificate for tls/... listen endpoints")
     co.add_argument("--tls-key", metavar="PEM", help="router: its private key")

@@ -51,8 +51,11 @@ def free_port() -> int:
 def node_command(ids, endpoint: str, *, config=None, resize_to: int | None = None, seed: int = 0,
                  stats_path=None, extra=()) -> list:
     """The ``tentacle segment`` command line of a node process."""
+    # Each node also listens on a free loopback port: zenoh peers route nothing for each
+    # other, so another peer (the rerun recorder) reaches the nodes' telemetry only by
+    # connecting to them, at the locators the coordinator's gossip tells it.
     cmd = [sys.executable, "-m", "tentacle", "segment", "--ids", ",".join(str(i) for i in ids),
-           "--connect", endpoint, "--seed", str(seed)]
+           "--connect", endpoint, "--listen", "tcp/127.0.0.1:0", "--seed", str(seed)]
     if config is not None:
         cmd += ["--config", str(config)]
     if resize_to is not None:

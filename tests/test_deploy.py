@@ -12,6 +12,7 @@ import time
 
 import numpy as np
 import pytest
+import rerun as rr
 import zenoh
 
 import segment
@@ -240,6 +241,12 @@ def test_demo_json_end_to_end_and_the_fit_reads_its_trace(tmp_path):
     rrd = subprocess.run([os.path.join(os.path.dirname(sys.executable), "rerun"), "rrd", "verify", str(out / "demo.rrd")],
                          capture_output=True, text=True, timeout=60)
     assert rrd.returncode == 0, rrd.stderr
+    rows = {}
+    for chunk in rr.chunk.RrdReader(str(out / "demo.rrd")).stream():
+        if not chunk.is_static:
+            rows[str(chunk.entity_path)] = rows.get(str(chunk.entity_path), 0) + chunk.num_rows
+    for sid in (0, 1):  # every tick of the 4 s driven, from the recorder process
+        assert rows.get(f"/segments/{sid}/x_deg", 0) >= 4000 and rows.get(f"/segments/{sid}/duty_pct", 0) >= 4000
     fit = subprocess.run(tentacle_cmd("fit", str(out / "trace.csv"), "--model", "output-error", "--json"),
                          capture_output=True, text=True, timeout=240)
     assert fit.returncode == 0, fit.stderr
