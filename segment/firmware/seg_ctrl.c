@@ -119,7 +119,7 @@ int seg_params_check(const seg_params_t *p)
     if (p->watchdog_ticks < 1u) {
         return SEG_ERR_WATCHDOG;
     }
-    return SEG_OK;
+    return SEG_CTRL_OK;
 }
 
 static void start(seg_ctrl_t *ctrl, const seg_params_t *params)
@@ -156,11 +156,11 @@ int seg_init(seg_ctrl_t *ctrl, const seg_params_t *params)
         return SEG_ERR_NULL;
     }
     err = seg_params_check(params);
-    if (err != SEG_OK) {
+    if (err != SEG_CTRL_OK) {
         return err;
     }
     start(ctrl, params);
-    return SEG_OK;
+    return SEG_CTRL_OK;
 }
 
 int seg_set_params(seg_ctrl_t *ctrl, const seg_params_t *params)
@@ -170,14 +170,14 @@ int seg_set_params(seg_ctrl_t *ctrl, const seg_params_t *params)
         return SEG_ERR_NULL;
     }
     err = seg_params_check(params);
-    if (err != SEG_OK) {
+    if (err != SEG_CTRL_OK) {
         return err;
     }
     if (params->horizon_ticks != ctrl->params.horizon_ticks) {
         return SEG_ERR_HORIZON_CHANGED;
     }
     ctrl->params = *params;
-    return SEG_OK;
+    return SEG_CTRL_OK;
 }
 
 void seg_reset(seg_ctrl_t *ctrl)
@@ -199,7 +199,7 @@ int seg_offer_setpoint(seg_ctrl_t *ctrl, float value, uint32_t seq)
     ctrl->pending_value = value;
     ctrl->pending_seq = seq;
     ctrl->has_pending = 1u;
-    return SEG_OK;
+    return SEG_CTRL_OK;
 }
 
 seg_output_t seg_update(seg_ctrl_t *ctrl, float x_measured)
@@ -221,7 +221,7 @@ seg_output_t seg_update(seg_ctrl_t *ctrl, float x_measured)
         ctrl->applied += 1u;
         ctrl->ever_set = 1u;
         ctrl->has_pending = 0u;
-        flags |= SEG_FLAG_APPLIED;
+        flags |= SEG_OUT_APPLIED;
     } else {
         ctrl->since_applied = saturating_increment(ctrl->since_applied);
     }
@@ -230,21 +230,21 @@ seg_output_t seg_update(seg_ctrl_t *ctrl, float x_measured)
     expired = (ctrl->ever_set && ctrl->since_applied > p->watchdog_ticks) ? 1u : 0u;
     if (expired && !ctrl->safe) {
         ctrl->trips += 1u;
-        flags |= SEG_FLAG_TRIPPED;
+        flags |= SEG_OUT_TRIPPED;
     }
     ctrl->safe = (expired || !ctrl->ever_set) ? 1u : 0u;
     if (ctrl->safe) {
-        flags |= SEG_FLAG_SAFE;
+        flags |= SEG_OUT_SAFE;
     }
     if (!ctrl->ever_set) {
-        flags |= SEG_FLAG_WAITING;
+        flags |= SEG_OUT_WAITING;
     }
 
     /* 3. the reading */
     if (isfinite(x_measured)) {
         ctrl->last_x = x_measured;
     } else {
-        flags |= SEG_FLAG_SENSOR_FAULT;
+        flags |= SEG_OUT_SENSOR_FAULT;
     }
 
     /* 4. the laws: u_c(n), theta(n), duty(n), x_m(n+1) */
@@ -286,7 +286,7 @@ seg_output_t seg_update(seg_ctrl_t *ctrl, float x_measured)
 const char *seg_strerror(int code)
 {
     switch (code) {
-    case SEG_OK: return "ok";
+    case SEG_CTRL_OK: return "ok";
     case SEG_ERR_NULL: return "NULL pointer";
     case SEG_ERR_NOT_FINITE: return "a parameter is NaN or infinite";
     case SEG_ERR_A1M: return "a1m must be > 0";

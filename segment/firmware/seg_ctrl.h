@@ -21,7 +21,7 @@
  *      tick boundary: reference := value, last seq := seq, applied tick := n.
  *   2. watchdog: the segment is safe if no setpoint was ever applied (waiting), or if
  *      n - a > watchdog_ticks where a is the tick of the last applied setpoint. The tick at which
- *      a running segment becomes safe counts one trip (SEG_FLAG_TRIPPED).
+ *      a running segment becomes safe counts one trip (SEG_OUT_TRIPPED).
  *   3. x(n) is the caller's measurement; a non-finite x is a sensor fault: theta keeps its value
  *      and the reported x is the last finite reading (0 before any).
  *   4. the laws, r = reference (0 when safe):
@@ -67,7 +67,7 @@ extern "C" {
 #define SEG_MAX_HORIZON 32u
 
 /** seg_params_check / seg_init / seg_set_params / seg_offer_setpoint results: 0 or one of these. */
-#define SEG_OK 0
+#define SEG_CTRL_OK 0
 #define SEG_ERR_NULL (-1)          /**< a NULL pointer */
 #define SEG_ERR_NOT_FINITE (-2)    /**< a float parameter is NaN or infinite */
 #define SEG_ERR_A1M (-3)           /**< a1m <= 0 */
@@ -85,11 +85,11 @@ extern "C" {
 #define SEG_ERR_HORIZON_CHANGED (-15) /**< seg_set_params: the horizon sizes the state, it cannot change */
 
 /** seg_output_t.flags bits. */
-#define SEG_FLAG_SAFE 1u         /**< safe state at this tick: duty = duty_center, theta frozen, r = 0 */
-#define SEG_FLAG_WAITING 2u      /**< no setpoint applied yet (a kind of safe) */
-#define SEG_FLAG_TRIPPED 4u      /**< the watchdog tripped at this tick (running -> safe) */
-#define SEG_FLAG_SENSOR_FAULT 8u /**< x(n) was not finite */
-#define SEG_FLAG_APPLIED 16u     /**< a setpoint was applied at this tick's boundary */
+#define SEG_OUT_SAFE 1u         /**< safe state at this tick: duty = duty_center, theta frozen, r = 0 */
+#define SEG_OUT_WAITING 2u      /**< no setpoint applied yet (a kind of safe) */
+#define SEG_OUT_TRIPPED 4u      /**< the watchdog tripped at this tick (running -> safe) */
+#define SEG_OUT_SENSOR_FAULT 8u /**< x(n) was not finite */
+#define SEG_OUT_APPLIED 16u     /**< a setpoint was applied at this tick's boundary */
 
 /** Controller settings of one segment (segment.ControllerParams, plus the horizon and watchdog). */
 typedef struct {
@@ -140,7 +140,7 @@ typedef struct {
 /** What one tick produced (the Python node's sample row x, x_m, v_m, theta, u_c, duty). */
 typedef struct {
     uint32_t tick;  /**< n */
-    uint32_t flags; /**< SEG_FLAG_* */
+    uint32_t flags; /**< SEG_OUT_* */
     float x;        /**< reported x(n) [rad]: the reading, or the last finite one */
     float x_m;      /**< x_m(n) [rad] */
     float v_m;      /**< v_m(n) [rad/s] */
@@ -171,7 +171,7 @@ void seg_reset(seg_ctrl_t *ctrl);
 /**
  * Offer a setpoint (u_c [duty units] in u_c mode, x_d [rad] in x_d mode) with its seq; it is
  * applied at the next seg_update's tick boundary, a later offer before it replaces it. A
- * non-finite value is ignored (SEG_ERR_NOT_FINITE; a pending one stays); else SEG_OK.
+ * non-finite value is ignored (SEG_ERR_NOT_FINITE; a pending one stays); else SEG_CTRL_OK.
  */
 int seg_offer_setpoint(seg_ctrl_t *ctrl, float value, uint32_t seq);
 
