@@ -4,11 +4,14 @@ equinox. Not for users: names here may change without notice.
 
 * Argument validation at API boundaries (clear ``ValueError``\\ s before anything is traced).
 * :class:`RingStats`: a window of timings for percentiles (the node and the coordinator).
+* COBS framing of serial links (:func:`cobs_encode`, :func:`cobs_decode`, :class:`FrameSplitter`):
+  the valve-board adapter and the firmware bridge frame their UART bytes the same way.
 * :func:`atomic_path`: outputs written to a ``.part`` file, then renamed.
 """
 
 from ._embedded import RingStats
 from ._files import atomic_path
+from ._serial import FrameSplitter, cobs_decode, cobs_encode
 from ._validate import (
     as_float_array,
     check_float32,
@@ -21,6 +24,9 @@ from ._validate import (
 )
 
 __all__ = [
+    "FrameSplitter",
+    "cobs_decode",
+    "cobs_encode",
     "RingStats",
     "atomic_path",
     "as_float_array",

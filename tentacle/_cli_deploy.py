@@ -127,7 +127,7 @@ def _cmd_demo(args) -> int:
 
     report = run_demo(segments=args.segments, duration_s=args.duration, out=args.out, config=args.config,
                       trajectory=args.trajectory, seed=args.seed, segments_per_node=args.segments_per_node,
-                      rrd=not args.no_rrd)
+                      rrd=not args.no_rrd, sil=args.sil)
     print(dump(report) if args.json else _summary_table(report) + f"\ntrace: {report['trace']}  rrd: {report['rrd']}")
     return 128 + report["signal"] if report["interrupted"] and report["signal"] else 0
 
@@ -144,6 +144,27 @@ def _cmd_record(args) -> int:
     with stop_on_signals(stop), zenoh.open(options.config()) as session:
         frames = record_telemetry(session, args.tentacle or tentacle.name, dt, args.rrd, stop, args.duration)
     log(f"recorded {frames} telemetry frames into {args.rrd}")
+    return 0
+
+
+def _cmd_bridge(args) -> int:
+    from ._coordinator import log
+    from ._deploy import stop_on_signals
+    from ._description import read_tentacle
+
+    lines = []
+    for item in args.line:
+        port, sep, sid = item.rpartition("=")
+        if not sep or not port or not sid.isdigit():
+            raise ValueError(f"--line must be PORT=SEGMENT_ID, got {item!r}")
+        lines.append(transport.SerialBridge(port, args.tentacle or read_tentacle(args.config).name, int(sid), args.baud))
+    options = _segment_config(args, DEFAULT_ENDPOINT)
+    stop = threading.Event()
+    with stop_on_signals(stop), zenoh.open(options.config()) as session:
+        log(f"bridging {len(lines)} serial lines at {args.baud:g} baud")
+        counts = transport.run_bridges(lines, session, stop)
+    for bridge, c in zip(lines, counts):
+        log(f"segment {bridge.segment_id} on {bridge.port_path}: {c}")
     return 0
 
 
@@ -225,6 +246,8 @@ def add_deploy_commands(sub, bench_which) -> None:
     demo.add_argument("--seed", type=int, default=0)
     demo.add_argument("--out", default="tentacle-out/demo", metavar="DIR", help="output directory")
     demo.add_argument("--no-rrd", action="store_true", help="do not write the rerun recording")
+    demo.add_argument("--sil", action="store_true", help="firmware segments: the C core as processes on ptys, "
+                                                         "behind a serial bridge (software in the loop)")
     demo.add_argument("--json", action="store_true")
     demo.set_defaults(func=_cmd_demo)
 
@@ -236,6 +259,15 @@ def add_deploy_commands(sub, bench_which) -> None:
     rec.add_argument("--duration", type=float, help="stop after this many seconds (default: until stopped)")
     _zenoh_args(rec, connect_default=DEFAULT_ENDPOINT)
     rec.set_defaults(func=_cmd_record)
+
+    br = sub.add_parser("bridge", help="serial lines of firmware segments onto their zenoh keys", allow_abbrev=False)
+    br.add_argument("--line", action="append", required=True, metavar="PORT=ID",
+                    help="a serial port and the segment on it, repeatable (e.g. /dev/ttyUSB0=3)")
+    br.add_argument("--baud", type=float, default=1_000_000, help="the line's rate (default 1000000)")
+    br.add_argument("--config", metavar="TOML", help="tentacle description (for its name)")
+    br.add_argument("--tentacle", help="tentacle name in the keys (default: the description's)")
+    _zenoh_args(br, connect_default=DEFAULT_ENDPOINT)
+    br.set_defaults(func=_cmd_bridge)
 
     keys = sub.add_parser("keys", help="make a CA, a router certificate and user passwords for production",
                           allow_abbrev=False)

@@ -27,6 +27,7 @@ import transport
 
 from ._coordinator import Coordinator, log
 from ._description import read_tentacle
+from ._sil import start_sil_segments
 from ._tentacle_sim import plan_path, resize
 
 #: Seconds a node process gets to stop after SIGTERM before it is killed.
@@ -172,7 +173,8 @@ def _read_stats(paths) -> list:
 
 def run_demo(*, segments: int = 8, duration_s: float = 20.0, out="tentacle-out/demo", config=None,
              trajectory: str = "figure-eight", seed: int = 0, segments_per_node: int | None = None,
-             rrd: bool = True, startup_timeout_s: float = 120.0, stop: threading.Event | None = None) -> dict:
+             rrd: bool = True, startup_timeout_s: float = 120.0, stop: threading.Event | None = None,
+             sil: bool = False) -> dict:
     """``tentacle demo``: segment node processes, the coordinator here, on loopback.
 
     By default one node process per CPU core, each hosting its share of the segments: eight
@@ -202,10 +204,20 @@ def run_demo(*, segments: int = 8, duration_s: float = 20.0, out="tentacle-out/d
     with stop_on_signals(stop), zenoh.open(transport.session_config(listen=[endpoint])) as session:
         try:
             # The nodes start (import, first tick) while the coordinator plans the path.
-            for g, stats_path in zip(groups, stats_paths):
-                procs.append(start_process(node_command(g, endpoint, config=config, resize_to=segments, seed=seed,
-                                                        stats_path=stats_path), out / f"node-{g[0]}.log"))
-            log(f"started {len(procs)} segment node processes (PIDs {[p.pid for p in procs]}) on {endpoint}")
+            if sil:
+                firmware, ports = start_sil_segments(tentacle, out)
+                procs += firmware
+                lines = [arg for i, port in enumerate(ports) for arg in ("--line", f"{port}={i}")]
+                procs.append(start_process([sys.executable, "-m", "tentacle", "bridge", *lines, "--connect", endpoint,
+                                            "--tentacle", tentacle.name], out / "bridge.log"))
+                log(f"started {segments} firmware processes and their bridge (PIDs {[p.pid for p in procs]}) "
+                    f"on {endpoint}")
+                groups, stats_paths = [], []
+            else:
+                for g, stats_path in zip(groups, stats_paths):
+                    procs.append(start_process(node_command(g, endpoint, config=config, resize_to=segments, seed=seed,
+                                                            stats_path=stats_path), out / f"node-{g[0]}.log"))
+                log(f"started {len(procs)} segment node processes (PIDs {[p.pid for p in procs]}) on {endpoint}")
             recorder_log = out / "record.log"
             if rrd:
                 procs.append(start_process(record_command(endpoint, out / "demo.rrd", tentacle.name), recorder_log))
@@ -233,8 +245,8 @@ def run_demo(*, segments: int = 8, duration_s: float = 20.0, out="tentacle-out/d
                 coordinator.close()
     node_stats = _read_stats(stats_paths)
     link = link_statistics(coordinator, node_stats)
-    link["node_exit_codes"] = codes[:len(groups)]
-    report = {"segments": coordinator.summary(), "link": link, "interrupted": stop.is_set(),
+    link["node_exit_codes"] = codes[:len(groups)] if not sil else codes[:segments]
+    report = {"segments": coordinator.summary(), "link": link, "interrupted": stop.is_set(), "sil": sil,
               "signal": getattr(stop, "signum", None),
               "duration_s": duration_s, "trace": str(trace_path), "rrd": str(out / "demo.rrd") if rrd else None}
     (out / "summary.json").write_text(json.dumps(report, indent=2) + "\n")

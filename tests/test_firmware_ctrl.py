@@ -498,14 +498,14 @@ int main(void)
         float prev_theta, prev_x = 0.0f;
         uint32_t i, expect_tick = 0u, my_trips = 0u;
         rng.s = 2463534242u + (uint32_t)c;
-        if (seg_init(&ctrl, &p) != SEG_OK) return fail("init", 0u, c);
+        if (seg_init(&ctrl, &p) != SEG_CTRL_OK) return fail("init", 0u, c);
         prev_theta = ctrl.theta;
         for (i = 0u; i < TICKS; ++i) {
             seg_output_t o;
             float x;
             if (i % 5000u < 4700u && rng_next(&rng) % 10u == 0u) {
                 const float v = horizons[c] ? uniform(&rng, -1.0f, 1.0f) : uniform(&rng, -50.0f, 50.0f);
-                if (seg_offer_setpoint(&ctrl, v, i) != SEG_OK) return fail("offer", i, c);
+                if (seg_offer_setpoint(&ctrl, v, i) != SEG_CTRL_OK) return fail("offer", i, c);
             }
             if (rng_next(&rng) % 97u == 0u && seg_offer_setpoint(&ctrl, NAN, i) != SEG_ERR_NOT_FINITE)
                 return fail("a NaN setpoint was accepted", i, c);
@@ -518,7 +518,7 @@ int main(void)
                 p.a2m = uniform(&rng, 200.0f, 600.0f);
                 p.duty_min = uniform(&rng, 10.0f, 40.0f);
                 p.watchdog_ticks = 1u + rng_next(&rng) % 200u;
-                if (seg_set_params(&ctrl, &p) != SEG_OK) return fail("set_params", i, c);
+                if (seg_set_params(&ctrl, &p) != SEG_CTRL_OK) return fail("set_params", i, c);
                 bad = p;
                 bad.bm = -1.0f;
                 if (seg_set_params(&ctrl, &bad) != SEG_ERR_BM || ctrl.params.bm != p.bm)
@@ -541,22 +541,22 @@ int main(void)
             if (!isfinite(o.duty) || o.duty < p.duty_min || o.duty > p.duty_max) return fail("duty", i, c);
             if (!isfinite(o.u_c) || o.u_c < -p.uc_limit || o.u_c > p.uc_limit) return fail("u_c", i, c);
             if (!isfinite(o.x_m) || !isfinite(o.v_m) || !isfinite(o.theta) || !isfinite(o.x)) return fail("finite", i, c);
-            if (o.flags & SEG_FLAG_SAFE) {
+            if (o.flags & SEG_OUT_SAFE) {
                 if (o.theta != prev_theta || o.duty != p.duty_center) return fail("safe state", i, c);
             } else if (o.theta < p.theta_min || o.theta > p.theta_max) {
                 return fail("theta guard", i, c);
             }
-            if (!isfinite(x) != !!(o.flags & SEG_FLAG_SENSOR_FAULT)) return fail("fault flag", i, c);
+            if (!isfinite(x) != !!(o.flags & SEG_OUT_SENSOR_FAULT)) return fail("fault flag", i, c);
             if (!isfinite(x)) {
                 faults += 1ul;
                 if (o.x != prev_x) return fail("reported x", i, c);
-                if (!(o.flags & SEG_FLAG_SAFE) && o.theta != clip(prev_theta, p.theta_min, p.theta_max))
+                if (!(o.flags & SEG_OUT_SAFE) && o.theta != clip(prev_theta, p.theta_min, p.theta_max))
                     return fail("theta kept", i, c);
             } else if (o.x != x) {
                 return fail("reported x", i, c);
             }
-            if (o.flags & SEG_FLAG_TRIPPED) my_trips += 1u;
-            if (o.flags & SEG_FLAG_APPLIED) applied += 1ul;
+            if (o.flags & SEG_OUT_TRIPPED) my_trips += 1u;
+            if (o.flags & SEG_OUT_APPLIED) applied += 1ul;
             prev_theta = o.theta;
             prev_x = o.x;
         }

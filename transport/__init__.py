@@ -6,6 +6,7 @@ build on these.
 
 from ._keys import CHANNELS, all_segments, coordinator_key, parse_segment_key, segment_key
 from ._security import COORDINATOR_USER, SEGMENT_USER, access_control, read_password, write_credentials
+from ._serial_bridge import SerialBridge, run_bridges
 from ._session import MODES, RETRY, session_config
 from ._wire import (
     CONFIG,
@@ -45,6 +46,7 @@ from ._wire import (
     encode_setpoint,
     encode_telemetry,
     merge_counts,
+    reseal,
     seq_newer,
 )
 
@@ -54,7 +56,8 @@ __all__ = [
     "FLAG_SAFE", "FLAG_SENSOR_FAULT", "FLAG_SETPOINT_REJECTED", "FLAG_WATCHDOG_TRIPPED", "MAX_TELEMETRY_SAMPLES",
     "MESSAGE_TYPES", "MODES", "MODE_UC", "MODE_XD", "REJECT_REASONS", "SETPOINT", "SETPOINT_MODES",
     "STATE_RUNNING", "STATE_SAFE", "STATE_WAITING", "TELEMETRY", "TELEMETRY_DTYPE", "VERSION", "Config",
-    "Decoder", "Diagnostics", "Frame", "Setpoint", "Telemetry", "WireError", "all_segments", "config_read_request",
+    "Decoder", "Diagnostics", "SerialBridge", "Frame", "Setpoint", "Telemetry", "WireError", "all_segments",
+    "config_read_request", "run_bridges",
     "coordinator_key", "decode", "encode_config", "encode_diagnostics", "encode_setpoint", "encode_telemetry",
-    "merge_counts", "parse_segment_key", "segment_key", "seq_newer", "session_config",
+    "merge_counts", "parse_segment_key", "reseal", "segment_key", "seq_newer", "session_config",
 ]

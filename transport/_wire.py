@@ -249,6 +249,11 @@ def encode_config(segment_id: int, seq: int, stamp_ns: int, config: Config) -> b
     return _frame(CONFIG, segment_id, seq, stamp_ns, payload)
 
 
+def reseal(body: bytes) -> bytes:
+    """A frame from its bytes before the CRC (a header field rewritten), with the CRC appended."""
+    return bytes(body) + CRC.pack(zlib.crc32(body))
+
+
 def config_read_request(segment_id: int, seq: int = 0, stamp_ns: int = 0) -> bytes:
     """The frame that asks a segment for its settings."""
     return encode_config(segment_id, seq, stamp_ns, Config(CONFIG_READ, 0, *([0.0] * len(CONFIG_FIELDS))))

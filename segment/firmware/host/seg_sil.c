@@ -96,7 +96,7 @@ static int open_line(const char *path) {
 
 typedef struct {
     int fd;
-    const char *path;
+    const char *path; /* a device to (re)open, or NULL for an inherited descriptor ("fd:N") */
     uint64_t reopen_at;
     uint32_t dropped_bytes, reopened;
 } uart_t;
@@ -221,7 +221,19 @@ int main(int argc, char **argv) {
     sigaction(SIGINT, &sa, NULL);
     signal(SIGPIPE, SIG_IGN);
 
-    uart_t uart = {open_line(argv[1]), argv[1], 0, 0, 0};
+    uart_t uart = {-1, argv[1], 0, 0, 0};
+    if (strncmp(argv[1], "fd:", 3) == 0) {
+        double fd_number = -1;
+        if (!parse(argv[1] + 3, &fd_number) || fd_number < 0) {
+            fprintf(stderr, "seg_sil: bad descriptor %s\n", argv[1]);
+            return 2;
+        }
+        uart.fd = (int)fd_number;
+        uart.path = NULL;
+        fcntl(uart.fd, F_SETFL, fcntl(uart.fd, F_GETFL) | O_NONBLOCK);
+    } else {
+        uart.fd = open_line(argv[1]);
+    }
     uint8_t rxbuf[SEG_COBS_MAX_ENCODED(256u)];
     seg_splitter_t splitter;
     seg_splitter_init(&splitter, rxbuf, sizeof rxbuf);
@@ -237,7 +249,7 @@ int main(int argc, char **argv) {
         struct timespec ts = {(time_t)(deadline / 1000000000u), (long)(deadline % 1000000000u)};
         clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &ts, NULL);
         if (now_ns() > deadline + period) missed++;
-        if (uart.fd < 0 && now_ns() >= uart.reopen_at) {
+        if (uart.fd < 0 && uart.path && now_ns() >= uart.reopen_at) {
             uart.fd = open_line(uart.path);
             if (uart.fd >= 0) uart.reopened++;
             else uart.reopen_at = now_ns() + 100000000u;
@@ -258,11 +270,11 @@ int main(int argc, char **argv) {
                             handle_frame(&node, &uart, decoded, dlen);
                     }
                 }
-            } else if (got == 0 || (errno != EAGAIN && errno != EWOULDBLOCK && errno != EINTR)) {
+            } else if (uart.path && (got == 0 || (errno != EAGAIN && errno != EWOULDBLOCK && errno != EINTR))) {
                 close(uart.fd);  /* hung up: the cable is out; try again in 100 ms */
                 uart.fd = -1;
                 uart.reopen_at = now_ns() + 100000000u;
-            }
+            }  /* an inherited pty master reads EIO while no one holds the other end: wait for it */
         }
         seg_output_t out = seg_update(&node.ctrl, (float)plant.x);
         if (out.flags & SEG_OUT_TRIPPED) seg_rx_resync(&node.rx_setpoint);

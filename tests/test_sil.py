@@ -1,0 +1,116 @@
+"""Software in the loop: the C firmware as processes on ptys, a serial bridge, the Python coordinator."""
+
+import json
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+import segment
+import sims
+import transport
+from tentacle import _plan
+from tentacle._coordinator import Coordinator
+from tentacle._deploy import stop_processes
+from tentacle._description import read_tentacle
+from tentacle._node import hosted_params
+from tentacle._sil import start_bridges, start_sil_segments
+from tentacle._tentacle_sim import plan_path, resize
+
+pytestmark = pytest.mark.slow
+
+
+def wait_until(predicate, timeout):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if predicate():
+            return True
+        time.sleep(0.005)
+    return predicate()
+
+
+@pytest.fixture
+def sil(tmp_path):
+    """Two firmware segments behind bridges, on a session the coordinator uses (all on loopback)."""
+    tentacle = resize(read_tentacle(None), 2, 0)
+    procs, ports = start_sil_segments(tentacle, tmp_path)
+    stop = threading.Event()
+    with zenoh.open(transport.session_config(listen=["tcp/127.0.0.1:0"])) as session:
+        bridges, thread = start_bridges(session, tentacle.name, ports, stop)
+        try:
+            yield tentacle, session, bridges
+        finally:
+            stop.set()
+            thread.join(10)
+            stop_processes(procs)
+    for p in procs:
+        assert p.returncode == 0
+
+
+def test_firmware_segments_track_as_the_python_loop_does(sil):
+    """The coordinator cannot tell: the firmware segments, driven over a 1 Mbaud line, track the
+    plan as the same plants simulated with perfect timing do (the Python node's test asserts the
+    same 0.4 deg against the same reference)."""
+    tentacle, session, _ = sil
+    plan, _, _ = plan_path(tentacle, "knob", 6.0, 0)
+    coordinator = Coordinator(tentacle, plan)
+    coordinator.start(session)
+    try:
+        assert coordinator.wait_for_segments(2, 30.0)
+        coordinator.run(threading.Event(), 3.0)
+    finally:
+        coordinator.close()
+    plants, ctrl = hosted_params(tentacle, [0, 1])
+    u_c, _ = _plan.plan_setpoints(ctrl.model, plan.x_d, 10, 0.001)
+    ref = sims.rollout(segment.mrac(), ctrl, plants, sims.samples(np.repeat(u_c[:300], 10, axis=0), 0.001), 3.0,
+                       full_rate=True)
+    expected = np.degrees(np.sqrt(np.mean((np.asarray(ref.x) - np.asarray(ref.x_m)) ** 2, axis=1)))
+    for row, want in zip(coordinator.summary(), expected):
+        assert row["setpoints_sent"] == 300 and row["watchdog_trips"] == 0 and row["telemetry_lost"] == 0
+        assert abs(row["model_rms_deg"] - want) < 0.4, (row, want)
+
+
+def test_pulling_the_cable_trips_the_firmware_watchdog_and_the_bridge_reconnects(sil):
+    tentacle, session, bridges = sil
+    plan, _, _ = plan_path(tentacle, "knob", 30.0, 0)
+    frames = []
+    sub = session.declare_subscriber(transport.segment_key(tentacle.name, 0, "telemetry"),
+                                     lambda s: frames.append((time.monotonic(), transport.decode(s.payload.to_bytes()))))
+    coordinator = Coordinator(tentacle, plan)
+    coordinator.start(session)
+    stop = threading.Event()
+    driver = threading.Thread(target=coordinator.run, args=(stop, 30.0))
+    try:
+        assert coordinator.wait_for_segments(2, 30.0)
+        driver.start()
+        time.sleep(1.0)
+        pulled = time.monotonic()
+        bridges[0].pull_cable(0.5)
+        assert wait_until(lambda: not coordinator.links[0].present, 1.0)  # the bridge's token went with the line
+        assert wait_until(lambda: coordinator.links[0].present and coordinator.links[0].joins == 2, 5.0)
+        # back on the line: first the safe state the watchdog put it in, then driven again
+        assert wait_until(lambda: any(f.body.flags & transport.FLAG_SAFE for t, f in frames if t > pulled + 0.5), 3.0)
+        assert wait_until(lambda: not frames[-1][1].body.flags & transport.FLAG_SAFE, 3.0)
+        assert coordinator.links[1].joins == 1 and coordinator.links[1].present  # the other segment never left
+    finally:
+        stop.set()
+        if driver.is_alive():
+            driver.join(5)
+        coordinator.close()
+        sub.undeclare()
+
+
+def test_demo_sil_runs_the_firmware_end_to_end(tmp_path):
+    out = tmp_path / "sil"
+    result = subprocess.run([sys.executable, "-m", "tentacle", "demo", "--sil", "--segments", "2", "--duration", "3",
+                             "--out", str(out), "--json", "--no-rrd"], capture_output=True, text=True, timeout=240)
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout)
+    assert report["sil"] is True and report["link"]["node_exit_codes"] == [0, 0]
+    for row in report["segments"]:
+        assert row["watchdog_trips"] == 0 and row["model_rms_deg"] < 3.0 and row["setpoints_sent"] == 300
+    assert segment.read_trace(out / "trace.csv").t.size > 5000
