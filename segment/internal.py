@@ -3,12 +3,14 @@ tests share with ``segment`` beyond its public API, as ``equinox.internal`` is f
 equinox. Not for users: names here may change without notice.
 
 * Argument validation at API boundaries (clear ``ValueError``\\ s before anything is traced).
+* :mod:`firmware`: building the C firmware for the host (parity tests, SIL) and its flags.
 * :class:`RingStats`: a window of timings for percentiles (the node and the coordinator).
 * COBS framing of serial links (:func:`cobs_encode`, :func:`cobs_decode`, :class:`FrameSplitter`):
   the valve-board adapter and the firmware bridge frame their UART bytes the same way.
 * :func:`atomic_path`: outputs written to a ``.part`` file, then renamed.
 """
 
+from . import _firmware as firmware
 from ._embedded import RingStats
 from ._files import atomic_path
 from ._serial import FrameSplitter, cobs_decode, cobs_encode
@@ -24,6 +26,7 @@ from ._validate import (
 )
 
 __all__ = [
+    "firmware",
     "FrameSplitter",
     "cobs_decode",
     "cobs_encode",

@@ -174,6 +174,14 @@ def _cmd_keys(args) -> int:
     return 0
 
 
+def _cmd_bench_firmware(args) -> int:
+    from ._bench_firmware import bench_firmware
+
+    report = bench_firmware()
+    print(dump(report) if args.json else json.dumps(report, indent=2))
+    return 0
+
+
 def _cmd_bench_link(args) -> int:
     from ._deploy import bench_link
 
@@ -274,6 +282,11 @@ def add_deploy_commands(sub, bench_which) -> None:
     keys.add_argument("--out", required=True, metavar="DIR")
     keys.add_argument("--host", action="append", help="router host name or IP for its certificate, repeatable")
     keys.set_defaults(func=_cmd_keys)
+
+    fw = bench_which.add_parser("firmware", help="firmware size on a Cortex-M4F, instructions per tick, serial link",
+                                allow_abbrev=False)
+    fw.add_argument("--json", action="store_true")
+    fw.set_defaults(func=_cmd_bench_firmware)
 
     link = bench_which.add_parser("link", help="setpoint latency, loss and loop lateness over real zenoh",
                                   allow_abbrev=False)

@@ -20,7 +20,7 @@ import zenoh
 
 import sims
 import transport
-from segment import _firmware
+from segment.internal import firmware as _firmware
 
 from ._description import Tentacle
 

@@ -19,7 +19,6 @@ from hypothesis import strategies as st
 import transport
 from segment import _firmware, _serial
 from segment import _firmware_wire as fw
-from transport import _wire as w
 
 try:
     _firmware.compiler()
@@ -199,7 +198,7 @@ def test_every_range_bound_and_its_neighbours_get_the_python_verdict():
     for op in (transport.CONFIG_WRITE, transport.CONFIG_APPLIED):
         base = bytearray(transport.encode_config(3, 0, 0, cfg._replace(op=op)))
         for k, name in enumerate(transport.CONFIG_FIELDS):
-            low, high, _ = w.CONFIG_BOUNDS[name]
+            low, high, _ = transport.CONFIG_BOUNDS[name]
             for value in _around(low) + _around(high):
                 frame = bytearray(base)
                 frame[24 + 4 * k: 28 + 4 * k] = struct.pack("<f", value)
@@ -244,7 +243,7 @@ def _random_valid(rng: np.random.Generator) -> bytes:
     edge = rng.random() < 0.3
     if kind == 0:
         mode = int(rng.integers(1, 3))
-        bound = w.UC_BOUND if mode == transport.MODE_UC else BELOW_PI_F32
+        bound = transport.UC_BOUND if mode == transport.MODE_UC else BELOW_PI_F32
         value = float(rng.choice([bound, -bound, 0.0, -0.0])) if edge else float(rng.uniform(-bound, bound))
         horizon = int(rng.choice([1, 1000])) if edge else int(rng.integers(1, 1001))
         return transport.encode_setpoint(*head, mode, horizon, value)
@@ -260,7 +259,7 @@ def _random_valid(rng: np.random.Generator) -> bytes:
         op = int(rng.integers(1, 4))
         values = []
         for name in transport.CONFIG_FIELDS:
-            low, high, inclusive = w.CONFIG_BOUNDS[name]
+            low, high, inclusive = transport.CONFIG_BOUNDS[name]
             if op == transport.CONFIG_READ:
                 values.append(float(rng.normal(0.0, 1e3)))
             elif edge:

@@ -9,8 +9,10 @@ from ._security import COORDINATOR_USER, SEGMENT_USER, access_control, read_pass
 from ._serial_bridge import SerialBridge, run_bridges
 from ._session import MODES, RETRY, session_config
 from ._wire import (
+    ANGLE_BOUND,
     CONFIG,
     CONFIG_APPLIED,
+    CONFIG_BOUNDS,
     CONFIG_FIELDS,
     CONFIG_READ,
     CONFIG_WRITE,
@@ -31,6 +33,7 @@ from ._wire import (
     STATE_WAITING,
     TELEMETRY,
     TELEMETRY_DTYPE,
+    UC_BOUND,
     VERSION,
     Config,
     Decoder,
@@ -51,6 +54,7 @@ from ._wire import (
 )
 
 __all__ = [
+    "ANGLE_BOUND", "CONFIG_BOUNDS", "UC_BOUND",
     "CHANNELS", "COORDINATOR_USER", "RETRY", "SEGMENT_USER", "access_control", "read_password",
     "write_credentials", "CONFIG", "CONFIG_APPLIED", "CONFIG_FIELDS", "CONFIG_READ", "CONFIG_WRITE", "DIAGNOSTICS",
     "FLAG_SAFE", "FLAG_SENSOR_FAULT", "FLAG_SETPOINT_REJECTED", "FLAG_WATCHDOG_TRIPPED", "MAX_TELEMETRY_SAMPLES",
