@@ -212,7 +212,8 @@ class FrameSplitter:
     be a frame: they are dropped up to the next delimiter and counted in :attr:`overflows`.
     """
 
-    def __init__(self):
+    def __init__(self, max_encoded: int | None = None):
+        self.max_encoded = MAX_ENCODED if max_encoded is None else int(max_encoded)
         self._buffer = bytearray()
         self._discarding = False
         self.overflows = 0
@@ -225,11 +226,11 @@ class FrameSplitter:
         for chunk in chunks:
             if self._discarding:
                 self._discarding = False  # the tail of an overflowed run, not a frame
-            elif len(chunk) > MAX_ENCODED:  # one that completed within a single read
+            elif len(chunk) > self.max_encoded:  # one that completed within a single read
                 self.overflows += 1
             elif chunk:
                 frames.append(bytes(chunk))
-        if len(rest) > MAX_ENCODED:
+        if len(rest) > self.max_encoded:
             self.overflows += not self._discarding  # one long run of junk is one overflow
             rest, self._discarding = b"", True  # bounded memory; resync at the next delimiter
         self._buffer = bytearray(rest)

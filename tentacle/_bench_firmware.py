@@ -147,18 +147,20 @@ def link_round_trip(bauds=(115_200, 460_800, 1_000_000), queries: int = 100) -> 
             try:
                 with zenoh.open(transport.session_config(listen=["tcp/127.0.0.1:0"])) as session:
                     bridges, thread = start_bridges(session, tentacle.name, ports, stop, baud=baud)
-                    key = transport.segment_key(tentacle.name, 0, "config")
-                    rtts = []
-                    deadline = time.monotonic() + 20
-                    while len(rtts) < queries and time.monotonic() < deadline:
-                        t0 = time.perf_counter()
-                        replies = list(session.get(key, timeout=1.0))
-                        if replies and replies[0].ok is not None:
-                            rtts.append((time.perf_counter() - t0) * 1e3)
-                        else:
-                            time.sleep(0.05)
-                    stop.set()
-                    thread.join(10)
+                    try:
+                        key = transport.segment_key(tentacle.name, 0, "config")
+                        rtts = []
+                        deadline = time.monotonic() + 20
+                        while len(rtts) < queries and time.monotonic() < deadline:
+                            t0 = time.perf_counter()
+                            replies = list(session.get(key, timeout=1.0))
+                            if replies and replies[0].ok is not None:
+                                rtts.append((time.perf_counter() - t0) * 1e3)
+                            else:
+                                time.sleep(0.05)
+                    finally:
+                        stop.set()  # also on an error or Ctrl-C: the bridge thread must not outlive the session
+                        thread.join(10)
             finally:
                 stop_processes(procs)
         rtts = np.array(rtts)

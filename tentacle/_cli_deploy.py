@@ -127,7 +127,7 @@ def _cmd_demo(args) -> int:
 
     report = run_demo(segments=args.segments, duration_s=args.duration, out=args.out, config=args.config,
                       trajectory=args.trajectory, seed=args.seed, segments_per_node=args.segments_per_node,
-                      rrd=not args.no_rrd, sil=args.sil)
+                      rrd=not args.no_rrd, sil=args.sil, watchdog_ms=args.watchdog_ms)
     print(dump(report) if args.json else _summary_table(report) + f"\ntrace: {report['trace']}  rrd: {report['rrd']}")
     return 128 + report["signal"] if report["interrupted"] and report["signal"] else 0
 
@@ -254,6 +254,8 @@ def add_deploy_commands(sub, bench_which) -> None:
     demo.add_argument("--seed", type=int, default=0)
     demo.add_argument("--out", default="tentacle-out/demo", metavar="DIR", help="output directory")
     demo.add_argument("--no-rrd", action="store_true", help="do not write the rerun recording")
+    demo.add_argument("--watchdog-ms", type=float, default=segment.DEFAULT_WATCHDOG_S * 1e3,
+                      help="the segments' setpoint timeout (default 100)")
     demo.add_argument("--sil", action="store_true", help="firmware segments: the C core as processes on ptys, "
                                                          "behind a serial bridge (software in the loop)")
     demo.add_argument("--json", action="store_true")

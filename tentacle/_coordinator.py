@@ -143,6 +143,7 @@ class Coordinator:
         first_experiment = _next_experiment(self.trace_path)
         for link in self.links:
             link.experiment = first_experiment - 1
+        self.writer_error = None
         self.start_ns = None
         self.updates = 0
         self.update_ms = segment.internal.RingStats(1 << 16)  # how long each 100 Hz update took [ns]
@@ -172,6 +173,12 @@ class Coordinator:
             *self._pubs.values(),
         ]
         self._declared.append(session.liveliness().declare_subscriber(key("alive"), self._on_alive, history=True))
+        self._trace_fd = None
+        if self.trace_path is not None:  # opened here, so that a bad path is an error before driving
+            new = not self.trace_path.exists() or self.trace_path.stat().st_size == 0
+            self._trace_fd = os.open(self.trace_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+            if new:
+                os.write(self._trace_fd, TRACE_HEADER.encode())
         self._writer = threading.Thread(target=self._write_loop, name="telemetry-writer", daemon=True)
         self._writer.start()
 
@@ -252,7 +259,7 @@ class Coordinator:
             experiment = link.experiment
         if self.driving.is_set():
             self.telemetry_age_ns.add(now - frame.stamp_ns)
-        if self.trace_path is not None:
+        if self.trace_path is not None and self.writer_error is None:
             self._queue.put((key_sid, experiment, tel.first_tick, tel.samples))
 
     def _score(self, link: SegmentLink, tel: transport.Telemetry, now: int) -> None:
@@ -290,6 +297,8 @@ class Coordinator:
             for c in range(updates):
                 if stop.is_set():
                     break
+                if self.writer_error is not None:
+                    raise OSError(f"cannot record telemetry: {self.writer_error}")
                 woke = sched.wait()
                 late_ms = (woke - sched.start_ns - (sched.n - 1) * sched.period_ns) / 1e6
                 if late_ms > 50:
@@ -348,13 +357,8 @@ class Coordinator:
 
     # -- the writer thread ------------------------------------------------------------------
     def _write_loop(self) -> None:
-        fd = None
+        fd = self._trace_fd
         try:
-            if self.trace_path is not None:
-                new = not self.trace_path.exists() or self.trace_path.stat().st_size == 0
-                fd = os.open(self.trace_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
-                if new:
-                    os.write(fd, TRACE_HEADER.encode())
             buffer = io.StringIO()
             last_flush = time.monotonic()
             done = False
@@ -389,6 +393,9 @@ class Coordinator:
                         os.write(fd, data)  # one write per flush: a kill cannot split a row
                     buffer = io.StringIO()
                     last_flush = time.monotonic()
+        except OSError as exc:  # a full disk: say so, and stop taking rows nobody will write
+            self.writer_error = f"{self.trace_path}: {exc.strerror or exc}"
+            log(f"trace writer stopped: {self.writer_error}")
         finally:
             if fd is not None:
                 os.close(fd)

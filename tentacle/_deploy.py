@@ -89,12 +89,19 @@ def stop_processes(procs, grace_s: float = STOP_GRACE_S) -> list:
             except ProcessLookupError:
                 pass
     end = time.monotonic() + grace_s
-    for p in procs:
-        try:
-            p.wait(timeout=max(0.0, end - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            os.kill(p.pid, signal.SIGKILL)
-            p.wait()
+    try:
+        for p in procs:
+            try:
+                p.wait(timeout=max(0.0, end - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                os.kill(p.pid, signal.SIGKILL)
+                p.wait()
+    except BaseException:  # a second Ctrl-C while waiting: no grace left, but nobody is left behind
+        for p in procs:
+            if p.poll() is None:
+                os.kill(p.pid, signal.SIGKILL)
+                p.wait()
+        raise
     return [p.returncode for p in procs]
 
 
@@ -174,7 +181,7 @@ def _read_stats(paths) -> list:
 def run_demo(*, segments: int = 8, duration_s: float = 20.0, out="tentacle-out/demo", config=None,
              trajectory: str = "figure-eight", seed: int = 0, segments_per_node: int | None = None,
              rrd: bool = True, startup_timeout_s: float = 120.0, stop: threading.Event | None = None,
-             sil: bool = False) -> dict:
+             sil: bool = False, watchdog_ms: float = 100.0) -> dict:
     """``tentacle demo``: segment node processes, the coordinator here, on loopback.
 
     By default one node process per CPU core, each hosting its share of the segments: eight
@@ -205,7 +212,7 @@ def run_demo(*, segments: int = 8, duration_s: float = 20.0, out="tentacle-out/d
         try:
             # The nodes start (import, first tick) while the coordinator plans the path.
             if sil:
-                firmware, ports = start_sil_segments(tentacle, out)
+                firmware, ports = start_sil_segments(tentacle, out, watchdog_ms)
                 procs += firmware
                 lines = [arg for i, port in enumerate(ports) for arg in ("--line", f"{port}={i}")]
                 procs.append(start_process([sys.executable, "-m", "tentacle", "bridge", *lines, "--connect", endpoint,
@@ -216,7 +223,9 @@ def run_demo(*, segments: int = 8, duration_s: float = 20.0, out="tentacle-out/d
             else:
                 for g, stats_path in zip(groups, stats_paths):
                     procs.append(start_process(node_command(g, endpoint, config=config, resize_to=segments, seed=seed,
-                                                            stats_path=stats_path), out / f"node-{g[0]}.log"))
+                                                            stats_path=stats_path,
+                                                            extra=["--watchdog-ms", str(watchdog_ms)]),
+                                               out / f"node-{g[0]}.log"))
                 log(f"started {len(procs)} segment node processes (PIDs {[p.pid for p in procs]}) on {endpoint}")
             recorder_log = out / "record.log"
             if rrd:
@@ -240,9 +249,11 @@ def run_demo(*, segments: int = 8, duration_s: float = 20.0, out="tentacle-out/d
             if not stop.is_set():
                 time.sleep(0.2)  # the last setpoints reach the nodes before they are stopped
         finally:
-            codes = stop_processes(procs)
-            if coordinator is not None:
-                coordinator.close()
+            try:
+                codes = stop_processes(procs)
+            finally:
+                if coordinator is not None:
+                    coordinator.close()  # the trace's last rows are flushed even on a second Ctrl-C
     node_stats = _read_stats(stats_paths)
     link = link_statistics(coordinator, node_stats)
     link["node_exit_codes"] = codes[:len(groups)] if not sil else codes[:segments]
@@ -281,46 +292,50 @@ def bench_link(sizes=(8, 64), duration_s: float = 60.0, out="tentacle-out/bench-
     previous_affinity = set(cpus)
     if pin_node:
         os.sched_setaffinity(0, set(cpus[:-1]))
-    for n in sizes:
-        n = segment.internal.check_positive_int("--sizes", n)
-        tentacle = resize(read_tentacle(None), n, 0)
-        plan, _, _ = plan_path(tentacle, "knob", duration_s + 2.0, 0)
-        endpoint = f"tcp/127.0.0.1:{free_port()}"
-        stats_path = out / f"node-{n}.json"
-        stats_path.unlink(missing_ok=True)
-        coordinator = Coordinator(tentacle, plan)
-        with stop_on_signals(stop), zenoh.open(transport.session_config(listen=[endpoint])) as session:
-            coordinator.start(session)
-            proc = start_process(node_command(range(n), endpoint, resize_to=n, stats_path=stats_path,
-                                              extra=["--spin-us", str(spin_us), "--telemetry-hz",
-                                                     str(telemetry_hz(n))] + pin_node),
-                                 out / f"node-{n}.log")
-            try:
-                if not coordinator.wait_for_segments(n, 120.0, stop, give_up=lambda p=proc: p.poll() is not None):
-                    raise DeployError(f"the {n}-segment node did not come up; see {out / f'node-{n}.log'}")
-                time.sleep(0.5)  # let the node's first telemetry settle before timing
-                cpu0 = _cpu_s()
-                coordinator.run(stop, duration_s)
-                coordinator_cpu = _cpu_s() - cpu0
-                time.sleep(0.2)  # the last setpoints arrive before the node is stopped
-            finally:
-                stop_processes([proc])
-                coordinator.close()
-        node = _read_stats([stats_path])
-        link = link_statistics(coordinator, node)
-        cpu = node[0]["cpu_s"] if node else float("nan")
-        results.append({"n_segments": n, "duration_s": duration_s, "telemetry_hz": telemetry_hz(n),
-                        "setpoint_latency_p50_ms": link["setpoint_latency_p50_ms"],
-                        "setpoint_latency_p99_ms": link["setpoint_latency_p99_ms"],
-                        "telemetry_age_p50_ms": link["telemetry_age_p50_ms"],
-                        "telemetry_age_p99_ms": link["telemetry_age_p99_ms"],
-                        "sent_setpoints": link["sent_setpoints"], "lost_setpoints": link["lost_setpoints"],
-                        "lost_telemetry": link["lost_telemetry"], "lateness_p99_ms": link["lateness_p99_ms"],
-                        "lateness_max_ms": node[0]["lateness_max_ms"] if node else -1.0,
-                        "missed_ticks": link["missed_ticks"], "node_cpu_pct": 100.0 * cpu / duration_s,
-                        "coordinator_cpu_pct": 100.0 * coordinator_cpu / duration_s})
-        if stop.is_set():
-            break
-    os.sched_setaffinity(0, previous_affinity)
+    try:
+        for n in sizes:
+            n = segment.internal.check_positive_int("--sizes", n)
+            tentacle = resize(read_tentacle(None), n, 0)
+            plan, _, _ = plan_path(tentacle, "knob", duration_s + 2.0, 0)
+            endpoint = f"tcp/127.0.0.1:{free_port()}"
+            stats_path = out / f"node-{n}.json"
+            stats_path.unlink(missing_ok=True)
+            coordinator = Coordinator(tentacle, plan)
+            with stop_on_signals(stop), zenoh.open(transport.session_config(listen=[endpoint])) as session:
+                coordinator.start(session)
+                proc = start_process(node_command(range(n), endpoint, resize_to=n, stats_path=stats_path,
+                                                  extra=["--spin-us", str(spin_us), "--telemetry-hz",
+                                                         str(telemetry_hz(n))] + pin_node),
+                                     out / f"node-{n}.log")
+                try:
+                    if not coordinator.wait_for_segments(n, 120.0, stop, give_up=lambda p=proc: p.poll() is not None):
+                        if stop.is_set():
+                            break
+                        raise DeployError(f"the {n}-segment node did not come up; see {out / f'node-{n}.log'}")
+                    time.sleep(0.5)  # let the node's first telemetry settle before timing
+                    cpu0 = _cpu_s()
+                    coordinator.run(stop, duration_s)
+                    coordinator_cpu = _cpu_s() - cpu0
+                    time.sleep(0.2)  # the last setpoints arrive before the node is stopped
+                finally:
+                    stop_processes([proc])
+                    coordinator.close()
+            node = _read_stats([stats_path])
+            link = link_statistics(coordinator, node)
+            cpu = node[0]["cpu_s"] if node else float("nan")
+            results.append({"n_segments": n, "duration_s": duration_s, "telemetry_hz": telemetry_hz(n),
+                            "setpoint_latency_p50_ms": link["setpoint_latency_p50_ms"],
+                            "setpoint_latency_p99_ms": link["setpoint_latency_p99_ms"],
+                            "telemetry_age_p50_ms": link["telemetry_age_p50_ms"],
+                            "telemetry_age_p99_ms": link["telemetry_age_p99_ms"],
+                            "sent_setpoints": link["sent_setpoints"], "lost_setpoints": link["lost_setpoints"],
+                            "lost_telemetry": link["lost_telemetry"], "lateness_p99_ms": link["lateness_p99_ms"],
+                            "lateness_max_ms": node[0]["lateness_max_ms"] if node else -1.0,
+                            "missed_ticks": link["missed_ticks"], "node_cpu_pct": 100.0 * cpu / duration_s,
+                            "coordinator_cpu_pct": 100.0 * coordinator_cpu / duration_s})
+            if stop.is_set():
+                break
+    finally:
+        os.sched_setaffinity(0, previous_affinity)
     return {"results": results, "machine": {"cpus": os.cpu_count(), "node_pinned": bool(pin_node),
                                             "spin_us": spin_us}}

@@ -106,6 +106,8 @@ class SegmentNode:
             raise ValueError(f"the adapter drives {self.adapter.n_segments} segments, not {len(self.ids)}")
         self.loop = segment.EmbeddedLoop(controllers, self.adapter, mode, watchdog_s)
         self.wire_mode = transport.MODE_UC if mode == "u_c" else transport.MODE_XD
+        if not float(telemetry_hz) > 0:
+            raise ValueError(f"--telemetry-hz must be > 0, got {telemetry_hz!r}")
         self.every = max(1, int(round(1.0 / (telemetry_hz * dt))))
         if self.every > transport.MAX_TELEMETRY_SAMPLES:
             raise ValueError(f"--telemetry-hz {telemetry_hz:g} batches more than {transport.MAX_TELEMETRY_SAMPLES} ticks")
@@ -164,14 +166,23 @@ class SegmentNode:
                     with self._config_lock:
                         self._config_pending[i] = (row, frame.body.watchdog_ms, done)
                     if not done.wait(1.0):
-                        query.reply_err("the loop did not apply the config within 1 s")
-                        return
+                        with self._config_lock:
+                            if self._config_pending.get(i, (None, None, None))[2] is done:
+                                del self._config_pending[i]  # never applied after we said it was not
+                        if not done.is_set():
+                            query.reply_err("the loop did not apply the config within 1 s")
+                            return
             query.reply(query.key_expr, transport.encode_config(self.ids[i], 0, time.monotonic_ns(), self.config(i)))
         except ValueError as exc:
             query.reply_err(f"config not applied: {exc}")
 
     def _validated(self, i: int, c: transport.Config) -> segment.ControllerParams:
-        """Segment ``i``'s new settings from ``c``, checked as any controller params are."""
+        """Segment ``i``'s new settings from ``c``, checked as any controller params are, and the
+        reference model stable at this tick (eq. 7-8 diverge for a stiff or damped enough model)."""
+        dt = float(self.loop.params.dt_s[i])
+        step = np.array([[1 - 0.5 * c.a1m * dt * dt, dt - 0.5 * c.a2m * dt * dt], [-c.a1m * dt, 1 - c.a2m * dt]])
+        if np.max(np.abs(np.linalg.eigvals(step))) >= 1.0:
+            raise ValueError(f"the reference model a1m = {c.a1m:g}, a2m = {c.a2m:g} is unstable at dt = {dt:g} s")
         return segment.controller_params(gamma_si=c.gamma, a1m=c.a1m, a2m=c.a2m, bm=c.bm, hold_s=c.hold_s,
                                         uc_limit=c.uc_limit, duty_min=c.duty_min, duty_max=c.duty_max,
                                         theta_min=c.theta_min, theta_max=c.theta_max,

@@ -45,23 +45,25 @@ def firmware_args(tentacle: Tentacle, i: int, watchdog_ms: float = 100.0, teleme
     return [f"{k}={float(v)!r}" for k, v in values.items()]
 
 
-def start_sil_segments(tentacle: Tentacle, out_dir, segments=None) -> tuple[list, list]:
-    """Start one firmware process per segment; returns ``(processes, slave port paths)``."""
+def start_sil_segments(tentacle: Tentacle, out_dir, watchdog_ms: float = 100.0) -> tuple[list, list]:
+    """Start one firmware process per segment (segment ``i`` on ``ports[i]``); returns
+    ``(processes, slave port paths)``."""
     exe = _firmware.build(SIL_SOURCES, "seg_sil", shared=False)
     procs, ports = [], []
-    ids = range(len(tentacle.lengths_m)) if segments is None else segments
     try:
-        for i in ids:
+        for i in range(len(tentacle.lengths_m)):
             master, slave = os.openpty()
-            ports.append(os.ttyname(slave))
-            with open(os.path.join(out_dir, f"firmware-{i}.log"), "wb") as log:
-                procs.append(subprocess.Popen([str(exe), f"fd:{master}", *firmware_args(tentacle, i)], pass_fds=[master],
-                                              stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                              start_new_session=True))
-            # The firmware holds the master; nobody holds the slave until a bridge opens it, so
-            # closing a bridge's port really is pulling the cable.
-            os.close(master)
-            os.close(slave)
+            try:
+                ports.append(os.ttyname(slave))
+                with open(os.path.join(out_dir, f"firmware-{i}.log"), "wb") as log:
+                    procs.append(subprocess.Popen([str(exe), f"fd:{master}", *firmware_args(tentacle, i, watchdog_ms)],
+                                                  pass_fds=[master], stdout=log, stderr=subprocess.STDOUT,
+                                                  stdin=subprocess.DEVNULL, start_new_session=True))
+            finally:
+                # The firmware holds the master; nobody holds the slave until a bridge opens it,
+                # so closing a bridge's port really is pulling the cable.
+                os.close(master)
+                os.close(slave)
     except BaseException:
         for p in procs:
             p.kill()

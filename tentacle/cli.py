@@ -433,6 +433,16 @@ def _describe(exc: Exception, with_file: bool = True) -> str:
     return str(exc)
 
 
+def _external_errors() -> tuple:
+    """User-facing failures of what the commands drive: zenoh (a port in use, a refused login),
+    the firmware build (no C compiler), and a tool the command runs (valgrind)."""
+    import subprocess
+
+    import zenoh
+
+    return (zenoh.ZError, segment.internal.firmware.FirmwareBuildError, subprocess.CalledProcessError)
+
+
 def main(argv=None) -> int:
     sims.configure_host_devices()  # one XLA CPU device per core; must precede any JAX computation
     parser = build_parser()
@@ -447,7 +457,7 @@ def main(argv=None) -> int:
     _INTERRUPT_NOTE.clear()
     try:
         return args.func(args)
-    except (ValueError, OSError) as exc:  # TraceError, DescriptionError and WireError are ValueErrors
+    except (ValueError, OSError, *_external_errors()) as exc:  # TraceError, DescriptionError, WireError: ValueErrors
         print(f"tentacle: error: {_describe(exc)}", file=sys.stderr)
         return 2
     except (KeyboardInterrupt, Terminated) as exc:

@@ -226,7 +226,10 @@ def test_a_segment_node_stops_on_sigterm_and_writes_its_stats(tmp_path):
 
 def test_demo_json_end_to_end_and_the_fit_reads_its_trace(tmp_path):
     out = tmp_path / "demo"
-    result = subprocess.run(tentacle_cmd("demo", "--segments", "2", "--duration", "4", "--out", str(out), "--json"),
+    # A 1 s watchdog: this test is about the path end to end; a loaded CI machine can stall a
+    # process for 100 ms (the watchdog has its own tests, with real kills).
+    result = subprocess.run(tentacle_cmd("demo", "--segments", "2", "--duration", "4", "--out", str(out), "--json",
+                                         "--watchdog-ms", "1000"),
                             capture_output=True, text=True, timeout=240)
     assert result.returncode == 0, result.stderr
     report = json.loads(result.stdout)

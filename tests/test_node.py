@@ -169,7 +169,9 @@ def test_coordinator_drives_nodes_and_writes_a_fittable_trace(hub, tmp_path):
     coordinator = Coordinator(tentacle, plan, name=NAME, trace_path=trace)
     coordinator.start(session)
     try:
-        with RunningNode(endpoint):
+        # A long watchdog: this test is about tracking and the trace (the watchdog has its own
+        # tests), and a loaded CI machine can stall this one process's threads for 100 ms.
+        with RunningNode(endpoint, watchdog_s=1.0):
             assert coordinator.wait_for_segments(2, 10.0)
             coordinator.run(threading.Event(), 3.0)
     finally:

@@ -34,10 +34,11 @@ def wait_until(predicate, timeout):
 
 
 @pytest.fixture
-def sil(tmp_path):
-    """Two firmware segments behind bridges, on a session the coordinator uses (all on loopback)."""
+def sil(tmp_path, request):
+    """Two firmware segments behind bridges, on a session the coordinator uses (all on loopback);
+    their watchdog [ms] is the test's parameter (100 by default)."""
     tentacle = resize(read_tentacle(None), 2, 0)
-    procs, ports = start_sil_segments(tentacle, tmp_path)
+    procs, ports = start_sil_segments(tentacle, tmp_path, getattr(request, "param", 100.0))
     stop = threading.Event()
     with zenoh.open(transport.session_config(listen=["tcp/127.0.0.1:0"])) as session:
         bridges, thread = start_bridges(session, tentacle.name, ports, stop)
@@ -51,6 +52,7 @@ def sil(tmp_path):
         assert p.returncode == 0
 
 
+@pytest.mark.parametrize("sil", [1000.0], indirect=True)  # tracking, not the watchdog: a loaded CI may stall us
 def test_firmware_segments_track_as_the_python_loop_does(sil):
     """The coordinator cannot tell: the firmware segments, driven over a 1 Mbaud line, track the
     plan as the same plants simulated with perfect timing do (the Python node's test asserts the
@@ -107,6 +109,7 @@ def test_pulling_the_cable_trips_the_firmware_watchdog_and_the_bridge_reconnects
 def test_demo_sil_runs_the_firmware_end_to_end(tmp_path):
     out = tmp_path / "sil"
     result = subprocess.run([sys.executable, "-m", "tentacle", "demo", "--sil", "--segments", "2", "--duration", "3",
+                             "--watchdog-ms", "1000",
                              "--out", str(out), "--json", "--no-rrd"], capture_output=True, text=True, timeout=240)
     assert result.returncode == 0, result.stderr
     report = json.loads(result.stdout)

@@ -123,6 +123,7 @@ def write_credentials(directory, hosts=("localhost", "127.0.0.1")) -> dict:
 
 def _private(path: Path, data: bytes) -> None:
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    os.fchmod(fd, 0o600)  # an existing file keeps its mode through O_CREAT
     with os.fdopen(fd, "wb") as f:
         f.write(data)
 

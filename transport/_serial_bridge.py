@@ -61,7 +61,10 @@ class SerialBridge:
         self._fd = None
         self._serial = None
         self._next_open = 0.0
-        self._splitter = FrameSplitter()
+        # The longest frame up the line: a full telemetry batch, COBS-encoded.
+        longest = _wire.HEADER.size + 16 + 24 * _wire.MAX_TELEMETRY_SAMPLES + _wire.CRC.size
+        self._splitter = FrameSplitter(longest + longest // 254 + 1)
+        self._last_telemetry_seq = None
         self._outgoing: list = []  # (ready time, order, bytes)
         self._incoming: list = []
         self._order = 0
@@ -185,6 +188,14 @@ class SerialBridge:
             if frame.segment_id != self.segment_id:
                 self.counts["bad_frames"] += 1
                 continue
+            if frame.type == _wire.TELEMETRY:
+                last, self._last_telemetry_seq = self._last_telemetry_seq, frame.seq
+                if last is not None and not _wire.seq_newer(frame.seq, last) and self._token is not None:
+                    # The MCU restarted behind a live line: leave and rejoin, so that the
+                    # coordinator re-syncs it instead of taking its new numbering for replays.
+                    self._token.undeclare()
+                    self._token = None
+                    self.counts["restarts"] = self.counts.get("restarts", 0) + 1
             self.last_rx = now
             self.counts["up_frames"] += 1
             if frame.type == _wire.TELEMETRY:

@@ -193,9 +193,11 @@ def _check_setpoint(sp: Setpoint) -> Setpoint:
 def encode_setpoint(segment_id: int, seq: int, stamp_ns: int, mode: int, horizon_ticks: int, value) -> bytes:
     """A setpoint frame; ``WireError`` for anything out of range or non-finite (a NaN never leaves)."""
     mode = _int("setpoint mode", mode, 0xFF)
-    sp = _check_setpoint(Setpoint(mode, _int("horizon", horizon_ticks, 0xFFFF), _finite("setpoint value", value)))
-    if not math.isfinite(np.float32(sp.value)):
-        raise WireError(f"setpoint value {sp.value!r} overflows float32", "non_finite")
+    value = _finite("setpoint value", value)
+    if not math.isfinite(np.float32(value)):
+        raise WireError(f"setpoint value {value!r} overflows float32", "non_finite")
+    # Checked as the receiver will see it, rounded to float32 (float32(pi) is above pi).
+    sp = _check_setpoint(Setpoint(mode, _int("horizon", horizon_ticks, 0xFFFF), float(np.float32(value))))
     return _frame(SETPOINT, segment_id, seq, stamp_ns, _SETPOINT.pack(sp.mode, 0, sp.horizon_ticks, sp.value))
 
 

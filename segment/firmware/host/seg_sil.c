@@ -122,12 +122,13 @@ typedef struct {
     uint32_t telemetry_seq;
 } node_t;
 
-static void handle_frame(node_t *node, uart_t *u, const uint8_t *frame, size_t n) {
+/* Returns 1 when a setpoint frame was refused (telemetry then carries SETPOINT_REJECTED). */
+static int handle_frame(node_t *node, uart_t *u, const uint8_t *frame, size_t n) {
     seg_msg_t msg;
     memset(&msg, 0, sizeof msg);
     if (n >= 4u && frame[3] == SEG_CONFIG) {
         if (seg_decode(frame, n, &msg, &node->cfg_counters) != SEG_OK || msg.hdr.segment_id != node->segment_id)
-            return;
+            return 0;
         seg_config_t c = msg.body.config;
         if (c.op == SEG_CONFIG_WRITE) {
             seg_params_t p = node->ctrl.params;
@@ -136,7 +137,7 @@ static void handle_frame(node_t *node, uart_t *u, const uint8_t *frame, size_t n
             p.theta_min = c.theta_min; p.theta_max = c.theta_max;
             p.theta_init = p.theta_init < p.theta_min ? p.theta_min : (p.theta_init > p.theta_max ? p.theta_max : p.theta_init);
             p.watchdog_ticks = (uint32_t)((float)c.watchdog_ms * 1e-3f / p.dt_s + 0.5f);
-            if (seg_set_params(&node->ctrl, &p) != SEG_CTRL_OK) return;  /* refused: no reply, the bridge says so */
+            if (seg_set_params(&node->ctrl, &p) != SEG_CTRL_OK) return 0;  /* refused: no reply, the bridge says so */
         }
         const seg_params_t *p = &node->ctrl.params;
         seg_config_t out = {SEG_CONFIG_APPLIED, (uint16_t)((float)p->watchdog_ticks * p->dt_s * 1e3f + 0.5f),
@@ -145,10 +146,11 @@ static void handle_frame(node_t *node, uart_t *u, const uint8_t *frame, size_t n
         uint8_t buf[SEG_CONFIG_FRAME_SIZE];
         size_t m = seg_encode_config(buf, sizeof buf, node->segment_id, msg.hdr.seq, now_ns(), &out);
         if (m) uart_write(u, buf, m);
-        return;
+        return 0;
     }
-    if (seg_rx_feed(&node->rx_setpoint, frame, n, &msg) == SEG_OK)
-        seg_offer_setpoint(&node->ctrl, msg.body.setpoint.value, msg.hdr.seq);
+    if (seg_rx_feed(&node->rx_setpoint, frame, n, &msg) != SEG_OK) return 1;
+    seg_offer_setpoint(&node->ctrl, msg.body.setpoint.value, msg.hdr.seq);
+    return 0;
 }
 
 static int parse(const char *text, double *out) {
@@ -266,8 +268,9 @@ int main(int argc, char **argv) {
                     if (frame) {
                         uint8_t decoded[256];
                         size_t dlen = 0;
-                        if (seg_cobs_decode(frame, len, decoded, sizeof decoded, &dlen) == SEG_COBS_OK)
-                            handle_frame(&node, &uart, decoded, dlen);
+                        if (seg_cobs_decode(frame, len, decoded, sizeof decoded, &dlen) != SEG_COBS_OK ||
+                            handle_frame(&node, &uart, decoded, dlen))
+                            batch_flags |= SEG_FLAG_SETPOINT_REJECTED;
                     }
                 }
             } else if (uart.path && (got == 0 || (errno != EAGAIN && errno != EWOULDBLOCK && errno != EINTR))) {
