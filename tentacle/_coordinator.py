@@ -344,8 +344,9 @@ class Coordinator:
         target = np.asarray(self.plan.x_d[target_row], np.float32)
         if self.mode == "u_c":
             values = self._mirror(None, switch, steps, tick0, target, arrays)
-        else:
-            values = target
+        else:  # x_d on the wire: within the largest float32 angle the decoder accepts (float32(pi) > pi)
+            bound = np.nextafter(np.float32(transport.ANGLE_BOUND), np.float32(0.0))
+            values = np.clip(target, -bound, bound)
         for i in active:
             link = self.links[i]
             link.sent_seq = (link.sent_seq + 1) & 0xFFFFFFFF
