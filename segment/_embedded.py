@@ -223,13 +223,13 @@ class RingStats:
             return self.values[end - count:end]
         return np.concatenate([self.values[self.values.size - (count - end):], self.values[:end]])
 
-    def percentile_us(self, q: float) -> float:
-        """The ``q``-th percentile [us] of the window, or -1 when it is empty."""
-        w = self.window()
+    def percentile_us(self, q: float, last: int | None = None) -> float:
+        """The ``q``-th percentile [us] of the window (or of the ``last`` values), -1 when empty."""
+        w = self.window() if last is None else self.recent(last)
         return float(np.percentile(w, q) / 1e3) if w.size else -1.0
 
-    def max_us(self) -> float:
-        w = self.window()
+    def max_us(self, last: int | None = None) -> float:
+        w = self.window() if last is None else self.recent(last)
         return float(w.max() / 1e3) if w.size else -1.0
 
 

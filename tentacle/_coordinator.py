@@ -31,6 +31,7 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -78,6 +79,23 @@ def _mirror_update(model: segment.ReferenceModelParams, x_m0, v_m0, u_c_reported
     from_run = jnp.take_along_axis(xs, jnp.clip(back, 0, MAX_PROPAGATION_TICKS)[None], 0)[0]
     x_m_past = jnp.where(back >= 0, from_run, x_m_past_reported)
     return segment.inverse_dynamics_uc(model, target, state.x_m, state.v_m, x_m_past, horizon * dt)
+
+
+class _MirrorInputs(NamedTuple):
+    """What :func:`_mirror_update` takes per segment, ``(S,)`` each (see its docstring)."""
+
+    x_m0: np.ndarray
+    v_m0: np.ndarray
+    u_rep: np.ndarray
+    u_sent: np.ndarray
+    past: np.ndarray
+    switch: np.ndarray
+    steps: np.ndarray
+    tick0: np.ndarray
+
+    @classmethod
+    def zeros(cls, s: int) -> _MirrorInputs:
+        return cls(*(np.zeros(s, np.float32) for _ in range(5)), *(np.zeros(s, np.int32) for _ in range(3)))
 
 
 class SegmentLink:
@@ -146,15 +164,13 @@ class Coordinator:
         self.writer_error = None
         self.start_ns = None
         self.updates = 0
-        self.update_ms = segment.internal.RingStats(1 << 16)  # how long each 100 Hz update took [ns]
         self.driving = threading.Event()
-        self._mirror(np.zeros(s, np.float32), np.zeros(s, np.int32), np.ones(s, np.int32), np.zeros(s, np.int32),
-                     np.zeros(s, np.float32))  # compiled now: a first update must not stall the segments
+        zeros = _MirrorInputs.zeros(s)
+        self._mirror(zeros, np.zeros(s, np.float32))  # compiled now: a first update must not stall the segments
 
-    def _mirror(self, zeros_or_state, switch, steps, tick0, target, arrays=None):
-        a = arrays or {k: zeros_or_state for k in ("x_m0", "v_m0", "u_rep", "u_sent", "past")}
-        return np.asarray(_mirror_update(self.model, a["x_m0"], a["v_m0"], a["u_rep"], a["u_sent"], switch, steps,
-                                         tick0, a["past"], target, np.float32(self.dt), horizon=self.every))
+    def _mirror(self, m: _MirrorInputs, target) -> np.ndarray:
+        return np.asarray(_mirror_update(self.model, m.x_m0, m.v_m0, m.u_rep, m.u_sent, m.switch, m.steps, m.tick0,
+                                         m.past, target, np.float32(self.dt), horizon=self.every))
 
     # -- session ----------------------------------------------------------------------------
     def start(self, session: zenoh.Session) -> None:
@@ -306,7 +322,6 @@ class Coordinator:
                 began = time.monotonic_ns()
                 self.update(min(c + 1, len(self.plan.t) - 1))
                 took_ms = (time.monotonic_ns() - began) / 1e6
-                self.update_ms.add(int(took_ms * 1e6))
                 if took_ms > 0.5 * self.plan.dt_s * 1e3 * 10:
                     log(f"update {c} took {took_ms:.0f} ms (segments time out after 100 ms without setpoints)")
                 self.updates += 1
@@ -318,8 +333,7 @@ class Coordinator:
         """Compute and send every present segment's setpoint aiming at plan row ``target_row``."""
         now = time.monotonic_ns()
         s = len(self.links)
-        arrays = {k: np.zeros(s, np.float32) for k in ("x_m0", "v_m0", "u_rep", "u_sent", "past")}
-        switch, steps, tick0 = (np.zeros(s, np.int32) for _ in range(3))
+        m = _MirrorInputs.zeros(s)
         active = []
         with self._lock:
             for link in self.links:
@@ -329,21 +343,20 @@ class Coordinator:
                 active.append(i)
                 now_tick = link.tick + 1 + (now - link.received_ns) // self.dt_ns
                 apply_tick = now_tick + 1
-                steps[i] = int(np.clip(apply_tick - link.tick, 1, MAX_PROPAGATION_TICKS))
+                m.steps[i] = int(np.clip(apply_tick - link.tick, 1, MAX_PROPAGATION_TICKS))
                 if link.last_applied_seq == link.sent_seq or link.sent == 0 or link.safe:
-                    switch[i] = MAX_PROPAGATION_TICKS + 1  # the reported u_c is the one in force
+                    m.switch[i] = MAX_PROPAGATION_TICKS + 1  # the reported u_c is the one in force
                 else:
                     lag = (link.sent_ns + 300_000 - link.received_ns) // self.dt_ns + 2
-                    switch[i] = int(np.clip(lag, 1, steps[i]))
-                arrays["x_m0"][i], arrays["v_m0"][i], arrays["u_rep"][i] = link.x_m, link.v_m, link.u_c
-                arrays["u_sent"][i] = link.sent_u_c
-                tick0[i] = link.tick
-                arrays["past"][i] = link.history[(link.tick + steps[i] - self.every) % HISTORY_TICKS]
+                    m.switch[i] = int(np.clip(lag, 1, m.steps[i]))
+                m.x_m0[i], m.v_m0[i], m.u_rep[i], m.u_sent[i] = link.x_m, link.v_m, link.u_c, link.sent_u_c
+                m.tick0[i] = link.tick
+                m.past[i] = link.history[(link.tick + m.steps[i] - self.every) % HISTORY_TICKS]
         if not active:
             return
         target = np.asarray(self.plan.x_d[target_row], np.float32)
         if self.mode == "u_c":
-            values = self._mirror(None, switch, steps, tick0, target, arrays)
+            values = self._mirror(m, target)
         else:  # x_d on the wire: within the largest float32 angle the decoder accepts (float32(pi) > pi)
             bound = np.nextafter(np.float32(transport.ANGLE_BOUND), np.float32(0.0))
             values = np.clip(target, -bound, bound)

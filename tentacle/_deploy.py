@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import os
-import resource
 import signal
 import socket
 import subprocess
@@ -27,6 +26,7 @@ import transport
 
 from ._coordinator import Coordinator, log
 from ._description import read_tentacle
+from ._node import cpu_seconds
 from ._sil import start_sil_segments
 from ._tentacle_sim import plan_path, resize
 
@@ -36,11 +36,6 @@ STOP_GRACE_S = 10.0
 
 class DeployError(ValueError):
     """A deployment that could not start or run (a node that did not come up, ...)."""
-
-
-def _cpu_s() -> float:
-    usage = resource.getrusage(resource.RUSAGE_SELF)
-    return usage.ru_utime + usage.ru_stime
 
 
 def free_port() -> int:
@@ -313,9 +308,9 @@ def bench_link(sizes=(8, 64), duration_s: float = 60.0, out="tentacle-out/bench-
                             break
                         raise DeployError(f"the {n}-segment node did not come up; see {out / f'node-{n}.log'}")
                     time.sleep(0.5)  # let the node's first telemetry settle before timing
-                    cpu0 = _cpu_s()
+                    cpu0 = cpu_seconds()
                     coordinator.run(stop, duration_s)
-                    coordinator_cpu = _cpu_s() - cpu0
+                    coordinator_cpu = cpu_seconds() - cpu0
                     time.sleep(0.2)  # the last setpoints arrive before the node is stopped
                 finally:
                     stop_processes([proc])

@@ -259,7 +259,7 @@ class SegmentNode:
         gc.freeze()
         gc.disable()
         self.scheduler = sched = segment.Scheduler(self.loop.dt, spin_s=self.spin_s)
-        self.cpu_at_start = _cpu_s()
+        self.cpu_at_start = cpu_seconds()
         n = len(self.ids)
         timing = self._timing()
         end_tick = None if duration_s is None else int(round(duration_s / self.loop.dt))
@@ -318,11 +318,9 @@ class SegmentNode:
     def _timing(self) -> tuple:
         """Lateness p50, p99, max and setpoint latency p50, p99 [us] over the last second (once
         per diagnostics round for all hosted segments: a percentile costs more than a tick)."""
-        late = self.scheduler.lateness_ns.recent(DIAGNOSTICS_EVERY)
-        lat = self.loop.latency_ns.recent(DIAGNOSTICS_EVERY)
-        pct = lambda w, q: float(np.percentile(w, q) / 1e3) if w.size else -1.0
-        return (pct(late, 50), pct(late, 99), float(late.max() / 1e3) if late.size else -1.0, pct(lat, 50),
-                pct(lat, 99))
+        late, lat, last = self.scheduler.lateness_ns, self.loop.latency_ns, DIAGNOSTICS_EVERY
+        return (late.percentile_us(50, last), late.percentile_us(99, last), late.max_us(last),
+                lat.percentile_us(50, last), lat.percentile_us(99, last))
 
     def diagnostics(self, i: int, timing: tuple) -> transport.Diagnostics:
         loop = self.loop
@@ -343,11 +341,11 @@ class SegmentNode:
             "setpoint_latency_p99_ms": loop.latency_ns.percentile_us(99) / 1e3,
             "applied_setpoints": loop.applied.tolist(), "accepted_setpoints": [d.accepted for d in self.decoders],
             "setpoint_seq_gaps": self.seq_gaps.tolist(), "watchdog_trips": loop.trips.tolist(),
-            "rejected": rejected, "cpu_s": _cpu_s() - getattr(self, "cpu_at_start", 0.0),
+            "rejected": rejected, "cpu_s": cpu_seconds() - getattr(self, "cpu_at_start", 0.0),
         }
 
 
-def _cpu_s() -> float:
+def cpu_seconds() -> float:
     usage = resource.getrusage(resource.RUSAGE_SELF)
     return usage.ru_utime + usage.ru_stime
 

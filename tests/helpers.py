@@ -1,8 +1,10 @@
-"""Helpers shared by the tests: plants, step series, and the compile counter."""
+"""Helpers shared by the tests: plants, step series, the compile counter, loopback ports, polling."""
 
 import os
+import socket
 import subprocess
 import sys
+import time
 
 import numpy as np
 
@@ -10,7 +12,8 @@ import segment
 import sims
 from tentacle.internal import CompileCounter
 
-__all__ = ["NOISE_LOW", "CompileCounter", "linear_plants", "run", "step_series"]
+__all__ = ["NOISE_LOW", "CompileCounter", "free_endpoint", "free_port", "linear_plants", "run", "step_series",
+           "wait_until"]
 
 #: A good encoder's noise [rad]: the fast pole is resolvable at 1 kHz.
 NOISE_LOW = float(np.deg2rad(0.05))
@@ -37,3 +40,25 @@ def run(*args, timeout=300, env=None):
     env = dict(os.environ, JAX_PLATFORMS="cpu", RERUN_ANALYTICS="0", **(env or {}))
     return subprocess.run([sys.executable, "-m", "tentacle", *args], capture_output=True, text=True,
                           timeout=timeout, env=env)
+
+
+def free_port() -> int:
+    """A TCP port free on 127.0.0.1 right now."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def free_endpoint() -> str:
+    """A zenoh endpoint on a free loopback port."""
+    return f"tcp/127.0.0.1:{free_port()}"
+
+
+def wait_until(predicate, timeout: float = 5.0) -> bool:
+    """Poll ``predicate`` every 5 ms until it is true or ``timeout`` [s] passes; its last value."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if predicate():
+            return True
+        time.sleep(0.005)
+    return bool(predicate())

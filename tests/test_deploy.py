@@ -4,7 +4,6 @@ import json
 import os
 import re
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -21,15 +20,11 @@ from tentacle._coordinator import Coordinator
 from tentacle._deploy import stop_processes
 from tentacle._description import read_tentacle
 from tentacle._tentacle_sim import plan_path, resize
+from tests.helpers import free_endpoint, wait_until
 
 pytestmark = pytest.mark.slow
 NAME = "tentacle8"  # the shipped description's name: the keys the processes use
 
-
-def endpoint():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
 def tentacle_cmd(*args):
@@ -43,14 +38,6 @@ def spawn(args, log_path):
     out.close()
     return proc
 
-
-def wait_until(predicate, timeout):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if predicate():
-            return True
-        time.sleep(0.005)
-    return predicate()
 
 
 class Observer:
@@ -86,7 +73,7 @@ def safe_entry_ns(frame, dt_ns=1_000_000):
 
 
 def test_sigkill_of_the_coordinator_puts_segments_safe_within_the_watchdog_and_they_resume(tmp_path):
-    coord_ep, node_ep = endpoint(), endpoint()
+    coord_ep, node_ep = free_endpoint(), free_endpoint()
     trace = tmp_path / "trace.csv"
     coordinator_args = ["coordinator", "--resize", "2", "--listen", coord_ep, "--duration", "60", "--trajectory",
                         "knob", "--trace", str(trace)]
@@ -139,7 +126,7 @@ def test_sigkill_of_the_coordinator_puts_segments_safe_within_the_watchdog_and_t
 
 
 def test_sigkill_of_one_segment_is_seen_within_50_ms_and_the_others_keep_going(tmp_path):
-    ep = endpoint()
+    ep = free_endpoint()
     tentacle = resize(read_tentacle(None), 2, 0)
     plan, _, _ = plan_path(tentacle, "knob", 60.0, 0)
     procs = [spawn(["segment", "--ids", str(i), "--resize", "2", "--connect", ep], tmp_path / f"node-{i}.log")
@@ -212,7 +199,7 @@ def test_the_demo_stops_cleanly_on_a_signal_and_leaves_no_process(tmp_path, sign
 
 def test_a_segment_node_stops_on_sigterm_and_writes_its_stats(tmp_path):
     stats = tmp_path / "stats.json"
-    node = spawn(["segment", "--ids", "0", "--connect", endpoint(), "--stats", str(stats)], tmp_path / "node.log")
+    node = spawn(["segment", "--ids", "0", "--connect", free_endpoint(), "--stats", str(stats)], tmp_path / "node.log")
     try:
         assert wait_until(lambda: "running segments" in (tmp_path / "node.log").read_text(), 60)
         time.sleep(0.3)

@@ -1,6 +1,5 @@
 """The segment node and the coordinator on real zenoh sessions (loopback, in this process)."""
 
-import socket
 import threading
 import time
 
@@ -16,23 +15,11 @@ from tentacle._coordinator import Coordinator
 from tentacle._description import read_tentacle
 from tentacle._node import SegmentNode, hosted_params, parse_ids
 from tentacle._tentacle_sim import plan_path, resize
+from tests.helpers import free_endpoint, wait_until
 
 NAME = "nodetest"
 
 
-def free_endpoint():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
-
-
-def wait_until(predicate, timeout=5.0):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if predicate():
-            return True
-        time.sleep(0.005)
-    return predicate()
 
 
 class RunningNode:

@@ -6,7 +6,6 @@ left open with Python callbacks hangs the interpreter at exit).
 """
 
 import os
-import socket
 import stat
 import threading
 import time
@@ -15,26 +14,13 @@ import pytest
 import zenoh
 
 import transport
+from tests.helpers import free_port, wait_until
 
 TENTACLE = "arm"
 #: How long a message that the ACL drops is given to arrive anyway, once the legitimate path works.
 NEGATIVE_WINDOW_S = 0.3
 
 
-def free_port():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_for(predicate, timeout):
-    """Poll ``predicate`` until it is true or ``timeout`` seconds pass; its last value."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.005)
-    return bool(predicate())
 
 
 def retry_until(action, predicate, timeout=3.0, interval=0.02):
@@ -42,7 +28,7 @@ def retry_until(action, predicate, timeout=3.0, interval=0.02):
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         action()
-        if wait_for(predicate, interval):
+        if wait_until(predicate, interval):
             return True
     return bool(predicate())
 
@@ -190,8 +176,8 @@ def test_segment_liveliness_token_is_seen_by_the_coordinator(router, credentials
     try:
         with zenoh.open(client_config(credentials, endpoint)) as seg:
             seg.liveliness().declare_token(key)
-            assert wait_for(lambda: (zenoh.SampleKind.PUT, key) in seen, 3.0), seen.items
-        assert wait_for(lambda: (zenoh.SampleKind.DELETE, key) in seen, 3.0), seen.items
+            assert wait_until(lambda: (zenoh.SampleKind.PUT, key) in seen, 3.0), seen.items
+        assert wait_until(lambda: (zenoh.SampleKind.DELETE, key) in seen, 3.0), seen.items
     finally:
         sub.undeclare()
 
@@ -204,7 +190,7 @@ def test_segment_sees_the_coordinator_liveliness_token(router, credentials):
         seen = Recorder()
         with zenoh.open(client_config(credentials, endpoint)) as seg:
             seg.liveliness().declare_subscriber(key, lambda s: seen.add((s.kind, str(s.key_expr))), history=True)
-            assert wait_for(lambda: (zenoh.SampleKind.PUT, key) in seen, 3.0), seen.items
+            assert wait_until(lambda: (zenoh.SampleKind.PUT, key) in seen, 3.0), seen.items
     finally:
         token.undeclare()
 

@@ -20,17 +20,10 @@ from tentacle._description import read_tentacle
 from tentacle._node import hosted_params
 from tentacle._sil import start_bridges, start_sil_segments
 from tentacle._tentacle_sim import plan_path, resize
+from tests.helpers import wait_until
 
 pytestmark = pytest.mark.slow
 
-
-def wait_until(predicate, timeout):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if predicate():
-            return True
-        time.sleep(0.005)
-    return predicate()
 
 
 @pytest.fixture

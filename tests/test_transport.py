@@ -1,6 +1,5 @@
 """Keys, wire format v2 (hex vectors, every rejection reason, a 100 000-frame fuzz), sessions on loopback."""
 
-import socket
 import struct
 import threading
 import zlib
@@ -13,6 +12,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import transport
+from tests.helpers import free_port
 from transport import WireError
 from transport import _vectors as vectors_module
 
@@ -211,11 +211,6 @@ def test_session_config_rejects_bad_arguments():
     with pytest.raises(ValueError, match="TLS certificate"):
         transport.session_config(mode="router", tls_certificate="a.pem")
 
-
-def free_port():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def test_telemetry_over_real_zenoh_loopback():

@@ -149,13 +149,15 @@ static void start(seg_ctrl_t *ctrl, const seg_params_t *params)
     ctrl->trips = 0u;
 }
 
+/* The checks seg_init and seg_set_params share: a controller, and valid parameters. */
+static int check_args(const seg_ctrl_t *ctrl, const seg_params_t *params)
+{
+    return ctrl == NULL ? SEG_ERR_NULL : seg_params_check(params);
+}
+
 int seg_init(seg_ctrl_t *ctrl, const seg_params_t *params)
 {
-    int err;
-    if (ctrl == NULL) {
-        return SEG_ERR_NULL;
-    }
-    err = seg_params_check(params);
+    int err = check_args(ctrl, params);
     if (err != SEG_CTRL_OK) {
         return err;
     }
@@ -165,11 +167,7 @@ int seg_init(seg_ctrl_t *ctrl, const seg_params_t *params)
 
 int seg_set_params(seg_ctrl_t *ctrl, const seg_params_t *params)
 {
-    int err;
-    if (ctrl == NULL) {
-        return SEG_ERR_NULL;
-    }
-    err = seg_params_check(params);
+    int err = check_args(ctrl, params);
     if (err != SEG_CTRL_OK) {
         return err;
     }
