@@ -1,6 +1,16 @@
 """What stands in for hardware: plants, populations, references, rollouts, experiments."""
 
 from ._devices import configure_host_devices
+from ._distributed import (
+    ENV_COORDINATOR,
+    ENV_NUM_PROCESSES,
+    ENV_PROCESS_ID,
+    ProcessGroup,
+    initialize_processes,
+    process_count,
+    process_group,
+    process_index,
+)
 from ._experiments import (
     EXPERIMENTS,
     PAPER_ACTUATORS,
@@ -42,7 +52,7 @@ from ._population import (
     trial_variation,
 )
 from ._references import Knob, Samples, Sine, Steps, batch_reference, knob, samples, sine, step, steps
-from ._rollout import MAX_TICKS, TRACE_FIELDS, Trace, check_trace_memory, rollout, tick_count
+from ._rollout import MAX_TICKS, TRACE_FIELDS, Trace, check_trace_memory, local_rows, rollout, tick_count
 
 __all__ = [
     "SimulatedHardware",
@@ -75,6 +85,15 @@ __all__ = [
     "batch_reference",
     "check_trace_memory",
     "configure_host_devices",
+    "ENV_COORDINATOR",
+    "ENV_NUM_PROCESSES",
+    "ENV_PROCESS_ID",
+    "ProcessGroup",
+    "initialize_processes",
+    "process_count",
+    "process_group",
+    "process_index",
+    "local_rows",
     "delay",
     "discretize",
     "knob",

@@ -41,7 +41,7 @@ from segment import (
 )
 from segment.internal import as_float_array, check_positive, check_positive_int, check_seed, leading_size
 
-from . import _plant
+from . import _distributed, _plant
 from ._plant import PWM_MODES, PlantParams
 from ._references import batch_reference, check_reference
 
@@ -71,6 +71,9 @@ class Trace(NamedTuple):
         duty_saturated: fraction of recorded samples with the duty at a clamp, ``(N,)``.
         final_x: true plant angle at the end [rad], ``(N,)``.
         n_ticks: ticks simulated; ``dt``: tick [s]; ``record_every``: decimation.
+        actuators: the population indices of the recorded rows, ``(N_rows,)``: all of
+            them, except in a multi-process run with ``gather=False``, where each
+            process holds its own shard's rows (the metrics always cover everyone).
     """
 
     t: np.ndarray
@@ -88,6 +91,7 @@ class Trace(NamedTuple):
     n_ticks: int
     dt: float
     record_every: int
+    actuators: np.ndarray | None = None
 
     def to_segment_trace(self, segments=None, experiment=0) -> SegmentTrace:
         """The recorded input and measured angle in the shared trace schema (:mod:`segment._trace`).
@@ -96,7 +100,7 @@ class Trace(NamedTuple):
         ``segments`` gives the ids (default ``0 .. N-1``), ``experiment`` one id or ``(N,)``.
         """
         n, r = self.x.shape
-        ids = np.arange(n) if segments is None else np.asarray(segments)
+        ids = (np.arange(n) if self.actuators is None else self.actuators) if segments is None else np.asarray(segments)
         if ids.shape != (n,):
             raise ValueError(f"segments must have {n} ids, got shape {ids.shape}")
         exp = np.broadcast_to(np.asarray(experiment), (n,))
@@ -227,13 +231,23 @@ def _batch_spec(ndim: int):
     return P() if ndim == 0 else P(*([None] * (ndim - 1)), "batch")
 
 
+def _batch_specs(treedef, ndims: tuple):
+    return jax.tree.unflatten(treedef, [_batch_spec(nd) for nd in ndims])
+
+
+def _batch_mesh(n_shards: int) -> Mesh:
+    return Mesh(np.array(_distributed.batch_devices(n_shards, jax.process_count() > 1)), ("batch",))
+
+
 @functools.lru_cache(maxsize=64)
-def _compiled_chunk(controller, switched: bool, every: int, blocks: int, n_shards: int, treedef, ndims: tuple):
+def _compiled_chunk(controller, switched: bool, every: int, blocks: int, n_shards: int, treedef, ndims: tuple,
+                    processes: int = 1):
     """The jitted chunk for one configuration, cached so repeated calls never retrace.
 
-    With ``n_shards > 1`` the batch is split over that many host devices with
-    ``shard_map``: every shard runs the same scan on its own actuators with no
-    communication, one shard per CPU core (see :func:`sims.configure_host_devices`).
+    With ``n_shards > 1`` the batch is split over that many devices with ``shard_map``:
+    every shard runs the same scan on its own actuators with no communication, one
+    shard per CPU core (see :func:`sims.configure_host_devices`). In a job of several
+    ``processes`` the mesh spans all of their devices (:mod:`sims._distributed`).
     """
     def body(fixed, carry):
         ctrl_params, models, reference, dt = fixed
@@ -242,8 +256,8 @@ def _compiled_chunk(controller, switched: bool, every: int, blocks: int, n_shard
     options = CPU_COMPILER_OPTIONS if jax.default_backend() == "cpu" else None
     if n_shards == 1:
         return jax.jit(body, donate_argnums=1, compiler_options=options)
-    mesh = Mesh(np.array(jax.local_devices()[:n_shards]), ("batch",))
-    fixed_specs, carry_specs = jax.tree.unflatten(treedef, [_batch_spec(nd) for nd in ndims])
+    mesh = _batch_mesh(n_shards)
+    fixed_specs, carry_specs = _batch_specs(treedef, ndims)
     out_specs = (carry_specs, tuple(P(None, "batch") for _ in TRACE_FIELDS))
     mapped = jax.shard_map(body, mesh=mesh, in_specs=(fixed_specs, carry_specs), out_specs=out_specs,
                            check_vma=False)
@@ -251,6 +265,12 @@ def _compiled_chunk(controller, switched: bool, every: int, blocks: int, n_shard
 
 
 def _shard_count(n: int, shards: int | None) -> int:
+    if jax.process_count() > 1:  # the job's mesh is every device of every process
+        devices = len(jax.devices())
+        if shards is not None and shards != devices:
+            raise ValueError(f"shards must be {devices} (every device of the {jax.process_count()} processes) "
+                             f"in a multi-process run, got {shards!r}")
+        return devices
     devices = len(jax.local_devices())
     if shards is not None:
         shards = check_positive_int("shards", shards)
@@ -258,6 +278,19 @@ def _shard_count(n: int, shards: int | None) -> int:
             raise ValueError(f"shards must be an integer in 1..{devices} (the CPU devices JAX sees), got {shards!r}")
         return min(shards, n)
     return max(1, min(devices, n // MIN_ACTUATORS_PER_SHARD))
+
+
+def local_rows(n: int, shards: int | None = None) -> range:
+    """The population indices this process simulates and records in a rollout of ``n``
+    actuators: all of them in a single-process run, its own contiguous shard in a job of
+    several processes (:mod:`sims._distributed`)."""
+    if jax.process_count() == 1:
+        return range(n)
+    n_shards = _shard_count(n, shards)
+    per_shard = -(-n // n_shards)
+    devices = _distributed.batch_devices(n_shards, True)
+    mine = [k for k, d in enumerate(devices) if d.process_index == jax.process_index()]
+    return range(min(n, mine[0] * per_shard), min(n, (mine[-1] + 1) * per_shard))
 
 
 def _pad_batch(tree, n: int, n_padded: int):
@@ -341,6 +374,7 @@ def rollout(
     progress: Callable[[float, float], None] | None = None,
     on_chunk: Callable[[np.ndarray, dict], None] | None = None,
     shards: int | None = None,
+    gather: bool = True,
 ) -> Trace:
     """Simulate N actuators in closed loop for ``duration_s`` seconds.
 
@@ -363,7 +397,12 @@ def rollout(
         shards: split the batch over this many CPU devices, each running its own
             actuators on its own core (default: as many devices as keep at least
             ``MIN_ACTUATORS_PER_SHARD`` actuators each). See
-            :func:`sims.configure_host_devices`.
+            :func:`sims.configure_host_devices`. In a multi-process job (see
+            :mod:`sims._distributed`) the batch is split over every device of every
+            process, each process simulating its own shard.
+        gather: in a multi-process job, bring every process's recorded samples to every
+            process (``False``: each keeps its own rows, :func:`local_rows`; ``on_chunk``
+            always gets this process's rows only). Metrics are always gathered.
 
     Returns:
         A :class:`Trace`.
@@ -407,26 +446,37 @@ def rollout(
     fixed, carry = _pad_batch(((ctrl_params, models, reference, jnp.float32(dt)), carry), n, n_padded)
     leaves, treedef = jax.tree.flatten((fixed, carry))
     ndims = tuple(jnp.ndim(leaf) for leaf in leaves)
+    processes = jax.process_count()
+    if processes > 1:  # every process holds the whole (small) inputs; each keeps its own slices
+        fixed, carry = _distributed.to_global((fixed, carry), _batch_mesh(n_shards), _batch_specs(treedef, ndims))
+    mine = local_rows(n, shards)
     pieces = []
     done = 0
     # Exactly n_ticks: equal chunks (one compiled program), then at most two shorter
     # programs for the leftover whole blocks and the final partial block.
     for tick_every, n_blocks in _chunk_plan(n_ticks, every, chunk_blocks):
-        run = _compiled_chunk(controller, pwm == "switched", tick_every, n_blocks, n_shards, treedef, ndims)
+        run = _compiled_chunk(controller, pwm == "switched", tick_every, n_blocks, n_shards, treedef, ndims,
+                              processes)
         carry, records = run(fixed, carry)
         pieces.append(records)
         if on_chunk is not None:
             chunk_t = (done + np.arange(n_blocks) * tick_every) * dt
-            chunk_fields = jax.device_get(records)
-            on_chunk(chunk_t, {k: v[:, :n].T for k, v in zip(TRACE_FIELDS, chunk_fields)})
+            on_chunk(chunk_t, {k: v.T for k, v in zip(TRACE_FIELDS, _rows(records, mine))})
         done += tick_every * n_blocks
         if progress is not None:
             progress(done * dt, n_ticks * dt)
     fields = pieces[0] if len(pieces) == 1 else [jnp.concatenate(p, axis=0) for p in zip(*pieces)]
-    metrics = _metrics(fields, ctrl_params.duty_min, ctrl_params.duty_max, n, total_blocks)
-    fields, metrics, final_x = jax.device_get((fields, metrics, carry.plant.x))
+    duty_limits = (np.asarray(ctrl_params.duty_min), np.asarray(ctrl_params.duty_max))  # host: fine on any mesh
+    metrics = _metrics(fields, *duty_limits, n, total_blocks)
+    if processes == 1:
+        fields, metrics, final_x = jax.device_get((fields, metrics, carry.plant.x))
+        fields, rows = [f[:, :n] for f in fields], range(n)
+    else:
+        metrics, final_x = _distributed.gather((metrics, carry.plant.x))
+        fields, rows = ([f[:, :n] for f in _distributed.gather(fields)], range(n)) if gather else (
+            _rows(fields, mine), mine)
     # Records are time-major on device; the Trace shows them actuator-major as views (no copy).
-    fields = [f[:total_blocks, :n].T for f in fields]
+    fields = [f[:total_blocks].T for f in fields]
     return Trace(
         np.arange(total_blocks) * every * dt,
         *fields,
@@ -435,4 +485,17 @@ def rollout(
         n_ticks=n_ticks,
         dt=dt,
         record_every=every,
+        actuators=np.arange(rows.start, rows.stop),
     )
+
+
+def _rows(records, rows: range) -> list:
+    """This process's columns ``rows`` of time-major records (global arrays in a job of several
+    processes), as NumPy ``(R, len(rows))``."""
+    if jax.process_count() == 1:
+        return [f[:, rows.start:rows.stop] for f in jax.device_get(records)]
+    out = []
+    for f in records:
+        first, values = _distributed.local_columns(f)
+        out.append(values[:, rows.start - first:rows.stop - first])
+    return out

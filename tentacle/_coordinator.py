@@ -362,6 +362,8 @@ class Coordinator:
             values = np.clip(target, -bound, bound)
         for i in active:
             link = self.links[i]
+            if not link.present:  # it left while this update was computed: nothing more goes to it
+                continue
             link.sent_seq = (link.sent_seq + 1) & 0xFFFFFFFF
             stamp = time.monotonic_ns()
             frame = transport.encode_setpoint(i, link.sent_seq, stamp, self.wire_mode, self.every, float(values[i]))

@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -27,21 +26,13 @@ import transport
 from ._coordinator import Coordinator, log
 from ._description import read_tentacle
 from ._node import cpu_seconds
+from ._processes import free_port, stop_processes
 from ._sil import start_sil_segments
 from ._tentacle_sim import plan_path, resize
-
-#: Seconds a node process gets to stop after SIGTERM before it is killed.
-STOP_GRACE_S = 10.0
 
 
 class DeployError(ValueError):
     """A deployment that could not start or run (a node that did not come up, ...)."""
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def node_command(ids, endpoint: str, *, config=None, resize_to: int | None = None, seed: int = 0,
@@ -73,31 +64,6 @@ def start_process(cmd, log_path) -> subprocess.Popen:
     with open(log_path, "wb") as out:
         return subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                 start_new_session=True)
-
-
-def stop_processes(procs, grace_s: float = STOP_GRACE_S) -> list:
-    """SIGTERM every process by PID, wait up to ``grace_s``, SIGKILL what is left; returns exit codes."""
-    for p in procs:
-        if p.poll() is None:
-            try:
-                os.kill(p.pid, signal.SIGTERM)
-            except ProcessLookupError:
-                pass
-    end = time.monotonic() + grace_s
-    try:
-        for p in procs:
-            try:
-                p.wait(timeout=max(0.0, end - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                os.kill(p.pid, signal.SIGKILL)
-                p.wait()
-    except BaseException:  # a second Ctrl-C while waiting: no grace left, but nobody is left behind
-        for p in procs:
-            if p.poll() is None:
-                os.kill(p.pid, signal.SIGKILL)
-                p.wait()
-        raise
-    return [p.returncode for p in procs]
 
 
 @contextmanager

@@ -19,7 +19,8 @@ class TraceRecorder:
 
     Entities: ``actuators/<label>/<signal>`` on the ``sim_time`` timeline [s]. Angles
     are written in degrees for reading; the reference too when it is an angle, else
-    in duty units. Use as a context manager.
+    in duty units. ``labels`` name the rows of the fields :meth:`append` gets. Use as a
+    context manager.
 
     The recording grows in ``<path>.part``, each :meth:`append` flushed to disk, so a
     process that is killed keeps every chunk recorded before it there. Leaving the
@@ -28,13 +29,16 @@ class TraceRecorder:
     so that a failed run never replaces a good recording under the final name.
     """
 
-    def __init__(self, path, labels, *, reference_is_angle: bool = True, application_id: str = "tentacle"):
+    def __init__(self, path, labels, *, reference_is_angle: bool = True, application_id: str = "tentacle",
+                 recording_id: str | None = None):
         self.path = Path(path)
         self.partial_path = self.path.with_name(self.path.name + ".part")
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.labels = [str(label) for label in labels]
         self.reference_is_angle = reference_is_angle
-        self._rec = rr.RecordingStream(application_id)
+        # One recording id shared by the parts that processes of one job write: the viewer
+        # shows them as one recording (``rerun sim.p*.rrd``), ``rerun rrd merge`` joins them.
+        self._rec = rr.RecordingStream(application_id, recording_id=recording_id)
         self._rec.save(str(self.partial_path))
         for label in self.labels:
             for name, _, _ in _SIGNALS:

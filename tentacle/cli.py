@@ -9,6 +9,7 @@ import os
 import signal
 import sys
 import time
+import uuid
 from pathlib import Path
 
 import segment
@@ -18,6 +19,7 @@ from ._cli_deploy import add_deploy_commands
 from ._cli_kinematics import add_kinematics_commands
 from ._cli_tentacle import add_bench_tentacle, add_tentacle_sim_args, add_view_command
 from ._output import dump as _dump
+from ._processes import WorkerError
 
 DEFAULT_OUT = "tentacle-out"
 
@@ -185,7 +187,8 @@ def _cmd_experiment(args) -> int:
     t0 = time.perf_counter()
     result = sims.EXPERIMENTS[args.name](**kwargs)
     elapsed = time.perf_counter() - t0
-    figures = [str(p) for p in FIGURES[args.name](result, args.out)] if args.out else []
+    # in a job of several processes every one has the gathered result; process 0 reports it
+    figures = [str(p) for p in FIGURES[args.name](result, args.out)] if args.out and sims.process_index() == 0 else []
     if args.json:
         payload = result.to_json()
         payload.update(elapsed_s=elapsed, figures=figures)
@@ -230,22 +233,32 @@ def _cmd_sim_actuators(args) -> int:
     out = _output_dir(args.out)
     stale_png = out / "sim.png"
     t0 = time.perf_counter()
+    # In a job of several processes each records its own actuators, in sim.p<I>.rrd, as one
+    # recording (the same id): `rerun sim.p*.rrd` shows them together.
+    index, count = sims.process_index(), sims.process_count()
+    rrd_name, recording_id = "sim.rrd", None
+    if count > 1:
+        rrd_name = f"sim.p{index}.rrd"
+        recording_id = str(uuid.uuid5(uuid.NAMESPACE_URL, f"tentacle-sim:{json.dumps(plan.parameters)}:{count}"))
     # The recording grows chunk by chunk in sim.rrd.part (a killed run keeps what it simulated
     # there); it becomes sim.rrd when the run ends, or is interrupted.
-    with TraceRecorder(out / "sim.rrd", range(args.n)) as recorder:
-        _INTERRUPT_NOTE[:] = [f"0.0 s of {args.duration:g} s simulated; {out / 'sim.rrd'} holds no samples yet, "
+    with TraceRecorder(out / rrd_name, sims.local_rows(args.n), recording_id=recording_id) as recorder:
+        _INTERRUPT_NOTE[:] = [f"0.0 s of {args.duration:g} s simulated; {out / rrd_name} holds no samples yet, "
                               "no PNG was written"]
         stale_png.unlink(missing_ok=True)  # it belongs to the recording this run replaces
 
         def record(t, fields):
             recorder.append(t, fields)
             _INTERRUPT_NOTE[:] = [f"{float(t[-1]) + 1.0 / segment.RECORD_HZ_PAPER:.1f} s of {args.duration:g} s "
-                                  f"simulated; {out / 'sim.rrd'} holds them, no PNG was written"]
+                                  f"simulated; {out / rrd_name} holds them, no PNG was written"]
 
         result = run_sim(plan=plan, progress=progress, on_chunk=record)
     _INTERRUPT_NOTE.clear()
     elapsed = time.perf_counter() - t0
     rrd = recorder.path
+    if index > 0:  # process 0 reports for the job
+        return 0
+    _remove_stale_parts(out, count)
     png = sim_figure(result.trace, stale_png)
     if args.json:
         print(_dump(dict(parameters=result.parameters, elapsed_s=elapsed, rrd=str(rrd), png=str(png),
@@ -256,8 +269,22 @@ def _cmd_sim_actuators(args) -> int:
     print(_table(result.rows, _SIM_COLUMNS))
     rms = [r["rms_model_deg"] for r in result.rows]
     print(f"RMS(x - x_m) over the population: median {sorted(rms)[len(rms) // 2]:.2f} deg, worst {max(rms):.2f} deg")
-    print(f"wrote {rrd}\nwrote {png}")
+    if count > 1:
+        print(f"wrote {', '.join(str(out / f'sim.p{i}.rrd') for i in range(count))} (one recording, a part per "
+              f"process: view them together with `rerun {out}/sim.p*.rrd`, or join them with `rerun rrd merge`)")
+        print(f"wrote {png} (the actuators process 0 simulated)")
+    else:
+        print(f"wrote {rrd}\nwrote {png}")
     return 0
+
+
+def _remove_stale_parts(out: Path, count: int) -> None:
+    """Recordings of an earlier run of another process count, which this run's would be mixed up with."""
+    stale = [] if count == 1 else [out / "sim.rrd"]
+    stale += [p for p in out.glob("sim.p*.rrd") if not p.stem[len("sim.p"):].isdigit()
+              or int(p.stem[len("sim.p"):]) >= count or count == 1]
+    for path in stale:
+        path.unlink(missing_ok=True)
 
 
 def _cmd_bench_fit(args) -> int:
@@ -322,6 +349,50 @@ def _bench_fit_args(p) -> None:
     p.set_defaults(func=_cmd_bench_fit)
 
 
+def _process_args(p) -> None:
+    g = p.add_argument_group("several processes (one jax.distributed job; see sims._distributed)")
+    g.add_argument("--processes", metavar="P",
+                   help="run as P worker processes on this host, each pinned to its own core (auto: one per core)")
+    g.add_argument("--coordinator", metavar="HOST:PORT",
+                   help="join a job across hosts: process 0's address (or $TENTACLE_COORDINATOR)")
+    g.add_argument("--num-processes", type=int, metavar="P", help="the job's processes (or $TENTACLE_NUM_PROCESSES)")
+    g.add_argument("--process-id", type=int, metavar="I", help="this process's index (or $TENTACLE_PROCESS_ID)")
+
+
+def _join_job(args, argv: list) -> int | None:
+    """``--processes P``: run the command as P workers and return the job's exit status.
+    Otherwise join the job the flags or ``TENTACLE_*`` variables name, if any (``None``:
+    go on and run the command here). Workers other than process 0 print nothing."""
+    if not hasattr(args, "processes"):
+        return None
+    from ._processes import parse_processes, run_workers, strip_flag
+
+    group = sims.process_group(args.coordinator, args.num_processes, args.process_id)
+    if args.processes is not None:
+        if group is not None:
+            raise ValueError("--processes starts a job of its own; drop --coordinator, --num-processes, "
+                             "--process-id and the TENTACLE_* job variables, or drop --processes")
+        count = parse_processes(args.processes)
+        if count > 1:
+            return run_workers(strip_flag(argv, "--processes"), count)
+    if group is not None and group.num_processes > 1:
+        # gloo announces its connections on the C-level stdout: keep that out of the result
+        # (`--json` must stay parseable); Python's stdout keeps the real one, for process 0.
+        sys.stdout.flush()
+        result_fd = os.dup(1)
+        null = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(null, 1)
+        os.close(null)
+        if group.process_id == 0:
+            sys.stdout = os.fdopen(result_fd, "w", buffering=1)
+        else:  # process 0 reports for the job
+            os.close(result_fd)
+            args.no_progress = True
+            sys.stdout = open(os.devnull, "w")  # noqa: SIM115 (for the life of this worker)
+        sims.initialize_processes(group)
+    return None
+
+
 def build_parser() -> argparse.ArgumentParser:
     # No abbreviations: `bench sim --n 3` must not silently mean --numpy-duration 3.
     parser = argparse.ArgumentParser(prog="tentacle", description=__doc__, allow_abbrev=False)
@@ -336,6 +407,7 @@ def build_parser() -> argparse.ArgumentParser:
     exp.add_argument("--duration", type=float, help="seconds per run (default: the experiment's)")
     exp.add_argument("--actuators", help="comma-separated named actuators, e.g. 1,2,3")
     exp.add_argument("--pwm", choices=sims.PWM_MODES, default=sims.PWM_MODES[0])
+    _process_args(exp)
     exp.set_defaults(func=_cmd_experiment)
 
     sim = sub.add_parser("sim", help="simulate the tentacle (the main job), or --actuators N independent ones",
@@ -354,6 +426,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--out", default=DEFAULT_OUT, metavar="DIR", help=f"output directory (default {DEFAULT_OUT})")
     sim.add_argument("--json", action="store_true")
     sim.add_argument("--no-progress", action="store_true")
+    _process_args(sim)
     sim.set_defaults(func=_cmd_sim)
 
     fit = sub.add_parser("fit", help="fit a1, a2, b (and dead time) per segment from trace files", allow_abbrev=False)
@@ -446,6 +519,7 @@ def _external_errors() -> tuple:
 def main(argv=None) -> int:
     sims.configure_host_devices()  # one XLA CPU device per core; must precede any JAX computation
     parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
     args = parser.parse_args(argv)
     if args.command != "bench":
         _use_compilation_cache()
@@ -456,8 +530,10 @@ def main(argv=None) -> int:
     previous_int = signal.signal(signal.SIGINT, signal.default_int_handler)
     _INTERRUPT_NOTE.clear()
     try:
-        return args.func(args)
-    except (ValueError, OSError, *_external_errors()) as exc:  # TraceError, DescriptionError, WireError: ValueErrors
+        status = _join_job(args, argv)
+        return args.func(args) if status is None else status
+    # TraceError, DescriptionError, WireError are ValueErrors
+    except (ValueError, OSError, WorkerError, *_external_errors()) as exc:
         print(f"tentacle: error: {_describe(exc)}", file=sys.stderr)
         return 2
     except (KeyboardInterrupt, Terminated) as exc:

@@ -145,6 +145,10 @@ def test_sigkill_of_one_segment_is_seen_within_50_ms_and_the_others_keep_going(t
             assert wait_until(lambda: not coordinator.links[1].present, 1.0)
             gone_ms = (coordinator.links[1].left_ns - kill_ns) / 1e6
             assert gone_ms <= 50.0, f"segment 1 marked gone {gone_ms:.1f} ms after the kill"
+            # an update already past its presence check when the departure landed may still send one
+            # setpoint; count from the first update that began after it
+            updates = coordinator.updates
+            assert wait_until(lambda: coordinator.updates >= updates + 2, 1.0)
             sent = coordinator.links[0].sent
             sent_1 = coordinator.links[1].sent
             time.sleep(0.5)

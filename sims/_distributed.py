@@ -1,0 +1,145 @@
+"""One simulation across several processes (and hosts): JAX's multi-controller runtime.
+
+Every process runs the same program. :func:`initialize_processes` joins them through
+``jax.distributed`` (gloo collectives on CPU), after which ``jax.devices()`` is the
+global list of every process's devices and :func:`sims.rollout` builds its mesh over
+all of them: each process holds and simulates only its own shard of the population,
+and the per-actuator metrics are gathered so that every process sees them all.
+
+A process group is named by three values, given as flags (``tentacle sim --coordinator
+HOST:PORT --num-processes P --process-id I``) or in the environment:
+
+==========================  ======================================================
+``TENTACLE_COORDINATOR``    ``host:port`` of process 0's coordination service
+``TENTACLE_NUM_PROCESSES``  how many processes the job has
+``TENTACLE_PROCESS_ID``     this process's index, ``0 .. P-1``
+==========================  ======================================================
+
+Start the same command with the same arguments on every host, each with its own id;
+``tentacle ... --processes P`` does exactly that on one host, pinning each process to
+its own core.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import NamedTuple
+
+ENV_COORDINATOR = "TENTACLE_COORDINATOR"
+ENV_NUM_PROCESSES = "TENTACLE_NUM_PROCESSES"
+ENV_PROCESS_ID = "TENTACLE_PROCESS_ID"
+#: Seconds without a heartbeat after which the coordination service declares a process
+#: dead and the others fail (JAX's default is 100 s: a killed worker must not hold the job
+#: that long).
+HEARTBEAT_TIMEOUT_S = 10
+#: Seconds the processes wait for one another to join.
+JOIN_TIMEOUT_S = 120
+
+
+class ProcessGroup(NamedTuple):
+    """Where this process sits in a multi-process job."""
+
+    coordinator: str
+    num_processes: int
+    process_id: int
+
+
+def process_group(coordinator: str | None = None, num_processes: int | None = None,
+                  process_id: int | None = None, environ=None) -> ProcessGroup | None:
+    """The group named by the arguments, else by ``TENTACLE_*`` variables; ``None`` for a
+    single-process run. ``ValueError`` when only some of the three are given or one is bad."""
+    environ = os.environ if environ is None else environ
+    values = {"coordinator": coordinator if coordinator is not None else environ.get(ENV_COORDINATOR),
+              "num_processes": num_processes if num_processes is not None else environ.get(ENV_NUM_PROCESSES),
+              "process_id": process_id if process_id is not None else environ.get(ENV_PROCESS_ID)}
+    given = {k for k, v in values.items() if v is not None and str(v) != ""}
+    if not given:
+        return None
+    if len(given) < 3:
+        missing = ", ".join(sorted(set(values) - given))
+        raise ValueError(f"a multi-process run needs the coordinator address, the number of processes and the "
+                         f"process id; missing: {missing} (flags --coordinator, --num-processes, --process-id "
+                         f"or {ENV_COORDINATOR}, {ENV_NUM_PROCESSES}, {ENV_PROCESS_ID})")
+    host, sep, port = str(values["coordinator"]).rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise ValueError(f"the coordinator address must be HOST:PORT, got {values['coordinator']!r}")
+    try:
+        count, index = int(values["num_processes"]), int(values["process_id"])
+    except (TypeError, ValueError):
+        raise ValueError(f"the number of processes and the process id must be integers, got "
+                         f"{values['num_processes']!r} and {values['process_id']!r}") from None
+    if count < 1:
+        raise ValueError(f"the number of processes must be >= 1, got {count}")
+    if not 0 <= index < count:
+        raise ValueError(f"the process id must be in 0..{count - 1}, got {index}")
+    return ProcessGroup(str(values["coordinator"]), count, index)
+
+
+def initialize_processes(group: ProcessGroup) -> None:
+    """Join ``group`` (``jax.distributed.initialize`` with gloo CPU collectives). Call it
+    before any JAX computation; a group of one process is a no-op."""
+    if group.num_processes == 1:
+        return
+    import jax
+
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    jax.distributed.initialize(coordinator_address=group.coordinator, num_processes=group.num_processes,
+                               process_id=group.process_id, initialization_timeout=JOIN_TIMEOUT_S,
+                               heartbeat_timeout_seconds=HEARTBEAT_TIMEOUT_S)
+
+
+def process_index() -> int:
+    """This process's index in the job (0 in a single-process run)."""
+    import jax
+
+    return jax.process_index()
+
+
+def process_count() -> int:
+    """The processes in the job (1 in a single-process run)."""
+    import jax
+
+    return jax.process_count()
+
+
+# -- the pieces a rollout needs to run on a global mesh -------------------------------------
+
+def batch_devices(n_shards: int, global_mesh: bool) -> list:
+    """The devices a batch is split over: the first ``n_shards`` local ones, or every device
+    of the job, ordered by process so that each process's actuators are one contiguous block."""
+    import jax
+
+    if not global_mesh:
+        return jax.local_devices()[:n_shards]
+    return sorted(jax.devices(), key=lambda d: (d.process_index, d.id))
+
+
+def to_global(tree, mesh, specs):
+    """Host (or single-device) arrays, the same on every process, as global arrays sharded by
+    ``specs``: each process keeps only the slices its devices hold."""
+    import jax
+    import numpy as np
+    from jax.sharding import NamedSharding
+
+    def place(leaf, spec):
+        host = np.asarray(leaf)
+        return jax.make_array_from_callback(host.shape, NamedSharding(mesh, spec), lambda index: host[index])
+
+    return jax.tree.map(place, jax.device_get(tree), specs)
+
+
+def local_columns(array):
+    """``(first, values)``: the contiguous block of the last axis that this process holds of a
+    global ``array``, as NumPy, and the global index of its first column."""
+    import numpy as np
+
+    shards = sorted(array.addressable_shards, key=lambda s: s.index[-1].start or 0)
+    first = shards[0].index[-1].start or 0
+    return first, np.concatenate([np.asarray(s.data) for s in shards], axis=-1)
+
+
+def gather(tree):
+    """Every leaf of ``tree`` (global arrays) whole, as NumPy, on every process."""
+    from jax.experimental import multihost_utils
+
+    return multihost_utils.process_allgather(tree, tiled=True)

@@ -1,0 +1,155 @@
+"""Child processes: free loopback ports, stopping by PID, and ``--processes P`` jobs.
+
+``--processes P`` on ``tentacle sim``, ``tentacle experiment`` and ``tentacle bench sim``
+re-runs the same command as P worker processes that form one ``jax.distributed`` job
+(:mod:`sims._distributed`) with its coordinator on a free port of 127.0.0.1. Each worker
+is pinned to its own core and given one XLA device; process 0 prints the result. The
+launcher waits for all of them; a worker that fails ends the job: the others are stopped
+by PID (SIGTERM, then SIGKILL) and the command fails with the worker's status. Ctrl-C and
+SIGTERM reach every worker, and none is left behind.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+#: Seconds a child process gets to stop after SIGTERM before it is killed.
+STOP_GRACE_S = 10.0
+#: How often the launcher looks at its workers [s].
+POLL_S = 0.05
+
+
+class WorkerError(RuntimeError):
+    """A worker of a multi-process job failed; the others were stopped."""
+
+
+def free_port() -> int:
+    """A TCP port free on 127.0.0.1 right now."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def stop_processes(procs, grace_s: float = STOP_GRACE_S, first_signal: int = signal.SIGTERM) -> list:
+    """Signal every process by PID (SIGTERM), wait up to ``grace_s``, SIGKILL what is left;
+    returns the exit codes."""
+    for p in procs:
+        if p.poll() is None:
+            try:
+                os.kill(p.pid, first_signal)
+            except ProcessLookupError:
+                pass
+    end = time.monotonic() + grace_s
+    try:
+        for p in procs:
+            try:
+                p.wait(timeout=max(0.0, end - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                os.kill(p.pid, signal.SIGKILL)
+                p.wait()
+    except BaseException:  # a second Ctrl-C while waiting: no grace left, but nobody is left behind
+        for p in procs:
+            if p.poll() is None:
+                os.kill(p.pid, signal.SIGKILL)
+                p.wait()
+        raise
+    return [p.returncode for p in procs]
+
+
+def usable_cores() -> list:
+    """The CPU cores this process may run on, in order."""
+    try:
+        return sorted(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return list(range(os.cpu_count() or 1))
+
+
+def parse_processes(text) -> int:
+    """``--processes``: a positive integer or ``auto`` (one per usable core)."""
+    if str(text).strip().lower() == "auto":
+        return len(usable_cores())
+    try:
+        value = int(text)
+    except (TypeError, ValueError):
+        value = 0
+    if value < 1:
+        raise ValueError(f"--processes must be a positive integer or auto, got {text!r}")
+    return value
+
+
+def strip_flag(argv: list, flag: str) -> list:
+    """``argv`` without ``flag VALUE`` / ``flag=VALUE``."""
+    out, skip = [], False
+    for arg in argv:
+        if skip:
+            skip = False
+        elif arg == flag:
+            skip = True
+        elif not arg.startswith(flag + "="):
+            out.append(arg)
+    return out
+
+
+def worker_environment(coordinator: str, processes: int, index: int, environ=None) -> dict:
+    """The environment of worker ``index``: the job's ``TENTACLE_*`` variables and one XLA
+    device (its one core)."""
+    from sims._distributed import ENV_COORDINATOR, ENV_NUM_PROCESSES, ENV_PROCESS_ID
+
+    env = dict(os.environ if environ is None else environ)
+    flags = [f for f in env.get("XLA_FLAGS", "").split() if not f.startswith("--xla_force_host_platform_device_count")]
+    env["XLA_FLAGS"] = " ".join(flags + ["--xla_force_host_platform_device_count=1"])
+    env.update({ENV_COORDINATOR: coordinator, ENV_NUM_PROCESSES: str(processes), ENV_PROCESS_ID: str(index)})
+    return env
+
+
+def start_workers(command: list, processes: int, *, stdin=None, stdout=None) -> list:
+    """Start ``processes`` copies of ``command`` as one job on 127.0.0.1, worker ``i`` pinned
+    to the ``i``-th usable core (cycling when there are more workers than cores)."""
+    coordinator = f"127.0.0.1:{free_port()}"
+    cores = usable_cores()
+    procs = []
+    try:
+        for i in range(processes):
+            core = cores[i % len(cores)]
+            procs.append(subprocess.Popen(
+                command, env=worker_environment(coordinator, processes, i), stdin=stdin, stdout=stdout,
+                # pinned before Python starts, so every thread XLA creates inherits the core
+                preexec_fn=lambda core=core: os.sched_setaffinity(0, {core}) if hasattr(os, "sched_setaffinity")
+                else None))
+    except BaseException:
+        stop_processes(procs)
+        raise
+    return procs
+
+
+def run_workers(argv: list, processes: int) -> int:
+    """Run ``tentacle <argv>`` as a job of ``processes`` workers and wait for it.
+
+    Returns 0 when every worker succeeded, else raises :class:`WorkerError` naming the
+    first that failed (after stopping the rest). Ctrl-C / SIGTERM are passed on to the
+    workers by PID, which stop as a single command would, and are then re-raised.
+    """
+    procs = start_workers([sys.executable, "-m", "tentacle", *argv], processes)
+    try:
+        while True:
+            codes = [p.poll() for p in procs]
+            failed = [(i, c) for i, c in enumerate(codes) if c not in (None, 0)]
+            if failed:
+                index, code = failed[0]
+                stop_processes(procs)
+                why = f"was killed by signal {-code}" if code < 0 else f"exited with status {code}"
+                raise WorkerError(f"worker {index} of {processes} {why}; the other workers were stopped")
+            if all(c == 0 for c in codes):
+                return 0
+            time.sleep(POLL_S)
+    except BaseException as exc:
+        if not isinstance(exc, WorkerError):
+            # Ctrl-C reached the whole foreground group already; SIGTERM only us: pass it on
+            stop_processes(procs, first_signal=signal.SIGINT if isinstance(exc, KeyboardInterrupt)
+                           else signal.SIGTERM)
+        raise
