@@ -349,14 +349,21 @@ def _metrics(fields, duty_min, duty_max, n: int, total_blocks: int):
     """On device, over the time-major records ``(R, N_padded)``: the Trace's metrics."""
     signals = {k: v[:total_blocks, :n] for k, v in zip(TRACE_FIELDS, fields)}
 
+    def mean(values):
+        # Summed row by row, in order: the result of each actuator then does not depend on how
+        # many actuators share the reduction (a batch split over 1, 2 or P devices or processes
+        # gives the same bits; XLA's own reduction regroups the sum with the batch width).
+        total, _ = jax.lax.scan(lambda acc, row: (acc + row, None), jnp.zeros(values.shape[1:], values.dtype), values)
+        return total / values.shape[0]
+
     def rms(error):
-        return jnp.sqrt(jnp.mean(jnp.square(error), axis=0))
+        return jnp.sqrt(mean(jnp.square(error)))
 
     duty = signals["duty"]
-    at_clamp = (duty <= duty_min) | (duty >= duty_max)
+    at_clamp = ((duty <= duty_min) | (duty >= duty_max)).astype(jnp.float32)
     theta = signals["theta"]
     return (rms(signals["x"] - signals["x_m"]), rms(signals["x"] - signals["reference"]),
-            jnp.stack([theta.min(axis=0), theta.max(axis=0)], axis=-1), jnp.mean(at_clamp, axis=0))
+            jnp.stack([theta.min(axis=0), theta.max(axis=0)], axis=-1), mean(at_clamp))
 
 
 def rollout(
@@ -435,7 +442,8 @@ def rollout(
     n_ticks = tick_count(duration_s, dt)
     every = 1 if full_rate else max(1, int(round(1.0 / (record_hz * dt))))
     total_blocks = -(-n_ticks // every)
-    check_trace_memory(n, total_blocks)
+    # a process of a multi-process job holds its own rows, and everyone's only when gathering
+    check_trace_memory(n if gather else len(local_rows(n, shards)), total_blocks)
     chunk_blocks = n_ticks // every
     if chunk_s is not None:
         chunk_blocks = max(1, min(chunk_blocks, int(round(check_positive("chunk_s", chunk_s) / (every * dt)))))

@@ -9,6 +9,8 @@ import sys
 import time
 from pathlib import Path
 
+import sims
+
 from ._output import dump
 
 
@@ -69,6 +71,9 @@ def run_tentacle_command(args, output_dir, output_file, progress_bar, interrupt_
     backbones = np.asarray(jax.vmap(backbone_points, in_axes=(0, None, None))(
         jnp.asarray(q, jnp.float32), jnp.asarray(tentacle.lengths_m, jnp.float32),
         jnp.asarray(tentacle.twists_rad, jnp.float32)))
+    if sims.process_index() > 0:  # in a job of several processes, process 0 writes and reports
+        interrupt_note.clear()
+        return 0
     x_d = result.x_d
     write_tentacle_rrd(rrd, trace.t, backbones, result.tips[:, :, shown], result.goal,
                        dict(x=trace.x[:, :, shown], x_m=trace.x_m[:, :, shown], x_d=x_d,

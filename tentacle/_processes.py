@@ -20,6 +20,11 @@ import time
 
 #: Seconds a child process gets to stop after SIGTERM before it is killed.
 STOP_GRACE_S = 10.0
+#: Seconds the other workers of a failed job get to stop after SIGTERM.
+FAILED_JOB_GRACE_S = 5.0
+#: The core a worker pins itself to (a worker pins itself: a ``preexec_fn`` would fork a
+#: parent that runs JAX's threads).
+ENV_CORE = "TENTACLE_CORE"
 #: How often the launcher looks at its workers [s].
 POLL_S = 0.05
 
@@ -95,6 +100,31 @@ def strip_flag(argv: list, flag: str) -> list:
     return out
 
 
+def result_stream(quiet: bool = False):
+    """A file for this worker's results (its real stdout; ``os.devnull`` when ``quiet``), with
+    the C-level stdout sent to ``/dev/null``: gloo announces its connections there, which
+    would corrupt a ``--json`` result or a worker's line protocol. Call before the job starts."""
+    sys.stdout.flush()
+    result_fd = os.dup(1)
+    null = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(null, 1)
+    os.close(null)
+    if quiet:
+        os.close(result_fd)
+        return open(os.devnull, "w")  # noqa: SIM115 (for the life of this worker)
+    return os.fdopen(result_fd, "w", buffering=1)
+
+
+def pin_to_core(environ=None) -> int | None:
+    """Pin this process to the core ``$TENTACLE_CORE`` names (set by :func:`start_workers`),
+    before JAX starts its threads, which then inherit it; returns the core or ``None``."""
+    value = (os.environ if environ is None else environ).get(ENV_CORE)
+    if value is None or not hasattr(os, "sched_setaffinity"):
+        return None
+    os.sched_setaffinity(0, {int(value)})
+    return int(value)
+
+
 def worker_environment(coordinator: str, processes: int, index: int, environ=None) -> dict:
     """The environment of worker ``index``: the job's ``TENTACLE_*`` variables and one XLA
     device (its one core)."""
@@ -109,18 +139,19 @@ def worker_environment(coordinator: str, processes: int, index: int, environ=Non
 
 def start_workers(command: list, processes: int, *, stdin=None, stdout=None) -> list:
     """Start ``processes`` copies of ``command`` as one job on 127.0.0.1, worker ``i`` pinned
-    to the ``i``-th usable core (cycling when there are more workers than cores)."""
+    to the ``i``-th usable core (cycling when there are more workers than cores). A job of
+    one process is the plain command (every core, no job variables)."""
+    if processes == 1:
+        return [subprocess.Popen(command, stdin=stdin, stdout=stdout)]
     coordinator = f"127.0.0.1:{free_port()}"
     cores = usable_cores()
     procs = []
     try:
         for i in range(processes):
             core = cores[i % len(cores)]
-            procs.append(subprocess.Popen(
-                command, env=worker_environment(coordinator, processes, i), stdin=stdin, stdout=stdout,
-                # pinned before Python starts, so every thread XLA creates inherits the core
-                preexec_fn=lambda core=core: os.sched_setaffinity(0, {core}) if hasattr(os, "sched_setaffinity")
-                else None))
+            env = worker_environment(coordinator, processes, i)
+            env[ENV_CORE] = str(core)
+            procs.append(subprocess.Popen(command, env=env, stdin=stdin, stdout=stdout))
     except BaseException:
         stop_processes(procs)
         raise
@@ -141,7 +172,9 @@ def run_workers(argv: list, processes: int) -> int:
             failed = [(i, c) for i, c in enumerate(codes) if c not in (None, 0)]
             if failed:
                 index, code = failed[0]
-                stop_processes(procs)
+                # The others may be stuck in a program that waits for the dead one; JAX's
+                # heartbeat ends them after HEARTBEAT_TIMEOUT_S, the SIGKILL after the grace.
+                stop_processes(procs, grace_s=FAILED_JOB_GRACE_S)
                 why = f"was killed by signal {-code}" if code < 0 else f"exited with status {code}"
                 raise WorkerError(f"worker {index} of {processes} {why}; the other workers were stopped")
             if all(c == 0 for c in codes):

@@ -130,17 +130,23 @@ def _spec(ndim: int):
     return P() if ndim == 0 else P(*([None] * (ndim - 1)), "batch")
 
 
+def _mesh(n_shards: int) -> Mesh:
+    devices = sims.internal.distributed.batch_devices(n_shards, jax.process_count() > 1)
+    return Mesh(np.array(devices), ("batch",))
+
+
 @functools.lru_cache(maxsize=32)
-def _compiled(controller, coupling, switched, setpoint_every, every, blocks, n_shards, treedef, ndims):
+def _compiled(controller, coupling, switched, setpoint_every, every, blocks, n_shards, treedef, ndims,
+              processes: int = 1):
     def body(fixed, carry):
         return _chunk(controller, coupling, switched, setpoint_every, every, blocks, fixed, carry)
 
     options = sims.internal.CPU_COMPILER_OPTIONS if jax.default_backend() == "cpu" else None
     if n_shards == 1:
         return jax.jit(body, donate_argnums=1, compiler_options=options)
-    mesh = Mesh(np.array(jax.local_devices()[:n_shards]), ("batch",))
     fixed_specs, carry_specs = jax.tree.unflatten(treedef, [_spec(nd) for nd in ndims])
     out_specs = (carry_specs, tuple(P(None, None, "batch") for _ in RECORDED))
+    mesh = _mesh(n_shards)
     mapped = jax.shard_map(body, mesh=mesh, in_specs=(fixed_specs, carry_specs), out_specs=out_specs,
                            check_vma=False)
     return jax.jit(mapped, donate_argnums=1, compiler_options=options)
@@ -179,7 +185,10 @@ def tentacle_rollout(ctrl_params: segment.ControllerParams, plant_params: sims.P
             update, held for ``setpoint_every`` ticks (the last row after the end).
         duration_s: simulated time [s]; ``coupling``: ``full``, ``gravity`` or ``none``.
         shards: CPU devices to split the tentacles over (default: one per
-            :data:`MIN_TENTACLES_PER_SHARD` tentacles, up to the devices JAX sees).
+            :data:`MIN_TENTACLES_PER_SHARD` tentacles, up to the devices JAX sees). In a
+            multi-process job (:mod:`sims._distributed`) the tentacles are split over every
+            device of every process (``B`` must be a multiple of their number) and the
+            trace is gathered, whole, on every process.
         progress: called as ``progress(done_s, total_s)`` after each chunk.
     """
     if coupling not in COUPLINGS:
@@ -214,12 +223,22 @@ def tentacle_rollout(ctrl_params: segment.ControllerParams, plant_params: sims.P
     carry = tuple((split(ctrl_state, i), split(plant_state, i)) for i in range(n_seg))
     fixed = _Fixed(tuple(split(ctrl_params, i) for i in range(n_seg)), tuple(split(models, i) for i in range(n_seg)),
                    geometry, setpoints)
-    devices = len(jax.local_devices())
-    n_shards = shards or max(1, min(devices, n_batch // MIN_TENTACLES_PER_SHARD))
-    if n_batch % n_shards:
-        n_shards = 1
+    processes = jax.process_count()
+    if processes > 1:
+        n_shards = len(jax.devices())
+        if n_batch % n_shards:
+            raise ValueError(f"a job of {processes} processes splits the tentacles over its {n_shards} devices: "
+                             f"{n_batch} tentacles do not divide evenly")
+    else:
+        devices = len(jax.local_devices())
+        n_shards = shards or max(1, min(devices, n_batch // MIN_TENTACLES_PER_SHARD))
+        if n_batch % n_shards:
+            n_shards = 1
     leaves, treedef = jax.tree.flatten((fixed, carry))
     ndims = tuple(jnp.ndim(leaf) for leaf in leaves)
+    if processes > 1:  # every process holds the whole inputs; each keeps the slices of its devices
+        specs = jax.tree.unflatten(treedef, [_spec(nd) for nd in ndims])
+        fixed, carry = sims.internal.distributed.to_global((fixed, carry), _mesh(n_shards), specs)
     chunk_blocks = n_ticks // every or 1
     if chunk_s is not None:
         chunk_blocks = max(1, min(chunk_blocks, int(round(check_positive("chunk_s", chunk_s) / (every * dt)))))
@@ -227,12 +246,14 @@ def tentacle_rollout(ctrl_params: segment.ControllerParams, plant_params: sims.P
     pieces, done = [], 0
     for tick_every, n_blocks in plan:
         run = _compiled(controller, coupling, pwm == "switched", int(setpoint_every), tick_every, n_blocks,
-                        n_shards, treedef, ndims)
+                        n_shards, treedef, ndims, processes)
         carry, records = run(fixed, carry)
         pieces.append(records)
         done += tick_every * n_blocks
         if progress is not None:
             progress(done * dt, n_ticks * dt)
+    if processes > 1:
+        pieces = sims.internal.distributed.gather(pieces)
     fields = [np.concatenate([np.asarray(p[k]) for p in pieces], axis=0) for k in range(len(RECORDED))]
     return TentacleTrace(np.arange(fields[0].shape[0]) * every * dt, *fields, n_ticks=n_ticks, dt=dt,
                          record_every=every)

@@ -37,7 +37,8 @@ def plan_sim(n: int = 64, duration_s: float = 60.0, gamma_paper: float = 0.005, 
         raise ValueError(f"unknown PWM mode {pwm!r}; choose from {', '.join(sims.PWM_MODES)}")
     ctrl = segment.controller_params(gamma_paper=gamma_paper, bm=bm)
     n_ticks = sims.tick_count(duration_s, float(ctrl.dt_s))
-    sims.check_trace_memory(n, -(-n_ticks // round(1.0 / (segment.RECORD_HZ_PAPER * float(ctrl.dt_s)))))
+    records = -(-n_ticks // round(1.0 / (segment.RECORD_HZ_PAPER * float(ctrl.dt_s))))
+    sims.check_trace_memory(len(sims.local_rows(n)), records)  # a job's process records its own actuators
     plants = sims.sample_population(n, seed=seed)
     ref = sims.knob(seed, duration_s, segment.deg_to_rad(limit_deg), n=n)
     params = dict(n=int(n), duration_s=float(duration_s), gamma_paper=float(gamma_paper), bm=float(bm),
@@ -59,8 +60,10 @@ def run_sim(n: int = 64, duration_s: float = 60.0, gamma_paper: float = 0.005, b
         plan = plan_sim(n, duration_s, gamma_paper, bm, seed, limit_deg, pwm)
     plants, ctrl, ref, params = plan
     n, duration_s, seed, pwm = params["n"], params["duration_s"], params["seed"], params["pwm"]
+    # In a job of several processes the trace holds this process's actuators (``trace.actuators``)
+    # and the metrics of all of them: the rows below cover the whole population.
     trace = sims.rollout(segment.inverse_dynamics_mrac(), ctrl, plants, ref, duration_s, seed=seed, pwm=pwm,
-                         chunk_s=min(5.0, duration_s), progress=progress, on_chunk=on_chunk)
+                         chunk_s=min(5.0, duration_s), progress=progress, on_chunk=on_chunk, gather=False)
     delay = np.asarray(plants.delay_s)
     rows = [dict(actuator=i, delay_ms=float(delay[i] * 1e3),
                  rms_model_deg=float(segment.rad_to_deg(trace.rms_model_error[i])),

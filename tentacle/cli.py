@@ -319,14 +319,17 @@ def _cmd_bench_sim(args) -> int:
 
     sizes = _int_list("--sizes", args.sizes)
 
+    processes = None if args.processes is None else _int_list("--processes", args.processes)
+
     def show(row):
         if not args.json:
-            print(f"N={row['n_actuators']:>5}: JAX {row['actuator_steps_per_s'] / 1e6:8.1f} M/s, "
+            print(f"N={row['n_actuators']:>5}, {row['processes']} process(es): JAX "
+                  f"{row['actuator_steps_per_s'] / 1e6:8.1f} M/s, "
                   f"NumPy {row['numpy_actuator_steps_per_s'] / 1e6:6.2f} M/s, ratio {row['ratio']:6.1f}x, "
                   f"compile {row['compile_s']:.2f} s, peak RSS {row['peak_rss_mb']:.0f} MB", flush=True)
 
     report = bench_sim(sizes=sizes, duration_s=args.duration, numpy_duration_s=args.numpy_duration,
-                       repeats=args.repeats, progress=show)
+                       repeats=args.repeats, progress=show, processes=processes)
     if args.json:
         print(_dump(report))
     return 0
@@ -338,6 +341,9 @@ def _bench_sim_args(p) -> None:
     p.add_argument("--duration", type=float, default=30.0, help="JAX simulated seconds (default 30)")
     p.add_argument("--numpy-duration", type=float, default=3.0, help="NumPy simulated seconds (default 3)")
     p.add_argument("--repeats", type=int, default=3, help="interleaved rounds (default 3)")
+    p.add_argument("--processes", metavar="P,...",
+                   help="run the JAX side as jobs of these many worker processes, each on its own core, "
+                        "side by side (e.g. 1,2)")
     p.set_defaults(func=_cmd_bench_sim)
 
 
@@ -363,7 +369,7 @@ def _join_job(args, argv: list) -> int | None:
     """``--processes P``: run the command as P workers and return the job's exit status.
     Otherwise join the job the flags or ``TENTACLE_*`` variables name, if any (``None``:
     go on and run the command here). Workers other than process 0 print nothing."""
-    if not hasattr(args, "processes"):
+    if not hasattr(args, "coordinator"):  # not a command that runs as a job (bench sim has its own --processes)
         return None
     from ._processes import parse_processes, run_workers, strip_flag
 
@@ -376,19 +382,10 @@ def _join_job(args, argv: list) -> int | None:
         if count > 1:
             return run_workers(strip_flag(argv, "--processes"), count)
     if group is not None and group.num_processes > 1:
-        # gloo announces its connections on the C-level stdout: keep that out of the result
-        # (`--json` must stay parseable); Python's stdout keeps the real one, for process 0.
-        sys.stdout.flush()
-        result_fd = os.dup(1)
-        null = os.open(os.devnull, os.O_WRONLY)
-        os.dup2(null, 1)
-        os.close(null)
-        if group.process_id == 0:
-            sys.stdout = os.fdopen(result_fd, "w", buffering=1)
-        else:  # process 0 reports for the job
-            os.close(result_fd)
-            args.no_progress = True
-            sys.stdout = open(os.devnull, "w")  # noqa: SIM115 (for the life of this worker)
+        from ._processes import result_stream
+
+        sys.stdout = result_stream(quiet=group.process_id > 0)  # process 0 reports for the job
+        args.no_progress = getattr(args, "no_progress", False) or group.process_id > 0
         sims.initialize_processes(group)
     return None
 
@@ -517,6 +514,9 @@ def _external_errors() -> tuple:
 
 
 def main(argv=None) -> int:
+    from ._processes import pin_to_core
+
+    pin_to_core()  # a worker of a --processes job: its own core, before JAX starts any thread
     sims.configure_host_devices()  # one XLA CPU device per core; must precede any JAX computation
     parser = build_parser()
     argv = sys.argv[1:] if argv is None else list(argv)

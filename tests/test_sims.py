@@ -381,8 +381,9 @@ def test_sharded_rollout_equals_single_device():
     one = sims.rollout(segment.inverse_dynamics_mrac(), ctrl, plants, ref, 0.6, seed=2, shards=1)
     two = sims.rollout(segment.inverse_dynamics_mrac(), ctrl, plants, ref, 0.6, seed=2, shards=2)
     assert two.x.shape == one.x.shape == (601, 24)
-    for field in ("x", "x_m", "theta", "duty", "rms_model_error", "theta_range", "final_x"):
-        np.testing.assert_allclose(getattr(two, field), getattr(one, field), rtol=1e-5, atol=1e-6)
+    for field in ("x", "x_m", "theta", "duty", "rms_model_error", "rms_reference_error", "theta_range",
+                  "duty_saturated", "final_x"):  # bit for bit: the split changes no actuator's arithmetic
+        np.testing.assert_array_equal(getattr(two, field), getattr(one, field), err_msg=field)
     with pytest.raises(ValueError, match="shards must be an integer"):
         sims.rollout(segment.inverse_dynamics_mrac(), ctrl, plants, ref, 0.6, shards=3)
 
