@@ -128,7 +128,7 @@ def pin_to_core(environ=None) -> int | None:
 def worker_environment(coordinator: str, processes: int, index: int, environ=None) -> dict:
     """The environment of worker ``index``: the job's ``TENTACLE_*`` variables and one XLA
     device (its one core)."""
-    from sims._distributed import ENV_COORDINATOR, ENV_NUM_PROCESSES, ENV_PROCESS_ID
+    from sims import ENV_COORDINATOR, ENV_NUM_PROCESSES, ENV_PROCESS_ID
 
     env = dict(os.environ if environ is None else environ)
     flags = [f for f in env.get("XLA_FLAGS", "").split() if not f.startswith("--xla_force_host_platform_device_count")]

@@ -17,8 +17,8 @@ import zenoh
 import segment
 import transport
 from tentacle._coordinator import Coordinator
-from tentacle._deploy import stop_processes
 from tentacle._description import read_tentacle
+from tentacle._processes import stop_processes
 from tentacle._tentacle_sim import plan_path, resize
 from tests.helpers import free_endpoint, wait_until
 

@@ -16,7 +16,8 @@ TESTED = {"test_segment.py": "segment", "test_sysid.py": "segment", "test_trace.
           "test_dynamics.py": "tentacle", "test_plan.py": "tentacle", "test_serial.py": "segment",
           "test_embedded.py": "segment", "test_node.py": "tentacle", "test_deploy.py": "tentacle",
           "test_protocol.py": "transport", "test_security.py": "transport", "test_firmware_ctrl.py": "segment",
-          "test_firmware_wire.py": "segment", "test_sil.py": "tentacle", "test_firmware_size.py": "tentacle"}
+          "test_firmware_wire.py": "segment", "test_sil.py": "tentacle", "test_firmware_size.py": "tentacle",
+          "test_distributed.py": "tentacle"}
 #: The only modules that may import rerun (visualization).
 RERUN_MODULES = {"tentacle/_rerun.py"}
 

@@ -15,9 +15,9 @@ import sims
 import transport
 from tentacle import _plan
 from tentacle._coordinator import Coordinator
-from tentacle._deploy import stop_processes
 from tentacle._description import read_tentacle
 from tentacle._node import hosted_params
+from tentacle._processes import stop_processes
 from tentacle._sil import start_bridges, start_sil_segments
 from tentacle._tentacle_sim import plan_path, resize
 from tests.helpers import wait_until
