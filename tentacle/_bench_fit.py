@@ -17,13 +17,25 @@ parameterization, the same initial point (from :func:`segment.step_features`):
 
 Accuracy: the median over segments of each parameter's relative error against
 the truth, for both.
+
+Cold start: ``cold_total_s`` is what a user's first fit costs. The bench writes its
+step responses to a trace file and times ``tentacle fit FILE --json`` in a fresh
+process with an empty compilation cache, from the process start to its exit
+(Python and JAX start-up, reading, compiling, fitting, the report), next to
+``scipy_fit_s``, SciPy's loop alone.
 """
 
 from __future__ import annotations
 
 import contextlib
 import gc
+import json
+import os
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -87,12 +99,32 @@ def _errors(estimates: dict, truth: dict) -> dict:
             else float(np.median(np.abs(np.asarray(estimates[k]) - truth[k]))) for k in PARAMS}
 
 
+def cold_fit_seconds(series, n_expected: int) -> float:
+    """Wall time of ``tentacle fit`` on ``series`` in a fresh process with an empty
+    compilation cache [s]; ``RuntimeError`` if it fails or fits fewer segments."""
+    with tempfile.TemporaryDirectory(prefix="tentacle-cold-fit-") as tmp:
+        path = Path(tmp) / "steps.npz"
+        segment.write_trace(path, segment.concat_traces(
+            segment.make_trace(s.t, s.u, s.x, s.segment, s.experiment) for s in series))
+        env = dict(os.environ, TENTACLE_JAX_CACHE=str(Path(tmp) / "empty-cache"))
+        t0 = time.perf_counter()
+        proc = subprocess.run([sys.executable, "-m", "tentacle", "fit", str(path), "--json"], capture_output=True,
+                              text=True, env=env, timeout=600)
+        seconds = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise RuntimeError(f"the cold-start fit failed: {proc.stderr.strip()[-500:]}")
+    fitted = len(json.loads(proc.stdout)["segments"])
+    if fitted != n_expected:
+        raise RuntimeError(f"the cold-start fit reported {fitted} segments, expected {n_expected}")
+    return seconds
+
+
 def bench_fit(n: int = 1024, seed: int = 0, scipy_n: int | None = None, repeats: int = 3) -> dict:
     """Time and score the batched JAX fit and the SciPy loop on the same ``n`` step responses.
 
     ``scipy_n`` fits only the first ``scipy_n`` segments with SciPy (default: all) and
     scales its time per segment; the accuracy comparison then uses those segments
-    for both fitters.
+    for both fitters. ``cold_total_s``: see the module docstring.
     """
     from scipy.optimize import least_squares
 
@@ -118,6 +150,7 @@ def bench_fit(n: int = 1024, seed: int = 0, scipy_n: int | None = None, repeats:
                 scipy_est[k].append(float(v))
         scipy_s = (time.perf_counter() - t0) * n / scipy_n
 
+    cold_s = cold_fit_seconds(series, n)  # before this process compiles anything, alone on the machine
     t0 = time.perf_counter()
     segment.fit_segments(series, model="step", estimate_delay=VARIANT.delay)
     first_s = time.perf_counter() - t0
@@ -142,6 +175,8 @@ def bench_fit(n: int = 1024, seed: int = 0, scipy_n: int | None = None, repeats:
         "jax_first_call_s": first_s,
         "compile_s": max(first_s - jax_s, 0.0),
         "scipy_fit_s": scipy_s,
+        "cold_total_s": cold_s,
+        "cold_over_scipy": cold_s / scipy_s,
         "scipy_segments_timed": scipy_n,
         "speedup": scipy_s / jax_s,
         "jax_converged": int(sum(f.converged for f in fits)),

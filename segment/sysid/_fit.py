@@ -204,14 +204,19 @@ def fit_segments(series: Sequence[Series], *, model: str | FitModel = "step", as
     with jax.enable_x64(True):
         start = fit_model.prepare(groups, padded, variant)
         data = start.data
-        z, iterations, converged = least_squares(start.z0, data, fit_model, variant, max_iter)
         delta = np.zeros(len(groups))
+        n_effective = padded.mask.sum((1, 2))
+        # the covariance program compiles on the solver's second thread while the rounds run
+        covariance = functools.partial(_uncertainty.lower, jnp.asarray(start.z0, jnp.float64), data, n_effective,
+                                       delta, fit_model, variant)
+        z, iterations, converged = least_squares(start.z0, data, fit_model, variant, max_iter,
+                                                 extra=() if loss == "huber" else (lambda: covariance().compile(),))
         if loss == "huber":
             z0 = fit_model.robust_start(groups, padded, variant, start)
             z, robust_iters, converged, delta = huber_fit(z, z0, data, fit_model, variant, max_iter)
             iterations = iterations + robust_iters
         phys, std, sigma2, jac_phys, q = jax.device_get(
-            _uncertainty(jnp.asarray(z, jnp.float64), data, padded.mask.sum((1, 2)), delta, fit_model, variant))
+            _uncertainty(jnp.asarray(z, jnp.float64), data, n_effective, delta, fit_model, variant))
         p_white = ljung_box_p(q, np.sqrt(sigma2))
         std, std_kind = _honest_std(z, data, fit_model, variant, std, jac_phys, p_white, loss, padded)
     fits = []

@@ -9,12 +9,18 @@ argument of the compiled programs) on its data NamedTuple.
   relative cost change of 1e-6, then polish in float64 to SciPy's tolerances (1e-8).
 * A batched while loop runs until its slowest problem is done, so the iterations
   come in rounds and only the unconverged segments continue into the next,
-  gathered into a batch padded to a power of two (few shapes, few compilations).
+  gathered into a batch padded to the next of a few fixed sizes (16, 64, 256, ...:
+  powers of four, so few shapes and few compilations).
+* A cold start compiles about eight programs of about a second each, one after
+  the other, on one core. :class:`Precompiler` compiles the ones a fit will most
+  likely need on a second thread while the first rounds run, so that a first fit
+  uses both cores for it.
 """
 
 from __future__ import annotations
 
 import functools
+import threading
 
 import jax
 import jax.numpy as jnp
@@ -32,8 +38,10 @@ POLISH_ITERATIONS = 70
 POLISH_ROUNDS = (2, 3, 6, 19, 40)
 #: Batches up to this size run in one round (re-batching would cost more than it saves).
 ONE_ROUND_MAX = 64
-#: The smallest batch a straggler round is padded to.
+#: The smallest batch a straggler round is padded to; larger ones are this times powers of
+#: ``ROUND_BATCH_GROWTH``.
 MIN_ROUND_BATCH = 16
+ROUND_BATCH_GROWTH = 4
 #: A batch is split over the devices only with at least this many problems per device.
 MIN_PROBLEMS_PER_DEVICE = 16
 #: Relative tolerances: float32 cannot resolve a relative cost change below ~1e-7.
@@ -98,7 +106,106 @@ def _solve(z0, damping0, data, model: FitModel, variant: Variant, max_iter):
     return _on_devices(batch, z0, damping0, data)
 
 
-def solve_in_rounds(z0, data, model: FitModel, variant: Variant, max_iter: int, rounds=ROUND_ITERATIONS):
+def round_batch(active: int, n: int) -> int:
+    """The batch a round of ``active`` unconverged problems (of ``n``) runs at: the smallest
+    of ``MIN_ROUND_BATCH * ROUND_BATCH_GROWTH**k`` that holds them, or ``n``."""
+    size = MIN_ROUND_BATCH
+    while size < active:
+        size *= ROUND_BATCH_GROWTH
+    return min(size, n)
+
+
+def round_batches(n: int) -> list:
+    """Every batch size a fit of ``n`` problems can run at after its first round, largest first."""
+    sizes, size = [], MIN_ROUND_BATCH
+    while size < n:
+        sizes.append(size)
+        size *= ROUND_BATCH_GROWTH
+    return sizes[::-1]
+
+
+def _compile(z, data, model, variant):
+    """Compile (never run: two threads launching multi-device programs can deadlock) the
+    solver for arguments like these; JAX's cache then holds it for the round's call."""
+    damping = jnp.full((z.shape[0],), DAMPING_START, z.dtype)
+    _solve.lower(jnp.asarray(z), damping, data, model, variant, jnp.int32(0)).compile()
+
+
+class Precompiler:
+    """Compile, on a background thread, the solver programs a fit of this data will likely
+    run: each straggler size (:func:`round_batches`) in float32, then the full batch and
+    each straggler size in float64, plus any ``extra`` callables (the covariance).
+
+    Compiling is ahead-of-time lowering on the same kinds of arguments the rounds pass,
+    which fills JAX's own cache (``extra``: callables that compile likewise).
+    A round that needs a program the thread has not reached yet takes it off the list
+    and compiles it itself (:meth:`claim`); one being compiled is waited for. Programs
+    compiled once in this process are never compiled again (the first call of each
+    shape is the cold start; later fits find them all in the cache).
+    """
+
+    _done: set = set()
+
+    def __init__(self, z0, data32, data64, placed64, model: FitModel, variant: Variant, extra=()):
+        n = z0.shape[0]
+        self._base = (model, variant, tuple((a.shape, str(a.dtype)) for a in jax.tree.leaves(data64)))
+        self._jobs = []
+        if n > ONE_ROUND_MAX:
+            for dtype, host in ((np.float32, data32), (np.float64, data64)):
+                sizes = round_batches(n) if dtype is np.float32 else [n, *round_batches(n)]
+                for size in sizes:
+                    data = placed64 if size == n else jax.tree.map(lambda a, k=size: a[:k], host)
+                    self._jobs.append((self.key(size, dtype), functools.partial(
+                        _compile, np.asarray(z0[:size], dtype), data, model, variant)))
+        self._jobs += [(self.key("extra", i), job) for i, job in enumerate(extra)]
+        if n > ONE_ROUND_MAX:  # a round of more stragglers than the largest size runs at n, gathered
+            self._jobs += [(self.key(-n, dtype), functools.partial(_compile, np.asarray(z0, dtype), host, model,
+                                                                   variant))
+                           for dtype, host in ((np.float32, data32), (np.float64, data64))]
+        self._jobs = [(k, job) for k, job in self._jobs if k not in Precompiler._done]
+        self._lock = threading.Lock()
+        self._running: dict = {}
+        self._thread = threading.Thread(target=self._work, name="sysid-precompile", daemon=True)
+        self._thread.start()
+
+    def _work(self):
+        with jax.enable_x64(True):
+            while True:
+                with self._lock:
+                    if not self._jobs:
+                        return
+                    key, job = self._jobs.pop(0)
+                    done = self._running[key] = threading.Event()
+                try:
+                    job()
+                    Precompiler._done.add(key)
+                except Exception:  # the round that needs it compiles it and reports any error
+                    pass
+                finally:
+                    done.set()
+
+    def claim(self, key) -> None:
+        """Before a round runs the program ``key``: wait if the thread is compiling it, else
+        take it off the thread's list (the round compiles it)."""
+        with self._lock:
+            self._jobs = [(k, job) for k, job in self._jobs if k != key]
+            running = self._running.get(key)
+        if running is not None:
+            running.wait()
+        Precompiler._done.add(key)
+
+    def key(self, size, dtype) -> tuple:
+        """The program of a round at batch ``size`` in ``dtype`` (or ``"extra", i``)."""
+        return (*self._base, size, dtype if isinstance(dtype, int) else np.dtype(dtype).name)
+
+    def drop(self) -> None:
+        """Forget the programs not yet started (the one being compiled finishes)."""
+        with self._lock:
+            self._jobs = []
+
+
+def solve_in_rounds(z0, data, model: FitModel, variant: Variant, max_iter: int, rounds=ROUND_ITERATIONS,
+                    precompiler: Precompiler | None = None, placed=None):
     """Levenberg-Marquardt over the batch, re-batching the stragglers: ``(z, iterations, converged)``.
 
     Most segments converge in about ten iterations and a few need fifty, so the
@@ -107,7 +214,9 @@ def solve_in_rounds(z0, data, model: FitModel, variant: Variant, max_iter: int, 
     batches run in one round.
     """
     n = z0.shape[0]
-    host, placed = data, _placed(data)  # later (smaller) rounds gather from the host copy
+    # Later (smaller) rounds gather from a NumPy copy: gathering jax arrays would compile a
+    # program per batch size.
+    host, placed = jax.device_get(data), _placed(data) if placed is None else placed
     z, damping = np.array(z0), np.full((n,), DAMPING_START, z0.dtype)
     iters, conv = np.zeros(n, np.int64), np.zeros(n, bool)
     rounds = rounds if n > ONE_ROUND_MAX else (max_iter,)
@@ -116,9 +225,12 @@ def solve_in_rounds(z0, data, model: FitModel, variant: Variant, max_iter: int, 
         budget = min(budget, max_iter - int(iters[active].max()) if active.size else 0)
         if active.size == 0 or budget <= 0:
             break
-        size = n if active.size == n else min(int(2 ** np.ceil(np.log2(max(active.size, MIN_ROUND_BATCH)))), n)
+        size = n if active.size == n else round_batch(active.size, n)
         rows = np.concatenate([active, np.repeat(active[:1], size - active.size)])
         sub = placed if size == n and active.size == n else jax.tree.map(lambda a, rows=rows: a[rows], host)
+        if precompiler is not None and (size < n or z.dtype == np.float64 or active.size < n):
+            # (a round of all n problems runs on the placed data; fewer, gathered to n, on host data)
+            precompiler.claim(precompiler.key(-n if size == n and active.size < n else size, z.dtype))
         # The budget is traced: one compilation per batch size, whatever the rounds.
         res = jax.device_get(_solve(jnp.asarray(z[rows]), jnp.asarray(damping[rows]), sub, model, variant,
                                     jnp.int32(budget)))
@@ -131,12 +243,20 @@ def solve_in_rounds(z0, data, model: FitModel, variant: Variant, max_iter: int, 
     return z, iters, conv
 
 
-def least_squares(z0, data, model: FitModel, variant: Variant, max_iter: int):
+def least_squares(z0, data, model: FitModel, variant: Variant, max_iter: int, extra=()):
     """Levenberg-Marquardt in float32 (half the memory traffic, which bounds this on a
     CPU), then polished in float64 (one or two iterations for most): ``(z, iterations,
-    converged)``."""
+    converged)``. ``extra``: callables compiling what the caller runs next (on the
+    :class:`Precompiler`'s thread)."""
+    data = jax.device_get(data)
     data32 = jax.tree.map(lambda a: a.astype(np.float32), data)
-    z, iterations, _ = solve_in_rounds(np.asarray(z0, np.float32), data32, model, variant, max_iter)
+    placed64 = _placed(data)
+    pre = Precompiler(np.asarray(z0), data32, data, placed64, model, variant, extra)
+    z, iterations, _ = solve_in_rounds(np.asarray(z0, np.float32), data32, model, variant, max_iter,
+                                       precompiler=pre)
     z, polish, converged = solve_in_rounds(np.asarray(z, np.float64), data, model, variant,
-                                           POLISH_ITERATIONS, rounds=POLISH_ROUNDS)
+                                           POLISH_ITERATIONS, rounds=POLISH_ROUNDS, precompiler=pre, placed=placed64)
+    for i in range(len(extra)):
+        pre.claim(pre.key("extra", i))
+    pre.drop()  # what it has not reached is not needed: it would only slow what runs next
     return z, iterations + polish, converged
