@@ -374,6 +374,9 @@ def _join_job(args, argv: list) -> int | None:
     from ._processes import parse_processes, run_workers, strip_flag
 
     group = sims.process_group(args.coordinator, args.num_processes, args.process_id)
+    if getattr(args, "name", None) == "ident" and (group is not None or args.processes not in (None, "1")):
+        raise ValueError("experiment ident is one small fit; it runs in one process (drop --processes and the "
+                         "job flags)")
     if args.processes is not None:
         if group is not None:
             raise ValueError("--processes starts a job of its own; drop --coordinator, --num-processes, "

@@ -60,6 +60,8 @@ def test_cli_rejects_mixed_or_bad_job_flags(cli):
     assert result.returncode == 2 and "tentacle: error: --processes must be" in result.stderr
     result = cli("sim", "--actuators", "4", "--coordinator", "127.0.0.1:9")
     assert result.returncode == 2 and "missing: num_processes, process_id" in result.stderr
+    result = cli("experiment", "ident", "--processes", "2")
+    assert result.returncode == 2 and "experiment ident is one small fit" in result.stderr
 
 
 def _actuator_parts(path):
