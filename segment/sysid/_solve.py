@@ -165,7 +165,8 @@ class Precompiler:
         self._jobs = [(k, job) for k, job in self._jobs if k not in Precompiler._done]
         self._lock = threading.Lock()
         self._running: dict = {}
-        self._thread = threading.Thread(target=self._work, name="sysid-precompile", daemon=True)
+        # Not a daemon: a compile still running when the interpreter exits must finish first.
+        self._thread = threading.Thread(target=self._work, name="sysid-precompile", daemon=False)
         self._thread.start()
 
     def _work(self):
