@@ -116,12 +116,20 @@ def result_stream(quiet: bool = False):
 
 
 def pin_to_core(environ=None) -> int | None:
-    """Pin this process to the core ``$TENTACLE_CORE`` names (set by :func:`start_workers`),
-    before JAX starts its threads, which then inherit it; returns the core or ``None``."""
+    """In a worker :func:`start_workers` started (``$TENTACLE_CORE`` set): pin this process to
+    that core before JAX starts its threads, which then inherit it, and ask Linux for SIGTERM
+    should the launcher die (a SIGKILLed launcher must not leave its workers running).
+    Returns the core, or ``None`` in any other process."""
     value = (os.environ if environ is None else environ).get(ENV_CORE)
-    if value is None or not hasattr(os, "sched_setaffinity"):
+    if value is None:
         return None
-    os.sched_setaffinity(0, {int(value)})
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        pr_set_pdeathsig = 1
+        ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, signal.SIGTERM)
+    if hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {int(value)})
     return int(value)
 
 
@@ -151,7 +159,9 @@ def start_workers(command: list, processes: int, *, stdin=None, stdout=None) -> 
             core = cores[i % len(cores)]
             env = worker_environment(coordinator, processes, i)
             env[ENV_CORE] = str(core)
-            procs.append(subprocess.Popen(command, env=env, stdin=stdin, stdout=stdout))
+            # Its own process group: a terminal's Ctrl-C reaches the launcher alone, which
+            # passes it on once (twice would cut short a worker's orderly stop).
+            procs.append(subprocess.Popen(command, env=env, stdin=stdin, stdout=stdout, process_group=0))
     except BaseException:
         stop_processes(procs)
         raise

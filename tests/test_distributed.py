@@ -175,6 +175,25 @@ def test_a_worker_that_dies_ends_the_job_with_a_clear_error_and_no_process_left(
 
 
 @pytest.mark.slow
+def test_a_sigkilled_launcher_takes_its_workers_with_it(tmp_path):
+    launcher = subprocess.Popen([sys.executable, "-m", "tentacle", "sim", "--actuators", "2000", "--duration",
+                                 "60", "--processes", "2", "--no-progress", "--out", str(tmp_path)],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                env=dict(os.environ, JAX_PLATFORMS="cpu", RERUN_ANALYTICS="0"))
+    workers = []
+    try:
+        assert wait_until(lambda: len(_children(launcher.pid)) == 2, 30)
+        workers = _children(launcher.pid)
+        os.kill(launcher.pid, signal.SIGKILL)
+        launcher.wait()
+        assert wait_until(lambda: all(_gone(pid) for pid in workers), 30)  # SIGTERM from Linux (PDEATHSIG)
+    finally:
+        for pid in workers:
+            if not _gone(pid):
+                os.kill(pid, signal.SIGKILL)
+
+
+@pytest.mark.slow
 def test_ctrl_c_stops_every_worker(tmp_path):
     launcher = subprocess.Popen([sys.executable, "-m", "tentacle", "sim", "--actuators", "2000", "--duration",
                                  "60", "--processes", "2", "--no-progress", "--out", str(tmp_path)],
