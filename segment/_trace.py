@@ -136,9 +136,13 @@ def split_series(trace: SegmentTrace, source: str = "trace") -> list[Series]:
     check_trace(trace, source)
     keys = np.stack([trace.segment, trace.experiment], 1)
     _, first, inverse = np.unique(keys, axis=0, return_index=True, return_inverse=True)
+    # Each group's rows, in their order, from one stable sort (not one scan of all rows per group).
+    order = np.argsort(inverse.ravel(), kind="stable")
+    bounds = np.cumsum(np.bincount(inverse.ravel(), minlength=first.size))
+    rows_of = np.split(order, bounds[:-1])
     out = []
     for group in np.argsort(first):
-        rows = np.flatnonzero(inverse.ravel() == group)
+        rows = rows_of[group]
         seg, exp = int(trace.segment[rows[0]]), int(trace.experiment[rows[0]])
         where = f"{source}: segment {seg}, experiment {exp}"
         if rows.size < MIN_SAMPLES:
