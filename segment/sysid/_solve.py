@@ -9,8 +9,8 @@ argument of the compiled programs) on its data NamedTuple.
   relative cost change of 1e-6, then polish in float64 to SciPy's tolerances (1e-8).
 * A batched while loop runs until its slowest problem is done, so the iterations
   come in rounds and only the unconverged segments continue into the next,
-  gathered into a batch padded to the next of a few fixed sizes (16, 64, 256, ...:
-  powers of four, so few shapes and few compilations).
+  run in chunks of one fixed size (or one small batch): two shapes per precision
+  besides the full batch, so few compilations.
 * A cold start compiles about eight programs of about a second each, one after
   the other, on one core. :class:`Precompiler` compiles the ones a fit will most
   likely need on a second thread while the first rounds run, so that a first fit
@@ -38,10 +38,10 @@ POLISH_ITERATIONS = 70
 POLISH_ROUNDS = (2, 3, 6, 19, 40)
 #: Batches up to this size run in one round (re-batching would cost more than it saves).
 ONE_ROUND_MAX = 64
-#: The smallest batch a straggler round is padded to; larger ones are this times powers of
-#: ``ROUND_BATCH_GROWTH``.
+#: Straggler rounds run in chunks of ``ROUND_CHUNK`` problems, or as one batch of
+#: ``MIN_ROUND_BATCH`` when that holds them (see :func:`round_chunks`).
+ROUND_CHUNK = 128
 MIN_ROUND_BATCH = 16
-ROUND_BATCH_GROWTH = 4
 #: A batch is split over the devices only with at least this many problems per device.
 MIN_PROBLEMS_PER_DEVICE = 16
 #: Relative tolerances: float32 cannot resolve a relative cost change below ~1e-7.
@@ -106,22 +106,20 @@ def _solve(z0, damping0, data, model: FitModel, variant: Variant, max_iter):
     return _on_devices(batch, z0, damping0, data)
 
 
-def round_batch(active: int, n: int) -> int:
-    """The batch a round of ``active`` unconverged problems (of ``n``) runs at: the smallest
-    of ``MIN_ROUND_BATCH * ROUND_BATCH_GROWTH**k`` that holds them, or ``n``."""
-    size = MIN_ROUND_BATCH
-    while size < active:
-        size *= ROUND_BATCH_GROWTH
-    return min(size, n)
+def round_chunks(active: np.ndarray, n: int) -> list:
+    """``[(problems, batch size), ...]``: how a straggler round runs ``active`` (of ``n``):
+    in chunks of ``ROUND_CHUNK`` (the last padded), or as one batch of ``MIN_ROUND_BATCH``
+    when that holds them all. Two program sizes per precision besides the full batch,
+    whatever the rounds leave."""
+    chunk, small = min(ROUND_CHUNK, n), min(MIN_ROUND_BATCH, n)
+    if active.size <= small:
+        return [(active, small)]
+    return [(active[i:i + chunk], chunk) for i in range(0, active.size, chunk)]
 
 
 def round_batches(n: int) -> list:
-    """Every batch size a fit of ``n`` problems can run at after its first round, largest first."""
-    sizes, size = [], MIN_ROUND_BATCH
-    while size < n:
-        sizes.append(size)
-        size *= ROUND_BATCH_GROWTH
-    return sizes[::-1]
+    """The batch sizes straggler rounds of a fit of ``n`` problems run at (other than ``n``)."""
+    return sorted({min(ROUND_CHUNK, n), min(MIN_ROUND_BATCH, n)} - {n}, reverse=True)
 
 
 def _compile(z, data, model, variant):
@@ -158,7 +156,7 @@ class Precompiler:
                     self._jobs.append((self.key(size, dtype), functools.partial(
                         _compile, np.asarray(z0[:size], dtype), data, model, variant)))
         self._jobs += [(self.key("extra", i), job) for i, job in enumerate(extra)]
-        if n > ONE_ROUND_MAX:  # a round of more stragglers than the largest size runs at n, gathered
+        if ONE_ROUND_MAX < n <= ROUND_CHUNK:  # its stragglers run at n, gathered from the host copy
             self._jobs += [(self.key(-n, dtype), functools.partial(_compile, np.asarray(z0, dtype), host, model,
                                                                    variant))
                            for dtype, host in ((np.float32, data32), (np.float64, data64))]
@@ -211,8 +209,8 @@ def solve_in_rounds(z0, data, model: FitModel, variant: Variant, max_iter: int, 
 
     Most segments converge in about ten iterations and a few need fifty, so the
     iterations are given in ``rounds`` and after each round only the unconverged
-    segments continue, gathered into a batch padded to a power of two. Small
-    batches run in one round.
+    segments continue, gathered into chunks of fixed sizes (:func:`round_chunks`).
+    Small batches run in one round.
     """
     n = z0.shape[0]
     # Later (smaller) rounds gather from a NumPy copy: gathering jax arrays would compile a
@@ -226,21 +224,23 @@ def solve_in_rounds(z0, data, model: FitModel, variant: Variant, max_iter: int, 
         budget = min(budget, max_iter - int(iters[active].max()) if active.size else 0)
         if active.size == 0 or budget <= 0:
             break
-        size = n if active.size == n else round_batch(active.size, n)
-        rows = np.concatenate([active, np.repeat(active[:1], size - active.size)])
-        sub = placed if size == n and active.size == n else jax.tree.map(lambda a, rows=rows: a[rows], host)
-        if precompiler is not None and (size < n or z.dtype == np.float64 or active.size < n):
-            # (a round of all n problems runs on the placed data; fewer, gathered to n, on host data)
-            precompiler.claim(precompiler.key(-n if size == n and active.size < n else size, z.dtype))
-        # The budget is traced: one compilation per batch size, whatever the rounds.
-        res = jax.device_get(_solve(jnp.asarray(z[rows]), jnp.asarray(damping[rows]), sub, model, variant,
-                                    jnp.int32(budget)))
-        k = active.size
-        z[active], damping[active] = np.asarray(res.z)[:k], np.asarray(res.damping)[:k]
-        iters[active] += np.asarray(res.iterations)[:k]
-        conv[active] = np.asarray(res.converged)[:k]
-        active = active[~conv[active] & (np.asarray(res.iterations)[:k] == budget)
-                        & (damping[active] <= DAMPING_GIVE_UP)]
+        left = []
+        for part, size in [(active, n)] if active.size == n else round_chunks(active, n):
+            rows = np.concatenate([part, np.repeat(part[:1], size - part.size)])
+            sub = placed if part.size == n else jax.tree.map(lambda a, rows=rows: a[rows], host)
+            if precompiler is not None and (part.size < n or z.dtype == np.float64):
+                # (all n problems run on the placed data; fewer, gathered to n, on host data)
+                precompiler.claim(precompiler.key(-n if size == n and part.size < n else size, z.dtype))
+            # The budget is traced: one compilation per batch size, whatever the rounds.
+            res = jax.device_get(_solve(jnp.asarray(z[rows]), jnp.asarray(damping[rows]), sub, model, variant,
+                                        jnp.int32(budget)))
+            k = part.size
+            z[part], damping[part] = np.asarray(res.z)[:k], np.asarray(res.damping)[:k]
+            iters[part] += np.asarray(res.iterations)[:k]
+            conv[part] = np.asarray(res.converged)[:k]
+            left.append(part[~conv[part] & (np.asarray(res.iterations)[:k] == budget)
+                             & (damping[part] <= DAMPING_GIVE_UP)])
+        active = np.concatenate(left)
     return z, iters, conv
 
 
