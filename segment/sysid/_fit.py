@@ -10,7 +10,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from scipy.stats import norm
+from scipy.special import ndtri  # the normal quantile, without importing scipy.stats (0.5 s)
 
 from .._trace import Series, TraceError
 from .._units import DEG_PER_RAD, UC_LIMIT
@@ -99,7 +99,7 @@ class SegmentFit(NamedTuple):
         such as ``a1 = 1 / (tau1 tau2)`` when tau2 is poorly determined, where the delta
         method's symmetric ``value +/- z std`` would reach below zero."""
         value, std = getattr(self, name), self.std[name]
-        z = float(norm.ppf(0.5 + level / 2.0))
+        z = float(ndtri(0.5 + level / 2.0))
         if not (np.isfinite(value) and value > 0 and np.isfinite(std)):
             return float("nan"), float("nan")
         spread = math.exp(min(z * std / value, 700.0))  # beyond e^700 the interval is [0, inf) in float64

@@ -22,7 +22,7 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
-from scipy.stats import chi2
+from scipy.special import chdtrc  # chi2's survival function, without importing scipy.stats (0.5 s)
 
 from ._interface import FitModel, Variant
 from ._lm import linearize_residual
@@ -52,7 +52,7 @@ def ljung_box(r, mask, lags: int = LJUNG_BOX_LAGS):
 def ljung_box_p(q, rms, lags: int = LJUNG_BOX_LAGS) -> np.ndarray:
     """The p-value of Ljung-Box statistics ``q`` (white residuals: ``chi^2(lags)``); 1 where the
     residual ``rms`` [rad] is mere rounding (an exact fit)."""
-    return np.where(np.asarray(rms) < ROUNDING_RMS_RAD, 1.0, chi2.sf(np.asarray(q, np.float64), lags))
+    return np.where(np.asarray(rms) < ROUNDING_RMS_RAD, 1.0, chdtrc(lags, np.asarray(q, np.float64)))
 
 
 @functools.partial(jax.jit, static_argnames=("model", "variant"))
