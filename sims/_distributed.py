@@ -28,12 +28,17 @@ from typing import NamedTuple
 ENV_COORDINATOR = "TENTACLE_COORDINATOR"
 ENV_NUM_PROCESSES = "TENTACLE_NUM_PROCESSES"
 ENV_PROCESS_ID = "TENTACLE_PROCESS_ID"
+#: Where process 0 binds the coordination service (default: every interface, as a job
+#: across hosts needs); ``tentacle ... --processes P`` sets it to 127.0.0.1.
+ENV_BIND = "TENTACLE_COORDINATOR_BIND"
 #: Seconds without a heartbeat after which the coordination service declares a process
 #: dead and the others fail (JAX's default is 100 s: a killed worker must not hold the job
 #: that long).
 HEARTBEAT_TIMEOUT_S = 10
 #: Seconds the processes wait for one another to join.
 JOIN_TIMEOUT_S = 120
+#: Seconds a process that is done waits at exit for the others (JAX's default is 300 s).
+SHUTDOWN_TIMEOUT_S = 30
 
 
 class ProcessGroup(NamedTuple):
@@ -75,17 +80,26 @@ def process_group(coordinator: str | None = None, num_processes: int | None = No
     return ProcessGroup(str(values["coordinator"]), count, index)
 
 
-def initialize_processes(group: ProcessGroup) -> None:
+def initialize_processes(group: ProcessGroup, environ=None) -> None:
     """Join ``group`` (``jax.distributed.initialize`` with gloo CPU collectives). Call it
-    before any JAX computation; a group of one process is a no-op."""
+    before any JAX computation; a group of one process is a no-op. ``OSError`` when the job
+    cannot form (no coordinator within :data:`JOIN_TIMEOUT_S`, its port taken, ...)."""
     if group.num_processes == 1:
         return
     import jax
 
+    environ = os.environ if environ is None else environ
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
-    jax.distributed.initialize(coordinator_address=group.coordinator, num_processes=group.num_processes,
-                               process_id=group.process_id, initialization_timeout=JOIN_TIMEOUT_S,
-                               heartbeat_timeout_seconds=HEARTBEAT_TIMEOUT_S)
+    try:
+        jax.distributed.initialize(coordinator_address=group.coordinator, num_processes=group.num_processes,
+                                   process_id=group.process_id, initialization_timeout=JOIN_TIMEOUT_S,
+                                   heartbeat_timeout_seconds=HEARTBEAT_TIMEOUT_S,
+                                   shutdown_timeout_seconds=SHUTDOWN_TIMEOUT_S,
+                                   coordinator_bind_address=environ.get(ENV_BIND) or None)
+    except Exception as exc:  # JaxRuntimeError (a RuntimeError) from the coordination service
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise OSError(f"process {group.process_id} of {group.num_processes} could not join the job at "
+                      f"{group.coordinator}: {first}") from exc
 
 
 def process_index() -> int:

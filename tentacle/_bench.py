@@ -70,8 +70,10 @@ def bench_sim(sizes=(1, 64, 1024, 8192), duration_s: float = 30.0, numpy_duratio
         if not value >= 0.01:  # also rejects NaN
             raise ValueError(f"{name} must be at least 0.01 s (10 ticks), got {value!r}")
     if processes is not None:
-        return _bench_processes(sizes, duration_s, numpy_duration_s, repeats, seed, progress,
-                                tuple(check_positive_int("--processes entries", p) for p in processes))
+        counts = tuple(check_positive_int("--processes entries", p) for p in processes)
+        if len(set(counts)) != len(counts):
+            raise ValueError(f"--processes lists a count twice: {','.join(map(str, counts))}")
+        return _bench_processes(sizes, duration_s, numpy_duration_s, repeats, seed, progress, counts)
     controller = segment.inverse_dynamics_mrac()
     rows = []
     for n in sizes:
@@ -136,21 +138,31 @@ class _Group:
         try:
             self.ready = self._ask(json.dumps(job), "the population")[0]
         except BaseException:
-            self.close()
+            self.close(failed=True)
             raise
 
     def _ask(self, line: str, what: str) -> list:
-        for proc in self.procs:
-            proc.stdin.write((line + "\n").encode())
-            proc.stdin.flush()
+        from ._processes import WorkerError
+
+        def failed():
+            # the first to have exited is the cause (its peers fail after it, by heartbeat)
+            gone = [(i, p.poll()) for i, p in enumerate(self.procs) if p.poll() is not None]
+            i, code = gone[0] if gone else (0, None)
+            return WorkerError(f"bench worker {i} of {self.count} exited (status {code}) before answering {what}; "
+                               f"see its messages above")
+
+        try:
+            for proc in self.procs:
+                proc.stdin.write((line + "\n").encode())
+                proc.stdin.flush()
+        except BrokenPipeError:
+            raise failed() from None
         answers = []
-        for i, proc in enumerate(self.procs):
+        for proc in self.procs:
             text = proc.stdout.readline()
             if not text:
-                from ._processes import WorkerError
-
-                raise WorkerError(f"bench worker {i} of {self.count} exited (status {proc.wait()}) before "
-                                  f"answering {what}; see its messages above")
+                time.sleep(0.5)  # let every worker that is going down be seen going
+                raise failed()
             answers.append(json.loads(text))
         return answers
 
@@ -161,22 +173,27 @@ class _Group:
         first["finite"] = all(a["finite"] for a in answers)
         return first
 
-    def close(self) -> None:
+    def close(self, failed: bool = False) -> None:
+        """End of input ends each worker's loop; after an error or Ctrl-C, SIGTERM them."""
+
         from ._processes import stop_processes
 
         for proc in self.procs:
             try:
-                proc.stdin.close()  # end of input: the worker's loop ends
+                proc.stdin.close()
             except OSError:
                 pass
-        stop_processes(self.procs, grace_s=30.0, first_signal=0)  # signal 0: wait for them to exit
+        if failed:
+            stop_processes(self.procs, grace_s=5.0)
+        else:
+            stop_processes(self.procs, grace_s=30.0, first_signal=0)  # signal 0: only wait for them
 
 
 def _bench_processes(sizes, duration_s, numpy_duration_s, repeats, seed, progress, counts) -> dict:
     rows = []
     for n in sizes:
         setup = _setup(n, duration_s, seed)
-        groups = []
+        groups, ok = [], False
         try:
             for count in counts:
                 groups.append(_Group(count, {"n": n, "duration_s": duration_s, "seed": seed}))
@@ -188,9 +205,10 @@ def _bench_processes(sizes, duration_s, numpy_duration_s, repeats, seed, progres
                     answer = group.run()
                     answers[group.count].append(answer)
                     rates[group.count].append(n * answer["n_ticks"] / answer["seconds"])
+            ok = True
         finally:
             for group in groups:
-                group.close()
+                group.close(failed=not ok)
         np_rate = float(np.median(np_rates))
         for group in groups:
             count, mine = group.count, rates[group.count]

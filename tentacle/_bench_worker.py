@@ -70,4 +70,13 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from ._processes import finish_worker
+
+    try:
+        code = main()
+    except BaseException:  # a failed worker of a job must not wait in JAX's shutdown for its peers
+        import traceback
+
+        traceback.print_exc()
+        code = 1
+    sys.exit(finish_worker(code))

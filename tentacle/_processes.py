@@ -1,12 +1,14 @@
 """Child processes: free loopback ports, stopping by PID, and ``--processes P`` jobs.
 
-``--processes P`` on ``tentacle sim``, ``tentacle experiment`` and ``tentacle bench sim``
-re-runs the same command as P worker processes that form one ``jax.distributed`` job
-(:mod:`sims._distributed`) with its coordinator on a free port of 127.0.0.1. Each worker
-is pinned to its own core and given one XLA device; process 0 prints the result. The
-launcher waits for all of them; a worker that fails ends the job: the others are stopped
-by PID (SIGTERM, then SIGKILL) and the command fails with the worker's status. Ctrl-C and
-SIGTERM reach every worker, and none is left behind.
+``--processes P`` on ``tentacle sim`` and ``tentacle experiment`` re-runs the same command
+as P worker processes that form one ``jax.distributed`` job (:mod:`sims._distributed`)
+with its coordinator on a free port of 127.0.0.1 (``tentacle bench sim --processes``
+starts groups of :mod:`tentacle._bench_worker` the same way). Each worker is pinned to its
+own core and given one XLA device; process 0 prints the result. The launcher waits for all
+of them; a worker that fails ends the job: the others are stopped by PID (SIGTERM, then
+SIGKILL) and the command fails with exit status 2, naming the worker. Ctrl-C and SIGTERM
+are passed on to every worker, and none is left behind (a worker whose launcher dies gets
+SIGTERM from Linux).
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import socket
 import subprocess
 import sys
 import time
+import uuid
 
 #: Seconds a child process gets to stop after SIGTERM before it is killed.
 STOP_GRACE_S = 10.0
@@ -25,6 +28,10 @@ FAILED_JOB_GRACE_S = 5.0
 #: The core a worker pins itself to (a worker pins itself: a ``preexec_fn`` would fork a
 #: parent that runs JAX's threads).
 ENV_CORE = "TENTACLE_CORE"
+#: A random id the launcher gives its workers (the recording id of a job's parts).
+ENV_RUN_ID = "TENTACLE_RUN_ID"
+#: The launcher's PID, which a worker checks is still its parent once it asked to be told of its death.
+ENV_LAUNCHER = "TENTACLE_LAUNCHER_PID"
 #: How often the launcher looks at its workers [s].
 POLL_S = 0.05
 
@@ -123,11 +130,15 @@ def pin_to_core(environ=None) -> int | None:
     value = (os.environ if environ is None else environ).get(ENV_CORE)
     if value is None:
         return None
+    env = os.environ if environ is None else environ
     if sys.platform.startswith("linux"):
         import ctypes
 
         pr_set_pdeathsig = 1
         ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, signal.SIGTERM)
+        # a launcher that died before that call sent no signal: this worker is an orphan
+        if env.get(ENV_LAUNCHER) and os.getppid() != int(env[ENV_LAUNCHER]):
+            os._exit(1)
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {int(value)})
     return int(value)
@@ -137,11 +148,14 @@ def worker_environment(coordinator: str, processes: int, index: int, environ=Non
     """The environment of worker ``index``: the job's ``TENTACLE_*`` variables and one XLA
     device (its one core)."""
     from sims import ENV_COORDINATOR, ENV_NUM_PROCESSES, ENV_PROCESS_ID
+    from sims.internal import distributed
 
     env = dict(os.environ if environ is None else environ)
     flags = [f for f in env.get("XLA_FLAGS", "").split() if not f.startswith("--xla_force_host_platform_device_count")]
     env["XLA_FLAGS"] = " ".join(flags + ["--xla_force_host_platform_device_count=1"])
-    env.update({ENV_COORDINATOR: coordinator, ENV_NUM_PROCESSES: str(processes), ENV_PROCESS_ID: str(index)})
+    env.update({ENV_COORDINATOR: coordinator, ENV_NUM_PROCESSES: str(processes), ENV_PROCESS_ID: str(index),
+                distributed.ENV_BIND: coordinator,  # a job on this host listens on loopback only
+                ENV_LAUNCHER: str(os.getpid())})
     return env
 
 
@@ -152,13 +166,14 @@ def start_workers(command: list, processes: int, *, stdin=None, stdout=None) -> 
     if processes == 1:
         return [subprocess.Popen(command, stdin=stdin, stdout=stdout)]
     coordinator = f"127.0.0.1:{free_port()}"
+    run_id = uuid.uuid4().hex
     cores = usable_cores()
     procs = []
     try:
         for i in range(processes):
             core = cores[i % len(cores)]
             env = worker_environment(coordinator, processes, i)
-            env[ENV_CORE] = str(core)
+            env[ENV_CORE], env[ENV_RUN_ID] = str(core), run_id
             # Its own process group: a terminal's Ctrl-C reaches the launcher alone, which
             # passes it on once (twice would cut short a worker's orderly stop).
             procs.append(subprocess.Popen(command, env=env, stdin=stdin, stdout=stdout, process_group=0))
@@ -166,6 +181,17 @@ def start_workers(command: list, processes: int, *, stdin=None, stdout=None) -> 
         stop_processes(procs)
         raise
     return procs
+
+
+def finish_worker(status: int) -> int:
+    """End a worker of a job: a worker that failed leaves at once (``os._exit``), since JAX
+    would hold a normal exit until every peer has exited too; a successful one returns
+    ``status`` and exits normally (the shutdown barrier lets the others finish)."""
+    if status:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(status)
+    return status
 
 
 def run_workers(argv: list, processes: int) -> int:
@@ -192,7 +218,7 @@ def run_workers(argv: list, processes: int) -> int:
             time.sleep(POLL_S)
     except BaseException as exc:
         if not isinstance(exc, WorkerError):
-            # Ctrl-C reached the whole foreground group already; SIGTERM only us: pass it on
+            # The workers run in their own process group: pass Ctrl-C or SIGTERM on, once
             stop_processes(procs, first_signal=signal.SIGINT if isinstance(exc, KeyboardInterrupt)
                            else signal.SIGTERM)
         raise

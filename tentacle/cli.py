@@ -6,6 +6,7 @@ import argparse
 import json
 import math
 import os
+import re
 import signal
 import sys
 import time
@@ -19,7 +20,7 @@ from ._cli_deploy import add_deploy_commands
 from ._cli_kinematics import add_kinematics_commands
 from ._cli_tentacle import add_bench_tentacle, add_tentacle_sim_args, add_view_command
 from ._output import dump as _dump
-from ._processes import WorkerError
+from ._processes import ENV_RUN_ID, WorkerError
 
 DEFAULT_OUT = "tentacle-out"
 
@@ -239,7 +240,9 @@ def _cmd_sim_actuators(args) -> int:
     rrd_name, recording_id = "sim.rrd", None
     if count > 1:
         rrd_name = f"sim.p{index}.rrd"
-        recording_id = str(uuid.uuid5(uuid.NAMESPACE_URL, f"tentacle-sim:{json.dumps(plan.parameters)}:{count}"))
+        # the same in every process: the launcher's run id, else (a job across hosts) this job's
+        job = os.environ.get(ENV_RUN_ID) or f"{json.dumps(plan.parameters)}:{sims.process_group()}:{count}"
+        recording_id = str(uuid.uuid5(uuid.NAMESPACE_URL, f"tentacle-sim:{job}"))
     # The recording grows chunk by chunk in sim.rrd.part (a killed run keeps what it simulated
     # there); it becomes sim.rrd when the run ends, or is interrupted.
     with TraceRecorder(out / rrd_name, sims.local_rows(args.n), recording_id=recording_id) as recorder:
@@ -281,8 +284,10 @@ def _cmd_sim_actuators(args) -> int:
 def _remove_stale_parts(out: Path, count: int) -> None:
     """Recordings of an earlier run of another process count, which this run's would be mixed up with."""
     stale = [] if count == 1 else [out / "sim.rrd"]
-    stale += [p for p in out.glob("sim.p*.rrd") if not p.stem[len("sim.p"):].isdigit()
-              or int(p.stem[len("sim.p"):]) >= count or count == 1]
+    for path in out.glob("sim.p*.rrd*"):
+        part = re.fullmatch(r"sim\.p(\d+)\.rrd(\.part)?", path.name)
+        if part and (count == 1 or int(part.group(1)) >= count):
+            stale.append(path)
     for path in stale:
         path.unlink(missing_ok=True)
 
@@ -388,8 +393,16 @@ def _join_job(args, argv: list) -> int | None:
         from ._processes import result_stream
 
         sys.stdout = result_stream(quiet=group.process_id > 0)  # process 0 reports for the job
+        _IN_JOB.append(group)
         args.no_progress = getattr(args, "no_progress", False) or group.process_id > 0
-        sims.initialize_processes(group)
+        # Joining blocks in C++, where Python's handlers cannot run: a signal meanwhile (the
+        # launcher's, or Linux's when the launcher died) ends the process at once.
+        handlers = {sig: signal.signal(sig, signal.SIG_DFL) for sig in (signal.SIGTERM, signal.SIGINT)}
+        try:
+            sims.initialize_processes(group)
+        finally:
+            for sig, handler in handlers.items():
+                signal.signal(sig, handler)
     return None
 
 
@@ -516,7 +529,22 @@ def _external_errors() -> tuple:
     return (zenoh.ZError, segment.internal.firmware.FirmwareBuildError, subprocess.CalledProcessError)
 
 
+#: Set when this process is a worker of a job of several processes.
+_IN_JOB: list = []
+
+
 def main(argv=None) -> int:
+    """The command; a worker of a job that fails leaves at once (see ``finish_worker``)."""
+    _IN_JOB.clear()
+    status = _main(argv)
+    if _IN_JOB:
+        from ._processes import finish_worker
+
+        return finish_worker(status)
+    return status
+
+
+def _main(argv=None) -> int:
     from ._processes import pin_to_core
 
     pin_to_core()  # a worker of a --processes job: its own core, before JAX starts any thread

@@ -83,17 +83,22 @@ def test_two_processes_started_as_on_two_hosts_equal_the_single_process_run_bit_
     coordinator = f"127.0.0.1:{free_port()}"
     env = dict(os.environ, JAX_PLATFORMS="cpu", RERUN_ANALYTICS="0",
                XLA_FLAGS="--xla_force_host_platform_device_count=1")  # one device per "host": 2 in the mesh
-    procs = [subprocess.Popen([sys.executable, "-m", "tentacle", *SIM, "--out", str(tmp_path / "two"),
-                               "--coordinator", coordinator, "--num-processes", "2", "--process-id", str(i)],
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
-             for i in (0, 1)]
+    logs = [(tmp_path / f"out-{i}.txt", tmp_path / f"err-{i}.txt") for i in (0, 1)]  # files: no pipe fills up
+    procs = []
     try:
-        outs = [p.communicate(timeout=240) for p in procs]
+        for i, (out, err) in enumerate(logs):
+            with open(out, "w") as fo, open(err, "w") as fe:
+                procs.append(subprocess.Popen([sys.executable, "-m", "tentacle", *SIM, "--out", str(tmp_path / "two"),
+                                               "--coordinator", coordinator, "--num-processes", "2",
+                                               "--process-id", str(i)], stdout=fo, stderr=fe, env=env))
+        for p in procs:
+            p.wait(timeout=240)
     finally:
         for p in procs:
             if p.poll() is None:
                 p.kill()
                 p.wait()
+    outs = [(out.read_text(), err.read_text()) for out, err in logs]
     assert [p.returncode for p in procs] == [0, 0], outs[0][1] + outs[1][1]
     assert outs[1][0] == ""  # process 0 reports for the job
     one, two = json.loads(single.stdout), json.loads(outs[0][0])
@@ -129,6 +134,16 @@ def _recorded(part) -> bool:
         return part.stat().st_size > 25_000_000
     except OSError:
         return False
+
+
+def _pinned(pid: int) -> bool:
+    """The process runs on one core only (a worker pins itself right after asking for PDEATHSIG)."""
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            allowed = next(line for line in f if line.startswith("Cpus_allowed_list:")).split()[1]
+    except (OSError, StopIteration):
+        return False
+    return "," not in allowed and "-" not in allowed
 
 
 def _children(pid: int) -> list:
@@ -184,9 +199,12 @@ def test_a_sigkilled_launcher_takes_its_workers_with_it(tmp_path):
     try:
         assert wait_until(lambda: len(_children(launcher.pid)) == 2, 30)
         workers = _children(launcher.pid)
+        # once each worker has pinned itself it has asked for the signal (same call, just before)
+        assert wait_until(lambda: all(_pinned(pid) for pid in workers), 60)
         os.kill(launcher.pid, signal.SIGKILL)
         launcher.wait()
-        assert wait_until(lambda: all(_gone(pid) for pid in workers), 30)  # SIGTERM from Linux (PDEATHSIG)
+        # long before the 60 s job could end on its own: SIGTERM from Linux (PR_SET_PDEATHSIG)
+        assert wait_until(lambda: all(_gone(pid) for pid in workers), 10)
     finally:
         for pid in workers:
             if not _gone(pid):
@@ -216,6 +234,7 @@ def test_ctrl_c_stops_every_worker(tmp_path):
     assert all((tmp_path / f"sim.p{i}.rrd").exists() for i in (0, 1))
 
 
+@pytest.mark.slow
 def test_bench_sim_processes_json(cli):
     result = cli("bench", "sim", "--processes", "1,2", "--sizes", "64", "--duration", "0.2",
                  "--numpy-duration", "0.05", "--repeats", "2", "--json")

@@ -123,10 +123,12 @@ def round_batches(n: int) -> list:
 
 
 def _compile(z, data, model, variant):
-    """Compile (never run: two threads launching multi-device programs can deadlock) the
-    solver for arguments like these; JAX's cache then holds it for the round's call."""
-    damping = jnp.full((z.shape[0],), DAMPING_START, z.dtype)
-    _solve.lower(jnp.asarray(z), damping, data, model, variant, jnp.int32(0)).compile()
+    """Compile (never run anything: two threads launching multi-device programs can
+    deadlock) the solver for arguments like these; JAX's cache then holds it for the
+    round's call, whose ``z`` and damping are uncommitted arrays of these shapes."""
+    z = jax.ShapeDtypeStruct(z.shape, z.dtype)
+    damping = jax.ShapeDtypeStruct(z.shape[:1], z.dtype)
+    _solve.lower(z, damping, data, model, variant, jax.ShapeDtypeStruct((), jnp.int32)).compile()
 
 
 class Precompiler:
@@ -253,11 +255,13 @@ def least_squares(z0, data, model: FitModel, variant: Variant, max_iter: int, ex
     data32 = jax.tree.map(lambda a: a.astype(np.float32), data)
     placed64 = _placed(data)
     pre = Precompiler(np.asarray(z0), data32, data, placed64, model, variant, extra)
-    z, iterations, _ = solve_in_rounds(np.asarray(z0, np.float32), data32, model, variant, max_iter,
-                                       precompiler=pre)
-    z, polish, converged = solve_in_rounds(np.asarray(z, np.float64), data, model, variant,
-                                           POLISH_ITERATIONS, rounds=POLISH_ROUNDS, precompiler=pre, placed=placed64)
-    for i in range(len(extra)):
-        pre.claim(pre.key("extra", i))
-    pre.drop()  # what it has not reached is not needed: it would only slow what runs next
+    try:
+        z, iterations, _ = solve_in_rounds(np.asarray(z0, np.float32), data32, model, variant, max_iter,
+                                           precompiler=pre)
+        z, polish, converged = solve_in_rounds(np.asarray(z, np.float64), data, model, variant, POLISH_ITERATIONS,
+                                               rounds=POLISH_ROUNDS, precompiler=pre, placed=placed64)
+        for i in range(len(extra)):
+            pre.claim(pre.key("extra", i))
+    finally:  # what it has not reached is not needed (or, on an error or Ctrl-C, not wanted)
+        pre.drop()
     return z, iterations + polish, converged
