@@ -108,5 +108,8 @@ def test_demo_sil_runs_the_firmware_end_to_end(tmp_path):
     report = json.loads(result.stdout)
     assert report["sil"] is True and report["link"]["node_exit_codes"] == [0, 0]
     for row in report["segments"]:
-        assert row["watchdog_trips"] == 0 and row["model_rms_deg"] < 3.0 and row["setpoints_sent"] == 300
+        # 300 updates in 3 s; a bridge whose line stalls (a loaded CI machine) withdraws the
+        # segment's token until telemetry flows again, and no setpoint goes to it meanwhile:
+        # a fresh-clone run under the whole suite sent 293
+        assert row["watchdog_trips"] == 0 and row["model_rms_deg"] < 3.0 and 285 <= row["setpoints_sent"] <= 300
     assert segment.read_trace(out / "trace.csv").t.size > 5000
