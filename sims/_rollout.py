@@ -442,8 +442,9 @@ def rollout(
     n_ticks = tick_count(duration_s, dt)
     every = 1 if full_rate else max(1, int(round(1.0 / (record_hz * dt))))
     total_blocks = -(-n_ticks // every)
+    mine = local_rows(n, shards)
     # a process of a multi-process job holds its own rows, and everyone's only when gathering
-    check_trace_memory(n if gather else len(local_rows(n, shards)), total_blocks)
+    check_trace_memory(n if gather else len(mine), total_blocks)
     chunk_blocks = n_ticks // every
     if chunk_s is not None:
         chunk_blocks = max(1, min(chunk_blocks, int(round(check_positive("chunk_s", chunk_s) / (every * dt)))))
@@ -457,7 +458,6 @@ def rollout(
     processes = jax.process_count()
     if processes > 1:  # every process holds the whole (small) inputs; each keeps its own slices
         fixed, carry = _distributed.to_global((fixed, carry), _batch_mesh(n_shards), _batch_specs(treedef, ndims))
-    mine = local_rows(n, shards)
     pieces = []
     done = 0
     # Exactly n_ticks: equal chunks (one compiled program), then at most two shorter

@@ -379,16 +379,15 @@ def _join_job(args, argv: list) -> int | None:
     from ._processes import parse_processes, run_workers, strip_flag
 
     group = sims.process_group(args.coordinator, args.num_processes, args.process_id)
-    if getattr(args, "name", None) == "ident" and (group is not None or args.processes not in (None, "1")):
+    count = 1 if args.processes is None else parse_processes(args.processes)
+    if getattr(args, "name", None) == "ident" and (group is not None or count > 1):
         raise ValueError("experiment ident is one small fit; it runs in one process (drop --processes and the "
                          "job flags)")
-    if args.processes is not None:
-        if group is not None:
-            raise ValueError("--processes starts a job of its own; drop --coordinator, --num-processes, "
-                             "--process-id and the TENTACLE_* job variables, or drop --processes")
-        count = parse_processes(args.processes)
-        if count > 1:
-            return run_workers(strip_flag(argv, "--processes"), count)
+    if args.processes is not None and group is not None:
+        raise ValueError("--processes starts a job of its own; drop --coordinator, --num-processes, "
+                         "--process-id and the TENTACLE_* job variables, or drop --processes")
+    if count > 1:
+        return run_workers(strip_flag(argv, "--processes"), count)
     if group is not None and group.num_processes > 1:
         from ._processes import result_stream
 

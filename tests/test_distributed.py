@@ -1,6 +1,7 @@
 """One simulation over several processes (sims._distributed, tentacle._processes): real
 jax.distributed jobs on 127.0.0.1, against the single-process run."""
 
+import contextlib
 import json
 import os
 import signal
@@ -160,29 +161,44 @@ def _gone(pid: int) -> bool:
         return f.read().split()[2] == "Z"
 
 
-@pytest.mark.slow
-def test_a_worker_that_dies_ends_the_job_with_a_clear_error_and_no_process_left(tmp_path):
+@contextlib.contextmanager
+def _job(out, capture: bool = True):
+    """A 60 s `sim --actuators 2000 --processes 2` job writing into ``out``; yields
+    ``(launcher, workers)`` once both workers exist. Whatever is still running at the end,
+    launcher or worker, is killed by its PID."""
+    pipe = subprocess.PIPE if capture else subprocess.DEVNULL
     launcher = subprocess.Popen([sys.executable, "-m", "tentacle", "sim", "--actuators", "2000", "--duration",
-                                 "60", "--processes", "2", "--no-progress", "--out", str(tmp_path)],
-                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                 "60", "--processes", "2", "--no-progress", "--out", str(out)],
+                                stdout=pipe, stderr=pipe, text=True,
                                 env=dict(os.environ, JAX_PLATFORMS="cpu", RERUN_ANALYTICS="0"))
+    workers = []
     try:
         assert wait_until(lambda: len(_children(launcher.pid)) == 2, 30)
-        workers = _children(launcher.pid)
+        workers += _children(launcher.pid)
+        yield launcher, workers
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
+            launcher.wait()
+        for pid in workers:
+            if not _gone(pid):
+                os.kill(pid, signal.SIGKILL)
+
+
+@pytest.mark.slow
+def test_a_worker_that_dies_ends_the_job_with_a_clear_error_and_no_process_left(tmp_path):
+    with _job(tmp_path) as (launcher, workers):
         # both are simulating (they recorded their first chunks) before one is killed
         assert wait_until(lambda: all(_recorded(tmp_path / f"sim.p{i}.rrd.part") for i in (0, 1)), 120)
         os.kill(workers[1], signal.SIGKILL)
         t0 = time.monotonic()
         _, err = launcher.communicate(timeout=60)
         took = time.monotonic() - t0
-    finally:
-        if launcher.poll() is None:
-            launcher.kill()
-            launcher.wait()
+        gone = all(_gone(pid) for pid in workers)
     assert launcher.returncode == 2, err
     assert "tentacle: error: worker 1 of 2 was killed by signal 9; the other workers were stopped" in err
     assert took < 30.0
-    assert all(_gone(pid) for pid in workers)
+    assert gone
     # worker 0 keeps what it recorded: under the final name when it could stop as a command does
     # on SIGTERM, else (stuck with its dead peer, then killed) in the .part it was writing
     part = next(p for p in (tmp_path / "sim.p0.rrd", tmp_path / "sim.p0.rrd.part") if p.exists())
@@ -191,45 +207,25 @@ def test_a_worker_that_dies_ends_the_job_with_a_clear_error_and_no_process_left(
 
 @pytest.mark.slow
 def test_a_sigkilled_launcher_takes_its_workers_with_it(tmp_path):
-    launcher = subprocess.Popen([sys.executable, "-m", "tentacle", "sim", "--actuators", "2000", "--duration",
-                                 "60", "--processes", "2", "--no-progress", "--out", str(tmp_path)],
-                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                                env=dict(os.environ, JAX_PLATFORMS="cpu", RERUN_ANALYTICS="0"))
-    workers = []
-    try:
-        assert wait_until(lambda: len(_children(launcher.pid)) == 2, 30)
-        workers = _children(launcher.pid)
+    with _job(tmp_path, capture=False) as (launcher, workers):
         # once each worker has pinned itself it has asked for the signal (same call, just before)
         assert wait_until(lambda: all(_pinned(pid) for pid in workers), 60)
         os.kill(launcher.pid, signal.SIGKILL)
         launcher.wait()
         # long before the 60 s job could end on its own: SIGTERM from Linux (PR_SET_PDEATHSIG)
         assert wait_until(lambda: all(_gone(pid) for pid in workers), 10)
-    finally:
-        for pid in workers:
-            if not _gone(pid):
-                os.kill(pid, signal.SIGKILL)
 
 
 @pytest.mark.slow
 def test_ctrl_c_stops_every_worker(tmp_path):
-    launcher = subprocess.Popen([sys.executable, "-m", "tentacle", "sim", "--actuators", "2000", "--duration",
-                                 "60", "--processes", "2", "--no-progress", "--out", str(tmp_path)],
-                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                env=dict(os.environ, JAX_PLATFORMS="cpu", RERUN_ANALYTICS="0"))
-    try:
-        assert wait_until(lambda: len(_children(launcher.pid)) == 2, 30)
-        workers = _children(launcher.pid)
+    with _job(tmp_path) as (launcher, workers):
         assert wait_until(lambda: all(_recorded(tmp_path / f"sim.p{i}.rrd.part") for i in (0, 1)), 120)
         os.kill(launcher.pid, signal.SIGINT)
         _, err = launcher.communicate(timeout=60)
-    finally:
-        if launcher.poll() is None:
-            launcher.kill()
-            launcher.wait()
+        gone = all(_gone(pid) for pid in workers)
     assert launcher.returncode == 130, err
     assert "tentacle: interrupted" in err
-    assert all(_gone(pid) for pid in workers)
+    assert gone
     # each worker stopped as one command does: its part of the recording under its final name
     assert all((tmp_path / f"sim.p{i}.rrd").exists() for i in (0, 1))
 
