@@ -222,3 +222,48 @@ def run_workers(argv: list, processes: int) -> int:
             stop_processes(procs, first_signal=signal.SIGINT if isinstance(exc, KeyboardInterrupt)
                            else signal.SIGTERM)
         raise
+
+
+def add_job_args(p) -> None:
+    """``--processes`` and the job flags, on a command that can run as a job."""
+    g = p.add_argument_group("several processes (one jax.distributed job; see sims._distributed)")
+    g.add_argument("--processes", metavar="P",
+                   help="run as P worker processes on this host, each pinned to its own core (auto: one per core)")
+    g.add_argument("--coordinator", metavar="HOST:PORT",
+                   help="join a job across hosts: process 0's address (or $TENTACLE_COORDINATOR)")
+    g.add_argument("--num-processes", type=int, metavar="P", help="the job's processes (or $TENTACLE_NUM_PROCESSES)")
+    g.add_argument("--process-id", type=int, metavar="I", help="this process's index (or $TENTACLE_PROCESS_ID)")
+
+
+def join_job(args, argv: list, joined: list) -> int | None:
+    """``--processes P``: run the command as P workers and return the job's exit status.
+    Otherwise join the job the flags or ``TENTACLE_*`` variables name, if any (``None``:
+    go on and run the command here; the group joined is appended to ``joined``). Workers
+    other than process 0 print nothing."""
+    if not hasattr(args, "coordinator"):  # not a command that runs as a job (bench sim has its own --processes)
+        return None
+    import sims
+
+    group = sims.process_group(args.coordinator, args.num_processes, args.process_id)
+    count = 1 if args.processes is None else parse_processes(args.processes)
+    if getattr(args, "name", None) == "ident" and (group is not None or count > 1):
+        raise ValueError("experiment ident is one small fit; it runs in one process (drop --processes and the "
+                         "job flags)")
+    if args.processes is not None and group is not None:
+        raise ValueError("--processes starts a job of its own; drop --coordinator, --num-processes, "
+                         "--process-id and the TENTACLE_* job variables, or drop --processes")
+    if count > 1:
+        return run_workers(strip_flag(argv, "--processes"), count)
+    if group is not None and group.num_processes > 1:
+        sys.stdout = result_stream(quiet=group.process_id > 0)  # process 0 reports for the job
+        joined.append(group)
+        args.no_progress = getattr(args, "no_progress", False) or group.process_id > 0
+        # Joining blocks in C++, where Python's handlers cannot run: a signal meanwhile (the
+        # launcher's, or Linux's when the launcher died) ends the process at once.
+        handlers = {sig: signal.signal(sig, signal.SIG_DFL) for sig in (signal.SIGTERM, signal.SIGINT)}
+        try:
+            sims.initialize_processes(group)
+        finally:
+            for sig, handler in handlers.items():
+                signal.signal(sig, handler)
+    return None

@@ -20,7 +20,7 @@ from ._cli_deploy import add_deploy_commands
 from ._cli_kinematics import add_kinematics_commands
 from ._cli_tentacle import add_bench_tentacle, add_tentacle_sim_args, add_view_command
 from ._output import dump as _dump
-from ._processes import ENV_RUN_ID, WorkerError
+from ._processes import ENV_RUN_ID, WorkerError, add_job_args, join_job
 
 DEFAULT_OUT = "tentacle-out"
 
@@ -360,51 +360,6 @@ def _bench_fit_args(p) -> None:
     p.set_defaults(func=_cmd_bench_fit)
 
 
-def _process_args(p) -> None:
-    g = p.add_argument_group("several processes (one jax.distributed job; see sims._distributed)")
-    g.add_argument("--processes", metavar="P",
-                   help="run as P worker processes on this host, each pinned to its own core (auto: one per core)")
-    g.add_argument("--coordinator", metavar="HOST:PORT",
-                   help="join a job across hosts: process 0's address (or $TENTACLE_COORDINATOR)")
-    g.add_argument("--num-processes", type=int, metavar="P", help="the job's processes (or $TENTACLE_NUM_PROCESSES)")
-    g.add_argument("--process-id", type=int, metavar="I", help="this process's index (or $TENTACLE_PROCESS_ID)")
-
-
-def _join_job(args, argv: list) -> int | None:
-    """``--processes P``: run the command as P workers and return the job's exit status.
-    Otherwise join the job the flags or ``TENTACLE_*`` variables name, if any (``None``:
-    go on and run the command here). Workers other than process 0 print nothing."""
-    if not hasattr(args, "coordinator"):  # not a command that runs as a job (bench sim has its own --processes)
-        return None
-    from ._processes import parse_processes, run_workers, strip_flag
-
-    group = sims.process_group(args.coordinator, args.num_processes, args.process_id)
-    count = 1 if args.processes is None else parse_processes(args.processes)
-    if getattr(args, "name", None) == "ident" and (group is not None or count > 1):
-        raise ValueError("experiment ident is one small fit; it runs in one process (drop --processes and the "
-                         "job flags)")
-    if args.processes is not None and group is not None:
-        raise ValueError("--processes starts a job of its own; drop --coordinator, --num-processes, "
-                         "--process-id and the TENTACLE_* job variables, or drop --processes")
-    if count > 1:
-        return run_workers(strip_flag(argv, "--processes"), count)
-    if group is not None and group.num_processes > 1:
-        from ._processes import result_stream
-
-        sys.stdout = result_stream(quiet=group.process_id > 0)  # process 0 reports for the job
-        _IN_JOB.append(group)
-        args.no_progress = getattr(args, "no_progress", False) or group.process_id > 0
-        # Joining blocks in C++, where Python's handlers cannot run: a signal meanwhile (the
-        # launcher's, or Linux's when the launcher died) ends the process at once.
-        handlers = {sig: signal.signal(sig, signal.SIG_DFL) for sig in (signal.SIGTERM, signal.SIGINT)}
-        try:
-            sims.initialize_processes(group)
-        finally:
-            for sig, handler in handlers.items():
-                signal.signal(sig, handler)
-    return None
-
-
 def build_parser() -> argparse.ArgumentParser:
     # No abbreviations: `bench sim --n 3` must not silently mean --numpy-duration 3.
     parser = argparse.ArgumentParser(prog="tentacle", description=__doc__, allow_abbrev=False)
@@ -419,7 +374,7 @@ def build_parser() -> argparse.ArgumentParser:
     exp.add_argument("--duration", type=float, help="seconds per run (default: the experiment's)")
     exp.add_argument("--actuators", help="comma-separated named actuators, e.g. 1,2,3")
     exp.add_argument("--pwm", choices=sims.PWM_MODES, default=sims.PWM_MODES[0])
-    _process_args(exp)
+    add_job_args(exp)
     exp.set_defaults(func=_cmd_experiment)
 
     sim = sub.add_parser("sim", help="simulate the tentacle (the main job), or --actuators N independent ones",
@@ -438,7 +393,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--out", default=DEFAULT_OUT, metavar="DIR", help=f"output directory (default {DEFAULT_OUT})")
     sim.add_argument("--json", action="store_true")
     sim.add_argument("--no-progress", action="store_true")
-    _process_args(sim)
+    add_job_args(sim)
     sim.set_defaults(func=_cmd_sim)
 
     fit = sub.add_parser("fit", help="fit a1, a2, b (and dead time) per segment from trace files", allow_abbrev=False)
@@ -560,7 +515,7 @@ def _main(argv=None) -> int:
     previous_int = signal.signal(signal.SIGINT, signal.default_int_handler)
     _INTERRUPT_NOTE.clear()
     try:
-        status = _join_job(args, argv)
+        status = join_job(args, argv, _IN_JOB)
         return args.func(args) if status is None else status
     # TraceError, DescriptionError, WireError are ValueErrors
     except (ValueError, OSError, WorkerError, *_external_errors()) as exc:
