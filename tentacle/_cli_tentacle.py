@@ -40,7 +40,6 @@ _SEGMENT_COLUMNS = [("segment", "segment", "{}"), ("rms_deg", "RMS q-x_d [deg]",
 
 def run_tentacle_command(args, output_dir, output_file, progress_bar, interrupt_note) -> int:
     import jax
-    import jax.numpy as jnp
     import numpy as np
 
     from tentacle._figures import tentacle_figure
@@ -68,9 +67,9 @@ def run_tentacle_command(args, output_dir, output_file, progress_bar, interrupt_
     trace, tentacle = result.trace, plan.tentacle
     shown = 0 if plan.parameters["controller"] == "inverse_dynamics_mrac" else plan.parameters["batch"]
     q = trace.q[:, :, shown]
-    backbones = np.asarray(jax.vmap(backbone_points, in_axes=(0, None, None))(
-        jnp.asarray(q, jnp.float32), jnp.asarray(tentacle.lengths_m, jnp.float32),
-        jnp.asarray(tentacle.twists_rad, jnp.float32)))
+    backbones = np.asarray(jax.jit(jax.vmap(backbone_points, in_axes=(0, None, None)))(
+        np.asarray(q, np.float32), np.asarray(tentacle.lengths_m, np.float32),
+        np.asarray(tentacle.twists_rad, np.float32)))
     if sims.process_index() > 0:  # in a job of several processes, process 0 writes and reports
         interrupt_note.clear()
         return 0

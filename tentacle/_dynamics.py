@@ -103,15 +103,16 @@ def default_stiffness(lengths_m, masses_kg, payload_kg: float, a1, gravity_m_s2)
 
 
 def geometry(lengths_m, twists_rad, masses_kg, payload_kg, stiffness_nm_per_rad, a1, gravity) -> Geometry:
-    """The :class:`Geometry` of a tentacle from its description's numbers (any batch)."""
-    lengths_m = jnp.asarray(lengths_m, jnp.float32)
-    masses = jnp.asarray(masses_kg, jnp.float32)
-    payload = jnp.broadcast_to(jnp.asarray(payload_kg, jnp.float32), masses.shape[1:])
-    tip_mass = jnp.concatenate([masses[1:], payload[None]], axis=0)
-    twists = jnp.asarray(twists_rad, jnp.float32)
-    inertia = jnp.asarray(stiffness_nm_per_rad, jnp.float32) / jnp.asarray(a1, jnp.float32)
-    return Geometry(lengths_m, jnp.cos(twists), jnp.sin(twists), tip_mass, inertia,
-                    jnp.asarray(gravity, jnp.float32))
+    """The :class:`Geometry` of a tentacle from its description's numbers (any batch), as
+    float32 NumPy arrays (computed on the host: these are inputs, not part of the loop)."""
+    f32 = np.float32
+    lengths_m = np.asarray(lengths_m, f32)
+    masses = np.asarray(masses_kg, f32)
+    payload = np.broadcast_to(np.asarray(payload_kg, f32), masses.shape[1:])
+    tip_mass = np.concatenate([masses[1:], payload[None]], axis=0)
+    twists = np.asarray(twists_rad, f32)
+    inertia = np.asarray(stiffness_nm_per_rad, f32) / np.asarray(a1, f32)
+    return Geometry(lengths_m, np.cos(twists), np.sin(twists), tip_mass, inertia, np.asarray(gravity, f32))
 
 
 # ---- 3-vectors as tuples of batch arrays: every operation stays elementwise over the batch.

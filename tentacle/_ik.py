@@ -111,29 +111,33 @@ def solve_ik(goal, lengths, twists, low, high, q0=None, direction=None, *, key=N
     return IKResult(q, residual, direction_error, reachable, q <= low + AT_LIMIT_RAD, q >= high - AT_LIMIT_RAD)
 
 
-def solve_ik_trajectory(goals, lengths, twists, low, high, q0=None, *, key=None) -> IKResult:
+def solve_ik_trajectory(goals, lengths, twists, low, high, q0=None, *, key=None, valid=None) -> IKResult:
     """:func:`solve_ik` along ``goals`` (T, 3) [m], each warm-started from the previous solution.
 
     The warm start alone runs first (at most :data:`WARM_ITERATIONS` steps); the random
     starts are tried only for a goal it does not reach, so a smooth path costs a few
-    steps per goal.
+    steps per goal. ``valid`` (T,) bool, optional: goals marked False (padding to a fixed
+    length) are skipped at no cost; their rows hold the previous solution, flagged reachable.
     """
     key = jax.random.key(0) if key is None else key
     direction = jnp.zeros(3, lengths.dtype)
+    valid = jnp.ones(goals.shape[0], bool) if valid is None else valid
 
-    def step(q, inputs):
-        goal, k = inputs
+    def result_at(q, residual):
+        return IKResult(q, residual, jnp.zeros((), q.dtype), residual <= TOLERANCE_M,
+                        q <= low + AT_LIMIT_RAD, q >= high - AT_LIMIT_RAD)
+
+    def solve(q, goal, k):
         q_warm, e_warm = _descend(q, goal, direction, False, lengths, twists, low, high, WARM_ITERATIONS)
         residual = jnp.linalg.norm(e_warm[:3])
+        return jax.lax.cond(residual <= TOLERANCE_M, lambda _: result_at(q_warm, residual),
+                            lambda _: solve_ik(goal, lengths, twists, low, high, q, key=k), None)
 
-        def warm(_):
-            return IKResult(q_warm, residual, jnp.zeros((), q.dtype), residual <= TOLERANCE_M,
-                            q_warm <= low + AT_LIMIT_RAD, q_warm >= high - AT_LIMIT_RAD)
-
-        result = jax.lax.cond(residual <= TOLERANCE_M, warm,
-                              lambda _: solve_ik(goal, lengths, twists, low, high, q, key=k), None)
+    def step(q, inputs):
+        goal, k, use = inputs
+        result = jax.lax.cond(use, lambda _: solve(q, goal, k), lambda _: result_at(q, jnp.zeros((), q.dtype)), None)
         return result.angles, result
 
     q_start = jnp.zeros(lengths.shape[0], jnp.result_type(lengths, float)) if q0 is None else q0
-    _, results = jax.lax.scan(step, q_start, (goals, jax.random.split(key, goals.shape[0])))
+    _, results = jax.lax.scan(step, q_start, (goals, jax.random.split(key, goals.shape[0]), valid))
     return results

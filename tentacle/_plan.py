@@ -166,20 +166,39 @@ def _ramp_in(t, x_d):
     return (f * f * (3.0 - 2.0 * f))[:, None] * x_d
 
 
+#: Goals per IK call: every path is solved in blocks of this many (the last one padded, the
+#: padding skipped), so the scale search on a sparse path and the full path share one
+#: compiled program (IK compiles in about 2 s; one shape per path length would redo it).
+IK_BLOCK = 128
+
+
 @jax.jit
-def _ik_path(goals, lengths, twists, low, high):
-    return solve_ik_trajectory(goals, lengths, twists, low, high)
+def _ik_block(goals, lengths, twists, low, high, q0, block, count):
+    key = jax.random.fold_in(jax.random.key(0), block)  # the random restarts' draws, per block
+    valid = jnp.arange(goals.shape[0]) < count
+    result = solve_ik_trajectory(goals, lengths, twists, low, high, q0, key=key, valid=valid)
+    return result, result.angles[-1]
 
 
 def plan_tip_path(t, goals, lengths, twists, ranges_rad) -> Plan:
-    """IK along a tip path ``goals`` (T, 3) [m] at times ``t``, then the blend from rest."""
+    """IK along a tip path ``goals`` (T, 3) [m] at times ``t``, warm-started from block to
+    block, then the blend from rest."""
     ranges_rad = np.asarray(ranges_rad, float)
-    result = _ik_path(jnp.asarray(goals, jnp.float32), jnp.asarray(lengths, jnp.float32),
-                      jnp.asarray(twists, jnp.float32), jnp.asarray(ranges_rad[:, 0], jnp.float32),
-                      jnp.asarray(ranges_rad[:, 1], jnp.float32))
+    goals = np.asarray(goals, float)
+    n = len(goals)
+    padded = np.concatenate([goals, np.repeat(goals[-1:], -n % IK_BLOCK, axis=0)]).astype(np.float32)
+    f32 = functools.partial(np.asarray, dtype=np.float32)
+    args = (f32(lengths), f32(twists), f32(ranges_rad[:, 0]), f32(ranges_rad[:, 1]))
+    q = np.zeros(len(lengths), np.float32)
+    blocks = []
+    for start in range(0, len(padded), IK_BLOCK):
+        result, q = _ik_block(padded[start:start + IK_BLOCK], *args, q, np.int32(start // IK_BLOCK),
+                              np.int32(n - start))
+        blocks.append(jax.tree.map(np.asarray, result))
+    result = jax.tree.map(lambda *parts: np.concatenate(parts)[:n], *blocks)
     angles = np.asarray(result.angles, float)
     residual = np.asarray(result.residual_m, float)
-    return Plan(np.asarray(t), float(t[1] - t[0]), _ramp_in(t, angles), np.asarray(goals, float), residual,
+    return Plan(np.asarray(t), float(t[1] - t[0]), _ramp_in(t, angles), goals, residual,
                 int(np.sum(~np.asarray(result.reachable))))
 
 
@@ -245,9 +264,13 @@ def plan_setpoints(model: segment.ReferenceModelParams, x_d, every: int, dt: flo
     return np.asarray(u_c), np.asarray(x_m)
 
 
+@jax.jit
+def _tips(lengths, twists, q):
+    frames = jax.vmap(segment_frames, in_axes=(0, None, None))(q, lengths, twists)
+    return frames[:, -1, :3, 3]
+
+
 def tip_path(lengths, twists, q):
     """The tip [m] of configurations ``q`` (T, S) [rad], ``(T, 3)``."""
-    frames = jax.vmap(segment_frames, in_axes=(0, None, None))(jnp.asarray(q, jnp.float32),
-                                                               jnp.asarray(lengths, jnp.float32),
-                                                               jnp.asarray(twists, jnp.float32))
-    return np.asarray(frames[:, -1, :3, 3], float)
+    f32 = functools.partial(np.asarray, dtype=np.float32)
+    return np.asarray(_tips(f32(lengths), f32(twists), f32(q)), float)

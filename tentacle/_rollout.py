@@ -159,8 +159,9 @@ def segment_columns(tree):
 
 
 def _full(tree, shape):
-    """Every leaf broadcast to ``shape`` (the ``(S, B)`` batch), as float32."""
-    return jax.tree.map(lambda a: jnp.broadcast_to(jnp.asarray(a, jnp.float32), shape), tree)
+    """Every leaf broadcast to ``shape`` (the ``(S, B)`` batch), as float32 NumPy (host-side:
+    eager JAX ops here would each compile a program of their own, about 0.05 s apiece)."""
+    return jax.tree.map(lambda a: np.broadcast_to(np.asarray(a, np.float32), shape), tree)
 
 
 @functools.partial(jax.jit, static_argnames=("controller",))
@@ -198,7 +199,7 @@ def tentacle_rollout(ctrl_params: segment.ControllerParams, plant_params: sims.P
     dt = float(np.asarray(ctrl_params.dt_s).reshape(-1)[0])
     n_ticks = sims.tick_count(duration_s, dt)
     every = max(1, int(round(1.0 / (check_positive("record_hz", record_hz) * dt))))
-    setpoints = jnp.asarray(setpoints, jnp.float32)
+    setpoints = np.asarray(setpoints, np.float32)
     n_seg = setpoints.shape[1]
     per_segment = jax.tree.leaves((ctrl_params, plant_params, geometry._replace(gravity=0.0)))
     n_batch = int(np.broadcast_shapes(*(np.shape(a) for a in per_segment), (n_seg, 1),
@@ -206,19 +207,20 @@ def tentacle_rollout(ctrl_params: segment.ControllerParams, plant_params: sims.P
     shape = (n_seg, n_batch)
     if setpoints.ndim == 2:
         setpoints = setpoints[:, :, None]
-    setpoints = jnp.broadcast_to(setpoints, setpoints.shape[:2] + (n_batch,))
+    setpoints = np.broadcast_to(setpoints, setpoints.shape[:2] + (n_batch,))
     ctrl_params, plant_params = _full(ctrl_params, shape), _full(plant_params, shape)
-    gravity = jnp.asarray(geometry.gravity, jnp.float32)
-    gravity = jnp.broadcast_to(gravity.reshape((3,) + (1,) * (gravity.ndim == 1)), (3, n_batch))  # batch last
+    gravity = np.asarray(geometry.gravity, np.float32)
+    gravity = np.broadcast_to(gravity.reshape((3,) + (1,) * (gravity.ndim == 1)), (3, n_batch))  # batch last
     geometry = geometry._replace(**{f: _full(getattr(geometry, f), shape) for f in Geometry._fields
                                     if f != "gravity"}, gravity=gravity)
     controller = segment.mrac()
-    models, (ctrl_state, plant_state) = _prepare(controller, ctrl_params, plant_params, jnp.uint32(check_seed(seed)))
+    prepared = _prepare(controller, ctrl_params, plant_params, np.uint32(check_seed(seed)))
+    models, (ctrl_state, plant_state) = jax.tree.map(np.asarray, prepared)
 
     def split(tree, i):
         # Leaves are (S, B), or (k, S, B) with a component or time axis first (Phi, Gamma,
-        # the dead-time and x_m rings), or shared scalars (the tick counter).
-        return jax.tree.map(lambda a: {2: lambda: a[i], 3: lambda: a[:, i]}.get(jnp.ndim(a), lambda: jnp.array(a))(), tree)
+        # the dead-time and x_m rings), or shared scalars (the tick counter). Host-side, as _full.
+        return jax.tree.map(lambda a: {2: lambda: a[i], 3: lambda: a[:, i]}.get(np.ndim(a), lambda: np.array(a))(), tree)
 
     carry = tuple((split(ctrl_state, i), split(plant_state, i)) for i in range(n_seg))
     fixed = _Fixed(tuple(split(ctrl_params, i) for i in range(n_seg)), tuple(split(models, i) for i in range(n_seg)),
