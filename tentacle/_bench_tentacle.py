@@ -28,13 +28,14 @@ from ._compile import CompileCounter
 from ._description import read_tentacle
 from ._dynamics import Geometry, geometry, tick_coupling
 from ._rollout import segment_columns, tentacle_rollout
-from ._tentacle_sim import batch_plants
+from ._tentacle_sim import batch_plants, resize
 
 EVERY = 10  # ticks per coordinator update (100 Hz at 1 kHz)
 
 
-def _setup(batch: int, duration_s: float, seed: int = 0):
-    tentacle = read_tentacle()
+def _setup(batch: int, duration_s: float, seed: int = 0, segments: int | None = None):
+    """The shipped tentacle (or its first / repeated ``segments``), ``batch`` drawn copies, on the knob."""
+    tentacle = read_tentacle() if segments is None else resize(read_tentacle(), segments, seed)
     dt = float(np.asarray(tentacle.controllers.dt_s).reshape(-1)[0])
     t = _plan._times(duration_s + 0.05, _plan.COORDINATOR_HZ)
     x_d = _plan.plan_angles(t, _plan.knob_angles(seed, t, tentacle.ranges_rad)).x_d

@@ -160,11 +160,12 @@ def test_bench_tentacle_json_has_every_column(cli):
 
 
 def test_numpy_tentacles_match_the_jax_rollout():
-    """The benchmark's NumPy side runs the same loop: its final angles match the JAX rollout's."""
+    """The benchmark's NumPy side runs the same loop: its final angles match the JAX rollout's
+    (on 3 segments: the same code as 8, a quarter of the compile time)."""
     from tentacle._bench_tentacle import EVERY, _setup, numpy_tentacles
     from tentacle._rollout import tentacle_rollout
 
-    ctrl, plants, geo, setpoints = _setup(2, 0.15)
+    ctrl, plants, geo, setpoints = _setup(2, 0.15, segments=3)
     for coupling in ("gravity", "full"):
         trace = tentacle_rollout(ctrl, plants, geo, setpoints, EVERY, 0.15, coupling=coupling)
         last = trace.q[-1]  # recorded at tick 125 (40 Hz): the angle after 125 ticks
