@@ -186,7 +186,7 @@ def _cmd_bench_link(args) -> int:
     from ._deploy import bench_link
 
     sizes = [int(s) for s in str(args.sizes).split(",") if s.strip()]
-    report = bench_link(sizes, args.duration, args.out)
+    report = bench_link(sizes, args.duration, args.out, kill_trials=args.kill_trials)
     print(dump(report) if args.json else "\n".join(json.dumps(r) for r in report["results"]))
     return 0
 
@@ -294,6 +294,8 @@ def add_deploy_commands(sub, bench_which) -> None:
                                   allow_abbrev=False)
     link.add_argument("--sizes", default="8,64", help="segments per run, comma-separated (default 8,64)")
     link.add_argument("--duration", type=float, default=60.0, help="seconds per run (default 60)")
+    link.add_argument("--kill-trials", type=int, default=3, metavar="K",
+                      help="SIGKILLs of a node per size, timing how soon the coordinator marks it gone (default 3)")
     link.add_argument("--out", default="tentacle-out/bench-link", metavar="DIR")
     link.add_argument("--json", action="store_true")
     link.set_defaults(func=_cmd_bench_link)

@@ -233,15 +233,54 @@ def telemetry_hz(n_segments: int) -> float:
 
 #: The bench's node busy-waits this long before each tick (see ``tentacle segment --spin-us``).
 BENCH_SPIN_US = 250.0
+#: SIGKILLs of a node that ``bench link`` times per size (the coordinator's "segment gone").
+KILL_TRIALS = 3
+#: How long a killed node's departure is waited for before it counts as unseen [s].
+KILL_SEEN_WITHIN_S = 2.0
+
+
+def kill_detection_ms(coordinator: Coordinator, endpoint: str, out: Path, n_segments: int, stop: threading.Event,
+                      trials: int = KILL_TRIALS) -> list:
+    """How long the coordinator takes to mark a SIGKILLed segment gone [ms], ``trials`` times.
+
+    Each trial starts a node process hosting segment 0 alone, waits until the coordinator
+    has its telemetry, SIGKILLs it (no goodbye: the closed connection is all there is) and
+    reads the coordinator's departure time against the kill's, both on this host's monotonic
+    clock. A departure not seen within :data:`KILL_SEEN_WITHIN_S` is ``inf``.
+    """
+    link = coordinator.links[0]
+    seen = []
+    for k in range(trials):
+        if stop.is_set():
+            break
+        proc = start_process(node_command([0], endpoint, resize_to=n_segments), out / f"kill-{n_segments}-{k}.log")
+        try:
+            if not coordinator.wait_for_segments(1, 120.0, stop, give_up=lambda p=proc: p.poll() is not None):
+                if stop.is_set():
+                    break
+                raise DeployError(f"the node for the kill trial did not come up; see {out / f'kill-{n_segments}-{k}.log'}")
+            kill_ns = time.monotonic_ns()
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.wait()
+            end = time.monotonic() + KILL_SEEN_WITHIN_S
+            while link.present and time.monotonic() < end:
+                time.sleep(0.001)
+            seen.append(float("inf") if link.present else (link.left_ns - kill_ns) / 1e6)
+        finally:
+            stop_processes([proc])
+    return seen
 
 
 def bench_link(sizes=(8, 64), duration_s: float = 60.0, out="tentacle-out/bench-link", stop=None,
-               spin_us: float = BENCH_SPIN_US, pin: bool = True) -> dict:
+               spin_us: float = BENCH_SPIN_US, pin: bool = True, kill_trials: int = KILL_TRIALS) -> dict:
     """``tentacle bench link``: one node process hosting N segments, the coordinator here.
 
     Setpoint latency is the node's (coordinator send -> applied at a tick boundary, both on
     this host's monotonic clock); telemetry age is the coordinator's (received - last tick).
+    After each run, ``kill_trials`` SIGKILLs of a one-segment node time how soon the
+    coordinator marks a dead segment gone (:func:`kill_detection_ms`; ``kill_seen_ms``).
     """
+    kill_trials = 0 if kill_trials == 0 else segment.internal.check_positive_int("--kill-trials", kill_trials)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     stop = stop if stop is not None else threading.Event()
@@ -278,6 +317,8 @@ def bench_link(sizes=(8, 64), duration_s: float = 60.0, out="tentacle-out/bench-
                     coordinator.run(stop, duration_s)
                     coordinator_cpu = cpu_seconds() - cpu0
                     time.sleep(0.2)  # the last setpoints arrive before the node is stopped
+                    stop_processes([proc])  # a clean stop: the node writes its stats
+                    kills = kill_detection_ms(coordinator, endpoint, out, n, stop, kill_trials)
                 finally:
                     stop_processes([proc])
                     coordinator.close()
@@ -292,7 +333,9 @@ def bench_link(sizes=(8, 64), duration_s: float = 60.0, out="tentacle-out/bench-
                             "sent_setpoints": link["sent_setpoints"], "lost_setpoints": link["lost_setpoints"],
                             "lost_telemetry": link["lost_telemetry"], "lateness_p99_ms": link["lateness_p99_ms"],
                             "lateness_max_ms": node[0]["lateness_max_ms"] if node else -1.0,
-                            "missed_ticks": link["missed_ticks"], "node_cpu_pct": 100.0 * cpu / duration_s,
+                            "missed_ticks": link["missed_ticks"],
+                            "kill_seen_ms": kills, "kill_seen_max_ms": max(kills) if kills else None,
+                            "node_cpu_pct": 100.0 * cpu / duration_s,
                             "coordinator_cpu_pct": 100.0 * coordinator_cpu / duration_s})
             if stop.is_set():
                 break

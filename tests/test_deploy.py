@@ -125,7 +125,7 @@ def test_sigkill_of_the_coordinator_puts_segments_safe_within_the_watchdog_and_t
         stop_processes(procs)
 
 
-def test_sigkill_of_one_segment_is_seen_within_50_ms_and_the_others_keep_going(tmp_path):
+def test_sigkill_of_one_segment_is_seen_at_once_and_the_others_keep_going(tmp_path):
     ep = free_endpoint()
     tentacle = resize(read_tentacle(None), 2, 0)
     plan, _, _ = plan_path(tentacle, "knob", 60.0, 0)
@@ -146,7 +146,8 @@ def test_sigkill_of_one_segment_is_seen_within_50_ms_and_the_others_keep_going(t
             gone_ms = (coordinator.links[1].left_ns - kill_ns) / 1e6
             # Seen from the closed connection, not from a timeout (liveliness would take seconds).
             # Typically well under 50 ms; a fresh-clone CI run with the whole suite on two cores
-            # measured 58.9 ms, so a unit test does not hold a latency target (a bench would).
+            # measured 58.9 ms, so this test does not hold the 50 ms target: `bench link` times
+            # it (kill_seen_ms, test_bench_link_json_times_the_link_and_a_killed_segment).
             assert gone_ms <= 250.0, f"segment 1 marked gone {gone_ms:.1f} ms after the kill"
             # an update already past its presence check when the departure landed may still send one
             # setpoint; count from the first update that began after it
@@ -249,3 +250,26 @@ def test_demo_json_end_to_end_and_the_fit_reads_its_trace(tmp_path):
     assert fit.returncode == 0, fit.stderr
     fitted = json.loads(fit.stdout)
     assert fitted  # one fit per (segment, experiment) series of the deployed trace
+
+
+def test_bench_link_json_times_the_link_and_a_killed_segment(tmp_path):
+    result = subprocess.run(tentacle_cmd("bench", "link", "--sizes", "2", "--duration", "2", "--kill-trials", "2",
+                                         "--out", str(tmp_path), "--json"), capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout)
+    (row,) = report["results"]
+    assert row["n_segments"] == 2 and row["lost_setpoints"] == 0 and row["sent_setpoints"] >= 390  # 2 x 100 Hz x 2 s
+    for key in ("setpoint_latency_p50_ms", "setpoint_latency_p99_ms", "telemetry_age_p99_ms", "lateness_p99_ms"):
+        assert np.isfinite(row[key]) and row[key] >= 0, key
+    assert row["missed_ticks"] >= 0 and 0 < row["node_cpu_pct"] < 200
+    # two SIGKILLed nodes, each seen gone from its closed connection, not a liveliness timeout
+    assert len(row["kill_seen_ms"]) == 2 and all(0 < ms < 1000 for ms in row["kill_seen_ms"]), row["kill_seen_ms"]
+    assert row["kill_seen_max_ms"] == max(row["kill_seen_ms"])
+    logs = sorted(p.name for p in tmp_path.glob("kill-2-*.log"))
+    assert logs == ["kill-2-0.log", "kill-2-1.log"]
+
+
+def test_bench_link_rejects_bad_counts(cli, tmp_path):
+    for flag, value in (("--kill-trials", "-1"), ("--sizes", "0")):
+        result = cli("bench", "link", flag, value, "--duration", "1", "--out", str(tmp_path))
+        assert result.returncode == 2 and f"tentacle: error: {flag} must be a positive integer" in result.stderr
