@@ -7,6 +7,8 @@ argument of the compiled programs) on its data NamedTuple.
   ``vmap``-ed and split over the host's devices with ``shard_map``: they never talk.
 * Iterations run in float32 (the fit is bound by memory traffic on a CPU) to a
   relative cost change of 1e-6, then polish in float64 to SciPy's tolerances (1e-8).
+  A small batch (up to :data:`ONE_ROUND_MAX` segments, a lab's tentacle) is not bound by
+  memory traffic and runs in float64 throughout: one program to compile, not two.
 * A batched while loop runs until its slowest problem is done, so the iterations
   come in rounds and only the unconverged segments continue into the next,
   run in chunks of one fixed size (or one small batch): two shapes per precision
@@ -249,17 +251,25 @@ def solve_in_rounds(z0, data, model: FitModel, variant: Variant, max_iter: int, 
 def least_squares(z0, data, model: FitModel, variant: Variant, max_iter: int, extra=()):
     """Levenberg-Marquardt in float32 (half the memory traffic, which bounds this on a
     CPU), then polished in float64 (one or two iterations for most): ``(z, iterations,
-    converged)``. ``extra``: callables compiling what the caller runs next (on the
+    converged)``. Batches of up to :data:`ONE_ROUND_MAX` run in float64 throughout. ``extra``: callables compiling what the caller runs next (on the
     :class:`Precompiler`'s thread)."""
     data = jax.device_get(data)
     data32 = jax.tree.map(lambda a: a.astype(np.float32), data)
     placed64 = _placed(data)
     pre = Precompiler(np.asarray(z0), data32, data, placed64, model, variant, extra)
     try:
-        z, iterations, _ = solve_in_rounds(np.asarray(z0, np.float32), data32, model, variant, max_iter,
-                                           precompiler=pre)
-        z, polish, converged = solve_in_rounds(np.asarray(z, np.float64), data, model, variant, POLISH_ITERATIONS,
-                                               rounds=POLISH_ROUNDS, precompiler=pre, placed=placed64)
+        if np.shape(z0)[0] <= ONE_ROUND_MAX:
+            # A small batch is not bound by memory traffic: float64 from the start, one
+            # program to compile instead of a float32 one and its float64 polish.
+            z, iterations, converged = solve_in_rounds(np.asarray(z0, np.float64), data, model, variant,
+                                                       max_iter + POLISH_ITERATIONS, precompiler=pre, placed=placed64)
+            polish = 0
+        else:
+            z, iterations, _ = solve_in_rounds(np.asarray(z0, np.float32), data32, model, variant, max_iter,
+                                               precompiler=pre)
+            z, polish, converged = solve_in_rounds(np.asarray(z, np.float64), data, model, variant,
+                                                   POLISH_ITERATIONS, rounds=POLISH_ROUNDS, precompiler=pre,
+                                                   placed=placed64)
         for i in range(len(extra)):
             pre.claim(pre.key("extra", i))
     finally:  # what it has not reached is not needed (or, on an error or Ctrl-C, not wanted)
