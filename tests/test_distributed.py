@@ -246,7 +246,8 @@ def test_bench_sim_processes_json(cli):
 
 @pytest.mark.slow
 def test_the_tentacle_sim_as_a_job_of_two_processes_reports_what_one_process_does(tmp_path):
-    args = ("sim", "--duration", "3", "--batch", "2", "--segments", "3", "--json")  # 3 segments compile 4x faster than 8
+    # 3 segments compile 4x faster than 8; the knob plans in angle space (no IK to wait for)
+    args = ("sim", "--duration", "3", "--batch", "2", "--segments", "3", "--trajectory", "knob", "--json")
     single, job = run(*args, "--out", str(tmp_path / "one")), run(*args, "--out", str(tmp_path / "two"),
                                                                   "--processes", "2")
     assert single.returncode == 0 and job.returncode == 0, single.stderr + job.stderr
