@@ -127,6 +127,26 @@ def check_trace(trace: SegmentTrace, source: str = "trace") -> None:
                          f"-{UC_LIMIT:g}..{UC_LIMIT:g} (duty 20..80 %)")
 
 
+def _group_rows(segments, experiments) -> list:
+    """The rows of each (segment, experiment) pair, in their order, pairs in order of first
+    appearance, as index arrays: straight from the run boundaries where each pair's rows are
+    one contiguous run (as recorders write them), else from one stable sort (not one scan
+    of all rows per pair)."""
+    if segments.size == 0:
+        return []
+    starts = np.r_[0, np.flatnonzero((segments[1:] != segments[:-1]) | (experiments[1:] != experiments[:-1])) + 1]
+    keys = np.stack([segments[starts], experiments[starts]], 1)
+    if np.unique(keys, axis=0).shape[0] == starts.size:  # every pair is one run
+        ends = np.r_[starts[1:], segments.size]
+        return [np.arange(a, b) for a, b in zip(starts, ends)]
+    _, first, inverse = np.unique(np.stack([segments, experiments], 1), axis=0, return_index=True,
+                                  return_inverse=True)
+    order = np.argsort(inverse.ravel(), kind="stable")
+    bounds = np.cumsum(np.bincount(inverse.ravel(), minlength=first.size))
+    rows_of = np.split(order, bounds[:-1])
+    return [rows_of[group] for group in np.argsort(first)]
+
+
 def split_series(trace: SegmentTrace, source: str = "trace") -> list[Series]:
     """Split a trace into validated (segment, experiment) series, in order of first appearance.
 
@@ -134,15 +154,8 @@ def split_series(trace: SegmentTrace, source: str = "trace") -> list[Series]:
     time and a uniform interval (within :data:`IRREGULAR_TOLERANCE` of its median).
     """
     check_trace(trace, source)
-    keys = np.stack([trace.segment, trace.experiment], 1)
-    _, first, inverse = np.unique(keys, axis=0, return_index=True, return_inverse=True)
-    # Each group's rows, in their order, from one stable sort (not one scan of all rows per group).
-    order = np.argsort(inverse.ravel(), kind="stable")
-    bounds = np.cumsum(np.bincount(inverse.ravel(), minlength=first.size))
-    rows_of = np.split(order, bounds[:-1])
     out = []
-    for group in np.argsort(first):
-        rows = rows_of[group]
+    for rows in _group_rows(trace.segment, trace.experiment):
         seg, exp = int(trace.segment[rows[0]]), int(trace.experiment[rows[0]])
         where = f"{source}: segment {seg}, experiment {exp}"
         if rows.size < MIN_SAMPLES:

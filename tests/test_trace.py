@@ -126,3 +126,24 @@ def test_an_interrupted_write_leaves_the_previous_file_and_no_part(tmp_path):
     with pytest.raises(TraceError, match="unknown trace format"):
         segment.write_trace(tmp_path / "a.txt", segment.make_trace(np.arange(30) * 1e-3, 0.0, 0.0, 1))
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.csv"]
+
+
+def test_series_are_grouped_alike_whether_their_rows_are_runs_or_interleaved():
+    """Rows of each (segment, experiment) in one run each (as recorders write them) and the
+    same rows interleaved give the same series, pairs in order of first appearance, rows in order."""
+    t = np.arange(300) * 1e-3
+    parts = [segment.make_trace(t, 0.1 * k, np.sin(t + k), seg, exp) for k, (seg, exp) in
+             enumerate([(3, 0), (1, 0), (3, 1), (1, 1)])]
+    runs = segment.concat_traces(parts)
+    order = np.argsort(np.tile(np.arange(300), 4), kind="stable")  # row i of every pair, then row i + 1, ...
+    mixed = runs._replace(**{f: getattr(runs, f)[order] for f in ("t", "u", "x", "segment", "experiment")})
+    for trace in (runs, mixed):
+        series = segment.split_series(trace)
+        assert [(s.segment, s.experiment) for s in series] == [(3, 0), (1, 0), (3, 1), (1, 1)]
+        for k, s in enumerate(series):
+            np.testing.assert_array_equal(s.t, t)
+            np.testing.assert_array_equal(s.x, np.sin(t + k))
+            assert np.all(s.u == np.float64(0.1 * k)) and s.dt == pytest.approx(1e-3)
+    # a pair whose rows come back after another pair's is still one series (the sorted path)
+    split = segment.concat_traces([parts[0], parts[1], segment.make_trace(t + 0.3, 0.0, 0.0, 3, 0)])
+    assert [s.t.size for s in segment.split_series(split)] == [600, 300]

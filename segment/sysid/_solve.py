@@ -10,13 +10,14 @@ argument of the compiled programs) on its data NamedTuple.
   A small batch (up to :data:`ONE_ROUND_MAX` segments, a lab's tentacle) is not bound by
   memory traffic and runs in float64 throughout: one program to compile, not two.
 * A batched while loop runs until its slowest problem is done, so the iterations
-  come in rounds and only the unconverged segments continue into the next,
-  run in chunks of one fixed size (or one small batch): two shapes per precision
-  besides the full batch, so few compilations.
-* A cold start compiles about eight programs of about a second each, one after
-  the other, on one core. :class:`Precompiler` compiles the ones a fit will most
-  likely need on a second thread while the first rounds run, so that a first fit
-  uses both cores for it.
+  come in rounds and only the unconverged segments continue into the next. A batch of
+  more than :data:`ROUND_CHUNK` runs every round, the first too, in chunks of that
+  size (the last padded): one program per precision whatever the batch and the
+  rounds, and a chunk's loop stops with its own slowest problem.
+* A cold start compiles three programs of about a second each (float32 and float64
+  solvers, the covariance). The main thread compiles the first round's;
+  :class:`Precompiler` compiles the others on a second thread meanwhile, so that a
+  first fit uses both cores for it.
 """
 
 from __future__ import annotations
@@ -40,10 +41,11 @@ POLISH_ITERATIONS = 70
 POLISH_ROUNDS = (2, 3, 6, 19, 40)
 #: Batches up to this size run in one round (re-batching would cost more than it saves).
 ONE_ROUND_MAX = 64
-#: Straggler rounds run in chunks of ``ROUND_CHUNK`` problems, or as one batch of
-#: ``MIN_ROUND_BATCH`` when that holds them (see :func:`round_chunks`).
+#: A batch of more than this many problems runs its rounds in chunks of this many (see
+#: :func:`round_chunks`; measured, ``tentacle bench fit`` at 1024 segments: as fast warm as
+#: the whole batch in its first rounds plus chunks of 128 and 16 for the stragglers, and a
+#: cold start 16.3 -> 8.8 s, with two solver programs to compile instead of six).
 ROUND_CHUNK = 128
-MIN_ROUND_BATCH = 16
 #: A batch is split over the devices only with at least this many problems per device.
 MIN_PROBLEMS_PER_DEVICE = 16
 #: Relative tolerances: float32 cannot resolve a relative cost change below ~1e-7.
@@ -109,19 +111,11 @@ def _solve(z0, damping0, data, model: FitModel, variant: Variant, max_iter):
 
 
 def round_chunks(active: np.ndarray, n: int) -> list:
-    """``[(problems, batch size), ...]``: how a straggler round runs ``active`` (of ``n``):
-    in chunks of ``ROUND_CHUNK`` (the last padded), or as one batch of ``MIN_ROUND_BATCH``
-    when that holds them all. Two program sizes per precision besides the full batch,
-    whatever the rounds leave."""
-    chunk, small = min(ROUND_CHUNK, n), min(MIN_ROUND_BATCH, n)
-    if active.size <= small:
-        return [(active, small)]
+    """``[(problems, batch size), ...]``: how a round of a batch of ``n`` runs its ``active``
+    problems: in chunks of ``min(ROUND_CHUNK, n)``, the last padded (one program size per
+    precision whatever the rounds leave)."""
+    chunk = min(ROUND_CHUNK, n)
     return [(active[i:i + chunk], chunk) for i in range(0, active.size, chunk)]
-
-
-def round_batches(n: int) -> list:
-    """The batch sizes straggler rounds of a fit of ``n`` problems run at (other than ``n``)."""
-    return sorted({min(ROUND_CHUNK, n), min(MIN_ROUND_BATCH, n)} - {n}, reverse=True)
 
 
 def _compile(z, data, model, variant):
@@ -134,9 +128,10 @@ def _compile(z, data, model, variant):
 
 
 class Precompiler:
-    """Compile, on a background thread, the solver programs a fit of this data will likely
-    run: each straggler size (:func:`round_batches`) in float32, then the full batch and
-    each straggler size in float64, plus any ``extra`` callables (the covariance).
+    """Compile, on a background thread, the solver programs a fit of this data will run
+    after its first round's (which the main thread compiles meanwhile): the float64 one,
+    plus any ``extra`` callables (the covariance), and for ``64 < n <= 128`` the
+    stragglers' gathered ones.
 
     Compiling is ahead-of-time lowering on the same kinds of arguments the rounds pass,
     which fills JAX's own cache (``extra``: callables that compile likewise).
@@ -152,13 +147,14 @@ class Precompiler:
         n = z0.shape[0]
         self._base = (model, variant, tuple((a.shape, str(a.dtype)) for a in jax.tree.leaves(data64)))
         self._jobs = []
-        if n > ONE_ROUND_MAX:
-            for dtype, host in ((np.float32, data32), (np.float64, data64)):
-                sizes = round_batches(n) if dtype is np.float32 else [n, *round_batches(n)]
-                for size in sizes:
-                    data = placed64 if size == n else jax.tree.map(lambda a, k=size: a[:k], host)
-                    self._jobs.append((self.key(size, dtype), functools.partial(
-                        _compile, np.asarray(z0[:size], dtype), data, model, variant)))
+        if n > ROUND_CHUNK:  # float32 chunks first (the main thread's), then float64 chunks
+            size = ROUND_CHUNK
+            self._jobs.append((self.key(size, np.float64), functools.partial(
+                _compile, np.asarray(z0[:size], np.float64), jax.tree.map(lambda a: a[:size], data64), model,
+                variant)))
+        elif n > ONE_ROUND_MAX:  # float32 on the placed batch first (the main thread's), then float64
+            self._jobs.append((self.key(n, np.float64), functools.partial(
+                _compile, np.asarray(z0, np.float64), placed64, model, variant)))
         self._jobs += [(self.key("extra", i), job) for i, job in enumerate(extra)]
         if ONE_ROUND_MAX < n <= ROUND_CHUNK:  # its stragglers run at n, gathered from the host copy
             self._jobs += [(self.key(-n, dtype), functools.partial(_compile, np.asarray(z0, dtype), host, model,
@@ -217,9 +213,10 @@ def solve_in_rounds(z0, data, model: FitModel, variant: Variant, max_iter: int, 
     Small batches run in one round.
     """
     n = z0.shape[0]
-    # Later (smaller) rounds gather from a NumPy copy: gathering jax arrays would compile a
-    # program per batch size.
-    host, placed = jax.device_get(data), _placed(data) if placed is None else placed
+    # Chunks gather from a NumPy copy: gathering jax arrays would compile a program per size.
+    host = jax.device_get(data)
+    if placed is None and n <= ROUND_CHUNK:  # the whole batch's rounds
+        placed = _placed(data)
     z, damping = np.array(z0), np.full((n,), DAMPING_START, z0.dtype)
     iters, conv = np.zeros(n, np.int64), np.zeros(n, bool)
     rounds = rounds if n > ONE_ROUND_MAX else (max_iter,)
@@ -229,7 +226,8 @@ def solve_in_rounds(z0, data, model: FitModel, variant: Variant, max_iter: int, 
         if active.size == 0 or budget <= 0:
             break
         left = []
-        for part, size in [(active, n)] if active.size == n else round_chunks(active, n):
+        whole = active.size == n and n <= ROUND_CHUNK
+        for part, size in [(active, n)] if whole else round_chunks(active, n):
             rows = np.concatenate([part, np.repeat(part[:1], size - part.size)])
             sub = placed if part.size == n else jax.tree.map(lambda a, rows=rows: a[rows], host)
             if precompiler is not None and (part.size < n or z.dtype == np.float64):
@@ -251,11 +249,12 @@ def solve_in_rounds(z0, data, model: FitModel, variant: Variant, max_iter: int, 
 def least_squares(z0, data, model: FitModel, variant: Variant, max_iter: int, extra=()):
     """Levenberg-Marquardt in float32 (half the memory traffic, which bounds this on a
     CPU), then polished in float64 (one or two iterations for most): ``(z, iterations,
-    converged)``. Batches of up to :data:`ONE_ROUND_MAX` run in float64 throughout. ``extra``: callables compiling what the caller runs next (on the
-    :class:`Precompiler`'s thread)."""
+    converged)``. Batches of up to :data:`ONE_ROUND_MAX` run in float64 throughout.
+    ``extra``: callables compiling what the caller runs next (on the :class:`Precompiler`'s
+    thread)."""
     data = jax.device_get(data)
     data32 = jax.tree.map(lambda a: a.astype(np.float32), data)
-    placed64 = _placed(data)
+    placed64 = _placed(data) if np.shape(z0)[0] <= ROUND_CHUNK else None  # a big batch runs in chunks
     pre = Precompiler(np.asarray(z0), data32, data, placed64, model, variant, extra)
     try:
         if np.shape(z0)[0] <= ONE_ROUND_MAX:
