@@ -9,7 +9,7 @@ One module per job, as diffrax keeps one file per solver behind one interface:
 * :mod:`._step`: the paper's step model, eq. 2-3 (:data:`STEP`);
 * :mod:`._output_error`: eq. 1 simulated over any input (:data:`OUTPUT_ERROR`);
 * :mod:`._lm`: Levenberg-Marquardt for one small problem, and its covariance;
-* :mod:`._solve`: the batched solver (float32 rounds, float64 polish, every core);
+* :mod:`._solve`: the batched solver (float64 rounds in chunks of 128, every core);
 * :mod:`._robust`: the Huber loss, optax L-BFGS, and the robust fit of a batch;
 * :mod:`._fit`: :func:`fit_segments`, :class:`SegmentFit`, standard errors, warnings.
 

@@ -5,19 +5,20 @@ argument of the compiled programs) on its data NamedTuple.
 
 * Every segment is its own problem (its own while loop, damping and stopping rule),
   ``vmap``-ed and split over the host's devices with ``shard_map``: they never talk.
-* Iterations run in float32 (the fit is bound by memory traffic on a CPU) to a
-  relative cost change of 1e-6, then polish in float64 to SciPy's tolerances (1e-8).
-  A small batch (up to :data:`ONE_ROUND_MAX` segments, a lab's tentacle) is not bound by
-  memory traffic and runs in float64 throughout: one program to compile, not two.
+* Iterations run in float64, to SciPy's tolerances (1e-8).
 * A batched while loop runs until its slowest problem is done, so the iterations
   come in rounds and only the unconverged segments continue into the next. A batch of
   more than :data:`ROUND_CHUNK` runs every round, the first too, in chunks of that
-  size (the last padded): one program per precision whatever the batch and the
-  rounds, and a chunk's loop stops with its own slowest problem.
-* A cold start compiles three programs of about a second each (float32 and float64
-  solvers, the covariance). The main thread compiles the first round's;
-  :class:`Precompiler` compiles the others on a second thread meanwhile, so that a
-  first fit uses both cores for it.
+  size (the last padded): one solver program whatever the batch and the rounds, and a
+  chunk's loop stops with its own slowest problem.
+* A cold start compiles two programs of about a second each, the solver and the
+  covariance: the main thread compiles the solver while :class:`Precompiler` compiles
+  the covariance on a second thread, so that a first fit uses both cores.
+
+Measured with ``tentacle bench fit`` at 1024 segments (``docs/benchmarks.md``): float32
+rounds with a float64 polish, the whole batch first and the stragglers in chunks of 128
+and 16, compiled six solver programs (a cold ``tentacle fit`` of 14-16 s) and were no more
+than about 10 % faster warm (1.0-1.2 s); float64 chunks of 128 compile one (7.8-8.5 s).
 """
 
 from __future__ import annotations
@@ -32,25 +33,19 @@ import numpy as np
 from ._interface import FitModel, Variant
 from ._lm import levenberg_marquardt
 
-#: Iterations per float32 round: after each round only the unconverged segments continue
-#: (chosen from the iteration counts of ``tentacle bench fit``'s population, to waste few
-#: iterations on converged segments).
+#: Iterations per round: after each round only the unconverged segments continue (chosen
+#: from the iteration counts of ``tentacle bench fit``'s population, to waste few iterations
+#: on converged segments; they add up to the fit's default limit of 100).
 ROUND_ITERATIONS = (8, 4, 4, 8, 16, 60)
-#: float64 iterations after the float32 ones (most segments need one or two), and their rounds.
-POLISH_ITERATIONS = 70
-POLISH_ROUNDS = (2, 3, 6, 19, 40)
 #: Batches up to this size run in one round (re-batching would cost more than it saves).
 ONE_ROUND_MAX = 64
 #: A batch of more than this many problems runs its rounds in chunks of this many (see
-#: :func:`round_chunks`; measured, ``tentacle bench fit`` at 1024 segments: as fast warm as
-#: the whole batch in its first rounds plus chunks of 128 and 16 for the stragglers, and a
-#: cold start 16.3 -> 8.8 s, with two solver programs to compile instead of six).
+#: :func:`round_chunks`).
 ROUND_CHUNK = 128
 #: A batch is split over the devices only with at least this many problems per device.
 MIN_PROBLEMS_PER_DEVICE = 16
-#: Relative tolerances: float32 cannot resolve a relative cost change below ~1e-7.
-TOL_FLOAT32 = 1e-6
-TOL_FLOAT64 = 1e-8
+#: Relative tolerance of the cost change and of the step (SciPy's ``least_squares`` default).
+TOLERANCE = 1e-8
 #: Levenberg-Marquardt's damping at the start, and where it gives up (no descent direction left).
 DAMPING_START = 1e-3
 DAMPING_GIVE_UP = 1e12
@@ -102,9 +97,8 @@ def normal_equations_of(model: FitModel, data, variant: Variant):
 def _solve(z0, damping0, data, model: FitModel, variant: Variant, max_iter):
     def batch(z0, damping0, data):
         def one(z0, damping0, data):
-            tol = TOL_FLOAT32 if z0.dtype == jnp.float32 else TOL_FLOAT64
-            return levenberg_marquardt(None, z0, max_iter=max_iter, damping0=damping0, ftol=tol, xtol=tol,
-                                       normal_equations=normal_equations_of(model, data, variant))
+            return levenberg_marquardt(None, z0, max_iter=max_iter, damping0=damping0, ftol=TOLERANCE,
+                                       xtol=TOLERANCE, normal_equations=normal_equations_of(model, data, variant))
         return jax.vmap(one)(z0, damping0, data)
 
     return _on_devices(batch, z0, damping0, data)
@@ -112,8 +106,8 @@ def _solve(z0, damping0, data, model: FitModel, variant: Variant, max_iter):
 
 def round_chunks(active: np.ndarray, n: int) -> list:
     """``[(problems, batch size), ...]``: how a round of a batch of ``n`` runs its ``active``
-    problems: in chunks of ``min(ROUND_CHUNK, n)``, the last padded (one program size per
-    precision whatever the rounds leave)."""
+    problems: in chunks of ``min(ROUND_CHUNK, n)``, the last padded (one program size
+    whatever the rounds leave)."""
     chunk = min(ROUND_CHUNK, n)
     return [(active[i:i + chunk], chunk) for i in range(0, active.size, chunk)]
 
@@ -128,10 +122,10 @@ def _compile(z, data, model, variant):
 
 
 class Precompiler:
-    """Compile, on a background thread, the solver programs a fit of this data will run
-    after its first round's (which the main thread compiles meanwhile): the float64 one,
-    plus any ``extra`` callables (the covariance), and for ``64 < n <= 128`` the
-    stragglers' gathered ones.
+    """Compile, on a background thread, the programs a fit of this data will run besides
+    its first round's (which the main thread compiles meanwhile): any ``extra`` callables
+    (the covariance) and, for ``64 < n <= 128``, the stragglers' rounds, gathered from the
+    host copy.
 
     Compiling is ahead-of-time lowering on the same kinds of arguments the rounds pass,
     which fills JAX's own cache (``extra``: callables that compile likewise).
@@ -143,23 +137,12 @@ class Precompiler:
 
     _done: set = set()
 
-    def __init__(self, z0, data32, data64, placed64, model: FitModel, variant: Variant, extra=()):
+    def __init__(self, z0, data, model: FitModel, variant: Variant, extra=()):
         n = z0.shape[0]
-        self._base = (model, variant, tuple((a.shape, str(a.dtype)) for a in jax.tree.leaves(data64)))
-        self._jobs = []
-        if n > ROUND_CHUNK:  # float32 chunks first (the main thread's), then float64 chunks
-            size = ROUND_CHUNK
-            self._jobs.append((self.key(size, np.float64), functools.partial(
-                _compile, np.asarray(z0[:size], np.float64), jax.tree.map(lambda a: a[:size], data64), model,
-                variant)))
-        elif n > ONE_ROUND_MAX:  # float32 on the placed batch first (the main thread's), then float64
-            self._jobs.append((self.key(n, np.float64), functools.partial(
-                _compile, np.asarray(z0, np.float64), placed64, model, variant)))
-        self._jobs += [(self.key("extra", i), job) for i, job in enumerate(extra)]
+        self._base = (model, variant, tuple((a.shape, str(a.dtype)) for a in jax.tree.leaves(data)))
+        self._jobs = [(self.key("extra", i), job) for i, job in enumerate(extra)]
         if ONE_ROUND_MAX < n <= ROUND_CHUNK:  # its stragglers run at n, gathered from the host copy
-            self._jobs += [(self.key(-n, dtype), functools.partial(_compile, np.asarray(z0, dtype), host, model,
-                                                                   variant))
-                           for dtype, host in ((np.float32, data32), (np.float64, data64))]
+            self._jobs.append((self.key(-n), functools.partial(_compile, np.asarray(z0), data, model, variant)))
         self._jobs = [(k, job) for k, job in self._jobs if k not in Precompiler._done]
         self._lock = threading.Lock()
         self._running: dict = {}
@@ -193,9 +176,9 @@ class Precompiler:
             running.wait()
         Precompiler._done.add(key)
 
-    def key(self, size, dtype) -> tuple:
-        """The program of a round at batch ``size`` in ``dtype`` (or ``"extra", i``)."""
-        return (*self._base, size, dtype if isinstance(dtype, int) else np.dtype(dtype).name)
+    def key(self, size, index: int = 0) -> tuple:
+        """The program of a round at batch ``size`` (``-n``: ``n`` gathered), or ``"extra", i``."""
+        return (*self._base, size, index)
 
     def drop(self) -> None:
         """Forget the programs not yet started (the one being compiled finishes)."""
@@ -230,9 +213,9 @@ def solve_in_rounds(z0, data, model: FitModel, variant: Variant, max_iter: int, 
         for part, size in [(active, n)] if whole else round_chunks(active, n):
             rows = np.concatenate([part, np.repeat(part[:1], size - part.size)])
             sub = placed if part.size == n else jax.tree.map(lambda a, rows=rows: a[rows], host)
-            if precompiler is not None and (part.size < n or z.dtype == np.float64):
+            if precompiler is not None:
                 # (all n problems run on the placed data; fewer, gathered to n, on host data)
-                precompiler.claim(precompiler.key(-n if size == n and part.size < n else size, z.dtype))
+                precompiler.claim(precompiler.key(-n if size == n and part.size < n else size))
             # The budget is traced: one compilation per batch size, whatever the rounds.
             res = jax.device_get(_solve(jnp.asarray(z[rows]), jnp.asarray(damping[rows]), sub, model, variant,
                                         jnp.int32(budget)))
@@ -247,30 +230,16 @@ def solve_in_rounds(z0, data, model: FitModel, variant: Variant, max_iter: int, 
 
 
 def least_squares(z0, data, model: FitModel, variant: Variant, max_iter: int, extra=()):
-    """Levenberg-Marquardt in float32 (half the memory traffic, which bounds this on a
-    CPU), then polished in float64 (one or two iterations for most): ``(z, iterations,
-    converged)``. Batches of up to :data:`ONE_ROUND_MAX` run in float64 throughout.
+    """Levenberg-Marquardt over the batch in float64: ``(z, iterations, converged)``.
     ``extra``: callables compiling what the caller runs next (on the :class:`Precompiler`'s
     thread)."""
     data = jax.device_get(data)
-    data32 = jax.tree.map(lambda a: a.astype(np.float32), data)
-    placed64 = _placed(data) if np.shape(z0)[0] <= ROUND_CHUNK else None  # a big batch runs in chunks
-    pre = Precompiler(np.asarray(z0), data32, data, placed64, model, variant, extra)
+    z0 = np.asarray(z0, np.float64)
+    pre = Precompiler(z0, data, model, variant, extra)
     try:
-        if np.shape(z0)[0] <= ONE_ROUND_MAX:
-            # A small batch is not bound by memory traffic: float64 from the start, one
-            # program to compile instead of a float32 one and its float64 polish.
-            z, iterations, converged = solve_in_rounds(np.asarray(z0, np.float64), data, model, variant,
-                                                       max_iter + POLISH_ITERATIONS, precompiler=pre, placed=placed64)
-            polish = 0
-        else:
-            z, iterations, _ = solve_in_rounds(np.asarray(z0, np.float32), data32, model, variant, max_iter,
-                                               precompiler=pre)
-            z, polish, converged = solve_in_rounds(np.asarray(z, np.float64), data, model, variant,
-                                                   POLISH_ITERATIONS, rounds=POLISH_ROUNDS, precompiler=pre,
-                                                   placed=placed64)
+        z, iterations, converged = solve_in_rounds(z0, data, model, variant, max_iter, precompiler=pre)
         for i in range(len(extra)):
             pre.claim(pre.key("extra", i))
     finally:  # what it has not reached is not needed (or, on an error or Ctrl-C, not wanted)
         pre.drop()
-    return z, iterations + polish, converged
+    return z, iterations, converged
