@@ -110,17 +110,30 @@ def _tick(controller, coupling: str, switched: bool, every: int, fixed: _Fixed, 
 
 def _chunk(controller, coupling, switched, setpoint_every, every, blocks, fixed, carry):
     """``blocks`` blocks of ``every`` ticks, the first tick of each recorded; the sensor noise
-    of a block is drawn in one vectorized pass (see :mod:`sims._rollout`)."""
+    of a block is drawn in one vectorized pass (see :mod:`sims._rollout`).
+
+    The tick appears once in the program: the recorded first tick runs in the same inner
+    scan as the others, its signals kept in the carry (a select per signal and tick).
+    Tracing it a second time outside the scan, as :mod:`sims._rollout` does for its small
+    tick, would double the compile time of this large one.
+    """
     tick_fn = functools.partial(_tick, controller, coupling, switched, setpoint_every, fixed)
     offsets = jnp.arange(every, dtype=jnp.int32)
     seeds = jnp.stack([c[1].noise_seed for c in carry])  # (S, B), fixed for the run
+    shape = seeds.shape
+
+    def tick_keeping_the_first(state, inputs):
+        c, kept = state
+        offset, noise = inputs
+        c, signals = tick_fn(c, noise)
+        kept = tuple(jnp.where(offset == 0, new, old) for new, old in zip(signals, kept))
+        return (c, kept), None
 
     def block(c, _):
         ticks = c[0][0].tick + offsets
         noise = sims.sensor_noise(seeds, ticks[:, None, None])
-        c, signals = tick_fn(c, noise[0])
-        if every > 1:
-            c, _ = jax.lax.scan(lambda c, n: (tick_fn(c, n)[0], None), c, noise[1:])
+        empty = tuple(jnp.zeros(shape, jnp.float32) for _ in RECORDED)
+        (c, signals), _ = jax.lax.scan(tick_keeping_the_first, (c, empty), (offsets, noise))
         return c, signals
 
     return jax.lax.scan(block, carry, None, length=blocks)
