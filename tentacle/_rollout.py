@@ -112,15 +112,16 @@ def _chunk(controller, coupling, switched, setpoint_every, every, blocks, fixed,
     """``blocks`` blocks of ``every`` ticks, the first tick of each recorded; the sensor noise
     of a block is drawn in one vectorized pass (see :mod:`sims._rollout`).
 
-    The tick appears once in the program: the recorded first tick runs in the same inner
-    scan as the others, its signals kept in the carry (a select per signal and tick).
-    Tracing it a second time outside the scan, as :mod:`sims._rollout` does for its small
-    tick, would double the compile time of this large one.
+    With full coupling the tick appears once in the program: the recorded first tick runs
+    in the same inner scan as the others, its signals kept in the carry (a select per
+    signal and tick). Traced a second time outside the scan, as for the other couplings,
+    the large full-model tick doubles its compile time (B = 1000: 13.6-16.5 s -> 11.6-12.2
+    s, runtime unchanged); the small gravity tick runs 30 % slower with the selects (the
+    signals of every tick must then be materialized), so it keeps the second trace.
     """
     tick_fn = functools.partial(_tick, controller, coupling, switched, setpoint_every, fixed)
     offsets = jnp.arange(every, dtype=jnp.int32)
     seeds = jnp.stack([c[1].noise_seed for c in carry])  # (S, B), fixed for the run
-    shape = seeds.shape
 
     def tick_keeping_the_first(state, inputs):
         c, kept = state
@@ -132,8 +133,13 @@ def _chunk(controller, coupling, switched, setpoint_every, every, blocks, fixed,
     def block(c, _):
         ticks = c[0][0].tick + offsets
         noise = sims.sensor_noise(seeds, ticks[:, None, None])
-        empty = tuple(jnp.zeros(shape, jnp.float32) for _ in RECORDED)
-        (c, signals), _ = jax.lax.scan(tick_keeping_the_first, (c, empty), (offsets, noise))
+        if coupling == "full":
+            empty = tuple(jnp.zeros(seeds.shape, jnp.float32) for _ in RECORDED)
+            (c, signals), _ = jax.lax.scan(tick_keeping_the_first, (c, empty), (offsets, noise))
+            return c, signals
+        c, signals = tick_fn(c, noise[0])
+        if every > 1:
+            c, _ = jax.lax.scan(lambda c, n: (tick_fn(c, n)[0], None), c, noise[1:])
         return c, signals
 
     return jax.lax.scan(block, carry, None, length=blocks)
