@@ -239,6 +239,17 @@ KILL_TRIALS = 3
 KILL_SEEN_WITHIN_S = 2.0
 
 
+def _rejoined(link, joins: int, proc, stop: threading.Event, timeout_s: float) -> bool:
+    """Wait until ``link``'s segment has joined again (its ``joins`` past ``joins``) and reports
+    telemetry: the new node's, not one of the run's node still on its way out."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end and not stop.is_set() and proc.poll() is None:
+        if link.joins > joins and link.present and link.tick >= 0:
+            return True
+        time.sleep(0.01)
+    return False
+
+
 def kill_detection_ms(coordinator: Coordinator, endpoint: str, out: Path, n_segments: int, stop: threading.Event,
                       trials: int = KILL_TRIALS) -> list:
     """How long the coordinator takes to mark a SIGKILLed segment gone [ms], ``trials`` times.
@@ -246,16 +257,17 @@ def kill_detection_ms(coordinator: Coordinator, endpoint: str, out: Path, n_segm
     Each trial starts a node process hosting segment 0 alone, waits until the coordinator
     has its telemetry, SIGKILLs it (no goodbye: the closed connection is all there is) and
     reads the coordinator's departure time against the kill's, both on this host's monotonic
-    clock. A departure not seen within :data:`KILL_SEEN_WITHIN_S` is ``inf``.
+    clock. A departure not seen within :data:`KILL_SEEN_WITHIN_S` is ``inf`` (``null`` in the JSON).
     """
     link = coordinator.links[0]
     seen = []
     for k in range(trials):
         if stop.is_set():
             break
+        joins = link.joins
         proc = start_process(node_command([0], endpoint, resize_to=n_segments), out / f"kill-{n_segments}-{k}.log")
         try:
-            if not coordinator.wait_for_segments(1, 120.0, stop, give_up=lambda p=proc: p.poll() is not None):
+            if not _rejoined(link, joins, proc, stop, 120.0):
                 if stop.is_set():
                     break
                 raise DeployError(f"the node for the kill trial did not come up; see {out / f'kill-{n_segments}-{k}.log'}")
@@ -265,7 +277,8 @@ def kill_detection_ms(coordinator: Coordinator, endpoint: str, out: Path, n_segm
             end = time.monotonic() + KILL_SEEN_WITHIN_S
             while link.present and time.monotonic() < end:
                 time.sleep(0.001)
-            seen.append(float("inf") if link.present else (link.left_ns - kill_ns) / 1e6)
+            gone = not link.present and link.left_ns is not None and link.left_ns >= kill_ns
+            seen.append((link.left_ns - kill_ns) / 1e6 if gone else float("inf"))
         finally:
             stop_processes([proc])
     return seen
