@@ -39,11 +39,8 @@ _SEGMENT_COLUMNS = [("segment", "segment", "{}"), ("rms_deg", "RMS q-x_d [deg]",
 
 
 def run_tentacle_command(args, output_dir, output_file, progress_bar, interrupt_note) -> int:
-    import jax
-    import numpy as np
-
     from tentacle._figures import tentacle_figure
-    from tentacle._kinematics import backbone_points
+    from tentacle._plan import backbone_path
     from tentacle._rerun import write_tentacle_rrd
     from tentacle._tentacle_sim import plan_tentacle_sim, run_tentacle_sim
     from tentacle.cli import _table
@@ -67,9 +64,7 @@ def run_tentacle_command(args, output_dir, output_file, progress_bar, interrupt_
     trace, tentacle = result.trace, plan.tentacle
     shown = 0 if plan.parameters["controller"] == "inverse_dynamics_mrac" else plan.parameters["batch"]
     q = trace.q[:, :, shown]
-    backbones = np.asarray(jax.jit(jax.vmap(backbone_points, in_axes=(0, None, None)))(
-        np.asarray(q, np.float32), np.asarray(tentacle.lengths_m, np.float32),
-        np.asarray(tentacle.twists_rad, np.float32)))
+    backbones = backbone_path(tentacle.lengths_m, tentacle.twists_rad, q)
     if sims.process_index() > 0:  # in a job of several processes, process 0 writes and reports
         interrupt_note.clear()
         return 0

@@ -31,7 +31,7 @@ import segment
 import sims
 
 from ._ik import solve_ik_trajectory
-from ._kinematics import segment_frames
+from ._kinematics import backbone_points, segment_frames
 
 #: The coordinator's setpoint rate [Hz] (eq. 9's 10 ms horizon is one period).
 COORDINATOR_HZ = 100.0
@@ -187,8 +187,7 @@ def plan_tip_path(t, goals, lengths, twists, ranges_rad) -> Plan:
     goals = np.asarray(goals, float)
     n = len(goals)
     padded = np.concatenate([goals, np.repeat(goals[-1:], -n % IK_BLOCK, axis=0)]).astype(np.float32)
-    f32 = functools.partial(np.asarray, dtype=np.float32)
-    args = (f32(lengths), f32(twists), f32(ranges_rad[:, 0]), f32(ranges_rad[:, 1]))
+    args = (_f32(lengths), _f32(twists), _f32(ranges_rad[:, 0]), _f32(ranges_rad[:, 1]))
     q = np.zeros(len(lengths), np.float32)
     blocks = []
     for start in range(0, len(padded), IK_BLOCK):
@@ -270,7 +269,19 @@ def _tips(lengths, twists, q):
     return frames[:, -1, :3, 3]
 
 
+_backbones = jax.jit(jax.vmap(backbone_points, in_axes=(0, None, None)))
+
+
+def _f32(a) -> np.ndarray:
+    return np.asarray(a, np.float32)
+
+
 def tip_path(lengths, twists, q):
     """The tip [m] of configurations ``q`` (T, S) [rad], ``(T, 3)``."""
-    f32 = functools.partial(np.asarray, dtype=np.float32)
-    return np.asarray(_tips(f32(lengths), f32(twists), f32(q)), float)
+    return np.asarray(_tips(_f32(lengths), _f32(twists), _f32(q)), float)
+
+
+def backbone_path(lengths, twists, q):
+    """Points along every arc [m] of configurations ``q`` (T, S) [rad], for drawing:
+    ``(T, S, 17, 3)`` (:func:`tentacle._kinematics.backbone_points` per row)."""
+    return np.asarray(_backbones(_f32(q), _f32(lengths), _f32(twists)))

@@ -187,7 +187,7 @@ class Precompiler:
 
 
 def solve_in_rounds(z0, data, model: FitModel, variant: Variant, max_iter: int, rounds=ROUND_ITERATIONS,
-                    precompiler: Precompiler | None = None, placed=None):
+                    precompiler: Precompiler | None = None):
     """Levenberg-Marquardt over the batch, re-batching the stragglers: ``(z, iterations, converged)``.
 
     Most segments converge in about ten iterations and a few need fifty, so the
@@ -198,8 +198,7 @@ def solve_in_rounds(z0, data, model: FitModel, variant: Variant, max_iter: int, 
     n = z0.shape[0]
     # Chunks gather from a NumPy copy: gathering jax arrays would compile a program per size.
     host = jax.device_get(data)
-    if placed is None and n <= ROUND_CHUNK:  # the whole batch's rounds
-        placed = _placed(data)
+    placed = _placed(data) if n <= ROUND_CHUNK else None  # a whole-batch round's data, on the devices
     z, damping = np.array(z0), np.full((n,), DAMPING_START, z0.dtype)
     iters, conv = np.zeros(n, np.int64), np.zeros(n, bool)
     rounds = rounds if n > ONE_ROUND_MAX else (max_iter,)
