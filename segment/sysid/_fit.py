@@ -19,7 +19,7 @@ from ._lm import covariance_from_normal_equations
 from ._output_error import OUTPUT_ERROR
 from ._residuals import LJUNG_BOX_ALPHA, LJUNG_BOX_LAGS, ljung_box, ljung_box_p, newey_west_covariance, scores
 from ._robust import huber_fit, huber_variance_factor
-from ._solve import least_squares, normal_equations_of
+from ._solve import least_squares, normal_equations_of, on_devices
 from ._step import STEP
 
 #: The models ``fit_segments`` knows by name (``--model``); pass a :class:`FitModel` for another.
@@ -126,31 +126,67 @@ class SegmentFit(NamedTuple):
 
 
 @functools.partial(jax.jit, static_argnames=("model", "variant"))
-def _uncertainty(z, data, n_effective, delta, model: FitModel, variant: Variant):
-    """Per segment: physical parameters, their standard errors, the residual variance, the
-    Jacobian of the physical parameters (P_phys, P) and the residuals' Ljung-Box statistic.
+def _sample_sums(z, data, n_effective, delta, model: FitModel, variant: Variant):
+    """Per segment, everything the uncertainty needs from the samples: ``J^T J``, the
+    cost, Huber's residual sum (``delta`` > 0) and the residuals' Ljung-Box statistic.
+    Split over the host's devices, one core each, like the solver's rounds."""
+
+    def batch(z, data, n_effective, delta):
+        def one(z, data, n_eff, delta):
+            jtj, _, cost = normal_equations_of(model, data, variant)(z)
+            r = model.residual(z, data, variant)
+            mask = data.mask.ravel()
+            dof = jnp.maximum(n_eff - z.shape[0], 1.0)
+            robust_rss = huber_variance_factor(r, mask, delta, z.shape[0]) * dof
+            # Whiteness of what least squares sees (Huber's clipped residuals for a robust fit).
+            seen = jnp.where(delta > 0, jnp.clip(r, -delta, delta), r)
+            return jtj, cost, robust_rss, ljung_box(seen, mask)
+
+        return jax.vmap(one)(z, data, n_effective, delta)
+
+    return on_devices(batch, z, data, n_effective, delta)
+
+
+@functools.partial(jax.jit, static_argnames=("n_exp", "model", "variant"))
+def _standard_errors(z, jtj, cost, robust_rss, n_effective, delta, n_exp: int, model: FitModel, variant: Variant):
+    """Per segment: physical parameters, their standard errors, the residual variance and
+    the Jacobian of the physical parameters (P_phys, P), from :func:`_sample_sums`.
 
     ``delta`` > 0 (a robust fit): Huber's M-estimator covariance; otherwise Gauss-Newton's
     Fisher information ``s^2 (J^T J)^-1``. Mapped to the physical parameters by the
-    delta method (the Jacobian of ``model.physical``).
+    delta method (the Jacobian of ``model.physical``). One device: eigh (LAPACK) under
+    shard_map across host devices deadlocked here.
     """
 
-    def one(z, data, n_eff, delta):
-        jtj, _, cost = normal_equations_of(model, data, variant)(z)
-        r = model.residual(z, data, variant)
+    def one(z, jtj, cost, robust_rss, n_eff, delta):
         dof = jnp.maximum(n_eff - z.shape[0], 1.0)
-        robust_rss = huber_variance_factor(r, data.mask.ravel(), delta, z.shape[0]) * dof
         cov, _ = covariance_from_normal_equations(jtj, jnp.where(delta > 0, robust_rss, 2.0 * cost), n_eff)
-        to_physical = functools.partial(model.physical, n_exp=data.x.shape[0], variant=variant)
+        to_physical = functools.partial(model.physical, n_exp=n_exp, variant=variant)
         jac_phys = jax.jacfwd(to_physical)(z)
         std = jnp.sqrt(jnp.maximum(jnp.diag(jac_phys @ cov @ jac_phys.T), 0.0))
-        mask = data.mask.ravel()
-        # Whiteness of what least squares sees (Huber's clipped residuals for a robust fit).
-        seen = jnp.where(delta > 0, jnp.clip(r, -delta, delta), r)
-        return to_physical(z), std, 2.0 * cost / dof, jac_phys, ljung_box(seen, mask)
+        return to_physical(z), std, 2.0 * cost / dof, jac_phys
 
-    # One device: eigh (LAPACK) under shard_map across host devices deadlocked here.
-    return jax.vmap(one)(z, data, n_effective, delta)
+    return jax.vmap(one)(z, jtj, cost, robust_rss, n_effective, delta)
+
+
+def _uncertainty(z, data, n_effective, delta, model: FitModel, variant: Variant):
+    """``(physical, std, sigma2, jac_phys, ljung_box_q)`` per segment, on the host (see
+    :func:`_sample_sums` and :func:`_standard_errors`)."""
+    z = np.asarray(z, np.float64)
+    sums = jax.device_get(_sample_sums(z, data, n_effective, delta, model, variant))
+    phys, std, sigma2, jac_phys = jax.device_get(
+        _standard_errors(z, *sums[:3], n_effective, delta, data.x.shape[1], model, variant))
+    return phys, std, sigma2, jac_phys, sums[3]
+
+
+def _compile_uncertainty(z, data, n_effective, delta, model: FitModel, variant: Variant) -> None:
+    """Compile (never run) both programs of :func:`_uncertainty` for arguments like these."""
+    z = jax.ShapeDtypeStruct(np.shape(z), np.float64)
+    _sample_sums.lower(z, data, n_effective, delta, model, variant).compile()
+    n, p = z.shape
+    like = functools.partial(jax.ShapeDtypeStruct, dtype=np.float64)
+    _standard_errors.lower(z, like((n, p, p)), like((n,)), like((n,)), n_effective, delta, data.x.shape[1], model,
+                           variant).compile()
 
 
 def get_model(model: str | FitModel) -> FitModel:
@@ -206,17 +242,15 @@ def fit_segments(series: Sequence[Series], *, model: str | FitModel = "step", as
         data = start.data
         delta = np.zeros(len(groups))
         n_effective = padded.mask.sum((1, 2))
-        # the covariance program compiles on the solver's second thread while the rounds run
-        covariance = functools.partial(_uncertainty.lower, jnp.asarray(start.z0, jnp.float64), data, n_effective,
-                                       delta, fit_model, variant)
+        # the covariance programs compile on the solver's second thread while the rounds run
+        covariance = functools.partial(_compile_uncertainty, start.z0, data, n_effective, delta, fit_model, variant)
         z, iterations, converged = least_squares(start.z0, data, fit_model, variant, max_iter,
-                                                 extra=() if loss == "huber" else (lambda: covariance().compile(),))
+                                                 extra=() if loss == "huber" else (covariance,))
         if loss == "huber":
             z0 = fit_model.robust_start(groups, padded, variant, start)
             z, robust_iters, converged, delta = huber_fit(z, z0, data, fit_model, variant, max_iter)
             iterations = iterations + robust_iters
-        phys, std, sigma2, jac_phys, q = jax.device_get(
-            _uncertainty(jnp.asarray(z, jnp.float64), data, n_effective, delta, fit_model, variant))
+        phys, std, sigma2, jac_phys, q = _uncertainty(z, data, n_effective, delta, fit_model, variant)
         p_white = ljung_box_p(q, np.sqrt(sigma2))
         std, std_kind = _honest_std(z, data, fit_model, variant, std, jac_phys, p_white, loss, padded)
     fits = []

@@ -22,6 +22,7 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import lax
 from scipy.special import chdtrc  # chi2's survival function, without importing scipy.stats (0.5 s)
 
 from ._interface import FitModel, Variant
@@ -41,11 +42,20 @@ EIGEN_FLOOR = 1e-14
 
 
 def ljung_box(r, mask, lags: int = LJUNG_BOX_LAGS):
-    """Ljung-Box ``Q`` of residuals ``r`` (M,) over the samples with ``mask`` 1 (JAX)."""
+    """Ljung-Box ``Q`` of residuals ``r`` (M,) over the samples with ``mask`` 1 (JAX).
+
+    The power and the ``lags`` autocovariances ``sum_t c_t c_{t+k}`` are summed in one
+    variadic reduction (one pass over the samples; a slice per lag made XLA write a
+    shifted copy of the residuals per lag, 6x slower at 1024 segments x 3000 samples).
+    """
     n = jnp.maximum(jnp.sum(mask), lags + 2.0)
     centred = (r - jnp.sum(r * mask) / n) * mask
-    power = jnp.maximum(jnp.sum(centred * centred), jnp.finfo(r.dtype).tiny)
-    rho = jnp.stack([jnp.sum(centred[k:] * centred[:-k]) for k in range(1, lags + 1)]) / power
+    shifted = jnp.concatenate([centred, jnp.zeros(lags, centred.dtype)])
+    terms = tuple(centred * lax.dynamic_slice_in_dim(shifted, k, centred.shape[0]) for k in range(lags + 1))
+    sums = lax.reduce(terms, tuple(jnp.zeros((), r.dtype) for _ in terms),
+                      lambda a, b: tuple(u + w for u, w in zip(a, b, strict=True)), (0,))
+    power = jnp.maximum(sums[0], jnp.finfo(r.dtype).tiny)
+    rho = jnp.stack(sums[1:]) / power
     return n * (n + 2.0) * jnp.sum(rho**2 / (n - jnp.arange(1, lags + 1)))
 
 

@@ -58,7 +58,7 @@ def _batch_devices(n: int) -> int:
 
 
 def _placed(data):
-    """``data`` with the leading axis already split over the devices :func:`_on_devices`
+    """``data`` with the leading axis already split over the devices :func:`on_devices`
     uses, so that the rounds of a fit do not copy the data to the devices every time."""
     n = jax.tree.leaves(data)[0].shape[0]
     n_dev = _batch_devices(n)
@@ -69,7 +69,7 @@ def _placed(data):
     return jax.tree.map(lambda a: jax.device_put(a, sharding), data)
 
 
-def _on_devices(fn, *args):
+def on_devices(fn, *args):
     """Run a batched ``fn`` with its leading axis split over the host's devices (one core each).
 
     The batch is padded with copies of its first problem to a multiple of the
@@ -101,7 +101,7 @@ def _solve(z0, damping0, data, model: FitModel, variant: Variant, max_iter):
                                        xtol=TOLERANCE, normal_equations=normal_equations_of(model, data, variant))
         return jax.vmap(one)(z0, damping0, data)
 
-    return _on_devices(batch, z0, damping0, data)
+    return on_devices(batch, z0, damping0, data)
 
 
 def round_chunks(active: np.ndarray, n: int) -> list:
