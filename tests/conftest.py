@@ -1,4 +1,5 @@
 import os
+import shutil
 import tempfile
 
 import pytest
@@ -8,8 +9,16 @@ os.environ.setdefault("RERUN_ANALYTICS", "0")
 # Two host devices, as the CLI configures on a 2-core machine, so the tests exercise the
 # sharded rollout path (batches of >= 512 actuators) as well as the single-device one.
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
-# Compiled programs cached for the CLI subprocesses of this test session only (not in ~/.cache).
-os.environ.setdefault("TENTACLE_JAX_CACHE", tempfile.mkdtemp(prefix="tentacle-jax-cache-"))
+# Compiled programs cached for the CLI subprocesses of this test session only (not in ~/.cache):
+# made by the process that starts the session (the xdist workers inherit it), removed at its end.
+_SESSION_CACHE = None
+if "TENTACLE_JAX_CACHE" not in os.environ:
+    _SESSION_CACHE = os.environ["TENTACLE_JAX_CACHE"] = tempfile.mkdtemp(prefix="tentacle-jax-cache-")
+
+
+def pytest_unconfigure(config):
+    if _SESSION_CACHE is not None:
+        shutil.rmtree(_SESSION_CACHE, ignore_errors=True)
 
 
 class Result:

@@ -254,6 +254,7 @@ def fit_segments(series: Sequence[Series], *, model: str | FitModel = "step", as
         p_white = ljung_box_p(q, np.sqrt(sigma2))
         std, std_kind = _honest_std(z, data, fit_model, variant, std, jac_phys, p_white, loss, padded)
     fits = []
+    about_data = data_warnings(padded)
     for i, group in enumerate(groups):
         values = dict(zip(PHYSICAL, (float(v) for v in phys[i]), strict=True))
         stds = dict(zip(PHYSICAL, (float(v) for v in std[i]), strict=True))
@@ -266,7 +267,7 @@ def fit_segments(series: Sequence[Series], *, model: str | FitModel = "step", as
             experiments=len(group), sample_dt=float(np.max(padded.dt[i, :len(group)])),
             iterations=int(iterations[i]), converged=bool(converged[i]), warnings=(), loss=loss,
             std_kind=std_kind[i], whiteness_p=float(p_white[i]))
-        warnings = (data_warnings(padded, i) + plausibility_warnings(fit) + residual_warnings(fit)
+        warnings = (about_data[i] + plausibility_warnings(fit) + residual_warnings(fit)
                     + identifiability_warnings(fit))
         fits.append(fit._replace(warnings=warnings))
     return fits
@@ -307,19 +308,32 @@ def residual_warnings(fit: SegmentFit) -> tuple:
                if fit.std_kind == "newey-west" else ""),)
 
 
-def data_warnings(padded, i: int) -> tuple:
-    """Warnings about segment ``i``'s data themselves: a sensor that never moves, and an angle
-    that moves against the input (a sign flip), whatever the model."""
-    mask = padded.mask[i] > 0
-    x, u = padded.x[i][mask], padded.u[i][mask]
-    span = float(np.ptp(x)) if x.size else 0.0
-    if span < STILL_SENSOR_RAD:
-        return (f"the sensor never moves (x spans {span:.2g} rad over {x.size} samples): check the sensor, its "
-                f"wiring and which column holds x",)
-    if float(np.sum((u - u.mean()) * (x - x.mean()))) < 0.0:
-        return ("x moves against u (they are negatively correlated): the sign of u or of x is flipped, or the "
-                "valves are swapped; the fitted gains assume a positive one",)
-    return ()
+def data_warnings(padded) -> list[tuple]:
+    """Per segment, warnings about its data themselves: a sensor that never moves, and an
+    angle that moves against the input (a sign flip), whatever the model. All segments at
+    once (masked reductions over each segment's samples)."""
+    n_seg = padded.mask.shape[0]
+    mask, x, u = (a.reshape(n_seg, -1) for a in (padded.mask, padded.x, padded.u))
+    count = mask.sum(1)
+    real = mask > 0
+    span = np.where(count > 0, np.max(x, 1, where=real, initial=-np.inf) - np.min(x, 1, where=real, initial=np.inf),
+                    0.0)
+    safe = np.maximum(count, 1)
+    centred_u = u - (u * mask).sum(1, keepdims=True) / safe[:, None]
+    centred_u *= mask
+    covariance = np.einsum("st,st->s", centred_u, x - (x * mask).sum(1, keepdims=True) / safe[:, None])
+    count = count.astype(int)
+    out = []
+    for i in range(count.size):
+        if span[i] < STILL_SENSOR_RAD:
+            out.append((f"the sensor never moves (x spans {span[i]:.2g} rad over {count[i]} samples): check the "
+                        f"sensor, its wiring and which column holds x",))
+        elif covariance[i] < 0.0:
+            out.append(("x moves against u (they are negatively correlated): the sign of u or of x is flipped, or "
+                        "the valves are swapped; the fitted gains assume a positive one",))
+        else:
+            out.append(())
+    return out
 
 
 def plausibility_warnings(fit: SegmentFit) -> tuple:

@@ -42,6 +42,8 @@ ONE_ROUND_MAX = 64
 #: A batch of more than this many problems runs its rounds in chunks of this many (see
 #: :func:`round_chunks`).
 ROUND_CHUNK = 128
+#: Chunks of a round dispatched ahead of the one being read back (each holds its gathered data).
+IN_FLIGHT = 4
 #: A batch is split over the devices only with at least this many problems per device.
 MIN_PROBLEMS_PER_DEVICE = 16
 #: Relative tolerance of the cost change and of the step (SciPy's ``least_squares`` default).
@@ -203,11 +205,20 @@ def solve_in_rounds(z0, data, model: FitModel, variant: Variant, max_iter: int, 
     iters, conv = np.zeros(n, np.int64), np.zeros(n, bool)
     rounds = rounds if n > ONE_ROUND_MAX else (max_iter,)
     active = np.arange(n)
+
+    def collect(part, res, budget):  # a chunk's results into the batch's; its problems to continue
+        res = jax.device_get(res)
+        k = part.size
+        z[part], damping[part] = np.asarray(res.z)[:k], np.asarray(res.damping)[:k]
+        iters[part] += np.asarray(res.iterations)[:k]
+        conv[part] = np.asarray(res.converged)[:k]
+        return part[~conv[part] & (np.asarray(res.iterations)[:k] == budget) & (damping[part] <= DAMPING_GIVE_UP)]
+
     for budget in rounds:
         budget = min(budget, max_iter - int(iters[active].max()) if active.size else 0)
         if active.size == 0 or budget <= 0:
             break
-        left = []
+        left, launched = [], []
         whole = active.size == n and n <= ROUND_CHUNK
         for part, size in [(active, n)] if whole else round_chunks(active, n):
             rows = np.concatenate([part, np.repeat(part[:1], size - part.size)])
@@ -215,15 +226,14 @@ def solve_in_rounds(z0, data, model: FitModel, variant: Variant, max_iter: int, 
             if precompiler is not None:
                 # (all n problems run on the placed data; fewer, gathered to n, on host data)
                 precompiler.claim(precompiler.key(-n if size == n and part.size < n else size))
-            # The budget is traced: one compilation per batch size, whatever the rounds.
-            res = jax.device_get(_solve(jnp.asarray(z[rows]), jnp.asarray(damping[rows]), sub, model, variant,
-                                        jnp.int32(budget)))
-            k = part.size
-            z[part], damping[part] = np.asarray(res.z)[:k], np.asarray(res.damping)[:k]
-            iters[part] += np.asarray(res.iterations)[:k]
-            conv[part] = np.asarray(res.converged)[:k]
-            left.append(part[~conv[part] & (np.asarray(res.iterations)[:k] == budget)
-                             & (damping[part] <= DAMPING_GIVE_UP)])
+            # The budget is traced: one compilation per batch size, whatever the rounds. Chunks
+            # are dispatched up to IN_FLIGHT ahead of the one read back, so that a device whose
+            # half of a chunk is done goes on to the next chunk's half.
+            launched.append((part, _solve(jnp.asarray(z[rows]), jnp.asarray(damping[rows]), sub, model, variant,
+                                          jnp.int32(budget))))
+            if len(launched) > IN_FLIGHT:
+                left.append(collect(*launched.pop(0), budget))
+        left.extend(collect(*item, budget) for item in launched)
         active = np.concatenate(left)
     return z, iters, conv
 
