@@ -227,17 +227,37 @@ class _Pass(NamedTuple):
     accels: list  # the tip's acceleration for q'' = given accelerations [m/s^2] (or None)
 
 
+def _local_terms(q, xp=jnp, second: bool = True) -> list:
+    """Per segment ``(sin q, cos q) + arc_terms(q)``, each segment's own nonlinear terms
+    (without ``second``, the arc's second derivatives are left out: ``(sin, cos, v, s, v', s')``).
+
+    Under JAX they are stacked into one ``(S, 8) + batch`` array: every value the chain
+    of frames reads many times is then computed once. As separate arrays XLA's CPU fusion
+    copied them into each consumer (the gravity moment of an 8-segment tentacle computed
+    each sine 8 times, 64 in all); short expressions like these stack cheaply (long ones
+    do not: see :func:`coupling_terms`).
+    """
+    terms = []
+    for qi in q:
+        sq, cq = xp.sin(qi), xp.cos(qi)
+        terms.append(((sq, cq) + _arc_terms(qi, sq, cq, xp))[:None if second else 6])
+    if xp is not jnp:
+        return terms
+    stacked = jnp.stack([jnp.stack(jnp.broadcast_arrays(*t)) for t in terms])
+    return [tuple(stacked[i, k] for k in range(stacked.shape[1])) for i in range(len(q))]
+
+
 def _outward(g: Geometry, q, qd=None, qdd=None, xp=jnp) -> _Pass:
     """Frames along the tentacle and, given ``qd`` and ``qdd``, the tips' accelerations."""
     n_seg = len(q)
     c0, c1, c2 = (1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0)  # base frame columns
     origin, omega, alpha, accel = _ZERO, _ZERO, _ZERO, _ZERO
     out = _Pass([], [], [], [], [])
+    local = _local_terms(q, xp, second=qd is not None)
     for i in range(n_seg):
         ct, st = g.cos_twist[i], g.sin_twist[i]
         c0, c1 = _add(_scale(ct, c0), _scale(st, c1)), _sub(_scale(ct, c1), _scale(st, c0))
-        sq, cq = xp.sin(q[i]), xp.cos(q[i])
-        v, s, dv, ds, ddv, dds = _arc_terms(q[i], sq, cq, xp)
+        sq, cq, v, s, dv, ds = local[i][:6]
         length = g.lengths_m[i]
         arc = _add(_scale(length * v, c0), _scale(length * s, c2))
         arc_rate = _add(_scale(length * dv, c0), _scale(length * ds, c2))
@@ -248,6 +268,7 @@ def _outward(g: Geometry, q, qd=None, qdd=None, xp=jnp) -> _Pass:
         out.tips.append(origin)
         if qd is not None:
             # p'' of the tip: base acceleration, rotation of the base frame, and the arc's own terms.
+            ddv, dds = local[i][6:]
             arc_accel = _add(_scale(length * ddv, c0), _scale(length * dds, c2))
             w_cross_arc = _cross(omega, arc)
             accel = _add(accel, _cross(alpha, arc), _cross(omega, w_cross_arc),
