@@ -227,19 +227,46 @@ class _Pass(NamedTuple):
     accels: list  # the tip's acceleration for q'' = given accelerations [m/s^2] (or None)
 
 
+#: ``2 pi`` split for the range reduction of :func:`sin_cos` (Cody-Waite): the high part has
+#: few bits, so ``k * high`` is exact for the multiples ``k`` a bending angle reaches.
+_TWO_PI_HIGH = np.float32(6.28125)
+_TWO_PI_LOW = np.float32(2.0 * np.pi - 6.28125)
+
+
+def sin_cos(q, xp=jnp):
+    """``(sin q, cos q)``; under JAX from polynomials, for the loop's speed.
+
+    XLA's CPU sine and cosine reduce any float32 argument exactly (a slow path for huge
+    ones) and cost about 3 ns per element and core, more than the rest of the gravity
+    moment. Bending angles are a few radians: ``q`` is reduced by ``2 pi`` (Cody-Waite, two
+    parts), halved into [-pi/2, pi/2], where Taylor polynomials of degree 13 and 14 are
+    within 1e-9, and doubled back (``sin q = 2 s c``, ``cos q = 2 c^2 - 1``): within 3e-7 of
+    the exact values for ``|q| <= 20 rad`` (``tests/test_dynamics.py``). NumPy's own, or
+    XLA's in float64 (where the polynomials would be the less exact).
+    """
+    if xp is not jnp or jnp.result_type(q) == jnp.float64:
+        return xp.sin(q), xp.cos(q)
+    turns = jnp.round(q * np.float32(1.0 / (2.0 * np.pi)))
+    half = 0.5 * ((q - turns * _TWO_PI_HIGH) - turns * _TWO_PI_LOW)
+    half2 = half * half
+    s = half * _poly([(-1.0) ** n / _factorial(2 * n + 1) for n in range(7)], half2)
+    c = _poly([(-1.0) ** n / _factorial(2 * n) for n in range(8)], half2)
+    return 2.0 * s * c, 2.0 * c * c - 1.0
+
+
 def _local_terms(q, xp=jnp, second: bool = True) -> list:
     """Per segment ``(sin q, cos q) + arc_terms(q)``, each segment's own nonlinear terms
     (without ``second``, the arc's second derivatives are left out: ``(sin, cos, v, s, v', s')``).
 
-    Under JAX they are stacked into one ``(S, 8) + batch`` array: every value the chain
-    of frames reads many times is then computed once. As separate arrays XLA's CPU fusion
-    copied them into each consumer (the gravity moment of an 8-segment tentacle computed
-    each sine 8 times, 64 in all); short expressions like these stack cheaply (long ones
-    do not: see :func:`coupling_terms`).
+    Under JAX they are stacked into one ``(S, 6 or 8) + batch`` array: every value the
+    chain of frames reads many times is then computed once. As separate arrays XLA's CPU
+    fusion copied them into each consumer (the gravity moment of an 8-segment tentacle
+    computed each sine 8 times, 64 in all); short expressions like these stack cheaply
+    (long ones do not: see :func:`coupling_terms`).
     """
     terms = []
     for qi in q:
-        sq, cq = xp.sin(qi), xp.cos(qi)
+        sq, cq = sin_cos(qi, xp)
         terms.append(((sq, cq) + _arc_terms(qi, sq, cq, xp))[:None if second else 6])
     if xp is not jnp:
         return terms

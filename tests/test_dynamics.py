@@ -96,6 +96,25 @@ def test_arc_terms_are_smooth_derivatives_through_zero():
                                [0.0, 1.0, 0.5, 0.0, 0.0, -1.0 / 3.0], atol=1e-7)
 
 
+def test_sin_cos_of_the_loop_are_within_a_micro_of_the_exact_ones_with_their_derivatives():
+    import jax
+    import jax.numpy as jnp
+
+    q = np.linspace(-20.0, 20.0, 200_001).astype(np.float32)
+    sin, cos = jax.jit(dyn.sin_cos)(jnp.asarray(q))
+    assert np.asarray(sin).dtype == np.float32
+    exact = q.astype(np.float64)  # the float32 angles themselves, in float64
+    np.testing.assert_allclose(np.asarray(sin, np.float64), np.sin(exact), rtol=0, atol=3e-7)
+    np.testing.assert_allclose(np.asarray(cos, np.float64), np.cos(exact), rtol=0, atol=3e-7)
+    small = np.array([0.0, 1e-30, 1e-8, -3e-5], np.float32)  # exact where the angle is tiny
+    np.testing.assert_array_equal(np.asarray(dyn.sin_cos(jnp.asarray(small))[0]), small)
+    rates = jax.vmap(jax.grad(lambda x: dyn.sin_cos(x)[0]))(jnp.asarray(q[::100]))
+    np.testing.assert_allclose(np.asarray(rates, np.float64), np.cos(exact[::100]), rtol=0, atol=1e-6)
+    with jax.enable_x64(True):  # float64 keeps XLA's own
+        np.testing.assert_array_equal(np.asarray(dyn.sin_cos(jnp.asarray(exact))[0]),
+                                      np.asarray(jnp.sin(jnp.asarray(exact))))
+
+
 def _rk4_step(accel, q, v, h):
     """One classical RK4 step of ``q'' = accel(q, v)``; the four stages run as a 4-step scan
     so the (large) model is traced once."""
