@@ -85,6 +85,23 @@ def test_step_closed_form_normal_equations_match_the_forward_mode_jacobian(asymm
                 np.testing.assert_allclose(g, e, rtol=1e-9, atol=1e-12 * float(jnp.max(jnp.abs(e))))
 
 
+def test_padding_of_equal_series_is_the_general_padding_without_its_padded_part():
+    plants = linear_plants(noise_std_rad=NOISE_LOW)
+    groups = [[s, s._replace(experiment=1, u=-s.u, x=-s.x)] for s in step_series(plants, seed=6, duration=0.6)]
+    fast = sysid.pad_series(groups)  # every cell of one length: the stacks are the arrays
+    short = groups[0][1]._replace(t=groups[0][1].t[:-40], u=groups[0][1].u[:-40], x=groups[0][1].x[:-40])
+    general = sysid.pad_series([[groups[0][0], short]] + groups[1:])  # one shorter cell: the general path
+    assert fast.t.shape == general.t.shape == (3, 2, 600)
+    whole = np.ones(fast.t.shape, bool)
+    whole[0, 1, -40:] = False  # where the general padding differs: the short cell's tail
+    for a, b in zip(fast, general):
+        if a.ndim == 3:
+            np.testing.assert_array_equal(a[whole], b[whole])
+    np.testing.assert_array_equal(fast.dt, general.dt)
+    np.testing.assert_array_equal(fast.mask, 1.0)
+    np.testing.assert_array_equal(fast.t[..., 0], 0.0)
+
+
 def test_vectorized_step_features_equal_one_series_at_a_time():
     plants = linear_plants(noise_std_rad=NOISE_LOW)
     series = step_series(plants, seed=5) + [s._replace(experiment=1, t=s.t[:900], u=-s.u[:900], x=-s.x[:900])

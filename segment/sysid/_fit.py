@@ -315,13 +315,19 @@ def data_warnings(padded) -> list[tuple]:
     n_seg = padded.mask.shape[0]
     mask, x, u = (a.reshape(n_seg, -1) for a in (padded.mask, padded.x, padded.u))
     count = mask.sum(1)
-    real = mask > 0
-    span = np.where(count > 0, np.max(x, 1, where=real, initial=-np.inf) - np.min(x, 1, where=real, initial=np.inf),
-                    0.0)
+    if count.sum() == mask.size:  # nothing padded (the usual case): plain reductions
+        span = np.ptp(x, axis=1)
+        masked_u = u
+    else:
+        real = mask > 0
+        span = np.where(count > 0, np.max(x, 1, where=real, initial=-np.inf)
+                        - np.min(x, 1, where=real, initial=np.inf), 0.0)
+        masked_u = u * mask
     safe = np.maximum(count, 1)
-    centred_u = u - (u * mask).sum(1, keepdims=True) / safe[:, None]
-    centred_u *= mask
-    covariance = np.einsum("st,st->s", centred_u, x - (x * mask).sum(1, keepdims=True) / safe[:, None])
+    # sum (u - mean u)(x - mean x) over the real samples, as sum u x - sum u sum x / n (float64:
+    # it only decides the sign of a covariance the span test has already found moving)
+    covariance = (np.einsum("st,st->s", masked_u, x)
+                  - np.einsum("st->s", masked_u) * np.einsum("st,st->s", mask, x) / safe)
     count = count.astype(int)
     out = []
     for i in range(count.size):

@@ -118,6 +118,16 @@ def pad_series(groups: list[list[Series]]) -> PaddedSeries:
         for j in range(n_exp):
             s = group[j % len(group)]
             cells.setdefault(s.t.size, []).append((i, j, s))
+    if len(cells) == 1 and n_t in cells and all(len(g) == n_exp for g in groups):
+        # The usual case: every segment has every experiment, all of one length, no padding:
+        # the stacks are the arrays (``cells`` lists them in (segment, experiment) order).
+        items = cells[n_t]
+        t = np.stack([s.t for _, _, s in items]).reshape(n_seg, n_exp, n_t)
+        t -= t[..., :1]
+        u = np.stack([s.u for _, _, s in items]).reshape(n_seg, n_exp, n_t)
+        x = np.stack([s.x for _, _, s in items]).reshape(n_seg, n_exp, n_t)
+        dt = np.array([s.dt for _, _, s in items], float).reshape(n_seg, n_exp)
+        return PaddedSeries(t, u, x, np.ones_like(t), dt)
     for k, items in cells.items():
         rows = np.array([i for i, _, _ in items])
         cols = np.array([j for _, j, _ in items])

@@ -9,12 +9,13 @@ argument of the compiled programs) on its data NamedTuple.
 * A batched while loop runs until its slowest problem is done, so the iterations
   come in rounds and only the unconverged segments continue into the next. A batch of
   more than :data:`ROUND_CHUNK` runs every round, the first too, in chunks of that
-  size (the last padded), and its last rounds (at most :data:`TAIL_CHUNK` problems
-  left) in one chunk of that size: two solver programs whatever the batch and the
-  rounds, and a chunk's loop stops with its own slowest problem.
-* A cold start compiles the solver (about a second), its tail chunk and the covariance's
-  two programs: the main thread compiles the solver while :class:`Precompiler` compiles
-  the others on a second thread, so that a first fit uses both cores.
+  size (the last padded): one solver program whatever the batch and the rounds, and a
+  chunk's loop stops with its own slowest problem. (A second program for the last
+  rounds, a chunk of 32, was 12 % faster warm before Nielsen's damping update shortened
+  them, 3 % after, and cost a cold fit 1-1.7 s of compiling: not kept.)
+* A cold start compiles the solver (about a second) and the covariance's two programs:
+  the main thread compiles the solver while :class:`Precompiler` compiles the others on
+  a second thread, so that a first fit uses both cores.
 
 Measured with ``tentacle bench fit`` at 1024 segments (``docs/benchmarks.md``): float32
 rounds with a float64 polish, the whole batch first and the stragglers in chunks of 128
@@ -43,10 +44,6 @@ ONE_ROUND_MAX = 64
 #: A batch of more than this many problems runs its rounds in chunks of this many (see
 #: :func:`round_chunks`).
 ROUND_CHUNK = 128
-#: A round of a batch larger than :data:`ROUND_CHUNK` with at most this many problems left
-#: runs them as one chunk of this size: the last rounds (a few slow problems, up to 60
-#: iterations) then cost a quarter of a full chunk's.
-TAIL_CHUNK = 32
 #: Chunks of a round dispatched ahead of the one being read back (each holds its gathered data).
 IN_FLIGHT = 4
 #: A batch is split over the devices only with at least this many problems per device.
@@ -111,13 +108,11 @@ def _solve(z0, damping0, data, model: FitModel, variant: Variant, max_iter):
     return on_devices(batch, z0, damping0, data)
 
 
-def round_chunks(active: np.ndarray, n: int, tail: bool = True) -> list:
+def round_chunks(active: np.ndarray, n: int) -> list:
     """``[(problems, batch size), ...]``: how a round of a batch of ``n`` runs its ``active``
-    problems: in chunks of ``min(ROUND_CHUNK, n)``, the last padded, or, once at most
-    :data:`TAIL_CHUNK` are left of a batch larger than ``ROUND_CHUNK``, in one of that size if
-    ``tail`` (two program sizes whatever the rounds leave; each problem's result is the same
-    in either, bit for bit)."""
-    chunk = TAIL_CHUNK if tail and n > ROUND_CHUNK and active.size <= TAIL_CHUNK else min(ROUND_CHUNK, n)
+    problems: in chunks of ``min(ROUND_CHUNK, n)``, the last padded (one program size
+    whatever the rounds leave)."""
+    chunk = min(ROUND_CHUNK, n)
     return [(active[i:i + chunk], chunk) for i in range(0, active.size, chunk)]
 
 
@@ -133,8 +128,8 @@ def _compile(z, data, model, variant):
 class Precompiler:
     """Compile, on a background thread, the programs a fit of this data will run besides
     its first round's (which the main thread compiles meanwhile): the stragglers' rounds
-    (for ``64 < n <= 128``, gathered from the host copy; for larger batches, the tail
-    chunk), then any ``extra`` callables (the covariance).
+    (for ``64 < n <= 128``, gathered from the host copy), then any ``extra`` callables
+    (the covariance).
 
     Compiling is ahead-of-time lowering on the same kinds of arguments the rounds pass,
     which fills JAX's own cache (``extra``: callables that compile likewise).
@@ -153,10 +148,6 @@ class Precompiler:
         if ONE_ROUND_MAX < n <= ROUND_CHUNK:  # its stragglers run at n, gathered from the host copy
             self._jobs.append((self.key(-n), functools.partial(_compile, np.asarray(z0), data, model, variant)))
         self._jobs += [(self.key("extra", i), job) for i, job in enumerate(extra)]
-        if n > ROUND_CHUNK:  # last: the rounds use the tail chunk only once it is compiled (see ready)
-            tail = jax.tree.map(lambda a: a[:TAIL_CHUNK], data)
-            self._jobs.append((self.key(TAIL_CHUNK), functools.partial(_compile, np.asarray(z0)[:TAIL_CHUNK], tail,
-                                                                          model, variant)))
         self._jobs = [(k, job) for k, job in self._jobs if k not in Precompiler._done]
         self._lock = threading.Lock()
         self._running: dict = {}
@@ -189,10 +180,6 @@ class Precompiler:
         if running is not None:
             running.wait()
         Precompiler._done.add(key)
-
-    def ready(self, key) -> bool:
-        """Whether the program ``key`` is compiled (without waiting for it)."""
-        return key in Precompiler._done
 
     def key(self, size, index: int = 0) -> tuple:
         """The program of a round at batch ``size`` (``-n``: ``n`` gathered), or ``"extra", i``."""
@@ -236,11 +223,11 @@ def solve_in_rounds(z0, data, model: FitModel, variant: Variant, max_iter: int, 
             break
         left, launched = [], []
         whole = active.size == n and n <= ROUND_CHUNK
-        # A cold fit does not wait for the tail chunk's program: the full chunk computes the same.
-        tail = precompiler is None or precompiler.ready(precompiler.key(TAIL_CHUNK))
-        for part, size in [(active, n)] if whole else round_chunks(active, n, tail):
+        for part, size in [(active, n)] if whole else round_chunks(active, n):
             rows = np.concatenate([part, np.repeat(part[:1], size - part.size)])
-            sub = placed if part.size == n else jax.tree.map(lambda a, rows=rows: a[rows], host)
+            # (a run of consecutive problems, as in the first round, is a view: no gather)
+            take = slice(rows[0], rows[0] + size) if np.array_equal(rows, rows[0] + np.arange(size)) else rows
+            sub = placed if part.size == n else jax.tree.map(lambda a, take=take: a[take], host)
             if precompiler is not None:
                 # (all n problems run on the placed data; fewer, gathered to n, on host data)
                 precompiler.claim(precompiler.key(-n if size == n and part.size < n else size))
