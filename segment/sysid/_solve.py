@@ -51,7 +51,9 @@ MIN_PROBLEMS_PER_DEVICE = 16
 #: Relative tolerance of the cost change and of the step (SciPy's ``least_squares`` default).
 TOLERANCE = 1e-8
 #: Levenberg-Marquardt's damping at the start, and where it gives up (no descent direction left).
-DAMPING_START = 1e-3
+#: (1e-2 against 1e-3: 9.1 against 10.6 iterations on average on ``tentacle bench fit``'s 1024
+#: step responses, the same optima; 1e-4, 3e-2 and 0.1 took more.)
+DAMPING_START = 1e-2
 DAMPING_GIVE_UP = 1e12
 
 
