@@ -231,6 +231,9 @@ class _Pass(NamedTuple):
 #: few bits, so ``k * high`` is exact for the multiples ``k`` a bending angle reaches.
 _TWO_PI_HIGH = np.float32(6.28125)
 _TWO_PI_LOW = np.float32(2.0 * np.pi - 6.28125)
+#: Taylor coefficients of ``sin(x) / x`` and ``cos(x)`` in ``x^2`` (degree 13 and 14 in ``x``).
+_SIN_TAYLOR = [(-1.0) ** n / _factorial(2 * n + 1) for n in range(7)]
+_COS_TAYLOR = [(-1.0) ** n / _factorial(2 * n) for n in range(8)]
 
 
 def sin_cos(q, xp=jnp):
@@ -249,8 +252,8 @@ def sin_cos(q, xp=jnp):
     turns = jnp.round(q * np.float32(1.0 / (2.0 * np.pi)))
     half = 0.5 * ((q - turns * _TWO_PI_HIGH) - turns * _TWO_PI_LOW)
     half2 = half * half
-    s = half * _poly([(-1.0) ** n / _factorial(2 * n + 1) for n in range(7)], half2)
-    c = _poly([(-1.0) ** n / _factorial(2 * n) for n in range(8)], half2)
+    s = half * _poly(_SIN_TAYLOR, half2)
+    c = _poly(_COS_TAYLOR, half2)
     return 2.0 * s * c, 2.0 * c * c - 1.0
 
 
