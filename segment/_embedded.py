@@ -228,6 +228,24 @@ class RingStats:
         w = self.window() if last is None else self.recent(last)
         return float(np.percentile(w, q) / 1e3) if w.size else -1.0
 
+    def summary_us(self, qs, last: int | None = None) -> tuple:
+        """The ``qs``-th percentiles [us] of the window (or of the ``last`` values), as
+        :meth:`percentile_us` gives them (linear interpolation), from one sort; -1 each when
+        empty. ``100`` is the maximum. A tenth of the cost of one ``np.percentile`` per value,
+        for a loop that reports them inside a tick."""
+        w = self.window() if last is None else self.recent(last)
+        if not w.size:
+            return tuple(-1.0 for _ in qs)
+        ordered = np.sort(w)
+        top = ordered.size - 1
+        out = []
+        for q in qs:
+            pos = q / 100.0 * top
+            low = int(pos)
+            high = min(low + 1, top)
+            out.append(float(ordered[low] + (ordered[high] - ordered[low]) * (pos - low)) / 1e3)
+        return tuple(out)
+
     def max_us(self, last: int | None = None) -> float:
         w = self.window() if last is None else self.recent(last)
         return float(w.max() / 1e3) if w.size else -1.0
@@ -261,7 +279,9 @@ class Scheduler:
 
     Each tick's deadline is ``start + n dt``. The wait sleeps until ``spin_s`` before it and
     spins the rest: on this project's 2-core VM a sleeping thread wakes up to 0.5 ms late
-    (p99), a spinning one within 50 us, at the cost of ``spin_s / dt`` of a core. A tick
+    (p99), a spinning one within 50 us, at the cost of ``spin_s / dt`` of a core. With
+    ``spin_s = dt`` the thread never sleeps, so its vCPU never halts: a halted vCPU was given
+    back 1-10 ms late a few times a second (``tentacle bench link`` measures this floor). A tick
     that starts more than one period late is a *missed* tick (it ran in its successor's slot). Ticks are never skipped, so a
     simulated plant keeps its own time; after more than ``resync_ticks`` of backlog the
     schedule restarts from now and the skipped slots are counted as missed.

@@ -212,7 +212,8 @@ def add_deploy_commands(sub, bench_which) -> None:
                      help="run the loop thread SCHED_FIFO (needs CAP_SYS_NICE; logs what it got)")
     seg.add_argument("--spin-us", type=float, default=0.0,
                      help="busy-wait the last SPIN microseconds before each tick: on time to ~50 us instead "
-                          "of ~0.5 ms (p99) on a VM, for SPIN/1000 of a core (default 0)")
+                          "of ~0.5 ms (p99) on a VM, for SPIN/1000 of a core; 1000 never sleeps, which also "
+                          "avoids a VM's late wake-ups of 1-10 ms (default 0)")
     seg.add_argument("--json", action="store_true", help="print the stats as JSON at exit")
     _zenoh_args(seg, connect_default=DEFAULT_ENDPOINT)
     seg.set_defaults(func=_cmd_segment)

@@ -231,8 +231,13 @@ def telemetry_hz(n_segments: int) -> float:
     return min(100.0, 1600.0 / n_segments)
 
 
-#: The bench's node busy-waits this long before each tick (see ``tentacle segment --spin-us``).
-BENCH_SPIN_US = 250.0
+#: The bench's node busy-waits this long before each tick (see ``tentacle segment --spin-us``):
+#: one whole period, so its loop thread never sleeps. On this project's 2-core VM a vCPU that
+#: halts in a sleep is given back late, by 1-10 ms about 4 times a second (a C loop that sleeps
+#: misses as many ticks as the Python node did); one that never halts misses a tick or two in
+#: 20 s. Measured at 8 segments, 20 s: 250 us spun, lateness p99 0.30 ms and 121 missed ticks;
+#: always spinning, 0.004-0.006 ms and 6-24 (``docs/benchmarks.md``).
+BENCH_SPIN_US = 1000.0
 #: SIGKILLs of a node that ``bench link`` times per size (the coordinator's "segment gone").
 KILL_TRIALS = 3
 #: How long a killed node's departure is waited for before it counts as unseen [s].
@@ -284,13 +289,32 @@ def kill_detection_ms(coordinator: Coordinator, endpoint: str, out: Path, n_segm
     return seen
 
 
+def timing_floor(duration_s: float, spin_us: float, cpu: int | None, log_path) -> dict:
+    """The machine's floor for the node's loop timing (:mod:`tentacle._floor`): the node's
+    scheduler with empty ticks, in a child process on the node's CPU, for ``duration_s``."""
+    cmd = [sys.executable, "-m", "tentacle._floor", str(duration_s), str(spin_us)] + ([] if cpu is None else [str(cpu)])
+    with open(log_path, "wb") as err:
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err, stdin=subprocess.DEVNULL,
+                                start_new_session=True)
+    try:
+        out, _ = proc.communicate(timeout=duration_s + 120.0)
+    except subprocess.TimeoutExpired:
+        raise DeployError(f"the timing-floor probe ran {duration_s + 120.0:g} s past its end; see {log_path}") from None
+    finally:
+        stop_processes([proc])
+    if proc.returncode != 0:
+        raise DeployError(f"the timing-floor probe failed (exit {proc.returncode}); see {log_path}")
+    return json.loads(out)
+
+
 def bench_link(sizes=(8, 64), duration_s: float = 60.0, out="tentacle-out/bench-link", stop=None,
                spin_us: float = BENCH_SPIN_US, pin: bool = True, kill_trials: int = KILL_TRIALS) -> dict:
     """``tentacle bench link``: one node process hosting N segments, the coordinator here.
 
     Setpoint latency is the node's (coordinator send -> applied at a tick boundary, both on
     this host's monotonic clock); telemetry age is the coordinator's (received - last tick).
-    After each run, ``kill_trials`` SIGKILLs of a one-segment node time how soon the
+    Before each run, :func:`timing_floor` measures what the machine alone allows the loop for
+    as long (``floor_*`` keys). After each run, ``kill_trials`` SIGKILLs of a one-segment node time how soon the
     coordinator marks a dead segment gone (:func:`kill_detection_ms`; ``kill_seen_ms``).
     """
     kill_trials = 0 if kill_trials == 0 else segment.internal.check_positive_int("--kill-trials", kill_trials)
@@ -313,6 +337,8 @@ def bench_link(sizes=(8, 64), duration_s: float = 60.0, out="tentacle-out/bench-
             endpoint = f"tcp/127.0.0.1:{free_port()}"
             stats_path = out / f"node-{n}.json"
             stats_path.unlink(missing_ok=True)
+            node_cpu = int(pin_node[1]) if pin_node else None
+            floor = timing_floor(duration_s, spin_us, node_cpu, out / f"floor-{n}.log")
             coordinator = Coordinator(tentacle, plan)
             with stop_on_signals(stop), zenoh.open(transport.session_config(listen=[endpoint])) as session:
                 coordinator.start(session)
@@ -347,6 +373,9 @@ def bench_link(sizes=(8, 64), duration_s: float = 60.0, out="tentacle-out/bench-
                             "lost_telemetry": link["lost_telemetry"], "lateness_p99_ms": link["lateness_p99_ms"],
                             "lateness_max_ms": node[0]["lateness_max_ms"] if node else -1.0,
                             "missed_ticks": link["missed_ticks"],
+                            "floor_missed_ticks": floor["missed_ticks"],
+                            "floor_lateness_p99_ms": floor["lateness_p99_ms"],
+                            "floor_lateness_max_ms": floor["lateness_max_ms"],
                             "kill_seen_ms": kills, "kill_seen_max_ms": max(kills) if kills else None,
                             "node_cpu_pct": 100.0 * cpu / duration_s,
                             "coordinator_cpu_pct": 100.0 * coordinator_cpu / duration_s})

@@ -127,8 +127,8 @@ class SegmentNode:
         if cpu is not None and not 0 <= cpu < (os.cpu_count() or 1):
             raise ValueError(f"--cpu must be a CPU number in 0..{(os.cpu_count() or 1) - 1}, got {cpu}")
         self.cpu = cpu
-        if not 0.0 <= self.spin_s < self.loop.dt:
-            raise ValueError(f"--spin-us must be in [0, {self.loop.dt * 1e6:g}), got {self.spin_s * 1e6:g}")
+        if not 0.0 <= self.spin_s <= self.loop.dt:
+            raise ValueError(f"--spin-us must be in [0, {self.loop.dt * 1e6:g}], got {self.spin_s * 1e6:g}")
 
     # -- received frames (setpoints: the loop thread; config and liveliness: zenoh threads) --
     def on_setpoint(self, i: int, sample) -> None:
@@ -319,8 +319,7 @@ class SegmentNode:
         """Lateness p50, p99, max and setpoint latency p50, p99 [us] over the last second (once
         per diagnostics round for all hosted segments: a percentile costs more than a tick)."""
         late, lat, last = self.scheduler.lateness_ns, self.loop.latency_ns, DIAGNOSTICS_EVERY
-        return (late.percentile_us(50, last), late.percentile_us(99, last), late.max_us(last),
-                lat.percentile_us(50, last), lat.percentile_us(99, last))
+        return late.summary_us((50, 99, 100), last) + lat.summary_us((50, 99), last)
 
     def diagnostics(self, i: int, timing: tuple) -> transport.Diagnostics:
         loop = self.loop
@@ -343,6 +342,24 @@ class SegmentNode:
             "setpoint_seq_gaps": self.seq_gaps.tolist(), "watchdog_trips": loop.trips.tolist(),
             "rejected": rejected, "cpu_s": cpu_seconds() - getattr(self, "cpu_at_start", 0.0),
         }
+
+
+def keep_threads_off(cpu: int) -> None:
+    """Move this process's threads, and those it starts from now on, off ``cpu``, for the loop
+    thread to have it alone (:meth:`SegmentNode._loop` then pins itself there).
+
+    zenoh's runtime threads are started when the session opens and inherit the mask of the
+    thread that opens it. Left free to run on the loop's CPU, they preempted the loop thread
+    (which never sleeps when it spins a whole period). Nothing is done on a one-CPU machine.
+    """
+    others = set(os.sched_getaffinity(0)) - {cpu}
+    if not others:
+        return
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            os.sched_setaffinity(int(tid), others)
+        except OSError:  # a thread that ended meanwhile
+            pass
 
 
 def cpu_seconds() -> float:
@@ -379,6 +396,8 @@ def run_segment_node(tentacle_path, ids, zenoh_options: ZenohOptions, *, tentacl
                        telemetry_hz=telemetry_hz, adapter=adapter, seed=seed, spin_s=spin_s,
                        realtime=realtime, cpu=cpu)
     stop = stop if stop is not None else threading.Event()
+    if cpu is not None:
+        keep_threads_off(cpu)
     try:
         with zenoh.open(zenoh_options.config()) as session:
             stats = node.run(session, stop, duration_s)

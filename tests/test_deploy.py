@@ -1,5 +1,6 @@
 """Reliability with real processes on real zenoh (loopback): kills, restarts, signals, the demo end to end."""
 
+import gc
 import json
 import os
 import re
@@ -262,6 +263,9 @@ def test_bench_link_json_times_the_link_and_a_killed_segment(tmp_path):
     for key in ("setpoint_latency_p50_ms", "setpoint_latency_p99_ms", "telemetry_age_p99_ms", "lateness_p99_ms"):
         assert np.isfinite(row[key]) and row[key] >= 0, key
     assert row["missed_ticks"] >= 0 and 0 < row["node_cpu_pct"] < 200
+    # the machine's own floor, measured beside the run for as long: the same scheduler, empty ticks
+    assert row["floor_missed_ticks"] >= 0 and 0 <= row["floor_lateness_p99_ms"] <= row["floor_lateness_max_ms"]
+    assert report["machine"]["spin_us"] == 1000.0  # the bench's loop never sleeps
     # two SIGKILLed nodes, each seen gone from its closed connection, not a liveliness timeout
     assert len(row["kill_seen_ms"]) == 2 and all(0 < ms < 1000 for ms in row["kill_seen_ms"]), row["kill_seen_ms"]
     assert row["kill_seen_max_ms"] == max(row["kill_seen_ms"])
@@ -273,3 +277,13 @@ def test_bench_link_rejects_bad_counts(cli, tmp_path):
     for flag, value in (("--kill-trials", "-1"), ("--sizes", "0")):
         result = cli("bench", "link", flag, value, "--duration", "1", "--out", str(tmp_path))
         assert result.returncode == 2 and f"tentacle: error: {flag} must be a positive integer" in result.stderr
+
+
+def test_the_timing_floor_runs_the_node_scheduler_with_empty_ticks_and_restores_the_collector():
+    from tentacle._floor import floor
+
+    assert gc.isenabled()
+    result = floor(0.2, 1e-3)  # spin a whole period: the thread never sleeps
+    assert gc.isenabled() and gc.get_freeze_count() == 0
+    assert result["ticks"] == 200 and 0 <= result["missed_ticks"] < 200
+    assert 0 <= result["lateness_p50_ms"] <= result["lateness_p99_ms"] <= result["lateness_max_ms"]

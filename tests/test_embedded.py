@@ -165,3 +165,15 @@ def test_ring_stats_windows():
         ring.add(v * 1000)
     assert sorted(ring.window().tolist()) == [3000, 4000, 5000, 6000]
     assert sorted(ring.recent(2).tolist()) == [5000, 6000] and ring.max_us() == 6.0
+
+
+def test_ring_stats_summary_is_numpys_percentiles_from_one_sort():
+    rng = np.random.default_rng(3)
+    ring = RingStats(4096)
+    assert ring.summary_us((50, 99)) == (-1.0, -1.0)
+    for v in rng.integers(0, 3_000_000, 5000):
+        ring.add(int(v))
+    for last in (None, 1, 2, 999, 1000):
+        w = ring.window() if last is None else ring.recent(last)
+        expected = [np.percentile(w, q) / 1e3 for q in (0, 50, 99, 99.9)] + [w.max() / 1e3]
+        np.testing.assert_allclose(ring.summary_us((0, 50, 99, 99.9, 100), last), expected, rtol=1e-12)

@@ -1,5 +1,8 @@
 """The segment node and the coordinator on real zenoh sessions (loopback, in this process)."""
 
+import os
+import subprocess
+import sys
 import threading
 import time
 
@@ -179,3 +182,24 @@ def test_coordinator_drives_nodes_and_writes_a_fittable_trace(hub, tmp_path):
     data = segment.read_trace(trace)
     assert set(np.unique(data.segment)) == {0, 1} and data.t.size > 5000
     assert len(segment.split_series(data)) >= 2  # uniformly sampled series, as the fit needs
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two CPUs to keep one for the loop")
+def test_keep_threads_off_leaves_the_loop_cpu_to_the_loop_thread_alone():
+    # In a child process: the affinity of every thread, and of threads started afterwards
+    # (zenoh's runtime, started when the session opens), must leave the loop's CPU free.
+    loop_cpu = max(os.sched_getaffinity(0))
+    script = f"""
+import os, threading, zenoh, transport
+from tentacle._node import keep_threads_off
+before = threading.Thread(target=threading.Event().wait, args=(30,), daemon=True)
+before.start()
+keep_threads_off({loop_cpu})
+with zenoh.open(transport.session_config()) as session:
+    masks = {{int(t): os.sched_getaffinity(int(t)) for t in os.listdir("/proc/self/task")}}
+print(len(masks), all({loop_cpu} not in m and m for m in masks.values()))
+"""
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    count, clear = result.stdout.split()
+    assert int(count) > 3 and clear == "True", result.stdout  # zenoh started threads, none on the loop's CPU
