@@ -11,6 +11,7 @@ from pathlib import Path
 
 import sims
 
+from ._cli_common import INTERRUPT_NOTE, int_list, output_dir, output_file, progress_bar, table
 from ._output import dump
 
 
@@ -38,12 +39,12 @@ _SEGMENT_COLUMNS = [("segment", "segment", "{}"), ("rms_deg", "RMS q-x_d [deg]",
                     ("theta_max", "theta max", "{:.3f}"), ("duty_saturated", "duty at clamp", "{:.1%}")]
 
 
-def run_tentacle_command(args, output_dir, output_file, progress_bar, interrupt_note) -> int:
+def run_tentacle_command(args) -> int:
+    """``tentacle sim`` (the tentacle, the main job): plan, run, write the ``.rrd`` and the PNG, report."""
     from tentacle._figures import tentacle_figure
     from tentacle._plan import backbone_path
     from tentacle._rerun import write_tentacle_rrd
     from tentacle._tentacle_sim import plan_tentacle_sim, run_tentacle_sim
-    from tentacle.cli import _table
 
     plan = plan_tentacle_sim(args.config, segments=args.segments, batch=1 if args.batch is None else args.batch,
                              coupling=args.coupling or "full", trajectory=args.trajectory or "figure-eight",
@@ -55,25 +56,25 @@ def run_tentacle_command(args, output_dir, output_file, progress_bar, interrupt_
     rrd = output_file(args.rrd) if args.rrd else out / "tentacle.rrd"
     png = output_file(args.png) if args.png else out / "tentacle.png"
     progress = None if (args.json or args.no_progress) else progress_bar()
-    interrupt_note[:] = ["starting the tentacle run; nothing was written"]
+    INTERRUPT_NOTE[:] = ["starting the tentacle run; nothing was written"]
     t0 = time.perf_counter()
     result = run_tentacle_sim(plan, progress=progress)
     elapsed = time.perf_counter() - t0
-    interrupt_note[:] = [f"the simulation finished; {rrd} and {png} were not both written (a recording cut "
+    INTERRUPT_NOTE[:] = [f"the simulation finished; {rrd} and {png} were not both written (a recording cut "
                          f"short stays in {rrd.name}.part)"]
     trace, tentacle = result.trace, plan.tentacle
     shown = 0 if plan.parameters["controller"] == "inverse_dynamics_mrac" else plan.parameters["batch"]
     q = trace.q[:, :, shown]
     backbones = backbone_path(tentacle.lengths_m, tentacle.twists_rad, q)
     if sims.process_index() > 0:  # in a job of several processes, process 0 writes and reports
-        interrupt_note.clear()
+        INTERRUPT_NOTE.clear()
         return 0
     x_d = result.x_d
     write_tentacle_rrd(rrd, trace.t, backbones, result.tips[:, :, shown], result.goal,
                        dict(x=trace.x[:, :, shown], x_m=trace.x_m[:, :, shown], x_d=x_d,
                             theta=trace.theta[:, :, shown], duty=trace.duty[:, :, shown]))
     tentacle_figure(trace.t, backbones, result.tips[:, :, shown], result.goal, q, x_d, png)
-    interrupt_note.clear()
+    INTERRUPT_NOTE.clear()
     summary = dict(result.summary, elapsed_s=elapsed, rrd=str(rrd), png=str(png))
     if args.json:
         print(dump(summary))
@@ -81,7 +82,7 @@ def run_tentacle_command(args, output_dir, output_file, progress_bar, interrupt_
     p = plan.parameters
     print(f"simulated {p['batch']} x 2 tentacles ({p['segments']} segments, {p['coupling']} coupling, "
           f"{p['trajectory']}, {p['duration_s']:g} s, with and without MRAC) in {elapsed:.1f} s")
-    print(_table(summary["segments"], _SEGMENT_COLUMNS))
+    print(table(summary["segments"], _SEGMENT_COLUMNS))
     tip = summary["tip_rms_mm"]
     print(f"tip RMS error: {tip['mrac']:.1f} mm with MRAC, {tip['open_loop']:.1f} mm without (inverse dynamics "
           f"alone){' (medians over the batch)' if p['batch'] > 1 else ''}")
@@ -125,7 +126,6 @@ def add_view_command(sub) -> None:
 
 def _cmd_bench_tentacle(args) -> int:
     from tentacle._bench_tentacle import bench_tentacle
-    from tentacle.cli import _int_list
 
     def show(row):
         if not args.json:
@@ -133,7 +133,7 @@ def _cmd_bench_tentacle(args) -> int:
                   f"{row['segment_steps_per_s'] / 1e6:7.2f} M/s, NumPy {row['numpy_segment_steps_per_s'] / 1e6:6.3f} "
                   f"M/s, ratio {row['ratio']:6.1f}x, compile {row['compile_s']:.1f} s", flush=True)
 
-    report = bench_tentacle(batches=_int_list("--batches", args.batches),
+    report = bench_tentacle(batches=int_list("--batches", args.batches),
                             couplings=tuple(c.strip() for c in args.couplings.split(",") if c.strip()),
                             duration_s=args.duration, numpy_duration_s=args.numpy_duration, repeats=args.repeats,
                             progress=show)

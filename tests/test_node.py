@@ -88,7 +88,10 @@ def test_node_applies_setpoints_reports_telemetry_and_survives_garbage(hub):
             assert all(f.body.flags & transport.FLAG_SAFE for f in frames[:2])  # waiting: safe until a setpoint
             # garbage of every kind on the setpoint key: nothing applied
             good = transport.encode_setpoint(0, 10, time.monotonic_ns(), transport.MODE_UC, 10, 8.0)
-            for junk in (b"", b"garbage", good[:-1] + b"\x00", transport.encode_setpoint(1, 11, 0, transport.MODE_UC,
+            # The CRC's last byte flipped (not set to 0: it is 0 in one frame of 256, and
+            # the frame's stamp makes every run's CRC different).
+            bad_crc = good[:-1] + bytes([good[-1] ^ 0xFF])
+            for junk in (b"", b"garbage", bad_crc, transport.encode_setpoint(1, 11, 0, transport.MODE_UC,
                                                                                        10, 8.0),
                          transport.encode_setpoint(0, 12, 0, transport.MODE_XD, 10, 0.1)):
                 pub.put(junk)

@@ -1,0 +1,86 @@
+"""What the ``tentacle`` commands share: output paths checked before any work, tables,
+the progress bar, list arguments, one-line error text and the note an interrupted command prints."""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+#: Where commands write unless told (``--out``).
+DEFAULT_OUT = "tentacle-out"
+
+
+def table(rows, columns) -> str:
+    """A plain-text table of ``rows`` (dicts) over ``columns`` (key, header, format)."""
+    cells = [[header for _, header, _ in columns]]
+    for row in rows:
+        cells.append([(fmt.format(row[key]) if not (isinstance(row[key], float) and math.isnan(row[key])) else "-")
+                      for key, _, fmt in columns])
+    widths = [max(len(c[i]) for c in cells) for i in range(len(columns))]
+    lines = ["  ".join(c.rjust(w) for c, w in zip(line, widths)) for line in cells]
+    lines.insert(1, "  ".join("-" * w for w in widths))
+    return "\n".join(lines)
+
+
+def progress_bar(stream=sys.stderr):
+    """A ``progress(done_s, total_s)`` callback drawing a bar of simulated seconds on ``stream``."""
+    start = time.perf_counter()
+
+    def show(done_s, total_s):
+        frac = done_s / total_s if total_s else 1.0
+        bar = "#" * int(30 * frac)
+        stream.write(f"\r[{bar:<30}] {done_s:6.1f}/{total_s:.1f} s simulated  {time.perf_counter() - start:5.1f} s")
+        if frac >= 1.0:
+            stream.write("\n")
+        stream.flush()
+
+    return show
+
+
+def output_dir(path) -> Path:
+    """``path`` as a directory the run can write into, made if needed, checked before any work."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise ValueError(f"{path}: the output directory is an existing file")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot create the output directory ({describe(exc, with_file=False)})") from None
+    if not os.access(path, os.W_OK | os.X_OK):
+        raise ValueError(f"{path}: the output directory is not writable")
+    return path
+
+
+def output_file(path) -> Path:
+    """``path`` as a file the run can write (its directory checked as :func:`output_dir`)."""
+    path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"{path}: the output is an existing directory; give a file name")
+    output_dir(path.parent)
+    return path
+
+
+def int_list(flag: str, text: str) -> tuple:
+    """``"1,64,1024"`` -> ``(1, 64, 1024)``; a clear error naming ``flag`` otherwise."""
+    from segment.internal import check_positive_int
+
+    try:
+        values = tuple(int(part) for part in text.split(","))
+    except ValueError:
+        raise ValueError(f"{flag} must be comma-separated positive integers, got {text!r}") from None
+    return tuple(check_positive_int(f"{flag} entries", v) for v in values)
+
+
+def describe(exc: Exception, with_file: bool = True) -> str:
+    """One line for a user error; an ``OSError`` names its file and the reason."""
+    if isinstance(exc, OSError) and exc.strerror:
+        where = f"{exc.filename}: " if exc.filename and with_file else ""
+        return f"{where}{exc.strerror[0].lower()}{exc.strerror[1:]}"
+    return str(exc)
+
+
+#: What an interrupted command has done so far (set as it goes; printed after "interrupted").
+INTERRUPT_NOTE: list = []
