@@ -1,7 +1,8 @@
 """The actuator commands: ``experiment``, ``sim --actuators``, ``fit`` and ``bench sim|fit``.
 
-Each ``_cmd_*`` takes the parsed arguments and returns the exit status; ``add_*`` builds
-its parser (called from :func:`tentacle.cli.build_parser`).
+Each ``cmd_*`` (and ``_cmd_*``, behind ``bench``) takes the parsed arguments and returns the
+exit status; :func:`tentacle.cli.build_parser` wires them up, with the bench parsers built by
+``add_bench_sim_args`` and ``add_bench_fit_args``.
 """
 
 from __future__ import annotations

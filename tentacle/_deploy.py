@@ -233,10 +233,10 @@ def telemetry_hz(n_segments: int) -> float:
 
 #: The bench's node busy-waits this long before each tick (see ``tentacle segment --spin-us``):
 #: one whole period, so its loop thread never sleeps. On this project's 2-core VM a vCPU that
-#: halts in a sleep is given back late, by 1-10 ms about 4 times a second (a C loop that sleeps
-#: misses as many ticks as the Python node did); one that never halts misses a tick or two in
-#: 20 s. Measured at 8 segments, 20 s: 250 us spun, lateness p99 0.30 ms and 121 missed ticks;
-#: always spinning, 0.004-0.006 ms and 6-24 (``docs/benchmarks.md``).
+#: halts in a sleep is given back late, by 1-10 ms about 3-4 times a second (a C loop that
+#: sleeps misses as many ticks as the Python node did); a bare loop that never halts missed
+#: 0-18 ticks in 20 s. Measured at 8 segments, 20 s: 250 us spun, lateness p99 0.30 ms and 121
+#: missed ticks; always spinning, 0.004-0.006 ms and 6-24 (``docs/benchmarks.md``).
 BENCH_SPIN_US = 1000.0
 #: SIGKILLs of a node that ``bench link`` times per size (the coordinator's "segment gone").
 KILL_TRIALS = 3
@@ -314,8 +314,9 @@ def bench_link(sizes=(8, 64), duration_s: float = 60.0, out="tentacle-out/bench-
     Setpoint latency is the node's (coordinator send -> applied at a tick boundary, both on
     this host's monotonic clock); telemetry age is the coordinator's (received - last tick).
     Before each run, :func:`timing_floor` measures what the machine alone allows the loop for
-    as long (``floor_*`` keys). After each run, ``kill_trials`` SIGKILLs of a one-segment node time how soon the
-    coordinator marks a dead segment gone (:func:`kill_detection_ms`; ``kill_seen_ms``).
+    as long (``floor_*`` keys). After each run, ``kill_trials`` SIGKILLs of a one-segment node
+    time how soon the coordinator marks a dead segment gone (:func:`kill_detection_ms`;
+    ``kill_seen_ms``).
     """
     kill_trials = 0 if kill_trials == 0 else segment.internal.check_positive_int("--kill-trials", kill_trials)
     out = Path(out)

@@ -349,9 +349,12 @@ def keep_threads_off(cpu: int) -> None:
     thread to have it alone (:meth:`SegmentNode._loop` then pins itself there).
 
     zenoh's runtime threads are started when the session opens and inherit the mask of the
-    thread that opens it. Left free to run on the loop's CPU, they preempted the loop thread
-    (which never sleeps when it spins a whole period). Nothing is done on a one-CPU machine.
+    thread that opens it; left free, the scheduler may run them on the loop's CPU, in the way
+    of a loop thread that never sleeps (``--spin-us 1000``). Nothing is done on a one-CPU
+    machine, or where Linux's per-thread affinity is not available.
     """
+    if not hasattr(os, "sched_setaffinity") or not os.path.isdir("/proc/self/task"):
+        return
     others = set(os.sched_getaffinity(0)) - {cpu}
     if not others:
         return
