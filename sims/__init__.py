@@ -52,7 +52,8 @@ from ._population import (
     trial_variation,
 )
 from ._references import Knob, Samples, Sine, Steps, batch_reference, knob, samples, sine, step, steps
-from ._rollout import MAX_TICKS, TRACE_FIELDS, Trace, check_trace_memory, local_rows, rollout, tick_count
+from ._rollout import MAX_TICKS, TRACE_FIELDS, Trace, check_trace_memory, rollout, tick_count
+from ._shards import local_rows
 
 __all__ = [
     "SimulatedHardware",

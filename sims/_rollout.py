@@ -26,7 +26,6 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh
 from jax.sharding import PartitionSpec as P
 
 from segment import (
@@ -39,14 +38,13 @@ from segment import (
     duty_to_shifted,
     make_trace,
 )
-from segment.internal import as_float_array, check_positive, check_positive_int, check_seed, leading_size
+from segment.internal import as_float_array, check_positive, check_seed, leading_size
 
 from . import _distributed, _plant
 from ._plant import PWM_MODES, PlantParams
 from ._references import batch_reference, check_reference
+from ._shards import batch_mesh, batch_specs, local_rows, pad_batch, shard_count
 
-#: Below this many actuators per CPU device the batch is not split (the split costs more).
-MIN_ACTUATORS_PER_SHARD = 256
 #: XLA options for the loop on CPU: LLVM otherwise keeps to 256-bit vectors even where
 #: the CPU has AVX-512 (measured 5 % faster on this machine's Sapphire Rapids cores;
 #: no effect where the CPU lacks it).
@@ -226,19 +224,6 @@ def _chunk_plan(n_ticks: int, every: int, chunk_blocks: int) -> list:
     return plan
 
 
-def _batch_spec(ndim: int):
-    """Shard the actuator axis (always the last); 0-d leaves (tick, dt) are replicated."""
-    return P() if ndim == 0 else P(*([None] * (ndim - 1)), "batch")
-
-
-def _batch_specs(treedef, ndims: tuple):
-    return jax.tree.unflatten(treedef, [_batch_spec(nd) for nd in ndims])
-
-
-def _batch_mesh(n_shards: int) -> Mesh:
-    return Mesh(np.array(_distributed.batch_devices(n_shards, jax.process_count() > 1)), ("batch",))
-
-
 @functools.lru_cache(maxsize=64)
 def _compiled_chunk(controller, switched: bool, every: int, blocks: int, n_shards: int, treedef, ndims: tuple,
                     processes: int = 1):
@@ -256,56 +241,12 @@ def _compiled_chunk(controller, switched: bool, every: int, blocks: int, n_shard
     options = CPU_COMPILER_OPTIONS if jax.default_backend() == "cpu" else None
     if n_shards == 1:
         return jax.jit(body, donate_argnums=1, compiler_options=options)
-    mesh = _batch_mesh(n_shards)
-    fixed_specs, carry_specs = _batch_specs(treedef, ndims)
+    mesh = batch_mesh(n_shards)
+    fixed_specs, carry_specs = batch_specs(treedef, ndims)
     out_specs = (carry_specs, tuple(P(None, "batch") for _ in TRACE_FIELDS))
     mapped = jax.shard_map(body, mesh=mesh, in_specs=(fixed_specs, carry_specs), out_specs=out_specs,
                            check_vma=False)
     return jax.jit(mapped, donate_argnums=1, compiler_options=options)
-
-
-def _shard_count(n: int, shards: int | None) -> int:
-    if jax.process_count() > 1:  # the job's mesh is every device of every process
-        devices = len(jax.devices())
-        if shards is not None and shards != devices:
-            raise ValueError(f"shards must be {devices} (every device of the {jax.process_count()} processes) "
-                             f"in a multi-process run, got {shards!r}")
-        return devices
-    devices = len(jax.local_devices())
-    if shards is not None:
-        shards = check_positive_int("shards", shards)
-        if shards > devices:
-            raise ValueError(f"shards must be an integer in 1..{devices} (the CPU devices JAX sees), got {shards!r}")
-        return min(shards, n)
-    return max(1, min(devices, n // MIN_ACTUATORS_PER_SHARD))
-
-
-def local_rows(n: int, shards: int | None = None) -> range:
-    """The population indices this process simulates and records in a rollout of ``n``
-    actuators: all of them in a single-process run, its own contiguous shard in a job of
-    several processes (:mod:`sims._distributed`)."""
-    if jax.process_count() == 1:
-        return range(n)
-    n_shards = _shard_count(n, shards)
-    per_shard = -(-n // n_shards)
-    devices = _distributed.batch_devices(n_shards, True)
-    mine = [k for k, d in enumerate(devices) if d.process_index == jax.process_index()]
-    return range(min(n, mine[0] * per_shard), min(n, (mine[-1] + 1) * per_shard))
-
-
-def _pad_batch(tree, n: int, n_padded: int):
-    """Repeat the last actuator so the batch divides evenly into shards (dropped afterwards)."""
-    if n_padded == n:
-        return tree
-
-    def pad(leaf):
-        leaf = jnp.asarray(leaf)
-        if leaf.ndim == 0:
-            return leaf
-        widths = [(0, 0)] * (leaf.ndim - 1) + [(0, n_padded - n)]
-        return jnp.pad(leaf, widths, mode="edge")
-
-    return jax.tree.map(pad, tree)
 
 
 def _as_float32(tree):
@@ -403,7 +344,7 @@ def rollout(
             ``(N, R_chunk)``, so a caller can persist a long run as it goes.
         shards: split the batch over this many CPU devices, each running its own
             actuators on its own core (default: as many devices as keep at least
-            ``MIN_ACTUATORS_PER_SHARD`` actuators each). See
+            ``sims._shards.MIN_ACTUATORS_PER_SHARD`` actuators each). See
             :func:`sims.configure_host_devices`. In a multi-process job (see
             :mod:`sims._distributed`) the batch is split over every device of every
             process, each process simulating its own shard.
@@ -450,14 +391,14 @@ def rollout(
         chunk_blocks = max(1, min(chunk_blocks, int(round(check_positive("chunk_s", chunk_s) / (every * dt)))))
 
     models, carry = _prepare(controller, ctrl_params, plant_params, jnp.uint32(check_seed(seed)))
-    n_shards = _shard_count(n, shards)
+    n_shards = shard_count(n, shards)
     n_padded = -(-n // n_shards) * n_shards
-    fixed, carry = _pad_batch(((ctrl_params, models, reference, jnp.float32(dt)), carry), n, n_padded)
+    fixed, carry = pad_batch(((ctrl_params, models, reference, jnp.float32(dt)), carry), n, n_padded)
     leaves, treedef = jax.tree.flatten((fixed, carry))
     ndims = tuple(jnp.ndim(leaf) for leaf in leaves)
     processes = jax.process_count()
     if processes > 1:  # every process holds the whole (small) inputs; each keeps its own slices
-        fixed, carry = _distributed.to_global((fixed, carry), _batch_mesh(n_shards), _batch_specs(treedef, ndims))
+        fixed, carry = _distributed.to_global((fixed, carry), batch_mesh(n_shards), batch_specs(treedef, ndims))
     pieces = []
     done = 0
     # Exactly n_ticks: equal chunks (one compiled program), then at most two shorter
