@@ -4,14 +4,15 @@ equinox. Not for users: names here may change without notice.
 
 * Argument validation at API boundaries (clear ``ValueError``\\ s before anything is traced).
 * :mod:`firmware`: building the C firmware for the host (parity tests, SIL) and its flags.
-* :class:`RingStats`: a window of timings for percentiles (the node and the coordinator).
+* :class:`RingStats`: a window of timings for percentiles (the node and the coordinator), and
+  :func:`collector_off`, the garbage-collector setting a 1 kHz loop runs under.
 * COBS framing of serial links (:func:`cobs_encode`, :func:`cobs_decode`, :class:`FrameSplitter`):
   the valve-board adapter and the firmware bridge frame their UART bytes the same way.
 * :func:`atomic_path`: outputs written to a ``.part`` file, then renamed.
 """
 
 from . import _firmware as firmware
-from ._embedded import RingStats
+from ._embedded import RingStats, collector_off
 from ._files import atomic_path
 from ._serial import FrameSplitter, cobs_decode, cobs_encode
 from ._validate import (
@@ -31,6 +32,7 @@ __all__ = [
     "cobs_decode",
     "cobs_encode",
     "RingStats",
+    "collector_off",
     "atomic_path",
     "as_float_array",
     "check_float32",

@@ -326,7 +326,8 @@ def bench_link(sizes=(8, 64), duration_s: float = 60.0, out="tentacle-out/bench-
     cpus = sorted(os.sched_getaffinity(0))
     # With two or more CPUs the node's loop gets the last one and this process (the
     # coordinator) the others: a loop that wakes on the core it slept on wakes on time.
-    pin_node = ["--cpu", str(cpus[-1])] if pin and len(cpus) > 1 else []
+    node_cpu = cpus[-1] if pin and len(cpus) > 1 else None
+    pin_node = [] if node_cpu is None else ["--cpu", str(node_cpu)]
     previous_affinity = set(cpus)
     if pin_node:
         os.sched_setaffinity(0, set(cpus[:-1]))
@@ -338,7 +339,6 @@ def bench_link(sizes=(8, 64), duration_s: float = 60.0, out="tentacle-out/bench-
             endpoint = f"tcp/127.0.0.1:{free_port()}"
             stats_path = out / f"node-{n}.json"
             stats_path.unlink(missing_ok=True)
-            node_cpu = int(pin_node[1]) if pin_node else None
             floor = timing_floor(duration_s, spin_us, node_cpu, out / f"floor-{n}.log")
             coordinator = Coordinator(tentacle, plan)
             with stop_on_signals(stop), zenoh.open(transport.session_config(listen=[endpoint])) as session:

@@ -11,7 +11,6 @@ took away (a hypervisor that did not run the vCPU), not one the node spent.
 
 from __future__ import annotations
 
-import gc
 import json
 import os
 import sys
@@ -27,16 +26,10 @@ def floor(duration_s: float, spin_s: float, cpu: int | None = None) -> dict:
     segment.lower_timer_slack()
     if cpu is not None:
         os.sched_setaffinity(0, {cpu})
-    gc.collect()
-    gc.freeze()
-    gc.disable()  # as the node's loop runs
-    try:
+    with segment.internal.collector_off():  # as the node's loop runs
         sched = segment.Scheduler(PERIOD_S, spin_s=spin_s)
         for _ in range(int(round(duration_s / PERIOD_S))):
             sched.wait()
-    finally:
-        gc.unfreeze()
-        gc.enable()
     late = sched.lateness_ns
     return {"ticks": sched.n, "missed_ticks": sched.missed, "lateness_p50_ms": late.percentile_us(50) / 1e3,
             "lateness_p99_ms": late.percentile_us(99) / 1e3, "lateness_max_ms": late.max_us() / 1e3}

@@ -20,7 +20,6 @@ keys (:mod:`transport._keys`):
 
 from __future__ import annotations
 
-import gc
 import json
 import os
 import resource
@@ -253,43 +252,38 @@ class SegmentNode:
         # within 0.2 ms instead of Python's default 5 ms, or a tick waits behind them.
         switch_interval = sys.getswitchinterval()
         sys.setswitchinterval(2e-4)
-        # The loop allocates no reference cycles; a generational collection in the middle of
-        # a tick would cost milliseconds. Collected once here, frozen, and off while it runs.
-        gc.collect()
-        gc.freeze()
-        gc.disable()
-        self.scheduler = sched = segment.Scheduler(self.loop.dt, spin_s=self.spin_s)
-        self.cpu_at_start = cpu_seconds()
-        n = len(self.ids)
-        timing = self._timing()
-        end_tick = None if duration_s is None else int(round(duration_s / self.loop.dt))
-        batch_flags = np.zeros(n, np.uint16)
         try:
-            while not stop.is_set() and (end_tick is None or self.loop.tick_index < end_tick):
-                sched.wait()
-                for i, sub in enumerate(subs):
-                    while (sample := sub.try_recv()) is not None:
-                        self.on_setpoint(i, sample)
-                self._apply_config()
-                tick = self.loop.tick_index
-                sample, trips = self.loop.tick()
-                for i in np.flatnonzero(trips):
-                    self.decoders[i].resync()  # a new coordinator may start its sequence anywhere
-                    log(f"segment {self.ids[i]}: watchdog tripped at tick {tick} (no setpoint since tick "
-                        f"{self.loop.last_rx_tick[i]}): safe state")
-                self._ring[tick % self._ring.shape[0]] = sample
-                batch_flags |= np.where(trips, transport.FLAG_WATCHDOG_TRIPPED, 0).astype(np.uint16)
-                due = np.flatnonzero((tick - np.arange(n)) % self.every == self.every - 1)
-                if due.size:
-                    self._publish(pubs, due, tick, batch_flags)
-                phase = tick % DIAGNOSTICS_EVERY
-                if phase == 0:
-                    timing = self._timing()
-                if phase < n:  # spread over the ticks after it: no tick pays for every segment
-                    diag_pubs[phase].put(transport.encode_diagnostics(self.ids[phase], 0, time.monotonic_ns(),
-                                                                      self.diagnostics(phase, timing)))
+            with segment.internal.collector_off():  # no collection in the middle of a tick
+                self.scheduler = sched = segment.Scheduler(self.loop.dt, spin_s=self.spin_s)
+                self.cpu_at_start = cpu_seconds()
+                n = len(self.ids)
+                timing = self._timing()
+                end_tick = None if duration_s is None else int(round(duration_s / self.loop.dt))
+                batch_flags = np.zeros(n, np.uint16)
+                while not stop.is_set() and (end_tick is None or self.loop.tick_index < end_tick):
+                    sched.wait()
+                    for i, sub in enumerate(subs):
+                        while (sample := sub.try_recv()) is not None:
+                            self.on_setpoint(i, sample)
+                    self._apply_config()
+                    tick = self.loop.tick_index
+                    sample, trips = self.loop.tick()
+                    for i in np.flatnonzero(trips):
+                        self.decoders[i].resync()  # a new coordinator may start its sequence anywhere
+                        log(f"segment {self.ids[i]}: watchdog tripped at tick {tick} (no setpoint since tick "
+                            f"{self.loop.last_rx_tick[i]}): safe state")
+                    self._ring[tick % self._ring.shape[0]] = sample
+                    batch_flags |= np.where(trips, transport.FLAG_WATCHDOG_TRIPPED, 0).astype(np.uint16)
+                    due = np.flatnonzero((tick - np.arange(n)) % self.every == self.every - 1)
+                    if due.size:
+                        self._publish(pubs, due, tick, batch_flags)
+                    phase = tick % DIAGNOSTICS_EVERY
+                    if phase == 0:
+                        timing = self._timing()
+                    if phase < n:  # spread over the ticks after it: no tick pays for every segment
+                        diag_pubs[phase].put(transport.encode_diagnostics(self.ids[phase], 0, time.monotonic_ns(),
+                                                                          self.diagnostics(phase, timing)))
         finally:
-            gc.enable()
             sys.setswitchinterval(switch_interval)
         return self.stats()
 
