@@ -49,6 +49,56 @@ def zoh_matrices(a1, a2, b, dt):
     return phi, gam
 
 
+#: Below this ``|d dt^2|`` (``d = a2^2/4 - a1``, the discriminant over 4) the closed form uses
+#: the even series of cosh and sinh/x (five terms: error below 1e-16 relative).
+_SERIES_BELOW = 1e-2
+
+
+def zoh_matrices_closed_form(a1, a2, b, dt):
+    """:func:`zoh_matrices` in closed form (no matrix exponential): the same Phi and Gamma.
+
+    With ``s = -a2/2`` and ``d = s^2 - a1`` (real poles ``s +- sqrt(d)`` for ``d > 0``,
+    complex for ``d < 0``), Putzer's formula for eq. 1's companion matrix gives
+
+        Phi = e^{s dt} [C I + S (A - s I)],   C = cosh(sqrt(d) dt),   S = sinh(sqrt(d) dt) / sqrt(d)
+        Gamma = A^{-1} (Phi - I) B = [b (1 - Phi_xx) / a1,  b Phi_xv]
+
+    (cos and sin for ``d < 0``; their even series near ``d = 0``, the repeated pole; on
+    real poles the exponentials ``e^{(s +- sqrt(d)) dt}`` are formed directly, so a very
+    fast pole underflows to 0 instead of making ``inf * 0``). ``1 - Phi_xx`` is about
+    ``a1 dt^2 / 2``: computed in float64, as system identification does, it keeps about
+    13 digits at the identified plant's 1 kHz (``tests/test_segment.py`` checks it
+    against the matrix exponential). Its jit compiles about 2.5x faster than the
+    exponential's (Pade approximants, scaling and squaring, their derivatives), which is
+    why the output-error fit uses it; the plant simulation (float32) keeps
+    :func:`zoh_matrices`.
+
+    Returns:
+        ``(phi, gam)`` as :func:`zoh_matrices`: ``(4,) + batch`` and ``(2,) + batch``.
+    """
+    a1, a2, b, dt = jnp.broadcast_arrays(a1, a2, b, jnp.asarray(dt, jnp.result_type(a1, float)))
+    s = -0.5 * a2
+    y = (s * s - a1) * dt * dt  # d dt^2
+    series = jnp.abs(y) < _SERIES_BELOW
+    real, cplx = y >= _SERIES_BELOW, y <= -_SERIES_BELOW
+    # Every branch is evaluated: each gets an argument where it is well defined (finite derivatives too).
+    ys = jnp.where(series, y, 0.0)
+    even = 1.0 + ys * (1 / 2 + ys * (1 / 24 + ys * (1 / 720 + ys / 40320)))  # cosh(sqrt y)
+    odd = 1.0 + ys * (1 / 6 + ys * (1 / 120 + ys * (1 / 5040 + ys / 362880)))  # sinh(sqrt y) / sqrt y
+    root_real = jnp.sqrt(jnp.where(real, y, 1.0))
+    root_cplx = jnp.sqrt(jnp.where(cplx, -y, 1.0))
+    sdt = s * dt
+    fast, slow = jnp.exp(jnp.where(real, sdt - root_real, 0.0)), jnp.exp(jnp.where(real, sdt + root_real, 0.0))
+    es = jnp.exp(sdt)
+    es_c = jnp.where(real, 0.5 * (slow + fast), jnp.where(cplx, es * jnp.cos(root_cplx), es * even))
+    es_s = dt * jnp.where(real, 0.5 * (slow - fast) / root_real,
+                          jnp.where(cplx, es * jnp.sin(root_cplx) / root_cplx, es * odd))
+    phi_xx, phi_xv = es_c - s * es_s, es_s
+    phi = jnp.stack([phi_xx, phi_xv, -a1 * es_s, es_c + s * es_s])
+    gam = jnp.stack([b * (1.0 - phi_xx) / a1, b * phi_xv])
+    return phi, gam
+
+
 def params_from_time_constants(tau1_s, tau2_s, c0_rad, u_step):
     """Eq. 3: ``(a1, a2, b)`` from the time constants [s] and the final value C0 [rad] of a step ``u``."""
     a1 = 1.0 / (tau1_s * tau2_s)

@@ -16,6 +16,21 @@ if "TENTACLE_JAX_CACHE" not in os.environ:
     _SESSION_CACHE = os.environ["TENTACLE_JAX_CACHE"] = tempfile.mkdtemp(prefix="tentacle-jax-cache-")
 
 
+def pytest_configure(config):
+    # The tests' own processes keep their compiled programs in the session's cache too, so a
+    # program compiled by one process (a worker, a CLI subprocess) is not compiled again by another.
+    import jax
+
+    if _cache_dir() is not None:
+        jax.config.update("jax_compilation_cache_dir", _cache_dir())
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+
+def _cache_dir():
+    value = os.environ.get("TENTACLE_JAX_CACHE", "")
+    return None if value.strip().lower() in ("", "off", "0", "none") else value
+
+
 def pytest_unconfigure(config):
     if _SESSION_CACHE is not None:
         shutil.rmtree(_SESSION_CACHE, ignore_errors=True)

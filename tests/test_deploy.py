@@ -192,7 +192,8 @@ def _alive(pid):
 @pytest.mark.parametrize("signum, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
 def test_the_demo_stops_cleanly_on_a_signal_and_leaves_no_process(tmp_path, signum, code):
     log = tmp_path / "demo.log"
-    demo = spawn(["demo", "--segments", "2", "--duration", "60", "--out", str(tmp_path / "out"), "--no-rrd"], log)
+    demo = spawn(["demo", "--segments", "2", "--duration", "60", "--trajectory", "knob", "--out", str(tmp_path / "out"),
+                  "--no-rrd"], log)
     try:
         assert wait_until(lambda: "driving for" in log.read_text(), 120), log.read_text()
         children = _child_pids(log.read_text())
@@ -228,6 +229,8 @@ def test_demo_json_end_to_end_and_the_fit_reads_its_trace(tmp_path):
                                          "--watchdog-ms", "1000"),
                             capture_output=True, text=True, timeout=240)
     assert result.returncode == 0, result.stderr
+    # the default figure-eight is out of two segments' reach: the demo says so and drives the knob
+    assert "2 segments cannot reach the figure-eight path at any scale; driving the knob instead" in result.stderr
     report = json.loads(result.stdout)
     assert [s["segment"] for s in report["segments"]] == [0, 1]
     logs = "".join(p.read_text() for p in sorted(out.glob("node-*.log"))) + result.stderr

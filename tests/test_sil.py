@@ -102,7 +102,7 @@ def test_pulling_the_cable_trips_the_firmware_watchdog_and_the_bridge_reconnects
 def test_demo_sil_runs_the_firmware_end_to_end(tmp_path):
     out = tmp_path / "sil"
     result = subprocess.run([sys.executable, "-m", "tentacle", "demo", "--sil", "--segments", "2", "--duration", "3",
-                             "--watchdog-ms", "1000",
+                             "--watchdog-ms", "1000", "--trajectory", "knob",  # no IK to compile first
                              "--out", str(out), "--json", "--no-rrd"], capture_output=True, text=True, timeout=240)
     assert result.returncode == 0, result.stderr
     report = json.loads(result.stdout)

@@ -1,7 +1,8 @@
 """The output-error model: eq. 1 simulated over any recorded input (sines, the knob, closed loop).
 
-The exact ZOH discretization of eq. 1 at the data's tick (:func:`segment.zoh_matrices`,
-the same function the plant simulation uses) runs over the recorded input ``u``
+The exact ZOH discretization of eq. 1 at the data's tick (:func:`segment.zoh_matrices`'s
+Phi and Gamma, the plant simulation's, in closed form: :func:`segment._model.zoh_matrices_closed_form`,
+which compiles faster) runs over the recorded input ``u``
 delayed by a fractional dead time (linear interpolation between samples, a
 differentiable relaxation of the whole-tick delay), from rest at the equilibrium of
 the first input. The fitted output is that angle plus one offset per experiment.
@@ -22,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from .._model import time_constants, zoh_matrices
+from .._model import time_constants, zoh_matrices_closed_form
 from .._paper import A1_IDENTIFIED, A2_IDENTIFIED
 from ._interface import FitModel, PaddedSeries, Start, Variant
 from ._lm import residual_normal_equations
@@ -90,7 +91,7 @@ def simulate_output(a1, a2, gain_pos, gain_neg, delay_s, u, dt):
     """
     ud = delayed_input(u, delay_s / dt)
     m = jnp.where(ud >= 0.0, gain_pos, gain_neg) * ud
-    phi, gam = zoh_matrices(a1 + jnp.zeros_like(dt), a2 + jnp.zeros_like(dt), jnp.ones_like(dt), dt)
+    phi, gam = zoh_matrices_closed_form(a1 + jnp.zeros_like(dt), a2 + jnp.zeros_like(dt), jnp.ones_like(dt), dt)
     x0 = m[:, 0] / a1
 
     def tick(state, m_n):
