@@ -1,5 +1,6 @@
 """The paper's laws for one segment: hand-computed values, errata conventions, guards."""
 
+import functools
 import math
 
 import jax
@@ -177,6 +178,12 @@ def test_controller_constructors_reject_bad_horizon_and_name():
     assert segment.inverse_dynamics_mrac(10) is segment.inverse_dynamics_mrac()
 
 
+@functools.cache
+def _zoh_jacobian(zoh):
+    """d(Phi, Gamma)/d(a1, a2, b) of a discretization, compiled once for every case (dt traced)."""
+    return jax.jit(jax.jacfwd(lambda p, dt: jnp.concatenate(zoh(p[0], p[1], p[2], dt))))
+
+
 @pytest.mark.parametrize("a1, a2, dt", [
     (4221.8, 476.4912, 1e-3),  # the identified plant at 1 kHz: real poles, the closed form's cosh/sinh
     (4221.8, 476.4912, 0.025),  # the same at 40 Hz
@@ -192,8 +199,8 @@ def test_closed_form_zoh_equals_the_matrix_exponential_and_scipy(a1, a2, dt):
 
     b = 117.74
     with jax.enable_x64(True):
-        args = (jnp.float64(a1), jnp.float64(a2), jnp.float64(b), dt)
-        closed, expm = zoh_matrices_closed_form(*args), segment.zoh_matrices(*args)
+        args = (jnp.float64(a1), jnp.float64(a2), jnp.float64(b), jnp.float64(dt))
+        closed, expm = jax.jit(zoh_matrices_closed_form)(*args), jax.jit(segment.zoh_matrices)(*args)
         for ours, theirs in zip(closed, expm, strict=True):
             np.testing.assert_allclose(np.asarray(ours), np.asarray(theirs), rtol=1e-9, atol=1e-15)
         ad, bd, *_ = scipy.signal.cont2discrete((np.array([[0.0, 1.0], [-a1, -a2]]), np.array([[0.0], [b]]),
@@ -201,10 +208,9 @@ def test_closed_form_zoh_equals_the_matrix_exponential_and_scipy(a1, a2, dt):
         np.testing.assert_allclose(np.asarray(closed[0]), ad.ravel(), rtol=1e-9, atol=1e-15)
         np.testing.assert_allclose(np.asarray(closed[1]), bd.ravel(), rtol=1e-9)
         # the output-error fit differentiates through it (forward mode): same derivatives, all finite
-        flat = lambda f: lambda p: jnp.concatenate(f(p[0], p[1], p[2], dt))  # noqa: E731
         params = jnp.array([a1, a2, b])
-        d_closed = jax.jacfwd(flat(zoh_matrices_closed_form))(params)
-        d_expm = jax.jacfwd(flat(segment.zoh_matrices))(params)
+        d_closed = _zoh_jacobian(zoh_matrices_closed_form)(params, jnp.float64(dt))
+        d_expm = _zoh_jacobian(segment.zoh_matrices)(params, jnp.float64(dt))
         assert np.all(np.isfinite(np.asarray(d_closed)))
         np.testing.assert_allclose(np.asarray(d_closed), np.asarray(d_expm), rtol=1e-7,
                                    atol=1e-9 * float(jnp.max(jnp.abs(d_expm))))
