@@ -162,8 +162,12 @@ def test_sigkill_of_one_segment_is_seen_at_once_and_the_others_keep_going(tmp_pa
             # it comes back (a new process: its ticks and telemetry sequence start again) and is driven again
             frames_1 = coordinator.links[1].telemetry_frames
             procs.append(spawn(["segment", "--ids", "1", "--resize", "2", "--connect", ep], tmp_path / "node-1b.log"))
-            assert wait_until(lambda: coordinator.links[1].present and coordinator.links[1].sent > sent_1 + 50, 90)
-            assert coordinator.links[1].joins == 2 and coordinator.links[1].telemetry_frames > frames_1 + 50
+            # Driven and heard from again: its telemetry can trail the setpoints by a few frames (a
+            # loaded CI run counted 46 new frames against 50 setpoints), so both are waited for.
+            back = coordinator.links[1]
+            assert wait_until(lambda: back.present and back.sent > sent_1 + 50 and back.telemetry_frames > frames_1 + 50,
+                              90), (back.sent - sent_1, back.telemetry_frames - frames_1)
+            assert back.joins == 2
         finally:
             stop.set()
             if driver.is_alive():
