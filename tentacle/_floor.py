@@ -30,9 +30,9 @@ def floor(duration_s: float, spin_s: float, cpu: int | None = None) -> dict:
         sched = segment.Scheduler(PERIOD_S, spin_s=spin_s)
         for _ in range(int(round(duration_s / PERIOD_S))):
             sched.wait()
-    late = sched.lateness_ns
-    return {"ticks": sched.n, "missed_ticks": sched.missed, "lateness_p50_ms": late.percentile_us(50) / 1e3,
-            "lateness_p99_ms": late.percentile_us(99) / 1e3, "lateness_max_ms": late.max_us() / 1e3}
+    p50, p99, top = sched.lateness_ns.summary_us((50, 99, 100))  # as the node's stats: one sort
+    return {"ticks": sched.n, "missed_ticks": sched.missed, "lateness_p50_ms": p50 / 1e3,
+            "lateness_p99_ms": p99 / 1e3, "lateness_max_ms": top / 1e3}
 
 
 if __name__ == "__main__":

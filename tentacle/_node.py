@@ -325,13 +325,12 @@ class SegmentNode:
     def stats(self) -> dict:
         sched, loop = self.scheduler, self.loop
         rejected = transport.merge_counts(*(d.counts for d in self.decoders))
+        late = sched.lateness_ns.summary_us((50, 99, 100)) if sched else (-1e3,) * 3  # one sort each
+        latency = loop.latency_ns.summary_us((50, 99))
         return {
             "segments": self.ids, "ticks": loop.tick_index, "missed_ticks": sched.missed if sched else 0,
-            "lateness_p50_ms": sched.lateness_ns.percentile_us(50) / 1e3 if sched else -1,
-            "lateness_p99_ms": sched.lateness_ns.percentile_us(99) / 1e3 if sched else -1,
-            "lateness_max_ms": sched.lateness_ns.max_us() / 1e3 if sched else -1,
-            "setpoint_latency_p50_ms": loop.latency_ns.percentile_us(50) / 1e3,
-            "setpoint_latency_p99_ms": loop.latency_ns.percentile_us(99) / 1e3,
+            "lateness_p50_ms": late[0] / 1e3, "lateness_p99_ms": late[1] / 1e3, "lateness_max_ms": late[2] / 1e3,
+            "setpoint_latency_p50_ms": latency[0] / 1e3, "setpoint_latency_p99_ms": latency[1] / 1e3,
             "applied_setpoints": loop.applied.tolist(), "accepted_setpoints": [d.accepted for d in self.decoders],
             "setpoint_seq_gaps": self.seq_gaps.tolist(), "watchdog_trips": loop.trips.tolist(),
             "rejected": rejected, "cpu_s": cpu_seconds() - getattr(self, "cpu_at_start", 0.0),

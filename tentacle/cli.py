@@ -102,7 +102,7 @@ def compilation_cache_dir() -> Path | None:
     return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "tentacle" / "jax"
 
 
-def _use_compilation_cache() -> None:
+def use_compilation_cache() -> None:
     """Keep compiled programs on disk, so a second ``tentacle fit`` does not recompile
     (``docs/benchmarks.md`` has the measured saving). Not for ``bench``, whose compile
     times must be real."""
@@ -159,7 +159,7 @@ def _main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     args = parser.parse_args(argv)
     if args.command != "bench":
-        _use_compilation_cache()
+        use_compilation_cache()
     previous = signal.signal(signal.SIGTERM, _on_sigterm)
     # Python leaves SIGINT ignored when its parent ignored it (a shell's background job, a
     # test runner's worker): then Ctrl-C or `kill -INT PID` would do nothing and the run

@@ -17,18 +17,12 @@ if "TENTACLE_JAX_CACHE" not in os.environ:
 
 
 def pytest_configure(config):
-    # The tests' own processes keep their compiled programs in the session's cache too, so a
-    # program compiled by one process (a worker, a CLI subprocess) is not compiled again by another.
-    import jax
+    # The tests' own processes keep their compiled programs in the session's cache too, as a
+    # command does, so a program compiled by one process (a worker, a CLI subprocess) is not
+    # compiled again by another.
+    from tentacle.cli import use_compilation_cache
 
-    if _cache_dir() is not None:
-        jax.config.update("jax_compilation_cache_dir", _cache_dir())
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-
-
-def _cache_dir():
-    value = os.environ.get("TENTACLE_JAX_CACHE", "")
-    return None if value.strip().lower() in ("", "off", "0", "none") else value
+    use_compilation_cache()
 
 
 def pytest_unconfigure(config):
