@@ -102,6 +102,39 @@ def initialize_processes(group: ProcessGroup, environ=None) -> None:
                       f"{group.coordinator}: {first}") from exc
 
 
+#: Seconds process 0 of an interrupted job waits for the others to have stopped (their
+#: recordings closed) before it leaves: its exit ends the coordination service, whose loss
+#: aborts a peer still finishing. Less than the launcher's grace before SIGKILL.
+STOP_WAIT_S = 8.0
+
+
+def stop_together(timeout_s: float = STOP_WAIT_S) -> bool:
+    """In an interrupted job: say this process has stopped, and on process 0 wait (up to
+    ``timeout_s`` in all) until every other process has said so too. ``True`` when all did
+    (or the job is one process); ``False`` when a peer is dead or too slow (leave anyway).
+
+    Uses the coordination service's key-value store (``jax._src.distributed``: JAX exposes
+    no public handle on it). Call it after this process's outputs are closed."""
+    import time
+
+    import jax
+    from jax._src import distributed
+
+    client = distributed.global_state.client
+    if client is None or jax.process_count() == 1:
+        return True
+    try:
+        client.key_value_set(f"tentacle/stopped/{jax.process_index()}", "1")
+        if jax.process_index() != 0:
+            return True
+        end = time.monotonic() + timeout_s
+        for peer in range(1, jax.process_count()):
+            client.blocking_key_value_get(f"tentacle/stopped/{peer}", max(1, int(1000 * (end - time.monotonic()))))
+        return True
+    except Exception:  # a dead peer, a timeout, the service already gone: nothing to wait for
+        return False
+
+
 def process_index() -> int:
     """This process's index in the job (0 in a single-process run)."""
     import jax

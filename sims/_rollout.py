@@ -12,9 +12,10 @@ updates in place. Repeats and parameter grids are flattened into the batch.
 
 Recording is decimated: one sample every ``round(1 / (record_hz dt))`` ticks (40 Hz
 by default, as the paper logged), so a trace takes ``N * T / decimation`` memory.
-Long runs are cut into equal chunks that reuse one compiled program (for a progress
-bar); leftover blocks and a final partial block run in shorter programs, so exactly
-``duration_s`` is simulated.
+Long runs are cut into equal chunks (for a progress bar); one compiled program runs them
+all, the shorter last chunk and a final partial block included (their counts are traced),
+so exactly ``duration_s`` is simulated, and runs of similar lengths share it
+(:func:`chunk_capacity`).
 """
 
 from __future__ import annotations
@@ -180,11 +181,17 @@ def _prepare(controller: SegmentController, ctrl_params, plant_params, seed):
     return models, _Carry(controller.init(batched), _plant.init(models, noise_seeds(seed, n)))
 
 
-def _chunk(controller, switched, every, blocks, ctrl_params, models, carry, reference, dt):
-    """``blocks`` blocks of ``every`` ticks; the first tick of each block is recorded.
+def _chunk(controller, switched, every, capacity, ctrl_params, models, carry, reference, dt, counts):
+    """Up to ``capacity`` blocks of ``every`` ticks; the first tick of each block is recorded.
+
+    ``counts = (n_blocks, last_ticks)`` (traced int32 scalars) say how many blocks this
+    chunk runs and how many ticks its last block has (``every`` but at the end of a
+    run): one compiled program serves every duration whose chunks fit in ``capacity``
+    (:func:`chunk_capacity`), the leftover blocks and a final partial block included.
+    The records are ``(capacity, N)`` per field; rows past ``n_blocks`` stay 0.
 
     Per block, the sensor noise of all its ticks (a hash per sample) is computed in
-    one vectorized pass and fed to the tick scan as rows: inside a loop body XLA on
+    one vectorized pass and read row by row by the tick loop: inside a loop body XLA on
     CPU often recomputes a cheap value in each of its consumers instead of storing
     it once, and a hash left inside the tick was evaluated several times per tick.
     A reference that is a table lookup (``per_tick``: knob, steps, samples) is read
@@ -194,38 +201,61 @@ def _chunk(controller, switched, every, blocks, ctrl_params, models, carry, refe
     accumulated per tick; metrics come from the recorded samples, as the paper
     computed them from its 40 Hz log.
     """
+    n_blocks, last_ticks = counts
     tick_fn = functools.partial(_tick, controller, switched, ctrl_params, models, reference, dt)
     offsets = jnp.arange(every, dtype=jnp.int32)
     per_tick = type(reference).per_tick
 
-    def block(c: _Carry, _):
+    def row(rows, k):
+        return jax.tree.map(lambda a: a[k], rows)
+
+    def block_inputs(c: _Carry):
         ticks = c.ctrl.tick + offsets
         r = None if per_tick else reference.value(ticks.astype(jnp.float32) * dt)
-        rows = (r, _plant.sensor_noise(c.plant.noise_seed, ticks[:, None]))  # None: read in the tick
-        c, signals = tick_fn(c, jax.tree.map(lambda a: a[0], rows))
+        return r, _plant.sensor_noise(c.plant.noise_seed, ticks[:, None])  # None: read in the tick
+
+    def block(i, state):
+        c, records = state
+        rows = block_inputs(c)
+        c, signals = tick_fn(c, row(rows, 0))
         if every > 1:
-            c, _ = jax.lax.scan(lambda c, x: (tick_fn(c, x)[0], None), c, jax.tree.map(lambda a: a[1:], rows))
-        return c, signals
+            ticks_here = jnp.where(i == n_blocks - 1, last_ticks, every)
+            c = jax.lax.fori_loop(1, ticks_here, lambda k, c: tick_fn(c, row(rows, k))[0], c)
+        return c, tuple(rec.at[i].set(sig) for rec, sig in zip(records, signals))
 
-    return jax.lax.scan(block, carry, None, length=blocks)  # records: tuple of (blocks, N)
+    signals = jax.eval_shape(lambda c: tick_fn(c, row(block_inputs(c), 0))[1], carry)
+    records = tuple(jnp.zeros((capacity,) + s.shape, s.dtype) for s in signals)
+    return jax.lax.fori_loop(0, n_blocks, block, (carry, records))  # records: tuple of (capacity, N)
 
 
-def _chunk_plan(n_ticks: int, every: int, chunk_blocks: int) -> list:
-    """``[(ticks per block, blocks), ...]`` covering exactly ``n_ticks`` ticks."""
-    whole, rest = divmod(n_ticks, every)
+#: A chunk program holds up to this many blocks rounded up to a power of two, and beyond it
+#: to a multiple of it, so runs of similar lengths share one compiled program.
+CAPACITY_STEP = 256
+
+
+def chunk_capacity(blocks: int) -> int:
+    """The record rows of the program that runs chunks of ``blocks`` blocks: the next power
+    of two up to :data:`CAPACITY_STEP`, else the next multiple of it (at most 25 % more
+    rows than the chunk fills, and a few programs for all the runs of a session)."""
+    if blocks <= CAPACITY_STEP:
+        return 1 << (blocks - 1).bit_length()
+    return -(-blocks // CAPACITY_STEP) * CAPACITY_STEP
+
+
+def chunk_plan(n_ticks: int, every: int, chunk_blocks: int) -> list:
+    """``[(blocks, ticks of the last block), ...]``: chunks of ``chunk_blocks`` blocks of
+    ``every`` ticks covering exactly ``n_ticks`` ticks (the last block may be shorter)."""
+    total_blocks = -(-n_ticks // every)
+    last_ticks = n_ticks - (total_blocks - 1) * every
     plan = []
-    if whole:
-        full, left = divmod(whole, chunk_blocks)
-        plan += [(every, chunk_blocks)] * full
-        if left:
-            plan.append((every, left))
-    if rest:
-        plan.append((rest, 1))
+    for start in range(0, total_blocks, chunk_blocks):
+        blocks = min(chunk_blocks, total_blocks - start)
+        plan.append((blocks, last_ticks if start + blocks == total_blocks else every))
     return plan
 
 
 @functools.lru_cache(maxsize=64)
-def _compiled_chunk(controller, switched: bool, every: int, blocks: int, n_shards: int, treedef, ndims: tuple,
+def _compiled_chunk(controller, switched: bool, every: int, capacity: int, n_shards: int, treedef, ndims: tuple,
                     processes: int = 1):
     """The jitted chunk for one configuration, cached so repeated calls never retrace.
 
@@ -234,9 +264,9 @@ def _compiled_chunk(controller, switched: bool, every: int, blocks: int, n_shard
     shard per CPU core (see :func:`sims.configure_host_devices`). In a job of several
     ``processes`` the mesh spans all of their devices (:mod:`sims._distributed`).
     """
-    def body(fixed, carry):
+    def body(fixed, carry, counts):
         ctrl_params, models, reference, dt = fixed
-        return _chunk(controller, switched, every, blocks, ctrl_params, models, carry, reference, dt)
+        return _chunk(controller, switched, every, capacity, ctrl_params, models, carry, reference, dt, counts)
 
     options = CPU_COMPILER_OPTIONS if jax.default_backend() == "cpu" else None
     if n_shards == 1:
@@ -244,7 +274,7 @@ def _compiled_chunk(controller, switched: bool, every: int, blocks: int, n_shard
     mesh = batch_mesh(n_shards)
     fixed_specs, carry_specs = batch_specs(treedef, ndims)
     out_specs = (carry_specs, tuple(P(None, "batch") for _ in TRACE_FIELDS))
-    mapped = jax.shard_map(body, mesh=mesh, in_specs=(fixed_specs, carry_specs), out_specs=out_specs,
+    mapped = jax.shard_map(body, mesh=mesh, in_specs=(fixed_specs, carry_specs, (P(), P())), out_specs=out_specs,
                            check_vma=False)
     return jax.jit(mapped, donate_argnums=1, compiler_options=options)
 
@@ -287,7 +317,8 @@ def _check_inputs(controller, ctrl_params, plant_params, reference, duration_s, 
 
 @functools.partial(jax.jit, static_argnames=("n", "total_blocks"))
 def _metrics(fields, duty_min, duty_max, n: int, total_blocks: int):
-    """On device, over the time-major records ``(R, N_padded)``: the Trace's metrics."""
+    """On device, over the time-major records ``(R, N_padded)``: the Trace's metrics from
+    their first ``total_blocks`` rows."""
     signals = {k: v[:total_blocks, :n] for k, v in zip(TRACE_FIELDS, fields)}
 
     def mean(values):
@@ -386,7 +417,7 @@ def rollout(
     mine = local_rows(n, shards)
     # a process of a multi-process job holds its own rows, and everyone's only when gathering
     check_trace_memory(n if gather else len(mine), total_blocks)
-    chunk_blocks = n_ticks // every
+    chunk_blocks = total_blocks
     if chunk_s is not None:
         chunk_blocks = max(1, min(chunk_blocks, int(round(check_positive("chunk_s", chunk_s) / (every * dt)))))
 
@@ -401,17 +432,22 @@ def rollout(
         fixed, carry = _distributed.to_global((fixed, carry), batch_mesh(n_shards), batch_specs(treedef, ndims))
     pieces = []
     done = 0
-    # Exactly n_ticks: equal chunks (one compiled program), then at most two shorter
-    # programs for the leftover whole blocks and the final partial block.
-    for tick_every, n_blocks in _chunk_plan(n_ticks, every, chunk_blocks):
-        run = _compiled_chunk(controller, pwm == "switched", tick_every, n_blocks, n_shards, treedef, ndims,
-                              processes)
-        carry, records = run(fixed, carry)
+    plan = chunk_plan(n_ticks, every, chunk_blocks)
+    # One program for every chunk of the run, the shorter last one included; a run in one
+    # chunk gets a rounded-up capacity (shared with runs of similar lengths), a run in
+    # several keeps its chunks' size (so the records' valid rows come first, then unused ones).
+    capacity = chunk_capacity(plan[0][0]) if len(plan) == 1 else chunk_blocks
+    run = _compiled_chunk(controller, pwm == "switched", every, capacity, n_shards, treedef, ndims, processes)
+    for n_blocks, last_ticks in plan:
+        counts = (np.int32(n_blocks), np.int32(last_ticks))
+        if processes > 1:
+            counts = _distributed.to_global(counts, batch_mesh(n_shards), (P(), P()))
+        carry, records = run(fixed, carry, counts)
         pieces.append(records)
         if on_chunk is not None:
-            chunk_t = (done + np.arange(n_blocks) * tick_every) * dt
-            on_chunk(chunk_t, {k: v.T for k, v in zip(TRACE_FIELDS, _rows(records, mine))})
-        done += tick_every * n_blocks
+            chunk_t = (done + np.arange(n_blocks) * every) * dt
+            on_chunk(chunk_t, {k: v[:n_blocks].T for k, v in zip(TRACE_FIELDS, _rows(records, mine))})
+        done += every * (n_blocks - 1) + last_ticks
         if progress is not None:
             progress(done * dt, n_ticks * dt)
     fields = pieces[0] if len(pieces) == 1 else [jnp.concatenate(p, axis=0) for p in zip(*pieces)]

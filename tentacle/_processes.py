@@ -23,6 +23,8 @@ import uuid
 
 #: Seconds a child process gets to stop after SIGTERM before it is killed.
 STOP_GRACE_S = 10.0
+#: A command's exit status after Ctrl-C and after SIGTERM (128 + the signal, as a shell reports).
+EXIT_INTERRUPTED, EXIT_TERMINATED = 128 + signal.SIGINT, 128 + signal.SIGTERM
 #: Seconds the other workers of a failed job get to stop after SIGTERM.
 FAILED_JOB_GRACE_S = 5.0
 #: The core a worker pins itself to (a worker pins itself: a ``preexec_fn`` would fork a
@@ -186,7 +188,16 @@ def start_workers(command: list, processes: int, *, stdin=None, stdout=None) -> 
 def finish_worker(status: int) -> int:
     """End a worker of a job: a worker that failed leaves at once (``os._exit``), since JAX
     would hold a normal exit until every peer has exited too; a successful one returns
-    ``status`` and exits normally (the shutdown barrier lets the others finish)."""
+    ``status`` and exits normally (the shutdown barrier lets the others finish).
+
+    An interrupted job (Ctrl-C, SIGTERM: every worker was signalled) stops together:
+    process 0, whose exit takes the coordination service down and so aborts any peer
+    still closing its recording, first waits for the others to have closed theirs
+    (:func:`sims.internal.distributed.stop_together`)."""
+    if status in (EXIT_INTERRUPTED, EXIT_TERMINATED):
+        from sims.internal import distributed
+
+        distributed.stop_together()
     if status:
         sys.stdout.flush()
         sys.stderr.flush()

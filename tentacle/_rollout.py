@@ -108,41 +108,50 @@ def _tick(controller, coupling: str, switched: bool, every: int, fixed: _Fixed, 
     return tuple(new), signals
 
 
-def _chunk(controller, coupling, switched, setpoint_every, every, blocks, fixed, carry):
-    """``blocks`` blocks of ``every`` ticks, the first tick of each recorded; the sensor noise
-    of a block is drawn in one vectorized pass (see :mod:`sims._rollout`).
+def _chunk(controller, coupling, switched, setpoint_every, every, capacity, fixed, carry, counts):
+    """Up to ``capacity`` blocks of ``every`` ticks, the first tick of each recorded; the
+    sensor noise of a block is drawn in one vectorized pass (see :mod:`sims._rollout`).
+    ``counts = (n_blocks, last_ticks)`` (traced) say how many blocks run and how many
+    ticks the last one has, so one program serves runs of similar lengths and the end
+    of a run (:func:`sims.internal.chunk_plan`); the records are ``(capacity, S, B)``.
 
     With full coupling the tick appears once in the program: the recorded first tick runs
-    in the same inner scan as the others, its signals kept in the carry (a select per
-    signal and tick). Traced a second time outside the scan, as for the other couplings,
+    in the same inner loop as the others, its signals kept in the carry (a select per
+    signal and tick). Traced a second time outside the loop, as for the other couplings,
     the large full-model tick doubles its compile time (B = 1000: 13.6-16.5 s -> 11.6-12.2
     s, runtime unchanged); the small gravity tick runs 30 % slower with the selects (the
     signals of every tick must then be materialized), so it keeps the second trace.
     """
+    n_blocks, last_ticks = counts
     tick_fn = functools.partial(_tick, controller, coupling, switched, setpoint_every, fixed)
-    offsets = jnp.arange(every, dtype=jnp.int32)
     seeds = jnp.stack([c[1].noise_seed for c in carry])  # (S, B), fixed for the run
+    offsets = jnp.arange(every, dtype=jnp.int32)
 
-    def tick_keeping_the_first(state, inputs):
-        c, kept = state
-        offset, noise = inputs
-        c, signals = tick_fn(c, noise)
-        kept = tuple(jnp.where(offset == 0, new, old) for new, old in zip(signals, kept))
-        return (c, kept), None
+    def block_noise(c):
+        return sims.sensor_noise(seeds, (c[0][0].tick + offsets)[:, None, None])
 
-    def block(c, _):
-        ticks = c[0][0].tick + offsets
-        noise = sims.sensor_noise(seeds, ticks[:, None, None])
+    def tick_keeping_the_first(noise):
+        def step(k, state):
+            c, kept = state
+            c, signals = tick_fn(c, noise[k])
+            return c, tuple(jnp.where(k == 0, new, old) for new, old in zip(signals, kept))
+        return step
+
+    def block(i, state):
+        c, records = state
+        noise = block_noise(c)
+        ticks_here = jnp.where(i == n_blocks - 1, last_ticks, every)
         if coupling == "full":
             empty = tuple(jnp.zeros(seeds.shape, jnp.float32) for _ in RECORDED)
-            (c, signals), _ = jax.lax.scan(tick_keeping_the_first, (c, empty), (offsets, noise))
-            return c, signals
-        c, signals = tick_fn(c, noise[0])
-        if every > 1:
-            c, _ = jax.lax.scan(lambda c, n: (tick_fn(c, n)[0], None), c, noise[1:])
-        return c, signals
+            c, signals = jax.lax.fori_loop(0, ticks_here, tick_keeping_the_first(noise), (c, empty))
+        else:
+            c, signals = tick_fn(c, noise[0])
+            if every > 1:
+                c = jax.lax.fori_loop(1, ticks_here, lambda k, c: tick_fn(c, noise[k])[0], c)
+        return c, tuple(rec.at[i].set(sig) for rec, sig in zip(records, signals))
 
-    return jax.lax.scan(block, carry, None, length=blocks)
+    records = tuple(jnp.zeros((capacity,) + seeds.shape, jnp.float32) for _ in RECORDED)
+    return jax.lax.fori_loop(0, n_blocks, block, (carry, records))
 
 
 def _spec(ndim: int):
@@ -155,10 +164,10 @@ def _mesh(n_shards: int) -> Mesh:
 
 
 @functools.lru_cache(maxsize=32)
-def _compiled(controller, coupling, switched, setpoint_every, every, blocks, n_shards, treedef, ndims,
+def _compiled(controller, coupling, switched, setpoint_every, every, capacity, n_shards, treedef, ndims,
               processes: int = 1):
-    def body(fixed, carry):
-        return _chunk(controller, coupling, switched, setpoint_every, every, blocks, fixed, carry)
+    def body(fixed, carry, counts):
+        return _chunk(controller, coupling, switched, setpoint_every, every, capacity, fixed, carry, counts)
 
     options = sims.internal.CPU_COMPILER_OPTIONS if jax.default_backend() == "cpu" else None
     if n_shards == 1:
@@ -166,7 +175,7 @@ def _compiled(controller, coupling, switched, setpoint_every, every, blocks, n_s
     fixed_specs, carry_specs = jax.tree.unflatten(treedef, [_spec(nd) for nd in ndims])
     out_specs = (carry_specs, tuple(P(None, None, "batch") for _ in RECORDED))
     mesh = _mesh(n_shards)
-    mapped = jax.shard_map(body, mesh=mesh, in_specs=(fixed_specs, carry_specs), out_specs=out_specs,
+    mapped = jax.shard_map(body, mesh=mesh, in_specs=(fixed_specs, carry_specs, (P(), P())), out_specs=out_specs,
                            check_vma=False)
     return jax.jit(mapped, donate_argnums=1, compiler_options=options)
 
@@ -260,29 +269,27 @@ def tentacle_rollout(ctrl_params: segment.ControllerParams, plant_params: sims.P
     if processes > 1:  # every process holds the whole inputs; each keeps the slices of its devices
         specs = jax.tree.unflatten(treedef, [_spec(nd) for nd in ndims])
         fixed, carry = sims.internal.distributed.to_global((fixed, carry), _mesh(n_shards), specs)
-    chunk_blocks = n_ticks // every or 1
+    total_blocks = -(-n_ticks // every)
+    chunk_blocks = total_blocks
     if chunk_s is not None:
         chunk_blocks = max(1, min(chunk_blocks, int(round(check_positive("chunk_s", chunk_s) / (every * dt)))))
-    plan = _plan(n_ticks, every, chunk_blocks)
+    plan = sims.internal.chunk_plan(n_ticks, every, chunk_blocks)
+    # One program for the whole run (as sims.rollout): valid rows first in each chunk's records.
+    capacity = sims.internal.chunk_capacity(plan[0][0]) if len(plan) == 1 else chunk_blocks
+    run = _compiled(controller, coupling, pwm == "switched", int(setpoint_every), every, capacity,
+                    n_shards, treedef, ndims, processes)
     pieces, done = [], 0
-    for tick_every, n_blocks in plan:
-        run = _compiled(controller, coupling, pwm == "switched", int(setpoint_every), tick_every, n_blocks,
-                        n_shards, treedef, ndims, processes)
-        carry, records = run(fixed, carry)
+    for n_blocks, last_ticks in plan:
+        counts = (np.int32(n_blocks), np.int32(last_ticks))
+        if processes > 1:
+            counts = sims.internal.distributed.to_global(counts, _mesh(n_shards), (P(), P()))
+        carry, records = run(fixed, carry, counts)
         pieces.append(records)
-        done += tick_every * n_blocks
+        done += every * (n_blocks - 1) + last_ticks
         if progress is not None:
             progress(done * dt, n_ticks * dt)
     if processes > 1:
         pieces = sims.internal.distributed.gather(pieces)
-    fields = [np.concatenate([np.asarray(p[k]) for p in pieces], axis=0) for k in range(len(RECORDED))]
+    fields = [np.concatenate([np.asarray(p[k]) for p in pieces], axis=0)[:total_blocks] for k in range(len(RECORDED))]
     return TentacleTrace(np.arange(fields[0].shape[0]) * every * dt, *fields, n_ticks=n_ticks, dt=dt,
                          record_every=every)
-
-
-def _plan(n_ticks: int, every: int, chunk_blocks: int) -> list:
-    """``[(ticks per block, blocks), ...]`` covering exactly ``n_ticks`` ticks."""
-    whole, rest = divmod(n_ticks, every)
-    full, left = divmod(whole, chunk_blocks)
-    plan = [(every, chunk_blocks)] * full + ([(every, left)] if left else [])
-    return plan + ([(rest, 1)] if rest else [])

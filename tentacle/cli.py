@@ -16,7 +16,7 @@ from ._cli_common import DEFAULT_OUT, INTERRUPT_NOTE, describe
 from ._cli_deploy import add_deploy_commands
 from ._cli_kinematics import add_kinematics_commands
 from ._cli_tentacle import add_bench_tentacle, add_tentacle_sim_args, add_view_command, run_tentacle_command
-from ._processes import WorkerError, add_job_args, join_job
+from ._processes import EXIT_INTERRUPTED, EXIT_TERMINATED, WorkerError, add_job_args, join_job
 
 
 def _cmd_sim(args) -> int:
@@ -177,7 +177,7 @@ def _main(argv=None) -> int:
         what = "interrupted" if isinstance(exc, KeyboardInterrupt) else "terminated"
         note = f" after {INTERRUPT_NOTE[0]}" if INTERRUPT_NOTE else ""
         print(f"\ntentacle: {what}{note}", file=sys.stderr)
-        return 130 if isinstance(exc, KeyboardInterrupt) else 143
+        return EXIT_INTERRUPTED if isinstance(exc, KeyboardInterrupt) else EXIT_TERMINATED
     finally:
         signal.signal(signal.SIGTERM, previous)
         signal.signal(signal.SIGINT, previous_int)

@@ -245,7 +245,7 @@ def test_default_stiffness_holds_the_carried_weight_three_times():
 
 
 @pytest.mark.parametrize("coupling", ["full", "gravity"])
-def test_no_recompilation_when_masses_lengths_gains_or_goals_change(coupling):
+def test_no_recompilation_when_masses_lengths_gains_goals_or_durations_change(coupling):
     from tentacle._rollout import tentacle_rollout
     from tentacle.internal import CompileCounter
 
@@ -253,14 +253,18 @@ def test_no_recompilation_when_masses_lengths_gains_or_goals_change(coupling):
     plants = jax_tree_add_axis(sims.sample_population(s, seed=1))
     ctrl = segment.controller_params(gamma_paper=np.full(s, 0.005))
 
-    def run(masses, lengths, gamma, setpoints):
+    def run(masses, lengths, gamma, setpoints, duration_s=0.1):
         c = jax_tree_add_axis(ctrl._replace(gamma=ctrl.gamma * gamma))
         g = dyn.geometry(np.tile(lengths[:, None], (1, b)), np.zeros((s, b)), np.tile(masses[:, None], (1, b)),
                          0.01, np.ones((s, b)), np.tile(np.asarray(plants.a1), (1, b)), [0, 0, 9.81])
-        return tentacle_rollout(c, plants, g, setpoints, 10, 0.1, coupling=coupling)
+        return tentacle_rollout(c, plants, g, setpoints, 10, duration_s, coupling=coupling)
 
     first = run(np.full(s, 0.03), np.full(s, 0.1), 1.0, np.zeros((10, s)))
     with CompileCounter() as counter:
         second = run(np.full(s, 0.05), np.full(s, 0.08), 2.0, np.full((10, s), 5.0))
+        # 87 ticks: three blocks of 25 and one of 12, in the same program as four whole blocks
+        shorter = run(np.full(s, 0.03), np.full(s, 0.1), 1.0, np.zeros((10, s)), duration_s=0.087)
     assert counter.count == 0
     assert not np.allclose(first.q, second.q)
+    assert shorter.n_ticks == 87 and shorter.q.shape == (4, s, b)
+    np.testing.assert_array_equal(shorter.q[:3], first.q[:3])  # the same run, cut short

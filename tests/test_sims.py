@@ -346,6 +346,29 @@ def test_no_recompilation_when_gamma_plant_or_amplitude_change():
     assert counter.count > 0
 
 
+def test_runs_of_other_lengths_reuse_the_compiled_chunk():
+    plants, ctrl, ref = setup(8)
+    controller = segment.inverse_dynamics_mrac()
+    sims.rollout(controller, ctrl, plants, ref, 1.0)  # 40 blocks of 25 ticks: a program of 64
+    for duration, samples in ((1.3, 52), (1.013, 41)):  # 52 blocks; 40 and a last one of 13 ticks
+        with CompileCounter() as counter:
+            trace = sims.rollout(controller, ctrl, plants, ref, duration)
+        assert counter.count == 1  # the metrics of a new length only: the chunk program is reused
+        assert trace.n_ticks == round(duration * 1000) and trace.x.shape == (8, samples)
+
+
+def test_chunk_plan_covers_every_tick_with_one_capacity():
+    assert [sims.internal.chunk_capacity(b) for b in (1, 3, 40, 64, 65, 256, 257, 1200)] == [
+        1, 4, 64, 64, 128, 256, 512, 1280]
+    assert sims.internal.chunk_plan(4013, 25, 161) == [(161, 13)]
+    assert sims.internal.chunk_plan(3300, 25, 40) == [(40, 25), (40, 25), (40, 25), (12, 25)]
+    assert sims.internal.chunk_plan(1005, 25, 20) == [(20, 25), (20, 25), (1, 5)]
+    for n_ticks, every, chunk in ((4013, 25, 161), (3300, 25, 40), (1005, 25, 20), (7, 1, 3)):
+        plan = sims.internal.chunk_plan(n_ticks, every, chunk)
+        assert sum(every * (b - 1) + last for b, last in plan) == n_ticks
+        assert all(b <= chunk for b, _ in plan)
+
+
 def test_numpy_baseline_matches_rollout():
     plants, ctrl, ref = setup(6, gamma=0.01, duration=1.5)
     trace = sims.rollout(segment.inverse_dynamics_mrac(), ctrl, plants, ref, 1.5, seed=5)
