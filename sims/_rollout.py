@@ -235,8 +235,9 @@ CAPACITY_STEP = 256
 
 def chunk_capacity(blocks: int) -> int:
     """The record rows of the program that runs chunks of ``blocks`` blocks: the next power
-    of two up to :data:`CAPACITY_STEP`, else the next multiple of it (at most 25 % more
-    rows than the chunk fills, and a few programs for all the runs of a session)."""
+    of two up to :data:`CAPACITY_STEP`, else the next multiple of it. A few programs then
+    serve all the run lengths of a session; the unused rows cost device memory only (up to
+    twice the records of a short run, at most ``CAPACITY_STEP - 1`` rows more beyond)."""
     if blocks <= CAPACITY_STEP:
         return 1 << (blocks - 1).bit_length()
     return -(-blocks // CAPACITY_STEP) * CAPACITY_STEP
@@ -415,11 +416,16 @@ def rollout(
     every = 1 if full_rate else max(1, int(round(1.0 / (record_hz * dt))))
     total_blocks = -(-n_ticks // every)
     mine = local_rows(n, shards)
-    # a process of a multi-process job holds its own rows, and everyone's only when gathering
-    check_trace_memory(n if gather else len(mine), total_blocks)
     chunk_blocks = total_blocks
     if chunk_s is not None:
         chunk_blocks = max(1, min(chunk_blocks, int(round(check_positive("chunk_s", chunk_s) / (every * dt)))))
+    plan = chunk_plan(n_ticks, every, chunk_blocks)
+    # One program for every chunk of the run, the shorter last one included; a run in one
+    # chunk gets a rounded-up capacity (shared with runs of similar lengths), a run in
+    # several keeps its chunks' size (so the records' valid rows come first, then unused ones).
+    capacity = chunk_capacity(plan[0][0]) if len(plan) == 1 else chunk_blocks
+    # a process of a multi-process job holds its own rows, and everyone's only when gathering
+    check_trace_memory(n if gather else len(mine), max(total_blocks, capacity))
 
     models, carry = _prepare(controller, ctrl_params, plant_params, jnp.uint32(check_seed(seed)))
     n_shards = shard_count(n, shards)
@@ -432,11 +438,6 @@ def rollout(
         fixed, carry = _distributed.to_global((fixed, carry), batch_mesh(n_shards), batch_specs(treedef, ndims))
     pieces = []
     done = 0
-    plan = chunk_plan(n_ticks, every, chunk_blocks)
-    # One program for every chunk of the run, the shorter last one included; a run in one
-    # chunk gets a rounded-up capacity (shared with runs of similar lengths), a run in
-    # several keeps its chunks' size (so the records' valid rows come first, then unused ones).
-    capacity = chunk_capacity(plan[0][0]) if len(plan) == 1 else chunk_blocks
     run = _compiled_chunk(controller, pwm == "switched", every, capacity, n_shards, treedef, ndims, processes)
     for n_blocks, last_ticks in plan:
         counts = (np.int32(n_blocks), np.int32(last_ticks))

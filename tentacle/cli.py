@@ -112,7 +112,9 @@ def use_compilation_cache() -> None:
     if path is None:
         return
     jax.config.update("jax_compilation_cache_dir", str(path))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    # Every program, the small ones too: a command compiles dozens of them (population
+    # draws, its setup, eager steps) at 0.02-0.3 s each, and reads them back for less.
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
 
 class Terminated(BaseException):

@@ -130,9 +130,10 @@ def test_processes_flag_runs_an_experiment_as_one_job_with_the_same_result(tmp_p
 
 def _recorded(part) -> bool:
     """The worker has appended its first 5 s chunk to its part of the recording (1000 actuators
-    x 5 signals x 200 samples: about 28 MB; the declarations before it: about 5 MB)."""
+    x 5 signals x 200 samples: about 28 MB; the declarations before it: 25-31 MB, measured
+    on 2026-12-17 from parts whose worker said it held no samples yet)."""
     try:
-        return part.stat().st_size > 25_000_000
+        return part.stat().st_size > 45_000_000
     except OSError:
         return False
 
