@@ -102,16 +102,23 @@ def initialize_processes(group: ProcessGroup, environ=None) -> None:
                       f"{group.coordinator}: {first}") from exc
 
 
-#: Seconds process 0 of an interrupted job waits for the others to have stopped (their
-#: recordings closed) before it leaves: its exit ends the coordination service, whose loss
-#: aborts a peer still finishing. Less than the launcher's grace before SIGKILL.
+#: Seconds each process of an interrupted job waits for the others to have stopped (their
+#: recordings closed) before it leaves: a process's exit ends its heartbeats (process 0's, the
+#: coordination service itself), and the service then aborts a peer still finishing. Less
+#: than the launcher's grace before SIGKILL.
 STOP_WAIT_S = 8.0
+#: Seconds process 0 stays after that, so the others leave first: its exit takes the
+#: coordination service down, which aborts a peer not yet gone (after its outputs are
+#: closed, but with a crash report instead of its exit status).
+LEAVE_LAST_S = 1.0
 
 
 def stop_together(timeout_s: float = STOP_WAIT_S) -> bool:
-    """In an interrupted job: say this process has stopped, and on process 0 wait (up to
-    ``timeout_s`` in all) until every other process has said so too. ``True`` when all did
-    (or the job is one process); ``False`` when a peer is dead or too slow (leave anyway).
+    """In an interrupted job: say this process has stopped, then wait (up to ``timeout_s``
+    in all) until every other process has said so too, so that none leaves while another
+    is still closing its outputs; process 0, the coordination service's host, then
+    stays :data:`LEAVE_LAST_S` longer. ``True`` when all did (or the job is one process);
+    ``False`` when a peer is dead or too slow (leave anyway).
 
     Uses the coordination service's key-value store (``jax._src.distributed``: JAX exposes
     no public handle on it). Call it after this process's outputs are closed."""
@@ -125,11 +132,12 @@ def stop_together(timeout_s: float = STOP_WAIT_S) -> bool:
         return True
     try:
         client.key_value_set(f"tentacle/stopped/{jax.process_index()}", "1")
-        if jax.process_index() != 0:
-            return True
         end = time.monotonic() + timeout_s
-        for peer in range(1, jax.process_count()):
-            client.blocking_key_value_get(f"tentacle/stopped/{peer}", max(1, int(1000 * (end - time.monotonic()))))
+        for peer in range(jax.process_count()):
+            if peer != jax.process_index():
+                client.blocking_key_value_get(f"tentacle/stopped/{peer}", max(1, int(1000 * (end - time.monotonic()))))
+        if jax.process_index() == 0:
+            time.sleep(LEAVE_LAST_S)
         return True
     except Exception:  # a dead peer, a timeout, the service already gone: nothing to wait for
         return False

@@ -190,10 +190,10 @@ def finish_worker(status: int) -> int:
     would hold a normal exit until every peer has exited too; a successful one returns
     ``status`` and exits normally (the shutdown barrier lets the others finish).
 
-    An interrupted job (Ctrl-C, SIGTERM: every worker was signalled) stops together:
-    process 0, whose exit takes the coordination service down and so aborts any peer
-    still closing its recording, first waits for the others to have closed theirs
-    (:func:`sims.internal.distributed.stop_together`)."""
+    An interrupted job (Ctrl-C, SIGTERM: every worker was signalled) stops together: a
+    worker's exit ends its heartbeats (process 0's takes the coordination service down),
+    and the service then aborts any peer still closing its recording, so each first waits
+    for the others to have closed theirs (:func:`sims.internal.distributed.stop_together`)."""
     if status in (EXIT_INTERRUPTED, EXIT_TERMINATED):
         from sims.internal import distributed
 

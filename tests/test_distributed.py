@@ -227,8 +227,8 @@ def test_ctrl_c_stops_every_worker(tmp_path):
     assert launcher.returncode == 130, err
     assert "tentacle: interrupted" in err
     assert gone
-    # process 0 waited for the other to close its recording before taking the job's
-    # coordination service down with it (which aborts a peer still closing)
+    # each waited for the other to close its recording before leaving (a departed peer's
+    # missing heartbeats make the coordination service abort one still closing)
     assert "detected fatal errors" not in err, err
     # each worker stopped as one command does: its part of the recording under its final name
     assert all((tmp_path / f"sim.p{i}.rrd").exists() for i in (0, 1))
