@@ -192,8 +192,15 @@ def cmd_sim_actuators(args) -> int:
 
         def record(t, fields):
             recorder.append(t, fields)
-            INTERRUPT_NOTE[:] = [f"{float(t[-1]) + 1.0 / segment.RECORD_HZ_PAPER:.1f} s of {args.duration:g} s "
+            simulated = float(t[-1]) + 1.0 / segment.RECORD_HZ_PAPER
+            INTERRUPT_NOTE[:] = [f"{simulated:.1f} s of {args.duration:g} s "
                                   f"simulated; {out / rrd_name} holds them, no PNG was written"]
+            if simulated >= args.duration - 1e-9:
+                # The last samples: the recording is complete, under its final name now. In a
+                # job the rollout still gathers the metrics, a wait on the other processes in
+                # which Ctrl-C cannot reach this one (the launcher's SIGKILL after its grace
+                # then leaves this recording whole).
+                recorder.close()
 
         result = run_sim(plan=plan, progress=progress, on_chunk=record)
     INTERRUPT_NOTE.clear()

@@ -36,6 +36,7 @@ class TraceRecorder:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.labels = [str(label) for label in labels]
         self.reference_is_angle = reference_is_angle
+        self._closed = False
         # One recording id shared by the parts that processes of one job write: the viewer
         # shows them as one recording (``rerun sim.p*.rrd``), ``rerun rrd merge`` joins them.
         self._rec = rr.RecordingStream(application_id, recording_id=recording_id)
@@ -59,7 +60,11 @@ class TraceRecorder:
         self._rec.flush()
 
     def close(self, keep: bool = True) -> None:
-        """Flush and close; ``keep``: move the recording to its final name."""
+        """Flush and close; ``keep``: move the recording to its final name. Once: later
+        calls (the ``with`` block's end after an early close) do nothing."""
+        if self._closed:
+            return
+        self._closed = True
         self._rec.flush()
         self._rec.disconnect()
         if keep:
