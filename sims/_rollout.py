@@ -255,6 +255,14 @@ def chunk_plan(n_ticks: int, every: int, chunk_blocks: int) -> list:
     return plan
 
 
+def plan_capacity(plan: list) -> int:
+    """The record rows of the one program that runs every chunk of ``plan``: a run in one
+    chunk gets a rounded-up capacity (:func:`chunk_capacity`, shared with runs of similar
+    lengths); a run in several keeps its chunks' size, so that each chunk's valid rows come
+    first and the unused ones, the last chunk's, only at the end of the records."""
+    return chunk_capacity(plan[0][0]) if len(plan) == 1 else plan[0][0]
+
+
 @functools.lru_cache(maxsize=64)
 def _compiled_chunk(controller, switched: bool, every: int, capacity: int, n_shards: int, treedef, ndims: tuple,
                     processes: int = 1):
@@ -420,10 +428,7 @@ def rollout(
     if chunk_s is not None:
         chunk_blocks = max(1, min(chunk_blocks, int(round(check_positive("chunk_s", chunk_s) / (every * dt)))))
     plan = chunk_plan(n_ticks, every, chunk_blocks)
-    # One program for every chunk of the run, the shorter last one included; a run in one
-    # chunk gets a rounded-up capacity (shared with runs of similar lengths), a run in
-    # several keeps its chunks' size (so the records' valid rows come first, then unused ones).
-    capacity = chunk_capacity(plan[0][0]) if len(plan) == 1 else chunk_blocks
+    capacity = plan_capacity(plan)  # one program for every chunk, the shorter last one included
     # a process of a multi-process job holds its own rows, and everyone's only when gathering
     check_trace_memory(n if gather else len(mine), max(total_blocks, capacity))
 

@@ -3,8 +3,8 @@ beyond its public API, as ``equinox.internal`` is for equinox. Not for users.
 
 * :func:`noise_seeds`: the per-actuator sensor-noise seeds a rollout draws from its seed.
 * :data:`CPU_COMPILER_OPTIONS`: the XLA options the 1 kHz loops compile with on CPU.
-* :func:`chunk_plan`, :func:`chunk_capacity`: how a run is cut into chunks that one compiled
-  program runs (the tentacle rollout cuts its runs the same way).
+* :func:`chunk_plan`, :func:`chunk_capacity`, :func:`plan_capacity`: how a run is cut into
+  chunks that one compiled program runs (the tentacle rollout cuts its runs the same way).
 * :mod:`distributed`: the pieces a rollout needs to run on the global mesh of a
   multi-process job (devices, global arrays, this process's columns, gathering).
 * :mod:`numpy_baseline`: the closed loop in plain NumPy (the benchmark's other side and
@@ -13,6 +13,7 @@ beyond its public API, as ``equinox.internal`` is for equinox. Not for users.
 
 from . import _distributed as distributed
 from . import _numpy_baseline as numpy_baseline
-from ._rollout import CPU_COMPILER_OPTIONS, chunk_capacity, chunk_plan, noise_seeds
+from ._rollout import CPU_COMPILER_OPTIONS, chunk_capacity, chunk_plan, noise_seeds, plan_capacity
 
-__all__ = ["CPU_COMPILER_OPTIONS", "chunk_capacity", "chunk_plan", "distributed", "noise_seeds", "numpy_baseline"]
+__all__ = ["CPU_COMPILER_OPTIONS", "chunk_capacity", "chunk_plan", "distributed", "noise_seeds", "numpy_baseline",
+           "plan_capacity"]

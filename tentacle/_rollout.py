@@ -274,8 +274,7 @@ def tentacle_rollout(ctrl_params: segment.ControllerParams, plant_params: sims.P
     if chunk_s is not None:
         chunk_blocks = max(1, min(chunk_blocks, int(round(check_positive("chunk_s", chunk_s) / (every * dt)))))
     plan = sims.internal.chunk_plan(n_ticks, every, chunk_blocks)
-    # One program for the whole run (as sims.rollout): valid rows first in each chunk's records.
-    capacity = sims.internal.chunk_capacity(plan[0][0]) if len(plan) == 1 else chunk_blocks
+    capacity = sims.internal.plan_capacity(plan)  # one program for the whole run, as sims.rollout
     run = _compiled(controller, coupling, pwm == "switched", int(setpoint_every), every, capacity,
                     n_shards, treedef, ndims, processes)
     pieces, done = [], 0

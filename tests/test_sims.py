@@ -367,6 +367,8 @@ def test_chunk_plan_covers_every_tick_with_one_capacity():
         plan = sims.internal.chunk_plan(n_ticks, every, chunk)
         assert sum(every * (b - 1) + last for b, last in plan) == n_ticks
         assert all(b <= chunk for b, _ in plan)
+    assert sims.internal.plan_capacity([(161, 13)]) == 256  # one chunk: rounded up
+    assert sims.internal.plan_capacity([(40, 25), (40, 25), (12, 25)]) == 40  # several: their size
 
 
 def test_numpy_baseline_matches_rollout():
