@@ -223,8 +223,8 @@ def _chunk(controller, switched, every, capacity, ctrl_params, models, carry, re
             c = jax.lax.fori_loop(1, ticks_here, lambda k, c: tick_fn(c, row(rows, k))[0], c)
         return c, tuple(rec.at[i].set(sig) for rec, sig in zip(records, signals))
 
-    signals = jax.eval_shape(lambda c: tick_fn(c, row(block_inputs(c), 0))[1], carry)
-    records = tuple(jnp.zeros((capacity,) + s.shape, s.dtype) for s in signals)
+    # every recorded signal is one float32 per actuator, as the plant's angle
+    records = tuple(jnp.zeros((capacity,) + carry.plant.x.shape, jnp.float32) for _ in TRACE_FIELDS)
     return jax.lax.fori_loop(0, n_blocks, block, (carry, records))  # records: tuple of (capacity, N)
 
 
