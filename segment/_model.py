@@ -68,10 +68,10 @@ def zoh_matrices_closed_form(a1, a2, b, dt):
     fast pole underflows to 0 instead of making ``inf * 0``). ``1 - Phi_xx`` is about
     ``a1 dt^2 / 2``: computed in float64, as system identification does, it keeps about
     13 digits at the identified plant's 1 kHz (``tests/test_segment.py`` checks it
-    against the matrix exponential). It compiles faster than the exponential (Pade
-    approximants, scaling and squaring, their derivatives): the output-error model's
-    normal equations in 1.40 s instead of 2.64 s, which is why that fit uses it; the plant simulation (float32) keeps
-    :func:`zoh_matrices`.
+    against the matrix exponential). It compiles in about half the time of the
+    exponential (Pade approximants, scaling and squaring, their derivatives;
+    ``docs/benchmarks.md`` has the figures), which is why the output-error fit uses it;
+    the plant simulation (float32) keeps :func:`zoh_matrices`.
 
     Returns:
         ``(phi, gam)`` as :func:`zoh_matrices`: ``(4,) + batch`` and ``(2,) + batch``.
