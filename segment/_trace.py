@@ -17,13 +17,17 @@ Files: CSV with a header naming the columns (any order, extra columns ignored) o
 NPZ with one array per column. ``u`` is the command the segment applied at time
 ``t`` (zero-order hold until the next sample); ``x`` is what the sensor read at ``t``.
 :func:`read_trace` reads either, :func:`write_trace` writes either; simulations and
-the deployment telemetry logger write the same columns.
+the deployment telemetry logger write the same columns. A CSV's last row cut short by a
+writer killed mid-write (fewer cells than the header, no line break) is left out with a
+:class:`TraceWarning`; anything else malformed is a :class:`TraceError` naming the line.
 """
 
 from __future__ import annotations
 
 import codecs
 import csv
+import os
+import warnings
 import zipfile
 from collections.abc import Iterable
 from pathlib import Path
@@ -42,6 +46,10 @@ MIN_SAMPLES = 20
 IRREGULAR_TOLERANCE = 0.01
 #: A bending angle beyond this [rad] is taken as a sign that the file holds degrees.
 MAX_PLAUSIBLE_ANGLE_RAD = np.pi
+
+
+class TraceWarning(UserWarning):
+    """Something in a trace file was left out, with the reason (for example a cut-short last row)."""
 
 
 class TraceError(ValueError):
@@ -193,13 +201,16 @@ def _from_columns(columns: dict, source: str, angle_unit: str) -> SegmentTrace:
     return make_trace(columns["t"], u, x, columns["segment"], columns.get("experiment", 0), source)
 
 
-def _csv_lines(path: Path):
+def _csv_lines(path: Path, end: dict):
     """The text lines of a UTF-8 CSV (a byte-order mark is accepted); a clear error naming the
-    line for bytes that are not UTF-8."""
+    line for bytes that are not UTF-8. Sets ``end["line_end"]``: whether the last line ends
+    with a line break (a writer killed mid-write leaves a last line without one)."""
+    end["line_end"] = True
     with path.open("rb") as f:
         for line_no, raw in enumerate(f, start=1):
             if line_no == 1 and raw.startswith(codecs.BOM_UTF8):
                 raw = raw[len(codecs.BOM_UTF8):]
+            end["line_end"] = raw.endswith(b"\n")
             try:
                 yield raw.decode("utf-8")
             except UnicodeDecodeError as exc:
@@ -207,8 +218,40 @@ def _csv_lines(path: Path):
                                  f"{exc.start + 1}); save the CSV as UTF-8") from None
 
 
+def trim_torn_tail(path) -> int:
+    """Cut a CSV trace back to its last line break; returns the bytes removed (0 if none).
+
+    A process killed in the middle of a ``write`` leaves a partial last row (Linux stops a
+    write at a page boundary when a fatal signal is pending). A writer appending to the file
+    calls this first, so that its rows do not run on from that fragment; the fragment is
+    not a sample (its cells are cut short). A file that is empty, or ends with a line break,
+    is left as it is.
+    """
+    with open(path, "r+b") as f:
+        size = f.seek(0, os.SEEK_END)
+        if size == 0:
+            return 0
+        block = 1 << 16
+        pos = size
+        while pos > 0:
+            start = max(0, pos - block)
+            f.seek(start)
+            chunk = f.read(pos - start)
+            cut = chunk.rfind(b"\n")
+            if cut >= 0:
+                keep = start + cut + 1
+                break
+            pos = start
+        else:
+            keep = 0
+        if keep < size:
+            f.truncate(keep)
+        return size - keep
+
+
 def _read_csv(path: Path) -> dict:
-    reader = csv.reader(_csv_lines(path))
+    end: dict = {}
+    reader = csv.reader(_csv_lines(path, end))
     try:
         header = [h.strip() for h in next(reader)]
     except StopIteration:
@@ -218,7 +261,15 @@ def _read_csv(path: Path) -> dict:
         raise TraceError(f"{path}: line 1: column(s) {', '.join(map(repr, repeated))} appear more than once")
     wanted = {name: header.index(name) for name in (*COLUMNS, "duty") if name in header}
     values = {name: [] for name in wanted}
-    for line_no, row in enumerate(reader, start=2):
+    rows = list(enumerate(reader, start=2))
+    if rows and not end["line_end"] and 0 < len(rows[-1][1]) < len(header):
+        # A writer killed mid-write: the cells it did write may be cut short too, so the
+        # whole row goes (what came before it is intact).
+        line_no, row = rows.pop()
+        warnings.warn(f"{path}: line {line_no}: the last row is cut short ({len(row)} of {len(header)} columns and "
+                      f"no line break, as a writer killed mid-write leaves it); it is left out", TraceWarning,
+                      stacklevel=3)
+    for line_no, row in rows:
         if not row or all(not cell.strip() for cell in row):
             continue
         for name, col in wanted.items():

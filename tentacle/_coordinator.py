@@ -158,7 +158,7 @@ class Coordinator:
         self._declared = []
         self._pubs = {}
         self.trace_path = None if trace_path is None else Path(trace_path)
-        first_experiment = _next_experiment(self.trace_path)
+        first_experiment = _continue_trace(self.trace_path)
         for link in self.links:
             link.experiment = first_experiment - 1
         self.writer_error = None
@@ -194,7 +194,7 @@ class Coordinator:
             new = not self.trace_path.exists() or self.trace_path.stat().st_size == 0
             self._trace_fd = os.open(self.trace_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
             if new:
-                os.write(self._trace_fd, TRACE_HEADER.encode())
+                _write_all(self._trace_fd, TRACE_HEADER.encode())
         self._writer = threading.Thread(target=self._write_loop, name="telemetry-writer", daemon=True)
         self._writer.start()
 
@@ -406,7 +406,7 @@ class Coordinator:
                 if done or time.monotonic() - last_flush >= FLUSH_S:
                     data = buffer.getvalue().encode()
                     if fd is not None and data:
-                        os.write(fd, data)  # one write per flush: a kill cannot split a row
+                        _write_all(fd, data)
                     buffer = io.StringIO()
                     last_flush = time.monotonic()
         except OSError as exc:  # a full disk: say so, and stop taking rows nobody will write
@@ -431,9 +431,13 @@ class Coordinator:
         return rows
 
 
-def _next_experiment(path) -> int:
+def _continue_trace(path) -> int:
     """The first experiment id free in an existing trace file (0 for a new one): a second run
-    appended to the same file continues its numbering, so every series stays one run."""
+    appended to the same file continues its numbering, so every series stays one run.
+
+    A last row cut short by a killed run is removed first (said on stderr), so that the rows
+    appended next start on a line of their own.
+    """
     if path is None or not path.exists() or path.stat().st_size in (0, len(TRACE_HEADER)):
         return 0
     with open(path) as f:
@@ -441,10 +445,22 @@ def _next_experiment(path) -> int:
     if header != TRACE_HEADER:
         raise ValueError(f"{path}: exists and is not a deployment trace (header {header.strip()!r}); "
                          f"give another --trace file")
+    torn = segment.trim_torn_tail(path)
+    if torn:
+        log(f"{path}: removed a cut-short last row ({torn} bytes) that a killed run left; appending after it")
     try:
         return int(segment.read_trace(path).experiment.max()) + 1
     except segment.TraceError:
         raise ValueError(f"{path}: exists but cannot be read as a trace; give another --trace file") from None
+
+
+def _write_all(fd: int, data: bytes) -> None:
+    """Write every byte: ``os.write`` may write fewer (a signal, a nearly full disk). A kill
+    can still cut the last row short; a later run trims it (:func:`segment.trim_torn_tail`)
+    and the reader leaves it out."""
+    view = memoryview(data)
+    while view:
+        view = view[os.write(fd, view):]
 
 
 def _format_rows(buffer, sid: int, experiment: int, first_tick: int, samples, dt: float) -> None:

@@ -6,6 +6,7 @@ import argparse
 import os
 import signal
 import sys
+import warnings
 from pathlib import Path
 
 import segment
@@ -169,6 +170,7 @@ def _main(argv=None) -> int:
     previous_int = signal.signal(signal.SIGINT, signal.default_int_handler)
     INTERRUPT_NOTE.clear()
     try:
+        warnings.showwarning = _show_warning
         status = join_job(args, argv, _IN_JOB)
         return args.func(args) if status is None else status
     # TraceError, DescriptionError, WireError are ValueErrors
@@ -181,8 +183,21 @@ def _main(argv=None) -> int:
         print(f"\ntentacle: {what}{note}", file=sys.stderr)
         return EXIT_INTERRUPTED if isinstance(exc, KeyboardInterrupt) else EXIT_TERMINATED
     finally:
+        warnings.showwarning = _PYTHON_SHOW_WARNING
         signal.signal(signal.SIGTERM, previous)
         signal.signal(signal.SIGINT, previous_int)
+
+
+_PYTHON_SHOW_WARNING = warnings.showwarning
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """What the library tells a user (a trace row left out) as one line, like its errors;
+    other warnings as Python shows them."""
+    if issubclass(category, segment.TraceWarning):
+        print(f"tentacle: warning: {message}", file=sys.stderr)
+    else:
+        _PYTHON_SHOW_WARNING(message, category, filename, lineno, file, line)
 
 
 if __name__ == "__main__":

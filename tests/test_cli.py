@@ -137,6 +137,13 @@ def test_experiment_ident_writes_a_trace_and_fits_it(cli, tmp_path):
     for row, truth in zip(payload["segments"], payload["truth"], strict=True):
         assert abs(row["delay_s"] - truth["delay_s"]) < 3e-3
     assert (tmp_path / "ident-steps.csv").stat().st_size > 0
+    # The same trace as a recorder killed mid-write leaves it: the fit says what it left out.
+    torn = tmp_path / "torn.csv"
+    torn.write_bytes((tmp_path / "ident-steps.csv").read_bytes()[:-7])
+    proc = cli("fit", str(torn), "--json")
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stderr.startswith("tentacle: warning: ") and "the last row is cut short" in proc.stderr
+    assert [row["segment"] for row in json.loads(proc.stdout)["segments"]] == [row["segment"] for row in payload["segments"]]
 
 
 @pytest.mark.slow

@@ -108,7 +108,7 @@ def test_sigkill_of_the_coordinator_puts_segments_safe_within_the_watchdog_and_t
             (tmp_path / "node.log").read_text()
         log = (tmp_path / "node.log").read_text()
         assert "coordinator gone" in log and "coordinator is back" in log
-        second_run_rows = lambda: any(line.split(b",")[4] == b"1" for line in trace.read_bytes().splitlines()[1:])
+        second_run_rows = lambda: any(line.split(b",")[4:5] == [b"1"] for line in trace.read_bytes().splitlines()[1:])
         assert wait_until(second_run_rows, 20)  # its own series, numbered after the first run's
         os.kill(procs[-1].pid, signal.SIGKILL)  # the second coordinator dies too, mid-write
         procs[-1].wait()

@@ -14,7 +14,7 @@ import segment
 import sims
 import transport
 from tentacle import _plan
-from tentacle._coordinator import Coordinator
+from tentacle._coordinator import TRACE_HEADER, Coordinator, _continue_trace
 from tentacle._description import read_tentacle
 from tentacle._node import SegmentNode, hosted_params, parse_ids
 from tentacle._tentacle_sim import plan_path, resize
@@ -185,6 +185,20 @@ def test_coordinator_drives_nodes_and_writes_a_fittable_trace(hub, tmp_path):
     data = segment.read_trace(trace)
     assert set(np.unique(data.segment)) == {0, 1} and data.t.size > 5000
     assert len(segment.split_series(data)) >= 2  # uniformly sampled series, as the fit needs
+
+
+def test_a_run_appending_to_a_trace_cut_short_by_a_kill_continues_after_its_last_whole_row(tmp_path, capsys):
+    trace = tmp_path / "trace.csv"
+    rows = "".join(f"{k * 1e-3:.6f},0,0.001,1,{experiment},0,1,0,50\n" for experiment in (0, 1) for k in range(30))
+    trace.write_text(TRACE_HEADER + rows + "0.030000,0,0.0")  # the last run was killed mid-write
+    assert _continue_trace(trace) == 2  # the next run's series is experiment 2
+    assert trace.read_text() == TRACE_HEADER + rows  # its rows will start on a line of their own
+    assert "removed a cut-short last row (14 bytes)" in capsys.readouterr().err
+    foreign = tmp_path / "notes.csv"
+    foreign.write_text("a,b\n1,2")
+    with pytest.raises(ValueError, match="is not a deployment trace"):
+        _continue_trace(foreign)
+    assert foreign.read_text() == "a,b\n1,2"  # another program's file is left as it was
 
 
 @pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two CPUs to keep one for the loop")

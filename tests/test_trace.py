@@ -112,6 +112,35 @@ def test_trace_csv_with_a_utf8_byte_order_mark_is_read(tmp_path):
     assert s.segment == 3 and s.t.size == 40
 
 
+def rows_text(n, segment_id=2):
+    return "".join(f"{k * 1e-3:.6f},{10.0 if k > 10 else 0.0},{0.001 * k},{segment_id},0\n" for k in range(n))
+
+
+def test_a_last_row_cut_short_by_a_killed_writer_is_left_out_with_a_warning(tmp_path):
+    whole = "t,u,x,segment,experiment\n" + rows_text(40)
+    path = write_csv(tmp_path / "killed.csv", whole + "0.040000,10.0,0.0")  # the write stopped mid-row
+    with pytest.warns(segment.TraceWarning, match=r"line 42: the last row is cut short \(3 of 5 columns"):
+        trace = segment.read_trace(path)
+    assert trace.t.size == 40 and trace.x[-1] == pytest.approx(0.039)
+    # The same row with its line break is a damaged file, not a torn write: an error naming it.
+    with pytest.raises(TraceError, match="line 42: empty value in column 'segment'"):
+        segment.read_trace(write_csv(tmp_path / "short.csv", whole + "0.040000,10.0,0.0\n"))
+    # So is a short row before the last, and a whole last row without a line break is a sample.
+    with pytest.raises(TraceError, match="line 2: empty value"):
+        segment.read_trace(write_csv(tmp_path / "middle.csv", "t,u,x,segment,experiment\n0,0,0\n" + rows_text(40)))
+    assert segment.read_trace(write_csv(tmp_path / "whole.csv", whole.rstrip("\n"))).t.size == 40
+
+
+def test_trim_torn_tail_cuts_back_to_the_last_line_break(tmp_path):
+    whole = "t,u,x,segment,experiment\n" + rows_text(5000)  # longer than one read-back block
+    path = write_csv(tmp_path / "a.csv", whole + "0.040000,10.0,0.0")
+    assert segment.trim_torn_tail(path) == len("0.040000,10.0,0.0")
+    assert path.read_text() == whole
+    assert segment.trim_torn_tail(path) == 0 and path.read_text() == whole
+    path.write_text("")
+    assert segment.trim_torn_tail(path) == 0
+    path.write_text("x" * 100_000)  # no line break at all: nothing of it is whole
+    assert segment.trim_torn_tail(path) == 100_000 and path.read_bytes() == b""
 
 
 def test_an_interrupted_write_leaves_the_previous_file_and_no_part(tmp_path):
