@@ -36,7 +36,14 @@ from ._laws import (
     reference_model_step,
     saturate_uc,
 )
-from ._model import params_from_time_constants, step_coefficients, step_response, time_constants, zoh_matrices
+from ._model import (
+    params_from_time_constants,
+    step_coefficients,
+    step_response,
+    time_constants,
+    zoh_matrices,
+    zoh_matrices_closed_form,
+)
 from ._paper import (
     A1_IDENTIFIED,
     A1M_PAPER,
@@ -146,6 +153,7 @@ __all__ = [
     "trim_torn_tail",
     "write_trace",
     "zoh_matrices",
+    "zoh_matrices_closed_form",
     "CONTROLLERS",
     "DEG_PER_RAD",
     "DT_PAPER_S",

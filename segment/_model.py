@@ -54,7 +54,7 @@ def zoh_matrices(a1, a2, b, dt):
 _SERIES_BELOW = 1e-2
 
 
-def zoh_matrices_closed_form(a1, a2, b, dt):
+def zoh_matrices_closed_form(a1, a2, b, dt, xp=jnp):
     """:func:`zoh_matrices` in closed form (no matrix exponential): the same Phi and Gamma.
 
     With ``s = -a2/2`` and ``d = s^2 - a1`` (real poles ``s +- sqrt(d)`` for ``d > 0``,
@@ -71,31 +71,34 @@ def zoh_matrices_closed_form(a1, a2, b, dt):
     against the matrix exponential). It compiles in about half the time of the
     exponential (Pade approximants, scaling and squaring, their derivatives;
     ``docs/benchmarks.md`` has the figures), which is why the output-error fit uses it;
-    the plant simulation (float32) keeps :func:`zoh_matrices`.
+    the rollouts discretize their plants with it on the host (``xp=numpy``, float64, then
+    float32: :func:`sims.discretize_on_host`), where no program is compiled at all.
+
+    ``xp`` is the array namespace: ``jax.numpy`` (traced, differentiable) or ``numpy``.
 
     Returns:
         ``(phi, gam)`` as :func:`zoh_matrices`: ``(4,) + batch`` and ``(2,) + batch``.
     """
-    a1, a2, b, dt = jnp.broadcast_arrays(a1, a2, b, jnp.asarray(dt, jnp.result_type(a1, float)))
+    a1, a2, b, dt = xp.broadcast_arrays(a1, a2, b, xp.asarray(dt, xp.result_type(a1, float)))
     s = -0.5 * a2
     y = (s * s - a1) * dt * dt  # d dt^2
-    series = jnp.abs(y) < _SERIES_BELOW
+    series = xp.abs(y) < _SERIES_BELOW
     real, cplx = y >= _SERIES_BELOW, y <= -_SERIES_BELOW
     # Every branch is evaluated: each gets an argument where it is well defined (finite derivatives too).
-    ys = jnp.where(series, y, 0.0)
+    ys = xp.where(series, y, 0.0)
     even = 1.0 + ys * (1 / 2 + ys * (1 / 24 + ys * (1 / 720 + ys / 40320)))  # cosh(sqrt y)
     odd = 1.0 + ys * (1 / 6 + ys * (1 / 120 + ys * (1 / 5040 + ys / 362880)))  # sinh(sqrt y) / sqrt y
-    root_real = jnp.sqrt(jnp.where(real, y, 1.0))
-    root_cplx = jnp.sqrt(jnp.where(cplx, -y, 1.0))
+    root_real = xp.sqrt(xp.where(real, y, 1.0))
+    root_cplx = xp.sqrt(xp.where(cplx, -y, 1.0))
     sdt = s * dt
-    fast, slow = jnp.exp(jnp.where(real, sdt - root_real, 0.0)), jnp.exp(jnp.where(real, sdt + root_real, 0.0))
-    es = jnp.exp(sdt)
-    es_c = jnp.where(real, 0.5 * (slow + fast), jnp.where(cplx, es * jnp.cos(root_cplx), es * even))
-    es_s = dt * jnp.where(real, 0.5 * (slow - fast) / root_real,
-                          jnp.where(cplx, es * jnp.sin(root_cplx) / root_cplx, es * odd))
+    fast, slow = xp.exp(xp.where(real, sdt - root_real, 0.0)), xp.exp(xp.where(real, sdt + root_real, 0.0))
+    es = xp.exp(sdt)
+    es_c = xp.where(real, 0.5 * (slow + fast), xp.where(cplx, es * xp.cos(root_cplx), es * even))
+    es_s = dt * xp.where(real, 0.5 * (slow - fast) / root_real,
+                         xp.where(cplx, es * xp.sin(root_cplx) / root_cplx, es * odd))
     phi_xx, phi_xv = es_c - s * es_s, es_s
-    phi = jnp.stack([phi_xx, phi_xv, -a1 * es_s, es_c + s * es_s])
-    gam = jnp.stack([b * (1.0 - phi_xx) / a1, b * phi_xv])
+    phi = xp.stack([phi_xx, phi_xv, -a1 * es_s, es_c + s * es_s])
+    gam = xp.stack([b * (1.0 - phi_xx) / a1, b * phi_xv])
     return phi, gam
 
 

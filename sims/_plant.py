@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from segment import DUTY_CENTER, DUTY_MAX, DUTY_MIN, zoh_matrices
+from segment import DUTY_CENTER, DUTY_MAX, DUTY_MIN, zoh_matrices, zoh_matrices_closed_form
 
 #: Longest dead time [ticks] (127 ms at 1 kHz); the ring holds one row more (a power of two).
 MAX_DELAY_TICKS = 127
@@ -118,6 +118,31 @@ def discretize(params: PlantParams, dt) -> PlantModel:
     delay_ticks = jnp.clip(jnp.round(params.delay_s / dt), 0, MAX_DELAY_TICKS).astype(jnp.int32)
     drift_alpha = -jnp.expm1(-dt / params.drift_tau_s)
     return PlantModel(params, phi, gam, delay_ticks, drift_alpha, dt)
+
+
+def discretize_on_host(params: PlantParams, dt) -> PlantModel:
+    """:func:`discretize` of concrete parameters, computed with NumPy: nothing to compile.
+
+    The rollouts discretize their plants once per run. Under JAX the matrix exponential
+    compiled in about 0.6 s for every population size and controller (52 compiles, 42 s of
+    CPU in the test suite). Here Phi and Gamma come from the closed form
+    (:func:`segment.zoh_matrices_closed_form`) in float64, rounded once to float32, as
+    exact as float32 holds them (the float32 exponential is within a few units in the last
+    place of them); the dead time and drift as in :func:`discretize`. Not differentiable:
+    differentiate through :func:`discretize`.
+    """
+    f32 = np.float32
+    a1, a2, b, delay_s, drift_tau_s = (np.asarray(v, np.float64) for v in
+                                       (params.a1, params.a2, params.b, params.delay_s, params.drift_tau_s))
+    dt_f32 = np.asarray(dt, f32)
+    phi, gam = zoh_matrices_closed_form(a1, a2, b, dt_f32.astype(np.float64), xp=np)
+    # float32 division and rounding, as the traced discretize does: the same dead time tick for tick
+    delay_ticks = np.clip(np.round(delay_s.astype(f32) / dt_f32), 0, MAX_DELAY_TICKS).astype(np.int32)
+    drift_alpha = -np.expm1(-dt_f32.astype(np.float64) / drift_tau_s)
+    shape = np.shape(phi)[1:]
+    return PlantModel(params, jnp.asarray(phi, jnp.float32), jnp.asarray(gam, jnp.float32),
+                      jnp.asarray(np.broadcast_to(delay_ticks, shape)), jnp.asarray(drift_alpha, jnp.float32),
+                      jnp.asarray(dt_f32))
 
 
 def init(model: PlantModel, noise_seed) -> PlantState:

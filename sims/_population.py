@@ -24,6 +24,7 @@ from segment.internal import (
 )
 
 from ._plant import MAX_DELAY_TICKS, PlantParams
+from ._random import draw
 
 _NOMINAL = dict(
     a1=A1_IDENTIFIED,
@@ -97,7 +98,8 @@ def plant_params(**values) -> PlantParams:
         raise ValueError(f"unknown plant parameter(s) {sorted(unknown)}; known: {list(PlantParams._fields)}")
     merged = _validated({**_NOMINAL, **values})
     shape = np.broadcast_shapes(*(np.shape(v) for v in merged.values()))
-    return PlantParams(**{k: jnp.asarray(np.broadcast_to(check_float32(k, merged[k]), shape), jnp.float32)
+    # float32 on the host and device_put: jnp.asarray compiles a small program per shape
+    return PlantParams(**{k: jax.device_put(np.broadcast_to(check_float32(k, merged[k]), shape).astype(np.float32))
                           for k in PlantParams._fields})
 
 
@@ -149,10 +151,10 @@ def sample_population(n: int, seed: int = 0, spread: FabricationSpread = Fabrica
     keys = jax.random.split(jax.random.key(check_seed(seed)), 10)
 
     def normal(i):
-        return np.asarray(jax.random.normal(keys[i], (n,)), np.float64)
+        return draw(jax.random.normal, keys[i], (n,)).astype(np.float64)
 
     def uniform(i, bounds):
-        return np.asarray(jax.random.uniform(keys[i], (n,), minval=bounds[0], maxval=bounds[1]), np.float64)
+        return draw(jax.random.uniform, keys[i], (n,), minval=bounds[0], maxval=bounds[1]).astype(np.float64)
 
     asym = np.exp(spread.asymmetry_sigma * normal(3))
     return plant_params(
@@ -175,8 +177,13 @@ def trial_variation(params: PlantParams, seed: int, gain_sigma: float = 0.02, bi
     gains and rest bias (temperature, tube seating). Leading axis preserved."""
     shape = np.shape(params.b)
     k1, k2, k3 = jax.random.split(jax.random.key(check_seed(seed)), 3)
+    f32 = np.float32
+
+    def host(x):  # NumPy, not eager JAX: an eager op compiles a program per shape
+        return np.asarray(x, f32)
+
     return params._replace(
-        gain_pos=params.gain_pos * jnp.exp(gain_sigma * jax.random.normal(k1, shape)),
-        gain_neg=params.gain_neg * jnp.exp(gain_sigma * jax.random.normal(k2, shape)),
-        bias_duty=params.bias_duty + bias_sigma_duty * jax.random.normal(k3, shape),
+        gain_pos=jnp.asarray(host(params.gain_pos) * np.exp(f32(gain_sigma) * draw(jax.random.normal, k1, shape))),
+        gain_neg=jnp.asarray(host(params.gain_neg) * np.exp(f32(gain_sigma) * draw(jax.random.normal, k2, shape))),
+        bias_duty=jnp.asarray(host(params.bias_duty) + f32(bias_sigma_duty) * draw(jax.random.normal, k3, shape)),
     )

@@ -25,6 +25,8 @@ from jax import lax
 
 from segment.internal import as_float_array, check_nonnegative, check_positive, check_seed
 
+from ._random import draw
+
 
 class Sine(NamedTuple):
     """``offset + amplitude sin(2 pi freq_hz t + phase_rad)``; every field ``batch``-shaped."""
@@ -182,8 +184,8 @@ def knob(seed: int, duration_s: float, limit, knot_dt_s: float = 0.4, n: int | N
     batch = () if n is None else (int(n),)
     shape = (count,) + batch
     k_step, k_hold = jax.random.split(jax.random.key(check_seed(seed)), 2)
-    increments = 0.35 * np.asarray(jax.random.normal(k_step, shape))
-    hold = np.asarray(jax.random.uniform(k_hold, shape)) < 0.25
+    increments = 0.35 * draw(jax.random.normal, k_step, shape)
+    hold = draw(jax.random.uniform, k_hold, shape) < 0.25
     increments = np.where(hold, 0.0, increments)
     walk = np.cumsum(increments, axis=0)
     # Reflect into [-1, 1] (a triangle wave of period 4) so the walk never sticks at a bound.
@@ -192,7 +194,9 @@ def knob(seed: int, duration_s: float, limit, knot_dt_s: float = 0.4, n: int | N
     knots = 0.9 * unit * limit_b
     knots[:2] = 0.0  # start at rest
     knots = np.concatenate([knots[:1], knots, knots[-1:], knots[-1:]], axis=0)  # phantom end points
-    return Knob(jnp.asarray(knots, jnp.float32), jnp.float32(knot_dt_s), jnp.asarray(limit_b, jnp.float32))
+    # float32 on the host and device_put: jnp.asarray compiles a small program per shape
+    return Knob(jax.device_put(knots.astype(np.float32)), jnp.float32(knot_dt_s),
+                jax.device_put(np.asarray(limit_b, np.float32)))
 
 
 def samples(values, dt_s: float) -> Samples:

@@ -173,12 +173,19 @@ def noise_seeds(seed, n: int):
     return jax.random.bits(jax.random.key(seed), (n,), jnp.uint32)
 
 
-@functools.partial(jax.jit, static_argnames=("controller",))
 def _prepare(controller: SegmentController, ctrl_params, plant_params, seed):
+    """The plants discretized (on the host: :func:`sims.discretize_on_host`) and the
+    initial carry (one small compiled program per controller and size)."""
     n = plant_params.a1.shape[0]
-    models = _plant.discretize(plant_params, jnp.broadcast_to(ctrl_params.dt_s, (n,)))
+    models = _plant.discretize_on_host(plant_params, np.broadcast_to(np.asarray(ctrl_params.dt_s, np.float32), (n,)))
+    return models, _initial_carry(controller, ctrl_params, models, seed)
+
+
+@functools.partial(jax.jit, static_argnames=("controller",))
+def _initial_carry(controller: SegmentController, ctrl_params, models, seed):
+    n = models.params.a1.shape[0]
     batched = ctrl_params._replace(theta_init=jnp.broadcast_to(ctrl_params.theta_init, (n,)))
-    return models, _Carry(controller.init(batched), _plant.init(models, noise_seeds(seed, n)))
+    return _Carry(controller.init(batched), _plant.init(models, noise_seeds(seed, n)))
 
 
 def _chunk(controller, switched, every, capacity, ctrl_params, models, carry, reference, dt, counts):

@@ -192,12 +192,18 @@ def _full(tree, shape):
     return jax.tree.map(lambda a: np.broadcast_to(np.asarray(a, np.float32), shape), tree)
 
 
-@functools.partial(jax.jit, static_argnames=("controller",))
 def _prepare(controller, ctrl_params, plant_params, seed):
-    models = sims.discretize(plant_params, ctrl_params.dt_s)
-    n = plant_params.a1.size
-    seeds = sims.internal.noise_seeds(seed, n).reshape(plant_params.a1.shape)
-    return models, (controller.init(ctrl_params), sims.plant_init(models, seeds))
+    """The plants discretized on the host (:func:`sims.discretize_on_host`: no matrix
+    exponential to compile) and the initial carry."""
+    models = sims.discretize_on_host(plant_params, ctrl_params.dt_s)
+    return models, _initial_carry(controller, ctrl_params, models, seed)
+
+
+@functools.partial(jax.jit, static_argnames=("controller",))
+def _initial_carry(controller, ctrl_params, models, seed):
+    n = models.params.a1.size
+    seeds = sims.internal.noise_seeds(seed, n).reshape(models.params.a1.shape)
+    return controller.init(ctrl_params), sims.plant_init(models, seeds)
 
 
 def tentacle_rollout(ctrl_params: segment.ControllerParams, plant_params: sims.PlantParams, geometry: Geometry,

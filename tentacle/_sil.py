@@ -4,7 +4,7 @@
 the core and codec), gives each segment a pty pair, starts one firmware process per segment on
 the pty's master (the MCU's UART) and returns the pty slave paths, which a
 :class:`transport.SerialBridge` opens as it would open ``/dev/ttyUSB0``. The firmware's
-simulated actuator is the description's plant (its ZOH matrices from :func:`sims.discretize`,
+simulated actuator is the description's plant (its ZOH matrices from :func:`sims.discretize_on_host`,
 dead time, asymmetry, bias and moment limit; no drift and no sensor noise).
 """
 
@@ -32,7 +32,7 @@ def firmware_args(tentacle: Tentacle, i: int, watchdog_ms: float = 100.0, teleme
     plant = jax.tree.map(lambda a: np.asarray(a, np.float32)[i] if np.ndim(a) else np.float32(a), tentacle.plants)
     ctrl = jax.tree.map(lambda a: float(np.asarray(a).reshape(-1)[i if np.size(a) > 1 else 0]), tentacle.controllers)
     dt = ctrl.dt_s
-    model = sims.discretize(jax.tree.map(lambda a: np.atleast_1d(a), plant), np.float32(dt))
+    model = sims.discretize_on_host(jax.tree.map(lambda a: np.atleast_1d(a), plant), np.float32(dt))
     phi, gam = np.asarray(model.phi, float).reshape(4), np.asarray(model.gam, float).reshape(2)
     values = dict(segment=i, horizon=0, a1m=ctrl.model.a1m, a2m=ctrl.model.a2m, bm=ctrl.model.bm,
                   hold_s=ctrl.model.hold_s, uc_limit=ctrl.model.uc_limit, gamma=ctrl.gamma, theta_init=ctrl.theta_init,

@@ -39,6 +39,22 @@ def test_plant_dc_gain_and_exact_discretization():
     assert settled_angle(model, 65.0) == pytest.approx(segment.B_IDENTIFIED * 15.0 / segment.A1_IDENTIFIED, rel=2e-3)
 
 
+def test_discretize_on_host_is_the_exact_discretization_rounded_to_float32():
+    plants = sims.sample_population(500, seed=4)._replace(delay_s=jnp.linspace(0.0, 0.1265, 500))
+    traced, host = sims.discretize(plants, 1e-3), sims.discretize_on_host(plants, 1e-3)
+    np.testing.assert_array_equal(host.delay_ticks, traced.delay_ticks)  # the same dead time, tick for tick
+    a1, a2, b = (np.asarray(v, np.float64) for v in (plants.a1, plants.a2, plants.b))
+    exact = numpy_baseline.discretize(a1, a2, b, np.float64(np.float32(1e-3)))  # SciPy's expm, float64
+    for name, reference in zip(("phi", "gam"), exact, strict=True):
+        got, got_traced = np.asarray(getattr(host, name)), np.asarray(getattr(traced, name))
+        assert got.dtype == got_traced.dtype == np.float32 and got.shape == got_traced.shape == reference.shape
+        # within float32's half unit: the host's are the exact values rounded once ...
+        np.testing.assert_allclose(got, reference, rtol=6e-8, atol=0, err_msg=name)
+        # ... where a float32 matrix exponential is off by up to 2.4e-4 (Gamma_x, about b dt^2 / 2)
+        np.testing.assert_allclose(got_traced, reference, rtol=5e-4, atol=0, err_msg=name)
+    np.testing.assert_allclose(np.asarray(host.drift_alpha), np.asarray(traced.drift_alpha), rtol=1e-6)
+
+
 def test_dead_time_is_exact_in_ticks():
     p = sims.plant_params(delay_s=0.037, noise_std_rad=0.0)
     model = sims.discretize(p, 1e-3)
@@ -344,6 +360,23 @@ def test_no_recompilation_when_gamma_plant_or_amplitude_change():
     with CompileCounter() as counter:
         sims.rollout(controller, ctrl, plants, ref, 1.0, pwm="switched")  # a structural change does compile
     assert counter.count > 0
+
+
+def test_random_draws_are_the_shapes_own_values_and_share_their_programs():
+    from sims._random import draw
+
+    key = jax.random.key(11)
+    for shape in ((1,), (7,), (300,), (53, 17), (70_001,)):
+        for sampler, kwargs in ((jax.random.normal, {}), (jax.random.uniform, dict(minval=0.2, maxval=0.9))):
+            np.testing.assert_array_equal(draw(sampler, key, shape, **kwargs), np.asarray(sampler(key, shape, **kwargs)))
+    sims.sample_population(3, seed=1)
+    sims.knob(1, 2.0, 10.0, n=90)  # 8 knots x 90: a draw of 1024
+    with CompileCounter() as counter:  # other sizes, seeds and lengths reuse the draws' programs
+        for n in (5, 64, 200):
+            sims.sample_population(n, seed=n)  # draws of 256
+        for seed, duration, n in ((2, 3.0, 50), (3, 4.0, 60), (4, 2.0, 80)):  # 550, 780 and 640 values
+            sims.knob(seed, duration, 10.0, n=n)
+    assert counter.count == 0
 
 
 def test_runs_of_other_lengths_reuse_the_compiled_chunk():
