@@ -262,12 +262,25 @@ def chunk_plan(n_ticks: int, every: int, chunk_blocks: int) -> list:
     return plan
 
 
-def plan_capacity(plan: list) -> int:
-    """The record rows of the one program that runs every chunk of ``plan``: a run in one
-    chunk gets a rounded-up capacity (:func:`chunk_capacity`, shared with runs of similar
-    lengths); a run in several keeps its chunks' size, so that each chunk's valid rows come
-    first and the unused ones, the last chunk's, only at the end of the records."""
-    return chunk_capacity(plan[0][0]) if len(plan) == 1 else plan[0][0]
+#: A run in one chunk gets at least this many record cells (rows x actuators; 1.5 MB for the
+#: six signals), so that the short runs of a small population all share one program.
+MIN_RECORD_CELLS = 1 << 16
+
+
+def plan_capacity(plan: list, n_actuators: int = 1) -> int:
+    """The record rows of the one program that runs every chunk of ``plan``.
+
+    A run in one chunk gets a rounded-up capacity (:func:`chunk_capacity`), and at least
+    the rows that :data:`MIN_RECORD_CELLS` gives ``n_actuators`` (a power of two, at most
+    :data:`CAPACITY_STEP`): 8 actuators record up to 256 rows, 6.4 s at 40 Hz, in one
+    program, 8192 at least 8. A run in several chunks keeps its chunks' size, so that each
+    chunk's valid rows come first and the unused ones, the last chunk's, only at the end
+    of the records.
+    """
+    if len(plan) > 1:
+        return plan[0][0]
+    floor = 1 << max(0, (MIN_RECORD_CELLS // max(1, n_actuators)).bit_length() - 1)
+    return chunk_capacity(max(plan[0][0], min(floor, CAPACITY_STEP)))
 
 
 @functools.lru_cache(maxsize=64)
@@ -435,7 +448,7 @@ def rollout(
     if chunk_s is not None:
         chunk_blocks = max(1, min(chunk_blocks, int(round(check_positive("chunk_s", chunk_s) / (every * dt)))))
     plan = chunk_plan(n_ticks, every, chunk_blocks)
-    capacity = plan_capacity(plan)  # one program for every chunk, the shorter last one included
+    capacity = plan_capacity(plan, n)  # one program for every chunk, the shorter last one included
     # a process of a multi-process job holds its own rows, and everyone's only when gathering
     check_trace_memory(n if gather else len(mine), max(total_blocks, capacity))
 

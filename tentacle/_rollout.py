@@ -280,7 +280,7 @@ def tentacle_rollout(ctrl_params: segment.ControllerParams, plant_params: sims.P
     if chunk_s is not None:
         chunk_blocks = max(1, min(chunk_blocks, int(round(check_positive("chunk_s", chunk_s) / (every * dt)))))
     plan = sims.internal.chunk_plan(n_ticks, every, chunk_blocks)
-    capacity = sims.internal.plan_capacity(plan)  # one program for the whole run, as sims.rollout
+    capacity = sims.internal.plan_capacity(plan, n_seg * n_batch)  # one program for the whole run, as sims.rollout
     run = _compiled(controller, coupling, pwm == "switched", int(setpoint_every), every, capacity,
                     n_shards, treedef, ndims, processes)
     pieces, done = [], 0

@@ -382,7 +382,7 @@ def test_random_draws_are_the_shapes_own_values_and_share_their_programs():
 def test_runs_of_other_lengths_reuse_the_compiled_chunk():
     plants, ctrl, ref = setup(8)
     controller = segment.inverse_dynamics_mrac()
-    sims.rollout(controller, ctrl, plants, ref, 1.0)  # 40 blocks of 25 ticks: a program of 64
+    sims.rollout(controller, ctrl, plants, ref, 1.0)  # 40 blocks of 25 ticks: a program of 256 for 8 actuators
     for duration, samples in ((1.3, 52), (1.013, 41)):  # 52 blocks; 40 and a last one of 13 ticks
         with CompileCounter() as counter:
             trace = sims.rollout(controller, ctrl, plants, ref, duration)
@@ -401,6 +401,9 @@ def test_chunk_plan_covers_every_tick_with_one_capacity():
         assert sum(every * (b - 1) + last for b, last in plan) == n_ticks
         assert all(b <= chunk for b, _ in plan)
     assert sims.internal.plan_capacity([(161, 13)]) == 256  # one chunk: rounded up
+    # ... to at least 2^16 cells for a small population (its short runs share one program)
+    assert [sims.internal.plan_capacity([(40, 25)], n) for n in (8, 1000, 8192, 100_000)] == [256, 64, 64, 64]
+    assert [sims.internal.plan_capacity([(3, 25)], n) for n in (8, 1000, 8192, 100_000)] == [256, 64, 8, 4]
     assert sims.internal.plan_capacity([(40, 25), (40, 25), (12, 25)]) == 40  # several: their size
 
 
