@@ -10,7 +10,7 @@ import pytest
 import segment
 import sims
 from segment import TraceError, sysid
-from tests.helpers import NOISE_LOW, linear_plants, step_series
+from tests.helpers import NOISE_LOW, CompileCounter, linear_plants, step_series
 
 # ------------------------------------------------------------------------------ model (eq. 1-3)
 
@@ -235,6 +235,17 @@ def test_several_experiments_per_segment_fit_jointly():
     for i, f in enumerate(fits):
         k_true = float(plants.b[i] / plants.a1[i])  # symmetric chambers here
         assert f.dc_gain == pytest.approx(k_true, rel=0.01) and f.dc_gain_neg == pytest.approx(k_true, rel=0.01)
+
+
+def test_fits_of_one_to_four_segments_share_their_programs_and_results():
+    assert [sysid.fit_batch_size(n) for n in (1, 3, 4, 5, 100, 128, 129, 1024)] == [4, 4, 4, 8, 128, 128, 256, 1024]
+    series = step_series(linear_plants(noise_std_rad=NOISE_LOW), seed=3)  # three segments
+    together = segment.fit_segments(series, model="step")
+    with CompileCounter() as counter:
+        alone = segment.fit_segments([s for s in series if s.segment == series[1].segment], model="step")
+    assert counter.count == 0  # solved in the same batch shape as the three
+    assert alone[0].segment == together[1].segment and alone[0].a1 == together[1].a1  # bit for bit
+    assert alone[0].std == together[1].std and alone[0].iterations == together[1].iterations
 
 
 @pytest.mark.slow

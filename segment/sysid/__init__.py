@@ -17,7 +17,16 @@ Choosing a reference model from the fits is control design: :mod:`segment._desig
 """
 
 from ._features import StepFeatures, noise_std, step_features, step_features_many
-from ._fit import LOSSES, MODELS, REL_STD_WARN, SegmentFit, fit_segments, get_model, identifiability_warnings
+from ._fit import (
+    LOSSES,
+    MODELS,
+    REL_STD_WARN,
+    SegmentFit,
+    fit_batch_size,
+    fit_segments,
+    get_model,
+    identifiability_warnings,
+)
 from ._interface import PHYSICAL, FitModel, PaddedSeries, Start, Variant, group_by_segment, pad_series
 from ._lm import LMResult, gauss_newton_covariance, levenberg_marquardt
 from ._output_error import OUTPUT_ERROR, OutputErrorData, delayed_input, simulate_output
@@ -47,6 +56,7 @@ __all__ = [
     "delay_from_free",
     "delayed_input",
     "fast_time_constant",
+    "fit_batch_size",
     "fit_segments",
     "gauss_newton_covariance",
     "get_model",

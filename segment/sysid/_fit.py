@@ -19,7 +19,7 @@ from ._lm import covariance_from_normal_equations
 from ._output_error import OUTPUT_ERROR
 from ._residuals import LJUNG_BOX_ALPHA, LJUNG_BOX_LAGS, ljung_box, ljung_box_p, newey_west_covariance, scores
 from ._robust import huber_fit, huber_variance_factor
-from ._solve import least_squares, normal_equations_of, on_devices
+from ._solve import ROUND_CHUNK, least_squares, normal_equations_of, on_devices
 from ._step import STEP
 
 #: The models ``fit_segments`` knows by name (``--model``); pass a :class:`FitModel` for another.
@@ -198,6 +198,19 @@ def get_model(model: str | FitModel) -> FitModel:
     return MODELS[model]
 
 
+#: Fits are solved in batches of at least this many segments (see :func:`fit_batch_size`).
+MIN_FIT_BATCH = 4
+
+
+def fit_batch_size(n_segments: int) -> int:
+    """The batch a fit of ``n_segments`` is solved in: at least :data:`MIN_FIT_BATCH`, a power of
+    two up to the solver's chunk (128), a multiple of it beyond (the solver runs such batches
+    in chunks of 128 anyway)."""
+    if n_segments <= ROUND_CHUNK:
+        return max(MIN_FIT_BATCH, 1 << (n_segments - 1).bit_length())
+    return -(-n_segments // ROUND_CHUNK) * ROUND_CHUNK
+
+
 def fit_segments(series: Sequence[Series], *, model: str | FitModel = "step", asymmetric: bool = False,
                  estimate_delay: bool = True, max_iter: int = MAX_ITERATIONS,
                  loss: str = "squared") -> list[SegmentFit]:
@@ -235,24 +248,29 @@ def fit_segments(series: Sequence[Series], *, model: str | FitModel = "step", as
     if not series:
         raise TraceError("no data to fit")
     groups = group_by_segment(series)
-    padded = pad_series(groups)
+    # Solved as a batch of a shared size, the first segment repeated (each problem is solved
+    # on its own, so the others' results do not change): the solver and covariance programs
+    # compile once per batch shape, and fits of 1 to 4 segments, 5 to 8, ... share them.
+    batch = groups + [groups[0]] * (fit_batch_size(len(groups)) - len(groups))
+    padded = pad_series(batch)
     variant = Variant(bool(asymmetric), bool(estimate_delay))
     with jax.enable_x64(True):
-        start = fit_model.prepare(groups, padded, variant)
+        start = fit_model.prepare(batch, padded, variant)
         data = start.data
-        delta = np.zeros(len(groups))
+        delta = np.zeros(len(batch))
         n_effective = padded.mask.sum((1, 2))
         # the covariance programs compile on the solver's second thread while the rounds run
         covariance = functools.partial(_compile_uncertainty, start.z0, data, n_effective, delta, fit_model, variant)
         z, iterations, converged = least_squares(start.z0, data, fit_model, variant, max_iter,
                                                  extra=() if loss == "huber" else (covariance,))
         if loss == "huber":
-            z0 = fit_model.robust_start(groups, padded, variant, start)
+            z0 = fit_model.robust_start(batch, padded, variant, start)
             z, robust_iters, converged, delta = huber_fit(z, z0, data, fit_model, variant, max_iter)
             iterations = iterations + robust_iters
         phys, std, sigma2, jac_phys, q = _uncertainty(z, data, n_effective, delta, fit_model, variant)
         p_white = ljung_box_p(q, np.sqrt(sigma2))
-        std, std_kind = _honest_std(z, data, fit_model, variant, std, jac_phys, p_white, loss, padded)
+        n = len(groups)  # the real segments: the batch's copies need no second look
+        std, std_kind = _honest_std(z, data, fit_model, variant, std[:n], jac_phys[:n], p_white[:n], loss, padded)
     fits = []
     about_data = data_warnings(padded)
     for i, group in enumerate(groups):
