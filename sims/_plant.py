@@ -126,10 +126,11 @@ def discretize_on_host(params: PlantParams, dt) -> PlantModel:
     The rollouts discretize their plants once per run. Under JAX the matrix exponential
     compiled in about 0.6 s for every population size and controller (52 compiles, 42 s of
     CPU in the test suite). Here Phi and Gamma come from the closed form
-    (:func:`segment.zoh_matrices_closed_form`) in float64, rounded once to float32, as
-    exact as float32 holds them (the float32 exponential is within a few units in the last
-    place of them); the dead time and drift as in :func:`discretize`. Not differentiable:
-    differentiate through :func:`discretize`.
+    (:func:`segment.zoh_matrices_closed_form`) in float64, rounded once to float32: within
+    float32's half unit of SciPy's float64 ``expm``, where the float32 exponential of
+    :func:`discretize` is off by up to 2.4e-4 relative in Gamma_x (about ``b dt^2 / 2``)
+    and 7.7e-5 in Phi_xv (``tests/test_sims.py``). The dead time and drift as in
+    :func:`discretize`. Not differentiable: differentiate through :func:`discretize`.
     """
     f32 = np.float32
     a1, a2, b, delay_s, drift_tau_s = (np.asarray(v, np.float64) for v in
