@@ -448,6 +448,8 @@ def _continue_trace(path) -> int:
     torn = segment.trim_torn_tail(path)
     if torn:
         log(f"{path}: removed a cut-short last row ({torn} bytes) that a killed run left; appending after it")
+        if path.stat().st_size == len(TRACE_HEADER):  # killed in its first flush: nothing else in it
+            return 0
     try:
         return int(segment.read_trace(path).experiment.max()) + 1
     except segment.TraceError:

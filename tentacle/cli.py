@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import signal
 import sys
@@ -169,8 +170,9 @@ def _main(argv=None) -> int:
     # would go on. Stopping on it is this command's documented behaviour, so install it.
     previous_int = signal.signal(signal.SIGINT, signal.default_int_handler)
     INTERRUPT_NOTE.clear()
+    previous_show = warnings.showwarning
     try:
-        warnings.showwarning = _show_warning
+        warnings.showwarning = functools.partial(_show_warning, previous_show)
         status = join_job(args, argv, _IN_JOB)
         return args.func(args) if status is None else status
     # TraceError, DescriptionError, WireError are ValueErrors
@@ -183,21 +185,18 @@ def _main(argv=None) -> int:
         print(f"\ntentacle: {what}{note}", file=sys.stderr)
         return EXIT_INTERRUPTED if isinstance(exc, KeyboardInterrupt) else EXIT_TERMINATED
     finally:
-        warnings.showwarning = _PYTHON_SHOW_WARNING
+        warnings.showwarning = previous_show
         signal.signal(signal.SIGTERM, previous)
         signal.signal(signal.SIGINT, previous_int)
 
 
-_PYTHON_SHOW_WARNING = warnings.showwarning
-
-
-def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+def _show_warning(otherwise, message, category, filename, lineno, file=None, line=None) -> None:
     """What the library tells a user (a trace row left out) as one line, like its errors;
-    other warnings as Python shows them."""
+    other warnings as ``otherwise`` (the display in place before) shows them."""
     if issubclass(category, segment.TraceWarning):
         print(f"tentacle: warning: {message}", file=sys.stderr)
     else:
-        _PYTHON_SHOW_WARNING(message, category, filename, lineno, file, line)
+        otherwise(message, category, filename, lineno, file, line)
 
 
 if __name__ == "__main__":

@@ -194,6 +194,8 @@ def test_a_run_appending_to_a_trace_cut_short_by_a_kill_continues_after_its_last
     assert _continue_trace(trace) == 2  # the next run's series is experiment 2
     assert trace.read_text() == TRACE_HEADER + rows  # its rows will start on a line of their own
     assert "removed a cut-short last row (14 bytes)" in capsys.readouterr().err
+    trace.write_text(TRACE_HEADER + "0.000000,0,0.0")  # killed in its first flush
+    assert _continue_trace(trace) == 0 and trace.read_text() == TRACE_HEADER
     foreign = tmp_path / "notes.csv"
     foreign.write_text("a,b\n1,2")
     with pytest.raises(ValueError, match="is not a deployment trace"):
