@@ -277,8 +277,13 @@ def _local_terms(q, xp=jnp, second: bool = True) -> list:
     return [tuple(stacked[i, k] for k in range(stacked.shape[1])) for i in range(len(q))]
 
 
-def _outward(g: Geometry, q, qd=None, qdd=None, xp=jnp) -> _Pass:
-    """Frames along the tentacle and, given ``qd`` and ``qdd``, the tips' accelerations."""
+def _outward(g: Geometry, q, qd=None, qdd=None, xp=jnp, token=None) -> _Pass:
+    """Frames along the tentacle and, given ``qd`` and ``qdd``, the tips' accelerations.
+
+    With ``token`` (see :func:`_materialize`) the running frame, position and rates are
+    stored after every segment: each output (a tip, an axis, an acceleration) then reads
+    them instead of redoing the whole chain of rotations from the base.
+    """
     n_seg = len(q)
     c0, c1, c2 = (1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0)  # base frame columns
     origin, omega, alpha, accel = _ZERO, _ZERO, _ZERO, _ZERO
@@ -308,6 +313,8 @@ def _outward(g: Geometry, q, qd=None, qdd=None, xp=jnp) -> _Pass:
             omega = _add(omega, _scale(qd[i], c1))
             out.accels.append(accel)
         c0, c2 = _sub(_scale(cq, c0), _scale(sq, c2)), _add(_scale(sq, c0), _scale(cq, c2))
+        if i < n_seg - 1:
+            c0, c1, c2, origin, omega, alpha, accel = _materialize((c0, c1, c2, origin, omega, alpha, accel), token)
     return out
 
 
@@ -333,15 +340,16 @@ def _generalized_forces(g: Geometry, frames: _Pass, with_inertia: bool):
     return out
 
 
-def carried_mass_matrix(g: Geometry, frames: _Pass):
+def carried_mass_matrix(g: Geometry, frames: _Pass, token=None):
     """``sum_t mu_t J_t^T J_t``: the inertia of what each segment carries, S x S nested lists
-    (upper triangle filled, ``[i][k]`` for ``i <= k``)."""
+    (upper triangle filled, ``[i][k]`` for ``i <= k``). With ``token`` each tip's Jacobian
+    columns are stored once (:func:`_materialize`), not recomputed in every entry."""
     n_seg = len(frames.tips)
     m = [[0.0] * n_seg for _ in range(n_seg)]
     for t in range(n_seg):
         tip = frames.tips[t]
-        cols = [_add(frames.arc_rates[i], _cross(frames.axes[i], _sub(tip, frames.tips[i])))
-                for i in range(t)] + [frames.arc_rates[t]]
+        cols = _materialize([_add(frames.arc_rates[i], _cross(frames.axes[i], _sub(tip, frames.tips[i])))
+                             for i in range(t)] + [frames.arc_rates[t]], token)
         for i in range(t + 1):
             weighted = _scale(g.tip_mass_kg[t], cols[i])
             for k in range(i, t + 1):
@@ -366,9 +374,14 @@ def _cholesky_solve(m, rhs, xp=jnp, token=None):
     y = [None] * n
     for i in range(n):
         y[i] = (rhs[i] - sum((low[i][p] * y[p] for p in range(i)), 0.0)) * inv_diag[i]
+        if i % 2 == 1:
+            y = _materialize(y, token)
+    y = _materialize(y, token)
     x = [None] * n
     for i in reversed(range(n)):
         x[i] = (y[i] - sum((low[p][i] * x[p] for p in range(i + 1, n)), 0.0)) * inv_diag[i]
+        if i % 2 == 0:
+            x = _materialize(x, token)
     return x
 
 
@@ -439,9 +452,9 @@ def tick_coupling(g: Geometry, q, qd, qd_free, gain_v, b, dt, coupling: str, xp=
         return [accel[i] / b[i] for i in range(n_seg)]
     if coupling != "full":
         raise ValueError(f"unknown coupling {coupling!r}; choose one of {', '.join(COUPLINGS)}")
-    frames = _materialize(_outward(g, q, qd, [0.0] * n_seg, xp=xp), token)
+    frames = _materialize(_outward(g, q, qd, [0.0] * n_seg, xp=xp, token=token), token)
     forces = _generalized_forces(g, frames, with_inertia=True)  # C q' + G
-    m, forces = _materialize((carried_mass_matrix(g, frames), forces), token)
+    m, forces = _materialize((carried_mass_matrix(g, frames, token), forces), token)
     diag = [b[i] * g.inertia[i] * dt / gain_v[i] for i in range(n_seg)]
     rhs = []
     for i in range(n_seg):
