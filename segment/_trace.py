@@ -261,17 +261,10 @@ def _read_csv(path: Path) -> dict:
         raise TraceError(f"{path}: line 1: column(s) {', '.join(map(repr, repeated))} appear more than once")
     wanted = {name: header.index(name) for name in (*COLUMNS, "duty") if name in header}
     values = {name: [] for name in wanted}
-    rows = list(enumerate(reader, start=2))
-    if rows and not end["line_end"] and 0 < len(rows[-1][1]) < len(header):
-        # A writer killed mid-write: the cells it did write may be cut short too, so the
-        # whole row goes (what came before it is intact).
-        line_no, row = rows.pop()
-        warnings.warn(f"{path}: line {line_no}: the last row is cut short ({len(row)} of {len(header)} columns and "
-                      f"no line break, as a writer killed mid-write leaves it); it is left out", TraceWarning,
-                      stacklevel=3)
-    for line_no, row in rows:
+
+    def take(line_no, row):
         if not row or all(not cell.strip() for cell in row):
-            continue
+            return
         for name, col in wanted.items():
             cell = row[col].strip() if col < len(row) else ""
             if not cell:
@@ -280,6 +273,23 @@ def _read_csv(path: Path) -> dict:
                 values[name].append(float(cell))
             except ValueError:
                 raise TraceError(f"{path}: line {line_no}: column {name!r} holds {cell!r}, not a number") from None
+
+    # Rows are taken one behind the reader: only the last can be a writer's torn row.
+    held = None
+    for numbered in enumerate(reader, start=2):
+        if held is not None:
+            take(*held)
+        held = numbered
+    if held is not None:
+        line_no, row = held
+        if not end["line_end"] and 0 < len(row) < len(header):
+            # A writer killed mid-write: the cells it did write may be cut short too, so the
+            # whole row goes (what came before it is intact).
+            warnings.warn(f"{path}: line {line_no}: the last row is cut short ({len(row)} of {len(header)} columns "
+                          f"and no line break, as a writer killed mid-write leaves it); it is left out", TraceWarning,
+                          stacklevel=3)
+        else:
+            take(line_no, row)
     return {name: np.asarray(v) for name, v in values.items()}
 
 
