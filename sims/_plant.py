@@ -30,6 +30,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
@@ -141,9 +142,10 @@ def discretize_on_host(params: PlantParams, dt) -> PlantModel:
     delay_ticks = np.clip(np.round(delay_s.astype(f32) / dt_f32), 0, MAX_DELAY_TICKS).astype(np.int32)
     drift_alpha = -np.expm1(-dt_f32.astype(np.float64) / drift_tau_s)
     shape = np.shape(phi)[1:]
-    return PlantModel(params, jnp.asarray(phi, jnp.float32), jnp.asarray(gam, jnp.float32),
-                      jnp.asarray(np.broadcast_to(delay_ticks, shape)), jnp.asarray(drift_alpha, jnp.float32),
-                      jnp.asarray(dt_f32))
+    # cast on the host and device_put: jnp.asarray(x, float32) compiles a conversion per shape
+    put = lambda a, dtype: jax.device_put(np.ascontiguousarray(a, dtype))
+    return PlantModel(params, put(phi, f32), put(gam, f32), put(np.broadcast_to(delay_ticks, shape), np.int32),
+                      put(drift_alpha, f32), put(dt_f32, f32))
 
 
 def init(model: PlantModel, noise_seed) -> PlantState:

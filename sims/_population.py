@@ -9,7 +9,6 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from segment import A1_IDENTIFIED, A2_IDENTIFIED, B_IDENTIFIED, deg_to_rad
@@ -179,11 +178,11 @@ def trial_variation(params: PlantParams, seed: int, gain_sigma: float = 0.02, bi
     k1, k2, k3 = jax.random.split(jax.random.key(check_seed(seed)), 3)
     f32 = np.float32
 
-    def host(x):  # NumPy, not eager JAX: an eager op compiles a program per shape
+    def host(x):  # NumPy, not eager JAX (and device_put, not jnp.asarray): those compile per shape
         return np.asarray(x, f32)
 
     return params._replace(
-        gain_pos=jnp.asarray(host(params.gain_pos) * np.exp(f32(gain_sigma) * draw(jax.random.normal, k1, shape))),
-        gain_neg=jnp.asarray(host(params.gain_neg) * np.exp(f32(gain_sigma) * draw(jax.random.normal, k2, shape))),
-        bias_duty=jnp.asarray(host(params.bias_duty) + f32(bias_sigma_duty) * draw(jax.random.normal, k3, shape)),
+        gain_pos=jax.device_put(host(params.gain_pos) * np.exp(f32(gain_sigma) * draw(jax.random.normal, k1, shape))),
+        gain_neg=jax.device_put(host(params.gain_neg) * np.exp(f32(gain_sigma) * draw(jax.random.normal, k2, shape))),
+        bias_duty=jax.device_put(host(params.bias_duty) + f32(bias_sigma_duty) * draw(jax.random.normal, k3, shape)),
     )
