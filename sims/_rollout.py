@@ -15,7 +15,7 @@ by default, as the paper logged), so a trace takes ``N * T / decimation`` memory
 Long runs are cut into equal chunks (for a progress bar); one compiled program runs them
 all, the shorter last chunk and a final partial block included (their counts are traced),
 so exactly ``duration_s`` is simulated, and runs of similar lengths share it
-(:func:`chunk_capacity`).
+(:func:`sims._chunks.chunk_capacity`).
 """
 
 from __future__ import annotations
@@ -42,6 +42,7 @@ from segment import (
 from segment.internal import as_float_array, check_positive, check_seed, leading_size
 
 from . import _distributed, _plant
+from ._chunks import chunk_plan, plan_capacity
 from ._plant import PWM_MODES, PlantParams
 from ._references import batch_reference, check_reference
 from ._shards import batch_mesh, batch_specs, local_rows, pad_batch, shard_count
@@ -194,7 +195,7 @@ def _chunk(controller, switched, every, capacity, ctrl_params, models, carry, re
     ``counts = (n_blocks, last_ticks)`` (traced int32 scalars) say how many blocks this
     chunk runs and how many ticks its last block has (``every`` but at the end of a
     run): one compiled program serves every duration whose chunks fit in ``capacity``
-    (:func:`chunk_capacity`), the leftover blocks and a final partial block included.
+    (:func:`sims._chunks.chunk_capacity`), the leftover blocks and a final partial block included.
     The records are ``(capacity, N)`` per field; rows past ``n_blocks`` stay 0.
 
     Per block, the sensor noise of all its ticks (a hash per sample) is computed in
@@ -233,54 +234,6 @@ def _chunk(controller, switched, every, capacity, ctrl_params, models, carry, re
     # every recorded signal is one float32 per actuator, as the plant's angle
     records = tuple(jnp.zeros((capacity,) + carry.plant.x.shape, jnp.float32) for _ in TRACE_FIELDS)
     return jax.lax.fori_loop(0, n_blocks, block, (carry, records))  # records: tuple of (capacity, N)
-
-
-#: A chunk program holds up to this many blocks rounded up to a power of two, and beyond it
-#: to a multiple of it, so runs of similar lengths share one compiled program.
-CAPACITY_STEP = 256
-
-
-def chunk_capacity(blocks: int) -> int:
-    """The record rows of the program that runs chunks of ``blocks`` blocks: the next power
-    of two up to :data:`CAPACITY_STEP`, else the next multiple of it. A few programs then
-    serve all the run lengths of a session; the unused rows cost device memory only (up to
-    twice the records of a short run, at most ``CAPACITY_STEP - 1`` rows more beyond)."""
-    if blocks <= CAPACITY_STEP:
-        return 1 << (blocks - 1).bit_length()
-    return -(-blocks // CAPACITY_STEP) * CAPACITY_STEP
-
-
-def chunk_plan(n_ticks: int, every: int, chunk_blocks: int) -> list:
-    """``[(blocks, ticks of the last block), ...]``: chunks of ``chunk_blocks`` blocks of
-    ``every`` ticks covering exactly ``n_ticks`` ticks (the last block may be shorter)."""
-    total_blocks = -(-n_ticks // every)
-    last_ticks = n_ticks - (total_blocks - 1) * every
-    plan = []
-    for start in range(0, total_blocks, chunk_blocks):
-        blocks = min(chunk_blocks, total_blocks - start)
-        plan.append((blocks, last_ticks if start + blocks == total_blocks else every))
-    return plan
-
-
-#: A run in one chunk gets at least this many record cells (rows x actuators; 1.5 MB for the
-#: six signals), so that the short runs of a small population all share one program.
-MIN_RECORD_CELLS = 1 << 16
-
-
-def plan_capacity(plan: list, n_actuators: int = 1) -> int:
-    """The record rows of the one program that runs every chunk of ``plan``.
-
-    A run in one chunk gets a rounded-up capacity (:func:`chunk_capacity`), and at least
-    the rows that :data:`MIN_RECORD_CELLS` gives ``n_actuators`` (a power of two, at most
-    :data:`CAPACITY_STEP`): 8 actuators record up to 256 rows, 6.4 s at 40 Hz, in one
-    program, 8192 at least 8. A run in several chunks keeps its chunks' size, so that each
-    chunk's valid rows come first and the unused ones, the last chunk's, only at the end
-    of the records.
-    """
-    if len(plan) > 1:
-        return plan[0][0]
-    floor = 1 << max(0, (MIN_RECORD_CELLS // max(1, n_actuators)).bit_length() - 1)
-    return chunk_capacity(max(plan[0][0], min(floor, CAPACITY_STEP)))
 
 
 @functools.lru_cache(maxsize=64)

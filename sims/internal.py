@@ -13,7 +13,8 @@ beyond its public API, as ``equinox.internal`` is for equinox. Not for users.
 
 from . import _distributed as distributed
 from . import _numpy_baseline as numpy_baseline
-from ._rollout import CPU_COMPILER_OPTIONS, chunk_capacity, chunk_plan, noise_seeds, plan_capacity
+from ._chunks import chunk_capacity, chunk_plan, plan_capacity
+from ._rollout import CPU_COMPILER_OPTIONS, noise_seeds
 
 __all__ = ["CPU_COMPILER_OPTIONS", "chunk_capacity", "chunk_plan", "distributed", "noise_seeds", "numpy_baseline",
            "plan_capacity"]
