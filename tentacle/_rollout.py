@@ -22,7 +22,6 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh
 from jax.sharding import PartitionSpec as P
 
 import segment
@@ -158,11 +157,6 @@ def _spec(ndim: int):
     return P() if ndim == 0 else P(*([None] * (ndim - 1)), "batch")
 
 
-def _mesh(n_shards: int) -> Mesh:
-    devices = sims.internal.distributed.batch_devices(n_shards, jax.process_count() > 1)
-    return Mesh(np.array(devices), ("batch",))
-
-
 @functools.lru_cache(maxsize=32)
 def _compiled(controller, coupling, switched, setpoint_every, every, capacity, n_shards, treedef, ndims,
               processes: int = 1):
@@ -174,7 +168,7 @@ def _compiled(controller, coupling, switched, setpoint_every, every, capacity, n
         return jax.jit(body, donate_argnums=1, compiler_options=options)
     fixed_specs, carry_specs = jax.tree.unflatten(treedef, [_spec(nd) for nd in ndims])
     out_specs = (carry_specs, tuple(P(None, None, "batch") for _ in RECORDED))
-    mesh = _mesh(n_shards)
+    mesh = sims.internal.batch_mesh(n_shards)
     mapped = jax.shard_map(body, mesh=mesh, in_specs=(fixed_specs, carry_specs, (P(), P())), out_specs=out_specs,
                            check_vma=False)
     return jax.jit(mapped, donate_argnums=1, compiler_options=options)
@@ -274,7 +268,7 @@ def tentacle_rollout(ctrl_params: segment.ControllerParams, plant_params: sims.P
     ndims = tuple(jnp.ndim(leaf) for leaf in leaves)
     if processes > 1:  # every process holds the whole inputs; each keeps the slices of its devices
         specs = jax.tree.unflatten(treedef, [_spec(nd) for nd in ndims])
-        fixed, carry = sims.internal.distributed.to_global((fixed, carry), _mesh(n_shards), specs)
+        fixed, carry = sims.internal.distributed.to_global((fixed, carry), sims.internal.batch_mesh(n_shards), specs)
     total_blocks = -(-n_ticks // every)
     chunk_blocks = total_blocks
     if chunk_s is not None:
@@ -287,7 +281,7 @@ def tentacle_rollout(ctrl_params: segment.ControllerParams, plant_params: sims.P
     for n_blocks, last_ticks in plan:
         counts = (np.int32(n_blocks), np.int32(last_ticks))
         if processes > 1:
-            counts = sims.internal.distributed.to_global(counts, _mesh(n_shards), (P(), P()))
+            counts = sims.internal.distributed.to_global(counts, sims.internal.batch_mesh(n_shards), (P(), P()))
         carry, records = run(fixed, carry, counts)
         pieces.append(records)
         done += every * (n_blocks - 1) + last_ticks
