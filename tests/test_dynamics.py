@@ -163,24 +163,34 @@ def test_one_kilohertz_tick_matches_rk4_at_20_khz_within_half_a_millimetre():
     with jax.enable_x64(True):
         g = jax.tree.map(jnp.asarray, geometry64(gravity=[0.0, 0.0, 9.81]))
 
+        # The loop's tick and the reference are two programs: one program holding both took
+        # half again as long to compile as the two apart.
         @jax.jit
-        def run(moments):
+        def tips_1khz(moments):
             def tick(carry, m):
-                q, v, qr, vr = carry
+                q, v = carry
                 free = phi[:, 1, 0] * q + phi[:, 1, 1] * v + gam[:, 1] * m
                 drive = m + jnp.stack(dyn.tick_coupling(g, list(q), list(v), list(free), list(gam[:, 1]), list(B), dt,
                                                         "full"))
                 q, v = (phi[:, 0, 0] * q + phi[:, 0, 1] * v + gam[:, 0] * drive,
                         phi[:, 1, 0] * q + phi[:, 1, 1] * v + gam[:, 1] * drive)
-                accel = _model_accel(g, A1, A2, B, m)
-                qr, vr = jax.lax.fori_loop(0, sub, lambda _, c: _rk4_step(accel, *c, dt / sub), (qr, vr))
-                gap = jnp.linalg.norm(dyn.tip_positions(g, list(q))[-1] - dyn.tip_positions(g, list(qr))[-1])
-                return (q, v, qr, vr), (gap, jnp.max(jnp.abs(qr)))
+                return (q, v), q
 
-            zero = jnp.zeros(S)
-            return jax.lax.scan(tick, (zero, zero, zero, zero), moments)[1]
+            return jax.lax.scan(tick, (jnp.zeros(S), jnp.zeros(S)), moments)[1]
 
-        gaps, bends = run(jnp.asarray(moments))
+        @jax.jit
+        def angles_rk4(moments):
+            def tick(carry, m):
+                carry = jax.lax.fori_loop(0, sub, lambda _, c: _rk4_step(_model_accel(g, A1, A2, B, m), *c, dt / sub),
+                                          carry)
+                return carry, carry[0]
+
+            return jax.lax.scan(tick, (jnp.zeros(S), jnp.zeros(S)), moments)[1]
+
+        tips = jax.jit(jax.vmap(lambda q: dyn.tip_positions(g, list(q))[-1]))
+        angles = angles_rk4(jnp.asarray(moments))
+        gaps = np.linalg.norm(np.asarray(tips(tips_1khz(jnp.asarray(moments)))) - np.asarray(tips(angles)), axis=1)
+        bends = np.abs(np.asarray(angles))
     assert float(bends.max()) > 0.3  # it bent
     assert float(gaps.max()) < 0.5e-3, f"tip error {float(gaps.max()) * 1e3:.3f} mm"
     print(f"1 kHz against RK4 at 20 kHz: largest tip gap {float(gaps.max()) * 1e3:.4f} mm over 5 s")
