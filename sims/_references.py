@@ -136,7 +136,7 @@ def _rows(table, index):
     """Rows of a time-first table at a scalar or ``(B,)`` index: whole-row reads."""
     if jnp.ndim(index) == 0:
         return lax.dynamic_index_in_dim(table, index, 0, keepdims=False)
-    return table.at[index].get(mode="promise_in_bounds")  # callers clip the index
+    return jnp.asarray(table).at[index].get(mode="promise_in_bounds")  # callers clip the index
 
 
 def sine(amplitude, freq_hz, phase_rad=0.0, offset=0.0) -> Sine:
@@ -209,17 +209,19 @@ def samples(values, dt_s: float) -> Samples:
 
 
 def batch_reference(reference, n: int):
-    """Broadcast an unbatched reference to batch ``(n,)``; a batched one is returned as is."""
+    """Broadcast an unbatched reference to batch ``(n,)``; a batched one is returned as is.
+    On the host (NumPy views), as a rollout prepares its inputs."""
     if reference.batch_shape:
         return reference
+    arrays = reference._replace(**{f: np.asarray(a) for f, a in zip(reference._fields, reference)})
     if isinstance(reference, Sine):
-        return Sine(*(jnp.broadcast_to(a, (n,)) for a in reference))
+        return Sine(*(np.broadcast_to(a, (n,)) for a in arrays))
     if isinstance(reference, Steps):
-        return Steps(*(jnp.broadcast_to(a[:, None], a.shape + (n,)) for a in reference))
+        return Steps(*(np.broadcast_to(a[:, None], a.shape + (n,)) for a in arrays))
     if isinstance(reference, Knob):
-        return reference._replace(knots=jnp.broadcast_to(reference.knots[:, None], reference.knots.shape + (n,)),
-                                  limit=jnp.broadcast_to(reference.limit, (n,)))
-    return reference._replace(values=jnp.broadcast_to(reference.values[:, None], reference.values.shape + (n,)))
+        return arrays._replace(knots=np.broadcast_to(arrays.knots[:, None], arrays.knots.shape + (n,)),
+                               limit=np.broadcast_to(arrays.limit, (n,)))
+    return arrays._replace(values=np.broadcast_to(arrays.values[:, None], arrays.values.shape + (n,)))
 
 
 def check_reference(reference) -> None:

@@ -45,7 +45,7 @@ from . import _distributed, _plant
 from ._chunks import chunk_plan, plan_capacity
 from ._plant import PWM_MODES, PlantParams
 from ._references import batch_reference, check_reference
-from ._shards import batch_mesh, batch_specs, local_rows, pad_batch, shard_count
+from ._shards import batch_mesh, batch_specs, local_rows, pad_batch, padded_size, shard_count
 
 #: XLA options for the loop on CPU: LLVM otherwise keeps to 256-bit vectors even where
 #: the CPU has AVX-512 (measured 5 % faster on this machine's Sapphire Rapids cores;
@@ -262,10 +262,11 @@ def _compiled_chunk(controller, switched: bool, every: int, capacity: int, n_sha
 
 
 def _as_float32(tree):
-    """Floating leaves as float32 (integer leaves, such as step counts, stay as they are)."""
+    """Floating leaves as float32 NumPy arrays (integer leaves, such as step counts, stay as they
+    are); cast on the host, where JAX would compile a conversion for every shape."""
     def cast(leaf):
-        leaf = jnp.asarray(leaf)
-        return leaf.astype(jnp.float32) if jnp.issubdtype(leaf.dtype, jnp.floating) else leaf
+        leaf = np.asarray(leaf)
+        return leaf.astype(np.float32) if np.issubdtype(leaf.dtype, np.floating) else leaf
     return jax.tree.map(cast, tree)
 
 
@@ -300,8 +301,9 @@ def _check_inputs(controller, ctrl_params, plant_params, reference, duration_s, 
 @functools.partial(jax.jit, static_argnames=("n", "total_blocks"))
 def _metrics(fields, duty_min, duty_max, n: int, total_blocks: int):
     """On device, over the time-major records ``(R, N_padded)``: the Trace's metrics from
-    their first ``total_blocks`` rows."""
+    their first ``total_blocks`` rows and ``n`` columns (the real actuators)."""
     signals = {k: v[:total_blocks, :n] for k, v in zip(TRACE_FIELDS, fields)}
+    duty_min, duty_max = (limit if jnp.ndim(limit) == 0 else limit[:n] for limit in (duty_min, duty_max))
 
     def mean(values):
         # Summed row by row, in order: the result of each actuator then does not depend on how
@@ -405,10 +407,12 @@ def rollout(
     # a process of a multi-process job holds its own rows, and everyone's only when gathering
     check_trace_memory(n if gather else len(mine), max(total_blocks, capacity))
 
-    models, carry = _prepare(controller, ctrl_params, plant_params, jnp.uint32(check_seed(seed)))
     n_shards = shard_count(n, shards)
-    n_padded = -(-n // n_shards) * n_shards
-    fixed, carry = pad_batch(((ctrl_params, models, reference, jnp.float32(dt)), carry), n, n_padded)
+    n_padded = padded_size(n, n_shards)
+    ctrl_params, plant_params, reference = pad_batch((ctrl_params, plant_params, reference), n, n_padded)
+    # (the noise seeds of the first n actuators do not depend on n_padded: partitionable Threefry)
+    models, carry = _prepare(controller, ctrl_params, plant_params, jnp.uint32(check_seed(seed)))
+    fixed = (ctrl_params, models, reference, np.float32(dt))
     leaves, treedef = jax.tree.flatten((fixed, carry))
     ndims = tuple(jnp.ndim(leaf) for leaf in leaves)
     processes = jax.process_count()

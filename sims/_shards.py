@@ -8,7 +8,6 @@ shard count by repeating the last actuator (the copies are dropped afterwards).
 from __future__ import annotations
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh
 from jax.sharding import PartitionSpec as P
@@ -19,6 +18,8 @@ from . import _distributed
 
 #: Below this many actuators per CPU device the batch is not split (the split costs more).
 MIN_ACTUATORS_PER_SHARD = 256
+#: Batches of up to this many actuators run padded to a power of two (see :func:`padded_size`).
+SMALL_BATCH = 64
 
 
 def batch_spec(ndim: int):
@@ -55,6 +56,16 @@ def shard_count(n: int, shards: int | None) -> int:
     return max(1, min(devices, n // MIN_ACTUATORS_PER_SHARD))
 
 
+def padded_size(n: int, n_shards: int) -> int:
+    """The batch a rollout of ``n`` actuators in ``n_shards`` shards runs: ``n`` rounded up to a
+    multiple of ``n_shards``, and a small batch (up to :data:`SMALL_BATCH`) first to a power of
+    two. Small populations then share compiled programs (3 and 4 actuators run one program, 5
+    to 8 another): at that size a tick costs the same whatever the batch, and a new program
+    about a second to compile. The padding repeats the last actuator and is dropped afterwards."""
+    size = n if n > SMALL_BATCH else 1 << max(n - 1, 0).bit_length()
+    return -(-size // n_shards) * n_shards
+
+
 def local_rows(n: int, shards: int | None = None) -> range:
     """The population indices this process simulates and records in a rollout of ``n``
     actuators: all of them in a single-process run, its own contiguous shard in a job of
@@ -62,22 +73,20 @@ def local_rows(n: int, shards: int | None = None) -> range:
     if jax.process_count() == 1:
         return range(n)
     n_shards = shard_count(n, shards)
-    per_shard = -(-n // n_shards)
+    per_shard = padded_size(n, n_shards) // n_shards
     devices = _distributed.batch_devices(n_shards, True)
     mine = [k for k, d in enumerate(devices) if d.process_index == jax.process_index()]
     return range(min(n, mine[0] * per_shard), min(n, (mine[-1] + 1) * per_shard))
 
 
 def pad_batch(tree, n: int, n_padded: int):
-    """Repeat the last actuator so the batch divides evenly into shards (dropped afterwards)."""
-    if n_padded == n:
-        return tree
-
+    """Repeat the last actuator (the last axis of every leaf but the scalars) up to ``n_padded``
+    (:func:`padded_size`), on the host: NumPy arrays."""
     def pad(leaf):
-        leaf = jnp.asarray(leaf)
-        if leaf.ndim == 0:
+        leaf = np.asarray(leaf)
+        if leaf.ndim == 0 or n_padded == n:
             return leaf
         widths = [(0, 0)] * (leaf.ndim - 1) + [(0, n_padded - n)]
-        return jnp.pad(leaf, widths, mode="edge")
+        return np.pad(leaf, widths, mode="edge")
 
     return jax.tree.map(pad, tree)

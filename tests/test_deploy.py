@@ -108,7 +108,10 @@ def test_sigkill_of_the_coordinator_puts_segments_safe_within_the_watchdog_and_t
             (tmp_path / "node.log").read_text()
         log = (tmp_path / "node.log").read_text()
         assert "coordinator gone" in log and "coordinator is back" in log
-        second_run_rows = lambda: any(line.split(b",")[4:5] == [b"1"] for line in trace.read_bytes().splitlines()[1:])
+        # The first run's series ids: 0, or more where a telemetry gap (a slow machine) began a new series.
+        first_run = {int(line.split(b",")[4]) for line in flushed.splitlines()[1:] if line.count(b",") == 8}
+        second_run_rows = lambda: any(int(line.split(b",")[4]) > max(first_run)
+                                      for line in trace.read_bytes().splitlines()[1:] if line.count(b",") == 8)
         assert wait_until(second_run_rows, 20)  # its own series, numbered after the first run's
         os.kill(procs[-1].pid, signal.SIGKILL)  # the second coordinator dies too, mid-write
         procs[-1].wait()
@@ -116,7 +119,9 @@ def test_sigkill_of_the_coordinator_puts_segments_safe_within_the_watchdog_and_t
         # separate series, and the fit reads the file as it is.
         assert trace.read_bytes().startswith(flushed)  # nothing recorded before the kill was lost
         data = segment.read_trace(trace)
-        assert {int(e) for e in np.unique(data.experiment)} >= {0, 1} and set(np.unique(data.segment)) == {0, 1}
+        experiments = {int(e) for e in np.unique(data.experiment)}
+        assert experiments >= first_run and max(experiments) > max(first_run), (first_run, experiments)
+        assert set(np.unique(data.segment)) == {0, 1}
         fit = subprocess.run(tentacle_cmd("fit", str(trace), "--model", "output-error", "--json"),
                              capture_output=True, text=True, timeout=240)
         assert fit.returncode == 0, fit.stderr

@@ -390,6 +390,22 @@ def test_runs_of_other_lengths_reuse_the_compiled_chunk():
         assert trace.n_ticks == round(duration * 1000) and trace.x.shape == (8, samples)
 
 
+def test_small_batches_run_padded_to_a_power_of_two_and_share_their_programs():
+    plants, ctrl, ref = setup(4)
+    first = (lambda a: a[:3] if np.ndim(a) == 1 else a), (lambda a: a[..., :3] if np.ndim(a) else a)
+    three = (jax.tree.map(first[0], plants), jax.tree.map(first[0], ctrl), jax.tree.map(first[1], ref))
+    controller = segment.inverse_dynamics_mrac()
+    four = sims.rollout(controller, ctrl, plants, ref, 1.0)
+    with CompileCounter() as counter:  # 3 actuators run padded to 4 (the last repeated)
+        small = sims.rollout(controller, three[1], three[0], three[2], 1.0)
+    assert counter.count == 1  # the metrics of its 3 actuators only: the loop's programs are those of 4
+    assert small.x.shape == (3, 40) and small.theta_range.shape == (3, 2)
+    for field in ("x", "x_m", "duty", "rms_model_error", "theta_range", "final_x"):  # bit for bit
+        np.testing.assert_array_equal(getattr(small, field), getattr(four, field)[:3], err_msg=field)
+    assert sims.internal.padded_size(3, 1) == 4 and sims.internal.padded_size(64, 2) == 64
+    assert sims.internal.padded_size(65, 1) == 65 and sims.internal.padded_size(601, 2) == 602
+
+
 def test_chunk_plan_covers_every_tick_with_one_capacity():
     assert [sims.internal.chunk_capacity(b) for b in (1, 3, 40, 64, 65, 256, 257, 1200)] == [
         1, 4, 64, 64, 128, 256, 512, 1280]
