@@ -2,7 +2,8 @@
 or over every device of every process of a ``jax.distributed`` job (:mod:`sims._distributed`).
 
 The actuator axis is always the last axis of every leaf; it is padded to a multiple of the
-shard count by repeating the last actuator (the copies are dropped afterwards).
+shard count (a small batch first to a power of two: :func:`padded_size`) by repeating the
+last actuator (the copies are dropped afterwards).
 """
 
 from __future__ import annotations
