@@ -392,12 +392,13 @@ def test_runs_of_other_lengths_reuse_the_compiled_chunk():
 
 def test_small_batches_run_padded_to_a_power_of_two_and_share_their_programs():
     plants, ctrl, ref = setup(4)
-    first = (lambda a: a[:3] if np.ndim(a) == 1 else a), (lambda a: a[..., :3] if np.ndim(a) else a)
-    three = (jax.tree.map(first[0], plants), jax.tree.map(first[0], ctrl), jax.tree.map(first[1], ref))
+    # The first 3 of these 4 actuators (parameters (N,), the reference's batch on its last axis).
+    plants3, ctrl3 = (jax.tree.map(lambda a: a[:3] if np.ndim(a) == 1 else a, tree) for tree in (plants, ctrl))
+    ref3 = jax.tree.map(lambda a: a[..., :3] if np.ndim(a) else a, ref)
     controller = segment.inverse_dynamics_mrac()
     four = sims.rollout(controller, ctrl, plants, ref, 1.0)
     with CompileCounter() as counter:  # 3 actuators run padded to 4 (the last repeated)
-        small = sims.rollout(controller, three[1], three[0], three[2], 1.0)
+        small = sims.rollout(controller, ctrl3, plants3, ref3, 1.0)
     assert counter.count == 1  # the metrics of its 3 actuators only: the loop's programs are those of 4
     assert small.x.shape == (3, 40) and small.theta_range.shape == (3, 2)
     for field in ("x", "x_m", "duty", "rms_model_error", "theta_range", "final_x"):  # bit for bit
