@@ -9,12 +9,15 @@ equinox. Not for users: names here may change without notice.
 * COBS framing of serial links (:func:`cobs_encode`, :func:`cobs_decode`, :class:`FrameSplitter`):
   the valve-board adapter and the firmware bridge frame their UART bytes the same way.
 * :func:`atomic_path`: outputs written to a ``.part`` file, then renamed.
+* :func:`round_up_size`: batch sizes, capacities and lengths rounded up so that similar sizes
+  share one compiled program.
 """
 
 from . import _firmware as firmware
 from ._embedded import RingStats, collector_off
 from ._files import atomic_path
 from ._serial import FrameSplitter, cobs_decode, cobs_encode
+from ._sizes import round_up_size
 from ._validate import (
     as_float_array,
     check_float32,
@@ -34,6 +37,7 @@ __all__ = [
     "RingStats",
     "collector_off",
     "atomic_path",
+    "round_up_size",
     "as_float_array",
     "check_float32",
     "check_nonnegative",

@@ -11,6 +11,8 @@ rollout cut their runs the same way (``sims.internal``).
 
 from __future__ import annotations
 
+from segment.internal import round_up_size
+
 #: A chunk program holds up to this many blocks rounded up to a power of two, and beyond it
 #: to a multiple of it, so runs of similar lengths share one compiled program.
 CAPACITY_STEP = 256
@@ -21,9 +23,7 @@ def chunk_capacity(blocks: int) -> int:
     of two up to :data:`CAPACITY_STEP`, else the next multiple of it. A few programs then
     serve all the run lengths of a session; the unused rows cost device memory only (up to
     twice the records of a short run, at most ``CAPACITY_STEP - 1`` rows more beyond)."""
-    if blocks <= CAPACITY_STEP:
-        return 1 << (blocks - 1).bit_length()
-    return -(-blocks // CAPACITY_STEP) * CAPACITY_STEP
+    return round_up_size(blocks, CAPACITY_STEP)
 
 
 def chunk_plan(n_ticks: int, every: int, chunk_blocks: int) -> list:

@@ -16,6 +16,8 @@ import math
 import jax
 import numpy as np
 
+from segment.internal import round_up_size
+
 #: Flat lengths are rounded up to a power of two from this size ...
 _SMALLEST = 256
 #: ... and, beyond this one, to a multiple of it (at most this many values drawn in vain).
@@ -25,11 +27,7 @@ _STEP = 1 << 16
 def flat_capacity(size: int) -> int:
     """The flat length drawn for ``size`` values: a power of two (at least 256) up to 65536,
     a multiple of 65536 beyond."""
-    if size <= _SMALLEST:
-        return _SMALLEST
-    if size <= _STEP:
-        return 1 << (size - 1).bit_length()
-    return -(-size // _STEP) * _STEP
+    return round_up_size(size, _STEP, _SMALLEST)
 
 
 def draw(sampler, key, shape, **kwargs) -> np.ndarray:

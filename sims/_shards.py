@@ -13,7 +13,7 @@ import numpy as np
 from jax.sharding import Mesh
 from jax.sharding import PartitionSpec as P
 
-from segment.internal import check_positive_int
+from segment.internal import check_positive_int, round_up_size
 
 from . import _distributed
 
@@ -63,7 +63,7 @@ def padded_size(n: int, n_shards: int) -> int:
     two. Small populations then share compiled programs (3 and 4 actuators run one program, 5
     to 8 another): at that size a tick costs the same whatever the batch, and a new program
     about a second to compile. The padding repeats the last actuator and is dropped afterwards."""
-    size = n if n > SMALL_BATCH else 1 << max(n - 1, 0).bit_length()
+    size = n if n > SMALL_BATCH else round_up_size(n, SMALL_BATCH)
     return -(-size // n_shards) * n_shards
 
 

@@ -12,6 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.special import ndtri  # the normal quantile, without importing scipy.stats (0.5 s)
 
+from .._sizes import round_up_size
 from .._trace import Series, TraceError
 from .._units import DEG_PER_RAD, UC_LIMIT
 from ._interface import PHYSICAL, FitModel, Variant, group_by_segment, pad_series
@@ -206,9 +207,7 @@ def fit_batch_size(n_segments: int) -> int:
     """The batch a fit of ``n_segments`` is solved in: at least :data:`MIN_FIT_BATCH`, a power of
     two up to the solver's chunk (128), a multiple of it beyond (the solver runs such batches
     in chunks of 128 anyway)."""
-    if n_segments <= ROUND_CHUNK:
-        return max(MIN_FIT_BATCH, 1 << (n_segments - 1).bit_length())
-    return -(-n_segments // ROUND_CHUNK) * ROUND_CHUNK
+    return round_up_size(n_segments, ROUND_CHUNK, MIN_FIT_BATCH)
 
 
 def fit_segments(series: Sequence[Series], *, model: str | FitModel = "step", asymmetric: bool = False,
