@@ -45,6 +45,7 @@ and the code is elementwise over the batch, so one call runs B tentacles at once
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -140,26 +141,29 @@ def _cross(a, b):
 _ZERO = (0.0, 0.0, 0.0)
 
 
-def _materialize(tree, token):
-    """Make XLA compute ``tree`` once, here, and store it.
+def _staged(compute, token):
+    """``compute()``, evaluated inside a conditional's branch so that XLA stores each of
+    its outputs once.
 
     XLA's CPU fusion copies a cheap elementwise producer into every consumer; along this
     unrolled chain (frames, the mass matrix, the Cholesky factor, each read many times)
     the copies multiply until compile and run times explode (measured: minutes to
     compile, and 1 s per call at 1000 tentacles). ``jax.lax.optimization_barrier`` does
     not stop it (XLA drops it before fusion); the branches of a conditional are never
-    fused into their users. ``token`` is a traced boolean that is always true (the
-    rollout passes ``tick >= 0``); ``None`` leaves ``tree`` as it is.
+    fused into their users. Computing inside the branch, rather than passing values
+    already computed through it, leaves XLA nothing to copy: a branch that returns its own
+    operands costs a copy per array (the full tick's 8-segment coupling executed about 600
+    such copies per tick before, none now, with bit-identical results). So a stage returns
+    only what it computes, never an input. ``token`` is a traced boolean that is always true (the rollout passes ``tick >=
+    0``); with ``None``, ``compute()`` is called as it is (and NumPy can run it).
     """
     if token is None:
-        return tree
-    leaves, treedef = jax.tree.flatten(tree)
-    index = [i for i, leaf in enumerate(leaves) if isinstance(leaf, jax.Array)]
-    arrays = [leaves[i] for i in index]
-    kept = jax.lax.cond(token, lambda a: a, lambda a: [jnp.zeros_like(x) for x in a], arrays)
-    for i, a in zip(index, kept):
-        leaves[i] = a
-    return jax.tree.unflatten(treedef, leaves)
+        return compute()
+
+    def skipped():
+        return jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(compute))
+
+    return jax.lax.cond(token, compute, skipped)
 
 
 _SERIES_TERMS = 6
@@ -280,16 +284,18 @@ def _local_terms(q, xp=jnp, second: bool = True) -> list:
 def _outward(g: Geometry, q, qd=None, qdd=None, xp=jnp, token=None) -> _Pass:
     """Frames along the tentacle and, given ``qd`` and ``qdd``, the tips' accelerations.
 
-    With ``token`` (see :func:`_materialize`) the running frame, position and rates are
-    stored after every segment: each output (a tip, an axis, an acceleration) then reads
-    them instead of redoing the whole chain of rotations from the base.
+    With ``token`` (see :func:`_staged`) each segment's frame, position, rates and arc
+    vectors are one stage: every output (a tip, an axis, an acceleration) then reads them
+    instead of redoing the whole chain of rotations from the base.
     """
     n_seg = len(q)
-    c0, c1, c2 = (1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0)  # base frame columns
-    origin, omega, alpha, accel = _ZERO, _ZERO, _ZERO, _ZERO
+    # base frame columns, origin, angular velocity and acceleration, tip acceleration
+    state = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0), _ZERO, _ZERO, _ZERO, _ZERO)
     out = _Pass([], [], [], [], [])
-    local = _local_terms(q, xp, second=qd is not None)
-    for i in range(n_seg):
+    local = _staged(lambda: _local_terms(q, xp, second=qd is not None), token)
+
+    def segment_step(i, state):
+        c0, c1, c2, origin, omega, alpha, accel = state
         ct, st = g.cos_twist[i], g.sin_twist[i]
         c0, c1 = _add(_scale(ct, c0), _scale(st, c1)), _sub(_scale(ct, c1), _scale(st, c0))
         sq, cq, v, s, dv, ds = local[i][:6]
@@ -297,10 +303,6 @@ def _outward(g: Geometry, q, qd=None, qdd=None, xp=jnp, token=None) -> _Pass:
         arc = _add(_scale(length * v, c0), _scale(length * s, c2))
         arc_rate = _add(_scale(length * dv, c0), _scale(length * ds, c2))
         origin = _add(origin, arc)
-        out.axes.append(c1)
-        out.arcs.append(arc)
-        out.arc_rates.append(arc_rate)
-        out.tips.append(origin)
         if qd is not None:
             # p'' of the tip: base acceleration, rotation of the base frame, and the arc's own terms.
             ddv, dds = local[i][6:]
@@ -311,10 +313,17 @@ def _outward(g: Geometry, q, qd=None, qdd=None, xp=jnp, token=None) -> _Pass:
                          _scale(qd[i] * qd[i], arc_accel), _scale(qdd[i], arc_rate))
             alpha = _add(alpha, _scale(qd[i], _cross(omega, c1)), _scale(qdd[i], c1))
             omega = _add(omega, _scale(qd[i], c1))
-            out.accels.append(accel)
         c0, c2 = _sub(_scale(cq, c0), _scale(sq, c2)), _add(_scale(sq, c0), _scale(cq, c2))
-        if i < n_seg - 1:
-            c0, c1, c2, origin, omega, alpha, accel = _materialize((c0, c1, c2, origin, omega, alpha, accel), token)
+        return (c0, c1, c2, origin, omega, alpha, accel), (arc, arc_rate)
+
+    for i in range(n_seg):
+        state, (arc, arc_rate) = _staged(lambda i=i, state=state: segment_step(i, state), token)
+        out.axes.append(state[1])
+        out.arcs.append(arc)
+        out.arc_rates.append(arc_rate)
+        out.tips.append(state[3])
+        if qd is not None:
+            out.accels.append(state[6])
     return out
 
 
@@ -341,47 +350,76 @@ def _generalized_forces(g: Geometry, frames: _Pass, with_inertia: bool):
 
 
 def carried_mass_matrix(g: Geometry, frames: _Pass, token=None):
-    """``sum_t mu_t J_t^T J_t``: the inertia of what each segment carries, S x S nested lists
-    (upper triangle filled, ``[i][k]`` for ``i <= k``). With ``token`` each tip's Jacobian
-    columns are stored once (:func:`_materialize`), not recomputed in every entry."""
+    """``sum_t mu_t J_t^T J_t``: the inertia of what each segment carries, S x S nested
+    lists (upper triangle filled, ``[i][k]`` for ``i <= k``, the rest ``None``). With
+    ``token`` every tip's Jacobian columns are one stage and the entries another
+    (:func:`_staged`), so no entry recomputes a column."""
     n_seg = len(frames.tips)
-    m = [[0.0] * n_seg for _ in range(n_seg)]
-    for t in range(n_seg):
-        tip = frames.tips[t]
-        cols = _materialize([_add(frames.arc_rates[i], _cross(frames.axes[i], _sub(tip, frames.tips[i])))
-                             for i in range(t)] + [frames.arc_rates[t]], token)
-        for i in range(t + 1):
-            weighted = _scale(g.tip_mass_kg[t], cols[i])
-            for k in range(i, t + 1):
-                m[i][k] = m[i][k] + _dot(weighted, cols[k])
-    return m
+    # Column i of J_t for i < t; column t is the segment's own arc rate.
+    lever = _staged(lambda: [[_add(frames.arc_rates[i], _cross(frames.axes[i], _sub(frames.tips[t], frames.tips[i])))
+                              for i in range(t)] for t in range(n_seg)], token)
+
+    def entries():
+        m = [[0.0] * n_seg for _ in range(n_seg)]
+        for t in range(n_seg):
+            cols = lever[t] + [frames.arc_rates[t]]
+            for i in range(t + 1):
+                weighted = _scale(g.tip_mass_kg[t], cols[i])
+                for k in range(i, t + 1):
+                    m[i][k] = m[i][k] + _dot(weighted, cols[k])
+        return [[m[i][k] if k >= i else None for k in range(n_seg)] for i in range(n_seg)]
+
+    return _staged(entries, token)
 
 
 def _cholesky_solve(m, rhs, xp=jnp, token=None):
     """Solve ``m x = rhs`` for symmetric positive definite ``m`` (upper triangle given),
-    unrolled over the S x S entries and elementwise over the batch."""
+    unrolled over the S x S entries and elementwise over the batch. With ``token`` every
+    two columns of the factor, and every two entries of each triangular solve, are one
+    stage (:func:`_staged`; measured faster than every column or all at once)."""
     n = len(rhs)
-    low = [[None] * n for _ in range(n)]
-    inv_diag = [None] * n
-    for j in range(n):
-        d = m[j][j] - sum((low[j][p] * low[j][p] for p in range(j)), 0.0)
-        inv_diag[j] = 1.0 / xp.sqrt(d)
-        for i in range(j + 1, n):
-            low[i][j] = (m[j][i] - sum((low[i][p] * low[j][p] for p in range(j)), 0.0)) * inv_diag[j]
-        if j % 2 == 1:  # every other column: measured faster than every column or none
-            low, inv_diag = _materialize((low, inv_diag), token)
-    low, inv_diag = _materialize((low, inv_diag), token)
+    low = [[None] * n for _ in range(n)]  # L[i][p], p < i
+    inv_diag = [None] * n  # 1 / L[j][j]
     y = [None] * n
-    for i in range(n):
-        y[i] = (rhs[i] - sum((low[i][p] * y[p] for p in range(i)), 0.0)) * inv_diag[i]
-        if i % 2 == 1:
-            y = _materialize(y, token)
-    y = _materialize(y, token)
     x = [None] * n
-    for i in reversed(range(n)):
-        x[i] = (y[i] - sum((low[p][i] * x[p] for p in range(i + 1, n)), 0.0)) * inv_diag[i]
-        if i % 2 == 0:
-            x = _materialize(x, token)
+
+    def factor(cols):
+        new_low, new_inv = {}, {}
+
+        def entry(i, p):
+            return new_low.get((i, p), low[i][p])
+
+        for j in cols:
+            new_inv[j] = 1.0 / xp.sqrt(m[j][j] - sum((entry(j, p) * entry(j, p) for p in range(j)), 0.0))
+            for i in range(j + 1, n):
+                new_low[(i, j)] = (m[j][i] - sum((entry(i, p) * entry(j, p) for p in range(j)), 0.0)) * new_inv[j]
+        return new_low, new_inv
+
+    def forward(rows):  # L y = rhs
+        new = {}
+        for i in rows:
+            new[i] = (rhs[i] - sum((low[i][p] * new.get(p, y[p]) for p in range(i)), 0.0)) * inv_diag[i]
+        return new
+
+    def backward(rows):  # L^T x = y
+        new = {}
+        for i in rows:
+            new[i] = (y[i] - sum((low[p][i] * new.get(p, x[p]) for p in range(i + 1, n)), 0.0)) * inv_diag[i]
+        return new
+
+    pairs = [range(k, min(k + 2, n)) for k in range(0, n, 2)]
+    for cols in pairs:
+        new_low, new_inv = _staged(functools.partial(factor, cols), token)
+        for (i, p), value in new_low.items():
+            low[i][p] = value
+        for j, value in new_inv.items():
+            inv_diag[j] = value
+    for rows in pairs:
+        for i, value in _staged(functools.partial(forward, rows), token).items():
+            y[i] = value
+    for rows in reversed(pairs):
+        for i, value in _staged(functools.partial(backward, rows[::-1]), token).items():
+            x[i] = value
     return x
 
 
@@ -452,9 +490,9 @@ def tick_coupling(g: Geometry, q, qd, qd_free, gain_v, b, dt, coupling: str, xp=
         return [accel[i] / b[i] for i in range(n_seg)]
     if coupling != "full":
         raise ValueError(f"unknown coupling {coupling!r}; choose one of {', '.join(COUPLINGS)}")
-    frames = _materialize(_outward(g, q, qd, [0.0] * n_seg, xp=xp, token=token), token)
-    forces = _generalized_forces(g, frames, with_inertia=True)  # C q' + G
-    m, forces = _materialize((carried_mass_matrix(g, frames, token), forces), token)
+    frames = _outward(g, q, qd, [0.0] * n_seg, xp=xp, token=token)
+    forces = _staged(lambda: _generalized_forces(g, frames, with_inertia=True), token)  # C q' + G
+    m = carried_mass_matrix(g, frames, token)
     diag = [b[i] * g.inertia[i] * dt / gain_v[i] for i in range(n_seg)]
     rhs = []
     for i in range(n_seg):
