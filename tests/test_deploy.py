@@ -221,11 +221,13 @@ def test_a_segment_node_stops_on_sigterm_and_writes_its_stats(tmp_path):
     node = spawn(["segment", "--ids", "0", "--connect", free_endpoint(), "--stats", str(stats)], tmp_path / "node.log")
     try:
         assert wait_until(lambda: "running segments" in (tmp_path / "node.log").read_text(), 60)
-        time.sleep(0.3)
+        time.sleep(1.0)
         node.send_signal(signal.SIGTERM)
         assert node.wait(timeout=20) == 0
         data = json.loads(stats.read_text())
-        assert data["ticks"] > 100 and data["segments"] == [0]
+        # A second at 1 kHz: ticks run, or counted missed where a loaded machine held the
+        # loop back (the suite once saw 74 ticks in 0.3 s).
+        assert data["ticks"] > 0 and data["ticks"] + data["missed_ticks"] > 100 and data["segments"] == [0]
     finally:
         stop_processes([node])
 
