@@ -263,8 +263,20 @@ def test_demo_json_end_to_end_and_the_fit_reads_its_trace(tmp_path):
     fit = subprocess.run(tentacle_cmd("fit", str(out / "trace.csv"), "--model", "output-error", "--json"),
                          capture_output=True, text=True, timeout=240)
     assert fit.returncode == 0, fit.stderr
-    fitted = json.loads(fit.stdout)
-    assert fitted  # one fit per (segment, experiment) series of the deployed trace
+    # The deployed loop's trace identifies the plants the nodes simulated (the description
+    # resized to 2 segments with the demo's seed 0): the slow pole, the static gain and the
+    # dead time. Its fast pole is not resolved in 4 s of closed-loop data, and the fit says so.
+    plants = resize(read_tentacle(), 2, 0).plants
+    a1, a2, b, delay = (np.asarray(v, float) for v in (plants.a1, plants.a2, plants.b, plants.delay_s))
+    tau1 = 2.0 / (a2 - np.sqrt(a2 * a2 - 4.0 * a1))
+    fits = {row["segment"]: row for row in json.loads(fit.stdout)["segments"]}
+    assert sorted(fits) == [0, 1]
+    for sid, row in fits.items():
+        assert row["converged"] and row["n_samples"] >= 4000, row
+        assert abs(row["tau1"] / tau1[sid] - 1.0) < 0.1, (row["tau1"], tau1[sid])
+        assert abs((row["b"] / row["a1"]) / (b[sid] / a1[sid]) - 1.0) < 0.15, row
+        assert abs(row["delay_s"] - delay[sid]) < 0.01, (row["delay_s"], delay[sid])
+        assert any("tau2" in w and "not resolved" in w for w in row["warnings"]), row["warnings"]
 
 
 def test_bench_link_json_times_the_link_and_a_killed_segment(tmp_path):
