@@ -21,6 +21,7 @@ so exactly ``duration_s`` is simulated, and runs of similar lengths share it
 from __future__ import annotations
 
 import functools
+import math
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -174,19 +175,23 @@ def noise_seeds(seed, n: int):
     return jax.random.bits(jax.random.key(seed), (n,), jnp.uint32)
 
 
-def _prepare(controller: SegmentController, ctrl_params, plant_params, seed):
-    """The plants discretized (on the host: :func:`sims.discretize_on_host`) and the
-    initial carry (one small compiled program per controller and size)."""
-    n = plant_params.a1.shape[0]
-    models = _plant.discretize_on_host(plant_params, np.broadcast_to(np.asarray(ctrl_params.dt_s, np.float32), (n,)))
-    return models, _initial_carry(controller, ctrl_params, models, seed)
+def prepare(controller: SegmentController, ctrl_params, plant_params, seed):
+    """The plants discretized on the host (:func:`sims.discretize_on_host`: no matrix
+    exponential to compile) and the initial ``(ControllerState, PlantState)`` of a batch
+    of any shape (``(N,)`` actuators here, ``(S, B)`` segments of tentacles in
+    :func:`tentacle.tentacle_rollout`): one small compiled program per controller and
+    shape. The sensor-noise seeds are :func:`noise_seeds` of ``seed``, in C order."""
+    shape = np.shape(plant_params.a1)
+    models = _plant.discretize_on_host(plant_params, np.broadcast_to(np.asarray(ctrl_params.dt_s, np.float32), shape))
+    return models, _initial_state(controller, ctrl_params, models, seed)
 
 
 @functools.partial(jax.jit, static_argnames=("controller",))
-def _initial_carry(controller: SegmentController, ctrl_params, models, seed):
-    n = models.params.a1.shape[0]
-    batched = ctrl_params._replace(theta_init=jnp.broadcast_to(ctrl_params.theta_init, (n,)))
-    return _Carry(controller.init(batched), _plant.init(models, noise_seeds(seed, n)))
+def _initial_state(controller: SegmentController, ctrl_params, models, seed):
+    shape = models.params.a1.shape
+    batched = ctrl_params._replace(theta_init=jnp.broadcast_to(ctrl_params.theta_init, shape))
+    seeds = noise_seeds(seed, math.prod(shape)).reshape(shape)
+    return _Carry(controller.init(batched), _plant.init(models, seeds))
 
 
 def _chunk(controller, switched, every, capacity, ctrl_params, models, carry, reference, dt, counts):
@@ -411,7 +416,7 @@ def rollout(
     n_padded = padded_size(n, n_shards)
     ctrl_params, plant_params, reference = pad_batch((ctrl_params, plant_params, reference), n, n_padded)
     # (the noise seeds of the first n actuators do not depend on n_padded: partitionable Threefry)
-    models, carry = _prepare(controller, ctrl_params, plant_params, jnp.uint32(check_seed(seed)))
+    models, carry = prepare(controller, ctrl_params, plant_params, jnp.uint32(check_seed(seed)))
     fixed = (ctrl_params, models, reference, np.float32(dt))
     leaves, treedef = jax.tree.flatten((fixed, carry))
     ndims = tuple(jnp.ndim(leaf) for leaf in leaves)

@@ -2,6 +2,8 @@
 beyond its public API, as ``equinox.internal`` is for equinox. Not for users.
 
 * :func:`noise_seeds`: the per-actuator sensor-noise seeds a rollout draws from its seed.
+* :func:`prepare`: a rollout's discretized plants and initial state, for a batch of any shape
+  (the tentacle rollout starts its segments the same way).
 * :data:`CPU_COMPILER_OPTIONS`: the XLA options the 1 kHz loops compile with on CPU.
 * :func:`batch_mesh`: the one-axis mesh a rollout splits its batch over (across processes in a job).
 * :func:`padded_size`: the batch a rollout of N actuators runs (small ones padded to a power of two).
@@ -16,8 +18,8 @@ beyond its public API, as ``equinox.internal`` is for equinox. Not for users.
 from . import _distributed as distributed
 from . import _numpy_baseline as numpy_baseline
 from ._chunks import chunk_capacity, chunk_plan, plan_capacity
-from ._rollout import CPU_COMPILER_OPTIONS, noise_seeds
+from ._rollout import CPU_COMPILER_OPTIONS, noise_seeds, prepare
 from ._shards import batch_mesh, padded_size
 
 __all__ = ["CPU_COMPILER_OPTIONS", "batch_mesh", "chunk_capacity", "chunk_plan", "distributed", "noise_seeds",
-           "numpy_baseline", "padded_size", "plan_capacity"]
+           "numpy_baseline", "padded_size", "plan_capacity", "prepare"]

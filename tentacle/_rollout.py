@@ -186,20 +186,6 @@ def _full(tree, shape):
     return jax.tree.map(lambda a: np.broadcast_to(np.asarray(a, np.float32), shape), tree)
 
 
-def _prepare(controller, ctrl_params, plant_params, seed):
-    """The plants discretized on the host (:func:`sims.discretize_on_host`: no matrix
-    exponential to compile) and the initial carry."""
-    models = sims.discretize_on_host(plant_params, ctrl_params.dt_s)
-    return models, _initial_carry(controller, ctrl_params, models, seed)
-
-
-@functools.partial(jax.jit, static_argnames=("controller",))
-def _initial_carry(controller, ctrl_params, models, seed):
-    n = models.params.a1.size
-    seeds = sims.internal.noise_seeds(seed, n).reshape(models.params.a1.shape)
-    return controller.init(ctrl_params), sims.plant_init(models, seeds)
-
-
 def tentacle_rollout(ctrl_params: segment.ControllerParams, plant_params: sims.PlantParams, geometry: Geometry,
                      setpoints, setpoint_every: int, duration_s: float, *, coupling: str = "full", seed: int = 0,
                      record_hz: float = segment.RECORD_HZ_PAPER, pwm: str = "averaged", chunk_s: float | None = None,
@@ -242,7 +228,7 @@ def tentacle_rollout(ctrl_params: segment.ControllerParams, plant_params: sims.P
     geometry = geometry._replace(**{f: _full(getattr(geometry, f), shape) for f in Geometry._fields
                                     if f != "gravity"}, gravity=gravity)
     controller = segment.mrac()
-    prepared = _prepare(controller, ctrl_params, plant_params, np.uint32(check_seed(seed)))
+    prepared = sims.internal.prepare(controller, ctrl_params, plant_params, np.uint32(check_seed(seed)))
     models, (ctrl_state, plant_state) = jax.tree.map(np.asarray, prepared)
 
     def split(tree, i):
