@@ -152,10 +152,10 @@ def _staged(compute, token):
     not stop it (XLA drops it before fusion); the branches of a conditional are never
     fused into their users. Computing inside the branch, rather than passing values
     already computed through it, leaves XLA nothing to copy: a branch that returns its own
-    operands costs a copy per array (the full tick's 8-segment coupling executed about 600
-    such copies per tick before, none now, with bit-identical results). So a stage returns
-    only what it computes, never an input. ``token`` is a traced boolean that is always true (the rollout passes ``tick >=
-    0``); with ``None``, ``compute()`` is called as it is (and NumPy can run it).
+    operands costs a copy per array (about 600 copies a tick for the 8-segment full
+    coupling). So a stage returns only what it computes, never an input. ``token`` is a
+    traced boolean that is always true (the rollout passes ``tick >= 0``); with ``None``,
+    ``compute()`` is called as it is (and NumPy can run it).
     """
     if token is None:
         return compute()
@@ -376,7 +376,7 @@ def _cholesky_solve(m, rhs, xp=jnp, token=None):
     """Solve ``m x = rhs`` for symmetric positive definite ``m`` (upper triangle given),
     unrolled over the S x S entries and elementwise over the batch. With ``token`` every
     two columns of the factor, and every two entries of each triangular solve, are one
-    stage (:func:`_staged`; measured faster than every column or all at once)."""
+    stage (:func:`_staged`)."""
     n = len(rhs)
     low = [[None] * n for _ in range(n)]  # L[i][p], p < i
     inv_diag = [None] * n  # 1 / L[j][j]
