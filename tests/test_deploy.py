@@ -272,7 +272,7 @@ def test_demo_json_end_to_end_and_the_fit_reads_its_trace(tmp_path):
     fits = {row["segment"]: row for row in json.loads(fit.stdout)["segments"]}
     assert sorted(fits) == [0, 1]
     for sid, row in fits.items():
-        # (4210 samples of the 4 s here; 3270 in one CI run on a loaded machine, whose trace had gaps)
+        # (4210 samples of the 4 s here; 3270 in one CI run on a loaded machine)
         assert row["converged"] and row["n_samples"] >= 2000, row
         assert abs(row["tau1"] / tau1[sid] - 1.0) < 0.15, (row["tau1"], tau1[sid])
         assert abs((row["b"] / row["a1"]) / (b[sid] / a1[sid]) - 1.0) < 0.2, row
