@@ -1,4 +1,4 @@
-"""The coupled tentacle model (tentacle._dynamics) and its rollout (tentacle._rollout)."""
+"""The coupled tentacle model (tentacle._dynamics, tentacle._arc_terms) and its rollout (tentacle._rollout)."""
 
 import numpy as np
 import pytest
@@ -6,6 +6,7 @@ import scipy.linalg
 
 import segment
 import sims
+from tentacle import _arc_terms as arc
 from tentacle import _dynamics as dyn
 
 S = 5
@@ -86,13 +87,13 @@ def test_arc_terms_are_smooth_derivatives_through_zero():
 
     with jax.enable_x64(True):
         q = jnp.linspace(-1.2, 1.2, 2001)
-        terms = dyn.arc_terms(q)
+        terms = arc.arc_terms(q)
         for value, derivative in ((0, 2), (1, 3), (2, 4), (3, 5)):
-            grad = jax.vmap(jax.grad(lambda x, k=value: dyn.arc_terms(x)[k]))(q)
+            grad = jax.vmap(jax.grad(lambda x, k=value: arc.arc_terms(x)[k]))(q)
             np.testing.assert_allclose(grad, terms[derivative], atol=1e-12)
-        below, above = (dyn.arc_terms(jnp.asarray(dyn.SERIES_BELOW_RAD + d)) for d in (-1e-9, 1e-9))
+        below, above = (arc.arc_terms(jnp.asarray(arc.SERIES_BELOW_RAD + d)) for d in (-1e-9, 1e-9))
         np.testing.assert_allclose(below, above, atol=1e-8)  # the two branches meet
-    np.testing.assert_allclose([float(t) for t in dyn.arc_terms(jnp.float32(0.0))],
+    np.testing.assert_allclose([float(t) for t in arc.arc_terms(jnp.float32(0.0))],
                                [0.0, 1.0, 0.5, 0.0, 0.0, -1.0 / 3.0], atol=1e-7)
 
 
@@ -101,17 +102,17 @@ def test_sin_cos_of_the_loop_are_within_a_micro_of_the_exact_ones_with_their_der
     import jax.numpy as jnp
 
     q = np.linspace(-20.0, 20.0, 200_001).astype(np.float32)
-    sin, cos = jax.jit(dyn.sin_cos)(jnp.asarray(q))
+    sin, cos = jax.jit(arc.sin_cos)(jnp.asarray(q))
     assert np.asarray(sin).dtype == np.float32
     exact = q.astype(np.float64)  # the float32 angles themselves, in float64
     np.testing.assert_allclose(np.asarray(sin, np.float64), np.sin(exact), rtol=0, atol=3e-7)
     np.testing.assert_allclose(np.asarray(cos, np.float64), np.cos(exact), rtol=0, atol=3e-7)
     small = np.array([0.0, 1e-30, 1e-8, -3e-5], np.float32)  # exact where the angle is tiny
-    np.testing.assert_array_equal(np.asarray(dyn.sin_cos(jnp.asarray(small))[0]), small)
-    rates = jax.vmap(jax.grad(lambda x: dyn.sin_cos(x)[0]))(jnp.asarray(q[::100]))
+    np.testing.assert_array_equal(np.asarray(arc.sin_cos(jnp.asarray(small))[0]), small)
+    rates = jax.vmap(jax.grad(lambda x: arc.sin_cos(x)[0]))(jnp.asarray(q[::100]))
     np.testing.assert_allclose(np.asarray(rates, np.float64), np.cos(exact[::100]), rtol=0, atol=1e-6)
     with jax.enable_x64(True):  # float64 keeps XLA's own
-        np.testing.assert_array_equal(np.asarray(dyn.sin_cos(jnp.asarray(exact))[0]),
+        np.testing.assert_array_equal(np.asarray(arc.sin_cos(jnp.asarray(exact))[0]),
                                       np.asarray(jnp.sin(jnp.asarray(exact))))
 
 
