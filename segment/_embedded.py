@@ -304,12 +304,18 @@ class Scheduler:
     that starts more than one period late is a *missed* tick (it ran in its successor's slot). Ticks are never skipped, so a
     simulated plant keeps its own time; after more than ``resync_ticks`` of backlog the
     schedule restarts from now and the skipped slots are counted as missed.
+
+    ``skip_missed=True`` (the coordinator, whose work is for a moment of wall time) keeps the
+    schedule instead: a wake more than a period late runs in the slot it falls in, and the
+    slots it passed are counted as missed and never run. ``n - 1`` is then always the slot
+    that wall time is in, ``(now - start_ns) // period_ns``.
     """
 
-    def __init__(self, dt: float, resync_ticks: int = 50, spin_s: float = 0.0):
+    def __init__(self, dt: float, resync_ticks: int = 50, spin_s: float = 0.0, skip_missed: bool = False):
         self.period_ns = int(round(dt * 1e9))
         self.spin_ns = int(round(spin_s * 1e9))
         self.resync_ticks = resync_ticks
+        self.skip_missed = bool(skip_missed)
         self.start_ns = time.monotonic_ns()
         self.n = 0
         self.missed = 0
@@ -325,7 +331,12 @@ class Scheduler:
         while now < deadline:  # the last spin_ns busy: a VM's wake-up from sleep is late by up to 0.5 ms
             now = time.monotonic_ns()
         late = now - deadline
-        if late > self.period_ns:
+        if self.skip_missed and late >= self.period_ns:
+            passed = late // self.period_ns
+            self.missed += passed
+            self.n += passed
+            late -= passed * self.period_ns
+        elif late > self.period_ns:
             self.missed += 1
             if late > self.resync_ticks * self.period_ns:
                 self.missed += late // self.period_ns - 1

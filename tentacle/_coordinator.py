@@ -49,6 +49,8 @@ MAX_PROPAGATION_TICKS = 64
 HISTORY_TICKS = 256
 #: The trace file's columns: the schema's, then what the fit ignores.
 TRACE_HEADER = "t,u,x,segment,experiment,x_m,theta,u_c,duty_pct\n"
+#: Skipped updates in a row that are logged (50 ms at 100 Hz); fewer are only counted.
+SKIPPED_UPDATES_LOGGED = 5
 FLUSH_S = 0.5
 
 
@@ -164,6 +166,7 @@ class Coordinator:
         self.writer_error = None
         self.start_ns = None
         self.updates = 0
+        self.skipped_updates = 0
         self.driving = threading.Event()
         zeros = _MirrorInputs.zeros(s)
         self._mirror(zeros, np.zeros(s, np.float32))  # compiled now: a first update must not stall the segments
@@ -304,21 +307,30 @@ class Coordinator:
         return False
 
     def run(self, stop: threading.Event, duration_s: float | None = None) -> None:
+        """Drive the segments for ``duration_s`` of wall time (default: the plan's length).
+
+        Update ``c`` runs in the ``c``-th 10 ms slot after the start and aims at plan row
+        ``c + 1``. An update that wakes late runs for the slot that wall time is in, and the
+        slots it passed are skipped (counted in ``skipped_updates``): running them late, one
+        after another, would aim the segments at a path already behind them."""
         duration_s = float(self.plan.t[-1]) if duration_s is None else float(duration_s)
-        sched = segment.Scheduler(self.plan.dt_s)
-        self.start_ns = time.monotonic_ns()
+        sched = segment.Scheduler(self.plan.dt_s, skip_missed=True)
+        self.start_ns = sched.start_ns  # the plan's time origin, for the aim and the score alike
         self.driving.set()
         updates = int(round(duration_s / self.plan.dt_s))
         try:
-            for c in range(updates):
-                if stop.is_set():
-                    break
+            while not stop.is_set():
                 if self.writer_error is not None:
                     raise OSError(f"cannot record telemetry: {self.writer_error}")
-                woke = sched.wait()
-                late_ms = (woke - sched.start_ns - (sched.n - 1) * sched.period_ns) / 1e6
-                if late_ms > 50:
-                    log(f"update {c} started {late_ms:.0f} ms late")
+                missed = sched.missed
+                sched.wait()
+                c = sched.n - 1
+                skipped = sched.missed - missed  # slots c - skipped .. c - 1
+                self.skipped_updates += max(0, min(c, updates) - (c - skipped))
+                if c >= updates:
+                    break
+                if skipped >= SKIPPED_UPDATES_LOGGED:
+                    log(f"woke late: skipped updates {c - skipped}..{c - 1}; update {c} aims at the plan's row for now")
                 began = time.monotonic_ns()
                 self.update(min(c + 1, len(self.plan.t) - 1))
                 took_ms = (time.monotonic_ns() - began) / 1e6

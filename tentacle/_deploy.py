@@ -105,6 +105,8 @@ def link_statistics(coordinator: Coordinator, node_stats: list) -> dict:
         "setpoint_latency_p99_ms": float(np.max(latency_p99)) if latency_p99 else -1.0,
         "telemetry_age_p50_ms": age.percentile_us(50) / 1e3,
         "telemetry_age_p99_ms": age.percentile_us(99) / 1e3,
+        "coordinator_updates": coordinator.updates,
+        "skipped_updates": coordinator.skipped_updates,
         "sent_setpoints": sent,
         "lost_setpoints": max(0, sent - accepted) if node_stats else -1,
         "telemetry_frames": sum(link.telemetry_frames for link in coordinator.links),

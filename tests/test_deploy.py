@@ -248,7 +248,9 @@ def test_demo_json_end_to_end_and_the_fit_reads_its_trace(tmp_path):
     for s in report["segments"]:
         assert np.isfinite(s["rms_deg"]) and s["rms_deg"] < 5.0 and s["watchdog_trips"] == 0, logs
     link = report["link"]
-    assert link["lost_setpoints"] == 0 and link["sent_setpoints"] == 800
+    # 400 update slots of 10 ms: each ran (one setpoint per segment) or, woken late, was skipped
+    assert link["coordinator_updates"] + link["skipped_updates"] == 400 and link["coordinator_updates"] > 300
+    assert link["lost_setpoints"] == 0 and link["sent_setpoints"] == 2 * link["coordinator_updates"]
     assert 0 < link["setpoint_latency_p50_ms"] < 20
     assert (out / "demo.rrd").stat().st_size > 0 and (out / "trace.csv").stat().st_size > 0
     rrd = subprocess.run([os.path.join(os.path.dirname(sys.executable), "rerun"), "rrd", "verify", str(out / "demo.rrd")],

@@ -158,6 +158,18 @@ def test_scheduler_counts_late_and_missed_ticks():
     assert late.size == 30 and late.max() > 1_000_000
 
 
+def test_a_skipping_scheduler_runs_late_wakes_in_the_slot_wall_time_is_in():
+    sched = segment.Scheduler(0.01, skip_missed=True)
+    sched.wait()
+    time.sleep(0.045)  # slots 1..3 pass: the next wake is in slot 4 or later, and those before it are skipped
+    for waits in (2, 3):
+        woke = sched.wait()
+        assert sched.n - 1 == (woke - sched.start_ns) // sched.period_ns  # the slot wall time is in
+        assert sched.lateness_ns.window()[-1] < sched.period_ns  # late within its own slot only
+        assert sched.n - sched.missed == waits  # every slot either ran once or was skipped
+    assert sched.missed >= 3
+
+
 def test_ring_stats_windows():
     ring = RingStats(4)
     assert ring.percentile_us(50) == -1.0

@@ -179,12 +179,37 @@ def test_coordinator_drives_nodes_and_writes_a_fittable_trace(hub, tmp_path):
                        full_rate=True)
     sim_model_rms = np.degrees(np.sqrt(np.mean((np.asarray(sim.x) - np.asarray(sim.x_m)) ** 2, axis=1)))
     for r, expected in zip(rows, sim_model_rms):
-        assert r["setpoints_sent"] == 300 and r["watchdog_trips"] == 0 and r["telemetry_lost"] == 0
+        assert coordinator.updates + coordinator.skipped_updates == 300  # every slot ran or was skipped
+        assert r["setpoints_sent"] == coordinator.updates and r["watchdog_trips"] == 0 and r["telemetry_lost"] == 0
         assert abs(r["model_rms_deg"] - expected) < 0.4, (r, expected)
         assert r["rms_deg"] < expected + 1.0
     data = segment.read_trace(trace)
     assert set(np.unique(data.segment)) == {0, 1} and data.t.size > 5000
     assert len(segment.split_series(data)) >= 2  # uniformly sampled series, as the fit needs
+
+
+def test_a_coordinator_woken_late_skips_to_the_plan_row_for_now(monkeypatch):
+    tentacle = resize(read_tentacle(None), 2, 0)
+    plan, _, _ = plan_path(tentacle, "knob", 2.0, 0)
+    coordinator = Coordinator(tentacle, plan, name=NAME)
+    aimed = []
+    real_update = coordinator.update
+
+    def update(target_row):  # the real update (no segment is present), timed, and once stalled
+        aimed.append((time.monotonic_ns(), target_row))
+        if len(aimed) == 5:
+            time.sleep(0.085)  # as a process starved of CPU: slots 5..12 pass meanwhile
+        real_update(target_row)
+
+    monkeypatch.setattr(coordinator, "update", update)
+    try:
+        coordinator.run(threading.Event(), 0.3)
+    finally:
+        coordinator.close()
+    for woke, row in aimed:  # each aims at the slot after the one wall time is in (or, preempted since, one behind)
+        assert (woke - coordinator.start_ns) // 10_000_000 + 1 - row in (0, 1)
+    assert coordinator.updates == len(aimed) and coordinator.updates + coordinator.skipped_updates == 30
+    assert coordinator.skipped_updates >= 7
 
 
 def test_a_run_appending_to_a_trace_cut_short_by_a_kill_continues_after_its_last_whole_row(tmp_path, capsys):
