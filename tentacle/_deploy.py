@@ -372,6 +372,7 @@ def bench_link(sizes=(8, 64), duration_s: float = 60.0, out="tentacle-out/bench-
                             "setpoint_latency_p99_ms": link["setpoint_latency_p99_ms"],
                             "telemetry_age_p50_ms": link["telemetry_age_p50_ms"],
                             "telemetry_age_p99_ms": link["telemetry_age_p99_ms"],
+                            "skipped_updates": link["skipped_updates"],
                             "sent_setpoints": link["sent_setpoints"], "lost_setpoints": link["lost_setpoints"],
                             "lost_telemetry": link["lost_telemetry"], "lateness_p99_ms": link["lateness_p99_ms"],
                             "lateness_max_ms": node[0]["lateness_max_ms"] if node else -1.0,

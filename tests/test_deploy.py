@@ -287,7 +287,9 @@ def test_bench_link_json_times_the_link_and_a_killed_segment(tmp_path):
     assert result.returncode == 0, result.stderr
     report = json.loads(result.stdout)
     (row,) = report["results"]
-    assert row["n_segments"] == 2 and row["lost_setpoints"] == 0 and row["sent_setpoints"] >= 390  # 2 x 100 Hz x 2 s
+    # 200 update slots in 2 s, each run (a setpoint to each of 2 segments) or, woken late, skipped
+    assert row["n_segments"] == 2 and row["lost_setpoints"] == 0 and row["skipped_updates"] < 20
+    assert 2 * (200 - row["skipped_updates"]) - 10 <= row["sent_setpoints"] <= 2 * (200 - row["skipped_updates"])
     for key in ("setpoint_latency_p50_ms", "setpoint_latency_p99_ms", "telemetry_age_p99_ms", "lateness_p99_ms"):
         assert np.isfinite(row[key]) and row[key] >= 0, key
     assert row["missed_ticks"] >= 0 and 0 < row["node_cpu_pct"] < 200
