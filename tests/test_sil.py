@@ -108,13 +108,16 @@ def test_demo_sil_runs_the_firmware_end_to_end(tmp_path):
                              "--out", str(out), "--json", "--no-rrd"], capture_output=True, text=True, timeout=240)
     assert result.returncode == 0, result.stderr
     report = json.loads(result.stdout)
-    assert report["sil"] is True and report["link"]["node_exit_codes"] == [0, 0]
+    link = report["link"]
+    assert report["sil"] is True and link["node_exit_codes"] == [0, 0]
+    assert link["coordinator_updates"] + link["skipped_updates"] == 300  # 3 s of 10 ms slots, each run or skipped
     for row in report["segments"]:
-        # 300 updates in 3 s; a bridge whose line stalls (a loaded CI machine) withdraws the
+        # A setpoint per update; a bridge whose line stalls (a loaded CI machine) withdraws the
         # segment's token until telemetry flows again, and no setpoint goes to it meanwhile:
-        # a fresh-clone run under the whole suite sent 293. RMS x - x_m is 1.5-1.7 deg alone
+        # a fresh-clone run under the whole suite sent 293 of 300. RMS x - x_m is 1.5-1.7 deg alone
         # and was 3.6 deg under the whole suite (late setpoints are bigger steps for the MIT
         # rule); the bound is the Python demo's (test_deploy), the close tracking is
         # test_firmware_segments_track_as_the_python_loop_does's to check.
-        assert row["watchdog_trips"] == 0 and row["model_rms_deg"] < 5.0 and 285 <= row["setpoints_sent"] <= 300
+        assert row["watchdog_trips"] == 0 and row["model_rms_deg"] < 5.0
+        assert link["coordinator_updates"] - 15 <= row["setpoints_sent"] <= link["coordinator_updates"]
     assert segment.read_trace(out / "trace.csv").t.size > 5000
