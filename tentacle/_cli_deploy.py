@@ -103,7 +103,8 @@ def _cmd_coordinator(args) -> int:
                                  f"came up within {args.wait_timeout:g} s")
             t0 = time.monotonic()
             coordinator.run(stop, args.duration)
-            log(f"drove {coordinator.updates} updates in {time.monotonic() - t0:.1f} s")
+            skipped = f" ({coordinator.skipped_updates} skipped: woken late)" if coordinator.skipped_updates else ""
+            log(f"drove {coordinator.updates} updates in {time.monotonic() - t0:.1f} s{skipped}")
         finally:
             stop_processes(recorder)
             coordinator.close()
