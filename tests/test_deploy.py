@@ -107,7 +107,9 @@ def test_sigkill_of_the_coordinator_puts_segments_safe_within_the_watchdog_and_t
         assert wait_until(lambda: {f.segment_id for f in driving(observer.since(back_ns))} == {0, 1}, 90), \
             (tmp_path / "node.log").read_text()
         log = (tmp_path / "node.log").read_text()
-        assert "coordinator gone" in log and "coordinator is back" in log
+        # every log whole in the message (pytest shortens a long string in the comparison it shows)
+        logs = "\n".join(f"--- {p.name}\n{p.read_text()}" for p in sorted(tmp_path.glob("*.log")))
+        assert "coordinator gone" in log and "coordinator is back" in log, logs
         # The first run's series ids: 0, or more where a telemetry gap (a slow machine) began a new series.
         first_run = {int(line.split(b",")[4]) for line in flushed.splitlines()[1:] if line.count(b",") == 8}
         second_run_rows = lambda: any(int(line.split(b",")[4]) > max(first_run)
