@@ -306,7 +306,7 @@ class Scheduler:
     schedule restarts from now and the skipped slots are counted as missed.
 
     ``skip_missed=True`` (the coordinator, whose work is for a moment of wall time) keeps the
-    schedule instead: a wake more than a period late runs in the slot it falls in, and the
+    schedule instead: a wake a period or more late runs in the slot it falls in, and the
     slots it passed are counted as missed and never run. ``n - 1`` is then always the slot
     that wall time is in, ``(now - start_ns) // period_ns``.
     """
