@@ -10,7 +10,6 @@ would write it without JAX. ``tests/test_sims.py`` checks it against
 from __future__ import annotations
 
 import numpy as np
-import scipy.linalg
 
 from segment import DUTY_CENTER, DUTY_MAX, DUTY_MIN
 
@@ -54,6 +53,8 @@ def knob_value(knots, knot_dt, limit, t):
 
 def discretize(a1, a2, b, dt):
     """Per-actuator ZOH matrices with SciPy: ``phi (4, N)``, ``gam (2, N)``."""
+    import scipy.linalg  # here, not at the top: 0.37 s of the start of every command that never steps this twin
+
     phi = np.empty((4, a1.size))
     gam = np.empty((2, a1.size))
     for i in range(a1.size):

@@ -10,7 +10,6 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from scipy.special import ndtri  # the normal quantile, without importing scipy.stats (0.5 s)
 
 from .._sizes import round_up_size
 from .._trace import Series, TraceError
@@ -99,6 +98,10 @@ class SegmentFit(NamedTuple):
         log scale: ``value exp(+/- z std / value)``. It stays positive and respects products
         such as ``a1 = 1 / (tau1 tau2)`` when tau2 is poorly determined, where the delta
         method's symmetric ``value +/- z std`` would reach below zero."""
+        # scipy.special here, not at the top: 0.3 s of every process's start (a node never fits);
+        # its normal quantile, without scipy.stats (0.5 s)
+        from scipy.special import ndtri
+
         value, std = getattr(self, name), self.std[name]
         z = float(ndtri(0.5 + level / 2.0))
         if not (np.isfinite(value) and value > 0 and np.isfinite(std)):

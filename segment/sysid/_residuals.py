@@ -23,7 +23,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
-from scipy.special import chdtrc  # chi2's survival function, without importing scipy.stats (0.5 s)
 
 from ._interface import FitModel, Variant
 from ._lm import linearize_residual
@@ -62,6 +61,10 @@ def ljung_box(r, mask, lags: int = LJUNG_BOX_LAGS):
 def ljung_box_p(q, rms, lags: int = LJUNG_BOX_LAGS) -> np.ndarray:
     """The p-value of Ljung-Box statistics ``q`` (white residuals: ``chi^2(lags)``); 1 where the
     residual ``rms`` [rad] is mere rounding (an exact fit)."""
+    # scipy.special here, not at the top: 0.3 s of every process's start (a node never fits);
+    # chi2's survival function, without scipy.stats (0.5 s)
+    from scipy.special import chdtrc
+
     return np.where(np.asarray(rms) < ROUNDING_RMS_RAD, 1.0, chdtrc(lags, np.asarray(q, np.float64)))
 
 
