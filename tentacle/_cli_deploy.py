@@ -134,9 +134,10 @@ def _cmd_demo(args) -> int:
 
 
 def _cmd_record(args) -> int:
-    from ._coordinator import log, record_telemetry
+    from ._coordinator import log
     from ._deploy import stop_on_signals
     from ._description import read_tentacle
+    from ._record import record_telemetry
 
     tentacle = read_tentacle(args.config)
     dt = float(np.asarray(tentacle.controllers.dt_s).reshape(-1)[0])

@@ -16,7 +16,7 @@
   ``write`` per flush, so a SIGKILL leaves every flushed row readable and ``tentacle fit``
   reads the file as it is. ``t`` is the segment's own tick time; a gap (lost telemetry) or
   a restart starts a new experiment, so every series is uniformly sampled.
-* Rerun streaming is a separate process (:func:`record_telemetry`, ``tentacle record``) that
+* Rerun streaming is a separate process (:func:`tentacle._record.record_telemetry`, ``tentacle record``) that
   subscribes to the same telemetry: rerun's logging calls hold the GIL for 100-200 ms at
   times, which in this process would stall the 100 Hz loop past the segments' watchdog.
 """
@@ -483,30 +483,3 @@ def _format_rows(buffer, sid: int, experiment: int, first_tick: int, samples, dt
         row = samples[j]
         buffer.write(f"{t[j]:.6f},{row['duty'] - 50.0:.5g},{row['x']:.7g},{sid},{experiment},{row['x_m']:.7g},"
                      f"{row['theta']:.6g},{row['u_c']:.6g},{row['duty']:.5g}\n")
-
-
-def record_telemetry(session: zenoh.Session, name: str, dt: float, rrd_path, stop: threading.Event,
-                     duration_s: float | None = None) -> int:
-    """``tentacle record``: every segment's telemetry into a rerun recording until ``stop``
-    (or ``duration_s``); returns the number of frames recorded. Run it in its own process."""
-    from ._rerun import TelemetryRecorder
-
-    decoder = transport.Decoder(transport.TELEMETRY, sequenced=False)
-    recorder = TelemetryRecorder(rrd_path, dt)
-    frames = 0
-    end = None if duration_s is None else time.monotonic() + duration_s
-    sub = session.declare_subscriber(transport.all_segments(name, "telemetry"), zenoh.handlers.FifoChannel(1 << 16))
-    log(f"recording the telemetry of {name!r} into {rrd_path}")
-    try:
-        while not stop.is_set() and (end is None or time.monotonic() < end):
-            time.sleep(FLUSH_S)
-            while (sample := sub.try_recv()) is not None:
-                frame = decoder.feed(sample.payload.to_bytes())
-                if frame is not None:
-                    recorder.log(frame.segment_id, frame.body.first_tick, frame.body.samples)
-                    frames += 1
-            recorder.flush()
-    finally:
-        sub.undeclare()
-        recorder.close()
-    return frames
