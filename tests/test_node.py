@@ -178,8 +178,8 @@ def test_coordinator_drives_nodes_and_writes_a_fittable_trace(hub, tmp_path):
     sim = sims.rollout(segment.mrac(), ctrl, plants, sims.samples(np.repeat(u_c[:300], 10, axis=0), 0.001), 3.0,
                        full_rate=True)
     sim_model_rms = np.degrees(np.sqrt(np.mean((np.asarray(sim.x) - np.asarray(sim.x_m)) ** 2, axis=1)))
+    assert coordinator.updates + coordinator.skipped_updates == 300  # every slot ran or was skipped
     for r, expected in zip(rows, sim_model_rms):
-        assert coordinator.updates + coordinator.skipped_updates == 300  # every slot ran or was skipped
         assert r["setpoints_sent"] == coordinator.updates and r["watchdog_trips"] == 0 and r["telemetry_lost"] == 0
         assert abs(r["model_rms_deg"] - expected) < 0.4, (r, expected)
         assert r["rms_deg"] < expected + 1.0

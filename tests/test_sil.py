@@ -64,8 +64,8 @@ def test_firmware_segments_track_as_the_python_loop_does(sil):
     ref = sims.rollout(segment.mrac(), ctrl, plants, sims.samples(np.repeat(u_c[:300], 10, axis=0), 0.001), 3.0,
                        full_rate=True)
     expected = np.degrees(np.sqrt(np.mean((np.asarray(ref.x) - np.asarray(ref.x_m)) ** 2, axis=1)))
+    assert coordinator.updates + coordinator.skipped_updates == 300  # every slot ran or was skipped
     for row, want in zip(coordinator.summary(), expected):
-        assert coordinator.updates + coordinator.skipped_updates == 300  # every slot ran or was skipped
         assert row["setpoints_sent"] == coordinator.updates and row["watchdog_trips"] == 0
         assert row["telemetry_lost"] == 0
         assert abs(row["model_rms_deg"] - want) < 0.4, (row, want)
