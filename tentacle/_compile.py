@@ -1,6 +1,10 @@
-"""Count XLA compilations (and their time) from JAX's monitoring events."""
+"""Count XLA compilations (and their time) from JAX's monitoring events, and keep the
+on-disk compilation cache bounded."""
 
 from __future__ import annotations
+
+import os
+from pathlib import Path
 
 import jax.monitoring
 
@@ -38,3 +42,48 @@ class CompileCounter:
         self._active = False
         jax.monitoring.unregister_event_duration_listener(self._listener)
         return False
+
+
+#: The compilation cache is trimmed once it holds more than this [bytes] ...
+CACHE_MAX_BYTES = 1 << 30
+#: ... to this fraction of it, so that trimming is rare and not on every command.
+CACHE_TRIM_TO = 0.5
+#: JAX's name for a compiled program in its cache directory (``jax._src.lru_cache``).
+_CACHE_SUFFIX = "-cache"
+
+
+def trim_compilation_cache(path: Path, max_bytes: int = CACHE_MAX_BYTES) -> int:
+    """Remove the least recently used compiled programs from the cache directory ``path``
+    once it holds more than ``max_bytes``, down to ``CACHE_TRIM_TO`` of it; the bytes removed.
+
+    JAX's own bound (``jax_compilation_cache_max_size``) rescans the whole directory on every
+    write and needs an access-time file per entry, so it is not used. "Used" is the later of a
+    file's access and modification times (as the filesystem keeps them: with ``relatime``
+    reads count about once a day). A file another process removes meanwhile is skipped; one
+    being read as it is removed costs that process a recompile (JAX warns and compiles).
+    """
+    entries = []
+    try:
+        with os.scandir(path) as listing:
+            for entry in listing:
+                if entry.name.endswith(_CACHE_SUFFIX) and entry.is_file(follow_symlinks=False):
+                    try:
+                        info = entry.stat(follow_symlinks=False)
+                    except FileNotFoundError:
+                        continue
+                    entries.append((max(info.st_atime, info.st_mtime), info.st_size, entry.path))
+    except (FileNotFoundError, NotADirectoryError):
+        return 0
+    total = sum(size for _, size, _ in entries)
+    if total <= max_bytes:
+        return 0
+    removed = 0
+    for _, size, name in sorted(entries):
+        if total - removed <= CACHE_TRIM_TO * max_bytes:
+            break
+        try:
+            os.remove(name)
+        except FileNotFoundError:
+            continue
+        removed += size
+    return removed

@@ -1,6 +1,6 @@
 import os
 import shutil
-import tempfile
+from pathlib import Path
 
 import pytest
 
@@ -30,25 +30,25 @@ def _test_xla_flags() -> str:
 
 
 os.environ.setdefault("XLA_FLAGS", _test_xla_flags())
-# Compiled programs cached for the CLI subprocesses of this test session only (not in ~/.cache):
-# made by the process that starts the session (the xdist workers inherit it), removed at its end.
-_SESSION_CACHE = None
-if "TENTACLE_JAX_CACHE" not in os.environ:
-    _SESSION_CACHE = os.environ["TENTACLE_JAX_CACHE"] = tempfile.mkdtemp(prefix="tentacle-jax-cache-")
+#: Compiled programs kept between runs of the suite (never in ~/.cache): the whole suite compiles
+#: for about 4 minutes of CPU, and a second run reads most of it back (docs/benchmarks.md,
+#: 2026-12-17). A fresh clone, as CI, starts empty; ``pytest --cache-clear`` empties it, and
+#: ``TENTACLE_JAX_CACHE=DIR`` (or ``off``) picks another. Bounded like a command's cache
+#: (``tentacle._compile.trim_compilation_cache``).
+SUITE_CACHE = Path(__file__).resolve().parent.parent / ".pytest_cache" / "tentacle-jax"
+os.environ.setdefault("TENTACLE_JAX_CACHE", str(SUITE_CACHE))
 
 
 def pytest_configure(config):
-    # The tests' own processes keep their compiled programs in the session's cache too, as a
+    if not hasattr(config, "workerinput") and config.getoption("cacheclear", default=False):
+        # before any worker starts (xdist starts them at session start)
+        shutil.rmtree(SUITE_CACHE, ignore_errors=True)
+    # The tests' own processes keep their compiled programs in the suite's cache too, as a
     # command does, so a program compiled by one process (a worker, a CLI subprocess) is not
     # compiled again by another.
     from tentacle.cli import use_compilation_cache
 
     use_compilation_cache()
-
-
-def pytest_unconfigure(config):
-    if _SESSION_CACHE is not None:
-        shutil.rmtree(_SESSION_CACHE, ignore_errors=True)
 
 
 class Result:

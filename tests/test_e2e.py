@@ -154,14 +154,25 @@ def test_fit_csv_json_plot_and_config(cli, tmp_path):
 
 @pytest.mark.slow
 def test_fit_keeps_compiled_programs_between_runs_and_off_disables_it(cli, tmp_path):
+    from tentacle._compile import CACHE_MAX_BYTES
+
     proc = cli("experiment", "ident", "--out", str(tmp_path), "--json", "--actuators", "1")
     assert proc.returncode == 0, proc.stderr
     csv = str(tmp_path / "ident-steps.csv")
     cache = tmp_path / "cache"
     env = {"TENTACLE_JAX_CACHE": str(cache)}
+    # A cache past its bound loses its least recently used programs first: here a stale one
+    # (a sparse file: no disk space), while a file that is not a program stays.
+    cache.mkdir()
+    stale, other = cache / "jit_stale-00-cache", cache / "notes.txt"
+    with open(stale, "wb") as f:
+        f.truncate(CACHE_MAX_BYTES + 1)
+    os.utime(stale, (1e9, 1e9))
+    other.write_text("kept")
     first = run("fit", csv, "--json", env=env)
     assert first.returncode == 0, first.stderr
-    entries = set(p.name for p in cache.iterdir())
+    assert not stale.exists() and other.exists()
+    entries = set(p.name for p in cache.iterdir()) - {other.name}
     assert entries  # the fit's programs are on disk
     second = run("fit", csv, "--json", env=env)
     assert second.returncode == 0, second.stderr
@@ -187,6 +198,21 @@ def test_the_compilation_cache_directory_from_the_environment(monkeypatch, tmp_p
         assert compilation_cache_dir() is None
     monkeypatch.setenv("TENTACLE_JAX_CACHE", str(tmp_path / "mine"))
     assert compilation_cache_dir() == tmp_path / "mine"
+
+
+def test_the_compilation_cache_keeps_its_most_recently_used_programs(tmp_path):
+    from tentacle._compile import trim_compilation_cache
+
+    assert trim_compilation_cache(tmp_path / "missing", 1) == 0
+    for i in range(6):  # program i last used at time 1000 + i
+        path = tmp_path / f"jit_p{i}-{i:02d}-cache"
+        path.write_bytes(b"x" * 100)
+        os.utime(path, (1000 + i, 1000 + i))
+    os.utime(tmp_path / "jit_p0-00-cache", (2000, 1000))  # the oldest written, read last
+    (tmp_path / "jit_p1-01-atime").write_bytes(b"x" * 500)  # not a program: neither counted nor removed
+    assert trim_compilation_cache(tmp_path, 600) == 0  # within the bound: nothing removed
+    assert trim_compilation_cache(tmp_path, 500) == 400  # past it: down to half of it, oldest used first
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["jit_p0-00-cache", "jit_p1-01-atime", "jit_p5-05-cache"]
 
 
 def test_bad_input_from_a_real_process_is_one_line_and_status_2():
