@@ -17,8 +17,10 @@ _COMPILE_EVENTS = (
 
 
 class CompileCounter:
-    """Context manager: ``count`` XLA backend compiles and ``seconds`` spent tracing,
-    lowering and compiling while it is active."""
+    """Context manager: ``count`` XLA executables built and ``seconds`` spent tracing,
+    lowering and compiling while it is active. An executable read from the persistent
+    compilation cache counts too (JAX records its backend-compile event around the cache
+    read as around a compile), so a warm cache does not hide a recompilation."""
 
     def __init__(self):
         self.count = 0
