@@ -87,11 +87,12 @@ def test_step_closed_form_normal_equations_match_the_forward_mode_jacobian(asymm
 
 def test_padding_of_equal_series_is_the_general_padding_without_its_padded_part():
     plants = linear_plants(noise_std_rad=NOISE_LOW)
-    groups = [[s, s._replace(experiment=1, u=-s.u, x=-s.x)] for s in step_series(plants, seed=6, duration=0.6)]
-    fast = sysid.pad_series(groups)  # every cell of one length: the stacks are the arrays
+    # 640 samples: a padded length itself (sysid.padded_samples)
+    groups = [[s, s._replace(experiment=1, u=-s.u, x=-s.x)] for s in step_series(plants, seed=6, duration=0.64)]
+    fast = sysid.pad_series(groups)  # every cell of one length, none padded: the stacks are the arrays
     short = groups[0][1]._replace(t=groups[0][1].t[:-40], u=groups[0][1].u[:-40], x=groups[0][1].x[:-40])
     general = sysid.pad_series([[groups[0][0], short]] + groups[1:])  # one shorter cell: the general path
-    assert fast.t.shape == general.t.shape == (3, 2, 600)
+    assert fast.t.shape == general.t.shape == (3, 2, 640)
     whole = np.ones(fast.t.shape, bool)
     whole[0, 1, -40:] = False  # where the general padding differs: the short cell's tail
     for a, b in zip(fast, general):
@@ -246,6 +247,20 @@ def test_fits_of_one_to_four_segments_share_their_programs_and_results():
     assert counter.count == 0  # solved in the same batch shape as the three
     assert alone[0].segment == together[1].segment and alone[0].a1 == together[1].a1  # bit for bit
     assert alone[0].std == together[1].std and alone[0].iterations == together[1].iterations
+
+
+def test_series_a_little_different_in_length_share_the_fits_programs():
+    assert [sysid.padded_samples(n) for n in (5, 120, 792, 2900, 3000, 4210, 4570, 4609)] == [
+        8, 120, 832, 3072, 3072, 4608, 4608, 5120]
+    plants = linear_plants(noise_std_rad=NOISE_LOW)
+    longer = segment.fit_segments(step_series(plants, seed=4), model="step")  # 3000 samples, padded to 3072
+    series = step_series(plants, seed=4, duration=2.9)
+    with CompileCounter() as counter:
+        shorter = segment.fit_segments(series, model="step")
+    assert counter.count == 0
+    assert [f.n_samples for f in shorter] == [2900] * 3 and [f.n_samples for f in longer] == [3000] * 3
+    for a, b in zip(shorter, longer):  # the padding is masked: the same plant, from 100 samples fewer
+        assert a.converged and abs(a.a1 / b.a1 - 1.0) < 0.01
 
 
 @pytest.mark.slow

@@ -27,7 +27,16 @@ from ._fit import (
     get_model,
     identifiability_warnings,
 )
-from ._interface import PHYSICAL, FitModel, PaddedSeries, Start, Variant, group_by_segment, pad_series
+from ._interface import (
+    PHYSICAL,
+    FitModel,
+    PaddedSeries,
+    Start,
+    Variant,
+    group_by_segment,
+    pad_series,
+    padded_samples,
+)
 from ._lm import LMResult, gauss_newton_covariance, levenberg_marquardt
 from ._output_error import OUTPUT_ERROR, OutputErrorData, delayed_input, simulate_output
 from ._params import MAX_POLE_RATIO, delay_free, delay_from_free, fast_time_constant
@@ -65,6 +74,7 @@ __all__ = [
     "levenberg_marquardt",
     "noise_std",
     "pad_series",
+    "padded_samples",
     "simulate_output",
     "step_features",
     "step_features_many",

@@ -336,7 +336,7 @@ def data_warnings(padded) -> list[tuple]:
     n_seg = padded.mask.shape[0]
     mask, x, u = (a.reshape(n_seg, -1) for a in (padded.mask, padded.x, padded.u))
     count = mask.sum(1)
-    if count.sum() == mask.size:  # nothing padded (the usual case): plain reductions
+    if count.sum() == mask.size:  # nothing padded: plain reductions
         span = np.ptp(x, axis=1)
         masked_u = u
     else:

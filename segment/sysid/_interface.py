@@ -25,6 +25,9 @@ from .._trace import Series
 PHYSICAL = ("a1", "a2", "b", "b_neg", "delay_s", "tau1", "tau2", "dc_gain", "dc_gain_neg")
 #: Samples per row of running sums (series are padded to a multiple of it).
 LANES = 8
+#: Series are padded to a multiple of 1/2**this of their length's power of two (see
+#: :func:`padded_samples`).
+SAMPLE_BUCKETS_LOG2 = 3
 #: The tick assumed for padding experiments a segment does not have [s] (masked, never fitted).
 PAD_DT_S = 1e-3
 
@@ -100,13 +103,27 @@ def group_by_segment(series: Sequence[Series]) -> list[list[Series]]:
     return list(by_segment.values())
 
 
+def padded_samples(n: int) -> int:
+    """The padded length of a fit's series of ``n`` samples: ``n`` rounded up to a multiple of
+    ``2**(floor(log2 n) - SAMPLE_BUCKETS_LOG2)`` (and of :data:`LANES`): at most 12.5 % more
+    from 64 samples on.
+
+    The fit's programs compile for this length, so traces whose lengths differ a little share
+    them (the compilation cache serves the second fit): a 4 s ``tentacle demo`` records
+    4210-4570 samples per segment from run to run, all padded to 4608. 3000 samples pad to 3072.
+    """
+    step = max(LANES, 1 << max(0, int(n).bit_length() - 1 - SAMPLE_BUCKETS_LOG2))
+    return -(-int(n) // step) * step
+
+
 def pad_series(groups: list[list[Series]]) -> PaddedSeries:
-    """Stack the series into (S, E, T) arrays. A segment with fewer experiments repeats
-    its last ones, fully masked; a shorter series holds its last value, masked, and its
-    time runs on at its own tick (shapes stay valid and the padding never counts)."""
+    """Stack the series into (S, E, T) arrays, ``T = padded_samples(longest series)``. A
+    segment with fewer experiments repeats its last ones, fully masked; a shorter series
+    holds its last value, masked, and its time runs on at its own tick (shapes stay valid
+    and the padding never counts)."""
     n_seg = len(groups)
     n_exp = max(len(g) for g in groups)
-    n_t = -(-max(s.t.size for g in groups for s in g) // LANES) * LANES  # masked padding to whole rows
+    n_t = padded_samples(max(s.t.size for g in groups for s in g))  # masked padding
     t = np.zeros((n_seg, n_exp, n_t))
     u = np.zeros_like(t)
     x = np.zeros_like(t)
@@ -119,8 +136,9 @@ def pad_series(groups: list[list[Series]]) -> PaddedSeries:
             s = group[j % len(group)]
             cells.setdefault(s.t.size, []).append((i, j, s))
     if len(cells) == 1 and n_t in cells and all(len(g) == n_exp for g in groups):
-        # The usual case: every segment has every experiment, all of one length, no padding:
-        # the stacks are the arrays (``cells`` lists them in (segment, experiment) order).
+        # Every segment has every experiment, all of one length that needs no padding (a
+        # length of its own bucket): the stacks are the arrays (``cells`` lists them in
+        # (segment, experiment) order).
         items = cells[n_t]
         t = np.stack([s.t for _, _, s in items]).reshape(n_seg, n_exp, n_t)
         t -= t[..., :1]
