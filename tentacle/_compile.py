@@ -4,6 +4,7 @@ on-disk compilation cache bounded."""
 from __future__ import annotations
 
 import os
+import time
 from pathlib import Path
 
 import jax.monitoring
@@ -50,13 +51,20 @@ class CompileCounter:
 CACHE_MAX_BYTES = 1 << 30
 #: ... to this fraction of it, so that trimming is rare and not on every command.
 CACHE_TRIM_TO = 0.5
+#: A command looks at the cache's size at most this often [s]: a full cache holds some 70,000
+#: programs (15 kB each on average), and listing that many took 0.34 s here (0.97 s with the
+#: page cache dropped).
+CACHE_CHECK_INTERVAL_S = 3600.0
 #: JAX's name for a compiled program in its cache directory (``jax._src.lru_cache``).
 _CACHE_SUFFIX = "-cache"
+#: The file whose modification time says when the cache's size was last looked at.
+_CHECKED_STAMP = ".tentacle-size-checked"
 
 
-def trim_compilation_cache(path: Path, max_bytes: int = CACHE_MAX_BYTES) -> int:
+def trim_compilation_cache(path: Path, max_bytes: int | None = None) -> int:
     """Remove the least recently used compiled programs from the cache directory ``path``
-    once it holds more than ``max_bytes``, down to ``CACHE_TRIM_TO`` of it; the bytes removed.
+    once it holds more than ``max_bytes`` (default :data:`CACHE_MAX_BYTES`), down to
+    :data:`CACHE_TRIM_TO` of it; the bytes removed.
 
     JAX's own bound (``jax_compilation_cache_max_size``) rescans the whole directory on every
     write and needs an access-time file per entry, so it is not used. "Used" is the later of a
@@ -64,6 +72,7 @@ def trim_compilation_cache(path: Path, max_bytes: int = CACHE_MAX_BYTES) -> int:
     reads count about once a day). A file another process removes meanwhile is skipped; one
     being read as it is removed costs that process a recompile (JAX warns and compiles).
     """
+    max_bytes = CACHE_MAX_BYTES if max_bytes is None else max_bytes
     entries = []
     try:
         with os.scandir(path) as listing:
@@ -88,4 +97,23 @@ def trim_compilation_cache(path: Path, max_bytes: int = CACHE_MAX_BYTES) -> int:
         except FileNotFoundError:
             continue
         removed += size
+    return removed
+
+
+def trim_compilation_cache_now_and_then(path: Path) -> int:
+    """:func:`trim_compilation_cache` if :data:`CACHE_CHECK_INTERVAL_S` have passed since the
+    last look at ``path`` (or never), else nothing; the bytes removed. What a command calls."""
+    path = Path(path)
+    stamp = path / _CHECKED_STAMP
+    try:
+        if time.time() - stamp.stat().st_mtime < CACHE_CHECK_INTERVAL_S:
+            return 0
+    except FileNotFoundError:
+        pass
+    removed = trim_compilation_cache(path)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        stamp.touch()
+    except OSError:  # a read-only cache: JAX only reads it, and there is nothing to trim
+        pass
     return removed

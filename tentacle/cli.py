@@ -18,7 +18,7 @@ from ._cli_common import DEFAULT_OUT, INTERRUPT_NOTE, describe
 from ._cli_deploy import add_deploy_commands
 from ._cli_kinematics import add_kinematics_commands
 from ._cli_tentacle import add_bench_tentacle, add_tentacle_sim_args, add_view_command, run_tentacle_command
-from ._compile import trim_compilation_cache
+from ._compile import trim_compilation_cache_now_and_then
 from ._processes import EXIT_INTERRUPTED, EXIT_TERMINATED, WorkerError, add_job_args, join_job
 
 
@@ -108,8 +108,8 @@ def compilation_cache_dir() -> Path | None:
 def use_compilation_cache() -> None:
     """Keep compiled programs on disk, so a second ``tentacle fit`` does not recompile
     (``docs/benchmarks.md`` has the measured saving), the least recently used removed past
-    :data:`tentacle._compile.CACHE_MAX_BYTES`. Not for ``bench``, whose compile times must
-    be real."""
+    :data:`tentacle._compile.CACHE_MAX_BYTES` (looked at hourly). Not for ``bench``, whose
+    compile times must be real."""
     import jax
 
     path = compilation_cache_dir()
@@ -119,7 +119,7 @@ def use_compilation_cache() -> None:
     # Every program, the small ones too: a command compiles dozens of them (population
     # draws, its setup, eager steps) at 0.02-0.3 s each, and reads them back for less.
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    trim_compilation_cache(path)
+    trim_compilation_cache_now_and_then(path)
 
 
 class Terminated(BaseException):

@@ -215,6 +215,23 @@ def test_the_compilation_cache_keeps_its_most_recently_used_programs(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["jit_p0-00-cache", "jit_p1-01-atime", "jit_p5-05-cache"]
 
 
+def test_a_command_looks_at_the_cache_size_hourly(tmp_path, monkeypatch):
+    from tentacle import _compile
+
+    monkeypatch.setattr(_compile, "CACHE_MAX_BYTES", 250)
+    for i in range(3):
+        (tmp_path / f"jit_p{i}-cache").write_bytes(b"x" * 100)
+    assert _compile.trim_compilation_cache_now_and_then(tmp_path) == 200  # never looked at: down to 125
+    for i in range(3, 5):
+        (tmp_path / f"jit_p{i}-cache").write_bytes(b"x" * 100)
+    assert _compile.trim_compilation_cache_now_and_then(tmp_path) == 0  # looked at just now: left alone
+    stamp = tmp_path / ".tentacle-size-checked"
+    old = stamp.stat().st_mtime - _compile.CACHE_CHECK_INTERVAL_S - 1
+    os.utime(stamp, (old, old))
+    assert _compile.trim_compilation_cache_now_and_then(tmp_path) == 200  # an hour later: trimmed again
+    assert _compile.trim_compilation_cache_now_and_then(tmp_path / "new") == 0 and (tmp_path / "new").is_dir()
+
+
 def test_bad_input_from_a_real_process_is_one_line_and_status_2():
     """The user's real path for errors: a fresh process prints one line, no traceback."""
     proc = run("sim", "--actuators", "0")
