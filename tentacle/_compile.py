@@ -69,8 +69,9 @@ def trim_compilation_cache(path: Path, max_bytes: int | None = None) -> int:
     JAX's own bound (``jax_compilation_cache_max_size``) rescans the whole directory on every
     write and needs an access-time file per entry, so it is not used. "Used" is the later of a
     file's access and modification times (as the filesystem keeps them: with ``relatime``
-    reads count about once a day). A file another process removes meanwhile is skipped; one
-    being read as it is removed costs that process a recompile (JAX warns and compiles).
+    reads count about once a day). A file another process removes meanwhile, or one this user
+    may not remove, is skipped; one being read as it is removed costs that process a recompile
+    (JAX warns and compiles).
     """
     max_bytes = CACHE_MAX_BYTES if max_bytes is None else max_bytes
     entries = []
@@ -80,10 +81,10 @@ def trim_compilation_cache(path: Path, max_bytes: int | None = None) -> int:
                 if entry.name.endswith(_CACHE_SUFFIX) and entry.is_file(follow_symlinks=False):
                     try:
                         info = entry.stat(follow_symlinks=False)
-                    except FileNotFoundError:
+                    except OSError:  # removed meanwhile
                         continue
                     entries.append((max(info.st_atime, info.st_mtime), info.st_size, entry.path))
-    except (FileNotFoundError, NotADirectoryError):
+    except OSError:  # no cache yet, or one this user cannot list: nothing to trim
         return 0
     total = sum(size for _, size, _ in entries)
     if total <= max_bytes:
@@ -94,7 +95,7 @@ def trim_compilation_cache(path: Path, max_bytes: int | None = None) -> int:
             break
         try:
             os.remove(name)
-        except FileNotFoundError:
+        except OSError:  # removed meanwhile, or a cache this user may only read
             continue
         removed += size
     return removed
@@ -108,12 +109,12 @@ def trim_compilation_cache_now_and_then(path: Path) -> int:
     try:
         if time.time() - stamp.stat().st_mtime < CACHE_CHECK_INTERVAL_S:
             return 0
-    except FileNotFoundError:
+    except OSError:  # never looked at (or not readable: look anyway)
         pass
     removed = trim_compilation_cache(path)
     try:
         path.mkdir(parents=True, exist_ok=True)
         stamp.touch()
-    except OSError:  # a read-only cache: JAX only reads it, and there is nothing to trim
+    except OSError:  # a cache this user may only read: JAX only reads it too
         pass
     return removed
