@@ -33,8 +33,9 @@ os.environ.setdefault("XLA_FLAGS", _test_xla_flags())
 #: Compiled programs kept between runs of the suite (never in ~/.cache): the whole suite compiles
 #: for about 4 minutes of CPU, and a second run reads most of it back (docs/benchmarks.md,
 #: 2026-12-17). A fresh clone, as CI, starts empty; ``pytest --cache-clear`` empties it, and
-#: ``TENTACLE_JAX_CACHE=DIR`` (or ``off``) picks another. Bounded like a command's cache
-#: (``tentacle._compile.trim_compilation_cache``).
+#: ``TENTACLE_JAX_CACHE=DIR`` (or ``off``) picks another. Bounded as a command's cache is: the
+#: ``use_compilation_cache`` below looks at its size hourly
+#: (``tentacle._compile.trim_compilation_cache_now_and_then``).
 SUITE_CACHE = Path(__file__).resolve().parent.parent / ".pytest_cache" / "tentacle-jax"
 os.environ.setdefault("TENTACLE_JAX_CACHE", str(SUITE_CACHE))
 
