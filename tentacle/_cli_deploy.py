@@ -61,7 +61,15 @@ def _cmd_segment(args) -> int:
 
 def _cmd_coordinator(args) -> int:
     from ._coordinator import Coordinator, log
-    from ._deploy import link_statistics, record_command, start_process, stop_on_signals, stop_processes
+    from ._deploy import (
+        RECORDER_READY,
+        link_statistics,
+        record_command,
+        start_process,
+        stop_on_signals,
+        stop_processes,
+        wait_for_line,
+    )
     from ._description import read_tentacle
     from ._tentacle_sim import plan_path, resize
 
@@ -95,12 +103,16 @@ def _cmd_coordinator(args) -> int:
                     raise ValueError("--rrd starts an unauthenticated recorder; with --users run `tentacle record` "
                                      "with the coordinator's credentials instead")
                 endpoint = (args.listen or [DEFAULT_ENDPOINT])[0].replace("0.0.0.0", "127.0.0.1")
-                recorder.append(start_process(record_command(endpoint, args.rrd, coordinator.name),
+                recorder.append(start_process(record_command(endpoint, args.rrd, coordinator.name, expected),
                                               Path(args.rrd).with_suffix(".log")))
             log(f"waiting for {expected} segments of {coordinator.name!r} (up to {args.wait_timeout:g} s)")
             if not coordinator.wait_for_segments(expected, args.wait_timeout, stop) and not stop.is_set():
                 raise ValueError(f"only {sum(link.present for link in coordinator.links)} of {expected} segments "
                                  f"came up within {args.wait_timeout:g} s")
+            rrd_log = None if args.rrd is None else Path(args.rrd).with_suffix(".log")
+            if recorder and not wait_for_line(rrd_log, RECORDER_READY, args.wait_timeout, stop, recorder[0]) \
+                    and not stop.is_set():
+                raise ValueError(f"the rerun recorder did not receive every segment's telemetry; see {rrd_log}")
             t0 = time.monotonic()
             coordinator.run(stop, args.duration)
             skipped = f" ({coordinator.skipped_updates} skipped: woken late)" if coordinator.skipped_updates else ""
@@ -139,12 +151,15 @@ def _cmd_record(args) -> int:
     from ._description import read_tentacle
     from ._record import record_telemetry
 
+    if args.expect is not None:
+        segment.internal.check_positive_int("--expect", args.expect)
     tentacle = read_tentacle(args.config)
     dt = float(np.asarray(tentacle.controllers.dt_s).reshape(-1)[0])
     options = _segment_config(args, DEFAULT_ENDPOINT)
     stop = threading.Event()
     with stop_on_signals(stop), zenoh.open(options.config()) as session:
-        frames = record_telemetry(session, args.tentacle or tentacle.name, dt, args.rrd, stop, args.duration)
+        frames = record_telemetry(session, args.tentacle or tentacle.name, dt, args.rrd, stop, args.duration,
+                                  args.expect)
     log(f"recorded {frames} telemetry frames into {args.rrd}")
     return 0
 
@@ -270,6 +285,8 @@ def add_deploy_commands(sub, bench_which) -> None:
     rec.add_argument("--config", metavar="TOML", help="tentacle description (default: the shipped tentacle8)")
     rec.add_argument("--tentacle", help="tentacle name in the keys (default: the description's)")
     rec.add_argument("--duration", type=float, help="stop after this many seconds (default: until stopped)")
+    rec.add_argument("--expect", type=int, metavar="N",
+                     help="log 'receiving telemetry from all N segments' once N segments' telemetry has come")
     _zenoh_args(rec, connect_default=DEFAULT_ENDPOINT)
     rec.set_defaults(func=_cmd_record)
 

@@ -36,13 +36,13 @@ class DeployError(ValueError):
 
 
 def node_command(ids, endpoint: str, *, config=None, resize_to: int | None = None, seed: int = 0,
-                 stats_path=None, extra=()) -> list:
+                 stats_path=None, listen: str = "tcp/127.0.0.1:0", extra=()) -> list:
     """The ``tentacle segment`` command line of a node process."""
     # Each node also listens on a free loopback port: zenoh peers route nothing for each
     # other, so another peer (the rerun recorder) reaches the nodes' telemetry only by
     # connecting to them, at the locators the coordinator's gossip tells it.
     cmd = [sys.executable, "-m", "tentacle", "segment", "--ids", ",".join(str(i) for i in ids),
-           "--connect", endpoint, "--listen", "tcp/127.0.0.1:0", "--seed", str(seed)]
+           "--connect", endpoint, "--listen", listen, "--seed", str(seed)]
     if config is not None:
         cmd += ["--config", str(config)]
     if resize_to is not None:
@@ -52,10 +52,15 @@ def node_command(ids, endpoint: str, *, config=None, resize_to: int | None = Non
     return cmd + list(extra)
 
 
-def record_command(endpoint: str, rrd_path, name: str) -> list:
-    """The ``tentacle record`` command line: telemetry into a rerun recording, in its own process."""
+#: What ``tentacle record --expect N`` logs once it receives every segment's telemetry.
+RECORDER_READY = "receiving telemetry from all"
+
+
+def record_command(endpoint: str, rrd_path, name: str, expect_segments: int) -> list:
+    """The ``tentacle record`` command line: telemetry into a rerun recording, in its own
+    process; it logs :data:`RECORDER_READY` once frames of ``expect_segments`` have come."""
     return [sys.executable, "-m", "tentacle", "record", "--connect", endpoint, "--rrd", str(rrd_path),
-            "--tentacle", name]
+            "--tentacle", name, "--expect", str(expect_segments)]
 
 
 def start_process(cmd, log_path) -> subprocess.Popen:
@@ -119,7 +124,9 @@ def link_statistics(coordinator: Coordinator, node_stats: list) -> dict:
     }
 
 
-def _wait_for_line(path, text: str, timeout_s: float, stop, proc) -> bool:
+def wait_for_line(path, text: str, timeout_s: float, stop, proc) -> bool:
+    """Whether ``text`` appears in the log ``path`` within ``timeout_s`` (``False`` once
+    ``stop`` is set or ``proc`` exits)."""
     end = time.monotonic() + timeout_s
     while time.monotonic() < end and not stop.is_set() and proc.poll() is None:
         try:
@@ -168,7 +175,7 @@ def run_demo(*, segments: int = 8, duration_s: float = 20.0, out="tentacle-out/d
     stats_paths = [out / f"node-{g[0]}.json" for g in groups]
     for p in stats_paths:
         p.unlink(missing_ok=True)
-    procs = []
+    procs, recorder = [], []  # the nodes (or firmware and bridge); the rerun recorder
     t_start = time.monotonic()
     coordinator = None
     with stop_on_signals(stop), zenoh.open(transport.session_config(listen=[endpoint])) as session:
@@ -192,7 +199,8 @@ def run_demo(*, segments: int = 8, duration_s: float = 20.0, out="tentacle-out/d
                 log(f"started {len(procs)} segment node processes (PIDs {[p.pid for p in procs]}) on {endpoint}")
             recorder_log = out / "record.log"
             if rrd:
-                procs.append(start_process(record_command(endpoint, out / "demo.rrd", tentacle.name), recorder_log))
+                recorder.append(start_process(record_command(endpoint, out / "demo.rrd", tentacle.name, segments),
+                                              recorder_log))
             plan, used, _ = plan_path(tentacle, trajectory, duration_s + 2.0, seed, knob_if_unreachable=True)
             if used != trajectory:
                 log(f"{segments} segments cannot reach the {trajectory} path at any scale; driving the knob instead")
@@ -204,16 +212,19 @@ def run_demo(*, segments: int = 8, duration_s: float = 20.0, out="tentacle-out/d
                 dead = [p.pid for p in procs if p.poll() is not None]
                 raise DeployError(f"only some of {segments} segments came up within {startup_timeout_s:g} s"
                                    + (f"; node processes {dead} exited (see their logs in {out})" if dead else ""))
-            if rrd and not _wait_for_line(recorder_log, "recording", startup_timeout_s, stop, procs[-1]):
+            # Until then the recorder's subscription may not have reached every node: it would
+            # miss the run's first ticks.
+            if rrd and not wait_for_line(recorder_log, RECORDER_READY, startup_timeout_s, stop, recorder[0]):
                 if not stop.is_set():
-                    raise DeployError(f"the rerun recorder did not start; see {recorder_log}")
+                    raise DeployError(f"the rerun recorder did not receive every segment's telemetry; see {recorder_log}")
             log(f"all {segments} segments up after {time.monotonic() - t_start:.1f} s; driving for {duration_s:g} s")
             coordinator.run(stop, duration_s)
             if not stop.is_set():
                 time.sleep(0.2)  # the last setpoints reach the nodes before they are stopped
         finally:
             try:
-                codes = stop_processes(procs)
+                # The recorder last, so that it records what the nodes sent until they stopped.
+                codes = stop_processes(procs) + stop_processes(recorder)
             finally:
                 if coordinator is not None:
                     coordinator.close()  # the trace's last rows are flushed even on a second Ctrl-C
@@ -291,6 +302,158 @@ def kill_detection_ms(coordinator: Coordinator, endpoint: str, out: Path, n_segm
     return seen
 
 
+class NodeWatch:
+    """A session of its own, connected to a node's listen endpoint: the node's telemetry and
+    diagnostics frames, whatever happens to the coordinator (which routes nothing once dead)."""
+
+    def __init__(self, endpoint: str, tentacle_name: str):
+        self.session = zenoh.open(transport.session_config(connect=[endpoint]))
+        self.telemetry = []  # (local receive time [ns], frame)
+        self.diagnostics = []  # frames, as they came
+        self._lock = threading.Lock()
+        self._subs = [self.session.declare_subscriber(transport.all_segments(tentacle_name, channel), handler)
+                      for channel, handler in (("telemetry", self._on_telemetry), ("diagnostics", self._on_diag))]
+
+    def _on_telemetry(self, sample) -> None:
+        frame = transport.decode(sample.payload.to_bytes())
+        with self._lock:
+            self.telemetry.append((time.monotonic_ns(), frame))
+
+    def _on_diag(self, sample) -> None:
+        frame = transport.decode(sample.payload.to_bytes())
+        with self._lock:
+            self.diagnostics.append(frame)
+
+    def since(self, t_ns: int) -> list:
+        """Telemetry frames received at or after ``t_ns`` (this host's monotonic clock)."""
+        with self._lock:
+            return [f for t, f in self.telemetry if t >= t_ns]
+
+    def node_delay_ms(self, from_tick: int, to_tick: int) -> float | None:
+        """How far the node's ticks ``from_tick..to_tick`` ran behind their deadlines, by its own
+        diagnostics [ms], or ``None`` until a diagnostics frame past ``to_tick`` has come: the
+        largest wake lateness of the seconds that hold them, plus one period per tick it missed
+        (a backlog past :class:`segment.Scheduler`'s resync restarts the schedule, and is then
+        counted as missed, not late)."""
+        with self._lock:
+            diags = sorted((f.body for f in self.diagnostics), key=lambda d: d.ticks)
+        after = [d for d in diags if d.ticks > to_tick + 1]
+        if not after:
+            return None
+        before = [d for d in diags if d.ticks <= from_tick]
+        window = [d for d in diags if from_tick < d.ticks <= after[0].ticks]
+        missed = after[0].missed_ticks - (before[-1].missed_ticks if before else 0)
+        return max(d.lateness_max_us for d in window) / 1e3 + missed * 1.0
+
+    def close(self) -> None:
+        for sub in self._subs:
+            sub.undeclare()
+        self.session.close()
+
+
+def watchdog_entry(frame, watchdog_ticks: int = 100, dt_ns: int = 1_000_000, duty_center: float = 50.0) -> tuple:
+    """``(trip_tick, entry_ns)`` of a segment's first telemetry batch in the safe state.
+
+    The watchdog trips at the first tick more than ``watchdog_ticks`` after the last applied
+    setpoint (:meth:`segment.EmbeddedLoop._watchdog`); the batch holds it. Its wall time is
+    the batch's stamp (taken at its last tick) less the ticks since, at ``dt_ns`` each: on a
+    node whose ticks keep time, the moment the valves were centred. ``ValueError`` if the
+    batch does not show the trip (no trip flag, the tick outside it, or the valves not at
+    ``duty_center`` [%] from it on).
+    """
+    tel = frame.body
+    trip_tick = tel.applied_tick + watchdog_ticks + 1
+    at = trip_tick - tel.first_tick
+    if not (tel.flags & transport.FLAG_WATCHDOG_TRIPPED and 0 <= at < tel.samples.size):
+        raise ValueError(f"segment {frame.segment_id}'s batch of ticks {tel.first_tick}+{tel.samples.size} does not "
+                         f"hold its watchdog trip at tick {trip_tick}")
+    if not np.all(tel.samples["duty"][at:] == np.float32(duty_center)):
+        raise ValueError(f"segment {frame.segment_id}'s valves are not centred from its watchdog trip on")
+    last_tick = tel.first_tick + tel.samples.size - 1
+    return trip_tick, frame.stamp_ns - (last_tick - trip_tick) * dt_ns
+
+
+def coordinator_command(endpoint: str, n_segments: int, duration_s: float = 600.0) -> list:
+    """The ``tentacle coordinator`` command line of a coordinator process listening on ``endpoint``."""
+    return [sys.executable, "-m", "tentacle", "coordinator", "--resize", str(n_segments), "--listen", endpoint,
+            "--duration", str(duration_s), "--trajectory", "knob"]
+
+
+def _all_driven(watch: NodeWatch, n_segments: int, since_ns: int, frames: int) -> bool:
+    counts = np.zeros(n_segments, int)
+    for f in watch.since(since_ns):
+        if not f.body.flags & transport.FLAG_SAFE and 0 <= f.segment_id < n_segments:
+            counts[f.segment_id] += 1
+    return bool(np.all(counts >= frames))
+
+
+def coordinator_kill_safe_ms(tentacle_name: str, n_segments: int, out: Path, stop: threading.Event,
+                             trials: int = KILL_TRIALS, node_extra=()) -> tuple[list, list]:
+    """How long after a SIGKILL of the coordinator every segment is in its safe state [ms],
+    ``trials`` times, and how far the node's ticks ran behind meanwhile [ms].
+
+    One node process hosts the ``n_segments``; each trial starts a ``tentacle coordinator``
+    process on the endpoint the node connects to, waits until every segment has been driven
+    for 20 telemetry batches, SIGKILLs it and reads the node's telemetry here, from a session
+    on the node's own listen endpoint (:class:`NodeWatch`). A segment's entry is
+    :func:`watchdog_entry`; a trial's figure is the last segment's, against the kill, both on
+    this host's monotonic clock. The next trial's coordinator finds the node waiting in its
+    safe state, as a restarted one would. A trial whose segments are not all seen safe within
+    :data:`KILL_SEEN_WITHIN_S` is ``inf`` (``null`` in the JSON).
+    """
+    coordinator_ep, node_ep = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
+    node_log = out / f"watchdog-node-{n_segments}.log"
+    node = start_process(node_command(range(n_segments), coordinator_ep, resize_to=n_segments, listen=node_ep,
+                                      extra=node_extra), node_log)
+    watch = None
+    entries, delays = [], []
+    try:
+        watch = NodeWatch(node_ep, tentacle_name)
+        for k in range(trials):
+            if stop.is_set():
+                break
+            started_ns = time.monotonic_ns()
+            coordinator_log = out / f"watchdog-{n_segments}-{k}.log"
+            proc = start_process(coordinator_command(coordinator_ep, n_segments), coordinator_log)
+            try:
+                end = time.monotonic() + 120.0
+                while not _all_driven(watch, n_segments, started_ns, 20):
+                    if stop.is_set():
+                        return entries, delays
+                    if time.monotonic() > end or proc.poll() is not None or node.poll() is not None:
+                        raise DeployError(f"the watchdog trial's segments were not driven; see {coordinator_log} "
+                                          f"and {node_log}")
+                    time.sleep(0.01)
+                kill_ns = time.monotonic_ns()
+                os.kill(proc.pid, signal.SIGKILL)
+                proc.wait()
+                first_safe = {}
+                end = time.monotonic() + KILL_SEEN_WITHIN_S
+                while len(first_safe) < n_segments and time.monotonic() < end:
+                    for f in watch.since(kill_ns):
+                        if f.body.flags & transport.FLAG_SAFE:
+                            first_safe.setdefault(f.segment_id, f)
+                    time.sleep(0.005)
+                if len(first_safe) < n_segments:
+                    entries.append(float("inf"))
+                    continue
+                entered = [watchdog_entry(f) for f in first_safe.values()]
+                entries.append((max(ns for _, ns in entered) - kill_ns) / 1e6)
+                first_tick = min(f.body.applied_tick for f in first_safe.values())
+                last_tick = max(f.body.first_tick + f.body.samples.size - 1 for f in first_safe.values())
+                end = time.monotonic() + 5.0
+                while (delay := watch.node_delay_ms(first_tick, last_tick)) is None and time.monotonic() < end:
+                    time.sleep(0.01)
+                delays.append(float("inf") if delay is None else delay)
+            finally:
+                stop_processes([proc])
+    finally:
+        if watch is not None:
+            watch.close()
+        stop_processes([node])
+    return entries, delays
+
+
 def timing_floor(duration_s: float, spin_us: float, cpu: int | None, log_path) -> dict:
     """The machine's floor for the node's loop timing (:mod:`tentacle._floor`): the node's
     scheduler with empty ticks, in a child process on the node's CPU, for ``duration_s``."""
@@ -318,7 +481,10 @@ def bench_link(sizes=(8, 64), duration_s: float = 60.0, out="tentacle-out/bench-
     Before each run, :func:`timing_floor` measures what the machine alone allows the loop for
     as long (``floor_*`` keys). After each run, ``kill_trials`` SIGKILLs of a one-segment node
     time how soon the coordinator marks a dead segment gone (:func:`kill_detection_ms`;
-    ``kill_seen_ms``).
+    ``kill_seen_ms``), and as many SIGKILLs of a coordinator process time how soon every
+    segment of a node is in its safe state (:func:`coordinator_kill_safe_ms`;
+    ``coordinator_kill_safe_ms``, the watchdog's 100 ms included, beside how far the node's
+    ticks ran behind, ``coordinator_kill_node_delay_ms``).
     """
     kill_trials = 0 if kill_trials == 0 else segment.internal.check_positive_int("--kill-trials", kill_trials)
     out = Path(out)
@@ -343,12 +509,11 @@ def bench_link(sizes=(8, 64), duration_s: float = 60.0, out="tentacle-out/bench-
             stats_path.unlink(missing_ok=True)
             floor = timing_floor(duration_s, spin_us, node_cpu, out / f"floor-{n}.log")
             coordinator = Coordinator(tentacle, plan)
+            node_extra = ["--spin-us", str(spin_us), "--telemetry-hz", str(telemetry_hz(n))] + pin_node
             with stop_on_signals(stop), zenoh.open(transport.session_config(listen=[endpoint])) as session:
                 coordinator.start(session)
                 proc = start_process(node_command(range(n), endpoint, resize_to=n, stats_path=stats_path,
-                                                  extra=["--spin-us", str(spin_us), "--telemetry-hz",
-                                                         str(telemetry_hz(n))] + pin_node),
-                                     out / f"node-{n}.log")
+                                                  extra=node_extra), out / f"node-{n}.log")
                 try:
                     if not coordinator.wait_for_segments(n, 120.0, stop, give_up=lambda p=proc: p.poll() is not None):
                         if stop.is_set():
@@ -364,6 +529,8 @@ def bench_link(sizes=(8, 64), duration_s: float = 60.0, out="tentacle-out/bench-
                 finally:
                     stop_processes([proc])
                     coordinator.close()
+            with stop_on_signals(stop):
+                safe_ms, safe_delay_ms = coordinator_kill_safe_ms(tentacle.name, n, out, stop, kill_trials, node_extra)
             node = _read_stats([stats_path])
             link = link_statistics(coordinator, node)
             cpu = node[0]["cpu_s"] if node else float("nan")
@@ -381,6 +548,9 @@ def bench_link(sizes=(8, 64), duration_s: float = 60.0, out="tentacle-out/bench-
                             "floor_lateness_p99_ms": floor["lateness_p99_ms"],
                             "floor_lateness_max_ms": floor["lateness_max_ms"],
                             "kill_seen_ms": kills, "kill_seen_max_ms": max(kills) if kills else None,
+                            "coordinator_kill_safe_ms": safe_ms,
+                            "coordinator_kill_safe_max_ms": max(safe_ms) if safe_ms else None,
+                            "coordinator_kill_node_delay_ms": safe_delay_ms,
                             "node_cpu_pct": 100.0 * cpu / duration_s,
                             "coordinator_cpu_pct": 100.0 * coordinator_cpu / duration_s})
             if stop.is_set():

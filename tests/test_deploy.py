@@ -19,6 +19,7 @@ import segment
 import transport
 from sims.internal import distributed
 from tentacle._coordinator import Coordinator
+from tentacle._deploy import NodeWatch, watchdog_entry
 from tentacle._description import read_tentacle
 from tentacle._processes import stop_processes
 from tentacle._tentacle_sim import plan_path, resize
@@ -42,38 +43,6 @@ def spawn(args, log_path):
 
 
 
-class Observer:
-    """The test's own session, connected to a node's listen endpoint: it sees the node's
-    telemetry whatever happens to the coordinator."""
-
-    def __init__(self, node_endpoint):
-        self.session = zenoh.open(transport.session_config(connect=[node_endpoint]))
-        self.frames = []  # (receive ns, frame)
-        self.lock = threading.Lock()
-        self.sub = self.session.declare_subscriber(transport.all_segments(NAME, "telemetry"), self._on)
-
-    def _on(self, sample):
-        frame = transport.decode(sample.payload.to_bytes())
-        with self.lock:
-            self.frames.append((time.monotonic_ns(), frame))
-
-    def since(self, t_ns):
-        with self.lock:
-            return [f for t, f in self.frames if t >= t_ns]
-
-    def close(self):
-        self.sub.undeclare()
-        self.session.close()
-
-
-def safe_entry_ns(frame, dt_ns=1_000_000):
-    """When a segment entered its safe state: the watchdog trips at applied_tick + 101 (100 ms)."""
-    tel = frame.body
-    last_tick = tel.first_tick + tel.samples.size - 1
-    trip_tick = tel.applied_tick + 101
-    return frame.stamp_ns - (last_tick - trip_tick) * dt_ns
-
-
 def test_sigkill_of_the_coordinator_puts_segments_safe_within_the_watchdog_and_they_resume(tmp_path):
     coord_ep, node_ep = free_endpoint(), free_endpoint()
     trace = tmp_path / "trace.csv"
@@ -85,7 +54,7 @@ def test_sigkill_of_the_coordinator_puts_segments_safe_within_the_watchdog_and_t
     procs = [node, coordinator]
     observer = None
     try:
-        observer = Observer(node_ep)
+        observer = NodeWatch(node_ep, NAME)
         driving = lambda frames: [f for f in frames if not f.body.flags & transport.FLAG_SAFE]
         assert wait_until(lambda: len(driving(observer.since(0))) > 20, 90), (tmp_path / "node.log").read_text()
         time.sleep(1.0)  # the trace is flushed every 0.5 s
@@ -96,12 +65,23 @@ def test_sigkill_of_the_coordinator_puts_segments_safe_within_the_watchdog_and_t
         coordinator.wait()
         assert wait_until(lambda: {f.segment_id for f in observer.since(kill_ns)
                                    if f.body.flags & transport.FLAG_SAFE} == {0, 1}, 2.0)
-        for sid in (0, 1):
-            first_safe = next(f for f in observer.since(kill_ns) if f.segment_id == sid and
-                              f.body.flags & transport.FLAG_SAFE)
-            assert np.all(first_safe.body.samples["duty"][-1] == 50.0)
-            entered_ms = (safe_entry_ns(first_safe) - kill_ns) / 1e6
-            assert entered_ms <= 100 + 20, f"segment {sid} safe {entered_ms:.1f} ms after the kill"
+        # The watchdog counts the node's ticks: each segment's valves are centred from the 101st
+        # tick after its last setpoint on (watchdog_entry checks this in the batch).
+        first_safe = {sid: next(f for f in observer.since(kill_ns) if f.segment_id == sid and
+                                f.body.flags & transport.FLAG_SAFE) for sid in (0, 1)}
+        entered = {sid: watchdog_entry(f) for sid, f in first_safe.items()}
+        # In wall time: within the watchdog + 20 ms of the kill, as long as the node's ticks keep
+        # time. With the suite on two cores they do not always (a CI run saw 122 ms), so the
+        # node's own report of how far behind its ticks ran is allowed on top; `bench link` times
+        # the kill on a quiet, pinned node (coordinator_kill_safe_ms).
+        first_tick = min(f.body.applied_tick for f in first_safe.values())
+        last_tick = max(f.body.first_tick + f.body.samples.size - 1 for f in first_safe.values())
+        assert wait_until(lambda: observer.node_delay_ms(first_tick, last_tick) is not None, 5.0)
+        delay_ms = observer.node_delay_ms(first_tick, last_tick)
+        for sid, (_, entry_ns) in entered.items():
+            entered_ms = (entry_ns - kill_ns) / 1e6
+            assert entered_ms <= 100 + 20 + delay_ms, \
+                f"segment {sid} safe {entered_ms:.1f} ms after the kill (its node {delay_ms:.1f} ms behind)"
         # a new coordinator on the same endpoint: the node reconnects by itself and resumes
         back_ns = time.monotonic_ns()
         procs.append(spawn(coordinator_args, tmp_path / "coordinator-2.log"))
@@ -156,7 +136,7 @@ def test_sigkill_of_one_segment_is_seen_at_once_and_the_others_keep_going(tmp_pa
             # Seen from the closed connection, not from a timeout (liveliness would take seconds).
             # Typically well under 50 ms; a fresh-clone CI run with the whole suite on two cores
             # measured 58.9 ms, so this test does not hold the 50 ms target: `bench link` times
-            # it (kill_seen_ms, test_bench_link_json_times_the_link_and_a_killed_segment).
+            # it (kill_seen_ms, test_bench_link_json_times_the_link_a_killed_segment_and_a_killed_coordinator).
             assert gone_ms <= 250.0, f"segment 1 marked gone {gone_ms:.1f} ms after the kill"
             # an update already past its presence check when the departure landed may still send one
             # setpoint; count from the first update that began after it
@@ -248,12 +228,25 @@ def test_demo_json_end_to_end_and_the_fit_reads_its_trace(tmp_path):
     rrd = subprocess.run([os.path.join(os.path.dirname(sys.executable), "rerun"), "rrd", "verify", str(out / "demo.rrd")],
                          capture_output=True, text=True, timeout=60)
     assert rrd.returncode == 0, rrd.stderr
-    rows = {}
+    recorded = {}  # entity -> the ticks [ms] it holds
     for chunk in rr.chunk.RrdReader(str(out / "demo.rrd")).stream():
         if not chunk.is_static:
-            rows[str(chunk.entity_path)] = rows.get(str(chunk.entity_path), 0) + chunk.num_rows
-    for sid in (0, 1):  # every tick of the 4 s driven, from the recorder process
-        assert rows.get(f"/segments/{sid}/x_deg", 0) >= 4000 and rows.get(f"/segments/{sid}/duty_pct", 0) >= 4000
+            ns = chunk.to_record_batch().column("tick_time").to_numpy().astype("timedelta64[ns]").astype(np.int64)
+            recorded.setdefault(str(chunk.entity_path), []).append(np.round(ns / 1e6).astype(np.int64))
+    trace = segment.read_trace(out / "trace.csv")
+    for sid in (0, 1):
+        # Every tick the coordinator traced, from before the first setpoint (the demo drives once
+        # the recorder hears every segment) to the last (the nodes stop before the recorder), is
+        # in the recording made by the recorder process. A starved node resyncs its schedule and
+        # runs fewer ticks than 4 s hold (3812 driven ticks in one loaded run): the trace says.
+        ticks = np.round(trace.t[trace.segment == sid] * 1e3).astype(np.int64)
+        driven = ticks[trace.u[trace.segment == sid] != 0]
+        assert driven.size > 3000 and ticks.size > driven.size
+        for field in ("x_deg", "duty_pct"):
+            held = np.concatenate(recorded[f"/segments/{sid}/{field}"])
+            assert held.min() < driven.min(), (field, held.min(), driven.min())
+            missing = np.setdiff1d(ticks[ticks >= driven.min()], held)
+            assert missing.size == 0, (field, missing[:10], missing.size)
     fit = subprocess.run(tentacle_cmd("fit", str(out / "trace.csv"), "--model", "output-error", "--json"),
                          capture_output=True, text=True, timeout=240)
     assert fit.returncode == 0, fit.stderr
@@ -273,7 +266,7 @@ def test_demo_json_end_to_end_and_the_fit_reads_its_trace(tmp_path):
         assert abs(row["delay_s"] - delay[sid]) < 0.015, (row["delay_s"], delay[sid])
 
 
-def test_bench_link_json_times_the_link_and_a_killed_segment(tmp_path):
+def test_bench_link_json_times_the_link_a_killed_segment_and_a_killed_coordinator(tmp_path):
     result = subprocess.run(tentacle_cmd("bench", "link", "--sizes", "2", "--duration", "2", "--kill-trials", "2",
                                          "--out", str(tmp_path), "--json"), capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr
@@ -293,12 +286,24 @@ def test_bench_link_json_times_the_link_and_a_killed_segment(tmp_path):
     assert row["kill_seen_max_ms"] == max(row["kill_seen_ms"])
     logs = sorted(p.name for p in tmp_path.glob("kill-2-*.log"))
     assert logs == ["kill-2-0.log", "kill-2-1.log"]
+    # two SIGKILLed coordinator processes: every segment of the node safe past the 100 ms watchdog
+    # (counted from the last setpoint, which came before the kill), each trial with its own
+    # coordinator's log; how late the node ran is reported beside it
+    safe, delay = row["coordinator_kill_safe_ms"], row["coordinator_kill_node_delay_ms"]
+    assert len(safe) == 2 and all(80 < ms < 1000 for ms in safe), safe
+    assert row["coordinator_kill_safe_max_ms"] == max(safe)
+    assert len(delay) == 2 and all(0 <= ms < 1000 for ms in delay), delay
+    logs = sorted(p.name for p in tmp_path.glob("watchdog-*.log"))
+    assert logs == ["watchdog-2-0.log", "watchdog-2-1.log", "watchdog-node-2.log"]
 
 
 def test_bench_link_rejects_bad_counts(cli, tmp_path):
     for flag, value in (("--kill-trials", "-1"), ("--sizes", "0")):
         result = cli("bench", "link", flag, value, "--duration", "1", "--out", str(tmp_path))
         assert result.returncode == 2 and f"tentacle: error: {flag} must be a positive integer" in result.stderr
+    result = cli("record", "--rrd", str(tmp_path / "r.rrd"), "--expect", "0")
+    assert result.returncode == 2 and "tentacle: error: --expect must be a positive integer" in result.stderr
+    assert not (tmp_path / "r.rrd").exists()
 
 
 def test_the_timing_floor_runs_the_node_scheduler_with_empty_ticks_and_restores_the_collector():
