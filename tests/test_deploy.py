@@ -263,7 +263,9 @@ def test_demo_json_end_to_end_and_the_fit_reads_its_trace(tmp_path):
         assert row["converged"] and row["n_samples"] >= 2000, row
         assert abs(row["tau1"] / tau1[sid] - 1.0) < 0.15, (row["tau1"], tau1[sid])
         assert abs((row["b"] / row["a1"]) / (b[sid] / a1[sid]) - 1.0) < 0.2, row
-        assert abs(row["delay_s"] - delay[sid]) < 0.015, (row["delay_s"], delay[sid])
+        # 25 runs here, 8 of them beside two busy loops: 26-31 ms for 29, 58-66 ms for 60; one
+        # run of the file failed this once (its value was not kept: the message now says it all)
+        assert abs(row["delay_s"] - delay[sid]) < 0.015, (row, delay[sid], link)
 
 
 def test_bench_link_json_times_the_link_a_killed_segment_and_a_killed_coordinator(tmp_path):
