@@ -529,8 +529,11 @@ def bench_link(sizes=(8, 64), duration_s: float = 60.0, out="tentacle-out/bench-
                 finally:
                     stop_processes([proc])
                     coordinator.close()
-            with stop_on_signals(stop):
-                safe_ms, safe_delay_ms = coordinator_kill_safe_ms(tentacle.name, n, out, stop, kill_trials, node_extra)
+            safe_ms, safe_delay_ms = [], []
+            if kill_trials and not stop.is_set():
+                with stop_on_signals(stop):
+                    safe_ms, safe_delay_ms = coordinator_kill_safe_ms(tentacle.name, n, out, stop, kill_trials,
+                                                                      node_extra)
             node = _read_stats([stats_path])
             link = link_statistics(coordinator, node)
             cpu = node[0]["cpu_s"] if node else float("nan")
