@@ -154,6 +154,8 @@ class Coordinator:
         self.diagnostics_decoder = transport.Decoder(transport.DIAGNOSTICS, sequenced=False)
         self.diagnostics: dict[int, transport.Diagnostics] = {}
         self.telemetry_age_ns = segment.internal.RingStats(1 << 18)
+        #: How long each update took [ns] (wall time: the GIL shared with the telemetry callbacks included).
+        self.update_ns = segment.internal.RingStats(1 << 16)
         self._lock = threading.Lock()
         self._queue: queue.Queue = queue.Queue()
         self._writer = None
@@ -333,7 +335,9 @@ class Coordinator:
                     log(f"woke late: skipped updates {c - skipped}..{c - 1}; update {c} aims at the plan's row for now")
                 began = time.monotonic_ns()
                 self.update(min(c + 1, len(self.plan.t) - 1))
-                took_ms = (time.monotonic_ns() - began) / 1e6
+                took_ns = time.monotonic_ns() - began
+                self.update_ns.add(took_ns)
+                took_ms = took_ns / 1e6
                 if took_ms > 0.5 * self.plan.dt_s * 1e3 * 10:
                     log(f"update {c} took {took_ms:.0f} ms (segments time out after 100 ms without setpoints)")
                 self.updates += 1
@@ -355,12 +359,13 @@ class Coordinator:
                 active.append(i)
                 now_tick = link.tick + 1 + (now - link.received_ns) // self.dt_ns
                 apply_tick = now_tick + 1
-                m.steps[i] = int(np.clip(apply_tick - link.tick, 1, MAX_PROPAGATION_TICKS))
+                # Python's min/max: np.clip on a scalar costs 6 us, 45 % of a 64-segment update.
+                m.steps[i] = min(max(apply_tick - link.tick, 1), MAX_PROPAGATION_TICKS)
                 if link.last_applied_seq == link.sent_seq or link.sent == 0 or link.safe:
                     m.switch[i] = MAX_PROPAGATION_TICKS + 1  # the reported u_c is the one in force
                 else:
                     lag = (link.sent_ns + 300_000 - link.received_ns) // self.dt_ns + 2
-                    m.switch[i] = int(np.clip(lag, 1, m.steps[i]))
+                    m.switch[i] = min(max(lag, 1), int(m.steps[i]))
                 m.x_m0[i], m.v_m0[i], m.u_rep[i], m.u_sent[i] = link.x_m, link.v_m, link.u_c, link.sent_u_c
                 m.tick0[i] = link.tick
                 m.past[i] = link.history[(link.tick + m.steps[i] - self.every) % HISTORY_TICKS]

@@ -279,6 +279,8 @@ def test_bench_link_json_times_the_link_a_killed_segment_and_a_killed_coordinato
     assert 2 * (200 - row["skipped_updates"]) - 10 <= row["sent_setpoints"] <= 2 * (200 - row["skipped_updates"])
     for key in ("setpoint_latency_p50_ms", "setpoint_latency_p99_ms", "telemetry_age_p99_ms", "lateness_p99_ms"):
         assert np.isfinite(row[key]) and row[key] >= 0, key
+    # each update's wall time, well inside its 10 ms slot at 2 segments
+    assert 0 < row["update_p50_ms"] <= row["update_p99_ms"] < 10.0, (row["update_p50_ms"], row["update_p99_ms"])
     assert row["missed_ticks"] >= 0 and 0 < row["node_cpu_pct"] < 200
     # the machine's own floor, measured beside the run for as long: the same scheduler, empty ticks
     assert row["floor_missed_ticks"] >= 0 and 0 <= row["floor_lateness_p99_ms"] <= row["floor_lateness_max_ms"]
