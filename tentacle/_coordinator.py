@@ -154,6 +154,8 @@ class Coordinator:
         self.diagnostics_decoder = transport.Decoder(transport.DIAGNOSTICS, sequenced=False)
         self.diagnostics: dict[int, transport.Diagnostics] = {}
         self.telemetry_age_ns = segment.internal.RingStats(1 << 18)
+        self._telemetry_keys: dict[str, int] = {}  # key -> segment id, parsed once per key
+        self._sample_ages_s: dict[int, np.ndarray] = {}  # batch size n -> how long before the last each sample ran [s]
         #: How long each update took [ns] (wall time: the GIL shared with the telemetry callbacks included).
         self.update_ns = segment.internal.RingStats(1 << 16)
         self._lock = threading.Lock()
@@ -245,10 +247,15 @@ class Coordinator:
 
     def _on_telemetry(self, sample) -> None:
         now = time.monotonic_ns()
-        try:
-            _, key_sid, _ = transport.parse_segment_key(str(sample.key_expr))
-        except ValueError:
-            return
+        key = str(sample.key_expr)
+        key_sid = self._telemetry_keys.get(key)
+        if key_sid is None:
+            try:
+                _, key_sid, _ = transport.parse_segment_key(key)
+            except ValueError:
+                return
+            if key_sid < len(self.links):  # ours: the dict stays as small as the tentacle
+                self._telemetry_keys[key] = key_sid
         frame = self.decoder.feed(sample.payload.to_bytes())
         if frame is None:
             return
@@ -266,8 +273,11 @@ class Coordinator:
             if link.expected_tick != tel.first_tick:
                 link.experiment += 1  # a gap or a restart: a new uniformly sampled series
             link.expected_tick = last_tick + 1
-            ticks = np.arange(tel.first_tick, last_tick + 1)
-            link.history[ticks % HISTORY_TICKS] = tel.samples["x_m"]
+            at = tel.first_tick % HISTORY_TICKS
+            if at + n <= HISTORY_TICKS:  # the common case: a slice, not an index array
+                link.history[at:at + n] = tel.samples["x_m"]
+            else:
+                link.history[np.arange(tel.first_tick, last_tick + 1) % HISTORY_TICKS] = tel.samples["x_m"]
             last = tel.samples[-1]
             link.tick, link.x_m, link.v_m, link.u_c = last_tick, float(last["x_m"]), float(last["v_m"]), float(last["u_c"])
             link.received_ns = now
@@ -288,11 +298,14 @@ class Coordinator:
         if link.safe or self.start_ns is None:
             return
         n = tel.samples.size
-        t = (now - self.start_ns) / 1e9 - (n - 1 - np.arange(n)) * self.dt
-        x_d = np.interp(t, self.plan.t, self.plan.x_d[:, link.segment_id])
-        x = tel.samples["x"]
-        link.sq_error += float(np.sum((x - x_d) ** 2))
-        link.sq_model_error += float(np.sum((x - tel.samples["x_m"]) ** 2))
+        before = self._sample_ages_s.get(n)
+        if before is None:
+            before = self._sample_ages_s[n] = (n - 1 - np.arange(n)) * self.dt
+        x_d = np.interp((now - self.start_ns) / 1e9 - before, self.plan.t, self.plan.x_d[:, link.segment_id])
+        x = tel.samples["x"].astype(np.float64)
+        error, model_error = x - x_d, x - tel.samples["x_m"]
+        link.sq_error += float(error @ error)
+        link.sq_model_error += float(model_error @ model_error)
         link.samples += n
 
     # -- the 100 Hz loop --------------------------------------------------------------------
