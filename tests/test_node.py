@@ -28,16 +28,18 @@ NAME = "nodetest"
 class RunningNode:
     """A SegmentNode on its own session and thread; stopped and closed on exit."""
 
-    def __init__(self, endpoint, ids=(0, 1), **kwargs):
+    def __init__(self, endpoint, ids=(0, 1), listen: bool = False, **kwargs):
         tentacle = resize(read_tentacle(None), max(ids) + 1, 0)
         plants, ctrl = hosted_params(tentacle, list(ids))
         self.node = SegmentNode(NAME, list(ids), plants, ctrl, **kwargs)
         self.endpoint = endpoint
+        # listening too, as `tentacle segment` does: another peer (a recorder) then reaches it
+        self.listen = ["tcp/127.0.0.1:0"] if listen else []
         self.stop = threading.Event()
         self.stats = None
 
     def __enter__(self):
-        self.session = zenoh.open(transport.session_config(connect=[self.endpoint]))
+        self.session = zenoh.open(transport.session_config(connect=[self.endpoint], listen=self.listen))
         self.thread = threading.Thread(target=self._run)
         self.thread.start()
         return self
@@ -188,6 +190,35 @@ def test_coordinator_drives_nodes_and_writes_a_fittable_trace(hub, tmp_path):
     # recorded once under the whole suite), and the run ends at 3 s of wall time
     assert set(np.unique(data.segment)) == {0, 1} and data.t.size > 4000
     assert len(segment.split_series(data)) >= 2  # uniformly sampled series, as the fit needs
+
+
+def test_coordinator_rrd_records_the_run_from_before_its_first_setpoint(cli, tmp_path):
+    import rerun as rr
+
+    endpoint, rrd, trace = free_endpoint(), tmp_path / "run.rrd", tmp_path / "trace.csv"
+    with RunningNode(endpoint, listen=True, watchdog_s=1.0):
+        result = cli("coordinator", "--resize", "2", "--tentacle", NAME, "--listen", endpoint, "--duration", "1",
+                     "--trajectory", "knob", "--trace", str(trace), "--rrd", str(rrd), "--json")
+    log = (tmp_path / "run.log").read_text()
+    assert result.returncode == 0, result.stderr + log
+    # The coordinator drove only once its recorder process received both segments' telemetry.
+    assert "receiving telemetry from all 2 segments" in log, log
+    held = {}
+    for chunk in rr.chunk.RrdReader(str(rrd)).stream():
+        if not chunk.is_static and str(chunk.entity_path).endswith("/x_deg"):
+            ns = chunk.to_record_batch().column("tick_time").to_numpy().astype("timedelta64[ns]").astype(np.int64)
+            held.setdefault(str(chunk.entity_path), []).append(np.round(ns / 1e6).astype(np.int64))
+    data = segment.read_trace(trace)
+    for sid in (0, 1):
+        ticks = np.round(data.t[data.segment == sid] * 1e3).astype(np.int64)
+        driven = ticks[data.u[data.segment == sid] != 0]
+        recorded = np.concatenate(held[f"/segments/{sid}/x_deg"])
+        assert driven.size > 500 and recorded.min() < driven.min(), (recorded.min(), driven.min())
+        # Every tick of the 1 s run but its last 50 ms: the recorder stops as the run ends, while
+        # the node goes on with the last setpoint (the trace has its ticks until the watchdog).
+        run = ticks[(ticks >= driven.min()) & (ticks < driven.min() + 950)]
+        missing = np.setdiff1d(run, recorded)
+        assert run.size > 900 and missing.size == 0, (sid, missing[:10], missing.size)
 
 
 def test_a_coordinator_woken_late_skips_to_the_plan_row_for_now(monkeypatch):
