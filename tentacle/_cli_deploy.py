@@ -61,16 +61,9 @@ def _cmd_segment(args) -> int:
 
 def _cmd_coordinator(args) -> int:
     from ._coordinator import Coordinator, log
-    from ._deploy import (
-        RECORDER_READY,
-        link_statistics,
-        record_command,
-        start_process,
-        stop_on_signals,
-        stop_processes,
-        wait_for_line,
-    )
+    from ._deploy import link_statistics, record_command, start_process, stop_on_signals, stop_processes, wait_for_line
     from ._description import read_tentacle
+    from ._record import RECORDER_READY
     from ._tentacle_sim import plan_path, resize
 
     segment.internal.check_positive("--duration", args.duration)
@@ -95,6 +88,7 @@ def _cmd_coordinator(args) -> int:
     expected = len(tentacle.lengths_m) if args.wait is None else args.wait
     stop = threading.Event()
     recorder = []
+    rrd_log = None if args.rrd is None else Path(args.rrd).with_suffix(".log")
     with stop_on_signals(stop), zenoh.open(conf) as session:
         coordinator.start(session)
         try:
@@ -103,13 +97,11 @@ def _cmd_coordinator(args) -> int:
                     raise ValueError("--rrd starts an unauthenticated recorder; with --users run `tentacle record` "
                                      "with the coordinator's credentials instead")
                 endpoint = (args.listen or [DEFAULT_ENDPOINT])[0].replace("0.0.0.0", "127.0.0.1")
-                recorder.append(start_process(record_command(endpoint, args.rrd, coordinator.name, expected),
-                                              Path(args.rrd).with_suffix(".log")))
+                recorder.append(start_process(record_command(endpoint, args.rrd, coordinator.name, expected), rrd_log))
             log(f"waiting for {expected} segments of {coordinator.name!r} (up to {args.wait_timeout:g} s)")
             if not coordinator.wait_for_segments(expected, args.wait_timeout, stop) and not stop.is_set():
                 raise ValueError(f"only {sum(link.present for link in coordinator.links)} of {expected} segments "
                                  f"came up within {args.wait_timeout:g} s")
-            rrd_log = None if args.rrd is None else Path(args.rrd).with_suffix(".log")
             if recorder and not wait_for_line(rrd_log, RECORDER_READY, args.wait_timeout, stop, recorder[0]) \
                     and not stop.is_set():
                 raise ValueError(f"the rerun recorder did not receive every segment's telemetry; see {rrd_log}")

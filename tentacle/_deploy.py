@@ -27,6 +27,7 @@ from ._coordinator import Coordinator, log
 from ._description import read_tentacle
 from ._node import cpu_seconds
 from ._processes import free_port, stop_processes
+from ._record import RECORDER_READY
 from ._sil import start_sil_segments
 from ._tentacle_sim import plan_path, resize
 
@@ -50,10 +51,6 @@ def node_command(ids, endpoint: str, *, config=None, resize_to: int | None = Non
     if stats_path is not None:
         cmd += ["--stats", str(stats_path)]
     return cmd + list(extra)
-
-
-#: What ``tentacle record --expect N`` logs once it receives every segment's telemetry.
-RECORDER_READY = "receiving telemetry from all"
 
 
 def record_command(endpoint: str, rrd_path, name: str, expect_segments: int) -> list:
@@ -331,12 +328,23 @@ class NodeWatch:
         with self._lock:
             return [f for t, f in self.telemetry if t >= t_ns]
 
-    def node_delay_ms(self, from_tick: int, to_tick: int) -> float | None:
-        """How far the node's ticks ``from_tick..to_tick`` ran behind their deadlines, by its own
-        diagnostics [ms], or ``None`` until a diagnostics frame past ``to_tick`` has come: the
-        largest wake lateness of the seconds that hold them, plus one period per tick it missed
-        (a backlog past :class:`segment.Scheduler`'s resync restarts the schedule, and is then
-        counted as missed, not late)."""
+    def first_safe(self, t_ns: int) -> dict:
+        """Per segment, its first telemetry batch in the safe state received at or after ``t_ns``."""
+        first = {}
+        for f in self.since(t_ns):
+            if f.body.flags & transport.FLAG_SAFE:
+                first.setdefault(f.segment_id, f)
+        return first
+
+    def node_delay_ms(self, batches) -> float | None:
+        """How far the node's ticks ran behind their deadlines, by its own diagnostics [ms], from
+        the earliest last setpoint of ``batches`` (telemetry frames, such as :meth:`first_safe`'s)
+        to their last tick; ``None`` until a diagnostics frame past that tick has come. The
+        largest wake lateness of the seconds that hold those ticks, plus one period per tick it
+        missed (a backlog past :class:`segment.Scheduler`'s resync restarts the schedule, and
+        is then counted as missed, not late)."""
+        from_tick = min(f.body.applied_tick for f in batches)
+        to_tick = max(f.body.first_tick + f.body.samples.size - 1 for f in batches)
         with self._lock:
             diags = sorted((f.body for f in self.diagnostics), key=lambda d: d.ticks)
         after = [d for d in diags if d.ticks > to_tick + 1]
@@ -429,22 +437,16 @@ def coordinator_kill_safe_ms(tentacle_name: str, n_segments: int, out: Path, sto
                 kill_ns = time.monotonic_ns()
                 os.kill(proc.pid, signal.SIGKILL)
                 proc.wait()
-                first_safe = {}
                 end = time.monotonic() + KILL_SEEN_WITHIN_S
-                while len(first_safe) < n_segments and time.monotonic() < end:
-                    for f in watch.since(kill_ns):
-                        if f.body.flags & transport.FLAG_SAFE:
-                            first_safe.setdefault(f.segment_id, f)
+                while len(first_safe := watch.first_safe(kill_ns)) < n_segments and time.monotonic() < end:
                     time.sleep(0.005)
                 if len(first_safe) < n_segments:
                     entries.append(float("inf"))
                     continue
                 entered = [watchdog_entry(f) for f in first_safe.values()]
                 entries.append((max(ns for _, ns in entered) - kill_ns) / 1e6)
-                first_tick = min(f.body.applied_tick for f in first_safe.values())
-                last_tick = max(f.body.first_tick + f.body.samples.size - 1 for f in first_safe.values())
                 end = time.monotonic() + 5.0
-                while (delay := watch.node_delay_ms(first_tick, last_tick)) is None and time.monotonic() < end:
+                while (delay := watch.node_delay_ms(first_safe.values())) is None and time.monotonic() < end:
                     time.sleep(0.01)
                 delays.append(float("inf") if delay is None else delay)
             finally:

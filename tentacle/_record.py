@@ -18,6 +18,8 @@ from ._coordinator import FLUSH_S, log
 
 #: How often the recorder looks for the segments it waits for [s] (then every ``FLUSH_S``).
 READY_POLL_S = 0.02
+#: What the recorder logs (then " N segments") once it receives every expected segment's telemetry.
+RECORDER_READY = "receiving telemetry from all"
 
 
 def record_telemetry(session: zenoh.Session, name: str, dt: float, rrd_path, stop: threading.Event,
@@ -54,7 +56,7 @@ def record_telemetry(session: zenoh.Session, name: str, dt: float, rrd_path, sto
             time.sleep(READY_POLL_S if waiting else FLUSH_S)  # the first frames are looked for sooner
             drain()
             if waiting and len(seen) >= expect_segments:
-                log(f"receiving telemetry from all {expect_segments} segments")
+                log(f"{RECORDER_READY} {expect_segments} segments")
                 waiting = False
             recorder.flush()
         drain()  # what came since the last flush: up to FLUSH_S of every segment's telemetry

@@ -63,21 +63,17 @@ def test_sigkill_of_the_coordinator_puts_segments_safe_within_the_watchdog_and_t
         kill_ns = time.monotonic_ns()
         os.kill(coordinator.pid, signal.SIGKILL)
         coordinator.wait()
-        assert wait_until(lambda: {f.segment_id for f in observer.since(kill_ns)
-                                   if f.body.flags & transport.FLAG_SAFE} == {0, 1}, 2.0)
+        assert wait_until(lambda: set(observer.first_safe(kill_ns)) == {0, 1}, 2.0)
         # The watchdog counts the node's ticks: each segment's valves are centred from the 101st
         # tick after its last setpoint on (watchdog_entry checks this in the batch).
-        first_safe = {sid: next(f for f in observer.since(kill_ns) if f.segment_id == sid and
-                                f.body.flags & transport.FLAG_SAFE) for sid in (0, 1)}
+        first_safe = observer.first_safe(kill_ns)
         entered = {sid: watchdog_entry(f) for sid, f in first_safe.items()}
         # In wall time: within the watchdog + 20 ms of the kill, as long as the node's ticks keep
         # time. With the suite on two cores they do not always (a CI run saw 122 ms), so the
         # node's own report of how far behind its ticks ran is allowed on top; `bench link` times
         # the kill on a quiet, pinned node (coordinator_kill_safe_ms).
-        first_tick = min(f.body.applied_tick for f in first_safe.values())
-        last_tick = max(f.body.first_tick + f.body.samples.size - 1 for f in first_safe.values())
-        assert wait_until(lambda: observer.node_delay_ms(first_tick, last_tick) is not None, 5.0)
-        delay_ms = observer.node_delay_ms(first_tick, last_tick)
+        assert wait_until(lambda: observer.node_delay_ms(first_safe.values()) is not None, 5.0)
+        delay_ms = observer.node_delay_ms(first_safe.values())
         for sid, (_, entry_ns) in entered.items():
             entered_ms = (entry_ns - kill_ns) / 1e6
             assert entered_ms <= 100 + 20 + delay_ms, \
