@@ -208,17 +208,22 @@ def test_coordinator_rrd_records_the_run_from_before_its_first_setpoint(cli, tmp
         if not chunk.is_static and str(chunk.entity_path).endswith("/x_deg"):
             ns = chunk.to_record_batch().column("tick_time").to_numpy().astype("timedelta64[ns]").astype(np.int64)
             held.setdefault(str(chunk.entity_path), []).append(np.round(ns / 1e6).astype(np.int64))
-    data = segment.read_trace(trace)
+    rows = np.genfromtxt(trace, delimiter=",", names=True)  # the trace's every column, u_c among them
     for sid in (0, 1):
-        ticks = np.round(data.t[data.segment == sid] * 1e3).astype(np.int64)
-        driven = ticks[data.u[data.segment == sid] != 0]
+        mine = rows[rows["segment"] == sid]
+        ticks = np.round(mine["t"] * 1e3).astype(np.int64)
+        driven = ticks[mine["u"] != 0]
+        # A new setpoint's u_c applies at these ticks. The node holds the last one after the run,
+        # until its watchdog trips a second later and u_c goes to 0 (not a setpoint).
+        setpoints = ticks[1:][(np.diff(mine["u_c"]) != 0) & (mine["u_c"][1:] != 0)]
         recorded = np.concatenate(held[f"/segments/{sid}/x_deg"])
         assert driven.size > 500 and recorded.min() < driven.min(), (recorded.min(), driven.min())
-        # Every tick of the 1 s run but its last 50 ms: the recorder stops as the run ends, while
-        # the node goes on with the last setpoint (the trace has its ticks until the watchdog).
-        run = ticks[(ticks >= driven.min()) & (ticks < driven.min() + 950)]
+        # Every tick from the first setpoint to 50 ms before the last: the recorder stops as the
+        # run ends, while the node goes on (the trace has its ticks until the watchdog). A starved
+        # node runs fewer ticks than the run's 1 s of wall time, so the window is the trace's own.
+        run = ticks[(ticks >= setpoints.min()) & (ticks <= setpoints.max() - 50)]
         missing = np.setdiff1d(run, recorded)
-        assert run.size > 900 and missing.size == 0, (sid, missing[:10], missing.size)
+        assert run.size > 500 and missing.size == 0, (sid, missing[:10], missing.size)
 
 
 def test_a_coordinator_woken_late_skips_to_the_plan_row_for_now(monkeypatch):
