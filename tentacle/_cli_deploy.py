@@ -192,7 +192,7 @@ def _cmd_bench_firmware(args) -> int:
 
 
 def _cmd_bench_link(args) -> int:
-    from ._deploy import bench_link
+    from ._bench_link import bench_link
 
     sizes = [int(s) for s in str(args.sizes).split(",") if s.strip()]
     report = bench_link(sizes, args.duration, args.out, kill_trials=args.kill_trials)

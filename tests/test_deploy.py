@@ -18,8 +18,8 @@ import zenoh
 import segment
 import transport
 from sims.internal import distributed
+from tentacle._bench_link import NodeWatch, watchdog_entry
 from tentacle._coordinator import Coordinator
-from tentacle._deploy import NodeWatch, watchdog_entry
 from tentacle._description import read_tentacle
 from tentacle._processes import stop_processes
 from tentacle._tentacle_sim import plan_path, resize
