@@ -62,17 +62,22 @@ class Result:
 @pytest.fixture
 def cli(capsys, monkeypatch):
     """The command in this process (``cli.main``): the same parser, handlers and exit codes,
-    without a fresh interpreter and JAX start per case. argparse's own errors exit 2 too."""
-    monkeypatch.setenv("TENTACLE_JAX_CACHE", "off")  # keep the session's JAX config untouched
+    without a fresh interpreter and JAX start per case. argparse's own errors exit 2 too.
+
+    During the call the command sees ``TENTACLE_JAX_CACHE=off``, so it leaves the session's
+    JAX configuration (the suite's cache, set up once) untouched; a process the test itself
+    starts before or after the call keeps the suite's cache."""
 
     def call(*args):
         capsys.readouterr()
-        try:
-            from tentacle.cli import main
+        with monkeypatch.context() as during:
+            during.setenv("TENTACLE_JAX_CACHE", "off")
+            try:
+                from tentacle.cli import main
 
-            code = main(list(args))
-        except SystemExit as exc:
-            code = exc.code
+                code = main(list(args))
+            except SystemExit as exc:
+                code = exc.code
         out, err = capsys.readouterr()
         return Result(code, out, err)
 

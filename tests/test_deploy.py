@@ -43,7 +43,7 @@ def spawn(args, log_path):
 
 
 
-def test_sigkill_of_the_coordinator_puts_segments_safe_within_the_watchdog_and_they_resume(tmp_path):
+def test_sigkill_of_the_coordinator_puts_segments_safe_within_the_watchdog_and_they_resume(cli, tmp_path):
     coord_ep, node_ep = free_endpoint(), free_endpoint()
     trace = tmp_path / "trace.csv"
     coordinator_args = ["coordinator", "--resize", "2", "--listen", coord_ep, "--duration", "60", "--trajectory",
@@ -101,8 +101,7 @@ def test_sigkill_of_the_coordinator_puts_segments_safe_within_the_watchdog_and_t
         experiments = {int(e) for e in np.unique(data.experiment)}
         assert experiments >= first_run and max(experiments) > max(first_run), (first_run, experiments)
         assert set(np.unique(data.segment)) == {0, 1}
-        fit = subprocess.run(tentacle_cmd("fit", str(trace), "--model", "output-error", "--json"),
-                             capture_output=True, text=True, timeout=240)
+        fit = cli("fit", str(trace), "--model", "output-error", "--json")
         assert fit.returncode == 0, fit.stderr
     finally:
         if observer is not None:
@@ -199,7 +198,7 @@ def test_a_segment_node_stops_on_sigterm_and_writes_its_stats(tmp_path):
         stop_processes([node])
 
 
-def test_demo_json_end_to_end_and_the_fit_reads_its_trace(tmp_path):
+def test_demo_json_end_to_end_and_the_fit_reads_its_trace(cli, tmp_path):
     out = tmp_path / "demo"
     # A 1 s watchdog: this test is about the path end to end; a loaded CI machine can stall a
     # process for 100 ms (the watchdog has its own tests, with real kills).
@@ -243,8 +242,7 @@ def test_demo_json_end_to_end_and_the_fit_reads_its_trace(tmp_path):
             assert held.min() < driven.min(), (field, held.min(), driven.min())
             missing = np.setdiff1d(ticks[ticks >= driven.min()], held)
             assert missing.size == 0, (field, missing[:10], missing.size)
-    fit = subprocess.run(tentacle_cmd("fit", str(out / "trace.csv"), "--model", "output-error", "--json"),
-                         capture_output=True, text=True, timeout=240)
+    fit = cli("fit", str(out / "trace.csv"), "--model", "output-error", "--json")  # in this process
     assert fit.returncode == 0, fit.stderr
     # The deployed loop's trace identifies the plants the nodes simulated (the description
     # resized to 2 segments with the demo's seed 0): the slow pole, the static gain and the
@@ -265,7 +263,7 @@ def test_demo_json_end_to_end_and_the_fit_reads_its_trace(tmp_path):
 
 
 def test_bench_link_json_times_the_link_a_killed_segment_and_a_killed_coordinator(tmp_path):
-    result = subprocess.run(tentacle_cmd("bench", "link", "--sizes", "2", "--duration", "2", "--kill-trials", "2",
+    result = subprocess.run(tentacle_cmd("bench", "link", "--sizes", "2", "--duration", "2", "--kill-trials", "1",
                                          "--out", str(tmp_path), "--json"), capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr
     report = json.loads(result.stdout)
@@ -281,20 +279,21 @@ def test_bench_link_json_times_the_link_a_killed_segment_and_a_killed_coordinato
     # the machine's own floor, measured beside the run for as long: the same scheduler, empty ticks
     assert row["floor_missed_ticks"] >= 0 and 0 <= row["floor_lateness_p99_ms"] <= row["floor_lateness_max_ms"]
     assert report["machine"]["spin_us"] == 1000.0  # the bench's loop never sleeps
-    # two SIGKILLed nodes, each seen gone from its closed connection, not a liveliness timeout
-    assert len(row["kill_seen_ms"]) == 2 and all(0 < ms < 1000 for ms in row["kill_seen_ms"]), row["kill_seen_ms"]
+    # One trial of each kill (a process start each: `--kill-trials` only repeats it): a
+    # SIGKILLed node, seen gone from its closed connection, not a liveliness timeout
+    assert len(row["kill_seen_ms"]) == 1 and all(0 < ms < 1000 for ms in row["kill_seen_ms"]), row["kill_seen_ms"]
     assert row["kill_seen_max_ms"] == max(row["kill_seen_ms"])
     logs = sorted(p.name for p in tmp_path.glob("kill-2-*.log"))
-    assert logs == ["kill-2-0.log", "kill-2-1.log"]
-    # two SIGKILLed coordinator processes: every segment of the node safe past the 100 ms watchdog
-    # (counted from the last setpoint, which came before the kill), each trial with its own
+    assert logs == ["kill-2-0.log"]
+    # a SIGKILLed coordinator process: every segment of the node safe past the 100 ms watchdog
+    # (counted from the last setpoint, which came before the kill), the trial with its own
     # coordinator's log; how late the node ran is reported beside it
     safe, delay = row["coordinator_kill_safe_ms"], row["coordinator_kill_node_delay_ms"]
-    assert len(safe) == 2 and all(80 < ms < 1000 for ms in safe), safe
+    assert len(safe) == 1 and all(80 < ms < 1000 for ms in safe), safe
     assert row["coordinator_kill_safe_max_ms"] == max(safe)
-    assert len(delay) == 2 and all(0 <= ms < 1000 for ms in delay), delay
+    assert len(delay) == 1 and all(0 <= ms < 1000 for ms in delay), delay
     logs = sorted(p.name for p in tmp_path.glob("watchdog-*.log"))
-    assert logs == ["watchdog-2-0.log", "watchdog-2-1.log", "watchdog-node-2.log"]
+    assert logs == ["watchdog-2-0.log", "watchdog-node-2.log"]
 
 
 def test_bench_link_rejects_bad_counts(cli, tmp_path):

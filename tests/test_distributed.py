@@ -121,9 +121,10 @@ def _actuator_parts(path):
 
 
 @pytest.mark.slow
-def test_two_processes_started_as_on_two_hosts_equal_the_single_process_run_bit_for_bit(tmp_path):
-    """The multi-host form (--coordinator/--num-processes/--process-id), on 127.0.0.1."""
-    single = run(*SIM, "--out", str(tmp_path / "one"))  # the suite's two devices (conftest)
+def test_two_processes_started_as_on_two_hosts_equal_the_single_process_run_bit_for_bit(cli, tmp_path):
+    """The multi-host form (--coordinator/--num-processes/--process-id), on 127.0.0.1, against
+    the same command run in this process (the suite's two devices, conftest)."""
+    single = cli(*SIM, "--out", str(tmp_path / "one"))
     assert single.returncode == 0, single.stderr
     coordinator = f"127.0.0.1:{free_port()}"
     # one device per "host": 2 in the mesh; the suite's other XLA flags as in the single run
@@ -165,22 +166,22 @@ def test_two_processes_started_as_on_two_hosts_equal_the_single_process_run_bit_
 
 
 @pytest.mark.slow
-def test_processes_flag_runs_an_experiment_as_one_job_with_the_same_result(tmp_path):
+def test_processes_flag_runs_an_experiment_as_one_job_with_the_same_result(cli):
     args = ("experiment", "sine", "--actuators", "1,2", "--duration", "2", "--json")
-    single, job = run(*args), run(*args, "--processes", "2")
+    job, single = run(*args, "--processes", "2"), cli(*args)
     assert single.returncode == 0 and job.returncode == 0, single.stderr + job.stderr
     one, two = json.loads(single.stdout), json.loads(job.stdout)
     assert two["results"] == one["results"] and len(one["results"]) > 0
 
 
 def _recorded(part) -> bool:
-    """The worker has appended its first 5 s chunk to its part of the recording (1000 actuators
-    x 5 signals x 200 samples: about 28 MB; the declarations before it: 25-31 MB, measured
-    on 2026-12-17 from parts whose worker said it held no samples yet). A worker that has
-    simulated its whole run has already moved the part to its final name."""
+    """The worker has appended to its part of the recording beyond its declarations: it is
+    writing its first 5 s chunk (200 actuators x 5 signals x 200 samples: about 5.5 MB; the
+    declarations before it about 1.0 MB, measured on 2026-12-17 from a 400-actuator job). A
+    worker that has simulated its whole run has already moved the part to its final name."""
     for path in (part, part.with_name(part.name.removesuffix(".part"))):
         try:
-            if path.stat().st_size > 45_000_000:
+            if path.stat().st_size > 3_500_000:
                 return True
         except OSError:
             pass
@@ -204,12 +205,13 @@ def _children(pid: int) -> list:
 
 @contextlib.contextmanager
 def _job(out, capture: bool = True):
-    """A 60 s `sim --actuators 2000 --processes 2` job writing into ``out``; yields
+    """A 600 s `sim --actuators 400 --processes 2` job writing into ``out`` (about 45 s of
+    wall time here: it runs well past the moment each test ends it); yields
     ``(launcher, workers)`` once both workers exist. Whatever is still running at the end,
     launcher or worker, is killed by its PID."""
     pipe = subprocess.PIPE if capture else subprocess.DEVNULL
-    launcher = subprocess.Popen([sys.executable, "-m", "tentacle", "sim", "--actuators", "2000", "--duration",
-                                 "60", "--processes", "2", "--no-progress", "--out", str(out)],
+    launcher = subprocess.Popen([sys.executable, "-m", "tentacle", "sim", "--actuators", "400", "--duration",
+                                 "600", "--processes", "2", "--no-progress", "--out", str(out)],
                                 stdout=pipe, stderr=pipe, text=True,
                                 env=dict(os.environ, JAX_PLATFORMS="cpu", RERUN_ANALYTICS="0"))
     workers = []
@@ -253,7 +255,7 @@ def test_a_sigkilled_launcher_takes_its_workers_with_it(tmp_path):
         assert wait_until(lambda: all(_pinned(pid) for pid in workers), 60)
         os.kill(launcher.pid, signal.SIGKILL)
         launcher.wait()
-        # long before the 60 s job could end on its own: SIGTERM from Linux (PR_SET_PDEATHSIG)
+        # long before the job could end on its own: SIGTERM from Linux (PR_SET_PDEATHSIG)
         assert wait_until(lambda: all(distributed.process_gone(pid) for pid in workers), 10)
 
 
@@ -286,11 +288,11 @@ def test_bench_sim_processes_json(cli):
 
 
 @pytest.mark.slow
-def test_the_tentacle_sim_as_a_job_of_two_processes_reports_what_one_process_does(tmp_path):
+def test_the_tentacle_sim_as_a_job_of_two_processes_reports_what_one_process_does(cli, tmp_path):
     # 3 segments compile 4x faster than 8; the knob plans in angle space (no IK to wait for)
     args = ("sim", "--duration", "3", "--batch", "2", "--segments", "3", "--trajectory", "knob", "--json")
-    single, job = run(*args, "--out", str(tmp_path / "one")), run(*args, "--out", str(tmp_path / "two"),
-                                                                  "--processes", "2")
+    job = run(*args, "--out", str(tmp_path / "two"), "--processes", "2")
+    single = cli(*args, "--out", str(tmp_path / "one"))  # the one-process run, in this process
     assert single.returncode == 0 and job.returncode == 0, single.stderr + job.stderr
     one, two = json.loads(single.stdout), json.loads(job.stdout)
     for key in ("parameters", "segments", "tip_rms_mm", "tip_rms_mm_distribution"):

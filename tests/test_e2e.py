@@ -116,7 +116,8 @@ def test_fit_csv_json_plot_and_config(cli, tmp_path):
     st = trace.to_segment_trace([4, 9])
     lines = ["t,u,x,segment"] + [f"{t:.6f},{u:.6g},{x:.9g},{s}" for t, u, x, s in zip(st.t, st.u, st.x, st.segment)]
     csv.write_text("\n".join(lines))  # exactly the four columns, as a user would write them
-    proc = run("fit", str(csv), "--json", "--plot", str(tmp_path / "fit.png"),
+    # in this process: the fit's own fresh processes are the compilation cache's test below
+    proc = cli("fit", str(csv), "--json", "--plot", str(tmp_path / "fit.png"),
                "--write-config", str(tmp_path / "segments.toml"))
     assert proc.returncode == 0, proc.stderr
     payload = json.loads(proc.stdout)
