@@ -18,23 +18,26 @@ _COMPILE_EVENTS = (
 
 
 class CompileCounter:
-    """Context manager: ``count`` XLA executables built and ``seconds`` spent tracing,
-    lowering and compiling while it is active. An executable read from the persistent
-    compilation cache counts too (JAX records its backend-compile event around the cache
-    read as around a compile), so a warm cache does not hide a recompilation."""
+    """Context manager: ``count`` XLA executables built (``names``: their functions' names,
+    in order) and ``seconds`` spent tracing, lowering and compiling while it is active. An
+    executable read from the persistent compilation cache counts too (JAX records its
+    backend-compile event around the cache read as around a compile), so a warm cache does
+    not hide a recompilation."""
 
     def __init__(self):
         self.count = 0
+        self.names: list[str] = []
         self.seconds = 0.0
         self._active = False
 
-    def _listener(self, event: str, duration: float, **_):
+    def _listener(self, event: str, duration: float, fun_name: str = "?", **_):
         if not self._active:
             return
         if event in _COMPILE_EVENTS:
             self.seconds += duration
         if event == _BACKEND_COMPILE:
             self.count += 1
+            self.names.append(str(fun_name))
 
     def __enter__(self):
         self._active = True

@@ -386,7 +386,8 @@ def test_runs_of_other_lengths_reuse_the_compiled_chunk():
     for duration, samples in ((1.3, 52), (1.013, 41)):  # 52 blocks; 40 and a last one of 13 ticks
         with CompileCounter() as counter:
             trace = sims.rollout(controller, ctrl, plants, ref, duration)
-        assert counter.count == 1  # the metrics of a new length only: the chunk program is reused
+        # the metrics of a new length at most (unless another test compiled them): the chunk program is reused
+        assert counter.names in (["jit(_metrics)"], []), counter.names
         assert trace.n_ticks == round(duration * 1000) and trace.x.shape == (8, samples)
 
 
@@ -399,7 +400,9 @@ def test_small_batches_run_padded_to_a_power_of_two_and_share_their_programs():
     four = sims.rollout(controller, ctrl, plants, ref, 1.0)
     with CompileCounter() as counter:  # 3 actuators run padded to 4 (the last repeated)
         small = sims.rollout(controller, ctrl3, plants3, ref3, 1.0)
-    assert counter.count == 1  # the metrics of its 3 actuators only: the loop's programs are those of 4
+    # The metrics of its 3 actuators at most (another test in this process may have compiled
+    # them already): the loop's programs are those of 4.
+    assert counter.names in (["jit(_metrics)"], []), counter.names
     assert small.x.shape == (3, 40) and small.theta_range.shape == (3, 2)
     for field in ("x", "x_m", "duty", "rms_model_error", "theta_range", "final_x"):  # bit for bit
         np.testing.assert_array_equal(getattr(small, field), getattr(four, field)[:3], err_msg=field)
