@@ -68,9 +68,18 @@ class _NumpyOps:
         return np.minimum(np.maximum(a, low), high)
 
 
+#: Types that are never JAX arrays: checked first, since ``isinstance(v, jax.Array)`` (an ABC)
+#: is the costlier test, and the embedded loop asks about NumPy values a few dozen times a tick.
+_NUMPY_TYPES = frozenset({np.ndarray, np.float32, np.float64, np.int64, np.int32, np.uint32, np.bool_, float, int,
+                          bool})
+
+
 def array_namespace(*values):
     """``jax.numpy`` if any value is a JAX array or tracer, else NumPy (``where``, ``isfinite``, ``clip``)."""
-    return jnp if any(isinstance(v, jax.Array) for v in values) else _NumpyOps
+    for v in values:
+        if type(v) not in _NUMPY_TYPES and isinstance(v, jax.Array):
+            return jnp
+    return _NumpyOps
 
 
 def saturate_uc(u_c, uc_limit):

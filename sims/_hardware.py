@@ -11,9 +11,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._numpy_baseline import NumpyPlant
+from ._numpy_baseline import NumpyPlant, sensor_noise
 from ._plant import PlantParams
 from ._rollout import noise_seeds
+
+#: Sensor noise is drawn for this many ticks at once: the same words as one tick at a time
+#: (elementwise, bit for bit), for a fraction of the per-tick cost of the hash in NumPy.
+NOISE_BLOCK_TICKS = 1024
 
 
 class SimulatedHardware:
@@ -24,16 +28,30 @@ class SimulatedHardware:
     loop does not write (a real actuator does not stop either).
     """
 
+    #: Ticks of sensor noise drawn at once (:data:`NOISE_BLOCK_TICKS`).
+    noise_block_ticks = NOISE_BLOCK_TICKS
+
     def __init__(self, plant_params: PlantParams, dt: float, seed: int = 0):
         n = int(np.size(plant_params.a1))
         self.n_segments = n
         self.plant = NumpyPlant(plant_params, dt, np.asarray(noise_seeds(seed, n)), np.float32)
         self._tick = 0
         self._duty = np.full(n, 50.0, np.float32)
+        self._noise_start = -1
+        self._noise_rows = np.zeros((0, n), np.float32)
 
     def read_sensor(self, tick: int) -> np.ndarray:
         self._catch_up(tick)
-        return self.plant.measure(tick)
+        return self.plant.measure(tick, self._noise(tick))
+
+    def _noise(self, tick: int) -> np.ndarray:
+        """The noise of ``tick`` ``(n,)``, from the block of ``noise_block_ticks`` holding it."""
+        start = tick - tick % self.noise_block_ticks
+        if start != self._noise_start:
+            ticks = np.arange(start, start + self.noise_block_ticks, dtype=np.int64)
+            self._noise_rows = sensor_noise(self.plant.seeds[None, :], ticks[:, None])
+            self._noise_start = start
+        return self._noise_rows[tick - start]
 
     def write_duty(self, tick: int, duty) -> None:
         self._catch_up(tick)

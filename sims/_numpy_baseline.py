@@ -87,9 +87,10 @@ class NumpyPlant:
         self.drift = np.ones(n, dtype)
         self.line = np.full((DELAY_LINE_LEN, n), DUTY_CENTER, dtype)
 
-    def measure(self, tick: int):
-        """y(n) = x(n) + noise_std * noise(seed, n) [rad]."""
-        return self.x + self.p["noise_std_rad"] * sensor_noise(self.seeds, tick)
+    def measure(self, tick: int, noise=None):
+        """y(n) = x(n) + noise_std * noise(seed, n) [rad]; ``noise``: those words ``(N,)``
+        when the caller already drew them (:func:`sensor_noise` over a block of ticks)."""
+        return self.x + self.p["noise_std_rad"] * (sensor_noise(self.seeds, tick) if noise is None else noise)
 
     def step(self, duty, tick: int) -> None:
         """Advance one tick under ``duty`` [%] issued at ``tick``."""

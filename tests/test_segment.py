@@ -19,6 +19,19 @@ def model(**kw):
 
 # --- units and errata conventions -------------------------------------------------------
 
+def test_the_laws_answer_in_the_library_of_their_inputs():
+    """NumPy in, NumPy out (the embedded loop); a JAX array or a tracer among the inputs, JAX."""
+    u_c, theta = np.array([0.5, np.nan], np.float32), np.float32(2.0)
+    duty = segment.mrac_duty(u_c, theta)
+    assert type(duty) is np.ndarray and duty.tolist() == [51.0, 50.0]  # NaN -> the valves' centre
+    mixed = segment.mrac_duty(u_c, jnp.float32(2.0))
+    assert isinstance(mixed, jax.Array) and np.asarray(mixed).tolist() == [51.0, 50.0]
+    traced = jax.jit(lambda u: segment.saturate_uc(u, 1.0))(jnp.array([3.0, -0.5, jnp.inf]))
+    assert np.asarray(traced).tolist() == [1.0, -0.5, 0.0]
+    plain = segment.saturate_uc(3.0, 1.0)  # Python floats: NumPy
+    assert not isinstance(plain, jax.Array) and float(plain) == 1.0
+
+
 def test_gamma_conversion_is_degrees_squared():
     assert segment.gamma_from_paper(0.02) == pytest.approx(0.02 * (180 / math.pi) ** 2)
     assert segment.gamma_from_paper(0.02) == pytest.approx(65.6535, rel=1e-4)

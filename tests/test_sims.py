@@ -504,3 +504,17 @@ def test_rollout_records_the_reference_where_it_evaluates_it(kind):
     trace = sims.rollout(controller, ctrl, plants, ref, 1.0, record_hz=200.0)
     expected = np.asarray(sims.batch_reference(ref, n).value(jnp.asarray(trace.t, jnp.float32)))
     np.testing.assert_allclose(trace.reference, expected.T, rtol=0, atol=1e-6)
+
+
+def test_simulated_hardware_reads_the_noise_of_each_tick_across_its_noise_blocks():
+    """The node's plant draws sensor noise a block of ticks at a time: the same readings, bit
+    for bit, as the plant's own one-tick ``measure``, across a block boundary and after a jump."""
+    plants = sims.plant_params(a1=np.array([4221.8, 4750.0, 3900.0]), a2=np.array([476.49, 520.0, 450.0]),
+                               b=np.array([117.74, 122.0, 108.0]), noise_std_rad=float(np.deg2rad(0.2)))
+    hardware = sims.SimulatedHardware(plants, 0.001, seed=7)
+    block = hardware.noise_block_ticks
+    for tick in (*range(block - 3, block + 3), 5 * block + 17):
+        got = hardware.read_sensor(tick)
+        np.testing.assert_array_equal(got, hardware.plant.measure(tick), err_msg=str(tick))
+        hardware.write_duty(tick, np.full(3, 60.0, np.float32))
+    assert np.all(hardware.x != 0.0)  # the plant moved: x(n) plus its noise, not the noise alone
