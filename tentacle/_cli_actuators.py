@@ -153,8 +153,6 @@ def cmd_experiment(args) -> int:
 
 def cmd_sim_actuators(args) -> int:
     """``tentacle sim --actuators N``: N independent actuators, each on its own knob."""
-    from tentacle._figures import sim_figure
-    from tentacle._rerun import TraceRecorder
     from tentacle._sim import plan_sim, run_sim
 
     for flag, value in (("--config", args.config), ("--segments", args.segments), ("--batch", args.batch),
@@ -170,6 +168,10 @@ def cmd_sim_actuators(args) -> int:
     # Every argument is checked before an output is touched: a rejected run loses nothing.
     plan = plan_sim(n=args.n, duration_s=args.duration, gamma_paper=args.gamma, bm=args.bm, seed=args.seed,
                     pwm=args.pwm)
+    # rerun and matplotlib (about a second to import) only past the checks, and matplotlib only
+    # in the process that draws: a rejected run, or a job's other workers, never load them.
+    from tentacle._rerun import TraceRecorder
+
     progress = None if (args.json or args.no_progress) else progress_bar()
     out = output_dir(args.out)
     stale_png = out / "sim.png"
@@ -210,6 +212,8 @@ def cmd_sim_actuators(args) -> int:
     if index > 0:  # process 0 reports for the job
         return 0
     _remove_stale_parts(out, count)
+    from tentacle._figures import sim_figure
+
     png = sim_figure(result.trace, stale_png)
     if args.json:
         print(_dump(dict(parameters=result.parameters, elapsed_s=elapsed, rrd=str(rrd), png=str(png),
