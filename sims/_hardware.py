@@ -15,10 +15,6 @@ from ._numpy_baseline import NumpyPlant, sensor_noise
 from ._plant import PlantParams
 from ._rollout import noise_seeds
 
-#: Sensor noise is drawn for this many ticks at once: the same words as one tick at a time
-#: (elementwise, bit for bit), for a fraction of the per-tick cost of the hash in NumPy.
-NOISE_BLOCK_TICKS = 1024
-
 
 class SimulatedHardware:
     """``n`` simulated actuators (``plant_params`` with leading axis ``(n,)``) at tick ``dt`` [s].
@@ -28,8 +24,9 @@ class SimulatedHardware:
     loop does not write (a real actuator does not stop either).
     """
 
-    #: Ticks of sensor noise drawn at once (:data:`NOISE_BLOCK_TICKS`).
-    noise_block_ticks = NOISE_BLOCK_TICKS
+    #: Sensor noise is drawn for this many ticks at once: the same words as one tick at a time
+    #: (elementwise, bit for bit), for a fraction of the per-tick cost of the hash in NumPy.
+    noise_block_ticks = 1024
 
     def __init__(self, plant_params: PlantParams, dt: float, seed: int = 0):
         n = int(np.size(plant_params.a1))
