@@ -23,7 +23,6 @@ from ._controller import (
     inverse_dynamics_mrac,
     mrac,
 )
-from ._design import ReferenceRecommendation, recommend_reference_model
 from ._embedded import DEFAULT_WATCHDOG_S, SAMPLE_FIELDS, EmbeddedLoop, Scheduler, lower_timer_slack, request_realtime
 from ._embedded import MODES as LOOP_MODES
 from ._hardware import HardwareAdapter
@@ -85,22 +84,43 @@ from ._units import (
     rad_to_deg,
     shifted_to_duty,
 )
-from .sysid import (
-    LOSSES,
-    MODELS,
-    REL_STD_WARN,
-    FitModel,
-    LMResult,
-    SegmentFit,
-    delayed_input,
-    fit_segments,
-    gauss_newton_covariance,
-    identifiability_warnings,
-    levenberg_marquardt,
-    simulate_output,
-    step_features,
-    step_features_many,
-)
+
+#: Identification and the reference-model choice made from its fits, imported on first use
+#: (``segment.fit_segments``, ``from segment import SegmentFit``): they pull in optax and the
+#: fit's models, about 0.1 s of every process start that never fits (a segment node, the
+#: coordinator, a simulation).
+_LAZY = {
+    "LOSSES": ".sysid",
+    "MODELS": ".sysid",
+    "REL_STD_WARN": ".sysid",
+    "FitModel": ".sysid",
+    "LMResult": ".sysid",
+    "SegmentFit": ".sysid",
+    "delayed_input": ".sysid",
+    "fit_segments": ".sysid",
+    "gauss_newton_covariance": ".sysid",
+    "identifiability_warnings": ".sysid",
+    "levenberg_marquardt": ".sysid",
+    "simulate_output": ".sysid",
+    "step_features": ".sysid",
+    "step_features_many": ".sysid",
+    "ReferenceRecommendation": "._design",
+    "recommend_reference_model": "._design",
+}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        import importlib
+
+        value = getattr(importlib.import_module(_LAZY[name], __name__), name)
+        globals()[name] = value  # later lookups skip this hook
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_LAZY))
 
 __all__ = [
     "LOOP_MODES",

@@ -1,7 +1,8 @@
 """``tentacle bench tentacle``: coupled closed-loop throughput, JAX against NumPy, side by side.
 
-Both sides run the same closed loop on the same batch (the shipped 8-segment tentacle,
-fabrication variance per segment and tentacle): MRAC on the coordinator's u_c (planned
+Both sides run the same closed loop on the same batch (the shipped 8-segment tentacle, or
+its first / repeated ``segments`` as ``tentacle sim --segments`` resizes it; fabrication
+variance per segment and tentacle): MRAC on the coordinator's u_c (planned
 once, from a knob of per-segment angles), the plant chain per segment (averaged PWM,
 dead time, asymmetry, bias, moment limit, drift, sensor noise) and the coupling
 (:func:`tentacle._dynamics.coupling_terms`, the same equations with ``xp=numpy``),
@@ -103,14 +104,18 @@ def numpy_tentacles(ctrl, plants, geo: Geometry, setpoints, n_ticks: int, coupli
 
 
 def bench_tentacle(batches=(1, 100, 1000), couplings=("full", "gravity"), duration_s: float = 2.0,
-                   numpy_duration_s: float = 0.1, repeats: int = 3, seed: int = 0, progress=None) -> dict:
-    """Segment-steps per second of B tentacles x 8 segments on the coupled plant, JAX and NumPy.
+                   numpy_duration_s: float = 0.1, repeats: int = 3, seed: int = 0, segments: int | None = None,
+                   progress=None) -> dict:
+    """Segment-steps per second of B tentacles x S segments (the shipped 8, or ``segments``) on
+    the coupled plant, JAX and NumPy.
 
     ``compile_s`` is JAX's own compile time for the first call (tracing, lowering, XLA).
     Each of ``repeats`` rounds runs NumPy then JAX back to back; ``ratio`` is the ratio of
     the median rates and ``round_ratios`` each round's own.
     """
     repeats = check_positive_int("repeats", repeats)
+    if segments is not None:
+        segments = check_positive_int("--segments", segments)
     batches = tuple(check_positive_int("--batches entries", n) for n in batches)
     for c in couplings:
         if c not in ("full", "gravity", "none"):
@@ -121,7 +126,7 @@ def bench_tentacle(batches=(1, 100, 1000), couplings=("full", "gravity"), durati
     rows = []
     for coupling in couplings:
         for batch in batches:
-            ctrl, plants, geo, setpoints = _setup(batch, max(duration_s, numpy_duration_s), seed)
+            ctrl, plants, geo, setpoints = _setup(batch, max(duration_s, numpy_duration_s), seed, segments)
             n_seg = int(np.shape(plants.a1)[0])
             np_ticks = int(round(numpy_duration_s * 1000))
 

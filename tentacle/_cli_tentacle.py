@@ -14,10 +14,13 @@ import sims
 from ._cli_common import INTERRUPT_NOTE, int_list, output_dir, output_file, progress_bar, table
 from ._output import dump
 
+#: ``--segments`` of ``sim`` and ``bench tentacle``: the description resized (:func:`tentacle._tentacle_sim.resize`).
+SEGMENTS_HELP = "use N segments (the first N; more repeat the last)"
+
 
 def add_tentacle_sim_args(p) -> None:
     p.add_argument("--config", metavar="TOML", help="tentacle description (default: the shipped 8-segment one)")
-    p.add_argument("--segments", type=int, metavar="N", help="use N segments (the first N; more repeat the last)")
+    p.add_argument("--segments", type=int, metavar="N", help=SEGMENTS_HELP)
     p.add_argument("--batch", type=int, metavar="B",
                    help="B tentacles with fabrication variance per segment (Monte Carlo; default 1)")
     p.add_argument("--coupling", choices=("full", "gravity", "none"),
@@ -136,7 +139,7 @@ def _cmd_bench_tentacle(args) -> int:
     report = bench_tentacle(batches=int_list("--batches", args.batches),
                             couplings=tuple(c.strip() for c in args.couplings.split(",") if c.strip()),
                             duration_s=args.duration, numpy_duration_s=args.numpy_duration, repeats=args.repeats,
-                            progress=show)
+                            segments=args.segments, progress=show)
     if args.json:
         print(dump(report))
     return 0
@@ -151,4 +154,5 @@ def add_bench_tentacle(which) -> None:
     p.add_argument("--duration", type=float, default=2.0, help="JAX simulated seconds (default 2)")
     p.add_argument("--numpy-duration", type=float, default=0.1, help="NumPy simulated seconds (default 0.1)")
     p.add_argument("--repeats", type=int, default=3, help="interleaved rounds (default 3)")
+    p.add_argument("--segments", type=int, metavar="N", help=SEGMENTS_HELP)
     p.set_defaults(func=_cmd_bench_tentacle)

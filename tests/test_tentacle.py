@@ -150,13 +150,17 @@ def test_view_says_clearly_when_there_is_no_display(cli, tmp_path, monkeypatch):
 
 
 def test_bench_tentacle_json_has_every_column(cli):
-    proc = cli("bench", "tentacle", "--json", "--batches", "2", "--couplings", "gravity", "--duration", "0.05",
-               "--numpy-duration", "0.02", "--repeats", "1")
+    # 3 segments, as test_numpy_tentacles_match_the_jax_rollout's loop (the same program: the
+    # 8-segment tick is the same code and compiles 4x longer)
+    proc = cli("bench", "tentacle", "--json", "--batches", "2", "--couplings", "gravity", "--segments", "3",
+               "--duration", "0.15", "--numpy-duration", "0.02", "--repeats", "1")
     assert proc.returncode == 0, proc.stderr
     (row,) = __import__("json").loads(proc.stdout)["results"]
     assert {"coupling", "n_tentacles", "n_segments", "segment_steps_per_s", "numpy_segment_steps_per_s", "ratio",
             "compile_s"} <= set(row)
-    assert row["finite"] and row["n_segments"] == 8 and row["segment_steps_per_s"] > 0
+    assert row["finite"] and row["n_segments"] == 3 and row["n_tentacles"] == 2 and row["segment_steps_per_s"] > 0
+    bad = cli("bench", "tentacle", "--segments", "0")
+    assert bad.returncode == 2 and "tentacle: error: --segments must be a positive integer" in bad.stderr
 
 
 def test_numpy_tentacles_match_the_jax_rollout():
