@@ -62,6 +62,10 @@ class _NumpyOps:
 
     where = staticmethod(np.where)
     isfinite = staticmethod(np.isfinite)
+    abs = staticmethod(np.abs)
+    sign = staticmethod(np.sign)
+    maximum = staticmethod(np.maximum)
+    minimum = staticmethod(np.minimum)
 
     @staticmethod
     def clip(a, low, high):
@@ -75,7 +79,8 @@ _NUMPY_TYPES = frozenset({np.ndarray, np.float32, np.float64, np.int64, np.int32
 
 
 def array_namespace(*values):
-    """``jax.numpy`` if any value is a JAX array or tracer, else NumPy (``where``, ``isfinite``, ``clip``)."""
+    """``jax.numpy`` if any value is a JAX array or tracer, else NumPy (``where``, ``isfinite``,
+    ``clip``, ``abs``, ``sign``, ``maximum``, ``minimum``)."""
     for v in values:
         if type(v) not in _NUMPY_TYPES and isinstance(v, jax.Array):
             return jnp

@@ -9,6 +9,8 @@ equinox. Not for users: names here may change without notice.
 * COBS framing of serial links (:func:`cobs_encode`, :func:`cobs_decode`, :class:`FrameSplitter`):
   the valve-board adapter and the firmware bridge frame their UART bytes the same way.
 * :func:`atomic_path`: outputs written to a ``.part`` file, then renamed.
+* :func:`array_namespace`: NumPy for host values, ``jax.numpy`` for JAX ones, so that one law
+  serves a jitted loop and a host-side check (``sims.soft_limit``).
 * :func:`round_up_size`: batch sizes, capacities and lengths rounded up so that similar sizes
   share one compiled program.
 * :data:`OLDER_FUSION_EMITTERS` and :func:`older_fusion_emitters_known`: the XLA option the fit's
@@ -18,6 +20,7 @@ equinox. Not for users: names here may change without notice.
 from . import _firmware as firmware
 from ._embedded import RingStats, collector_off
 from ._files import atomic_path
+from ._laws import array_namespace
 from ._serial import FrameSplitter, cobs_decode, cobs_encode
 from ._sizes import round_up_size
 from ._validate import (
@@ -40,6 +43,7 @@ __all__ = [
     "RingStats",
     "collector_off",
     "atomic_path",
+    "array_namespace",
     "round_up_size",
     "OLDER_FUSION_EMITTERS",
     "older_fusion_emitters_known",

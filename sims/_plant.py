@@ -36,6 +36,7 @@ import numpy as np
 from jax import lax
 
 from segment import DUTY_CENTER, DUTY_MAX, DUTY_MIN, zoh_matrices, zoh_matrices_closed_form
+from segment.internal import array_namespace
 
 #: Longest dead time [ticks] (127 ms at 1 kHz); the ring holds one row more (a power of two).
 MAX_DELAY_TICKS = 127
@@ -200,13 +201,14 @@ def soft_limit(u, limit):
     Above the knee ``k = 0.8 limit``: ``k + s z / (1 + z)`` with ``s = limit - k`` and
     ``z = (|u| - k) / s``, so the value and the slope are continuous at the knee and
     the output approaches ``limit``. Odd in ``u``. (A rational knee rather than tanh:
-    it is a third of the cost inside the 1 kHz loop.)
+    it is a third of the cost inside the 1 kHz loop.) NumPy in, NumPy out (a host-side check).
     """
+    xp = array_namespace(u, limit)
     knee = MOMENT_KNEE * limit
     span = limit - knee
-    mag = jnp.abs(u)
-    z = jnp.maximum(mag - knee, 0.0) * (1.0 / span)
-    return jnp.sign(u) * jnp.minimum(mag, knee + span * z / (1.0 + z))
+    mag = xp.abs(u)
+    z = xp.maximum(mag - knee, 0.0) * (1.0 / span)
+    return xp.sign(u) * xp.minimum(mag, knee + span * z / (1.0 + z))
 
 
 def valve_input(duty, t, pwm_hz, dt, switched: bool):

@@ -23,7 +23,7 @@ from segment.internal import (
 )
 
 from ._plant import MAX_DELAY_TICKS, PlantParams
-from ._random import draw
+from ._random import draw, split_draws
 
 _NOMINAL = dict(
     a1=A1_IDENTIFIED,
@@ -147,27 +147,24 @@ def sample_population(n: int, seed: int = 0, spread: FabricationSpread = Fabrica
     Returns :class:`PlantParams` with leading axis ``(n,)``.
     """
     n = check_positive_int("population size", n)
-    keys = jax.random.split(jax.random.key(check_seed(seed)), 10)
-
-    def normal(i):
-        return draw(jax.random.normal, keys[i], (n,)).astype(np.float64)
-
-    def uniform(i, bounds):
-        return draw(jax.random.uniform, keys[i], (n,), minval=bounds[0], maxval=bounds[1]).astype(np.float64)
-
-    asym = np.exp(spread.asymmetry_sigma * normal(3))
+    # ten subkeys, one per trait in this order: normal (a1, a2, b, asymmetry, bias, drift gain)
+    # or uniform within a range (dead time, moment limit, drift time constant, noise)
+    kinds = ("normal",) * 4 + (spread.delay_range_s, "normal", spread.moment_limit_range, "normal",
+                               spread.drift_tau_range_s, spread.noise_range_rad)
+    d = [v.astype(np.float64) for v in split_draws(jax.random.key(check_seed(seed)), n, kinds)]
+    asym = np.exp(spread.asymmetry_sigma * d[3])
     return plant_params(
-        a1=A1_IDENTIFIED * np.exp(spread.a1_sigma * normal(0)),
-        a2=A2_IDENTIFIED * np.exp(spread.a2_sigma * normal(1)),
-        b=B_IDENTIFIED * np.exp(spread.b_sigma * normal(2)),
-        delay_s=np.round(uniform(4, spread.delay_range_s), 3),
+        a1=A1_IDENTIFIED * np.exp(spread.a1_sigma * d[0]),
+        a2=A2_IDENTIFIED * np.exp(spread.a2_sigma * d[1]),
+        b=B_IDENTIFIED * np.exp(spread.b_sigma * d[2]),
+        delay_s=np.round(d[4], 3),
         gain_pos=np.sqrt(1.0 / asym),
         gain_neg=np.sqrt(asym),
-        bias_duty=spread.bias_sigma_duty * normal(5),
-        moment_limit=uniform(6, spread.moment_limit_range),
-        drift_gain=1.0 + spread.drift_sigma * normal(7),
-        drift_tau_s=uniform(8, spread.drift_tau_range_s),
-        noise_std_rad=uniform(9, spread.noise_range_rad),
+        bias_duty=spread.bias_sigma_duty * d[5],
+        moment_limit=d[6],
+        drift_gain=1.0 + spread.drift_sigma * d[7],
+        drift_tau_s=d[8],
+        noise_std_rad=d[9],
     )
 
 

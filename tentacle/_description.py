@@ -200,14 +200,12 @@ def static_reach_rad(plant: dict, control: dict) -> tuple[float, float]:
     its plant at the duty clamp (``b m / a1``, ``m`` through the chamber gains, bias and
     moment limit), and its reference model at the u_c limit (``b_m u_c,max / a1m``),
     whichever is less."""
-    import jax.numpy as jnp
-
     span = segment.DUTY_MAX - segment.DUTY_CENTER
     sides = []
     for sign, gain, duty in ((-1.0, plant["gain_neg"], control["duty_min"]), (1.0, plant["gain_pos"],
                                                                              control["duty_max"])):
         u = gain * min(span, abs(duty - segment.DUTY_CENTER)) * sign + plant["bias_duty"]
-        moment = float(sims.soft_limit(jnp.float32(u), jnp.float32(plant["moment_limit"])))
+        moment = float(sims.soft_limit(np.float32(u), np.float32(plant["moment_limit"])))  # as the loop, in float32
         model = control["bm"] * segment.UC_LIMIT / control["a1m"]
         sides.append(min(max(sign * moment, 0.0) * plant["b"] / plant["a1"], model))
     return sides[0], sides[1]

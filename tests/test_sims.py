@@ -379,6 +379,23 @@ def test_random_draws_are_the_shapes_own_values_and_share_their_programs():
     assert counter.count == 0
 
 
+def test_split_draws_are_the_draws_of_the_split_keys_in_one_program():
+    from sims._random import draw, split_draws
+
+    key = jax.random.key(5)
+    kinds = ("normal", (0.02, 0.08), "normal", (-3.0, 7.5))
+    for size in (1, 300, 70_001):
+        keys = jax.random.split(key, len(kinds))
+        got = split_draws(key, size, kinds)
+        for i, kind in enumerate(kinds):
+            want = (draw(jax.random.normal, keys[i], (size,)) if kind == "normal" else
+                    draw(jax.random.uniform, keys[i], (size,), minval=kind[0], maxval=kind[1]))
+            np.testing.assert_array_equal(got[i], want)
+    with CompileCounter() as counter:  # other bounds and sizes of the same flat length: no new program
+        split_draws(key, 200, ("normal", (1.0, 2.0), "normal", (0.0, 0.1)))
+    assert counter.count == 0
+
+
 def test_runs_of_other_lengths_reuse_the_compiled_chunk():
     plants, ctrl, ref = setup(8)
     controller = segment.inverse_dynamics_mrac()
