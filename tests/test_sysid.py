@@ -53,6 +53,30 @@ def test_levenberg_marquardt_solves_a_known_problem():
     res = segment.levenberg_marquardt(lambda z: z[0] * jnp.exp(-z[1] * t) - y, jnp.array([1.0, 1.0]))
     assert bool(res.converged)
     np.testing.assert_allclose(res.z, [2.0, 3.0], rtol=1e-5)
+    # J^T J at the optimum comes with it (the least-squares fit's covariance reads it)
+    jac = jnp.stack([jnp.exp(-res.z[1] * t), -res.z[0] * t * jnp.exp(-res.z[1] * t)], 1)
+    np.testing.assert_allclose(res.jtj, jac.T @ jac, rtol=1e-5)
+
+
+def test_the_covariance_from_the_solvers_normal_equations_is_the_relinearized_one():
+    """A least-squares fit's covariance takes J^T J from the solver's last iteration, not from
+    a second linearization at the optimum: the same standard errors."""
+    from segment.sysid import _fit, _solve
+
+    plants = linear_plants(noise_std_rad=NOISE_LOW)
+    groups = [[s] for s in step_series(plants, seed=3, level=30.0)]
+    padded = sysid.pad_series(groups)
+    variant = sysid.Variant(False, True)
+    model = _fit.get_model("output-error")
+    with jax.enable_x64(True):
+        start = model.prepare(groups, padded, variant)
+        n_eff, delta = padded.mask.sum((1, 2)), np.zeros(len(groups))
+        solution = _solve.least_squares(start.z0, start.data, model, variant, 100)
+        given = _fit._uncertainty(solution.z, start.data, n_eff, delta, model, variant, solution.jtj)
+        relinearized = _fit._uncertainty(solution.z, start.data, n_eff, delta, model, variant)
+    assert solution.converged.all()
+    for a, b in zip(given, relinearized):
+        np.testing.assert_allclose(a, b, rtol=1e-9)
 
 
 @pytest.mark.parametrize("asymmetric", [False, True])

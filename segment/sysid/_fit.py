@@ -130,22 +130,24 @@ class SegmentFit(NamedTuple):
         return row
 
 
-@fit_jit(static_argnames=("model", "variant"))
-def _sample_sums(z, data, n_effective, delta, model: FitModel, variant: Variant):
-    """Per segment, everything the uncertainty needs from the samples: ``J^T J``, the
-    cost, Huber's residual sum (``delta`` > 0) and the residuals' Ljung-Box statistic.
-    Split over the host's devices, one core each, like the solver's rounds."""
+@fit_jit(static_argnames=("model", "variant", "linearize"))
+def _sample_sums(z, data, n_effective, delta, model: FitModel, variant: Variant, linearize: bool = True):
+    """Per segment, everything the uncertainty needs from the samples: ``J^T J`` (with
+    ``linearize``; a least-squares fit has it from its last iteration, and skipping the
+    Jacobian makes this program a third as costly to compile), the cost, Huber's residual
+    sum (``delta`` > 0) and the residuals' Ljung-Box statistic. Split over the host's
+    devices, one core each, like the solver's rounds."""
 
     def batch(z, data, n_effective, delta):
         def one(z, data, n_eff, delta):
-            jtj, _, cost = normal_equations_of(model, data, variant)(z)
             r = model.residual(z, data, variant)
+            jtj = normal_equations_of(model, data, variant)(z)[0] if linearize else None
             mask = data.mask.ravel()
             dof = jnp.maximum(n_eff - z.shape[0], 1.0)
             robust_rss = huber_variance_factor(r, mask, delta, z.shape[0]) * dof
             # Whiteness of what least squares sees (Huber's clipped residuals for a robust fit).
             seen = jnp.where(delta > 0, jnp.clip(r, -delta, delta), r)
-            return jtj, cost, robust_rss, ljung_box(seen, mask)
+            return jtj, 0.5 * jnp.sum(r * r), robust_rss, ljung_box(seen, mask)
 
         return jax.vmap(one)(z, data, n_effective, delta)
 
@@ -174,20 +176,24 @@ def _standard_errors(z, jtj, cost, robust_rss, n_effective, delta, n_exp: int, m
     return jax.vmap(one)(z, jtj, cost, robust_rss, n_effective, delta)
 
 
-def _uncertainty(z, data, n_effective, delta, model: FitModel, variant: Variant):
+def _uncertainty(z, data, n_effective, delta, model: FitModel, variant: Variant, jtj=None):
     """``(physical, std, sigma2, jac_phys, ljung_box_q)`` per segment, on the host (see
-    :func:`_sample_sums` and :func:`_standard_errors`)."""
+    :func:`_sample_sums` and :func:`_standard_errors`); ``jtj``: ``J^T J`` at ``z`` if known
+    (the solver's), else linearized here."""
     z = np.asarray(z, np.float64)
-    sums = jax.device_get(_sample_sums(z, data, n_effective, delta, model, variant))
+    new_jtj, cost, robust_rss, q = jax.device_get(_sample_sums(z, data, n_effective, delta, model, variant,
+                                                               jtj is None))
     phys, std, sigma2, jac_phys = jax.device_get(
-        _standard_errors(z, *sums[:3], n_effective, delta, data.x.shape[1], model, variant))
-    return phys, std, sigma2, jac_phys, sums[3]
+        _standard_errors(z, new_jtj if jtj is None else jtj, cost, robust_rss, n_effective, delta, data.x.shape[1],
+                         model, variant))
+    return phys, std, sigma2, jac_phys, q
 
 
-def _compile_uncertainty(z, data, n_effective, delta, model: FitModel, variant: Variant) -> None:
+def _compile_uncertainty(z, data, n_effective, delta, model: FitModel, variant: Variant,
+                         linearize: bool = True) -> None:
     """Compile (never run) both programs of :func:`_uncertainty` for arguments like these."""
     z = jax.ShapeDtypeStruct(np.shape(z), np.float64)
-    _sample_sums.lower(z, data, n_effective, delta, model, variant).compile()
+    _sample_sums.lower(z, data, n_effective, delta, model, variant, linearize).compile()
     n, p = z.shape
     like = functools.partial(jax.ShapeDtypeStruct, dtype=np.float64)
     _standard_errors.lower(z, like((n, p, p)), like((n,)), like((n,)), n_effective, delta, data.x.shape[1], model,
@@ -263,14 +269,17 @@ def fit_segments(series: Sequence[Series], *, model: str | FitModel = "step", as
         delta = np.zeros(len(batch))
         n_effective = padded.mask.sum((1, 2))
         # the covariance programs compile on the solver's second thread while the rounds run
-        covariance = functools.partial(_compile_uncertainty, start.z0, data, n_effective, delta, fit_model, variant)
-        z, iterations, converged = least_squares(start.z0, data, fit_model, variant, max_iter,
-                                                 extra=() if loss == "huber" else (covariance,))
-        if loss == "huber":
+        # (least squares: J^T J at the optimum from the solver, so the covariance needs no Jacobian)
+        covariance = functools.partial(_compile_uncertainty, start.z0, data, n_effective, delta, fit_model, variant,
+                                       linearize=False)
+        solution = least_squares(start.z0, data, fit_model, variant, max_iter,
+                                 extra=() if loss == "huber" else (covariance,))
+        z, iterations, converged, jtj = solution
+        if loss == "huber":  # another optimum: linearized there
             z0 = fit_model.robust_start(batch, padded, variant, start)
             z, robust_iters, converged, delta = huber_fit(z, z0, data, fit_model, variant, max_iter)
-            iterations = iterations + robust_iters
-        phys, std, sigma2, jac_phys, q = _uncertainty(z, data, n_effective, delta, fit_model, variant)
+            iterations, jtj = iterations + robust_iters, None
+        phys, std, sigma2, jac_phys, q = _uncertainty(z, data, n_effective, delta, fit_model, variant, jtj)
         p_white = ljung_box_p(q, np.sqrt(sigma2))
         n = len(groups)  # the real segments: the batch's copies need no second look
         std, std_kind = _honest_std(z, data, fit_model, variant, std[:n], jac_phys[:n], p_white[:n], loss, padded)

@@ -37,6 +37,7 @@ class LMResult(NamedTuple):
         damping: the final damping (pass it back as ``damping0`` to continue).
         iterations: iterations taken.
         converged: whether a convergence criterion was met.
+        jtj: ``J^T J`` at ``z``, ``(P, P)`` (the Fisher information's, for the covariance).
     """
 
     z: jnp.ndarray
@@ -44,6 +45,7 @@ class LMResult(NamedTuple):
     damping: jnp.ndarray
     iterations: jnp.ndarray
     converged: jnp.ndarray
+    jtj: jnp.ndarray
 
 
 def linearize_residual(residual: Callable, z):
@@ -116,7 +118,7 @@ def levenberg_marquardt(residual: Callable | None, z0, *, max_iter: int = 100, f
     jtj0, grad0, cost0 = normal_equations(z0)
     s = lax.while_loop(cond, body, _State(z0, jtj0, grad0, cost0, jnp.asarray(damping0, z0.dtype),
                                           jnp.asarray(0), jnp.asarray(False), jnp.asarray(False)))
-    return LMResult(s.z, s.cost, s.damping, s.it, s.converged)
+    return LMResult(s.z, s.cost, s.damping, s.it, s.converged, s.jtj)
 
 
 def gauss_newton_covariance(residual: Callable, z, n_effective):

@@ -150,6 +150,7 @@ def huber_fit(z_ls, z0, data, model: FitModel, variant: Variant, max_iter: int):
     """
     keep = np.asarray(_inliers(jnp.asarray(z_ls, jnp.float64), data, model, variant))
     trimmed = data._replace(mask=keep.reshape(data.mask.shape))
-    z, trim_iters, _ = least_squares(z0, trimmed, model, variant, max_iter)
-    z, huber_iters, converged, delta = jax.device_get(_refine(jnp.asarray(z, jnp.float64), data, model, variant))
-    return z, trim_iters + huber_iters, converged, delta
+    trimmed_fit = least_squares(z0, trimmed, model, variant, max_iter)
+    z, huber_iters, converged, delta = jax.device_get(_refine(jnp.asarray(trimmed_fit.z, jnp.float64), data, model,
+                                                              variant))
+    return z, trimmed_fit.iterations + huber_iters, converged, delta

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import functools
 import threading
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -194,9 +195,25 @@ class Precompiler:
             self._jobs = []
 
 
+class Solution(NamedTuple):
+    """What :func:`least_squares` returns per problem (NumPy, leading axis the batch).
+
+    Attributes:
+        z: the parameters at the optimum, ``(S, P)``.
+        iterations: iterations taken, all rounds together, ``(S,)``.
+        converged: whether a convergence criterion was met, ``(S,)``.
+        jtj: ``J^T J`` at ``z``, ``(S, P, P)``: the covariance needs no second linearization.
+    """
+
+    z: np.ndarray
+    iterations: np.ndarray
+    converged: np.ndarray
+    jtj: np.ndarray
+
+
 def solve_in_rounds(z0, data, model: FitModel, variant: Variant, max_iter: int, rounds=ROUND_ITERATIONS,
-                    precompiler: Precompiler | None = None):
-    """Levenberg-Marquardt over the batch, re-batching the stragglers: ``(z, iterations, converged)``.
+                    precompiler: Precompiler | None = None) -> Solution:
+    """Levenberg-Marquardt over the batch, re-batching the stragglers (a :class:`Solution`).
 
     Most segments converge in about ten iterations and a few need fifty, so the
     iterations are given in ``rounds`` and after each round only the unconverged
@@ -209,13 +226,14 @@ def solve_in_rounds(z0, data, model: FitModel, variant: Variant, max_iter: int, 
     placed = _placed(data) if n <= ROUND_CHUNK else None  # a whole-batch round's data, on the devices
     z, damping = np.array(z0), np.full((n,), DAMPING_START, z0.dtype)
     iters, conv = np.zeros(n, np.int64), np.zeros(n, bool)
+    jtj = np.zeros((n, z.shape[1], z.shape[1]), z.dtype)
     rounds = rounds if n > ONE_ROUND_MAX else (max_iter,)
     active = np.arange(n)
 
     def collect(part, res, budget):  # a chunk's results into the batch's; its problems to continue
         res = jax.device_get(res)
         k = part.size
-        z[part], damping[part] = np.asarray(res.z)[:k], np.asarray(res.damping)[:k]
+        z[part], damping[part], jtj[part] = np.asarray(res.z)[:k], np.asarray(res.damping)[:k], np.asarray(res.jtj)[:k]
         iters[part] += np.asarray(res.iterations)[:k]
         conv[part] = np.asarray(res.converged)[:k]
         return part[~conv[part] & (np.asarray(res.iterations)[:k] == budget) & (damping[part] <= DAMPING_GIVE_UP)]
@@ -243,20 +261,19 @@ def solve_in_rounds(z0, data, model: FitModel, variant: Variant, max_iter: int, 
                 left.append(collect(*launched.pop(0), budget))
         left.extend(collect(*item, budget) for item in launched)
         active = np.concatenate(left)
-    return z, iters, conv
+    return Solution(z, iters, conv, jtj)
 
 
-def least_squares(z0, data, model: FitModel, variant: Variant, max_iter: int, extra=()):
-    """Levenberg-Marquardt over the batch in float64: ``(z, iterations, converged)``.
-    ``extra``: callables compiling what the caller runs next (on the :class:`Precompiler`'s
-    thread)."""
+def least_squares(z0, data, model: FitModel, variant: Variant, max_iter: int, extra=()) -> Solution:
+    """Levenberg-Marquardt over the batch in float64 (a :class:`Solution`). ``extra``:
+    callables compiling what the caller runs next (on the :class:`Precompiler`'s thread)."""
     data = jax.device_get(data)
     z0 = np.asarray(z0, np.float64)
     pre = Precompiler(z0, data, model, variant, extra)
     try:
-        z, iterations, converged = solve_in_rounds(z0, data, model, variant, max_iter, precompiler=pre)
+        solution = solve_in_rounds(z0, data, model, variant, max_iter, precompiler=pre)
         for i in range(len(extra)):
             pre.claim(pre.key("extra", i))
     finally:  # what it has not reached is not needed (or, on an error or Ctrl-C, not wanted)
         pre.drop()
-    return z, iterations, converged
+    return solution
