@@ -9,7 +9,7 @@ import sims
 from tentacle import _arc_terms as arc
 from tentacle import _dynamics as dyn
 
-S = 5
+S = 4  # a base, two interior segments and a tip: every kind of coupling term (a fifth adds compile time, no case)
 RNG = np.random.default_rng(0)
 LENGTHS = RNG.uniform(0.05, 0.12, S)
 TWISTS = RNG.uniform(-2.0, 2.0, S)
