@@ -7,7 +7,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-import scipy.signal
 
 import segment
 from segment import ReferenceModelState
@@ -136,6 +135,7 @@ def test_controller_step_order_and_open_loop():
 
 
 def test_reference_model_matches_scipy_exact_discretization():
+    import scipy.signal  # half a second to import: only where it is used
     """The constant-acceleration model (eq. 6-8) against SciPy's exact ZOH discretization
     of b_m / (s^2 + a2m s + a1m) at 1 kHz. Tolerance: 1 % of the step's DC value and 1 %
     of the sine's peak (the explicit scheme's error is about 0.4 % and 0.6 %)."""
@@ -208,6 +208,8 @@ def _zoh_jacobian(zoh):
     (1e4, 1e5, 1e-3),  # a very fast pole beside a slow one
 ])
 def test_closed_form_zoh_equals_the_matrix_exponential_and_scipy(a1, a2, dt):
+    import scipy.signal
+
     from segment._model import zoh_matrices_closed_form
 
     b = 117.74

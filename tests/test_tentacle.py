@@ -11,7 +11,6 @@ import rerun as rr
 import segment
 import sims
 from tentacle import run_sim
-from tentacle._figures import sim_figure
 from tentacle._rerun import write_trace_rrd
 from tests.helpers import CompileCounter
 
@@ -40,6 +39,8 @@ def test_rrd_holds_every_signal_in_degrees(tmp_path):
 
 
 def test_sim_figure_is_written(tmp_path):
+    from tentacle._figures import sim_figure  # matplotlib: imported by the tests that draw
+
     trace = run_sim(n=3, duration_s=1.0).trace
     assert sim_figure(trace, tmp_path / "f.png").stat().st_size > 10_000
 
