@@ -153,10 +153,11 @@ def test_experiment_ident_writes_a_trace_and_fits_it(cli, tmp_path):
 
 @pytest.mark.slow
 def test_bench_fit_json_small(cli):
-    proc = cli("bench", "fit", "--json", "--n", "64", "--scipy-n", "8", "--repeats", "1")
+    # 4 segments: the population and the fit run the programs of test_sysid's step responses
+    proc = cli("bench", "fit", "--json", "--n", "4", "--scipy-n", "4", "--repeats", "1")
     assert proc.returncode == 0, proc.stderr
     report = json.loads(proc.stdout)
-    assert report["n_segments"] == 64 and report["samples_per_segment"] == 3000
+    assert report["n_segments"] == 4 and report["samples_per_segment"] == 3000
     assert report["jax_fit_s"] > 0 and report["scipy_fit_s"] > 0 and report["speedup"] > 0
     for fitter in ("jax", "scipy"):
         assert set(report["median_abs_error"][fitter]) == {"a1", "a2", "b", "delay_s"}
