@@ -156,22 +156,27 @@ def test_plant_params_reject_bad_input(kwargs, message):
 # --- references ---------------------------------------------------------------------
 
 def test_references_values():
+    # evaluated as a rollout does, inside one compiled program (eagerly, each of a
+    # reference's operations compiles its own small program for every shape)
+    value = jax.jit(lambda ref, t: ref.value(t))
     t = jnp.array([0.0, 0.25, 1.0])
-    np.testing.assert_allclose(np.asarray(sims.sine(2.0, 1.0).value(t)), [0.0, 2.0, 0.0], atol=1e-5)
+    np.testing.assert_allclose(np.asarray(value(sims.sine(2.0, 1.0), t)), [0.0, 2.0, 0.0], atol=1e-5)
     st = sims.steps([0.5, 1.0], [3.0, -1.0])
-    np.testing.assert_allclose(np.asarray(st.value(jnp.array([0.0, 0.5, 0.9, 1.0, 5.0]))), [0, 3, 3, -1, -1])
+    np.testing.assert_allclose(np.asarray(value(st, jnp.array([0.0, 0.5, 0.9, 1.0, 5.0]))), [0, 3, 3, -1, -1])
     kn = sims.knob(1, 5.0, 0.5)
-    vals = np.asarray(kn.value(jnp.linspace(0, 5, 501)))
+    vals = np.asarray(value(kn, jnp.linspace(0, 5, 501)))
     assert np.all(np.abs(vals) <= 0.5) and vals[0] == 0.0 and np.ptp(vals) > 0.2
-    np.testing.assert_allclose(np.asarray(kn.value(0.4 * 5)), float(kn.knots[5 + 1]), atol=1e-6)  # passes through knots
-    np.testing.assert_allclose(np.asarray(kn.value(100.0)), float(kn.knots[-1]), atol=1e-6)  # holds the last knot
+    knots = jnp.array([0.4 * 5, 100.0])
+    through, held = np.asarray(value(kn, knots))
+    np.testing.assert_allclose(through, float(kn.knots[5 + 1]), atol=1e-6)  # passes through knots
+    np.testing.assert_allclose(held, float(kn.knots[-1]), atol=1e-6)  # holds the last knot
     last = (kn.knots.shape[0] - 4) * 0.4  # the time of the last real knot
-    after = np.asarray(kn.value(jnp.linspace(last, last + 2.0, 41)))
+    after = np.asarray(value(kn, jnp.linspace(last, last + 2.0, 41)))
     np.testing.assert_allclose(after, float(kn.knots[-1]), atol=1e-6)  # no bump past the end
     times = jnp.linspace(0, 6, 97)
-    np.testing.assert_allclose(np.asarray(kn.value(times)), [float(kn.value(t)) for t in times], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(value(kn, times)), [float(value(kn, t)) for t in times], atol=1e-6)
     sm = sims.samples([1.0, 2.0, 3.0], 0.1)
-    np.testing.assert_allclose(np.asarray(sm.value(jnp.array([0.0, 0.1, 0.15, 9.0]))), [1, 2, 2, 3])
+    np.testing.assert_allclose(np.asarray(value(sm, jnp.array([0.0, 0.1, 0.15, 9.0]))), [1, 2, 2, 3])
 
 
 def test_reference_rejects_nan_and_bad_shapes():
