@@ -106,7 +106,14 @@ def knob_angles(seed: int, t, ranges_rad) -> np.ndarray:
     center = ranges_rad.mean(axis=1)
     half = 0.8 * 0.5 * (ranges_rad[:, 1] - ranges_rad[:, 0])
     ref = sims.knob(seed, float(t[-1]) + 1e-3, half, n=ranges_rad.shape[0])
-    return center + np.asarray(jax.vmap(ref.value)(jnp.asarray(t, jnp.float32)), float)
+    return center + np.asarray(_reference_values(ref, jnp.asarray(t, jnp.float32)), float)
+
+
+@jax.jit
+def _reference_values(ref, t):
+    """``ref.value`` at every time of ``t`` ``(T,)``: one program (eagerly, each of its
+    operations compiled one of its own)."""
+    return jax.vmap(ref.value)(t)
 
 
 def _read_table(path, what: str, header_hint: str) -> np.ndarray:
