@@ -172,7 +172,13 @@ def check_trace_memory(n: int, n_records: int) -> None:
 
 def noise_seeds(seed, n: int):
     """The per-actuator sensor-noise seeds (uint32, ``(n,)``) a rollout with ``seed`` uses."""
-    return jax.random.bits(jax.random.key(seed), (n,), jnp.uint32)
+    return _seed_bits(jax.random.key(seed), n)
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def _seed_bits(key, n: int):
+    # one program (eagerly, the bits' four operations compile one each: a segment node's start)
+    return jax.random.bits(key, (n,), jnp.uint32)
 
 
 def prepare(controller: SegmentController, ctrl_params, plant_params, seed):
