@@ -25,6 +25,7 @@ from ._controller import (
 )
 from ._embedded import DEFAULT_WATCHDOG_S, SAMPLE_FIELDS, EmbeddedLoop, Scheduler, lower_timer_slack, request_realtime
 from ._embedded import MODES as LOOP_MODES
+from ._fit_names import LOSSES, MODEL_NAMES
 from ._hardware import HardwareAdapter
 from ._laws import (
     ReferenceModelParams,
@@ -90,7 +91,6 @@ from ._units import (
 #: fit's models, about 0.1 s of every process start that never fits (a segment node, the
 #: coordinator, a simulation).
 _LAZY = {
-    "LOSSES": ".sysid",
     "MODELS": ".sysid",
     "REL_STD_WARN": ".sysid",
     "FitModel": ".sysid",
@@ -145,6 +145,7 @@ __all__ = [
     "LMResult",
     "LOSSES",
     "MODELS",
+    "MODEL_NAMES",
     "REL_STD_WARN",
     "ReferenceRecommendation",
     "SegmentFit",

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from segment import DUTY_CENTER, DUTY_MAX, DUTY_MIN
+from segment import DUTY_CENTER, DUTY_MAX, DUTY_MIN, zoh_matrices_closed_form
 
 from ._plant import DELAY_LINE_LEN, MOMENT_KNEE
 
@@ -76,7 +76,12 @@ class NumpyPlant:
         self.p, self.dtype, self.dt = p, dtype, float(dt)
         self.seeds = np.asarray(noise_seeds, np.uint32)
         n = self.seeds.size
-        self.phi, self.gam = (a.astype(dtype) for a in discretize(p["a1"], p["a2"], p["b"], self.dt))
+        # the closed-form ZOH, in float64 (as sims.discretize_on_host): no SciPy to import at
+        # every segment node's start (0.2 s); it agrees with SciPy's expm to float64 rounding
+        f64 = np.float64
+        phi, gam = zoh_matrices_closed_form(p["a1"].astype(f64), p["a2"].astype(f64), p["b"].astype(f64),
+                                            f64(self.dt), xp=np)
+        self.phi, self.gam = np.asarray(phi, dtype), np.asarray(gam, dtype)
         self.delay = np.clip(np.round(p["delay_s"] / self.dt), 0, DELAY_LINE_LEN - 1).astype(np.int64)
         self.drift_alpha = -np.expm1(-self.dt / p["drift_tau_s"])
         self.knee = MOMENT_KNEE * p["moment_limit"]

@@ -65,7 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     fit = sub.add_parser("fit", help="fit a1, a2, b (and dead time) per segment from trace files", allow_abbrev=False)
     fit.add_argument("files", nargs="+", metavar="FILE", help="traces: CSV or NPZ with t,u,x,segment[,experiment]")
-    fit.add_argument("--model", choices=list(segment.MODELS), default="step",
+    fit.add_argument("--model", choices=segment.MODEL_NAMES, default="step",
                      help="step: eq. 2-3 on step responses (the paper's); output-error: any input (default step)")
     fit.add_argument("--delay", action=argparse.BooleanOptionalAction, default=True,
                      help="estimate the dead time (default); --no-delay holds it at 0, as eq. 2 is printed")

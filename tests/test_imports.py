@@ -75,3 +75,20 @@ def test_the_scan_sees_a_private_import():
     """The checks above can fail: a private import of another package is found."""
     assert private_part("segment._validate") and private_part("sims._rollout.noise_seeds")
     assert not private_part("segment.internal") and not private_part("segment.sysid.STEP")
+
+
+def test_a_command_that_never_fits_starts_without_the_fit():
+    """The command line and a segment node, coordinator or recorder import neither
+    identification nor optax (a tenth of a second of every such process's start): the fit's
+    option names live apart from it, and ``segment`` imports the fit on first use."""
+    import subprocess
+    import sys
+
+    import segment
+
+    assert tuple(segment.MODELS) == segment.MODEL_NAMES  # the names the command line offers
+    probe = ("import sys, tentacle.cli, tentacle._node, tentacle._coordinator, tentacle._deploy\n"
+             "tentacle.cli.build_parser()\n"
+             "print(sorted(m for m in ('segment.sysid', 'segment._design', 'optax') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert out.returncode == 0 and out.stdout.strip() == "[]", out.stdout + out.stderr

@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._fit_names import LOSSES
 from .._sizes import round_up_size
 from .._trace import Series, TraceError
 from .._units import DEG_PER_RAD, UC_LIMIT
@@ -23,10 +24,9 @@ from ._robust import huber_fit, huber_variance_factor
 from ._solve import ROUND_CHUNK, least_squares, normal_equations_of, on_devices
 from ._step import STEP
 
-#: The models ``fit_segments`` knows by name (``--model``); pass a :class:`FitModel` for another.
+#: The models ``fit_segments`` knows by name (``--model``, in the order of
+#: :data:`segment.MODEL_NAMES`); pass a :class:`FitModel` for another.
 MODELS = {m.name: m for m in (STEP, OUTPUT_ERROR)}
-#: Losses: least squares, or Huber's (robust to outliers; :mod:`segment.sysid._robust`).
-LOSSES = ("squared", "huber")
 #: A relative standard error above this makes a parameter "poorly determined".
 REL_STD_WARN = 0.25
 #: A dead-time standard error above this many sample intervals makes it "poorly determined".
