@@ -23,10 +23,7 @@ from ._controller import (
     inverse_dynamics_mrac,
     mrac,
 )
-from ._embedded import DEFAULT_WATCHDOG_S, SAMPLE_FIELDS, EmbeddedLoop, Scheduler, lower_timer_slack, request_realtime
-from ._embedded import MODES as LOOP_MODES
 from ._fit_names import LOSSES, MODEL_NAMES
-from ._hardware import HardwareAdapter
 from ._laws import (
     ReferenceModelParams,
     ReferenceModelState,
@@ -53,7 +50,6 @@ from ._paper import (
     BM_SINE_PAPER,
     BM_STEP_PAPER,
 )
-from ._serial import SerialHardware
 from ._trace import (
     COLUMNS,
     SegmentTrace,
@@ -85,6 +81,7 @@ from ._units import (
     rad_to_deg,
     shifted_to_duty,
 )
+from ._validate import ParameterError
 
 #: Identification and the reference-model choice made from its fits, imported on first use
 #: (``segment.fit_segments``, ``from segment import SegmentFit``): they pull in optax and the
@@ -123,15 +120,7 @@ def __dir__():
     return sorted(set(globals()) | set(_LAZY))
 
 __all__ = [
-    "LOOP_MODES",
-    "DEFAULT_WATCHDOG_S",
-    "SAMPLE_FIELDS",
-    "EmbeddedLoop",
-    "HardwareAdapter",
-    "SerialHardware",
-    "Scheduler",
-    "lower_timer_slack",
-    "request_realtime",
+    "ParameterError",
     "A1M_PAPER",
     "A1_IDENTIFIED",
     "A2M_PAPER",

@@ -131,12 +131,15 @@ def _make_init(history_len: int):
     def init(params: ControllerParams) -> ControllerState:
         # The state has the batch shape of all parameters together (scalars are shared).
         batch = jnp.broadcast_shapes(*(jnp.shape(leaf) for leaf in jax.tree.leaves(params)))
-        theta = jnp.broadcast_to(jnp.asarray(params.theta_init, jnp.float32), batch)
+        # The parameters' precision: float32 from controller_params (as the rollouts run), float64
+        # where a caller differentiates in float64 (sims.closed_loop); never below float32.
+        dtype = jnp.result_type(jnp.float32, *jax.tree.leaves(params))
+        theta = jnp.broadcast_to(jnp.asarray(params.theta_init, dtype), batch)
         zero = jnp.zeros_like(theta)
         return ControllerState(
             model=ReferenceModelState(zero, zero),
             theta=theta,
-            xm_history=jnp.zeros((history_len,) + jnp.shape(zero), jnp.float32),
+            xm_history=jnp.zeros((history_len,) + jnp.shape(zero), dtype),
             tick=jnp.zeros((), jnp.int32),
         )
 
@@ -249,7 +252,7 @@ def controller_params(
     >>> segment.controller_params(gamma_paper=-1.0)
     Traceback (most recent call last):
     ...
-    ValueError: gamma_paper must be >= 0, got min -1
+    segment.ParameterError: gamma_paper must be >= 0, got min -1
     """
     if gamma_paper is not None and gamma_si is not None:
         raise ValueError("give gamma_paper or gamma_si, not both")

@@ -6,15 +6,30 @@ import jax
 import numpy as np
 
 
+class ParameterError(ValueError):
+    """A bad argument; :attr:`parameter` is the parameter's name, the message starts with it.
+
+    The library names its parameters (``duration_s``, ``telemetry_hz``); the command line
+    turns the name into its own flag (``--duration``) when it reports the error.
+    """
+
+    def __init__(self, parameter: str, message: str):
+        super().__init__(message)
+        self.parameter = parameter
+
+
+ParameterError.__module__ = "segment"  # as users name it (``segment.ParameterError``)
+
+
 def as_float_array(name: str, value) -> np.ndarray:
     """``value`` as a float64 NumPy array; raises ``ValueError`` if any entry is NaN/inf."""
     try:
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError) as exc:
-        raise ValueError(f"{name} must be numeric, got {value!r}") from exc
+        raise ParameterError(name, f"{name} must be numeric, got {value!r}") from exc
     if not np.all(np.isfinite(arr)):
         bad = int(np.size(arr) - np.count_nonzero(np.isfinite(arr)))
-        raise ValueError(f"{name} must be finite; {bad} entr{'y is' if bad == 1 else 'ies are'} NaN or inf")
+        raise ParameterError(name, f"{name} must be finite; {bad} entr{'y is' if bad == 1 else 'ies are'} NaN or inf")
     return arr
 
 
@@ -32,29 +47,29 @@ def check_float32(name: str, value, given: str | None = None) -> np.ndarray:
     if np.any(np.abs(arr) > FLOAT32_MAX):
         worst = float(arr.flat[int(np.argmax(np.abs(arr)))])
         source = f" (from {given})" if given else ""
-        raise ValueError(f"{name} = {worst:.3g}{source} is too large: the loop runs in float32, which holds "
-                         f"magnitudes up to {FLOAT32_MAX:.3g}")
+        raise ParameterError(name, f"{name} = {worst:.3g}{source} is too large: the loop runs in float32, which "
+                                   f"holds magnitudes up to {FLOAT32_MAX:.3g}")
     return arr
 
 
 def check_positive(name: str, value) -> np.ndarray:
     arr = as_float_array(name, value)
     if np.any(arr <= 0):
-        raise ValueError(f"{name} must be > 0, got min {arr.min():g}")
+        raise ParameterError(name, f"{name} must be > 0, got min {arr.min():g}")
     return arr
 
 
 def check_nonnegative(name: str, value) -> np.ndarray:
     arr = as_float_array(name, value)
     if np.any(arr < 0):
-        raise ValueError(f"{name} must be >= 0, got min {arr.min():g}")
+        raise ParameterError(name, f"{name} must be >= 0, got min {arr.min():g}")
     return arr
 
 
 def check_range(name: str, value, low: float, high: float) -> np.ndarray:
     arr = as_float_array(name, value)
     if np.any(arr < low) or np.any(arr > high):
-        raise ValueError(f"{name} must lie in [{low:g}, {high:g}], got [{arr.min():g}, {arr.max():g}]")
+        raise ParameterError(name, f"{name} must lie in [{low:g}, {high:g}], got [{arr.min():g}, {arr.max():g}]")
     return arr
 
 
@@ -66,7 +81,7 @@ def check_positive_int(name: str, value) -> int:
     except (TypeError, ValueError, OverflowError):
         ok = False
     if not ok:
-        raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        raise ParameterError(name, f"{name} must be a positive integer, got {value!r}")
     return int(value)
 
 
@@ -81,7 +96,7 @@ def check_seed(value, name: str = "seed") -> int:
     except (TypeError, ValueError, OverflowError):
         ok = False
     if not ok:
-        raise ValueError(f"{name} must be an integer in 0..{SEED_MAX} (32 bits), got {value!r}")
+        raise ParameterError(name, f"{name} must be an integer in 0..{SEED_MAX} (32 bits), got {value!r}")
     return int(value)
 
 
@@ -95,7 +110,7 @@ def leading_size(tree) -> int:
         name = jax.tree_util.keystr(path).lstrip(".")
         shape = np.shape(leaf)
         if not shape:
-            raise ValueError(f"{name} is a scalar; batched inputs need a leading actuator axis")
+            raise ParameterError(name, f"{name} is a scalar; batched inputs need a leading actuator axis")
         sizes.setdefault(shape[0], name)
     if len(sizes) > 1:
         detail = ", ".join(f"{name} has {n}" for n, name in sizes.items())

@@ -1,5 +1,7 @@
 """What stands in for hardware: plants, populations, references, rollouts, experiments."""
 
+from ._actuator_job import SimPlan, SimResult, plan_sim, run_sim
+from ._closed_loop import ClosedLoopTrace, closed_loop
 from ._devices import configure_host_devices
 from ._distributed import (
     ENV_COORDINATOR,
@@ -57,7 +59,13 @@ from ._rollout import MAX_TICKS, TRACE_FIELDS, Trace, check_trace_memory, rollou
 from ._shards import local_rows
 
 __all__ = [
+    "SimPlan",
+    "SimResult",
+    "plan_sim",
+    "run_sim",
     "SimulatedHardware",
+    "ClosedLoopTrace",
+    "closed_loop",
     "EXPERIMENTS",
     "PAPER_ACTUATORS",
     "PAPER_FREQS_HZ",

@@ -115,7 +115,8 @@ def discretize(params: PlantParams, dt) -> PlantModel:
     Phi and Gamma come from :func:`segment.zoh_matrices` (one matrix exponential,
     differentiable in a1, a2, b), component axis first: ``(4,) + batch``.
     """
-    dt = jnp.asarray(dt, jnp.float32)
+    # the parameters' precision (float32 from sims.plant_params; float64 to differentiate in float64)
+    dt = jnp.asarray(dt, jnp.result_type(jnp.float32, params.a1, params.a2, params.b))
     phi, gam = zoh_matrices(params.a1, params.a2, params.b, dt)
     delay_ticks = jnp.clip(jnp.round(params.delay_s / dt), 0, MAX_DELAY_TICKS).astype(jnp.int32)
     drift_alpha = -jnp.expm1(-dt / params.drift_tau_s)
@@ -150,13 +151,14 @@ def discretize_on_host(params: PlantParams, dt) -> PlantModel:
 
 
 def init(model: PlantModel, noise_seed) -> PlantState:
-    """At rest: x = v = 0, drift gain 1, the dead-time buffer full of 50 % duty."""
+    """At rest: x = v = 0, drift gain 1, the dead-time buffer full of 50 % duty (in the
+    precision of ``a1``, at least float32)."""
     zero = jnp.zeros_like(model.params.a1)
     return PlantState(
         x=zero,
         v=zero,
         drift=zero + 1.0,
-        delay_line=jnp.full((DELAY_LINE_LEN,) + jnp.shape(zero), DUTY_CENTER, jnp.float32),
+        delay_line=jnp.full((DELAY_LINE_LEN,) + jnp.shape(zero), DUTY_CENTER, jnp.promote_types(zero.dtype, jnp.float32)),
         noise_seed=jnp.asarray(noise_seed, jnp.uint32),
     )
 

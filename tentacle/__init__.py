@@ -1,10 +1,143 @@
-"""Many segments acting as one tentacle: coordination, fitting front ends, CLI, visualization.
+"""Many soft segments acting as one tentacle: its description, kinematics, dynamics, plans and runs.
 
-For now: the main simulation job (:func:`run_sim`), the benchmarks and the CLI.
-Visualization (rerun, matplotlib) is imported lazily by the CLI, so importing
-``tentacle`` does not import rerun.
+A tentacle is S segments base to tip, each a 1-DOF soft bending actuator (:mod:`segment`) on
+a piecewise-constant-curvature arc. This face re-exports the tentacle body; it defines nothing.
+
+* The description (:class:`Tentacle`, a TOML file): :func:`read_tentacle`, :func:`write_tentacle`,
+  :func:`resize`, :func:`batch_plants` (B tentacles with fabrication variance).
+* Kinematics: :func:`segment_frames`, :func:`tip_position`, :func:`tip_jacobian`,
+  :func:`backbone_points`, :func:`sample_workspace`; inverse kinematics :func:`solve_ik`,
+  :func:`solve_ik_trajectory`.
+* Coupled dynamics (a chain of arcs with lumped masses): :func:`geometry`, :class:`Geometry`,
+  :func:`coupling_acceleration`, :func:`energy`, :func:`tip_positions`.
+* Planning at the coordinator's 100 Hz: paths (:func:`figure_eight`, :func:`circle`,
+  :func:`waypoints`, :func:`knob_angles`), :func:`plan_tip_path`, :func:`plan_angles`,
+  :func:`plan_path`, and the inverse-dynamic setpoints :func:`plan_setpoints` (eq. 9-10).
+* Runs: :func:`tentacle_rollout` (the fast batched simulator, NumPy out),
+  :func:`tentacle_closed_loop` (pure JAX, for ``jit``, ``vmap`` and ``grad``), and the main job
+  (``tentacle sim``): :func:`plan_tentacle_sim`, :func:`run_tentacle_sim`.
+* Fitting front end: :func:`fit_files`, :func:`write_segment_config`, :func:`read_segment_config`.
+
+Wings: :mod:`tentacle.deploy` (segment nodes and the coordinator over zenoh),
+:mod:`tentacle.bench`, :mod:`tentacle.viz` (rerun and matplotlib), :mod:`tentacle.cli`.
+
+Examples:
+    The tip of the shipped 8-segment tentacle, straight: 0.75 m along its base axis (+z).
+
+    >>> import numpy as np, tentacle
+    >>> t = tentacle.read_tentacle()
+    >>> [round(float(v), 3) for v in tentacle.tip_position(np.zeros(8), t.lengths_m, t.twists_rad)]
+    [0.0, 0.0, 0.75]
 """
 
-from ._sim import SimResult, run_sim
+# CLOSED_LOOP from ._closed_loop import TentacleClosedLoop, tentacle_closed_loop
+from ._description import (
+    DEFAULT_DESCRIPTION,
+    DescriptionError,
+    Tentacle,
+    batch_plants,
+    read_tentacle,
+    resize,
+    write_tentacle,
+)
+from ._dynamics import (
+    COUPLINGS,
+    Geometry,
+    coupling_acceleration,
+    coupling_terms,
+    default_stiffness,
+    energy,
+    geometry,
+    tick_coupling,
+    tip_positions,
+)
+from ._fit import FitReport, fit_files, read_segment_config, write_segment_config
+from ._ik import IKResult, solve_ik, solve_ik_trajectory
+from ._kinematics import (
+    arc_transform,
+    backbone_points,
+    sample_workspace,
+    segment_frames,
+    tip_jacobian,
+    tip_position,
+)
+from ._plan import (
+    COORDINATOR_HZ,
+    RAMP_S,
+    TRAJECTORIES,
+    Plan,
+    backbone_path,
+    circle,
+    default_path,
+    figure_eight,
+    knob_angles,
+    plan_angles,
+    plan_path,
+    plan_setpoints,
+    plan_tip_path,
+    read_angles_csv,
+    read_waypoints_csv,
+    resample,
+    tip_path,
+    waypoints,
+)
+from ._rollout import TentacleTrace, segment_columns, tentacle_rollout
+from ._tentacle_sim import SIM_CONTROLLERS, TentacleSimPlan, TentacleSimResult, plan_tentacle_sim, run_tentacle_sim
 
-__all__ = ["SimResult", "run_sim"]
+__all__ = [
+    "COORDINATOR_HZ",
+    "COUPLINGS",
+    "DEFAULT_DESCRIPTION",
+    "RAMP_S",
+    "SIM_CONTROLLERS",
+    "TRAJECTORIES",
+    "arc_transform",
+    "backbone_path",
+    "backbone_points",
+    "batch_plants",
+    "circle",
+    "coupling_acceleration",
+    "coupling_terms",
+    "default_path",
+    "default_stiffness",
+    "DescriptionError",
+    "energy",
+    "figure_eight",
+    "fit_files",
+    "FitReport",
+    "Geometry",
+    "geometry",
+    "IKResult",
+    "knob_angles",
+    "Plan",
+    "plan_angles",
+    "plan_path",
+    "plan_setpoints",
+    "plan_tentacle_sim",
+    "plan_tip_path",
+    "read_angles_csv",
+    "read_segment_config",
+    "read_tentacle",
+    "read_waypoints_csv",
+    "resample",
+    "resize",
+    "run_tentacle_sim",
+    "sample_workspace",
+    "segment_columns",
+    "segment_frames",
+    "solve_ik",
+    "solve_ik_trajectory",
+    "Tentacle",
+    "tentacle_rollout",
+    "TentacleSimPlan",
+    "TentacleSimResult",
+    "TentacleTrace",
+    "tick_coupling",
+    "tip_jacobian",
+    "tip_path",
+    "tip_position",
+    "tip_positions",
+    "waypoints",
+    "write_segment_config",
+    "write_tentacle",
+]

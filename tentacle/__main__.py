@@ -1,5 +1,5 @@
 import sys
 
-from tentacle.cli import main
+from .cli._main import main
 
 sys.exit(main())

@@ -104,9 +104,10 @@ def trim_compilation_cache(path: Path, max_bytes: int | None = None) -> int:
     return removed
 
 
-def trim_compilation_cache_now_and_then(path: Path) -> int:
-    """:func:`trim_compilation_cache` if :data:`CACHE_CHECK_INTERVAL_S` have passed since the
-    last look at ``path`` (or never), else nothing; the bytes removed. What a command calls."""
+def trim_compilation_cache_now_and_then(path: Path, max_bytes: int | None = None) -> int:
+    """:func:`trim_compilation_cache` (to ``max_bytes``, default :data:`CACHE_MAX_BYTES`) if
+    :data:`CACHE_CHECK_INTERVAL_S` have passed since the last look at ``path`` (or never), else
+    nothing; the bytes removed. What a command calls."""
     path = Path(path)
     stamp = path / _CHECKED_STAMP
     try:
@@ -114,7 +115,7 @@ def trim_compilation_cache_now_and_then(path: Path) -> int:
             return 0
     except OSError:  # never looked at (or not readable: look anyway)
         pass
-    removed = trim_compilation_cache(path)
+    removed = trim_compilation_cache(path, max_bytes)
     try:
         path.mkdir(parents=True, exist_ok=True)
         stamp.touch()

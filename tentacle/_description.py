@@ -28,10 +28,12 @@ import tomllib
 from pathlib import Path
 from typing import NamedTuple
 
+import jax
 import numpy as np
 
 import segment
 import sims
+from segment.internal import atomic_path, check_positive_int
 
 from ._dynamics import default_stiffness
 
@@ -271,3 +273,88 @@ def _controller(r: _Reader, table, where: str, i: int) -> dict:
             r.fail(where + "controller.", i, key, f"must lie within the valves' {segment.DUTY_MIN:g}-"
                                                   f"{segment.DUTY_MAX:g} %, got {values[key]:g}")
     return values
+
+
+def resize(tentacle: Tentacle, n_segments: int, seed: int = 0) -> Tentacle:
+    """The first ``n_segments`` of ``tentacle``; more than it has repeat its last segment
+    (geometry, mass, stiffness, range, controller), with plants drawn from the fabrication
+    population (``seed``)."""
+    n = check_positive_int("n_segments", n_segments)
+    s = len(tentacle.lengths_m)
+    pick = np.minimum(np.arange(n), s - 1)
+
+    def take(a):
+        a = np.asarray(a)
+        return a[pick] if a.ndim else a  # shared settings (the tick dt) stay scalars
+
+    plants = jax.tree.map(take, tentacle.plants)
+    if n > s:
+        drawn = sims.sample_population(n, seed=seed)
+        plants = jax.tree.map(lambda a, d: np.where(np.arange(n) < s, np.asarray(a), np.asarray(d)), plants, drawn)
+    return tentacle._replace(lengths_m=take(tentacle.lengths_m), twists_rad=take(tentacle.twists_rad),
+                             masses_kg=take(tentacle.masses_kg),
+                             stiffness_nm_per_rad=take(tentacle.stiffness_nm_per_rad),
+                             ranges_rad=take(tentacle.ranges_rad), plants=plants,
+                             controllers=jax.tree.map(take, tentacle.controllers))
+
+
+def batch_plants(tentacle: Tentacle, batch: int, seed: int) -> sims.PlantParams:
+    """``(S, batch)`` plants: tentacle 0 as described; the others with each segment's a1, a2
+    and b scaled by a fabrication draw (:func:`sims.sample_population`, relative to the
+    identified actuator) and its other traits (dead time, asymmetry, bias, moment limit,
+    drift, noise) drawn from the same population."""
+    s = len(tentacle.lengths_m)
+    nominal = jax.tree.map(lambda a: np.repeat(np.asarray(a, float)[:, None], batch, 1), tentacle.plants)
+    if batch == 1:
+        return sims.plant_params(**nominal._asdict())
+    drawn = jax.tree.map(lambda a: np.asarray(a, float).reshape(s, batch), sims.sample_population(s * batch, seed))
+    fields = dict(drawn._asdict())
+    for key, ref in (("a1", segment.A1_IDENTIFIED), ("a2", segment.A2_IDENTIFIED), ("b", segment.B_IDENTIFIED)):
+        fields[key] = getattr(nominal, key) * getattr(drawn, key) / ref
+    fields = {k: np.where(np.arange(batch)[None, :] == 0, getattr(nominal, k), v) for k, v in fields.items()}
+    return sims.plant_params(**fields)
+
+
+def _toml_value(value) -> str:
+    """One TOML value: a string, a finite number (``repr``: round-trips float64), or a list."""
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, list | tuple | np.ndarray):
+        return "[" + ", ".join(_toml_value(v) for v in np.asarray(value).tolist()) + "]"
+    value = float(value)
+    if not math.isfinite(value):
+        raise DescriptionError(f"cannot write {value!r}: a description holds finite numbers only")
+    return repr(value)
+
+
+def write_tentacle(tentacle: Tentacle, path) -> Path:
+    """Write ``tentacle`` as a description that :func:`read_tentacle` reads back to the same values.
+
+    Every segment is written in full: its geometry (degrees in the file, as the reader takes
+    them), its stiffness, its plant as explicit :class:`sims.PlantParams` values and its
+    controller (the paper's gamma, :func:`segment.gamma_to_paper`). The file is written to a
+    temporary name and renamed, so an existing file is replaced whole or not at all.
+    """
+    s = len(tentacle.lengths_m)
+    plants = jax.tree.map(lambda a: np.broadcast_to(np.asarray(a, float), (s,)), tentacle.plants)
+    ctrl = tentacle.controllers
+    control = {"a1m": ctrl.model.a1m, "a2m": ctrl.model.a2m, "bm": ctrl.model.bm, "hold_s": ctrl.model.hold_s,
+               "gamma_paper": segment.gamma_to_paper(np.asarray(ctrl.gamma, float)), "theta_init": ctrl.theta_init,
+               "theta_min": ctrl.theta_min, "theta_max": ctrl.theta_max, "duty_min": ctrl.duty_min,
+               "duty_max": ctrl.duty_max}
+    control = {k: np.broadcast_to(np.asarray(v, float), (s,)) for k, v in control.items()}
+    lines = [f"name = {_toml_value(tentacle.name)}", f"gravity_m_s2 = {_toml_value(tentacle.gravity_m_s2)}",
+             f"tip_payload_kg = {_toml_value(tentacle.tip_payload_kg)}"]
+    for i in range(s):
+        plant = ", ".join(f"{k} = {_toml_value(getattr(plants, k)[i])}" for k in sims.PlantParams._fields)
+        controller = ", ".join(f"{k} = {_toml_value(v[i])}" for k, v in control.items())
+        lines += ["", "[[segment]]", f"length_m = {_toml_value(tentacle.lengths_m[i])}",
+                  f"twist_deg = {_toml_value(math.degrees(tentacle.twists_rad[i]))}",
+                  f"mass_kg = {_toml_value(tentacle.masses_kg[i])}",
+                  f"stiffness_nm_per_rad = {_toml_value(tentacle.stiffness_nm_per_rad[i])}",
+                  f"range_deg = {_toml_value(np.degrees(tentacle.ranges_rad[i]))}",
+                  f"plant = {{ {plant} }}", f"controller = {{ {controller} }}"]
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        Path(tmp).write_text("\n".join(lines) + "\n", encoding="utf-8")
+    return path

@@ -104,16 +104,30 @@ def default_stiffness(lengths_m, masses_kg, payload_kg: float, a1, gravity_m_s2)
 
 
 def geometry(lengths_m, twists_rad, masses_kg, payload_kg, stiffness_nm_per_rad, a1, gravity) -> Geometry:
-    """The :class:`Geometry` of a tentacle from its description's numbers (any batch), as
-    float32 NumPy arrays (computed on the host: these are inputs, not part of the loop)."""
-    f32 = np.float32
-    lengths_m = np.asarray(lengths_m, f32)
-    masses = np.asarray(masses_kg, f32)
-    payload = np.broadcast_to(np.asarray(payload_kg, f32), masses.shape[1:])
-    tip_mass = np.concatenate([masses[1:], payload[None]], axis=0)
-    twists = np.asarray(twists_rad, f32)
-    inertia = np.asarray(stiffness_nm_per_rad, f32) / np.asarray(a1, f32)
-    return Geometry(lengths_m, np.cos(twists), np.sin(twists), tip_mass, inertia, np.asarray(gravity, f32))
+    """The :class:`Geometry` of a tentacle from its description's numbers (any batch).
+
+    ``tip_mass_kg = (m_1, ..., m_(S-1), payload)`` [kg] (each segment carries the next one's
+    mass, the last the payload), ``inertia = stiffness / a1`` [kg m^2], the twists [rad] as
+    cosine and sine; per-segment arguments ``(S,) + batch``, ``payload_kg`` scalar or ``batch``.
+
+    NumPy in: float32 NumPy arrays (computed on the host: these are the rollouts' inputs, not
+    part of the loop). Any JAX array or tracer in: ``jax.numpy``, in the arguments' precision
+    (at least float32), so the result is differentiable in every argument (a payload or a mass
+    under ``jax.grad``, as :func:`tentacle._closed_loop.tentacle_closed_loop` uses it).
+    """
+    args = (lengths_m, twists_rad, masses_kg, payload_kg, stiffness_nm_per_rad, a1, gravity)
+    leaves = jax.tree.leaves(args)
+    if any(isinstance(leaf, jax.Array) for leaf in leaves):
+        xp, dtype = jnp, jnp.result_type(jnp.float32, *leaves)
+    else:
+        xp, dtype = np, np.float32
+    lengths_m = xp.asarray(lengths_m, dtype)
+    masses = xp.asarray(masses_kg, dtype)
+    payload = xp.broadcast_to(xp.asarray(payload_kg, dtype), masses.shape[1:])
+    tip_mass = xp.concatenate([masses[1:], payload[None]], axis=0)
+    twists = xp.asarray(twists_rad, dtype)
+    inertia = xp.asarray(stiffness_nm_per_rad, dtype) / xp.asarray(a1, dtype)
+    return Geometry(lengths_m, xp.cos(twists), xp.sin(twists), tip_mass, inertia, xp.asarray(gravity, dtype))
 
 
 # ---- 3-vectors as tuples of batch arrays: every operation stays elementwise over the batch.

@@ -1,8 +1,8 @@
 """``tentacle fit``: read traces, fit every segment, recommend a reference model, write it back.
 
 The numerics live in :mod:`segment` (:func:`segment.fit_segments`); this is the
-front end: files in, a table or JSON out, an optional plot of data against the
-fitted response, and an optional segment configuration (TOML) holding the fitted
+front end: files in, a table or JSON out (the plot of data against the fitted response
+is :func:`tentacle.viz.plot_fit`), and an optional segment configuration (TOML) holding the fitted
 plants and the recommended reference model, which :func:`read_segment_config`
 turns back into :class:`sims.PlantParams` for simulation.
 """
@@ -99,33 +99,6 @@ def fitted_response(fit: segment.SegmentFit, s: segment.Series) -> np.ndarray:
                                                jnp.asarray(s.u[None]), dt))[0]
     # simulate_output starts at the first input's equilibrium; align the level to the data's start.
     return x - x[0] + float(np.mean(s.x[: max(1, min(20, s.x.size))]))
-
-
-def plot_fit(report: FitReport, path, max_series: int = 12) -> Path:
-    """Data against the fitted responses, one panel per segment (up to ``max_series``)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    by_segment = {f.segment: f for f in report.fits}
-    shown = report.series[:max_series]
-    fig, axes = plt.subplots(len(shown), 1, figsize=(8, 2.2 * len(shown)), squeeze=False, sharex=True)
-    for ax, s in zip(axes[:, 0], shown, strict=True):
-        fit = by_segment[s.segment]
-        ax.plot(s.t - s.t[0], s.x * DEG_PER_RAD, ".", ms=2, color="0.5", label="data")
-        ax.plot(s.t - s.t[0], fitted_response(fit, s) * DEG_PER_RAD, "-", color="C3",
-                label=f"fit: a1={fit.a1:.0f}, a2={fit.a2:.0f}, b={fit.b:.1f}, delay={fit.delay_s * 1e3:.0f} ms")
-        ax.set_ylabel(f"seg {s.segment}\nangle [deg]")
-        ax.legend(loc="lower right", fontsize=7)
-    axes[-1, 0].set_xlabel("time [s]")
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
-    return path
 
 
 def write_segment_config(report: FitReport, path) -> Path:

@@ -29,7 +29,9 @@ import numpy as np
 
 import segment
 import sims
+from segment.internal import ParameterError
 
+from ._description import Tentacle
 from ._ik import solve_ik_trajectory
 from ._kinematics import backbone_points, segment_frames
 
@@ -292,3 +294,52 @@ def backbone_path(lengths, twists, q):
     """Points along every arc [m] of configurations ``q`` (T, S) [rad], for drawing:
     ``(T, S, 17, 3)`` (:func:`tentacle._kinematics.backbone_points` per row)."""
     return np.asarray(_backbones(_f32(q), _f32(lengths), _f32(twists)))
+
+
+#: Sizes tried for a built-in path, largest first, until inverse kinematics reaches all of it.
+PATH_SCALES = (1.0, 0.8, 0.64, 0.5, 0.4, 0.3)
+
+
+def plan_path(tentacle: Tentacle, trajectory: str, duration_s: float, seed: int = 0, angles_csv=None,
+              waypoints_csv=None, knob_if_unreachable: bool = False):
+    """The plan at the coordinator's rate from a built-in path, ``--angles-csv`` or ``--waypoints``
+    (simulation and deployment share it); returns ``(plan, trajectory name, path scale)``.
+
+    ``knob_if_unreachable`` (deployment): a built-in tip path that the tentacle cannot reach
+    at any scale (a tentacle of one or two segments) becomes the knob trajectory in angle
+    space, instead of a path IK can only approximate."""
+    t = _times(duration_s, COORDINATOR_HZ)
+    scale = None
+    if angles_csv is not None and waypoints_csv is not None:
+        raise ParameterError("angles_csv", "angles_csv and waypoints: give one, not both")
+    if angles_csv is not None:
+        t_src, angles = read_angles_csv(angles_csv)
+        if angles.shape[1] != len(tentacle.lengths_m):
+            raise ValueError(f"{angles_csv}: {angles.shape[1]} angle columns for {len(tentacle.lengths_m)} segments")
+        low, high = tentacle.ranges_rad[:, 0], tentacle.ranges_rad[:, 1]
+        if np.any(angles < low - 1e-9) or np.any(angles > high + 1e-9):
+            raise ValueError(f"{angles_csv}: angles outside the segments' ranges")
+        plan = plan_angles(t, resample(t_src, angles, t))
+        trajectory = "csv"
+    elif waypoints_csv is not None:
+        times, points = read_waypoints_csv(waypoints_csv)
+        goals = waypoints(t, times, points)
+        plan = plan_tip_path(t, goals, tentacle.lengths_m, tentacle.twists_rad, tentacle.ranges_rad)
+        trajectory = "waypoints"
+    elif trajectory == "knob":
+        plan = plan_angles(t, knob_angles(seed, t, tentacle.ranges_rad))
+    else:
+        # The built-in shapes are sized to the tentacle's length; one that its ranges cannot
+        # reach (a short or stiff-ranged tentacle) is shrunk until IK reaches all of it.
+        # Each scale is tried on every 20th sample first (IK on a path it cannot reach runs to
+        # its iteration limit on every sample); the full path is solved once, at the chosen scale.
+        args = (tentacle.lengths_m, tentacle.twists_rad, tentacle.ranges_rad)
+        for scale in PATH_SCALES:
+            goals = default_path(trajectory, t, tentacle.lengths_m, duration_s, scale)
+            if plan_tip_path(t[::20], goals[::20], *args).unreachable == 0:
+                break
+        else:
+            if knob_if_unreachable:
+                return plan_angles(t, knob_angles(seed, t, tentacle.ranges_rad)), "knob", None
+        plan = plan_tip_path(t, goals, *args)
+    return plan, trajectory, scale

@@ -3,7 +3,7 @@
 ``--processes P`` on ``tentacle sim`` and ``tentacle experiment`` re-runs the same command
 as P worker processes that form one ``jax.distributed`` job (:mod:`sims._distributed`)
 with its coordinator on a free port of 127.0.0.1 (``tentacle bench sim --processes``
-starts groups of :mod:`tentacle._bench_worker` the same way). Each worker is pinned to its
+starts groups of :mod:`tentacle.bench._worker` the same way). Each worker is pinned to its
 own core and given one XLA device; process 0 prints the result. The launcher waits for all
 of them; a worker that fails ends the job: the others are stopped by PID (SIGTERM, then
 SIGKILL) and the command fails with exit status 2, naming the worker. Ctrl-C and SIGTERM

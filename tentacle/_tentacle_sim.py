@@ -19,15 +19,14 @@ import numpy as np
 import segment
 import segment.internal
 import sims
-from segment.internal import check_positive, check_positive_int
+from segment.internal import ParameterError, check_positive, check_positive_int
 
 from . import _plan
-from ._description import Tentacle, read_tentacle
+from ._description import Tentacle, batch_plants, read_tentacle, resize
 from ._dynamics import COUPLINGS, Geometry, geometry
+from ._plan import plan_path
 from ._rollout import TentacleTrace, segment_columns, tentacle_rollout
 
-#: Sizes tried for a built-in path, largest first, until inverse kinematics reaches all of it.
-PATH_SCALES = (1.0, 0.8, 0.64, 0.5, 0.4, 0.3)
 #: Controllers ``tentacle sim --controller`` shows (the other always runs beside it).
 SIM_CONTROLLERS = ("inverse_dynamics_mrac", "inverse_dynamics")
 
@@ -56,111 +55,27 @@ class TentacleSimResult(NamedTuple):
     summary: dict
 
 
-def resize(tentacle: Tentacle, n_segments: int, seed: int = 0) -> Tentacle:
-    """The first ``n_segments`` of ``tentacle``; more than it has repeat its last segment
-    (geometry, mass, stiffness, range, controller), with plants drawn from the fabrication
-    population (``seed``)."""
-    n = check_positive_int("--segments", n_segments)
-    s = len(tentacle.lengths_m)
-    pick = np.minimum(np.arange(n), s - 1)
-
-    def take(a):
-        a = np.asarray(a)
-        return a[pick] if a.ndim else a  # shared settings (the tick dt) stay scalars
-
-    plants = jax.tree.map(take, tentacle.plants)
-    if n > s:
-        drawn = sims.sample_population(n, seed=seed)
-        plants = jax.tree.map(lambda a, d: np.where(np.arange(n) < s, np.asarray(a), np.asarray(d)), plants, drawn)
-    return tentacle._replace(lengths_m=take(tentacle.lengths_m), twists_rad=take(tentacle.twists_rad),
-                             masses_kg=take(tentacle.masses_kg),
-                             stiffness_nm_per_rad=take(tentacle.stiffness_nm_per_rad),
-                             ranges_rad=take(tentacle.ranges_rad), plants=plants,
-                             controllers=jax.tree.map(take, tentacle.controllers))
-
-
-def batch_plants(tentacle: Tentacle, batch: int, seed: int) -> sims.PlantParams:
-    """``(S, batch)`` plants: tentacle 0 as described; the others with each segment's a1, a2
-    and b scaled by a fabrication draw (:func:`sims.sample_population`, relative to the
-    identified actuator) and its other traits (dead time, asymmetry, bias, moment limit,
-    drift, noise) drawn from the same population."""
-    s = len(tentacle.lengths_m)
-    nominal = jax.tree.map(lambda a: np.repeat(np.asarray(a, float)[:, None], batch, 1), tentacle.plants)
-    if batch == 1:
-        return sims.plant_params(**nominal._asdict())
-    drawn = jax.tree.map(lambda a: np.asarray(a, float).reshape(s, batch), sims.sample_population(s * batch, seed))
-    fields = dict(drawn._asdict())
-    for key, ref in (("a1", segment.A1_IDENTIFIED), ("a2", segment.A2_IDENTIFIED), ("b", segment.B_IDENTIFIED)):
-        fields[key] = getattr(nominal, key) * getattr(drawn, key) / ref
-    fields = {k: np.where(np.arange(batch)[None, :] == 0, getattr(nominal, k), v) for k, v in fields.items()}
-    return sims.plant_params(**fields)
-
-
-def plan_path(tentacle: Tentacle, trajectory: str, duration_s: float, seed: int = 0, angles_csv=None,
-              waypoints_csv=None, knob_if_unreachable: bool = False):
-    """The plan at the coordinator's rate from a built-in path, ``--angles-csv`` or ``--waypoints``
-    (simulation and deployment share it); returns ``(plan, trajectory name, path scale)``.
-
-    ``knob_if_unreachable`` (deployment): a built-in tip path that the tentacle cannot reach
-    at any scale (a tentacle of one or two segments) becomes the knob trajectory in angle
-    space, instead of a path IK can only approximate."""
-    t = _plan._times(duration_s, _plan.COORDINATOR_HZ)
-    scale = None
-    if angles_csv is not None and waypoints_csv is not None:
-        raise ValueError("give --angles-csv or --waypoints, not both")
-    if angles_csv is not None:
-        t_src, angles = _plan.read_angles_csv(angles_csv)
-        if angles.shape[1] != len(tentacle.lengths_m):
-            raise ValueError(f"{angles_csv}: {angles.shape[1]} angle columns for {len(tentacle.lengths_m)} segments")
-        low, high = tentacle.ranges_rad[:, 0], tentacle.ranges_rad[:, 1]
-        if np.any(angles < low - 1e-9) or np.any(angles > high + 1e-9):
-            raise ValueError(f"{angles_csv}: angles outside the segments' ranges")
-        plan = _plan.plan_angles(t, _plan.resample(t_src, angles, t))
-        trajectory = "csv"
-    elif waypoints_csv is not None:
-        times, points = _plan.read_waypoints_csv(waypoints_csv)
-        goals = _plan.waypoints(t, times, points)
-        plan = _plan.plan_tip_path(t, goals, tentacle.lengths_m, tentacle.twists_rad, tentacle.ranges_rad)
-        trajectory = "waypoints"
-    elif trajectory == "knob":
-        plan = _plan.plan_angles(t, _plan.knob_angles(seed, t, tentacle.ranges_rad))
-    else:
-        # The built-in shapes are sized to the tentacle's length; one that its ranges cannot
-        # reach (a short or stiff-ranged tentacle) is shrunk until IK reaches all of it.
-        # Each scale is tried on every 20th sample first (IK on a path it cannot reach runs to
-        # its iteration limit on every sample); the full path is solved once, at the chosen scale.
-        args = (tentacle.lengths_m, tentacle.twists_rad, tentacle.ranges_rad)
-        for scale in PATH_SCALES:
-            goals = _plan.default_path(trajectory, t, tentacle.lengths_m, duration_s, scale)
-            if _plan.plan_tip_path(t[::20], goals[::20], *args).unreachable == 0:
-                break
-        else:
-            if knob_if_unreachable:
-                return _plan.plan_angles(t, _plan.knob_angles(seed, t, tentacle.ranges_rad)), "knob", None
-        plan = _plan.plan_tip_path(t, goals, *args)
-    return plan, trajectory, scale
-
-
 def plan_tentacle_sim(config=None, *, segments: int | None = None, batch: int = 1, coupling: str = "full",
                       trajectory: str = "figure-eight", duration_s: float = 20.0,
                       controller: str = "inverse_dynamics_mrac", gamma_paper: float | None = None, seed: int = 0,
                       angles_csv=None, waypoints_csv=None) -> TentacleSimPlan:
     """Check every argument, read the description and plan the path; ``ValueError`` for bad ones."""
-    batch = check_positive_int("--batch", batch)
-    duration_s = float(check_positive("--duration", duration_s))
+    batch = check_positive_int("batch", batch)
+    duration_s = float(check_positive("duration_s", duration_s))
     if coupling not in COUPLINGS:
         raise ValueError(f"unknown coupling {coupling!r}; choose one of {', '.join(COUPLINGS)}")
     if controller not in SIM_CONTROLLERS:
         raise ValueError(f"unknown controller {controller!r}; choose one of {', '.join(SIM_CONTROLLERS)}")
     if duration_s <= _plan.RAMP_S:
-        raise ValueError(f"--duration must be longer than the {_plan.RAMP_S:g} s blend from rest, got {duration_s:g}")
+        raise ParameterError("duration_s", f"duration_s must be longer than the {_plan.RAMP_S:g} s blend from rest, "
+                                           f"got {duration_s:g}")
     tentacle = read_tentacle(config)
     if segments is not None:
         tentacle = resize(tentacle, segments, seed)
     ctrl = tentacle.controllers
     if gamma_paper is not None:
         ctrl = ctrl._replace(gamma=np.broadcast_to(segment.gamma_from_paper(segment.internal.check_nonnegative(
-            "--gamma", gamma_paper)), np.shape(ctrl.gamma)).astype(np.float32))
+            "gamma_paper", gamma_paper)), np.shape(ctrl.gamma)).astype(np.float32))
     dt = float(np.asarray(ctrl.dt_s).reshape(-1)[0])
     every = int(round(1.0 / (_plan.COORDINATOR_HZ * dt)))
     sims.check_trace_memory(len(tentacle.lengths_m) * 2 * batch, int(duration_s * segment.RECORD_HZ_PAPER) + 1)

@@ -82,7 +82,7 @@ def test_bench_sim_json_keys(cli):
     (("experiment", "theta", "--actuators", "1,2"), "takes one actuator"),
     (("experiment", "sine", "--duration", "-1"), "duration_s must be at least"),
     (("sim", "--actuators", "0"), "population size must be a positive integer"),
-    (("sim", "--actuators", "4", "--gamma", "-0.1"), "gamma_paper must be >= 0"),
+    (("sim", "--actuators", "4", "--gamma", "-0.1"), "--gamma must be >= 0"),
     (("sim", "--actuators", "4", "--duration", "nan"), "must be finite"),
     (("bench", "sim", "--sizes", "0"), "--sizes entries must be a positive integer"),
     (("bench", "sim", "--sizes", "abc"), "--sizes must be comma-separated positive integers"),
@@ -97,7 +97,7 @@ def test_bench_sim_json_keys(cli):
     (("experiment", "knob", "--seed", "-5"), "seed must be an integer in 0..4294967295"),
     (("sim", "--actuators", "4", "--gamma", "1e39"), "gamma = 3.28e+42 (from gamma_paper = 1e+39) is too large"),
     (("sim", "--actuators", "4", "--bm", "1e39"), "bm = 1e+39 is too large"),
-    (("sim", "--actuators", "4", "--duration", "inf"), "duration_s must be finite"),
+    (("sim", "--actuators", "4", "--duration", "inf"), "--duration must be finite"),
     (("sim", "--actuators", "4", "--duration", "1e12"), "the tick counter holds at most 2147483647"),
     (("sim", "--actuators", "100000000"), "GiB, and this machine has"),
 ])
@@ -229,14 +229,13 @@ def test_a_signal_during_a_held_chunk_lands_after_the_whole_chunk_is_recorded(tm
     calls ends the command only after the last of them, so the note tells the truth."""
     import rerun as rr
 
-    from tentacle._cli_common import signals_held
-    from tentacle._rerun import TraceRecorder
-    from tentacle.cli import Terminated, _on_sigterm
+    from tentacle.cli import Terminated, on_sigterm, signals_held
+    from tentacle.viz import TraceRecorder
 
     n, rows = 400, 200  # 2000 send_columns calls
     fields = {k: np.zeros((n, rows)) for k in ("x", "x_m", "reference", "theta", "duty")}
     previous = {signal.SIGINT: signal.signal(signal.SIGINT, signal.default_int_handler),
-                signal.SIGTERM: signal.signal(signal.SIGTERM, _on_sigterm)}
+                signal.SIGTERM: signal.signal(signal.SIGTERM, on_sigterm)}
     sent = threading.Event()
     try:
         with TraceRecorder(tmp_path / "sim.rrd", range(n)) as recorder:

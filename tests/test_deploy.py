@@ -18,11 +18,10 @@ import zenoh
 import segment
 import transport
 from sims.internal import distributed
-from tentacle._bench_link import NodeWatch, watchdog_entry
-from tentacle._coordinator import Coordinator
-from tentacle._description import read_tentacle
-from tentacle._processes import stop_processes
-from tentacle._tentacle_sim import plan_path, resize
+from tentacle import plan_path, read_tentacle, resize
+from tentacle.bench import NodeWatch, watchdog_entry
+from tentacle.deploy import Coordinator
+from tentacle.internal import stop_processes
 from tests.helpers import free_endpoint, wait_until
 
 pytestmark = pytest.mark.slow
@@ -306,7 +305,7 @@ def test_bench_link_rejects_bad_counts(cli, tmp_path):
 
 
 def test_the_timing_floor_runs_the_node_scheduler_with_empty_ticks_and_restores_the_collector():
-    from tentacle._floor import floor
+    from tentacle.bench import floor
 
     assert gc.isenabled()
     result = floor(0.2, 1e-3)  # spin a whole period: the thread never sleeps

@@ -15,7 +15,7 @@ import rerun as rr
 
 import sims
 from sims.internal import distributed
-from tentacle._processes import parse_processes, strip_flag, with_device_count, worker_environment
+from tentacle.internal import parse_processes, strip_flag, with_device_count, worker_environment
 from tests.helpers import free_port, run, wait_until
 
 SIM = ("sim", "--actuators", "600", "--duration", "1.5", "--seed", "4", "--json")

@@ -6,8 +6,8 @@ import scipy.linalg
 
 import segment
 import sims
-from tentacle import _arc_terms as arc
-from tentacle import _dynamics as dyn
+import tentacle
+from tentacle import _arc_terms as arc  # the series and argument reduction below the public dynamics
 
 S = 4  # a base, two interior segments and a tip: every kind of coupling term (a fifth adds compile time, no case)
 RNG = np.random.default_rng(0)
@@ -25,13 +25,13 @@ GRAVITY = np.array([1.0, -3.0, 9.0])
 def geometry64(lengths=LENGTHS, twists=TWISTS, masses=MASSES, payload=PAYLOAD, stiffness=STIFF, a1=A1,
                gravity=GRAVITY):
     """The Geometry in float64 NumPy (``xp=numpy``), for reference computations."""
-    return dyn.Geometry(np.asarray(lengths, float), np.cos(twists), np.sin(twists),
+    return tentacle.Geometry(np.asarray(lengths, float), np.cos(twists), np.sin(twists),
                         np.concatenate([masses[1:], [payload]]), np.asarray(stiffness) / np.asarray(a1),
                         np.asarray(gravity, float))
 
 
 def test_geometry_puts_each_mass_at_the_previous_tip():
-    g = dyn.geometry(LENGTHS, TWISTS, MASSES, PAYLOAD, STIFF, A1, GRAVITY)
+    g = tentacle.geometry(LENGTHS, TWISTS, MASSES, PAYLOAD, STIFF, A1, GRAVITY)
     np.testing.assert_allclose(np.asarray(g.tip_mass_kg), np.r_[MASSES[1:], PAYLOAD], rtol=1e-6)
     np.testing.assert_allclose(np.asarray(g.inertia), STIFF / A1, rtol=1e-6)
 
@@ -42,7 +42,7 @@ def test_analytic_model_equals_the_autodiff_lagrangian():
     import jax
     import jax.numpy as jnp
 
-    from tentacle._kinematics import segment_frames
+    from tentacle import segment_frames
 
     mu = np.r_[MASSES[1:], PAYLOAD]
     inertia = STIFF / A1
@@ -74,11 +74,11 @@ def test_analytic_model_equals_the_autodiff_lagrangian():
             u = RNG.uniform(-20.0, 20.0, S)
             expected, gravity_moment, total = (np.asarray(a) for a in reference(q, qd, u))
             core = B * u - A1 * q - A2 * qd
-            ours = core + np.stack(dyn.coupling_terms(g, list(q), list(qd), list(core), "full", xp=np))
+            ours = core + np.stack(tentacle.coupling_terms(g, list(q), list(qd), list(core), "full", xp=np))
             np.testing.assert_allclose(ours, expected, rtol=1e-9, atol=1e-9 * np.abs(expected).max())
-            ours = np.stack(dyn.coupling_terms(g, list(q), list(qd), list(core), "gravity", xp=np))
+            ours = np.stack(tentacle.coupling_terms(g, list(q), list(qd), list(core), "gravity", xp=np))
             np.testing.assert_allclose(ours, -gravity_moment / inertia, rtol=1e-9, atol=1e-12)
-            np.testing.assert_allclose(float(dyn.energy(g, q, qd, A1)), total, rtol=1e-12)
+            np.testing.assert_allclose(float(tentacle.energy(g, q, qd, A1)), total, rtol=1e-12)
 
 
 def test_arc_terms_are_smooth_derivatives_through_zero():
@@ -142,7 +142,7 @@ def _model_accel(g, a1, a2, b, moment):
 
     def accel(q, v):
         core = b * moment - a1 * q - a2 * v
-        return core + jnp.stack(dyn.coupling_terms(g, list(q), list(v), list(core), "full"))
+        return core + jnp.stack(tentacle.coupling_terms(g, list(q), list(v), list(core), "full"))
 
     return accel
 
@@ -171,7 +171,7 @@ def test_one_kilohertz_tick_matches_rk4_at_20_khz_within_half_a_millimetre():
             def tick(carry, m):
                 q, v = carry
                 free = phi[:, 1, 0] * q + phi[:, 1, 1] * v + gam[:, 1] * m
-                drive = m + jnp.stack(dyn.tick_coupling(g, list(q), list(v), list(free), list(gam[:, 1]), list(B), dt,
+                drive = m + jnp.stack(tentacle.tick_coupling(g, list(q), list(v), list(free), list(gam[:, 1]), list(B), dt,
                                                         "full"))
                 q, v = (phi[:, 0, 0] * q + phi[:, 0, 1] * v + gam[:, 0] * drive,
                         phi[:, 1, 0] * q + phi[:, 1, 1] * v + gam[:, 1] * drive)
@@ -188,7 +188,7 @@ def test_one_kilohertz_tick_matches_rk4_at_20_khz_within_half_a_millimetre():
 
             return jax.lax.scan(tick, (jnp.zeros(S), jnp.zeros(S)), moments)[1]
 
-        tips = jax.jit(jax.vmap(lambda q: dyn.tip_positions(g, list(q))[-1]))
+        tips = jax.jit(jax.vmap(lambda q: tentacle.tip_positions(g, list(q))[-1]))
         angles = angles_rk4(jnp.asarray(moments))
         gaps = np.linalg.norm(np.asarray(tips(tips_1khz(jnp.asarray(moments)))) - np.asarray(tips(angles)), axis=1)
         bends = np.abs(np.asarray(angles))
@@ -212,12 +212,12 @@ def test_energy_is_conserved_without_damping_or_input():
         def run(q, v):
             def step(carry, _):
                 q, v = _rk4_step(accel, *carry, 1e-4)
-                return (q, v), dyn.energy(g, list(q), list(v), A1)
+                return (q, v), tentacle.energy(g, list(q), list(v), A1)
 
             return jax.lax.scan(step, (q, v), None, length=20000)[1]
 
         energies = np.asarray(run(jnp.asarray(q0), jnp.asarray(v0)))
-        start = float(dyn.energy(g, list(q0), list(v0), A1))
+        start = float(tentacle.energy(g, list(q0), list(v0), A1))
     scale = max(abs(start), float(np.ptp(energies)) * 0 + 0.5 * np.sum(STIFF / A1 * v0**2))
     assert np.abs(energies - start).max() < 1e-6 * scale, (np.abs(energies - start).max(), scale)
 
@@ -225,13 +225,13 @@ def test_energy_is_conserved_without_damping_or_input():
 def test_one_segment_alone_is_its_identified_model():
     """S = 1, no payload: the coupled rollout equals sims.rollout of MRAC on the same u_c and
     plant (float32), whatever gravity is: nothing beyond the segment loads it."""
-    from tentacle._rollout import tentacle_rollout
+    from tentacle import tentacle_rollout
 
     plants = sims.named_actuators(["2"])
     ctrl = segment.controller_params(gamma_paper=0.01)
     rng = np.random.default_rng(3)
     setpoints = rng.uniform(-20.0, 20.0, (300, 1))
-    g = dyn.geometry([0.1], [0.0], [0.03], 0.0, [1.0], np.asarray(plants.a1), [0.0, 5.0, 9.81])
+    g = tentacle.geometry([0.1], [0.0], [0.03], 0.0, [1.0], np.asarray(plants.a1), [0.0, 5.0, 9.81])
     trace = tentacle_rollout(jax_tree_add_axis(ctrl), jax_tree_add_axis(plants), g, setpoints, 10, 3.0,
                              coupling="full", seed=4, record_hz=1000.0)
     reference = sims.samples(np.repeat(setpoints[:, 0], 10), 1e-3)
@@ -243,13 +243,13 @@ def test_one_segment_alone_is_its_identified_model():
 
 def jax_tree_add_axis(tree):
     """Per-segment leaves ``(S,)`` as ``(S, 1)``: one column, broadcast over the batch."""
-    from tentacle._rollout import segment_columns
+    from tentacle import segment_columns
 
     return segment_columns(tree)
 
 
 def test_default_stiffness_holds_the_carried_weight_three_times():
-    k = dyn.default_stiffness([0.1, 0.1], [0.05, 0.02], 0.01, [4000.0, 4000.0], [0, 0, 9.81])
+    k = tentacle.default_stiffness([0.1, 0.1], [0.05, 0.02], 0.01, [4000.0, 4000.0], [0, 0, 9.81])
     carried0 = 9.81 * (0.02 * 0.1 + 0.01 * 0.2)  # at the first tip, and the payload at the second
     assert k[0] == pytest.approx(3.0 * carried0)
     assert k[1] == pytest.approx(max(3.0 * 9.81 * 0.01 * 0.1, 4000.0 * 0.02 * 0.01 / 20.0))
@@ -257,7 +257,7 @@ def test_default_stiffness_holds_the_carried_weight_three_times():
 
 @pytest.mark.parametrize("coupling", ["full", "gravity"])
 def test_no_recompilation_when_masses_lengths_gains_goals_or_durations_change(coupling):
-    from tentacle._rollout import tentacle_rollout
+    from tentacle import tentacle_rollout
     from tentacle.internal import CompileCounter
 
     s, b = 3, 2
@@ -266,7 +266,7 @@ def test_no_recompilation_when_masses_lengths_gains_goals_or_durations_change(co
 
     def run(masses, lengths, gamma, setpoints, duration_s=0.1):
         c = jax_tree_add_axis(ctrl._replace(gamma=ctrl.gamma * gamma))
-        g = dyn.geometry(np.tile(lengths[:, None], (1, b)), np.zeros((s, b)), np.tile(masses[:, None], (1, b)),
+        g = tentacle.geometry(np.tile(lengths[:, None], (1, b)), np.zeros((s, b)), np.tile(masses[:, None], (1, b)),
                          0.01, np.ones((s, b)), np.tile(np.asarray(plants.a1), (1, b)), [0, 0, 9.81])
         return tentacle_rollout(c, plants, g, setpoints, 10, duration_s, coupling=coupling)
 

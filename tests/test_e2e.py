@@ -129,7 +129,7 @@ def test_fit_csv_json_plot_and_config(cli, tmp_path):
     assert payload["reference_model"]["bm"] > 0
     assert (tmp_path / "fit.png").stat().st_size > 10_000
 
-    from tentacle._fit import read_segment_config
+    from tentacle import read_segment_config
 
     ids, fitted, model = read_segment_config(tmp_path / "segments.toml")
     assert ids == [4, 9] and model["bm"] == payload["reference_model"]["bm"]
@@ -155,7 +155,7 @@ def test_fit_csv_json_plot_and_config(cli, tmp_path):
 
 @pytest.mark.slow
 def test_fit_keeps_compiled_programs_between_runs_and_off_disables_it(cli, tmp_path):
-    from tentacle._compile import CACHE_MAX_BYTES
+    from tentacle.internal import CACHE_MAX_BYTES
 
     proc = cli("experiment", "ident", "--out", str(tmp_path), "--json", "--actuators", "1")
     assert proc.returncode == 0, proc.stderr
@@ -202,7 +202,7 @@ def test_the_compilation_cache_directory_from_the_environment(monkeypatch, tmp_p
 
 
 def test_the_compilation_cache_keeps_its_most_recently_used_programs(tmp_path):
-    from tentacle._compile import trim_compilation_cache
+    from tentacle.internal import trim_compilation_cache
 
     assert trim_compilation_cache(tmp_path / "missing", 1) == 0
     for i in range(6):  # program i last used at time 1000 + i
@@ -216,21 +216,19 @@ def test_the_compilation_cache_keeps_its_most_recently_used_programs(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["jit_p0-00-cache", "jit_p1-01-atime", "jit_p5-05-cache"]
 
 
-def test_a_command_looks_at_the_cache_size_hourly(tmp_path, monkeypatch):
-    from tentacle import _compile
-
-    monkeypatch.setattr(_compile, "CACHE_MAX_BYTES", 250)
+def test_a_command_looks_at_the_cache_size_hourly(tmp_path):
+    from tentacle import internal as _compile
     for i in range(3):
         (tmp_path / f"jit_p{i}-cache").write_bytes(b"x" * 100)
-    assert _compile.trim_compilation_cache_now_and_then(tmp_path) == 200  # never looked at: down to 125
+    assert _compile.trim_compilation_cache_now_and_then(tmp_path, 250) == 200  # never looked at: down to 125
     for i in range(3, 5):
         (tmp_path / f"jit_p{i}-cache").write_bytes(b"x" * 100)
-    assert _compile.trim_compilation_cache_now_and_then(tmp_path) == 0  # looked at just now: left alone
+    assert _compile.trim_compilation_cache_now_and_then(tmp_path, 250) == 0  # looked at just now: left alone
     stamp = tmp_path / ".tentacle-size-checked"
     old = stamp.stat().st_mtime - _compile.CACHE_CHECK_INTERVAL_S - 1
     os.utime(stamp, (old, old))
-    assert _compile.trim_compilation_cache_now_and_then(tmp_path) == 200  # an hour later: trimmed again
-    assert _compile.trim_compilation_cache_now_and_then(tmp_path / "new") == 0 and (tmp_path / "new").is_dir()
+    assert _compile.trim_compilation_cache_now_and_then(tmp_path, 250) == 200  # an hour later: trimmed again
+    assert _compile.trim_compilation_cache_now_and_then(tmp_path / "new", 250) == 0 and (tmp_path / "new").is_dir()
 
 
 def test_bad_input_from_a_real_process_is_one_line_and_status_2():

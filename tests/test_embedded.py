@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 
 import segment
+import segment.embedded
 import sims
-from segment._embedded import LoopState, RingStats, loop_step
+from segment.embedded import LoopState, RingStats, loop_step
 
 
 class RecordingHardware:
@@ -44,7 +45,7 @@ def test_numpy_loop_step_equals_the_jax_controller(mode):
     NaN readings included."""
     n, ticks = 5, 600
     params = _params(n)
-    controller = segment.get_controller(segment.LOOP_MODES[mode])
+    controller = segment.get_controller(segment.embedded.MODES[mode])
     k = controller.horizon_ticks
     rng = np.random.default_rng(0)
     reference = (rng.normal(0, 10, (ticks, n)) if mode == "u_c" else rng.normal(0, 0.3, (ticks, n))).astype(np.float32)
@@ -72,7 +73,7 @@ def test_the_loop_on_a_simulated_plant_equals_a_sims_rollout():
     n, ticks = 8, 3000
     plants = sims.sample_population(n, seed=1)
     params = segment.controller_params(gamma_paper=0.005, bm=100.0)
-    loop = segment.EmbeddedLoop(params, sims.SimulatedHardware(plants, 0.001, seed=3), mode="u_c")
+    loop = segment.embedded.EmbeddedLoop(params, sims.SimulatedHardware(plants, 0.001, seed=3), mode="u_c")
     u_c = (10 * np.sin(np.arange(ticks) / 200.0)[:, None] * np.linspace(0.5, 1.5, n)).astype(np.float32)
     rows = []
     for tick in range(ticks):
@@ -93,7 +94,7 @@ def test_the_loop_on_a_simulated_plant_equals_a_sims_rollout():
 
 def test_setpoints_apply_at_the_next_tick_boundary_newest_wins():
     hw = RecordingHardware(2)
-    loop = segment.EmbeddedLoop(_params(2), hw)
+    loop = segment.embedded.EmbeddedLoop(_params(2), hw)
     loop.offer_setpoint(0, 5.0, 1, time.monotonic_ns())
     loop.offer_setpoint(0, 7.0, 2, time.monotonic_ns())  # arrives before the boundary: replaces 5
     sample, _ = loop.tick()
@@ -104,7 +105,7 @@ def test_setpoints_apply_at_the_next_tick_boundary_newest_wins():
 
 def test_watchdog_trips_to_the_safe_state_and_resumes():
     hw = RecordingHardware(1)
-    loop = segment.EmbeddedLoop(_params(1), hw, watchdog_s=0.02)
+    loop = segment.embedded.EmbeddedLoop(_params(1), hw, watchdog_s=0.02)
     hw.angle[:] = 0.05
     loop.offer_setpoint(0, 10.0, 1, 0)
     for _ in range(20):  # within the timeout: driven, adapting
@@ -128,7 +129,7 @@ def test_watchdog_trips_to_the_safe_state_and_resumes():
 
 def test_a_failed_sensor_read_keeps_theta_and_is_flagged():
     hw = RecordingHardware(1)
-    loop = segment.EmbeddedLoop(_params(1), hw)
+    loop = segment.embedded.EmbeddedLoop(_params(1), hw)
     loop.offer_setpoint(0, 10.0, 1, 0)
     for _ in range(5):
         hw.angle[:] = 0.01
@@ -142,13 +143,13 @@ def test_a_failed_sensor_read_keeps_theta_and_is_flagged():
 
 def test_bad_arguments_are_refused():
     with pytest.raises(ValueError, match="loop mode"):
-        segment.EmbeddedLoop(_params(1), RecordingHardware(1), mode="torque")
+        segment.embedded.EmbeddedLoop(_params(1), RecordingHardware(1), mode="torque")
     with pytest.raises(ValueError, match="watchdog"):
-        segment.EmbeddedLoop(_params(1), RecordingHardware(1), watchdog_s=0.0)
+        segment.embedded.EmbeddedLoop(_params(1), RecordingHardware(1), watchdog_s=0.0)
 
 
 def test_scheduler_counts_late_and_missed_ticks():
-    sched = segment.Scheduler(0.001, spin_s=0.0002)
+    sched = segment.embedded.Scheduler(0.001, spin_s=0.0002)
     for n in range(30):
         sched.wait()
         if n == 10:
@@ -159,7 +160,7 @@ def test_scheduler_counts_late_and_missed_ticks():
 
 
 def test_a_skipping_scheduler_runs_late_wakes_in_the_slot_wall_time_is_in():
-    sched = segment.Scheduler(0.01, skip_missed=True)
+    sched = segment.embedded.Scheduler(0.01, skip_missed=True)
     sched.wait()
     time.sleep(0.045)  # slots 1..3 pass: the next wake is in slot 4 or later, and those before it are skipped
     for waits in (2, 3):

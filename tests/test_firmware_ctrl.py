@@ -1,7 +1,7 @@
 """The firmware's C99 loop core (segment/firmware/seg_ctrl.c) is the Python node's loop.
 
 Simulated experiments (the paper's sine and step settings) give full-rate measured angles; those
-are replayed through :class:`segment.EmbeddedLoop` and the C core alike, tick by tick, with faults
+are replayed through :class:`segment.embedded.EmbeddedLoop` and the C core alike, tick by tick, with faults
 and a setpoint gap injected; then NaN readings, the watchdog, config writes, parameter checks, the
 tick counter's wrap, the build rules (float only, no mutable globals, no library calls) and a run
 under AddressSanitizer and UndefinedBehaviorSanitizer.
@@ -18,9 +18,10 @@ import numpy as np
 import pytest
 
 import segment
+import segment.embedded
+import segment.firmware as _firmware
 import sims
-from segment import _firmware
-from segment import _firmware_ctrl as fc
+from segment.firmware import _ctrl as fc  # its C structures and error table, beyond the face
 
 DURATION_S = 30.0
 SETPOINT_EVERY = 10  # ticks: the coordinator's 100 Hz
@@ -80,7 +81,7 @@ def replay(params, x, reference, mode):
     """
     n, ticks = x.shape
     offers = [k for k in range(0, ticks, SETPOINT_EVERY) if not GAP[0] <= k < GAP[1]]
-    loop = segment.EmbeddedLoop(params, ReplayHardware(x), mode=mode)
+    loop = segment.embedded.EmbeddedLoop(params, ReplayHardware(x), mode=mode)
     py = dict(rows=np.zeros((ticks, 6, n), np.float32), tripped=np.zeros((ticks, n), bool),
               safe=np.zeros((ticks, n), bool))
     offer_at = set(offers)
@@ -150,13 +151,13 @@ def step_run():
 
 def max_abs_differences(run):
     """Per SAMPLE_FIELDS column, the largest |firmware - python| over all ticks and segments."""
-    return dict(zip(segment.SAMPLE_FIELDS, np.abs(run["fw"]["rows"] - run["py"]["rows"]).max(axis=(0, 2)).tolist()))
+    return dict(zip(segment.embedded.SAMPLE_FIELDS, np.abs(run["fw"]["rows"] - run["py"]["rows"]).max(axis=(0, 2)).tolist()))
 
 
 def assert_parity(run):
     py, fw = run["py"], run["fw"]
     assert np.all(np.isfinite(fw["rows"]))
-    for j, field in enumerate(segment.SAMPLE_FIELDS):
+    for j, field in enumerate(segment.embedded.SAMPLE_FIELDS):
         np.testing.assert_allclose(fw["rows"][:, j], py["rows"][:, j], rtol=RTOL, atol=ATOL, err_msg=field)
     np.testing.assert_array_equal(fw["tripped"], py["tripped"])
     np.testing.assert_array_equal(fw["safe"], py["safe"])
@@ -208,7 +209,7 @@ def _drive(mode, x, offers, config=None):
     """EmbeddedLoop (1 segment) and FirmwareController side by side; ``offers`` {tick: value},
     ``config`` {tick: (params, watchdog_s)} written before that tick. Returns rows and flags."""
     params = segment.controller_params(gamma_paper=0.02, bm=100.0, theta_min=0.5, theta_max=2.0)
-    loop = segment.EmbeddedLoop(params, ReplayHardware(np.asarray(x, np.float32)[None]), mode=mode, watchdog_s=0.05)
+    loop = segment.embedded.EmbeddedLoop(params, ReplayHardware(np.asarray(x, np.float32)[None]), mode=mode, watchdog_s=0.05)
     ctrl = fc.FirmwareController(params, mode=mode, watchdog_s=0.05)
     py, fw, py_flags, fw_flags = [], [], [], []
     for k in range(len(x)):

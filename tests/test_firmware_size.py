@@ -4,7 +4,7 @@ import shutil
 
 import pytest
 
-from tentacle._bench_firmware import cross_size, telemetry_capacity
+from tentacle.bench import cross_size, telemetry_capacity
 
 
 @pytest.mark.skipif(shutil.which("arm-none-eabi-gcc") is None,

@@ -2,7 +2,7 @@
 
 Every hex vector, a 100 000-frame C-vs-Python differential fuzz (verdicts and fields), the
 segment receiver's sequence rules against ``transport.Decoder``, COBS and the UART splitter
-against ``segment._serial``, and the whole codec under ASan + UBSan in a driver executable.
+against ``segment.embedded._serial``, and the whole codec under ASan + UBSan in a driver executable.
 """
 
 import math
@@ -16,9 +16,11 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+import segment.firmware as _firmware
 import transport
-from segment import _firmware, _serial
-from segment import _firmware_wire as fw
+from segment.embedded import _serial  # the valve board's frames (encode_frame, MAX_ENCODED), beyond the face
+
+fw = _firmware.wire
 
 try:
     _firmware.compiler()
@@ -50,7 +52,7 @@ def _py_verdict(decoder: transport.Decoder, data: bytes):
 
 
 def _py_fields(frame: transport.Frame) -> dict:
-    """A transport frame as the dict :func:`segment._firmware_wire.decode` gives."""
+    """A transport frame as the dict :func:`segment.firmware._wire.decode` gives."""
     out = dict(type=frame.type, segment=frame.segment_id, seq=frame.seq, stamp_ns=frame.stamp_ns)
     b = frame.body
     if frame.type == transport.SETPOINT:

@@ -18,8 +18,13 @@ TESTED = {"test_segment.py": "segment", "test_sysid.py": "segment", "test_trace.
           "test_protocol.py": "transport", "test_security.py": "transport", "test_firmware_ctrl.py": "segment",
           "test_firmware_wire.py": "segment", "test_sil.py": "tentacle", "test_firmware_size.py": "tentacle",
           "test_distributed.py": "tentacle"}
-#: The only modules that may import rerun (visualization).
-RERUN_MODULES = {"tentacle/_rerun.py"}
+#: The only modules that may import rerun and matplotlib (visualization).
+DRAWING_MODULES = {"rerun": {"tentacle/viz/_rerun.py"}, "matplotlib": {"tentacle/viz/_figures.py"}}
+#: The public faces: each has ``__all__``, and every name in it has a docstring.
+FACES = ("segment", "segment.sysid", "segment.embedded", "segment.firmware", "sims", "transport", "tentacle",
+         "tentacle.deploy", "tentacle.bench", "tentacle.viz", "tentacle.cli")
+#: The most private imports the tests may keep (each with a one-line reason where it is made).
+MAX_PRIVATE_TEST_IMPORTS = 10
 
 
 def imported_modules(path: Path):
@@ -64,11 +69,38 @@ def test_tests_read_privates_only_of_the_package_they_test():
                 assert not private_part(module), f"tests/{path.name}:{line} imports {module}"
 
 
-def test_rerun_is_imported_only_by_visualization_code():
+@pytest.mark.parametrize("library", sorted(DRAWING_MODULES))
+def test_drawing_libraries_are_imported_only_by_visualization_code(library):
     for _, path in sources():
         rel = str(path.relative_to(ROOT))
-        if rel not in RERUN_MODULES:
-            assert all(m.split(".")[0] != "rerun" for _, m in imported_modules(path)), rel
+        if rel not in DRAWING_MODULES[library]:
+            assert all(m.split(".")[0] != library for _, m in imported_modules(path)), rel
+
+
+def test_the_tests_use_public_names_but_for_a_few_private_imports():
+    """A private module named in a test's import: at most MAX_PRIVATE_TEST_IMPORTS of them."""
+    private = []
+    for path in sorted((ROOT / "tests").glob("*.py")):
+        if path.name == "test_imports.py":
+            continue
+        for line, module in imported_modules(path):
+            root = module.split(".")[0]
+            if root in PACKAGES and private_part(module) and not private_part(module.rsplit(".", 1)[0]):
+                private.append(f"tests/{path.name}:{line} {module}")
+    assert len(private) <= MAX_PRIVATE_TEST_IMPORTS, "\n".join(private)
+
+
+@pytest.mark.parametrize("face", FACES)
+def test_every_public_name_has_a_docstring(face):
+    import importlib
+    import inspect
+
+    module = importlib.import_module(face)
+    assert module.__doc__ and hasattr(module, "__all__"), face
+    bare = [name for name in module.__all__ if (lambda v: (inspect.isfunction(v) or inspect.isclass(v)
+                                                             or inspect.ismodule(v)) and not inspect.getdoc(v))(
+        getattr(module, name))]
+    assert not bare, f"{face}: no docstring for {bare}"
 
 
 def test_the_scan_sees_a_private_import():
@@ -87,7 +119,7 @@ def test_a_command_that_never_fits_starts_without_the_fit():
     import segment
 
     assert tuple(segment.MODELS) == segment.MODEL_NAMES  # the names the command line offers
-    probe = ("import sys, tentacle.cli, tentacle._node, tentacle._coordinator, tentacle._deploy\n"
+    probe = ("import sys, tentacle.cli, tentacle.deploy\n"
              "tentacle.cli.build_parser()\n"
              "print(sorted(m for m in ('segment.sysid', 'segment._design', 'optax') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120, cwd=ROOT)

@@ -9,8 +9,16 @@ import numpy as np
 import pytest
 
 import segment
-from tentacle._description import DEFAULT_DESCRIPTION, DescriptionError, read_tentacle
-from tentacle._kinematics import backbone_points, sample_workspace, segment_frames, tip_jacobian, tip_position
+from tentacle import (
+    DEFAULT_DESCRIPTION,
+    DescriptionError,
+    backbone_points,
+    read_tentacle,
+    sample_workspace,
+    segment_frames,
+    tip_jacobian,
+    tip_position,
+)
 
 
 @pytest.fixture(autouse=True)
@@ -128,7 +136,7 @@ def test_bad_descriptions_name_the_key_and_the_line(tmp_path, old, new, message)
 
 def test_a_fitted_config_is_used_as_the_segments_plants(tmp_path):
     from segment.sysid import SegmentFit
-    from tentacle._fit import FitReport, write_segment_config
+    from tentacle import FitReport, write_segment_config
 
     std = {k: 1.0 for k in segment.sysid.PHYSICAL}
     fits = [SegmentFit(segment=4, model="step", asymmetric=False, a1=4500.0, a2=500.0, b=120.0, b_neg=120.0,
@@ -145,6 +153,13 @@ def test_a_fitted_config_is_used_as_the_segments_plants(tmp_path):
                                                               'fit_segment = 7 }\n\n', 1))
     with pytest.raises(DescriptionError, match=r"fit_segment: give one of the fitted segments \[4\]"):
         read_tentacle(path)
+
+
+def test_a_list_whose_first_value_is_negative_is_a_value_not_an_option(cli):
+    spaced = cli("kin", "--angles", "-10,20,0,0,0,0,0,-5", "--json")
+    joined = cli("kin", "--angles=-10,20,0,0,0,0,0,-5", "--json")
+    assert spaced.returncode == 0, spaced.stderr
+    assert spaced.stdout == joined.stdout
 
 
 def test_kin_command_prints_points_and_the_tip_pose(cli):
@@ -172,7 +187,7 @@ def _tentacle_arrays():
 
 
 def test_ik_round_trip_on_reachable_goals_within_a_millimetre():
-    from tentacle._ik import solve_ik
+    from tentacle import solve_ik
 
     _, lengths, twists, low, high = _tentacle_arrays()
     goals, _ = sample_workspace(jax.random.key(3), 24, lengths, twists, low, high)
@@ -187,7 +202,7 @@ def test_ik_round_trip_on_reachable_goals_within_a_millimetre():
 
 
 def test_ik_flags_unreachable_goals():
-    from tentacle._ik import solve_ik
+    from tentacle import solve_ik
 
     t, lengths, twists, low, high = _tentacle_arrays()
     reach = float(t.lengths_m.sum())
@@ -202,7 +217,7 @@ def test_ik_flags_unreachable_goals():
 
 
 def test_ik_along_a_circle_is_warm_started_and_continuous():
-    from tentacle._ik import solve_ik_trajectory
+    from tentacle import solve_ik_trajectory
 
     _, lengths, twists, low, high = _tentacle_arrays()
     phase = jnp.linspace(0.0, 2 * jnp.pi, 60)

@@ -13,11 +13,8 @@ import zenoh
 import segment
 import sims
 import transport
-from tentacle import _plan
-from tentacle._coordinator import TRACE_HEADER, Coordinator, _continue_trace
-from tentacle._description import read_tentacle
-from tentacle._node import SegmentNode, hosted_params, parse_ids
-from tentacle._tentacle_sim import plan_path, resize
+from tentacle import plan_path, plan_setpoints, read_tentacle, resize
+from tentacle.deploy import TRACE_HEADER, Coordinator, SegmentNode, TraceWriter, hosted_params, parse_ids
 from tests.helpers import free_endpoint, wait_until
 
 NAME = "nodetest"
@@ -64,7 +61,7 @@ def hub():
 def test_parse_ids_and_hosted_params():
     assert parse_ids("0-3,7") == [0, 1, 2, 3, 7]
     for bad in ("a", "", "3-x"):
-        with pytest.raises(ValueError, match="--ids"):
+        with pytest.raises(segment.ParameterError, match="^ids"):
             parse_ids(bad)
     tentacle = read_tentacle(None)
     plants, ctrl = hosted_params(tentacle, [2, 5])
@@ -176,7 +173,7 @@ def test_coordinator_drives_nodes_and_writes_a_fittable_trace(hub, tmp_path):
     # The same plants and plan simulated with perfect timing (plan_setpoints + sims.rollout):
     # the deployed loop over zenoh must track as well, up to the jitter of real time.
     plants, ctrl = hosted_params(tentacle, [0, 1])
-    u_c, _ = _plan.plan_setpoints(ctrl.model, plan.x_d, 10, 0.001)
+    u_c, _ = plan_setpoints(ctrl.model, plan.x_d, 10, 0.001)
     sim = sims.rollout(segment.mrac(), ctrl, plants, sims.samples(np.repeat(u_c[:300], 10, axis=0), 0.001), 3.0,
                        full_rate=True)
     sim_model_rms = np.degrees(np.sqrt(np.mean((np.asarray(sim.x) - np.asarray(sim.x_m)) ** 2, axis=1)))
@@ -254,15 +251,15 @@ def test_a_run_appending_to_a_trace_cut_short_by_a_kill_continues_after_its_last
     trace = tmp_path / "trace.csv"
     rows = "".join(f"{k * 1e-3:.6f},0,0.001,1,{experiment},0,1,0,50\n" for experiment in (0, 1) for k in range(30))
     trace.write_text(TRACE_HEADER + rows + "0.030000,0,0.0")  # the last run was killed mid-write
-    assert _continue_trace(trace) == 2  # the next run's series is experiment 2
+    assert TraceWriter(trace, 1e-3).first_experiment == 2  # the next run's series is experiment 2
     assert trace.read_text() == TRACE_HEADER + rows  # its rows will start on a line of their own
     assert "removed a cut-short last row (14 bytes)" in capsys.readouterr().err
     trace.write_text(TRACE_HEADER + "0.000000,0,0.0")  # killed in its first flush
-    assert _continue_trace(trace) == 0 and trace.read_text() == TRACE_HEADER
+    assert TraceWriter(trace, 1e-3).first_experiment == 0 and trace.read_text() == TRACE_HEADER
     foreign = tmp_path / "notes.csv"
     foreign.write_text("a,b\n1,2")
     with pytest.raises(ValueError, match="is not a deployment trace"):
-        _continue_trace(foreign)
+        TraceWriter(foreign, 1e-3)
     assert foreign.read_text() == "a,b\n1,2"  # another program's file is left as it was
 
 
@@ -273,7 +270,7 @@ def test_keep_threads_off_leaves_the_loop_cpu_to_the_loop_thread_alone():
     loop_cpu = max(os.sched_getaffinity(0))
     script = f"""
 import os, threading, zenoh, transport
-from tentacle._node import keep_threads_off
+from tentacle.deploy._node import keep_threads_off
 before = threading.Thread(target=threading.Event().wait, args=(30,), daemon=True)
 before.start()
 keep_threads_off({loop_cpu})

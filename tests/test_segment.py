@@ -210,7 +210,7 @@ def _zoh_jacobian(zoh):
 def test_closed_form_zoh_equals_the_matrix_exponential_and_scipy(a1, a2, dt):
     import scipy.signal
 
-    from segment._model import zoh_matrices_closed_form
+    from segment import zoh_matrices_closed_form
 
     b = 117.74
     with jax.enable_x64(True):

@@ -11,8 +11,8 @@ import tty
 import numpy as np
 import pytest
 
-from segment import HardwareAdapter
-from segment._serial import (
+from segment.embedded import HardwareAdapter
+from segment.embedded._serial import (
     FRAME_DUTY,
     FRAME_SAFE,
     FRAME_SENSOR,

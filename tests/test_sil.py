@@ -13,13 +13,9 @@ import zenoh
 import segment
 import sims
 import transport
-from tentacle import _plan
-from tentacle._coordinator import Coordinator
-from tentacle._description import read_tentacle
-from tentacle._node import hosted_params
-from tentacle._processes import stop_processes
-from tentacle._sil import start_bridges, start_sil_segments
-from tentacle._tentacle_sim import plan_path, resize
+from tentacle import plan_path, plan_setpoints, read_tentacle, resize
+from tentacle.deploy import Coordinator, hosted_params, start_bridges, start_sil_segments
+from tentacle.internal import stop_processes
 from tests.helpers import wait_until
 
 pytestmark = pytest.mark.slow
@@ -60,7 +56,7 @@ def test_firmware_segments_track_as_the_python_loop_does(sil):
     finally:
         coordinator.close()
     plants, ctrl = hosted_params(tentacle, [0, 1])
-    u_c, _ = _plan.plan_setpoints(ctrl.model, plan.x_d, 10, 0.001)
+    u_c, _ = plan_setpoints(ctrl.model, plan.x_d, 10, 0.001)
     ref = sims.rollout(segment.mrac(), ctrl, plants, sims.samples(np.repeat(u_c[:300], 10, axis=0), 0.001), 3.0,
                        full_rate=True)
     expected = np.degrees(np.sqrt(np.mean((np.asarray(ref.x) - np.asarray(ref.x_m)) ** 2, axis=1)))

@@ -9,6 +9,7 @@ import pytest
 
 import segment
 import sims
+from sims._random import draw, split_draws  # the population's draws, one program against one each
 from sims.internal import noise_seeds, numpy_baseline
 from tests.helpers import CompileCounter
 
@@ -368,7 +369,6 @@ def test_no_recompilation_when_gamma_plant_or_amplitude_change():
 
 
 def test_random_draws_are_the_shapes_own_values_and_share_their_programs():
-    from sims._random import draw
 
     key = jax.random.key(11)
     for shape in ((1,), (7,), (300,), (53, 17), (70_001,)):
@@ -385,7 +385,6 @@ def test_random_draws_are_the_shapes_own_values_and_share_their_programs():
 
 
 def test_split_draws_are_the_draws_of_the_split_keys_in_one_program():
-    from sims._random import draw, split_draws
 
     key = jax.random.key(5)
     kinds = ("normal", (0.02, 0.08), "normal", (-3.0, 7.5))

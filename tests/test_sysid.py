@@ -61,17 +61,17 @@ def test_levenberg_marquardt_solves_a_known_problem():
 def test_the_covariance_from_the_solvers_normal_equations_is_the_relinearized_one():
     """A least-squares fit's covariance takes J^T J from the solver's last iteration, not from
     a second linearization at the optimum: the same standard errors."""
-    from segment.sysid import _fit, _solve
+    from segment.sysid import _fit  # the uncertainty from a given J^T J, beside the relinearized one
 
     plants = linear_plants(noise_std_rad=NOISE_LOW)
     groups = [[s] for s in step_series(plants, seed=3, level=30.0)]
     padded = sysid.pad_series(groups)
     variant = sysid.Variant(False, True)
-    model = _fit.get_model("output-error")
+    model = sysid.get_model("output-error")
     with jax.enable_x64(True):
         start = model.prepare(groups, padded, variant)
         n_eff, delta = padded.mask.sum((1, 2)), np.zeros(len(groups))
-        solution = _solve.least_squares(start.z0, start.data, model, variant, 100)
+        solution = sysid.least_squares(start.z0, start.data, model, variant, 100)
         given = _fit._uncertainty(solution.z, start.data, n_eff, delta, model, variant, solution.jtj)
         relinearized = _fit._uncertainty(solution.z, start.data, n_eff, delta, model, variant)
     assert solution.converged.all()
@@ -82,7 +82,6 @@ def test_the_covariance_from_the_solvers_normal_equations_is_the_relinearized_on
 @pytest.mark.parametrize("asymmetric", [False, True])
 @pytest.mark.parametrize("delay", [False, True])
 def test_step_closed_form_normal_equations_match_the_forward_mode_jacobian(asymmetric, delay):
-    from segment.sysid import _lm
 
     plants = linear_plants(noise_std_rad=NOISE_LOW)
     up = step_series(plants, seed=3, level=30.0)
@@ -97,7 +96,7 @@ def test_step_closed_form_normal_equations_match_the_forward_mode_jacobian(asymm
     @jax.jit
     def both(z, one):  # (forward-mode reference, closed form), compiled once for every segment
         residual = functools.partial(sysid.STEP.residual, data=one, variant=variant)
-        return _lm.residual_normal_equations(residual, z), sysid.STEP.normal_equations(z, one, variant)
+        return sysid.residual_normal_equations(residual, z), sysid.STEP.normal_equations(z, one, variant)
 
     with jax.enable_x64(True):
         data = jax.tree.map(jnp.asarray, sysid.StepData(batch.t, batch.x, batch.mask, step_time, step_size))
@@ -137,18 +136,17 @@ def test_vectorized_step_features_equal_one_series_at_a_time():
 
 
 def test_huber_loss_hand_values_and_lbfgs_ignores_an_outlier():
-    from segment.sysid import _robust
 
     # rho(0.5) = 0.125 (quadratic), rho(-3) = 1 * (3 - 0.5) = 2.5 (linear), delta = 1
-    assert float(_robust.huber_loss(jnp.array([0.5, -3.0]), 1.0)) == pytest.approx(2.625)
+    assert float(sysid.huber_loss(jnp.array([0.5, -3.0]), 1.0)) == pytest.approx(2.625)
     with jax.enable_x64(True):
         t = jnp.linspace(0.0, 1.0, 41)
         y = 2.0 * t + 1.0 + 0.01 * jnp.sin(37.0 * t)
         y = y.at[20].add(50.0)  # one wild sample
-        res = _robust.minimize_huber(lambda z: z[0] * t + z[1] - y, jnp.array([0.0, 0.0]), 0.05)
+        res = sysid.minimize_huber(lambda z: z[0] * t + z[1] - y, jnp.array([0.0, 0.0]), 0.05)
         assert bool(res.converged)
         np.testing.assert_allclose(res.z, [2.0, 1.0], atol=0.02)  # least squares is off by ~1.2 in the offset
-        scale = _robust.robust_scale(jnp.array([1.0, -1.0, 2.0, 100.0]), jnp.array([1.0, 1.0, 1.0, 0.0]))
+        scale = sysid.robust_scale(jnp.array([1.0, -1.0, 2.0, 100.0]), jnp.array([1.0, 1.0, 1.0, 0.0]))
         assert float(scale) == pytest.approx(1.4826)  # median |r| of the unmasked samples
 
 
@@ -372,13 +370,12 @@ def ar1(n, phi, seed=0):
 
 
 def test_ljung_box_passes_white_noise_and_rejects_correlated_residuals():
-    from segment.sysid import _residuals
 
     white = np.random.default_rng(3).standard_normal(3000)
     correlated = ar1(3000, 0.3)
-    ljung_box = jax.jit(_residuals.ljung_box, static_argnames="lags")
+    ljung_box = jax.jit(sysid.ljung_box, static_argnames="lags")
     q = [float(ljung_box(jnp.asarray(r), jnp.ones(r.size))) for r in (white, correlated)]
-    p = _residuals.ljung_box_p(q, [1.0, 1.0])
+    p = sysid.ljung_box_p(q, [1.0, 1.0])
     assert p[0] > 0.01 and p[1] < 1e-10
     # By hand, lag by lag, on a short series: Q = n (n + 2) sum rho_k^2 / (n - k)
     r = ar1(60, 0.5, seed=1)
@@ -392,14 +389,13 @@ def test_ljung_box_passes_white_noise_and_rejects_correlated_residuals():
 def test_newey_west_variance_of_a_mean_under_ar1_noise():
     """The mean of AR(1) noise (phi = 0.8) has a long-run variance (1 + phi) / (1 - phi) = 9 times
     the white-noise formula; Newey-West finds it, Fisher does not."""
-    from segment.sysid import _residuals
 
     ratios = []
     for seed in range(4):
         r = ar1(20000, 0.8, seed=seed)
         r = r - r.mean()
         jac = np.ones((r.size, 1))
-        hac = _residuals.newey_west_covariance(jac, r, r.size)[0, 0]
+        hac = sysid.newey_west_covariance(jac, r, r.size)[0, 0]
         fisher = np.dot(r, r) / (r.size - 1) / r.size
         ratios.append(hac / fisher)
     assert np.median(ratios) == pytest.approx(9.0, rel=0.25)

@@ -10,8 +10,8 @@ import rerun as rr
 
 import segment
 import sims
-from tentacle import run_sim
-from tentacle._rerun import write_trace_rrd
+from sims import run_sim
+from tentacle.viz import write_trace_rrd
 from tests.helpers import CompileCounter
 
 
@@ -39,7 +39,7 @@ def test_rrd_holds_every_signal_in_degrees(tmp_path):
 
 
 def test_sim_figure_is_written(tmp_path):
-    from tentacle._figures import sim_figure  # matplotlib: imported by the tests that draw
+    from tentacle.viz import sim_figure  # matplotlib: imported by the tests that draw
 
     trace = run_sim(n=3, duration_s=1.0).trace
     assert sim_figure(trace, tmp_path / "f.png").stat().st_size > 10_000
@@ -85,7 +85,7 @@ def test_bench_fit_numpy_residual_matches_the_jax_step_model():
 
     import segment
     from segment import sysid
-    from tentacle import _bench_fit
+    from tentacle.bench import _fit as _bench_fit  # the NumPy side of bench fit, checked against the JAX model
 
     series, _ = _bench_fit.step_population(4, seed=3)
     features = [[segment.step_features(s)] for s in series]
@@ -104,7 +104,7 @@ TENTACLE_RUN = dict(batch=3, duration_s=5.0)
 
 
 def test_mrac_beats_feedforward_alone_on_the_coupled_tentacle_over_a_population():
-    from tentacle._tentacle_sim import plan_tentacle_sim, run_tentacle_sim
+    from tentacle import plan_tentacle_sim, run_tentacle_sim
 
     result = run_tentacle_sim(plan_tentacle_sim(coupling="full", seed=2, **TENTACLE_RUN))
     dist = result.summary["tip_rms_mm_distribution"]
@@ -167,8 +167,9 @@ def test_bench_tentacle_json_has_every_column(cli):
 def test_numpy_tentacles_match_the_jax_rollout():
     """The benchmark's NumPy side runs the same loop: its final angles match the JAX rollout's
     (on 3 segments: the same code as 8, a quarter of the compile time)."""
-    from tentacle._bench_tentacle import EVERY, _setup, numpy_tentacles
-    from tentacle._rollout import tentacle_rollout
+    from tentacle import tentacle_rollout
+    from tentacle.bench import numpy_tentacles
+    from tentacle.bench._tentacle import EVERY, _setup
 
     ctrl, plants, geo, setpoints = _setup(2, 0.15, segments=3)
     for coupling in ("gravity", "full"):
@@ -179,8 +180,7 @@ def test_numpy_tentacles_match_the_jax_rollout():
 
 
 def test_resize_keeps_the_first_segments_and_repeats_the_last_with_drawn_plants():
-    from tentacle._description import read_tentacle
-    from tentacle._tentacle_sim import resize
+    from tentacle import read_tentacle, resize
 
     t = read_tentacle()
     short = resize(t, 3)
@@ -191,12 +191,12 @@ def test_resize_keeps_the_first_segments_and_repeats_the_last_with_drawn_plants(
     np.testing.assert_array_equal(np.asarray(long.plants.a1)[:8], np.asarray(t.plants.a1))
     assert np.asarray(long.plants.a1)[8] != np.asarray(long.plants.a1)[9]  # the extra plants are drawn, not copied
     assert np.ndim(long.controllers.dt_s) == 0  # shared settings stay shared
-    with pytest.raises(ValueError, match="--segments must be a positive integer"):
+    with pytest.raises(ValueError, match="n_segments must be a positive integer"):
         resize(t, 0)
 
 
 def test_an_angle_csv_plan_is_checked_against_the_tentacle(tmp_path):
-    from tentacle._tentacle_sim import plan_tentacle_sim
+    from tentacle import plan_tentacle_sim
 
     good = tmp_path / "angles.csv"
     good.write_text("t,s0,s1,s2\n0,0,0,0\n5,10,-10,20\n")
@@ -212,7 +212,7 @@ def test_an_angle_csv_plan_is_checked_against_the_tentacle(tmp_path):
 
 
 def test_a_waypoint_plan_passes_through_its_waypoints(tmp_path):
-    from tentacle._tentacle_sim import plan_tentacle_sim
+    from tentacle import plan_tentacle_sim
 
     path = tmp_path / "waypoints.csv"
     path.write_text("t,x,y,z\n0,0,0,0.75\n2,0.1,0,0.7\n4,0.1,0.1,0.68\n")

@@ -1,13 +1,14 @@
-"""zenoh transport: key expressions, the wire format (v2, ``docs/protocol.md``), session config.
+"""zenoh transport: key expressions, the wire format (v2, ``docs/protocol.md``), sessions.
 
-The segment nodes (:mod:`tentacle._node`) and the coordinator (:mod:`tentacle._coordinator`)
-build on these.
+How a process reaches zenoh (:class:`ZenohOptions`, :func:`session_config`), the credentials
+and access-control list of a production deployment, and the serial bridge of a firmware
+segment. The segment nodes and the coordinator (:mod:`tentacle.deploy`) build on these.
 """
 
 from ._keys import CHANNELS, all_segments, coordinator_key, parse_segment_key, segment_key
 from ._security import COORDINATOR_USER, SEGMENT_USER, access_control, read_password, write_credentials
 from ._serial_bridge import SerialBridge, run_bridges
-from ._session import MODES, RETRY, session_config
+from ._session import MODES, RETRY, ZenohOptions, session_config
 from ._wire import (
     ANGLE_BOUND,
     CONFIG,
@@ -63,5 +64,5 @@ __all__ = [
     "Decoder", "Diagnostics", "SerialBridge", "Frame", "Setpoint", "Telemetry", "WireError", "all_segments",
     "config_read_request", "run_bridges",
     "coordinator_key", "decode", "encode_config", "encode_diagnostics", "encode_setpoint", "encode_telemetry",
-    "merge_counts", "parse_segment_key", "reseal", "segment_key", "seq_newer", "session_config",
+    "merge_counts", "parse_segment_key", "reseal", "segment_key", "seq_newer", "session_config", "ZenohOptions",
 ]

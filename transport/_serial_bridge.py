@@ -25,7 +25,7 @@ import time
 
 import zenoh
 
-from segment.internal import FrameSplitter, cobs_decode, cobs_encode
+from segment.embedded import FrameSplitter, cobs_decode, cobs_encode
 
 from . import _keys, _wire
 

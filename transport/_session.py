@@ -8,10 +8,11 @@ a session left open with Python callbacks hangs the interpreter at exit.
 from __future__ import annotations
 
 import json
+from typing import NamedTuple
 
 import zenoh
 
-from ._security import access_control
+from ._security import access_control, read_password
 
 MODES = ("peer", "client", "router")
 #: Reconnection: retry a lost or refused connect endpoint every 100 ms, backing off to 500 ms.
@@ -68,3 +69,33 @@ def session_config(mode: str = "peer", listen=(), connect=(), multicast_scouting
     if acl:
         conf.insert_json5("access_control", json.dumps(access_control()))
     return conf
+
+
+class ZenohOptions(NamedTuple):
+    """How a process reaches zenoh: its mode, endpoints and (production) credentials.
+
+    A segment node is a ``peer`` (or, in production, a ``client`` with ``user`` and
+    ``password_file`` over ``tls/...`` verified with ``tls_root_ca``); the production
+    coordinator is the ``router``, holding ``users_file``, its ``tls_certificate`` and
+    ``tls_private_key``, and with ``acl`` the access-control list of :func:`access_control`.
+    :meth:`config` builds the session's :class:`zenoh.Config` (:func:`session_config`).
+    """
+
+    mode: str = "peer"
+    connect: tuple = ()
+    listen: tuple = ()
+    user: str | None = None
+    password_file: str | None = None
+    tls_root_ca: str | None = None
+    users_file: str | None = None
+    tls_certificate: str | None = None
+    tls_private_key: str | None = None
+    acl: bool = False
+
+    def config(self, **extra) -> zenoh.Config:
+        """The session's config; ``extra`` goes to :func:`session_config` (``lease_ms``, ...)."""
+        password = None if self.password_file is None else read_password(self.password_file)
+        return session_config(self.mode, listen=self.listen, connect=self.connect, user=self.user,
+                              password=password, tls_root_ca=self.tls_root_ca, users_file=self.users_file,
+                              tls_certificate=self.tls_certificate, tls_private_key=self.tls_private_key,
+                              acl=self.acl, **extra)

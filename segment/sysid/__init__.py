@@ -37,9 +37,12 @@ from ._interface import (
     pad_series,
     padded_samples,
 )
-from ._lm import LMResult, gauss_newton_covariance, levenberg_marquardt
+from ._lm import LMResult, gauss_newton_covariance, levenberg_marquardt, residual_normal_equations
 from ._output_error import OUTPUT_ERROR, OutputErrorData, delayed_input, simulate_output
 from ._params import MAX_POLE_RATIO, delay_free, delay_from_free, fast_time_constant
+from ._residuals import ljung_box, ljung_box_p, newey_west_covariance
+from ._robust import huber_loss, minimize_huber, robust_scale
+from ._solve import least_squares
 from ._step import STEP, StepData
 from ._step import initial_point as step_initial_point
 from ._step import unpack as step_unpack
@@ -52,32 +55,40 @@ __all__ = [
     "PHYSICAL",
     "REL_STD_WARN",
     "STEP",
-    "FitModel",
-    "LMResult",
-    "OutputErrorData",
-    "PaddedSeries",
-    "SegmentFit",
-    "Start",
-    "StepData",
-    "StepFeatures",
-    "Variant",
     "delay_free",
     "delay_from_free",
     "delayed_input",
     "fast_time_constant",
     "fit_batch_size",
     "fit_segments",
+    "FitModel",
     "gauss_newton_covariance",
     "get_model",
     "group_by_segment",
+    "huber_loss",
     "identifiability_warnings",
+    "least_squares",
     "levenberg_marquardt",
+    "ljung_box",
+    "ljung_box_p",
+    "LMResult",
+    "minimize_huber",
+    "newey_west_covariance",
     "noise_std",
+    "OutputErrorData",
     "pad_series",
     "padded_samples",
+    "PaddedSeries",
+    "residual_normal_equations",
+    "robust_scale",
+    "SegmentFit",
     "simulate_output",
+    "Start",
     "step_features",
     "step_features_many",
     "step_initial_point",
     "step_unpack",
+    "StepData",
+    "StepFeatures",
+    "Variant",
 ]

@@ -1,0 +1,347 @@
+"""The embedded 1 kHz loop of one or many segments, as it runs on a segment computer.
+
+One :meth:`EmbeddedLoop.tick` is one tick n for all the hosted segments at once::
+
+    1. setpoints that arrived since the last tick are applied (at the tick boundary)
+    2. the watchdog: a segment without a valid setpoint for ``watchdog_s`` enters its safe state
+    3. x(n) = adapter.read_sensor(n)
+    4. the controller step of :mod:`segment._controller` (eq. 4-10, the same function the
+       simulations scan): u_c(n), theta(n), duty(n), x_m(n+1)
+    5. adapter.write_duty(n, duty)
+
+Safe state (watchdog tripped, or no setpoint received yet): duty = ``duty_center`` (both
+valves at 50 %), theta frozen (the MIT rule is skipped), and the reference model relaxes
+with u_c = 0 (x_d = 0 in x_d mode), so that x_m and the unpowered plant come to rest
+together. The first valid setpoint after a trip resumes the segment from that state.
+
+The loop knows nothing of the network: :meth:`offer_setpoint` may be called from any thread
+(a zenoh callback) and only stores the newest setpoint per segment.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import gc
+import os
+import threading
+import time
+from typing import NamedTuple
+
+import jax
+import numpy as np
+
+from .._controller import HORIZON_TICKS_PAPER, ControllerParams
+from .._laws import (
+    ReferenceModelState,
+    inverse_dynamics_uc,
+    mit_rule_update,
+    mrac_duty,
+    reference_model_step,
+    saturate_uc,
+)
+from ._hardware import HardwareAdapter
+
+#: The embedded loop's controllers: MRAC on the coordinator's u_c, or inverse dynamics
+#: and MRAC on its x_d.
+MODES = {"u_c": "mrac", "x_d": "inverse_dynamics_mrac"}
+#: Telemetry columns per tick, in order.
+SAMPLE_FIELDS = ("x", "x_m", "v_m", "theta", "u_c", "duty")
+DEFAULT_WATCHDOG_S = 0.1
+
+
+class PendingSetpoint(NamedTuple):
+    """A setpoint waiting for the next tick boundary: value, its seq, the sender's stamp [ns]
+    and the local monotonic time [ns] it was received."""
+
+    value: float
+    seq: int
+    stamp_ns: int
+    received_ns: int
+
+
+class LoopState(NamedTuple):
+    """The loop's controller state, NumPy arrays ``(n,)`` (the history ``(k + 1, n)``)."""
+
+    x_m: np.ndarray
+    v_m: np.ndarray
+    theta: np.ndarray
+    xm_history: np.ndarray
+
+
+def loop_step(params: ControllerParams, state: LoopState, tick: int, reference, x, safe, horizon_ticks: int,
+              adaptive: bool = True):
+    """One tick of the controller for the hosted segments, in NumPy, from the laws of
+    :mod:`segment._laws`, in the order of :func:`segment._controller` (a test proves the two
+    equal): u_c(n) (eq. 9-10 when ``horizon_ticks`` > 0), theta(n) (eq. 5), duty(n) (eq. 4),
+    x_m(n+1) (eq. 6-8). Safe segments get duty = ``duty_center``, theta frozen, u_c from a
+    zero reference.
+
+    Returns ``(sample, state)``: ``sample`` rows x_m(n), v_m(n), theta(n), u_c(n), duty(n).
+    """
+    dt = params.dt_s
+    t = np.float32(tick) * dt
+    reference = np.where(safe, np.float32(0.0), reference).astype(np.float32)
+    history = state.xm_history
+    if horizon_ticks > 0:
+        ring = horizon_ticks + 1
+        history[tick % ring] = state.x_m
+        u_c = inverse_dynamics_uc(params.model, reference, state.x_m, state.v_m, history[(tick + 1) % ring],
+                                  np.float32(horizon_ticks) * dt)
+    else:
+        u_c = saturate_uc(reference, params.model.uc_limit)
+    theta = state.theta
+    if adaptive:
+        theta = np.where(safe, theta, mit_rule_update(theta, x, state.x_m, params.gamma, dt, params.theta_min,
+                                                      params.theta_max))
+    duty = np.where(safe, params.duty_center, mrac_duty(u_c, theta, params.duty_center, params.duty_min,
+                                                        params.duty_max))
+    model = reference_model_step(params.model, ReferenceModelState(state.x_m, state.v_m), u_c, t, dt)
+    sample = np.stack([state.x_m, state.v_m, theta, u_c, duty]).astype(np.float32)
+    return sample, LoopState(model.x_m.astype(np.float32), model.v_m.astype(np.float32), theta.astype(np.float32),
+                             history)
+
+
+class EmbeddedLoop:
+    """The 1 kHz loop of ``n`` segments over a hardware adapter.
+
+    Args:
+        params: :class:`segment.ControllerParams` with leading axis ``(n,)`` (or scalars).
+        adapter: the :class:`segment.embedded.HardwareAdapter` of the same ``n`` segments.
+        mode: ``"u_c"`` (setpoints are u_c [duty units], MRAC) or ``"x_d"`` (setpoints are
+            x_d [rad], inverse dynamics with ``horizon_ticks`` and MRAC on the segment).
+        watchdog_s: the setpoint timeout [s] (100 ms by default).
+    """
+
+    def __init__(self, params: ControllerParams, adapter: HardwareAdapter, mode: str = "u_c",
+                 watchdog_s: float = DEFAULT_WATCHDOG_S, horizon_ticks: int = HORIZON_TICKS_PAPER):
+        if mode not in MODES:
+            raise ValueError(f"unknown loop mode {mode!r}; choose one of {sorted(MODES)}")
+        self.n = int(adapter.n_segments)
+        self.mode = mode
+        self.adapter = adapter
+        #: eq. (9)'s horizon k on the segment (x_d mode); 0 in u_c mode (the coordinator plans).
+        self.horizon_ticks = int(horizon_ticks) if mode == "x_d" else 0
+        self.dt = float(np.asarray(params.dt_s).reshape(-1)[0])
+        self._lock = threading.Lock()
+        self._pending: dict[int, PendingSetpoint] = {}
+        self.set_params(params)
+        zero = np.zeros(self.n, np.float32)
+        self.state = LoopState(zero, zero.copy(), self.params.theta_init.copy(),
+                               np.zeros((self.horizon_ticks + 1, self.n), np.float32))
+        self.set_watchdog(watchdog_s)
+        self.tick_index = 0
+        self.reference = np.zeros(self.n, np.float32)
+        self.last_rx_tick = np.full(self.n, -1, np.int64)  # tick a setpoint was last applied at
+        self.last_seq = np.zeros(self.n, np.uint32)
+        self.applied_tick = np.zeros(self.n, np.uint32)
+        self.safe = np.ones(self.n, bool)
+        self.ever_set = np.zeros(self.n, bool)
+        self.trips = np.zeros(self.n, np.int64)
+        self.applied = np.zeros(self.n, np.int64)
+        self.last_x = np.zeros(self.n, np.float32)
+        #: A sensor read failed since the node last reported it (the node clears it).
+        self.sensor_fault = np.zeros(self.n, bool)
+        #: send -> applied latencies [ns] of recent setpoints (same-host monotonic clock).
+        self.latency_ns = RingStats(1 << 16)
+
+    def _batched(self, params: ControllerParams) -> ControllerParams:
+        # NumPy float32 rows, one per hosted segment: the laws then run in NumPy.
+        return jax.tree.map(lambda a: np.array(np.broadcast_to(np.asarray(a, np.float32), (self.n,))), params)
+
+    def set_params(self, params: ControllerParams) -> None:
+        """Replace the controller settings (same shapes: traced, so nothing recompiles)."""
+        self.params = self._batched(params)
+
+    def set_watchdog(self, watchdog_s: float) -> None:
+        if not 0 < float(watchdog_s) <= 60.0:
+            raise ValueError(f"watchdog must be in (0, 60] s, got {watchdog_s!r}")
+        self.watchdog_s = float(watchdog_s)
+        #: Per segment: the configuration queryable may change one segment's timeout.
+        self.watchdog_ticks = np.full(self.n, max(1, int(round(self.watchdog_s / self.dt))), np.int64)
+
+    def offer_setpoint(self, index: int, value: float, seq: int, stamp_ns: int) -> None:
+        """Store the newest setpoint of hosted segment ``index``; any thread may call this."""
+        with self._lock:
+            self._pending[index] = PendingSetpoint(float(value), int(seq), int(stamp_ns), time.monotonic_ns())
+
+    def _apply_pending(self, now_ns: int) -> None:
+        with self._lock:
+            pending, self._pending = self._pending, {}
+        for i, sp in pending.items():
+            self.reference[i] = sp.value
+            self.last_rx_tick[i] = self.tick_index
+            self.last_seq[i] = sp.seq & 0xFFFFFFFF
+            self.applied_tick[i] = self.tick_index & 0xFFFFFFFF
+            self.applied[i] += 1
+            self.ever_set[i] = True
+            self.latency_ns.add(now_ns - sp.stamp_ns)
+
+    def _watchdog(self) -> np.ndarray:
+        """Which segments time out at this tick (their first tick in the safe state)."""
+        stale = (self.tick_index - self.last_rx_tick) > self.watchdog_ticks
+        expired = stale & self.ever_set
+        trips = expired & ~self.safe
+        self.trips += trips
+        self.safe = expired | ~self.ever_set
+        return trips
+
+    def tick(self, now_ns: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Run tick n; returns ``(sample, trips)``: ``(6, n)`` rows of :data:`SAMPLE_FIELDS`
+        at tick n, and which segments the watchdog tripped at this tick."""
+        self._apply_pending(time.monotonic_ns() if now_ns is None else now_ns)
+        trips = self._watchdog()
+        x = np.asarray(self.adapter.read_sensor(self.tick_index), np.float32)
+        bad = ~np.isfinite(x)
+        self.sensor_fault |= bad
+        x_report = np.where(bad, self.last_x, x)
+        self.last_x = x_report
+        sample, self.state = loop_step(self.params, self.state, self.tick_index, self.reference, x, self.safe,
+                                       self.horizon_ticks)
+        self.adapter.write_duty(self.tick_index, sample[4])
+        self.tick_index += 1
+        return np.concatenate([x_report[None], sample], axis=0), trips
+
+
+class RingStats:
+    """The last ``size`` values of a quantity (int64), for percentiles and a maximum."""
+
+    def __init__(self, size: int):
+        self.values = np.zeros(size, np.int64)
+        self.count = 0
+
+    def add(self, value: int) -> None:
+        self.values[self.count % self.values.size] = value
+        self.count += 1
+
+    def window(self) -> np.ndarray:
+        return self.values[: min(self.count, self.values.size)]
+
+    def recent(self, count: int) -> np.ndarray:
+        """The last ``count`` values (fewer if fewer were added), oldest first not guaranteed."""
+        count = min(count, self.count, self.values.size)
+        end = self.count % self.values.size
+        if end >= count:
+            return self.values[end - count:end]
+        return np.concatenate([self.values[self.values.size - (count - end):], self.values[:end]])
+
+    def percentile_us(self, q: float, last: int | None = None) -> float:
+        """The ``q``-th percentile [us] of the window (or of the ``last`` values), -1 when empty."""
+        w = self.window() if last is None else self.recent(last)
+        return float(np.percentile(w, q) / 1e3) if w.size else -1.0
+
+    def summary_us(self, qs, last: int | None = None) -> tuple:
+        """The ``qs``-th percentiles [us] of the window (or of the ``last`` values), as
+        :meth:`percentile_us` gives them (linear interpolation), from one sort; -1 each when
+        empty. ``100`` is the maximum. For a loop that reports them inside a tick: the node's
+        five values cost 24 us so, against 120 us as one ``np.percentile`` each and 97 us as
+        one vectorized call per window."""
+        w = self.window() if last is None else self.recent(last)
+        if not w.size:
+            return tuple(-1.0 for _ in qs)
+        ordered = np.sort(w)
+        top = ordered.size - 1
+        out = []
+        for q in qs:
+            pos = q / 100.0 * top
+            low = int(pos)
+            high = min(low + 1, top)
+            out.append(float(ordered[low] + (ordered[high] - ordered[low]) * (pos - low)) / 1e3)
+        return tuple(out)
+
+    def max_us(self, last: int | None = None) -> float:
+        w = self.window() if last is None else self.recent(last)
+        return float(w.max() / 1e3) if w.size else -1.0
+
+
+@contextlib.contextmanager
+def collector_off():
+    """Inside: the cyclic garbage collector off, after one collection and a freeze of what
+    survived. A 1 kHz loop allocates no reference cycles, and a generational collection in
+    the middle of a tick would cost milliseconds (the node's loop and the timing floor of
+    ``tentacle bench link`` run under this, so they are alike)."""
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
+        gc.enable()
+
+
+def lower_timer_slack() -> None:
+    """Ask Linux for 1 us of timer slack (default 50 us), so a 1 kHz sleep wakes on time.
+
+    ``prctl(PR_SET_TIMERSLACK, 1000 ns)``; silently nothing where prctl is not available.
+    """
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(29, 1000, 0, 0, 0)  # PR_SET_TIMERSLACK
+    except (OSError, AttributeError):
+        pass
+
+
+def request_realtime(priority: int = 50) -> str:
+    """Ask for SCHED_FIFO at ``priority`` for this thread (as PX4 and ros2_control run their
+    loops); returns what was granted, in words. Without the privilege it changes nothing."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        return f"SCHED_FIFO priority {priority}"
+    except (AttributeError, PermissionError, OSError) as exc:
+        return f"normal scheduling (SCHED_FIFO refused: {exc})"
+
+
+class Scheduler:
+    """Wall-clock tick deadlines at period ``dt``: lateness and missed ticks, as ros2_control
+    reports overruns.
+
+    Each tick's deadline is ``start + n dt``. The wait sleeps until ``spin_s`` before it and
+    spins the rest: on this project's 2-core VM a sleeping thread wakes up to 0.5 ms late
+    (p99), a spinning one within 50 us, at the cost of ``spin_s / dt`` of a core. With
+    ``spin_s = dt`` the thread never sleeps, so its vCPU never halts: a halted vCPU was given
+    back 1-10 ms late a few times a second (``tentacle bench link`` measures this floor). A tick
+    that starts more than one period late is a *missed* tick (it ran in its successor's slot). Ticks are never skipped, so a
+    simulated plant keeps its own time; after more than ``resync_ticks`` of backlog the
+    schedule restarts from now and the skipped slots are counted as missed.
+
+    ``skip_missed=True`` (the coordinator, whose work is for a moment of wall time) keeps the
+    schedule instead: a wake a period or more late runs in the slot it falls in, and the
+    slots it passed are counted as missed and never run. ``n - 1`` is then always the slot
+    that wall time is in, ``(now - start_ns) // period_ns``.
+    """
+
+    def __init__(self, dt: float, resync_ticks: int = 50, spin_s: float = 0.0, skip_missed: bool = False):
+        self.period_ns = int(round(dt * 1e9))
+        self.spin_ns = int(round(spin_s * 1e9))
+        self.resync_ticks = resync_ticks
+        self.skip_missed = bool(skip_missed)
+        self.start_ns = time.monotonic_ns()
+        self.n = 0
+        self.missed = 0
+        self.lateness_ns = RingStats(1 << 16)
+
+    def wait(self) -> int:
+        """Sleep until the next deadline; returns the wake time [ns]."""
+        deadline = self.start_ns + self.n * self.period_ns
+        now = time.monotonic_ns()
+        if deadline - self.spin_ns > now:
+            time.sleep((deadline - self.spin_ns - now) * 1e-9)
+            now = time.monotonic_ns()
+        while now < deadline:  # the last spin_ns busy: a VM's wake-up from sleep is late by up to 0.5 ms
+            now = time.monotonic_ns()
+        late = now - deadline
+        if self.skip_missed and late >= self.period_ns:
+            passed = late // self.period_ns
+            self.missed += passed
+            self.n += passed
+            late -= passed * self.period_ns
+        elif late > self.period_ns:
+            self.missed += 1
+            if late > self.resync_ticks * self.period_ns:
+                self.missed += late // self.period_ns - 1
+                self.start_ns = now - self.n * self.period_ns
+                late = 0
+        self.lateness_ns.add(late)
+        self.n += 1
+        return now

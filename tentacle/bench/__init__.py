@@ -1,0 +1,33 @@
+"""``tentacle bench ...``: benchmarks that print JSON, each measuring two sides in one run.
+
+* :func:`bench_sim`: the batched JAX closed loop against the same loop in NumPy
+  (actuator-steps per second, compile time, peak memory), in one or several processes.
+* :func:`bench_tentacle`: the coupled tentacle rollout against a NumPy tentacle.
+* :func:`bench_fit`: the batched JAX fit against SciPy's ``least_squares`` per segment.
+* :func:`bench_link`: the deploy path on loopback (setpoint latency, telemetry age, loop
+  lateness, how soon a killed node or coordinator is noticed) beside the machine's timing floor.
+* :func:`bench_firmware`: the C firmware's size on a Cortex-M4F, its tick cost, the UART's capacity.
+"""
+
+from ._firmware import bench_firmware, cross_size, telemetry_capacity
+from ._fit import bench_fit, step_population
+from ._floor import floor
+from ._link import NodeWatch, bench_link, watchdog_entry
+from ._sim import bench_sim, device_report
+from ._tentacle import bench_tentacle, numpy_tentacles
+
+__all__ = [
+    "bench_firmware",
+    "bench_fit",
+    "bench_link",
+    "bench_sim",
+    "bench_tentacle",
+    "cross_size",
+    "device_report",
+    "floor",
+    "NodeWatch",
+    "numpy_tentacles",
+    "step_population",
+    "telemetry_capacity",
+    "watchdog_entry",
+]

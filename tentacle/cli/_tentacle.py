@@ -1,0 +1,159 @@
+"""``tentacle sim`` (the tentacle), ``tentacle view`` and ``tentacle bench tentacle``."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import sims
+
+from ._common import INTERRUPT_NOTE, int_list, output_dir, output_file, progress_bar, table
+from ._output import dump
+
+#: ``--segments`` of ``sim`` and ``bench tentacle``: the description resized (:func:`tentacle.resize`).
+SEGMENTS_HELP = "use N segments (the first N; more repeat the last)"
+
+
+def add_tentacle_sim_args(p) -> None:
+    p.add_argument("--config", metavar="TOML", help="tentacle description (default: the shipped 8-segment one)")
+    p.add_argument("--segments", type=int, metavar="N", help=SEGMENTS_HELP)
+    p.add_argument("--batch", type=int, metavar="B",
+                   help="B tentacles with fabrication variance per segment (Monte Carlo; default 1)")
+    p.add_argument("--coupling", choices=("full", "gravity", "none"),
+                   help="full Lagrangian model (default), gravity moment only, or independent segments")
+    p.add_argument("--trajectory", choices=("figure-eight", "circle", "knob"),
+                   help="tip path (figure-eight, circle) or random per-segment angles (knob); default figure-eight")
+    p.add_argument("--angles-csv", metavar="CSV", help="per-segment angles to follow: t [s], one column per "
+                                                        "segment [deg]")
+    p.add_argument("--waypoints", metavar="CSV", help="timed tip waypoints to pass through: t [s], x, y, z [m] in "
+                                                       "the base frame (smoothstep between them)")
+    p.add_argument("--controller", choices=("inverse_dynamics_mrac", "inverse_dynamics"),
+                   help="the run recorded and tabulated (both always run, for the comparison)")
+    p.add_argument("--rrd", metavar="FILE", help="the rerun recording (default OUT/tentacle.rrd)")
+    p.add_argument("--png", metavar="FILE", help="the report figure (default OUT/tentacle.png)")
+
+
+_SEGMENT_COLUMNS = [("segment", "segment", "{}"), ("rms_deg", "RMS q-x_d [deg]", "{:.2f}"),
+                    ("rms_model_deg", "RMS x-x_m [deg]", "{:.2f}"), ("theta_min", "theta min", "{:.3f}"),
+                    ("theta_max", "theta max", "{:.3f}"), ("duty_saturated", "duty at clamp", "{:.1%}")]
+
+
+def run_tentacle_command(args) -> int:
+    """``tentacle sim`` (the tentacle, the main job): plan, run, write the ``.rrd`` and the PNG, report."""
+    from tentacle._plan import backbone_path
+    from tentacle._tentacle_sim import plan_tentacle_sim, run_tentacle_sim
+
+    from ..viz._figures import tentacle_figure
+    from ..viz._rerun import write_tentacle_rrd
+
+    plan = plan_tentacle_sim(args.config, segments=args.segments, batch=1 if args.batch is None else args.batch,
+                             coupling=args.coupling or "full", trajectory=args.trajectory or "figure-eight",
+                             duration_s=20.0 if args.duration is None else args.duration,
+                             controller=args.controller or "inverse_dynamics_mrac", gamma_paper=args.gamma,
+                             seed=args.seed, angles_csv=args.angles_csv,
+                             waypoints_csv=args.waypoints)
+    out = output_dir(args.out)
+    rrd = output_file(args.rrd) if args.rrd else out / "tentacle.rrd"
+    png = output_file(args.png) if args.png else out / "tentacle.png"
+    progress = None if (args.json or args.no_progress) else progress_bar()
+    INTERRUPT_NOTE[:] = ["starting the tentacle run; nothing was written"]
+    t0 = time.perf_counter()
+    result = run_tentacle_sim(plan, progress=progress)
+    elapsed = time.perf_counter() - t0
+    INTERRUPT_NOTE[:] = [f"the simulation finished; {rrd} and {png} were not both written (a recording cut "
+                         f"short stays in {rrd.name}.part)"]
+    trace, tentacle = result.trace, plan.tentacle
+    shown = 0 if plan.parameters["controller"] == "inverse_dynamics_mrac" else plan.parameters["batch"]
+    q = trace.q[:, :, shown]
+    backbones = backbone_path(tentacle.lengths_m, tentacle.twists_rad, q)
+    if sims.process_index() > 0:  # in a job of several processes, process 0 writes and reports
+        INTERRUPT_NOTE.clear()
+        return 0
+    x_d = result.x_d
+    write_tentacle_rrd(rrd, trace.t, backbones, result.tips[:, :, shown], result.goal,
+                       dict(x=trace.x[:, :, shown], x_m=trace.x_m[:, :, shown], x_d=x_d,
+                            theta=trace.theta[:, :, shown], duty=trace.duty[:, :, shown]))
+    tentacle_figure(trace.t, backbones, result.tips[:, :, shown], result.goal, q, x_d, png)
+    INTERRUPT_NOTE.clear()
+    summary = dict(result.summary, elapsed_s=elapsed, rrd=str(rrd), png=str(png))
+    if args.json:
+        print(dump(summary))
+        return 0
+    p = plan.parameters
+    print(f"simulated {p['batch']} x 2 tentacles ({p['segments']} segments, {p['coupling']} coupling, "
+          f"{p['trajectory']}, {p['duration_s']:g} s, with and without MRAC) in {elapsed:.1f} s")
+    print(table(summary["segments"], _SEGMENT_COLUMNS))
+    tip = summary["tip_rms_mm"]
+    print(f"tip RMS error: {tip['mrac']:.1f} mm with MRAC, {tip['open_loop']:.1f} mm without (inverse dynamics "
+          f"alone){' (medians over the batch)' if p['batch'] > 1 else ''}")
+    if "tip_rms_mm_distribution" in summary:
+        d = summary["tip_rms_mm_distribution"]
+        print(f"  with MRAC p10/p50/p90 {d['mrac']['p10']:.1f}/{d['mrac']['p50']:.1f}/{d['mrac']['p90']:.1f} mm, "
+              f"without {d['open_loop']['p10']:.1f}/{d['open_loop']['p50']:.1f}/{d['open_loop']['p90']:.1f} mm; "
+              f"MRAC better in {d['mrac_better_fraction']:.0%} of the tentacles")
+    if p["unreachable_goals"]:
+        print(f"warning: {p['unreachable_goals']} goal samples were out of reach (IK residual > 1 mm)")
+    print(f"wrote {rrd}\nwrote {png}")
+    return 0
+
+
+def has_display() -> bool:
+    """Whether a viewer window can open here (an X11 or Wayland display, or macOS / Windows)."""
+    if sys.platform in ("darwin", "win32"):
+        return True
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+def _cmd_view(args) -> int:
+    path = Path(args.file)
+    if not path.is_file():
+        raise ValueError(f"{path}: no such recording")
+    viewer = Path(sys.executable).parent / "rerun"
+    viewer = str(viewer) if viewer.exists() else shutil.which("rerun")
+    if viewer is None:
+        raise ValueError("the rerun viewer is not installed (pip install rerun-sdk)")
+    if not has_display():
+        raise ValueError(f"no display here (DISPLAY and WAYLAND_DISPLAY are unset): copy {path} to a machine "
+                         f"with one and run `rerun {path.name}` there, or check it with `rerun rrd verify {path}`")
+    return subprocess.call([viewer, str(path)])
+
+
+def add_view_command(sub) -> None:
+    view = sub.add_parser("view", help="open a .rrd recording in the rerun viewer", allow_abbrev=False)
+    view.add_argument("file", metavar="RRD")
+    view.set_defaults(func=_cmd_view)
+
+
+def _cmd_bench_tentacle(args) -> int:
+    from ..bench._tentacle import bench_tentacle
+
+    def show(row):
+        if not args.json:
+            print(f"{row['coupling']:>7} B={row['n_tentacles']:>5} x S={row['n_segments']}: JAX "
+                  f"{row['segment_steps_per_s'] / 1e6:7.2f} M/s, NumPy {row['numpy_segment_steps_per_s'] / 1e6:6.3f} "
+                  f"M/s, ratio {row['ratio']:6.1f}x, compile {row['compile_s']:.1f} s", flush=True)
+
+    report = bench_tentacle(batches=int_list("--batches", args.batches),
+                            couplings=tuple(c.strip() for c in args.couplings.split(",") if c.strip()),
+                            duration_s=args.duration, numpy_duration_s=args.numpy_duration, repeats=args.repeats,
+                            segments=args.segments, progress=show)
+    if args.json:
+        print(dump(report))
+    return 0
+
+
+def add_bench_tentacle(which) -> None:
+    p = which.add_parser("tentacle", help="coupled closed-loop throughput: JAX against NumPy, side by side",
+                         allow_abbrev=False)
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.add_argument("--batches", default="1,100,1000", help="comma-separated tentacle counts (default 1,100,1000)")
+    p.add_argument("--couplings", default="full,gravity", help="comma-separated couplings (default full,gravity)")
+    p.add_argument("--duration", type=float, default=2.0, help="JAX simulated seconds (default 2)")
+    p.add_argument("--numpy-duration", type=float, default=0.1, help="NumPy simulated seconds (default 0.1)")
+    p.add_argument("--repeats", type=int, default=3, help="interleaved rounds (default 3)")
+    p.add_argument("--segments", type=int, metavar="N", help=SEGMENTS_HELP)
+    p.set_defaults(func=_cmd_bench_tentacle)

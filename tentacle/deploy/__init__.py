@@ -1,0 +1,59 @@
+"""Deployment over zenoh: segment nodes, the coordinator, its trace, the recorder, the demo, SIL.
+
+* A segment node (:func:`run_segment_node`, :class:`SegmentNode`; ``tentacle segment``) runs
+  the hosted segments' 1 kHz MIT-rule loop (:class:`segment.embedded.EmbeddedLoop`) on the
+  simulated plant of the description or a valve/sensor board, with a watchdog.
+* The coordinator (:func:`run_coordinator`, :class:`Coordinator`; ``tentacle coordinator``)
+  finds segments by liveliness and sends inverse-dynamic setpoints (eq. 9-10) at 100 Hz; its
+  :class:`TraceWriter` appends their telemetry to a trace in the schema ``tentacle fit`` reads.
+* :func:`record_telemetry` streams the telemetry to a rerun file (``tentacle record``, its own
+  process); :func:`run_demo` starts nodes, a recorder and a coordinator on loopback
+  (``tentacle demo``); :func:`start_sil_segments` and :func:`start_bridges` run the C firmware
+  as segments behind serial bridges (software in the loop).
+
+The wire format and keys are :mod:`transport`'s (``docs/protocol.md``).
+"""
+
+from ._coordinator import Coordinator, SegmentLink
+from ._demo import (
+    DeployError,
+    link_statistics,
+    node_command,
+    read_stats,
+    record_command,
+    run_demo,
+    start_process,
+    stop_on_signals,
+)
+from ._node import SegmentNode, hosted_params, parse_ids, run_segment_node
+from ._record import RECORDER_READY, record_telemetry
+from ._run_coordinator import DEFAULT_ENDPOINT, run_coordinator
+from ._sil import firmware_args, start_bridges, start_sil_segments
+from ._trace_writer import FLUSH_S, TRACE_HEADER, TraceWriter
+
+__all__ = [
+    "DEFAULT_ENDPOINT",
+    "FLUSH_S",
+    "RECORDER_READY",
+    "TRACE_HEADER",
+    "Coordinator",
+    "DeployError",
+    "SegmentLink",
+    "SegmentNode",
+    "TraceWriter",
+    "firmware_args",
+    "hosted_params",
+    "link_statistics",
+    "node_command",
+    "parse_ids",
+    "read_stats",
+    "record_command",
+    "record_telemetry",
+    "run_coordinator",
+    "run_demo",
+    "run_segment_node",
+    "start_bridges",
+    "start_process",
+    "start_sil_segments",
+    "stop_on_signals",
+]

@@ -1,0 +1,407 @@
+"""The coordinator: inverse-dynamic setpoints at 100 Hz for the segments it finds (``tentacle coordinator``).
+
+* Discovery: a liveliness subscriber on ``tentacle/<name>/segment/*/alive``. A segment
+  whose token goes (its process died: about 2 ms after a SIGKILL, when its socket closes)
+  is marked gone at once and no longer driven; the others go on. One that comes back is
+  re-synced from its first telemetry and driven again from the plan's current time.
+* The law, per segment and update c (10 ms): eq. (9)-(10) aiming the segment's reference
+  model at ``x_d[c + 1]`` one horizon ahead, on a mirror of that model
+  (:func:`segment.reference_model_step`, the segment's own function) re-synced from the
+  newest telemetry: the mirror starts from the reported ``x_m, v_m`` at the last reported
+  tick and runs forward, with the u_c the segment is applying, to the tick the new
+  setpoint will be applied at. So a late, lost or duplicated setpoint, a watchdog trip or a
+  restarted segment never lets the mirror drift from the segment.
+* Telemetry goes to disk in the trace schema through a :class:`TraceWriter`
+  (:mod:`tentacle.deploy._trace_writer`); a gap (lost telemetry) or a restart starts a new
+  experiment, so every series is uniformly sampled.
+* Rerun streaming is a separate process (:func:`tentacle.deploy._record.record_telemetry`, ``tentacle record``) that
+  subscribes to the same telemetry: rerun's logging calls hold the GIL for 100-200 ms at
+  times, which in this process would stall the 100 Hz loop past the segments' watchdog.
+"""
+
+from __future__ import annotations
+
+import functools
+import threading
+import time
+from pathlib import Path
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import zenoh
+
+import segment
+import segment.embedded
+import transport
+
+from .._description import Tentacle
+from ._trace_writer import TraceWriter, log
+
+#: Longest stretch [ticks] the mirror runs forward from the newest telemetry.
+MAX_PROPAGATION_TICKS = 64
+#: Ticks of reported x_m kept per segment (eq. 9 needs x_m(n - k)).
+HISTORY_TICKS = 256
+#: Skipped updates in a row that are logged (50 ms at 100 Hz); fewer are only counted.
+SKIPPED_UPDATES_LOGGED = 5
+
+
+
+
+@functools.partial(jax.jit, static_argnames=("horizon",))
+def _mirror_update(model: segment.ReferenceModelParams, x_m0, v_m0, u_c_reported, u_c_sent, switch, steps, tick0,
+                   x_m_past_reported, target, dt, horizon: int):
+    """Eq. (9)-(10) for every segment from its newest telemetry (arrays ``(S,)``).
+
+    From ``(x_m0, v_m0)`` at tick ``tick0``, the mirror runs ``steps`` ticks: step j uses
+    ``u_c_sent`` from ``j >= switch`` on and ``u_c_reported`` before. ``x_m(n_a - k)`` comes
+    from the run when ``n_a - k >= tick0``, else from ``x_m_past_reported``. Returns u_c.
+    """
+    def one(j, carry):
+        state, xs = carry
+        u = jnp.where(j >= switch, u_c_sent, u_c_reported)
+        nxt = segment.reference_model_step(model, state, u, (tick0 + j).astype(jnp.float32) * dt, dt)
+        keep = j < steps
+        state = jax.tree.map(lambda a, b: jnp.where(keep, a, b), nxt, state)
+        return state, xs.at[j + 1].set(state.x_m)
+
+    xs = jnp.zeros((MAX_PROPAGATION_TICKS + 1,) + x_m0.shape, jnp.float32).at[0].set(x_m0)
+    state, xs = jax.lax.fori_loop(0, MAX_PROPAGATION_TICKS, one, (segment.ReferenceModelState(x_m0, v_m0), xs))
+    back = steps - horizon
+    from_run = jnp.take_along_axis(xs, jnp.clip(back, 0, MAX_PROPAGATION_TICKS)[None], 0)[0]
+    x_m_past = jnp.where(back >= 0, from_run, x_m_past_reported)
+    return segment.inverse_dynamics_uc(model, target, state.x_m, state.v_m, x_m_past, horizon * dt)
+
+
+class _MirrorInputs(NamedTuple):
+    """What :func:`_mirror_update` takes per segment, ``(S,)`` each (see its docstring)."""
+
+    x_m0: np.ndarray
+    v_m0: np.ndarray
+    u_rep: np.ndarray
+    u_sent: np.ndarray
+    past: np.ndarray
+    switch: np.ndarray
+    steps: np.ndarray
+    tick0: np.ndarray
+
+    @classmethod
+    def zeros(cls, s: int) -> _MirrorInputs:
+        return cls(*(np.zeros(s, np.float32) for _ in range(5)), *(np.zeros(s, np.int32) for _ in range(3)))
+
+
+class SegmentLink:
+    """What the coordinator knows of one segment."""
+
+    def __init__(self, segment_id: int):
+        self.segment_id = segment_id
+        self.present = False
+        self.joins = 0
+        self.left_ns = None
+        self.joined_ns = None
+        self.tick = -1  # last reported tick
+        self.x_m = self.v_m = self.u_c = 0.0
+        self.received_ns = 0
+        self.last_applied_seq = -1
+        self.history = np.zeros(HISTORY_TICKS, np.float32)  # x_m by tick % HISTORY_TICKS
+        self.sent_seq = 0
+        self.sent_u_c = 0.0
+        self.sent_ns = 0
+        self.sent = 0
+        self.expected_tick = None
+        self.experiment = -1
+        self.telemetry_frames = 0
+        self.telemetry_lost = 0
+        self.last_telemetry_seq = None
+        self.watchdog_trips = 0
+        self.safe = True
+        self.sq_error = 0.0
+        self.sq_model_error = 0.0
+        self.samples = 0
+
+
+class Coordinator:
+    """Drives the segments of ``tentacle`` along ``plan`` (a :class:`tentacle._plan.Plan`).
+
+    Attach it to an open session with :meth:`start`, then call :meth:`run` (blocking, until
+    the plan ends, ``duration_s`` passes or ``stop`` is set) and :meth:`close`.
+    """
+
+    def __init__(self, tentacle: Tentacle, plan, *, name: str | None = None, trace_path=None, mode: str = "u_c"):
+        self.tentacle = tentacle
+        self.name = name or tentacle.name
+        self.plan = plan
+        self.mode = mode
+        self.wire_mode = transport.MODE_UC if mode == "u_c" else transport.MODE_XD
+        s = len(tentacle.lengths_m)
+        self.links = [SegmentLink(i) for i in range(s)]
+        self.model = jax.tree.map(lambda a: jnp.broadcast_to(jnp.asarray(a, jnp.float32), (s,)),
+                                  tentacle.controllers.model)
+        self.dt = float(np.asarray(tentacle.controllers.dt_s).reshape(-1)[0])
+        self.dt_ns = int(round(self.dt * 1e9))
+        self.every = int(round(plan.dt_s / self.dt))
+        self.decoder = transport.Decoder(transport.TELEMETRY)
+        self.diagnostics_decoder = transport.Decoder(transport.DIAGNOSTICS, sequenced=False)
+        self.diagnostics: dict[int, transport.Diagnostics] = {}
+        self.telemetry_age_ns = segment.embedded.RingStats(1 << 18)
+        self._telemetry_keys: dict[str, int] = {}  # key -> segment id, parsed once per key
+        self._sample_ages_s: dict[int, np.ndarray] = {}  # batch size n -> how long before the last each sample ran [s]
+        #: How long each update took [ns] (wall time: the GIL shared with the telemetry callbacks included).
+        self.update_ns = segment.embedded.RingStats(1 << 16)
+        self._lock = threading.Lock()
+        self._declared = []
+        self._pubs = {}
+        #: Where telemetry goes on disk (``None``: nowhere); a run appended to an existing
+        #: trace continues its experiment numbering.
+        self.trace = None if trace_path is None else TraceWriter(trace_path, self.dt)
+        first_experiment = 0 if self.trace is None else self.trace.first_experiment
+        for link in self.links:
+            link.experiment = first_experiment - 1
+        self.start_ns = None
+        self.updates = 0
+        self.skipped_updates = 0
+        self.driving = threading.Event()
+        zeros = _MirrorInputs.zeros(s)
+        self._mirror(zeros, np.zeros(s, np.float32))  # compiled now: a first update must not stall the segments
+
+    def _mirror(self, m: _MirrorInputs, target) -> np.ndarray:
+        return np.asarray(_mirror_update(self.model, m.x_m0, m.v_m0, m.u_rep, m.u_sent, m.switch, m.steps, m.tick0,
+                                         m.past, target, np.float32(self.dt), horizon=self.every))
+
+    # -- session ----------------------------------------------------------------------------
+    def start(self, session: zenoh.Session) -> None:
+        self.session = session
+        key = lambda channel: transport.all_segments(self.name, channel)
+        for sid in range(len(self.links)):
+            self._pubs[sid] = session.declare_publisher(
+                transport.segment_key(self.name, sid, "setpoint"), congestion_control=zenoh.CongestionControl.BLOCK,
+                priority=zenoh.Priority.REAL_TIME)
+        # Telemetry in a callback: its arrival time is what the mirror's re-sync and the
+        # telemetry age are measured from (a channel drained at 100 Hz would add up to 10 ms).
+        self._declared = [
+            session.declare_subscriber(key("telemetry"), self._on_telemetry),
+            session.declare_subscriber(key("diagnostics"), self._on_diagnostics),
+            session.liveliness().declare_token(transport.coordinator_key(self.name)),
+            *self._pubs.values(),
+        ]
+        self._declared.append(session.liveliness().declare_subscriber(key("alive"), self._on_alive, history=True))
+        if self.trace is not None:  # opened here, so that a bad path is an error before driving
+            self.trace.open()
+
+    def close(self) -> None:
+        for entity in reversed(self._declared):
+            try:
+                entity.undeclare()
+            except zenoh.ZError:
+                pass
+        self._declared = []
+        if self.trace is not None:
+            self.trace.close()
+
+    # -- callbacks (zenoh threads) ----------------------------------------------------------
+    def _on_alive(self, sample) -> None:
+        try:
+            _, sid, _ = transport.parse_segment_key(str(sample.key_expr))
+        except ValueError:
+            return
+        if sid >= len(self.links):
+            log(f"segment {sid} is alive but the description has {len(self.links)} segments; ignored")
+            return
+        link = self.links[sid]
+        now = time.monotonic_ns()
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT and not link.present:
+                link.present, link.joined_ns, link.joins = True, now, link.joins + 1
+                link.tick = -1  # re-sync from its first telemetry
+                link.expected_tick = None
+                link.last_telemetry_seq = None
+                self.decoder.resync(sid)  # a restarted node numbers its telemetry from 1 again
+                log(f"segment {sid} joined" + (" again" if link.joins > 1 else ""))
+            elif sample.kind == zenoh.SampleKind.DELETE and link.present:
+                link.present, link.left_ns = False, now
+                log(f"segment {sid} gone; driving the others")
+
+    def _on_diagnostics(self, sample) -> None:
+        frame = self.diagnostics_decoder.feed(sample.payload.to_bytes())
+        if frame is not None and frame.segment_id < len(self.links):
+            self.diagnostics[frame.segment_id] = frame.body
+
+    def _on_telemetry(self, sample) -> None:
+        now = time.monotonic_ns()
+        key = str(sample.key_expr)
+        key_sid = self._telemetry_keys.get(key)
+        if key_sid is None:
+            try:
+                _, key_sid, _ = transport.parse_segment_key(key)
+            except ValueError:
+                return
+            if key_sid < len(self.links):  # ours: the dict stays as small as the tentacle
+                self._telemetry_keys[key] = key_sid
+        frame = self.decoder.feed(sample.payload.to_bytes())
+        if frame is None:
+            return
+        if frame.segment_id != key_sid or key_sid >= len(self.links):
+            self.decoder.reject("segment", f"telemetry of segment {frame.segment_id} on segment {key_sid}'s key")
+            return
+        tel = frame.body
+        link = self.links[key_sid]
+        n = tel.samples.size
+        last_tick = tel.first_tick + n - 1
+        with self._lock:
+            if link.last_telemetry_seq is not None:
+                link.telemetry_lost += ((frame.seq - link.last_telemetry_seq) & 0xFFFFFFFF) - 1
+            link.last_telemetry_seq = frame.seq
+            if link.expected_tick != tel.first_tick:
+                link.experiment += 1  # a gap or a restart: a new uniformly sampled series
+            link.expected_tick = last_tick + 1
+            at = tel.first_tick % HISTORY_TICKS
+            if at + n <= HISTORY_TICKS:  # the common case: a slice, not an index array
+                link.history[at:at + n] = tel.samples["x_m"]
+            else:
+                link.history[np.arange(tel.first_tick, last_tick + 1) % HISTORY_TICKS] = tel.samples["x_m"]
+            last = tel.samples[-1]
+            link.tick, link.x_m, link.v_m, link.u_c = last_tick, float(last["x_m"]), float(last["v_m"]), float(last["u_c"])
+            link.received_ns = now
+            link.last_applied_seq = tel.last_setpoint_seq
+            link.telemetry_frames += 1
+            link.safe = bool(tel.flags & transport.FLAG_SAFE)
+            if self.driving.is_set():
+                link.watchdog_trips += bool(tel.flags & transport.FLAG_WATCHDOG_TRIPPED)
+                self._score(link, tel, now)
+            experiment = link.experiment
+        if self.driving.is_set():
+            self.telemetry_age_ns.add(now - frame.stamp_ns)
+        if self.trace is not None:
+            self.trace.put(key_sid, experiment, tel.first_tick, tel.samples)
+
+    def _score(self, link: SegmentLink, tel: transport.Telemetry, now: int) -> None:
+        """Tracking error against the plan: sample j ran about ``(n - 1 - j)`` ticks before receipt."""
+        if link.safe or self.start_ns is None:
+            return
+        n = tel.samples.size
+        before = self._sample_ages_s.get(n)
+        if before is None:
+            before = self._sample_ages_s[n] = (n - 1 - np.arange(n)) * self.dt
+        x_d = np.interp((now - self.start_ns) / 1e9 - before, self.plan.t, self.plan.x_d[:, link.segment_id])
+        x = tel.samples["x"].astype(np.float64)
+        error, model_error = x - x_d, x - tel.samples["x_m"]
+        link.sq_error += float(error @ error)
+        link.sq_model_error += float(model_error @ model_error)
+        link.samples += n
+
+    # -- the 100 Hz loop --------------------------------------------------------------------
+    def wait_for_segments(self, count: int, timeout_s: float, stop: threading.Event | None = None,
+                          give_up=lambda: False) -> bool:
+        """Wait until ``count`` segments are present and reporting telemetry (or ``give_up()``)."""
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end and not (stop is not None and stop.is_set()) and not give_up():
+            with self._lock:
+                ready = sum(1 for link in self.links if link.present and link.tick >= 0)
+            if ready >= count:
+                return True
+            time.sleep(0.01)
+        return False
+
+    def run(self, stop: threading.Event, duration_s: float | None = None) -> None:
+        """Drive the segments for ``duration_s`` of wall time (default: the plan's length).
+
+        Update ``c`` runs in the ``c``-th 10 ms slot after the start and aims at plan row
+        ``c + 1``. An update that wakes late runs for the slot that wall time is in, and the
+        slots it passed are skipped (counted in ``skipped_updates``): running them late, one
+        after another, would aim the segments at a path already behind them."""
+        duration_s = float(self.plan.t[-1]) if duration_s is None else float(duration_s)
+        sched = segment.embedded.Scheduler(self.plan.dt_s, skip_missed=True)
+        self.start_ns = sched.start_ns  # the plan's time origin, for the aim and the score alike
+        self.driving.set()
+        updates = int(round(duration_s / self.plan.dt_s))
+        try:
+            while not stop.is_set():
+                if self.writer_error is not None:
+                    raise OSError(f"cannot record telemetry: {self.writer_error}")
+                missed = sched.missed
+                sched.wait()
+                c = sched.n - 1
+                skipped = sched.missed - missed  # slots c - skipped .. c - 1
+                self.skipped_updates += max(0, min(c, updates) - (c - skipped))
+                if c >= updates:
+                    break
+                if skipped >= SKIPPED_UPDATES_LOGGED:
+                    log(f"woke late: skipped updates {c - skipped}..{c - 1}; update {c} aims at the plan's row for now")
+                began = time.monotonic_ns()
+                self.update(min(c + 1, len(self.plan.t) - 1))
+                took_ns = time.monotonic_ns() - began
+                self.update_ns.add(took_ns)
+                took_ms = took_ns / 1e6
+                if took_ms > 0.5 * self.plan.dt_s * 1e3 * 10:
+                    log(f"update {c} took {took_ms:.0f} ms (segments time out after 100 ms without setpoints)")
+                self.updates += 1
+        finally:
+            self.driving.clear()
+        self.scheduler = sched
+
+    def update(self, target_row: int) -> None:
+        """Compute and send every present segment's setpoint aiming at plan row ``target_row``."""
+        now = time.monotonic_ns()
+        s = len(self.links)
+        m = _MirrorInputs.zeros(s)
+        active = []
+        with self._lock:
+            for link in self.links:
+                i = link.segment_id
+                if not link.present or link.tick < 0:
+                    continue
+                active.append(i)
+                now_tick = link.tick + 1 + (now - link.received_ns) // self.dt_ns
+                apply_tick = now_tick + 1
+                # Python's min/max: np.clip on a scalar costs 6 us, 45 % of a 64-segment update.
+                m.steps[i] = min(max(apply_tick - link.tick, 1), MAX_PROPAGATION_TICKS)
+                if link.last_applied_seq == link.sent_seq or link.sent == 0 or link.safe:
+                    m.switch[i] = MAX_PROPAGATION_TICKS + 1  # the reported u_c is the one in force
+                else:
+                    lag = (link.sent_ns + 300_000 - link.received_ns) // self.dt_ns + 2
+                    m.switch[i] = min(max(lag, 1), int(m.steps[i]))
+                m.x_m0[i], m.v_m0[i], m.u_rep[i], m.u_sent[i] = link.x_m, link.v_m, link.u_c, link.sent_u_c
+                m.tick0[i] = link.tick
+                m.past[i] = link.history[(link.tick + m.steps[i] - self.every) % HISTORY_TICKS]
+        if not active:
+            return
+        target = np.asarray(self.plan.x_d[target_row], np.float32)
+        if self.mode == "u_c":
+            values = self._mirror(m, target)
+        else:  # x_d on the wire: within the largest float32 angle the decoder accepts (float32(pi) > pi)
+            bound = np.nextafter(np.float32(transport.ANGLE_BOUND), np.float32(0.0))
+            values = np.clip(target, -bound, bound)
+        for i in active:
+            link = self.links[i]
+            if not link.present:  # it left while this update was computed: nothing more goes to it
+                continue
+            link.sent_seq = (link.sent_seq + 1) & 0xFFFFFFFF
+            stamp = time.monotonic_ns()
+            frame = transport.encode_setpoint(i, link.sent_seq, stamp, self.wire_mode, self.every, float(values[i]))
+            self._pubs[i].put(frame)
+            link.sent_u_c, link.sent_ns = float(values[i]), stamp
+            link.sent += 1
+
+    @property
+    def trace_path(self) -> Path | None:
+        return None if self.trace is None else self.trace.path
+
+    @property
+    def writer_error(self) -> str | None:
+        """Why the trace stopped being written (a full disk), or ``None``."""
+        return None if self.trace is None else self.trace.error
+
+    # -- results ----------------------------------------------------------------------------
+    def summary(self) -> list:
+        rows = []
+        for link in self.links:
+            if link.joins == 0:
+                continue
+            rms = np.sqrt(link.sq_error / link.samples) if link.samples else float("nan")
+            rms_model = np.sqrt(link.sq_model_error / link.samples) if link.samples else float("nan")
+            rows.append({"segment": link.segment_id, "rms_deg": float(np.degrees(rms)),
+                         "model_rms_deg": float(np.degrees(rms_model)), "watchdog_trips": int(link.watchdog_trips),
+                         "setpoints_sent": link.sent, "telemetry_frames": link.telemetry_frames,
+                         "telemetry_lost": int(link.telemetry_lost), "joins": link.joins, "present": link.present})
+        return rows
