@@ -22,7 +22,7 @@ true = sims.sample_population(4, seed=7)
 ctrl = segment.controller_params()  # gamma 0: the given input passes straight to the valves
 step = sims.steps([0.1], [30.0])  # u_c = 30 duty units from t = 0.1 s
 trace = sims.rollout(segment.mrac(), ctrl, true, step, 3.0, full_rate=True)
-segment.write_trace(trace.to_segment_trace(), out / "steps.csv")
+segment.write_trace(out / "steps.csv", trace.to_segment_trace())
 
 report = tentacle.fit_files([out / "steps.csv"])  # fits of every segment, +/- standard errors
 for fit, a1 in zip(report.fits, np.asarray(true.a1)):

@@ -19,7 +19,7 @@ print("tip Jacobian rank:", np.linalg.matrix_rank(jac))
 # Inverse kinematics back to that tip, within each segment's bending range.
 low, high = t.ranges_rad[:, 0], t.ranges_rad[:, 1]
 ik = tentacle.solve_ik(tip, t.lengths_m, t.twists_rad, low, high)
-reached = np.asarray(tentacle.tip_position(ik.q, t.lengths_m, t.twists_rad))
-print("IK angles [deg]:", np.round(np.degrees(np.asarray(ik.q)), 1))
+reached = np.asarray(tentacle.tip_position(ik.angles, t.lengths_m, t.twists_rad))
+print("IK angles [deg]:", np.round(np.degrees(np.asarray(ik.angles)), 1))
 print(f"IK residual: {np.linalg.norm(reached - tip) * 1e3:.3f} mm")
 assert np.linalg.norm(reached - tip) < 1e-3  # within 1 mm

@@ -9,6 +9,7 @@ trace schema live here too. Everything is SI (seconds,
 radians); see :mod:`segment._units` for the one place where the paper's degrees, duty percent and gamma are converted.
 """
 
+from ._config_rules import CONFIG_BOUNDS, check_controller_config, reference_model_stable
 from ._controller import (
     CONTROLLERS,
     HORIZON_TICKS_PAPER,
@@ -85,7 +86,7 @@ from ._validate import ParameterError
 
 #: Identification and the reference-model choice made from its fits, imported on first use
 #: (``segment.fit_segments``, ``from segment import SegmentFit``): they pull in optax and the
-#: fit's models, about 0.1 s of every process start that never fits (a segment node, the
+#: fit's models, which would lengthen every process start that never fits (a segment node, the
 #: coordinator, a simulation).
 _LAZY = {
     "MODELS": ".sysid",
@@ -121,6 +122,7 @@ def __dir__():
 
 __all__ = [
     "ParameterError",
+    "CONFIG_BOUNDS", "check_controller_config", "reference_model_stable",
     "A1M_PAPER",
     "A1_IDENTIFIED",
     "A2M_PAPER",

@@ -68,7 +68,7 @@ def zoh_matrices_closed_form(a1, a2, b, dt, xp=jnp):
     fast pole underflows to 0 instead of making ``inf * 0``). ``1 - Phi_xx`` is about
     ``a1 dt^2 / 2``: computed in float64, as system identification does, it keeps about
     13 digits at the identified plant's 1 kHz (``tests/test_segment.py`` checks it
-    against the matrix exponential). It compiles in about half the time of the
+    against the matrix exponential). It compiles in less time than the
     exponential (Pade approximants, scaling and squaring, their derivatives;
     ``docs/benchmarks.md`` has the figures), which is why the output-error fit uses it;
     the rollouts discretize their plants with it on the host (``xp=numpy``, float64, then

@@ -124,7 +124,7 @@ def check_trace(trace: SegmentTrace, source: str = "trace") -> None:
     if peak > MAX_PLAUSIBLE_ANGLE_RAD:
         raise TraceError(
             f"{source}: |x| reaches {peak:.4g}, beyond pi: the angles look like degrees. The schema wants "
-            f"radians (divide by {DEG_PER_RAD:.4f}, or read with angle_unit='deg' / tentacle fit --degrees)")
+            f"radians (divide by {DEG_PER_RAD:.4f}, or read with angle_unit='deg')")
     u_min, u_max = float(np.min(trace.u)), float(np.max(trace.u))
     if u_min >= 0.0 and u_max > 1.5 * UC_LIMIT and u_max <= 100.0:
         raise TraceError(

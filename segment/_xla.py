@@ -1,13 +1,11 @@
 """XLA compile choices made per program: XLA:CPU's older fusion emitters for the fit.
 
 XLA:CPU has two code generators for fused elementwise work, its newer fusion emitters
-(the default) and the older ones (``xla_cpu_use_fusion_emitters=false``). Measured on this
-project's 2-vCPU VM (``docs/benchmarks.md``, 2026-12-17), the older ones compile the fit's
-programs in about a third less time (``tentacle bench fit``'s ``compile_s`` 6.3-6.6 -> 4.2-4.7 s)
-and run its warm fit about 10 % faster, but run the population rollout of 8192 actuators
-12-15 % slower. So the fit's programs ask for them (:func:`fit_jit`) and the rollouts keep
-the default; the test suite compiles everything with them (``tests/conftest.py``, the same
-:func:`older_fusion_emitters_known` check).
+(the default) and the older ones (``xla_cpu_use_fusion_emitters=false``). The older ones
+compile the fit's programs in less time and run its warm fit faster, but run the population
+rollout slower (measured: ``docs/benchmarks.md``). So the fit's programs ask for them
+(:func:`fit_jit`) and the rollouts keep the default; the test suite compiles everything with
+them (``tests/conftest.py``, the same :func:`older_fusion_emitters_known` check).
 """
 
 from __future__ import annotations

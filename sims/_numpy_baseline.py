@@ -53,7 +53,7 @@ def knob_value(knots, knot_dt, limit, t):
 
 def discretize(a1, a2, b, dt):
     """Per-actuator ZOH matrices with SciPy: ``phi (4, N)``, ``gam (2, N)``."""
-    import scipy.linalg  # here, not at the top: 0.37 s of the start of every command that never steps this twin
+    import scipy.linalg  # here, not at the top: its import would lengthen every command that never steps this twin
 
     phi = np.empty((4, a1.size))
     gam = np.empty((2, a1.size))
@@ -77,7 +77,7 @@ class NumpyPlant:
         self.seeds = np.asarray(noise_seeds, np.uint32)
         n = self.seeds.size
         # the closed-form ZOH, in float64 (as sims.discretize_on_host): no SciPy to import at
-        # every segment node's start (0.2 s); it agrees with SciPy's expm to float64 rounding
+        # every segment node's start; it agrees with SciPy's expm to float64 rounding
         f64 = np.float64
         phi, gam = zoh_matrices_closed_form(p["a1"].astype(f64), p["a2"].astype(f64), p["b"].astype(f64),
                                             f64(self.dt), xp=np)

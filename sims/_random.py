@@ -1,7 +1,7 @@
 """Random draws whose compiled programs do not depend on how many values are drawn.
 
 ``jax.random`` compiles one small program per shape: every population size, knob length
-and batch used to compile its own (about 200 compiles, 51 s of CPU, in the test suite).
+and batch would compile its own (in the test suite, hundreds of them).
 With partitionable Threefry (JAX's default, ``jax_threefry_partitionable``) the value at a
 flat position depends only on the key and that position, so a longer draw starts with the
 shorter one: :func:`draw` draws a rounded-up flat length and keeps the leading values. The

@@ -62,7 +62,7 @@ def padded_size(n: int, n_shards: int) -> int:
     multiple of ``n_shards``, and a small batch (up to :data:`SMALL_BATCH`) first to a power of
     two. Small populations then share compiled programs (3 and 4 actuators run one program, 5
     to 8 another): at that size a tick costs the same whatever the batch, and a new program
-    about a second to compile. The padding repeats the last actuator and is dropped afterwards."""
+    costs a compile. The padding repeats the last actuator and is dropped afterwards."""
     size = n if n > SMALL_BATCH else round_up_size(n, SMALL_BATCH)
     return -(-size // n_shards) * n_shards
 

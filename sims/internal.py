@@ -12,6 +12,10 @@ beyond its public API, as ``equinox.internal`` is for equinox. Not for users.
 * :mod:`distributed`: the pieces a rollout needs to run on the global mesh of a
   multi-process job (devices, global arrays, this process's columns, gathering), and how its
   processes stop together (``process_gone``, which the tests use to see a process has exited).
+* The differentiable closed loop's pieces that the tentacle's reuses (:func:`scan_ticks`: a
+  checkpointed scan of ticks with decimated records; :func:`loop_dtype`, :func:`as_dtype`:
+  the loop's precision from its parameters; :func:`batch_seeds`, :func:`check_static`,
+  :func:`positive_int`, :data:`CHECKPOINT_TICKS`).
 * :mod:`numpy_baseline`: the closed loop in plain NumPy (the benchmark's other side and
   a parity reference for :func:`sims.rollout`).
 """
@@ -19,8 +23,26 @@ beyond its public API, as ``equinox.internal`` is for equinox. Not for users.
 from . import _distributed as distributed
 from . import _numpy_baseline as numpy_baseline
 from ._chunks import chunk_capacity, chunk_plan, plan_capacity
+from ._closed_loop import CHECKPOINT_TICKS, as_dtype, batch_seeds, check_static, loop_dtype, positive_int, scan_ticks
 from ._rollout import CPU_COMPILER_OPTIONS, noise_seeds, prepare
 from ._shards import batch_mesh, padded_size
 
-__all__ = ["CPU_COMPILER_OPTIONS", "batch_mesh", "chunk_capacity", "chunk_plan", "distributed", "noise_seeds",
-           "numpy_baseline", "padded_size", "plan_capacity", "prepare"]
+__all__ = [
+    "CHECKPOINT_TICKS",
+    "CPU_COMPILER_OPTIONS",
+    "as_dtype",
+    "batch_mesh",
+    "batch_seeds",
+    "check_static",
+    "chunk_capacity",
+    "chunk_plan",
+    "distributed",
+    "loop_dtype",
+    "noise_seeds",
+    "numpy_baseline",
+    "padded_size",
+    "plan_capacity",
+    "positive_int",
+    "prepare",
+    "scan_ticks",
+]

@@ -30,7 +30,7 @@ Examples:
     [0.0, 0.0, 0.75]
 """
 
-# CLOSED_LOOP from ._closed_loop import TentacleClosedLoop, tentacle_closed_loop
+from ._closed_loop import TentacleClosedLoop, tentacle_closed_loop
 from ._description import (
     DEFAULT_DESCRIPTION,
     DescriptionError,
@@ -105,8 +105,8 @@ __all__ = [
     "figure_eight",
     "fit_files",
     "FitReport",
-    "Geometry",
     "geometry",
+    "Geometry",
     "IKResult",
     "knob_angles",
     "Plan",
@@ -128,7 +128,9 @@ __all__ = [
     "solve_ik",
     "solve_ik_trajectory",
     "Tentacle",
+    "tentacle_closed_loop",
     "tentacle_rollout",
+    "TentacleClosedLoop",
     "TentacleSimPlan",
     "TentacleSimResult",
     "TentacleTrace",

@@ -81,8 +81,8 @@ def sin_cos(q, xp=jnp):
     """``(sin q, cos q)``; under JAX from polynomials, for the loop's speed.
 
     XLA's CPU sine and cosine reduce any float32 argument exactly (a slow path for huge
-    ones) and cost about 3 ns per element and core, more than the rest of the gravity
-    moment. Bending angles are a few radians: ``q`` is reduced by ``2 pi`` (Cody-Waite, two
+    ones) and cost more than the rest of the gravity moment (measured: ``docs/benchmarks.md``).
+    Bending angles are a few radians: ``q`` is reduced by ``2 pi`` (Cody-Waite, two
     parts), halved into [-pi/2, pi/2], where Taylor polynomials of degree 13 and 14 are
     within 1e-9, and doubled back (``sin q = 2 s c``, ``cos q = 2 c^2 - 1``): within 3e-7 of
     the exact values for ``|q| <= 20 rad`` (``tests/test_dynamics.py``). NumPy's own, or

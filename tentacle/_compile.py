@@ -55,8 +55,8 @@ CACHE_MAX_BYTES = 1 << 30
 #: ... to this fraction of it, so that trimming is rare and not on every command.
 CACHE_TRIM_TO = 0.5
 #: A command looks at the cache's size at most this often [s]: a full cache holds some 70,000
-#: programs (15 kB each on average), and listing that many took 0.34 s here (0.97 s with the
-#: page cache dropped).
+#: programs (15 kB each on average), too many to list at every command's start (measured:
+#: ``docs/benchmarks.md``).
 CACHE_CHECK_INTERVAL_S = 3600.0
 #: JAX's name for a compiled program in its cache directory (``jax._src.lru_cache``).
 _CACHE_SUFFIX = "-cache"

@@ -177,7 +177,7 @@ def _ramp_in(t, x_d):
 
 #: Goals per IK call: every path is solved in blocks of this many (the last one padded, the
 #: padding skipped), so the scale search on a sparse path and the full path share one
-#: compiled program (IK compiles in about 2 s; one shape per path length would redo it).
+#: compiled program (IK is slow to compile; one shape per path length would redo it).
 IK_BLOCK = 128
 
 

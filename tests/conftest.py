@@ -16,10 +16,9 @@ def _test_xla_flags() -> str:
 
     And XLA:CPU's older fusion emitters for every program (``segment._xla``: the fit's
     programs ask for them anyway; the commands' rollouts keep XLA's default). The suite is
-    mostly compiling (XLA 572 of 837 s of CPU in a profiled run), and they compile it in
-    348 s, the whole suite in 390 s against 487 s (docs/benchmarks.md, 2026-12-17). The whole
-    suite passes under either (both run in full that day), and the main job's end-to-end test
-    runs with the commands' own XLA configuration.
+    mostly compiling, and the older emitters compile its programs in less time (measured:
+    docs/benchmarks.md). The whole suite passes under either, and the main job's end-to-end
+    test runs with the commands' own XLA configuration.
     """
     from segment.internal import OLDER_FUSION_EMITTERS, older_fusion_emitters_known
 
@@ -30,9 +29,9 @@ def _test_xla_flags() -> str:
 
 
 os.environ.setdefault("XLA_FLAGS", _test_xla_flags())
-#: Compiled programs kept between runs of the suite (never in ~/.cache): the whole suite compiles
-#: for about 4 minutes of CPU, and a second run reads most of it back (docs/benchmarks.md,
-#: 2026-12-17). A fresh clone, as CI, starts empty; ``pytest --cache-clear`` empties it, and
+#: Compiled programs kept between runs of the suite (never in ~/.cache): the suite spends much
+#: of its CPU compiling, and a second run reads most of it back (measured: docs/benchmarks.md).
+#: A fresh clone, as CI, starts empty; ``pytest --cache-clear`` empties it, and
 #: ``TENTACLE_JAX_CACHE=DIR`` (or ``off``) picks another. Bounded as a command's cache is: the
 #: ``use_compilation_cache`` below looks at its size hourly
 #: (``tentacle._compile.trim_compilation_cache_now_and_then``).

@@ -9,6 +9,8 @@ import time
 import numpy as np
 import pytest
 
+import segment
+
 EXPECTED_SINE_KEYS = {"actuator", "freq_hz", "gamma_paper", "rms_deg_mean", "rms_deg_std"}
 
 
@@ -261,3 +263,20 @@ def test_a_signal_during_a_held_chunk_lands_after_the_whole_chunk_is_recorded(tm
     assert sent.is_set() and finished == n * 5
     temporal = sum(c.num_rows for c in rr.chunk.RrdReader(str(tmp_path / "sim.rrd")).stream() if not c.is_static)
     assert temporal == n * 5 * rows
+
+
+def test_library_errors_name_parameters_and_the_command_line_names_its_flags(cli, tmp_path):
+    import tentacle
+
+    with pytest.raises(segment.ParameterError, match="^n_segments must be a positive integer") as caught:
+        tentacle.resize(tentacle.read_tentacle(), 0)
+    assert caught.value.parameter == "n_segments"
+    proc = cli("sim", "--segments", "0", "--out", str(tmp_path))
+    assert proc.returncode == 2 and proc.stderr == "tentacle: error: --segments must be a positive integer, got 0\n"
+    # a hint about a library argument reads as the flag that sets it
+    flat = tmp_path / "flat.csv"
+    t = np.arange(0, 1.0, 0.01)
+    segment.write_trace(flat, segment.make_trace(t, np.full_like(t, 5.0), 0.01 * t, np.zeros(t.size, int),
+                                                 np.zeros(t.size, int)))
+    proc = cli("fit", str(flat))
+    assert proc.returncode == 2 and "--model output-error" in proc.stderr and "model='" not in proc.stderr

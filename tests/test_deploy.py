@@ -68,9 +68,9 @@ def test_sigkill_of_the_coordinator_puts_segments_safe_within_the_watchdog_and_t
         first_safe = observer.first_safe(kill_ns)
         entered = {sid: watchdog_entry(f) for sid, f in first_safe.items()}
         # In wall time: within the watchdog + 20 ms of the kill, as long as the node's ticks keep
-        # time. With the suite on two cores they do not always (a CI run saw 122 ms), so the
-        # node's own report of how far behind its ticks ran is allowed on top; `bench link` times
-        # the kill on a quiet, pinned node (coordinator_kill_safe_ms).
+        # time. With the suite on two cores they do not always, so the node's own report of how
+        # far behind its ticks ran is allowed on top; `bench link` times the kill on a quiet,
+        # pinned node (coordinator_kill_safe_ms).
         assert wait_until(lambda: observer.node_delay_ms(first_safe.values()) is not None, 5.0)
         delay_ms = observer.node_delay_ms(first_safe.values())
         for sid, (_, entry_ns) in entered.items():
@@ -128,9 +128,9 @@ def test_sigkill_of_one_segment_is_seen_at_once_and_the_others_keep_going(tmp_pa
             assert wait_until(lambda: not coordinator.links[1].present, 1.0)
             gone_ms = (coordinator.links[1].left_ns - kill_ns) / 1e6
             # Seen from the closed connection, not from a timeout (liveliness would take seconds).
-            # Typically well under 50 ms; a fresh-clone CI run with the whole suite on two cores
-            # measured 58.9 ms, so this test does not hold the 50 ms target: `bench link` times
-            # it (kill_seen_ms, test_bench_link_json_times_the_link_a_killed_segment_and_a_killed_coordinator).
+            # With the whole suite on two cores it can take longer than the 50 ms target, so this
+            # test does not hold that target: `bench link` times it on a quiet machine
+            # (kill_seen_ms, test_bench_link_json_times_the_link_a_killed_segment_and_a_killed_coordinator).
             assert gone_ms <= 250.0, f"segment 1 marked gone {gone_ms:.1f} ms after the kill"
             # an update already past its presence check when the departure landed may still send one
             # setpoint; count from the first update that began after it
@@ -191,7 +191,7 @@ def test_a_segment_node_stops_on_sigterm_and_writes_its_stats(tmp_path):
         assert node.wait(timeout=20) == 0
         data = json.loads(stats.read_text())
         # A second at 1 kHz: ticks run, or counted missed where a loaded machine held the
-        # loop back (the suite once saw 74 ticks in 0.3 s).
+        # loop back (so the count asked for is far below a thousand).
         assert data["ticks"] > 0 and data["ticks"] + data["missed_ticks"] > 100 and data["segments"] == [0]
     finally:
         stop_processes([node])
@@ -214,7 +214,7 @@ def test_demo_json_end_to_end_and_the_fit_reads_its_trace(cli, tmp_path):
         assert np.isfinite(s["rms_deg"]) and s["rms_deg"] < 5.0 and s["watchdog_trips"] == 0, logs
     link = report["link"]
     # 400 update slots of 10 ms: each ran (one setpoint per segment) or, woken late, was skipped
-    # (a loaded CI machine starved the coordinator for up to 0.5 s at a time: most still run)
+    # (a loaded CI machine can starve the coordinator for many slots in a row: most still run)
     assert link["coordinator_updates"] + link["skipped_updates"] == 400 and link["coordinator_updates"] >= 200
     assert link["lost_setpoints"] == 0 and link["sent_setpoints"] == 2 * link["coordinator_updates"]
     assert 0 < link["setpoint_latency_p50_ms"] < 20
@@ -232,7 +232,7 @@ def test_demo_json_end_to_end_and_the_fit_reads_its_trace(cli, tmp_path):
         # Every tick the coordinator traced, from before the first setpoint (the demo drives once
         # the recorder hears every segment) to the last (the nodes stop before the recorder), is
         # in the recording made by the recorder process. A starved node resyncs its schedule and
-        # runs fewer ticks than 4 s hold (3812 driven ticks in one loaded run): the trace says.
+        # runs fewer ticks than 4 s hold: the trace says.
         ticks = np.round(trace.t[trace.segment == sid] * 1e3).astype(np.int64)
         driven = ticks[trace.u[trace.segment == sid] != 0]
         assert driven.size > 3000 and ticks.size > driven.size
@@ -252,12 +252,12 @@ def test_demo_json_end_to_end_and_the_fit_reads_its_trace(cli, tmp_path):
     fits = {row["segment"]: row for row in json.loads(fit.stdout)["segments"]}
     assert sorted(fits) == [0, 1]
     for sid, row in fits.items():
-        # (4210 samples of the 4 s here; 3270 in one CI run on a loaded machine)
+        # (fewer samples than the 4 s hold where a loaded machine's nodes miss ticks)
         assert row["converged"] and row["n_samples"] >= 2000, row
         assert abs(row["tau1"] / tau1[sid] - 1.0) < 0.15, (row["tau1"], tau1[sid])
         assert abs((row["b"] / row["a1"]) / (b[sid] / a1[sid]) - 1.0) < 0.2, row
-        # 25 runs here, 8 of them beside two busy loops: 26-31 ms for 29, 58-66 ms for 60; one
-        # run of the file failed this once (its value was not kept: the message now says it all)
+        # The fitted dead time lands a few ms from the truth, also beside busy loops
+        # (docs/benchmarks.md); the message keeps the fit's row and the link figures
         assert abs(row["delay_s"] - delay[sid]) < 0.015, (row, delay[sid], link)
 
 

@@ -177,7 +177,7 @@ def test_processes_flag_runs_an_experiment_as_one_job_with_the_same_result(cli):
 def _recorded(part) -> bool:
     """The worker has appended to its part of the recording beyond its declarations: it is
     writing its first 5 s chunk (200 actuators x 5 signals x 200 samples: about 5.5 MB; the
-    declarations before it about 1.0 MB, measured on 2026-12-17 from a 400-actuator job). A
+    declarations before it about 1.0 MB in a 400-actuator job). A
     worker that has simulated its whole run has already moved the part to its final name."""
     for path in (part, part.with_name(part.name.removesuffix(".part"))):
         try:
@@ -205,8 +205,8 @@ def _children(pid: int) -> list:
 
 @contextlib.contextmanager
 def _job(out, capture: bool = True):
-    """A 600 s `sim --actuators 400 --processes 2` job writing into ``out`` (about 45 s of
-    wall time here: it runs well past the moment each test ends it); yields
+    """A 600 s `sim --actuators 400 --processes 2` job writing into ``out`` (long enough to
+    run well past the moment each test ends it); yields
     ``(launcher, workers)`` once both workers exist. Whatever is still running at the end,
     launcher or worker, is killed by its PID."""
     pipe = subprocess.PIPE if capture else subprocess.DEVNULL
@@ -289,7 +289,7 @@ def test_bench_sim_processes_json(cli):
 
 @pytest.mark.slow
 def test_the_tentacle_sim_as_a_job_of_two_processes_reports_what_one_process_does(cli, tmp_path):
-    # 3 segments compile 4x faster than 8; the knob plans in angle space (no IK to wait for)
+    # 3 segments compile much faster than 8; the knob plans in angle space (no IK to wait for)
     args = ("sim", "--duration", "3", "--batch", "2", "--segments", "3", "--trajectory", "knob", "--json")
     job = run(*args, "--out", str(tmp_path / "two"), "--processes", "2")
     single = cli(*args, "--out", str(tmp_path / "one"))  # the one-process run, in this process

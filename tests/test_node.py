@@ -183,8 +183,8 @@ def test_coordinator_drives_nodes_and_writes_a_fittable_trace(hub, tmp_path):
         assert abs(r["model_rms_deg"] - expected) < 0.4, (r, expected)
         assert r["rms_deg"] < expected + 1.0
     data = segment.read_trace(trace)
-    # 3 s of two segments is 6000 ticks at most; a loaded machine's node misses some (4921 were
-    # recorded once under the whole suite), and the run ends at 3 s of wall time
+    # 3 s of two segments is 6000 ticks at most; a loaded machine's node misses some (under the
+    # whole suite), and the run ends at 3 s of wall time
     assert set(np.unique(data.segment)) == {0, 1} and data.t.size > 4000
     assert len(segment.split_series(data)) >= 2  # uniformly sampled series, as the fit needs
 

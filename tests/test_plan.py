@@ -6,7 +6,21 @@ import numpy as np
 import pytest
 
 import segment
-from tentacle import COORDINATOR_HZ, RAMP_S, circle, default_path, figure_eight, knob_angles, plan_setpoints, plan_tip_path, read_angles_csv, read_tentacle, resample, tip_path, waypoints
+from tentacle import (
+    COORDINATOR_HZ,
+    RAMP_S,
+    circle,
+    default_path,
+    figure_eight,
+    knob_angles,
+    plan_setpoints,
+    plan_tip_path,
+    read_angles_csv,
+    read_tentacle,
+    resample,
+    tip_path,
+    waypoints,
+)
 
 
 def test_figure_eight_circle_and_waypoints_have_their_shape():

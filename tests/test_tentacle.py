@@ -152,7 +152,7 @@ def test_view_says_clearly_when_there_is_no_display(cli, tmp_path, monkeypatch):
 
 def test_bench_tentacle_json_has_every_column(cli):
     # 3 segments, as test_numpy_tentacles_match_the_jax_rollout's loop (the same program: the
-    # 8-segment tick is the same code and compiles 4x longer)
+    # 8-segment tick is the same code and compiles much longer)
     proc = cli("bench", "tentacle", "--json", "--batches", "2", "--couplings", "gravity", "--segments", "3",
                "--duration", "0.15", "--numpy-duration", "0.02", "--repeats", "1")
     assert proc.returncode == 0, proc.stderr
@@ -166,7 +166,7 @@ def test_bench_tentacle_json_has_every_column(cli):
 
 def test_numpy_tentacles_match_the_jax_rollout():
     """The benchmark's NumPy side runs the same loop: its final angles match the JAX rollout's
-    (on 3 segments: the same code as 8, a quarter of the compile time)."""
+    (on 3 segments: the same code as 8, in much less compile time)."""
     from tentacle import tentacle_rollout
     from tentacle.bench import numpy_tentacles
     from tentacle.bench._tentacle import EVERY, _setup
@@ -226,3 +226,17 @@ def test_a_waypoint_plan_passes_through_its_waypoints(tmp_path):
         plan_tentacle_sim(duration_s=5.0, waypoints_csv=bad)
     with pytest.raises(ValueError, match="not both"):
         plan_tentacle_sim(duration_s=5.0, waypoints_csv=path, angles_csv=path)
+
+
+@pytest.mark.slow
+def test_bench_grad_measures_a_finite_gradient_in_a_process_of_its_own(cli):
+    import json
+
+    proc = cli("bench", "grad", "--batch", "1", "--duration", "0.2", "--segments", "2", "--checkpoint", "50", "--json")
+    assert proc.returncode == 0, proc.stderr
+    (row,) = json.loads(proc.stdout)["results"]
+    assert row["ran"] and row["finite"] and row["checkpoint_ticks"] == 50
+    assert row["gradient_xla_memory"]["buffers_bytes"] > 0 and row["peak_rss_bytes"] > 0
+    assert set(row["grad_norms"]) == {"a1", "bm", "gamma", "payload_kg"}
+    bad = cli("bench", "grad", "--checkpoint", "0")
+    assert bad.returncode == 2 and "--checkpoint entries must be a positive integer" in bad.stderr

@@ -233,9 +233,9 @@ class RingStats:
     def summary_us(self, qs, last: int | None = None) -> tuple:
         """The ``qs``-th percentiles [us] of the window (or of the ``last`` values), as
         :meth:`percentile_us` gives them (linear interpolation), from one sort; -1 each when
-        empty. ``100`` is the maximum. For a loop that reports them inside a tick: the node's
-        five values cost 24 us so, against 120 us as one ``np.percentile`` each and 97 us as
-        one vectorized call per window."""
+        empty. ``100`` is the maximum. For a loop that reports them inside a tick: one sort
+        serves every percentile, where ``np.percentile`` (one call each, or one vectorized
+        call per window) costs far more (measured: ``docs/benchmarks.md``)."""
         w = self.window() if last is None else self.recent(last)
         if not w.size:
             return tuple(-1.0 for _ in qs)
@@ -297,10 +297,11 @@ class Scheduler:
     reports overruns.
 
     Each tick's deadline is ``start + n dt``. The wait sleeps until ``spin_s`` before it and
-    spins the rest: on this project's 2-core VM a sleeping thread wakes up to 0.5 ms late
-    (p99), a spinning one within 50 us, at the cost of ``spin_s / dt`` of a core. With
-    ``spin_s = dt`` the thread never sleeps, so its vCPU never halts: a halted vCPU was given
-    back 1-10 ms late a few times a second (``tentacle bench link`` measures this floor). A tick
+    spins the rest: a sleeping thread wakes late by a large part of a period on a loaded or
+    virtual machine, a spinning one on time, at the cost of ``spin_s / dt`` of a core. With
+    ``spin_s = dt`` the thread never sleeps, so its vCPU never halts: a hypervisor can give a
+    halted vCPU back late by several periods (``tentacle bench link`` measures this floor;
+    measured: ``docs/benchmarks.md``). A tick
     that starts more than one period late is a *missed* tick (it ran in its successor's slot). Ticks are never skipped, so a
     simulated plant keeps its own time; after more than ``resync_ticks`` of backlog the
     schedule restarts from now and the skipped slots are counted as missed.
@@ -328,7 +329,7 @@ class Scheduler:
         if deadline - self.spin_ns > now:
             time.sleep((deadline - self.spin_ns - now) * 1e-9)
             now = time.monotonic_ns()
-        while now < deadline:  # the last spin_ns busy: a VM's wake-up from sleep is late by up to 0.5 ms
+        while now < deadline:  # the last spin_ns busy: a wake-up from sleep can be late, a spin is not
             now = time.monotonic_ns()
         late = now - deadline
         if self.skip_missed and late >= self.period_ns:

@@ -100,7 +100,7 @@ def step_features_many(series: Sequence[Series], despike: bool = False) -> list[
         for r in np.flatnonzero(~moved):
             s = series[rows[r]]
             raise TraceError(f"segment {s.segment}, experiment {s.experiment}: the input has no step (it never "
-                             f"moves by more than {MIN_STEP} duty units); fit other inputs with --model output-error")
+                             f"moves by more than {MIN_STEP} duty units); fit other inputs with model='output-error'")
         for step_at in np.unique(k):
             block = np.flatnonzero(k == step_at)
             picked = [series[rows[r]] for r in block]
@@ -131,7 +131,7 @@ def _step_features_block(series: list[Series], u: np.ndarray, k: int, despike: b
     for i in np.flatnonzero(spread > np.maximum(STEP_FLAT_REL * np.abs(level - u[:, 0]), STEP_FLAT_ABS)):
         s = series[i]
         raise TraceError(f"segment {s.segment}, experiment {s.experiment}: the input is not a single step (it keeps "
-                         f"changing after t = {s.t[k]:.4g} s); fit it with --model output-error")
+                         f"changing after t = {s.t[k]:.4g} s); fit it with model='output-error'")
     du = level - np.mean(u[:, :k], axis=1)
     x_before = np.mean(x[:, :k], axis=1)
     tail = max(n_t // FINAL_DIVISOR, 1)

@@ -99,8 +99,8 @@ class SegmentFit(NamedTuple):
         log scale: ``value exp(+/- z std / value)``. It stays positive and respects products
         such as ``a1 = 1 / (tau1 tau2)`` when tau2 is poorly determined, where the delta
         method's symmetric ``value +/- z std`` would reach below zero."""
-        # scipy.special here, not at the top: 0.3 s of every process's start (a node never fits);
-        # its normal quantile, without scipy.stats (0.5 s)
+        # scipy.special here, not at the top: its import would lengthen every process's start (a
+        # node never fits); its normal quantile, without scipy.stats (a slower import still)
         from scipy.special import ndtri
 
         value, std = getattr(self, name), self.std[name]
@@ -134,7 +134,7 @@ class SegmentFit(NamedTuple):
 def _sample_sums(z, data, n_effective, delta, model: FitModel, variant: Variant, linearize: bool = True):
     """Per segment, everything the uncertainty needs from the samples: ``J^T J`` (with
     ``linearize``; a least-squares fit has it from its last iteration, and skipping the
-    Jacobian makes this program a third as costly to compile), the cost, Huber's residual
+    Jacobian makes this program much cheaper to compile), the cost, Huber's residual
     sum (``delta`` > 0) and the residuals' Ljung-Box statistic. Split over the host's
     devices, one core each, like the solver's rounds."""
 
@@ -383,10 +383,10 @@ def plausibility_warnings(fit: SegmentFit) -> tuple:
     low, high = FULL_SCALE_PLAUSIBLE_RAD
     if np.isfinite(full_scale) and full_scale > high:
         out.append(f"the full-scale angle b/a1 x {UC_LIMIT:g} = {full_scale:.3g} rad is more than a turn: are the "
-                   f"angles in degrees read as radians? (pass --degrees)")
+                   f"angles in degrees read as radians? (read them with angle_unit='deg')")
     elif np.isfinite(full_scale) and full_scale < low:
         out.append(f"the full-scale angle b/a1 x {UC_LIMIT:g} = {full_scale:.3g} rad ({full_scale * DEG_PER_RAD:.2g} "
-                   f"deg) is tiny: are the angles in radians read as degrees (drop --degrees), or is the sensor "
+                   f"deg) is tiny: are the angles in radians read as degrees (drop angle_unit='deg'), or is the sensor "
                    f"barely moving?")
     return tuple(out)
 

@@ -109,8 +109,9 @@ def padded_samples(n: int) -> int:
     from 64 samples on.
 
     The fit's programs compile for this length, so traces whose lengths differ a little share
-    them (the compilation cache serves the second fit): a 4 s ``tentacle demo`` records
-    4210-4570 samples per segment from run to run, all padded to 4608. 3000 samples pad to 3072.
+    them (the compilation cache serves the second fit): a ``tentacle demo`` of the same
+    duration records a slightly different number of samples from run to run (its ticks run on
+    wall time), and 4097 to 4608 samples all pad to 4608. 3000 samples pad to 3072.
     """
     step = max(LANES, 1 << max(0, int(n).bit_length() - 1 - SAMPLE_BUCKETS_LOG2))
     return -(-int(n) // step) * step

@@ -7,9 +7,8 @@ equations, ``normal_equations=``), solves the damped normal
 equations with Marquardt's diagonal scaling and accepts the step if the cost falls. The
 damping follows Nielsen (1999): an accepted step divides it by up to 3, by how well the
 linearization predicted the fall (``max(1/3, 1 - (2 rho - 1)^3)`` with ``rho`` the gain
-ratio), a rejected one multiplies it by 4. Against a fixed division by 3.3, on ``tentacle
-bench fit``'s 1024 step responses: 12.2 -> 10.6 iterations on average, 25 -> 16 at the
-90th percentile, the same optima.
+ratio), a rejected one multiplies it by 4. It reaches the same optima in fewer iterations
+than a fixed division (measured: ``docs/benchmarks.md``).
 Under ``vmap`` every problem keeps its own damping and stops on its own criterion;
 the batch loop runs until the slowest is done, the others frozen in place.
 

@@ -45,8 +45,8 @@ def ljung_box(r, mask, lags: int = LJUNG_BOX_LAGS):
     """Ljung-Box ``Q`` of residuals ``r`` (M,) over the samples with ``mask`` 1 (JAX).
 
     The power and the ``lags`` autocovariances ``sum_t c_t c_{t+k}`` are summed in one
-    variadic reduction (one pass over the samples; a slice per lag made XLA write a
-    shifted copy of the residuals per lag, 6x slower at 1024 segments x 3000 samples).
+    variadic reduction (one pass over the samples; a slice per lag would make XLA write a
+    shifted copy of the residuals per lag).
     """
     n = jnp.maximum(jnp.sum(mask), lags + 2.0)
     centred = (r - jnp.sum(r * mask) / n) * mask
@@ -62,8 +62,8 @@ def ljung_box(r, mask, lags: int = LJUNG_BOX_LAGS):
 def ljung_box_p(q, rms, lags: int = LJUNG_BOX_LAGS) -> np.ndarray:
     """The p-value of Ljung-Box statistics ``q`` (white residuals: ``chi^2(lags)``); 1 where the
     residual ``rms`` [rad] is mere rounding (an exact fit)."""
-    # scipy.special here, not at the top: 0.3 s of every process's start (a node never fits);
-    # chi2's survival function, without scipy.stats (0.5 s)
+    # scipy.special here, not at the top: its import would lengthen every process's start (a
+    # node never fits); chi2's survival function, without scipy.stats (a slower import still)
     from scipy.special import chdtrc
 
     return np.where(np.asarray(rms) < ROUNDING_RMS_RAD, 1.0, chdtrc(lags, np.asarray(q, np.float64)))

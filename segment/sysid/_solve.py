@@ -10,17 +10,14 @@ argument of the compiled programs) on its data NamedTuple.
   come in rounds and only the unconverged segments continue into the next. A batch of
   more than :data:`ROUND_CHUNK` runs every round, the first too, in chunks of that
   size (the last padded): one solver program whatever the batch and the rounds, and a
-  chunk's loop stops with its own slowest problem. (A second program for the last
-  rounds, a chunk of 32, was 12 % faster warm before Nielsen's damping update shortened
-  them, 3 % after, and cost a cold fit 1-1.7 s of compiling: not kept.)
-* A cold start compiles the solver (about a second) and the covariance's two programs:
-  the main thread compiles the solver while :class:`Precompiler` compiles the others on
-  a second thread, so that a first fit uses both cores.
+  chunk's loop stops with its own slowest problem.
+* A cold start compiles the solver and the covariance's two programs: the main thread
+  compiles the solver while :class:`Precompiler` compiles the others on a second thread,
+  so that a first fit uses both cores.
 
-Measured with ``tentacle bench fit`` at 1024 segments (``docs/benchmarks.md``): float32
-rounds with a float64 polish, the whole batch first and the stragglers in chunks of 128
-and 16, compiled six solver programs (a cold ``tentacle fit`` of 14-16 s) and were no more
-than about 10 % faster warm (1.0-1.2 s); float64 chunks of 128 compile one (7.8-8.5 s).
+One float64 solver program, in chunks of one size, because compiling dominates a cold fit:
+every further program (a float32 stage, a chunk size for the last rounds) costs a cold fit
+more compile time than it saves a warm one (measured: ``docs/benchmarks.md``).
 """
 
 from __future__ import annotations
@@ -53,8 +50,8 @@ MIN_PROBLEMS_PER_DEVICE = 16
 #: Relative tolerance of the cost change and of the step (SciPy's ``least_squares`` default).
 TOLERANCE = 1e-8
 #: Levenberg-Marquardt's damping at the start, and where it gives up (no descent direction left).
-#: (1e-2 against 1e-3: 9.1 against 10.6 iterations on average on ``tentacle bench fit``'s 1024
-#: step responses, the same optima; 1e-4, 3e-2 and 0.1 took more.)
+#: (1e-2: the start that needs the fewest iterations on ``tentacle bench fit``'s step responses,
+#: for the same optima; measured: ``docs/benchmarks.md``.)
 DAMPING_START = 1e-2
 DAMPING_GIVE_UP = 1e12
 

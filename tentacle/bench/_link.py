@@ -39,11 +39,11 @@ def telemetry_hz(n_segments: int) -> float:
 
 
 #: The bench's node busy-waits this long before each tick (see ``tentacle segment --spin-us``):
-#: one whole period, so its loop thread never sleeps. On this project's 2-core VM a vCPU that
-#: halts in a sleep is given back late, by 1-10 ms about 3-4 times a second (a C loop that
-#: sleeps misses as many ticks as the Python node did); a bare loop that never halts missed
-#: 0-18 ticks in 20 s. Measured at 8 segments, 20 s: 250 us spun, lateness p99 0.30 ms and 121
-#: missed ticks; always spinning, 0.004-0.006 ms and 6-24 (``docs/benchmarks.md``).
+#: one whole period, so its loop thread never sleeps. On a virtual machine a vCPU that halts in
+#: a sleep can be given back late by several periods, whatever loop runs on it (a C loop that
+#: sleeps misses as many ticks as the Python node does); one that never halts keeps its time,
+#: but for the machine's own stalls. So the bench's node spins, with far lower lateness and
+#: fewer missed ticks than a node that sleeps part of each period (measured: ``docs/benchmarks.md``).
 BENCH_SPIN_US = 1000.0
 #: SIGKILLs of a node that ``bench link`` times per size (the coordinator's "segment gone").
 KILL_TRIALS = 3

@@ -19,7 +19,17 @@ import segment
 import sims
 
 from .._processes import ENV_RUN_ID
-from ._common import DEFAULT_OUT, INTERRUPT_NOTE, int_list, output_dir, output_file, progress_bar, signals_held, table
+from ._common import (
+    DEFAULT_OUT,
+    INTERRUPT_NOTE,
+    as_flags,
+    int_list,
+    output_dir,
+    output_file,
+    progress_bar,
+    signals_held,
+    table,
+)
 from ._output import dump as _dump
 
 _EXPERIMENT_COLUMNS = {
@@ -52,7 +62,7 @@ def _print_fit(report, json_out: bool, extra: dict | None = None) -> None:
     print(table(rows, [(k, k, "{}") for k in rows[0]]))
     for f in report.fits:
         for w in f.warnings:
-            print(f"segment {f.segment}: warning: {w}")
+            print(f"segment {f.segment}: warning: {as_flags(w)}")
     rec = report.recommendation
     if math.isnan(rec.bm):
         print("no reference model can be recommended:")

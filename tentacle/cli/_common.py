@@ -81,6 +81,7 @@ def int_list(flag: str, text: str) -> tuple:
 PARAMETER_FLAGS = {
     "angles_csv": "--angles-csv",
     "batch": "--batch",
+    "checkpoint_ticks": "--checkpoint",
     "cpu": "--cpu",
     "duration_s": "--duration",
     "gamma_paper": "--gamma",
@@ -90,6 +91,17 @@ PARAMETER_FLAGS = {
     "segments_per_node": "--segments-per-node",
     "telemetry_hz": "--telemetry-hz",
 }
+
+
+#: How a message's hint about a library argument reads on the command line.
+ARGUMENT_FLAGS = {"angle_unit='deg'": "--degrees", "model='output-error'": "--model output-error"}
+
+
+def as_flags(text: str) -> str:
+    """``text`` with every library argument it suggests (:data:`ARGUMENT_FLAGS`) as its flag."""
+    for argument, flag in ARGUMENT_FLAGS.items():
+        text = text.replace(argument, flag)
+    return text
 
 
 def describe(exc: Exception, with_file: bool = True) -> str:
@@ -102,7 +114,7 @@ def describe(exc: Exception, with_file: bool = True) -> str:
     flag = PARAMETER_FLAGS.get(getattr(exc, "parameter", None))
     if flag is not None and message.startswith(exc.parameter):
         message = flag + message[len(exc.parameter):]
-    return message
+    return as_flags(message)
 
 
 #: What an interrupted command has done so far (set as it goes; printed after "interrupted").

@@ -21,7 +21,7 @@ from ._actuators import add_bench_fit_args, add_bench_sim_args, cmd_experiment, 
 from ._common import DEFAULT_OUT, INTERRUPT_NOTE, describe
 from ._deploy import add_deploy_commands
 from ._kinematics import add_kinematics_commands
-from ._tentacle import add_bench_tentacle, add_tentacle_sim_args, add_view_command, run_tentacle_command
+from ._tentacle import add_bench_grad, add_bench_tentacle, add_tentacle_sim_args, add_view_command, run_tentacle_command
 
 
 def _cmd_sim(args) -> int:
@@ -91,6 +91,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_bench_fit_args(which.add_parser("fit", help="the batched step fit against SciPy's loop, side by side",
                                      allow_abbrev=False))
     add_bench_tentacle(which)
+    add_bench_grad(which)
     add_deploy_commands(sub, which)
     return parser
 
@@ -120,7 +121,7 @@ def use_compilation_cache() -> None:
         return
     jax.config.update("jax_compilation_cache_dir", str(path))
     # Every program, the small ones too: a command compiles dozens of them (population
-    # draws, its setup, eager steps) at 0.02-0.3 s each, and reads them back for less.
+    # draws, its setup, eager steps), each reading back in less time than it compiles.
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     trim_compilation_cache_now_and_then(path)
 

@@ -157,3 +157,37 @@ def add_bench_tentacle(which) -> None:
     p.add_argument("--repeats", type=int, default=3, help="interleaved rounds (default 3)")
     p.add_argument("--segments", type=int, metavar="N", help=SEGMENTS_HELP)
     p.set_defaults(func=_cmd_bench_tentacle)
+
+
+def _cmd_bench_grad(args) -> int:
+    from ..bench import bench_grad
+
+    def show(row):
+        if not args.json:
+            memory = row.get("gradient_xla_memory", {}).get("buffers_bytes")
+            text = row.get("error") or (f"gradient {row['gradient_s']:.2f} s, forward {row['forward_s']:.2f} s, "
+                                        f"XLA buffers {memory / 2**20:.1f} MiB, peak RSS "
+                                        f"{row['peak_rss_bytes'] / 2**30:.2f} GiB" if row.get("ran") else
+                                        f"compiled only: XLA buffers {memory / 2**20:.1f} MiB")
+            print(f"checkpoint {row['checkpoint_ticks']}: {text}", flush=True)
+
+    ticks = tuple(None if c.strip() == "none" else int_list("--checkpoint", c)[0]
+                  for c in args.checkpoint.split(",") if c.strip())
+    report = bench_grad(batch=args.batch, duration_s=args.duration, segments=args.segments, checkpoint_ticks=ticks,
+                        repeats=args.repeats, progress=show)
+    if args.json:
+        print(dump(report))
+    return 0
+
+
+def add_bench_grad(which) -> None:
+    p = which.add_parser("grad", help="memory and time of a gradient through the coupled closed loop",
+                         allow_abbrev=False)
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.add_argument("--batch", type=int, default=64, help="tentacles (default 64)")
+    p.add_argument("--duration", type=float, default=20.0, help="simulated seconds at 1 kHz (default 20)")
+    p.add_argument("--segments", type=int, metavar="N", help=SEGMENTS_HELP)
+    p.add_argument("--checkpoint", default="200,none",
+                   help="comma-separated ticks per checkpointed block, 'none' for one plain scan (default 200,none)")
+    p.add_argument("--repeats", type=int, default=1, help="timed runs of each program (default 1)")
+    p.set_defaults(func=_cmd_bench_grad)

@@ -1,7 +1,7 @@
 """The coordinator: inverse-dynamic setpoints at 100 Hz for the segments it finds (``tentacle coordinator``).
 
 * Discovery: a liveliness subscriber on ``tentacle/<name>/segment/*/alive``. A segment
-  whose token goes (its process died: about 2 ms after a SIGKILL, when its socket closes)
+  whose token goes (its process died: soon after a SIGKILL, when its socket closes)
   is marked gone at once and no longer driven; the others go on. One that comes back is
   re-synced from its first telemetry and driven again from the plan's current time.
 * The law, per segment and update c (10 ms): eq. (9)-(10) aiming the segment's reference
@@ -15,8 +15,8 @@
   (:mod:`tentacle.deploy._trace_writer`); a gap (lost telemetry) or a restart starts a new
   experiment, so every series is uniformly sampled.
 * Rerun streaming is a separate process (:func:`tentacle.deploy._record.record_telemetry`, ``tentacle record``) that
-  subscribes to the same telemetry: rerun's logging calls hold the GIL for 100-200 ms at
-  times, which in this process would stall the 100 Hz loop past the segments' watchdog.
+  subscribes to the same telemetry: rerun's logging calls hold the GIL at times for longer
+  than the segments' watchdog, which in this process would stall the 100 Hz loop past it.
 """
 
 from __future__ import annotations
@@ -354,7 +354,8 @@ class Coordinator:
                 active.append(i)
                 now_tick = link.tick + 1 + (now - link.received_ns) // self.dt_ns
                 apply_tick = now_tick + 1
-                # Python's min/max: np.clip on a scalar costs 6 us, 45 % of a 64-segment update.
+                # Python's min/max: np.clip's per-call overhead on a scalar was a large part of a
+                # 64-segment update (measured: docs/benchmarks.md).
                 m.steps[i] = min(max(apply_tick - link.tick, 1), MAX_PROPAGATION_TICKS)
                 if link.last_applied_seq == link.sent_seq or link.sent == 0 or link.safe:
                     m.switch[i] = MAX_PROPAGATION_TICKS + 1  # the reported u_c is the one in force

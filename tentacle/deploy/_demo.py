@@ -156,10 +156,10 @@ def run_demo(*, segments: int = 8, duration_s: float = 20.0, out="tentacle-out/d
              sil: bool = False, watchdog_ms: float = 100.0) -> dict:
     """``tentacle demo``: segment node processes, the coordinator here, on loopback.
 
-    By default one node process per CPU core, each hosting its share of the segments: eight
-    1 kHz Python processes on two cores took 42 s to start and ran up to 39 ms late (p99);
-    two of four segments each, 5 s and 4.7 ms (``docs/benchmarks.md``). ``segments_per_node=1``
-    gives one process per segment, as one microcontroller per segment would be.
+    By default one node process per CPU core, each hosting its share of the segments: more
+    1 kHz Python processes than cores compete for them, start far more slowly and run far
+    later (measured: ``docs/benchmarks.md``). ``segments_per_node=1`` gives one process per
+    segment, as one microcontroller per segment would be.
     """
     segments = segment.internal.check_positive_int("segments", segments)
     if segments_per_node is None:

@@ -162,12 +162,11 @@ class SegmentNode:
             query.reply_err(f"config not applied: {exc}")
 
     def _validated(self, i: int, c: transport.Config) -> segment.ControllerParams:
-        """Segment ``i``'s new settings from ``c``, checked as any controller params are, and the
-        reference model stable at this tick (eq. 7-8 diverge for a stiff or damped enough model)."""
+        """Segment ``i``'s new settings from ``c``, checked by the rules a description's controller
+        table obeys too (:func:`segment.check_controller_config`: the frame's bounds, ordered
+        bounds, the reference model stable at this tick), then as any controller params are."""
         dt = float(self.loop.params.dt_s[i])
-        step = np.array([[1 - 0.5 * c.a1m * dt * dt, dt - 0.5 * c.a2m * dt * dt], [-c.a1m * dt, 1 - c.a2m * dt]])
-        if np.max(np.abs(np.linalg.eigvals(step))) >= 1.0:
-            raise ValueError(f"the reference model a1m = {c.a1m:g}, a2m = {c.a2m:g} is unstable at dt = {dt:g} s")
+        segment.check_controller_config({name: getattr(c, name) for name in transport.CONFIG_FIELDS}, dt)
         return segment.controller_params(gamma_si=c.gamma, a1m=c.a1m, a2m=c.a2m, bm=c.bm, hold_s=c.hold_s,
                                         uc_limit=c.uc_limit, duty_min=c.duty_min, duty_max=c.duty_max,
                                         theta_min=c.theta_min, theta_max=c.theta_max,

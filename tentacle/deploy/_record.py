@@ -1,8 +1,8 @@
 """``tentacle record``: every segment's telemetry into a rerun recording, in its own process.
 
 It subscribes to the telemetry the coordinator receives; rerun's logging calls hold the GIL
-for 100-200 ms at times, which in the coordinator's process stalled its 100 Hz loop past the
-segments' watchdog (:mod:`tentacle.deploy._coordinator`).
+at times for longer than the segments' watchdog, which in the coordinator's process would stall
+its 100 Hz loop past it (:mod:`tentacle.deploy._coordinator`).
 """
 
 from __future__ import annotations
