@@ -37,6 +37,6 @@ if big and big[0]["actuator_steps_per_s"] < 20e9:
     print("gpu-check: below the 20 G actuator-steps/s target at N = 2^20", file=sys.stderr)
 PY
 # The rollout, the tentacle and the fit on this backend (the CPU-only process tests are skipped).
-timeout 240 "$py" -m pytest -p no:cacheprovider -n 0 -q -m "not slow" tests/test_sims.py tests/test_sysid.py \
+timeout 240 "$py" -m pytest -p no:cacheprovider -n 0 -q -m "not slow" tests/test_sims.py tests/test_rollout.py tests/test_closed_loop.py tests/test_sysid.py \
   tests/test_dynamics.py -k "not sharded and not host_devices" 2>&1 | tee "$out/tests.txt"
 echo "gpu-check: done; figures in $out/"

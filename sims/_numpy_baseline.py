@@ -3,7 +3,7 @@
 Same equations as :mod:`segment` and :mod:`sims._plant` (inverse dynamics + MRAC,
 averaged PWM, dead time, asymmetry, bias, moment limit, drift, sensor noise),
 vectorized over actuators with NumPy and stepped tick by tick in Python, as one
-would write it without JAX. ``tests/test_sims.py`` checks it against
+would write it without JAX. ``tests/test_rollout.py`` checks it against
 :func:`sims.rollout` tick for tick.
 """
 

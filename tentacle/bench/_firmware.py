@@ -136,8 +136,8 @@ def telemetry_capacity(baud: float, batch: int = TELEMETRY_BATCH) -> dict:
 
 def link_round_trip(bauds=(115_200, 460_800, 1_000_000), queries: int = 100) -> list:
     from .._description import read_tentacle, resize
-    from ..deploy._demo import stop_processes
-    from ..deploy._sil import start_bridges, start_sil_segments
+    from .._processes import stop_processes
+    from ..deploy import start_bridges, start_sil_segments
 
     tentacle = resize(read_tentacle(None), 1, 0)
     results = []

@@ -27,8 +27,7 @@ import transport
 from .._description import read_tentacle, resize
 from .._plan import plan_path
 from .._processes import free_port, stop_processes
-from ..deploy._coordinator import Coordinator
-from ..deploy._demo import DeployError, link_statistics, node_command, read_stats, start_process, stop_on_signals
+from ..deploy import Coordinator, DeployError, link_statistics, node_command, read_stats, start_process, stop_on_signals
 from ..deploy._node import cpu_seconds
 
 

@@ -126,7 +126,7 @@ def _cmd_ident(args) -> int:
 
 
 def cmd_experiment(args) -> int:
-    from ..viz._figures import FIGURES
+    from ..viz import FIGURES
 
     if args.out:
         output_dir(args.out)
@@ -181,7 +181,7 @@ def cmd_sim_actuators(args) -> int:
                     pwm=args.pwm)
     # rerun and matplotlib (about a second to import) only past the checks, and matplotlib only
     # in the process that draws: a rejected run, or a job's other workers, never load them.
-    from ..viz._rerun import TraceRecorder
+    from ..viz import TraceRecorder
 
     progress = None if (args.json or args.no_progress) else progress_bar()
     out = output_dir(args.out)
@@ -223,7 +223,7 @@ def cmd_sim_actuators(args) -> int:
     if index > 0:  # process 0 reports for the job
         return 0
     _remove_stale_parts(out, count)
-    from ..viz._figures import sim_figure
+    from ..viz import sim_figure
 
     png = sim_figure(result.trace, stale_png)
     if args.json:
@@ -256,7 +256,7 @@ def _remove_stale_parts(out: Path, count: int) -> None:
 
 
 def _cmd_bench_fit(args) -> int:
-    from ..bench._fit import bench_fit
+    from ..bench import bench_fit
 
     report = bench_fit(n=args.n, seed=0, scipy_n=args.scipy_n, repeats=args.repeats)
     if args.json:
@@ -272,7 +272,7 @@ def _cmd_bench_fit(args) -> int:
 
 
 def _cmd_bench_sim(args) -> int:
-    from ..bench._sim import bench_sim
+    from ..bench import bench_sim
 
     sizes = int_list("--sizes", args.sizes)
 

@@ -38,10 +38,10 @@ def _segment_config(args, connect_default):
 
 
 def _cmd_segment(args) -> int:
-    from ..deploy._node import parse_ids, run_segment_node
+    from ..deploy import parse_ids, run_segment_node
 
     stop = threading.Event()
-    from ..deploy._demo import stop_on_signals
+    from ..deploy import stop_on_signals
 
     options = _segment_config(args, DEFAULT_ENDPOINT)
     with stop_on_signals(stop):
@@ -94,7 +94,7 @@ def _summary_table(report) -> str:
 
 
 def _cmd_demo(args) -> int:
-    from ..deploy._demo import run_demo
+    from ..deploy import run_demo
 
     report = run_demo(segments=args.segments, duration_s=args.duration, out=args.out, config=args.config,
                       trajectory=args.trajectory, seed=args.seed, segments_per_node=args.segments_per_node,
@@ -105,8 +105,7 @@ def _cmd_demo(args) -> int:
 
 def _cmd_record(args) -> int:
     from .._description import read_tentacle
-    from ..deploy._demo import stop_on_signals
-    from ..deploy._record import record_telemetry
+    from ..deploy import record_telemetry, stop_on_signals
     from ..deploy._trace_writer import log
 
     if args.expect is not None:
@@ -124,7 +123,7 @@ def _cmd_record(args) -> int:
 
 def _cmd_bridge(args) -> int:
     from .._description import read_tentacle
-    from ..deploy._demo import stop_on_signals
+    from ..deploy import stop_on_signals
     from ..deploy._trace_writer import log
 
     lines = []
@@ -150,7 +149,7 @@ def _cmd_keys(args) -> int:
 
 
 def _cmd_bench_firmware(args) -> int:
-    from ..bench._firmware import bench_firmware
+    from ..bench import bench_firmware
 
     report = bench_firmware()
     print(dump(report) if args.json else json.dumps(report, indent=2))
@@ -158,7 +157,7 @@ def _cmd_bench_firmware(args) -> int:
 
 
 def _cmd_bench_link(args) -> int:
-    from ..bench._link import bench_link
+    from ..bench import bench_link
 
     sizes = [int(s) for s in str(args.sizes).split(",") if s.strip()]
     report = bench_link(sizes, args.duration, args.out, kill_trials=args.kill_trials)

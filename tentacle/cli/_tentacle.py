@@ -47,8 +47,7 @@ def run_tentacle_command(args) -> int:
     from tentacle._plan import backbone_path
     from tentacle._tentacle_sim import plan_tentacle_sim, run_tentacle_sim
 
-    from ..viz._figures import tentacle_figure
-    from ..viz._rerun import write_tentacle_rrd
+    from ..viz import tentacle_figure, write_tentacle_rrd
 
     plan = plan_tentacle_sim(args.config, segments=args.segments, batch=1 if args.batch is None else args.batch,
                              coupling=args.coupling or "full", trajectory=args.trajectory or "figure-eight",
@@ -129,7 +128,7 @@ def add_view_command(sub) -> None:
 
 
 def _cmd_bench_tentacle(args) -> int:
-    from ..bench._tentacle import bench_tentacle
+    from ..bench import bench_tentacle
 
     def show(row):
         if not args.json:

@@ -31,7 +31,7 @@ def record_telemetry(session: zenoh.Session, name: str, dt: float, rrd_path, sto
     of that many segments have come: a declared subscriber is not yet a subscription the
     nodes know of (a peer reaches them only once it has connected to each), and a caller
     that waits for this line records the run from its first tick."""
-    from ..viz._rerun import TelemetryRecorder
+    from ..viz import TelemetryRecorder
 
     decoder = transport.Decoder(transport.TELEMETRY, sequenced=False)
     recorder = TelemetryRecorder(rrd_path, dt)
