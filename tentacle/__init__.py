@@ -33,6 +33,8 @@ Examples:
 from ._closed_loop import TentacleClosedLoop, tentacle_closed_loop
 from ._description import (
     DEFAULT_DESCRIPTION,
+    MAX_POPULATION_INDEX,
+    MAX_SEGMENTS,
     DescriptionError,
     Tentacle,
     batch_plants,
@@ -42,6 +44,7 @@ from ._description import (
 )
 from ._dynamics import (
     COUPLINGS,
+    STIFFNESS_MARGIN,
     Geometry,
     coupling_acceleration,
     coupling_terms,
@@ -63,6 +66,7 @@ from ._kinematics import (
 )
 from ._plan import (
     COORDINATOR_HZ,
+    MAX_IK_SEGMENTS,
     RAMP_S,
     TRAJECTORIES,
     Plan,
@@ -88,8 +92,12 @@ __all__ = [
     "COORDINATOR_HZ",
     "COUPLINGS",
     "DEFAULT_DESCRIPTION",
+    "MAX_IK_SEGMENTS",
+    "MAX_POPULATION_INDEX",
+    "MAX_SEGMENTS",
     "RAMP_S",
     "SIM_CONTROLLERS",
+    "STIFFNESS_MARGIN",
     "TRAJECTORIES",
     "arc_transform",
     "backbone_path",
@@ -105,8 +113,8 @@ __all__ = [
     "figure_eight",
     "fit_files",
     "FitReport",
-    "geometry",
     "Geometry",
+    "geometry",
     "IKResult",
     "knob_angles",
     "Plan",

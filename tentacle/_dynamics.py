@@ -97,8 +97,10 @@ def default_stiffness(lengths_m, masses_kg, payload_kg: float, a1, gravity_m_s2)
     masses = np.asarray(masses_kg, float)
     tip_mass = np.concatenate([masses[1:], [float(payload_kg)]])
     g = float(np.linalg.norm(gravity_m_s2))
-    n = len(lengths)
-    carried = np.array([sum(tip_mass[t] * lengths[i:t + 1].sum() for t in range(i, n)) for i in range(n)])
+    # The moment segment i carries, sum_(t >= i) mu_t (P_(t+1) - P_i) with P the arc length up to
+    # a segment's base, as two suffix sums (linear in S: descriptions of thousands of segments).
+    reach = np.cumsum(lengths)  # P_(t+1)
+    carried = np.cumsum((tip_mass * reach)[::-1])[::-1] - (reach - lengths) * np.cumsum(tip_mass[::-1])[::-1]
     own = np.asarray(a1, float) * masses * lengths**2 / 20.0
     return np.maximum(STIFFNESS_MARGIN * g * carried, own)
 

@@ -10,6 +10,7 @@ turns back into :class:`sims.PlantParams` for simulation.
 from __future__ import annotations
 
 import math
+import sys
 import tomllib
 from pathlib import Path
 from typing import NamedTuple
@@ -44,6 +45,8 @@ def fit_files(paths, *, model: str = "step", estimate_delay: bool = True, asymme
     fitted jointly. (Experiment ids are made distinct per file.) The same file given
     twice is an error (its samples would count double and shrink the standard errors).
     """
+    if isinstance(paths, str | Path):  # one file, not the characters of its name
+        paths = [paths]
     if not paths:
         raise ValueError("give at least one trace file")
     seen = {}
@@ -135,24 +138,58 @@ def write_segment_config(report: FitReport, path) -> Path:
     return path
 
 
+#: The plant fields of a ``[segments.<id>]`` table: the first four required, the gains 1 if absent.
+CONFIG_PLANT_FIELDS = ("a1", "a2", "b", "delay_s", "gain_pos", "gain_neg")
+
+
 def read_segment_config(path) -> tuple[list[int], sims.PlantParams, dict]:
-    """Read a segment configuration: ``(segment ids, PlantParams (N,), reference model dict)``."""
+    """Read a segment configuration: ``(segment ids, PlantParams (N,), reference model dict)``.
+
+    The file :func:`write_segment_config` writes: UTF-8 (a byte-order mark allowed) TOML,
+    ``[segments.<id>]`` tables with an integer id and finite numbers for the plant fields
+    (:data:`CONFIG_PLANT_FIELDS`), and an optional ``[reference_model]`` table. Any other
+    shape is a ``ValueError`` naming the file, the entry and the key.
+    """
     path = Path(path)
     try:
-        config = tomllib.loads(path.read_text())
-    except (OSError, tomllib.TOMLDecodeError) as exc:
+        config = tomllib.loads(path.read_bytes().decode("utf-8-sig"))
+    except (OSError, UnicodeDecodeError, ValueError) as exc:  # TOMLDecodeError is a ValueError
         raise ValueError(f"{path}: not a readable segment configuration ({exc})") from None
     segments = config.get("segments")
     if not isinstance(segments, dict) or not segments:
         raise ValueError(f"{path}: no [segments.<id>] tables")
-    fields = ("a1", "a2", "b", "delay_s", "gain_pos", "gain_neg")
-    ids, columns = [], {k: [] for k in fields}
+    reference = config.get("reference_model", {})
+    if not isinstance(reference, dict):
+        raise ValueError(f"{path}: reference_model must be a table ([reference_model]), got {type(reference).__name__}")
+    ids, columns = [], {k: [] for k in CONFIG_PLANT_FIELDS}
     for key, table in segments.items():
-        missing = [k for k in fields[:4] if k not in table]
+        entry = f"segments.{key}"
+        try:
+            sid = int(key)
+        except ValueError:
+            raise ValueError(f"{path}: {entry}: the segment id must be an integer, got {key!r}") from None
+        if sid in ids:
+            raise ValueError(f"{path}: {entry}: segment {sid} is given twice")
+        if not isinstance(table, dict):
+            raise ValueError(f"{path}: {entry} must be a table ([{entry}] with a1, a2, b, delay_s), "
+                             f"got {type(table).__name__} {table!r}")
+        missing = [k for k in CONFIG_PLANT_FIELDS[:4] if k not in table]
         if missing:
-            raise ValueError(f"{path}: segment {key} lacks {', '.join(missing)}")
-        ids.append(int(key))
-        for k in fields:
-            columns[k].append(float(table.get(k, 1.0)))
-    plants = sims.plant_params(**{k: np.asarray(v) for k, v in columns.items()})
-    return ids, plants, dict(config.get("reference_model", {}))
+            raise ValueError(f"{path}: {entry} lacks {', '.join(missing)}")
+        for k in CONFIG_PLANT_FIELDS:
+            value = table.get(k, 1.0)
+            # abs() <= the largest float: false for NaN, inf and an integer too large for a float
+            if isinstance(value, bool) or not isinstance(value, int | float) or not abs(value) <= sys.float_info.max:
+                raise ValueError(f"{path}: {entry}.{k} must be a finite number, got {value!r}")
+            columns[k].append(float(value))
+        ids.append(sid)
+    try:
+        plants = sims.plant_params(**{k: np.asarray(v) for k, v in columns.items()})
+    except ValueError:
+        for n, sid in enumerate(ids):  # name the entry (a file holds a few segments: one check each)
+            try:
+                sims.plant_params(**{k: v[n] for k, v in columns.items()})
+            except ValueError as exc:
+                raise ValueError(f"{path}: segments.{sid}: {exc}") from None
+        raise
+    return ids, plants, dict(reference)

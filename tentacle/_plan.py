@@ -20,6 +20,7 @@ from __future__ import annotations
 import csv
 import functools
 import math
+import re
 from pathlib import Path
 from typing import NamedTuple
 
@@ -118,21 +119,34 @@ def _reference_values(ref, t):
     return jax.vmap(ref.value)(t)
 
 
-def _read_table(path, what: str, header_hint: str) -> np.ndarray:
-    """A CSV with a header starting ``t`` and rows of finite numbers, ``t`` increasing."""
+def _read_table(path, what: str, header_hint: str) -> tuple[list[str], np.ndarray]:
+    """A CSV with a header row and rows of finite numbers: ``(names, table (K, columns))``.
+
+    UTF-8 with or without a byte-order mark (``utf-8-sig``: spreadsheets on Windows write
+    one); header names are stripped of spaces and lowercased; blank lines are skipped; a
+    ``t`` column [s] must be there, once, and increase.
+    """
     path = Path(path)
     try:
-        with path.open(newline="", encoding="utf-8") as f:
-            rows = list(csv.reader(f))
-    except (OSError, UnicodeDecodeError) as exc:
+        with path.open(newline="", encoding="utf-8-sig") as f:
+            rows = [(line, row) for line, row in enumerate(csv.reader(f), start=1) if any(v.strip() for v in row)]
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
         raise ValueError(f"{path}: cannot read the {what} ({exc})") from None
-    if len(rows) < 3 or not rows[0] or rows[0][0].strip() != "t":
+    if not rows:
+        raise ValueError(f"{path}: empty; expected a header '{header_hint}' and at least two rows")
+    names = [v.strip().lower() for v in rows[0][1]]
+    repeated = sorted({n for n in names if names.count(n) > 1})
+    if repeated:
+        raise ValueError(f"{path}, line {rows[0][0]}: the header names {', '.join(map(repr, repeated))} more than once")
+    if "t" not in names:
+        raise ValueError(f"{path}, line {rows[0][0]}: no 't' column in the header {rows[0][1]!r}; expected a header "
+                         f"'{header_hint}'")
+    if len(rows) < 3:
         raise ValueError(f"{path}: expected a header '{header_hint}' and at least two rows")
-    width = len(rows[0])
     values = []
-    for line, row in enumerate(rows[1:], start=2):
-        if len(row) != width:
-            raise ValueError(f"{path}, line {line}: {len(row)} fields, the header has {width}")
+    for line, row in rows[1:]:
+        if len(row) != len(names):
+            raise ValueError(f"{path}, line {line}: {len(row)} fields, the header has {len(names)}")
         try:
             numbers = [float(v) for v in row]
         except ValueError:
@@ -141,26 +155,61 @@ def _read_table(path, what: str, header_hint: str) -> np.ndarray:
             raise ValueError(f"{path}, line {line}: NaN or inf in {row!r}")
         values.append(numbers)
     table = np.asarray(values)
-    if np.any(np.diff(table[:, 0]) <= 0):
+    if np.any(np.diff(table[:, names.index("t")]) <= 0):
         raise ValueError(f"{path}: the t column must increase")
-    return table
+    return names, table
+
+
+_NUMBERED = re.compile(r"(\d+)\D*$")
+
+
+def _segment_order(names: list[str]) -> list[int]:
+    """The order of the segment columns ``names`` (all but ``t``): by the number in each name
+    (its last run of digits: ``s0``, ``q_3``, ``segment2_deg``) when every name has one and the
+    numbers are 0..S-1 or 1..S; otherwise as they stand in the file, base to tip."""
+    numbers = [_NUMBERED.search(n) for n in names]
+    if all(numbers):
+        ids = [int(m.group(1)) for m in numbers]
+        for first in (0, 1):
+            if sorted(ids) == list(range(first, first + len(ids))):
+                return sorted(range(len(ids)), key=ids.__getitem__)
+    return list(range(len(names)))
 
 
 def read_angles_csv(path) -> tuple[np.ndarray, np.ndarray]:
     """A CSV of ``t`` [s] and one column per segment in degrees -> ``(t, angles_rad (T, S))``.
 
-    The header is ``t,<any names>``; rows must have increasing times and finite numbers.
+    Columns are found by their header names, in any order: ``t`` (once), and every other
+    column is a segment. Segment columns named with a number (``s0,s1,...``, ``q1..qS``,
+    ``segment_2_deg``: the last run of digits in the name, numbered 0..S-1 or 1..S) are put
+    in that order, wherever they stand; other names are taken in file order, base to tip.
+    Rows must have increasing times and finite numbers; UTF-8, a byte-order mark allowed.
     """
-    table = _read_table(path, "angle trajectory", "t,<segment columns in degrees>")
-    return table[:, 0], np.radians(table[:, 1:])
+    names, table = _read_table(path, "angle trajectory", "t,s0,s1,... (angles in degrees)")
+    time = names.index("t")
+    segments = [k for k in range(len(names)) if k != time]
+    if not segments:
+        raise ValueError(f"{path}: no segment columns besides t (one per segment, in degrees)")
+    order = [segments[k] for k in _segment_order([names[k] for k in segments])]
+    return table[:, time], np.radians(table[:, order])
+
+
+#: The columns of a waypoint file: time [s] and the tip's position [m] in the base frame.
+WAYPOINT_COLUMNS = ("t", "x", "y", "z")
 
 
 def read_waypoints_csv(path) -> tuple[np.ndarray, np.ndarray]:
-    """Timed tip waypoints: a CSV ``t,x,y,z`` ([s], [m] in the base frame) -> ``(times, points (K, 3))``."""
-    table = _read_table(path, "waypoints", "t,x,y,z")
-    if table.shape[1] != 4:
-        raise ValueError(f"{path}: waypoints need the columns t,x,y,z (seconds, metres), got {table.shape[1]}")
-    return table[:, 0], table[:, 1:]
+    """Timed tip waypoints: a CSV with the columns ``t,x,y,z`` ([s], [m] in the base frame), in
+    any order, found by their header names -> ``(times, points (K, 3))``. A missing or an
+    unknown column is an error; UTF-8, a byte-order mark allowed."""
+    names, table = _read_table(path, "waypoints", "t,x,y,z")
+    missing = [c for c in WAYPOINT_COLUMNS if c not in names]
+    unknown = [n for n in names if n not in WAYPOINT_COLUMNS]
+    if missing or unknown:
+        raise ValueError(f"{path}: waypoints need the columns t,x,y,z (seconds, metres)"
+                         + (f"; missing {', '.join(missing)}" if missing else "")
+                         + (f"; unknown {', '.join(map(repr, unknown))}" if unknown else ""))
+    return table[:, names.index("t")], table[:, [names.index(c) for c in "xyz"]]
 
 
 def resample(t_src, values, t) -> np.ndarray:
@@ -298,6 +347,11 @@ def backbone_path(lengths, twists, q):
 
 #: Sizes tried for a built-in path, largest first, until inverse kinematics reaches all of it.
 PATH_SCALES = (1.0, 0.8, 0.64, 0.5, 0.4, 0.3)
+#: The most segments a tip path is planned for. IK's Jacobian is S forward passes of the
+#: S-segment chain, so a plan's cost grows as S^2: from seconds at 8 and 32 segments to minutes
+#: at this size, and about half an hour at 1024 (docs/benchmarks.md). Per-segment angles
+#: (``angles_csv``, the knob trajectory) need no IK and have no such limit.
+MAX_IK_SEGMENTS = 256
 
 
 def plan_path(tentacle: Tentacle, trajectory: str, duration_s: float, seed: int = 0, angles_csv=None,
@@ -321,6 +375,10 @@ def plan_path(tentacle: Tentacle, trajectory: str, duration_s: float, seed: int 
             raise ValueError(f"{angles_csv}: angles outside the segments' ranges")
         plan = plan_angles(t, resample(t_src, angles, t))
         trajectory = "csv"
+    elif (waypoints_csv is not None or trajectory != "knob") and len(tentacle.lengths_m) > MAX_IK_SEGMENTS:
+        raise ValueError(f"a tip path for {len(tentacle.lengths_m)} segments: inverse kinematics plans one for at "
+                         f"most {MAX_IK_SEGMENTS} (its cost grows as the square of the segments); give per-segment "
+                         "angles instead (an angle CSV, or the knob trajectory)")
     elif waypoints_csv is not None:
         times, points = read_waypoints_csv(waypoints_csv)
         goals = waypoints(t, times, points)

@@ -125,6 +125,9 @@ controller = { bm = 90.0 }
     ("mass_kg = 0.03", "mass_kg = 0.03\nstiffness_nm_per_rad = -1", r"line 7: segment 0: stiffness_nm_per_rad: must be > 0"),
     ('name = "two"', "name = [", "not valid TOML"),
     ("tip_payload_kg = 0.01", "tip_payload_kg = -1.0", r"tip_payload_kg: must be >= 0"),
+    # finite in float64, NaN in the float32 geometry; unstable at the 1 ms tick (tests/test_description.py: the rest)
+    ("twist_deg = 90", "twist_deg = 1e300", r"line 11: segment 1: twist_deg: must be at most 3600 deg"),
+    ("bm = 90.0 }", "bm = 90.0, a1m = 4e6 }", r"line 14: segment 1: controller.a1m: .* the reference model is unstable"),
 ])
 def test_bad_descriptions_name_the_key_and_the_line(tmp_path, old, new, message):
     assert old in GOOD

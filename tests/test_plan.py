@@ -13,11 +13,14 @@ from tentacle import (
     default_path,
     figure_eight,
     knob_angles,
+    plan_path,
     plan_setpoints,
     plan_tip_path,
     read_angles_csv,
     read_tentacle,
+    read_waypoints_csv,
     resample,
+    resize,
     tip_path,
     waypoints,
 )
@@ -82,7 +85,10 @@ def test_knob_angles_stay_within_each_range():
 
 
 @pytest.mark.parametrize("text, message", [
-    ("x,a,b\n0,1,2\n1,2,3\n", "expected a header 't,"),
+    ("x,a,b\n0,1,2\n1,2,3\n", "no 't' column in the header .*expected a header 't,"),
+    ("t,a,t\n0,1,2\n1,2,3\n", "line 1: the header names 't' more than once"),
+    ("t\n0\n1\n", "no segment columns besides t"),
+    ("", "empty; expected a header 't,"),
     ("t,a,b\n0,1,2\n", "expected a header 't,"),
     ("t,a,b\n0,1,2\n1,2\n", "line 3: 2 fields, the header has 3"),
     ("t,a,b\n0,1,2\n1,nan,3\n", "line 3: NaN or inf"),
@@ -102,3 +108,53 @@ def test_an_angle_csv_is_read_in_degrees(tmp_path):
     t, angles = read_angles_csv(path)
     np.testing.assert_allclose(angles[1], np.deg2rad([10.0, -20.0]))
     np.testing.assert_allclose(resample(t, angles, [0.5])[0], np.deg2rad([5.0, -10.0]))
+
+
+def test_angle_columns_are_read_by_their_names_with_a_byte_order_mark(tmp_path):
+    """t may stand anywhere; numbered segment columns (0..S-1 or 1..S) are put in their order,
+    other names keep the file's order; a UTF-8 byte-order mark and blank lines are accepted."""
+    path = tmp_path / "angles.csv"
+    cases = {"t,s0,s1\n0,0,0\n1,10,-20\n": [10.0, -20.0],
+             "s1 , T,s0\n0,0,0\n\n-20,1,10\n\n": [10.0, -20.0],  # reordered, spaces, upper case
+             "q2_deg,q1_deg,t\n0,0,0\n-20,10,1\n": [10.0, -20.0],  # numbered from 1
+             "t,base,tip\n0,0,0\n1,10,-20\n": [10.0, -20.0],  # names without numbers: file order
+             "t,s3,s0\n0,0,0\n1,10,-20\n": [10.0, -20.0]}  # numbers that are not 0..S-1: file order
+    for text, want in cases.items():
+        path.write_text(text, encoding="utf-8-sig")
+        assert path.read_bytes().startswith(b"\xef\xbb\xbf")
+        t, angles = read_angles_csv(path)
+        np.testing.assert_array_equal(t, [0.0, 1.0])
+        np.testing.assert_allclose(angles[1], np.deg2rad(want), err_msg=text)
+
+
+@pytest.mark.parametrize("text, message", [
+    ("t,x,y\n0,0,0\n1,1,1\n", "waypoints need the columns t,x,y,z .*; missing z"),
+    ("t,x,y,z,w\n0,0,0,0,0\n1,1,1,1,1\n", "; unknown 'w'"),
+    ("x,y,z\n0,0,0\n1,1,1\n", "no 't' column"),
+    ("t,x,y,z\n0,0,0,0\n", "at least two rows"),
+])
+def test_bad_waypoint_files_name_the_missing_column(tmp_path, text, message):
+    path = tmp_path / "w.csv"
+    path.write_text(text)
+    with pytest.raises(ValueError, match=message):
+        read_waypoints_csv(path)
+
+
+def test_waypoint_columns_are_read_by_their_names_with_a_byte_order_mark(tmp_path):
+    path = tmp_path / "w.csv"
+    path.write_text("z,t,y,x\n0.5,0,0.2,0.1\n0.6,2,0.0,-0.1\n", encoding="utf-8-sig")
+    times, points = read_waypoints_csv(path)
+    np.testing.assert_array_equal(times, [0.0, 2.0])
+    np.testing.assert_array_equal(points, [[0.1, 0.2, 0.5], [-0.1, 0.0, 0.6]])
+
+
+def test_a_tip_path_for_more_segments_than_ik_plans_is_refused_before_ik(tmp_path):
+    from tentacle import MAX_IK_SEGMENTS
+
+    big = resize(read_tentacle(), MAX_IK_SEGMENTS + 1)
+    for trajectory in ("figure-eight", "circle"):
+        with pytest.raises(ValueError, match=rf"{MAX_IK_SEGMENTS + 1} segments: inverse kinematics plans one for at "
+                                             rf"most {MAX_IK_SEGMENTS}"):
+            plan_path(big, trajectory, 4.0)
+    plan, used, _ = plan_path(big, "knob", 4.0)  # angles need no IK
+    assert used == "knob" and plan.x_d.shape[1] == MAX_IK_SEGMENTS + 1
