@@ -32,9 +32,11 @@ ENV_PROCESS_ID = "TENTACLE_PROCESS_ID"
 #: across hosts needs); ``tentacle ... --processes P`` sets it to 127.0.0.1.
 ENV_BIND = "TENTACLE_COORDINATOR_BIND"
 #: Seconds without a heartbeat after which the coordination service declares a process
-#: dead and the others fail (JAX's default is 100 s: a killed worker must not hold the job
-#: that long).
-HEARTBEAT_TIMEOUT_S = 10
+#: dead and the others fail. JAX's default (100 s) would let a dead host hold a job that long;
+#: much less fails healthy jobs on a loaded machine, whose heartbeats then come late (10 s did,
+#: once, with the two cores shared four ways). On one host the launcher sees a dead worker at
+#: once by its PID, so this bounds only the cross-host case.
+HEARTBEAT_TIMEOUT_S = 30
 #: Seconds the processes wait for one another to join.
 JOIN_TIMEOUT_S = 120
 #: Seconds a process that is done waits at exit for the others (JAX's default is 300 s).
