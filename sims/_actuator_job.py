@@ -7,12 +7,12 @@ from typing import NamedTuple
 import numpy as np
 
 import segment
-from segment.internal import check_positive_int
+from segment.internal import ParameterError, check_positive_int
 
-from ._plant import PWM_MODES, PlantParams
+from ._plant import DELAY_LINE_LEN, PWM_MODES, PlantParams
 from ._population import sample_population
 from ._references import Knob, knob
-from ._rollout import Trace, check_trace_memory, rollout, tick_count
+from ._rollout import RECORD_BYTES, Trace, available_memory_bytes, check_trace_memory, rollout, tick_count
 from ._shards import local_rows
 
 
@@ -34,6 +34,24 @@ class SimPlan(NamedTuple):
     parameters: dict
 
 
+#: Bytes per actuator besides its records: its parameters (float64 draws, float32 copies, on the
+#: host and on the device) and its state with the dead-time line on the device (the carry twice).
+ACTUATOR_BYTES = len(PlantParams._fields) * (8 + 4 + 4) + 2 * 4 * (DELAY_LINE_LEN + 32)
+#: Bytes per knot of an actuator's knob signal (one every 0.4 s): the walk's float64 steps.
+KNOT_BYTES = 6 * 8
+
+
+def _check_population_memory(n: int, rows: int, records: int, duration_s: float) -> None:
+    """``ValueError`` before the population is drawn when it, its knob signals and the records
+    of ``rows`` of them need more memory than the machine has available."""
+    knots = int(duration_s / 0.4) + 6
+    need = RECORD_BYTES * rows * records + (ACTUATOR_BYTES + KNOT_BYTES * knots) * n
+    have = available_memory_bytes()
+    if have is not None and need > have:
+        raise ValueError(f"simulating {n} actuators over {duration_s:g} s needs about {need / 2**30:.3g} GiB, and this "
+                         f"machine has {have / 2**30:.3g} GiB available: simulate fewer actuators or a shorter run")
+
+
 def plan_sim(n: int = 64, duration_s: float = 60.0, gamma_paper: float = 0.005, bm: float = segment.BM_STEP_PAPER,
              seed: int = 0, limit_deg: float = 30.0, pwm: str = PWM_MODES[0]) -> SimPlan:
     """Check every argument and draw the population and references; ``ValueError`` for bad ones."""
@@ -41,9 +59,13 @@ def plan_sim(n: int = 64, duration_s: float = 60.0, gamma_paper: float = 0.005, 
     if pwm not in PWM_MODES:
         raise ValueError(f"unknown PWM mode {pwm!r}; choose from {', '.join(PWM_MODES)}")
     ctrl = segment.controller_params(gamma_paper=gamma_paper, bm=bm)
-    n_ticks = tick_count(duration_s, float(ctrl.dt_s))
+    try:
+        n_ticks = tick_count(duration_s, float(ctrl.dt_s))
+    except ValueError as exc:  # named as the parameter, which the command line names by its flag
+        raise ParameterError("duration_s", str(exc)) from None
     records = -(-n_ticks // round(1.0 / (segment.RECORD_HZ_PAPER * float(ctrl.dt_s))))
     check_trace_memory(len(local_rows(n)), records)  # a job's process records its own actuators
+    _check_population_memory(n, len(local_rows(n)), records, duration_s)
     plants = sample_population(n, seed=seed)
     ref = knob(seed, duration_s, segment.deg_to_rad(limit_deg), n=n)
     params = dict(n=int(n), duration_s=float(duration_s), gamma_paper=float(gamma_paper), bm=float(bm),

@@ -9,6 +9,12 @@ of them; a worker that fails ends the job: the others are stopped by PID (SIGTER
 SIGKILL) and the command fails with exit status 2, naming the worker. Ctrl-C and SIGTERM
 are passed on to every worker, and none is left behind (a worker whose launcher dies gets
 SIGTERM from Linux).
+
+A command's other children (the nodes, recorder and bridge of ``tentacle demo``, the recorder
+of ``coordinator --rrd``, the processes of ``bench link``, the firmware of software in the
+loop) start behind :func:`follow_parent_command`: they follow their parent, also when it is
+SIGKILLed, while a node a user starts by hand keeps running whatever happens to its
+coordinator.
 """
 
 from __future__ import annotations
@@ -36,6 +42,34 @@ ENV_RUN_ID = "TENTACLE_RUN_ID"
 ENV_LAUNCHER = "TENTACLE_LAUNCHER_PID"
 #: How often the launcher looks at its workers [s].
 POLL_S = 0.05
+
+
+#: What a child started by :func:`follow_parent_command` runs first, before it becomes the
+#: command (``execvp``: the same PID): it asks Linux for SIGTERM when the thread that started
+#: it ends (``PR_SET_PDEATHSIG``, kept across ``execve``), and leaves at once if its parent has
+#: gone already (reparented: the signal would never come). Plain Python with ``-I -S``: a
+#: few milliseconds, before any import of ours that a dead parent would wait for.
+_FOLLOW_PARENT = (
+    "import os, signal, sys\n"
+    "if sys.platform.startswith('linux'):\n"
+    "    import ctypes\n"
+    "    ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)\n"
+    "if os.getppid() != int(sys.argv[1]):\n"
+    "    os._exit(1)\n"
+    "os.execvp(sys.argv[2], sys.argv[2:])\n"
+)
+
+
+def follow_parent_command(cmd) -> list:
+    """``cmd`` behind a launcher that ties it to this process: the child gets SIGTERM when the
+    thread that starts it ends (so start it from a thread that lives as long as the child
+    should: the main thread), SIGKILL of this process included, and on SIGTERM every
+    command of ours stops within a second (its loop ends at its next tick). Linux only; the
+    plain command runs elsewhere, as before."""
+    cmd = [str(c) for c in cmd]
+    if not sys.platform.startswith("linux"):
+        return cmd
+    return [sys.executable, "-I", "-S", "-c", _FOLLOW_PARENT, str(os.getpid()), *cmd]
 
 
 class WorkerError(RuntimeError):

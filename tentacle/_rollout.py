@@ -27,7 +27,7 @@ from jax.sharding import PartitionSpec as P
 import segment
 import sims
 import sims.internal
-from segment.internal import check_positive, check_seed
+from segment.internal import ParameterError, check_positive, check_positive_int, check_seed
 
 from ._dynamics import COUPLINGS, Geometry, tick_coupling
 
@@ -36,6 +36,90 @@ from ._dynamics import COUPLINGS, Geometry, tick_coupling
 RECORDED = ("x", "q", "x_m", "u_c", "duty", "theta")
 #: Below this many tentacles per CPU device the batch is not split over devices.
 MIN_TENTACLES_PER_SHARD = 64
+
+
+#: Bytes a recorded sample of one segment of one tentacle costs: the six float32 signals on the
+#: device, copied to the host and joined into one array (three copies at the end of a run).
+RECORD_SAMPLE_BYTES = 3 * 4 * len(RECORDED)
+#: Bytes per segment of one tentacle for the loop's state and inputs: the dead-time line and
+#: about 64 other values (controller and plant state, parameters, geometry), float32, on the host
+#: and on the device, the carry twice (donated in, returned out).
+STATE_BYTES = 4 * 3 * (sims.DELAY_LINE_LEN + 64)
+#: Memory compiling the loop takes [bytes] per segment (``none``) or per pair of segments: the
+#: tick is unrolled over the segments, the full coupling's mass matrix and solve and the gravity
+#: moment over pairs of them. Fitted to the peak resident memory of ``tentacle sim --trajectory
+#: knob`` beyond a small run's 0.4 GB (2 shared CPU cores, jax 0.10.2, 2026-12-24): full coupling
+#: 0.35 GB at 8 segments, 0.8 at 16, 2.6 at 32 (87 s to compile); gravity 0.55 at 16, 2.3 at 32;
+#: none 0.29 at 16.
+#: The distributed-mass coupling: 1.0e7 per segment pair at 8 and 8.9e6 at 16 segments.
+PROGRAM_BYTES = {"full": 2.5e6, "gravity": 2.2e6, "none": 18e6, "distributed": 1.0e7}
+#: The full coupling's growth steepens (x2.3 from 8 to 16 segments, x3.25 from 16 to 32): beyond
+#: this many segments (unmeasured: 64 did not finish compiling in 10 minutes) its estimate grows
+#: as S^2.5, on the safe side.
+PROGRAM_MEASURED_SEGMENTS = 32
+#: The share of the available memory a run may plan to take: the rest is the estimates' margin
+#: and the machine's (a run that fills it makes every process on the machine crawl).
+MEMORY_FRACTION = 0.8
+
+
+def program_bytes(n_seg: int, coupling: str) -> float:
+    """The estimated memory of compiling the loop of ``n_seg`` segments [bytes] (:data:`PROGRAM_BYTES`)."""
+    if coupling == "none":
+        return PROGRAM_BYTES["none"] * n_seg
+    steeper = max(1.0, n_seg / PROGRAM_MEASURED_SEGMENTS) ** 0.5 if coupling in ("full", "distributed") else 1.0
+    return PROGRAM_BYTES[coupling] * n_seg * n_seg * steeper
+
+
+def check_ticks(name: str, duration_s, dt: float) -> int:
+    """:func:`sims.tick_count` of ``duration_s`` [s], its error naming the parameter ``name``
+    (``ParameterError``: the command line names the flag)."""
+    try:
+        return sims.tick_count(duration_s, dt)
+    except ValueError as exc:
+        message = str(exc)
+        if message.startswith("duration_s"):
+            message = name + message[len("duration_s"):]
+        raise ParameterError(name, message) from None
+
+
+def available_memory_bytes() -> int | None:
+    """Memory the system has available now [bytes] (``MemAvailable``; ``None`` where it cannot say)."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+def rollout_memory(n_seg: int, n_batch: int, n_records: int, coupling: str) -> dict:
+    """What a rollout of ``n_batch`` tentacles x ``n_seg`` segments recording ``n_records``
+    samples holds at its peak [bytes], by part: records, state and compiling the loop
+    (:func:`program_bytes`)."""
+    return {"records": float(RECORD_SAMPLE_BYTES) * n_seg * n_batch * n_records,
+            "state": float(STATE_BYTES) * n_seg * n_batch,
+            "compiling the loop": program_bytes(n_seg, coupling)}
+
+
+def check_memory(parts: dict, what: str, advice: str = "simulate fewer segments or tentacles, or a shorter run") -> None:
+    """``ValueError`` before anything is allocated when ``parts`` (name -> bytes) add up to more
+    than :data:`MEMORY_FRACTION` of the memory the machine has available; the message names the
+    largest parts."""
+    need = sum(parts.values())
+    have = available_memory_bytes()
+    if have is None or need <= MEMORY_FRACTION * have:
+        return
+    largest = sorted(parts.items(), key=lambda item: -item[1])
+    detail = ", ".join(f"{name} {_gib(value)}" for name, value in largest if value >= 0.01 * need)
+    raise ValueError(f"{what} needs about {_gib(need)}, and this machine has {_gib(have)} available, of which a run "
+                     f"may take {MEMORY_FRACTION:.0%} ({detail}): {advice}")
+
+
+def _gib(n_bytes: float) -> str:
+    gib = n_bytes / 2**30
+    return f"{gib:,.0f} GiB" if gib >= 1000 else f"{gib:.3g} GiB"
 
 
 class TentacleTrace(NamedTuple):
@@ -140,7 +224,7 @@ def _chunk(controller, coupling, switched, setpoint_every, every, capacity, fixe
         c, records = state
         noise = block_noise(c)
         ticks_here = jnp.where(i == n_blocks - 1, last_ticks, every)
-        if coupling == "full":
+        if coupling in ("full", "distributed"):  # the large ticks: traced once (see above)
             empty = tuple(jnp.zeros(seeds.shape, jnp.float32) for _ in RECORDED)
             c, signals = jax.lax.fori_loop(0, ticks_here, tick_keeping_the_first(noise), (c, empty))
         else:
@@ -210,14 +294,20 @@ def tentacle_rollout(ctrl_params: segment.ControllerParams, plant_params: sims.P
         raise ValueError(f"unknown coupling {coupling!r}; choose one of {', '.join(COUPLINGS)}")
     if pwm not in sims.PWM_MODES:
         raise ValueError(f"pwm must be one of {sims.PWM_MODES}, got {pwm!r}")
+    seed = check_seed(seed)
     dt = float(np.asarray(ctrl_params.dt_s).reshape(-1)[0])
     n_ticks = sims.tick_count(duration_s, dt)
     every = max(1, int(round(1.0 / (check_positive("record_hz", record_hz) * dt))))
     setpoints = np.asarray(setpoints, np.float32)
+    if setpoints.ndim not in (2, 3) or setpoints.shape[0] < 1:
+        raise ValueError(f"setpoints must be (T_c, S) or (T_c, S, B) with T_c >= 1, got shape {setpoints.shape}")
+    setpoint_every = check_positive_int("setpoint_every", setpoint_every)
     n_seg = setpoints.shape[1]
     per_segment = jax.tree.leaves((ctrl_params, plant_params, geometry._replace(gravity=0.0)))
     n_batch = int(np.broadcast_shapes(*(np.shape(a) for a in per_segment), (n_seg, 1),
                                       setpoints.shape[1:] if setpoints.ndim == 3 else ())[-1])
+    check_memory(rollout_memory(n_seg, n_batch, -(-n_ticks // every), coupling),
+                 f"a rollout of {n_batch} tentacles x {n_seg} segments over {n_ticks * dt:g} s")
     shape = (n_seg, n_batch)
     if setpoints.ndim == 2:
         setpoints = setpoints[:, :, None]

@@ -17,15 +17,21 @@ import jax
 import numpy as np
 
 import segment
-import segment.internal
 import sims
-from segment.internal import ParameterError, check_positive, check_positive_int
+from segment.internal import (
+    ParameterError,
+    check_float32,
+    check_nonnegative,
+    check_positive,
+    check_positive_int,
+    check_seed,
+)
 
 from . import _plan
 from ._description import Tentacle, batch_plants, read_tentacle, resize
 from ._dynamics import COUPLINGS, Geometry, geometry
 from ._plan import plan_path
-from ._rollout import TentacleTrace, segment_columns, tentacle_rollout
+from ._rollout import TentacleTrace, check_memory, check_ticks, rollout_memory, segment_columns, tentacle_rollout
 
 #: Controllers ``tentacle sim --controller`` shows (the other always runs beside it).
 SIM_CONTROLLERS = ("inverse_dynamics_mrac", "inverse_dynamics")
@@ -55,30 +61,75 @@ class TentacleSimResult(NamedTuple):
     summary: dict
 
 
+#: Bytes per plan sample (100 Hz) and segment at the planner's peak: the path's angles and
+#: their blend from rest (float64), their float32 copy, the targets, u_c and the mirrored x_m
+#: (float32), and the angles resampled at the recorded times (float64).
+PLAN_SAMPLE_BYTES = 3 * 8 + 4 * 4
+#: Bytes per recorded sample and segment of the shown tentacle for the outputs: the backbone
+#: points drawn (17 per segment, x, y, z in float32), twice (the array and the recording's copy).
+DRAW_SAMPLE_BYTES = 2 * 17 * 3 * 4
+
+
+def tentacle_sim_memory(n_seg: int, batch: int, duration_s: float, coupling: str, dt: float) -> dict:
+    """The peak memory of a ``tentacle sim`` run by part [bytes]: the rollout's (records, state,
+    compiling, for the ``2 batch`` tentacles), the plan and the setpoints every tentacle reads
+    ``(T_c, S, 2B)``, and the outputs' drawing."""
+    n_ticks = sims.tick_count(duration_s, dt)
+    every = max(1, int(round(1.0 / (segment.RECORD_HZ_PAPER * dt))))
+    records = -(-n_ticks // every)
+    plan_samples = int(round(duration_s * _plan.COORDINATOR_HZ)) + 1
+    parts = rollout_memory(n_seg, 2 * batch, records, coupling)
+    parts["plan"] = float(PLAN_SAMPLE_BYTES) * plan_samples * n_seg + 4.0 * plan_samples * n_seg * 2 * batch
+    parts["drawing"] = float(DRAW_SAMPLE_BYTES) * records * n_seg
+    return parts
+
+
 def plan_tentacle_sim(config=None, *, segments: int | None = None, batch: int = 1, coupling: str = "full",
                       trajectory: str = "figure-eight", duration_s: float = 20.0,
-                      controller: str = "inverse_dynamics_mrac", gamma_paper: float | None = None, seed: int = 0,
-                      angles_csv=None, waypoints_csv=None) -> TentacleSimPlan:
-    """Check every argument, read the description and plan the path; ``ValueError`` for bad ones."""
+                      controller: str = "inverse_dynamics_mrac", gamma_paper: float | None = None,
+                      bm: float | None = None, seed: int = 0, angles_csv=None, waypoints_csv=None,
+                      pwm: str = sims.PWM_MODES[0]) -> TentacleSimPlan:
+    """Check every argument, read the description and plan the path; ``ValueError`` for bad ones.
+
+    ``gamma_paper`` (1/(deg^2 s)) and ``bm`` (the reference model's gain b_m) replace every
+    segment's own when given; ``pwm`` is the valves' PWM (:data:`sims.PWM_MODES`). Before
+    anything large is allocated, the run's memory (:func:`tentacle_sim_memory`) is checked
+    against what the machine has available.
+    """
     batch = check_positive_int("batch", batch)
     duration_s = float(check_positive("duration_s", duration_s))
     if coupling not in COUPLINGS:
         raise ValueError(f"unknown coupling {coupling!r}; choose one of {', '.join(COUPLINGS)}")
     if controller not in SIM_CONTROLLERS:
         raise ValueError(f"unknown controller {controller!r}; choose one of {', '.join(SIM_CONTROLLERS)}")
+    if pwm not in sims.PWM_MODES:
+        raise ValueError(f"unknown PWM mode {pwm!r}; choose from {', '.join(sims.PWM_MODES)}")
+    seed = check_seed(seed)
     if duration_s <= _plan.RAMP_S:
         raise ParameterError("duration_s", f"duration_s must be longer than the {_plan.RAMP_S:g} s blend from rest, "
                                            f"got {duration_s:g}")
-    tentacle = read_tentacle(config)
-    if segments is not None:
-        tentacle = resize(tentacle, segments, seed)
-    ctrl = tentacle.controllers
+    gamma_si = None
     if gamma_paper is not None:
-        ctrl = ctrl._replace(gamma=np.broadcast_to(segment.gamma_from_paper(segment.internal.check_nonnegative(
-            "gamma_paper", gamma_paper)), np.shape(ctrl.gamma)).astype(np.float32))
-    dt = float(np.asarray(ctrl.dt_s).reshape(-1)[0])
+        # The loop adapts in float32: 1e39 overflowed to inf, and the run went on with MRAC doing
+        # nothing (the same tip error with and without it).
+        gamma_si = check_float32("gamma", segment.gamma_from_paper(check_nonnegative("gamma_paper", gamma_paper)),
+                                 f"gamma_paper = {gamma_paper!r}")
+    if bm is not None:
+        bm = check_float32("bm", check_positive("bm", bm))
+    tentacle = read_tentacle(config)
+    dt = float(np.asarray(tentacle.controllers.dt_s).reshape(-1)[0])
+    check_ticks("duration_s", duration_s, dt)  # the tick counter's limit, before the memory it would take
+    n_seg = len(tentacle.lengths_m) if segments is None else check_positive_int("segments", segments)
+    check_memory(tentacle_sim_memory(n_seg, batch, duration_s, coupling, dt), _what(n_seg, batch, duration_s))
+    if segments is not None:
+        tentacle = resize(tentacle, n_seg, seed)
+    ctrl = tentacle.controllers
+    if gamma_si is not None:
+        ctrl = ctrl._replace(gamma=np.broadcast_to(gamma_si, np.shape(ctrl.gamma)).astype(np.float32))
+    if bm is not None:
+        ctrl = ctrl._replace(model=ctrl.model._replace(bm=np.broadcast_to(bm, np.shape(ctrl.model.bm))
+                                                       .astype(np.float32)))
     every = int(round(1.0 / (_plan.COORDINATOR_HZ * dt)))
-    sims.check_trace_memory(len(tentacle.lengths_m) * 2 * batch, int(duration_s * segment.RECORD_HZ_PAPER) + 1)
     plan, trajectory, scale = plan_path(tentacle, trajectory, duration_s, seed, angles_csv, waypoints_csv)
     setpoints, _ = _plan.plan_setpoints(ctrl.model, plan.x_d, every, dt)
     plants = batch_plants(tentacle, batch, seed)
@@ -89,12 +140,18 @@ def plan_tentacle_sim(config=None, *, segments: int | None = None, batch: int = 
     a1 = np.asarray(plants.a1)
     geo = geometry(tentacle.lengths_m[:, None], tentacle.twists_rad[:, None], tentacle.masses_kg[:, None],
                    tentacle.tip_payload_kg, tentacle.stiffness_nm_per_rad[:, None], a1, tentacle.gravity_m_s2)
-    parameters = dict(config=tentacle.source, segments=len(tentacle.lengths_m), batch=batch, coupling=coupling,
+    parameters = dict(config=tentacle.source, segments=n_seg, batch=batch, coupling=coupling,
                       trajectory=trajectory, duration_s=duration_s, controller=controller, seed=int(seed),
                       gamma_paper=None if gamma_paper is None else float(gamma_paper),
+                      bm=None if bm is None else float(bm), pwm=pwm,
                       coordinator_hz=_plan.COORDINATOR_HZ, unreachable_goals=plan.unreachable,
                       path_scale=scale if trajectory in ("figure-eight", "circle") else None)
     return TentacleSimPlan(tentacle, plan, setpoints, every, plants, ctrl, geo, parameters)
+
+
+def _what(n_seg: int, batch: int, duration_s: float) -> str:
+    return (f"a tentacle run of {n_seg} segments x {2 * batch} tentacles (with and without MRAC) over "
+            f"{duration_s:g} s")
 
 
 def _distribution(values) -> dict:
@@ -109,8 +166,8 @@ def run_tentacle_sim(plan: TentacleSimPlan, progress=None) -> TentacleSimResult:
     batch = p["batch"]
     trace = tentacle_rollout(plan.ctrl, plan.plants, plan.geometry, plan.setpoints,
                              plan.setpoint_every, p["duration_s"],
-                             coupling=p["coupling"], seed=p["seed"], chunk_s=min(5.0, p["duration_s"]),
-                             progress=progress)
+                             coupling=p["coupling"], seed=p["seed"], pwm=p.get("pwm", sims.PWM_MODES[0]),
+                             chunk_s=min(5.0, p["duration_s"]), progress=progress)
     tentacle = plan.tentacle
     r, s, nb = trace.q.shape
     q_flat = np.moveaxis(trace.q, 2, 1).reshape(r * nb, s)

@@ -236,3 +236,31 @@ def test_bad_input_from_a_real_process_is_one_line_and_status_2():
     proc = run("sim", "--actuators", "0")
     assert proc.returncode == 2
     assert proc.stderr == "tentacle: error: population size must be a positive integer, got 0\n"
+
+
+@pytest.mark.slow
+def test_sigterm_ends_a_tentacle_run_at_once_with_status_143(tmp_path):
+    """SIGTERM a few seconds into `tentacle sim` (planning, tracing or compiling a 16-segment loop:
+    XLA holds its thread in C++ for seconds): the command ends within a second or two, with 143
+    and one line. Before, it waited for the compile (13.8 s at 24 segments) and then crashed at
+    exit (status 139): the interpreter's shutdown under XLA's threads."""
+    env = dict(os.environ, JAX_PLATFORMS="cpu", RERUN_ANALYTICS="0", TENTACLE_JAX_CACHE="off")
+    proc = subprocess.Popen([sys.executable, "-m", "tentacle", "sim", "--segments", "16", "--trajectory", "knob",
+                             "--duration", "30", "--batch", "8", "--no-progress", "--out", str(tmp_path / "out")],
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        time.sleep(5.0)
+        assert proc.poll() is None, proc.communicate()
+        sent = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=30)
+        took = time.monotonic() - sent
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 143, err
+    assert took < 2.0, took
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("tentacle: terminated after ") and "nothing was written" in err, err
+    assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())

@@ -190,3 +190,41 @@ def test_ring_stats_summary_is_numpys_percentiles_from_one_sort():
         w = ring.window() if last is None else ring.recent(last)
         expected = [np.percentile(w, q) / 1e3 for q in (0, 50, 99, 99.9)] + [w.max() / 1e3]
         np.testing.assert_allclose(ring.summary_us((0, 50, 99, 99.9, 100), last), expected, rtol=1e-12)
+
+
+def test_the_wall_clock_watchdog_trips_on_time_when_the_ticks_fall_behind():
+    """Ticks 5 ms apart (a starved loop: a fifth of the rate): a 20 ms watchdog counting ticks
+    alone would wait 21 ticks (105 ms); on the wall clock it trips at the first tick past
+    20 ms + two periods of wall time, and the delay and the ticks run are kept."""
+    counted = segment.embedded.EmbeddedLoop(_params(1), RecordingHardware(1), watchdog_s=0.02)
+    wall = segment.embedded.EmbeddedLoop(_params(1), RecordingHardware(1), watchdog_s=0.02, wall_clock=True)
+    for loop in (counted, wall):
+        loop.offer_setpoint(0, 10.0, 1, 0)
+    t0 = time.monotonic_ns()  # just after the setpoints arrived
+    trip_tick = {}
+    for k in range(40):
+        now = t0 + k * 5_000_000
+        for name, loop in (("counted", counted), ("wall", wall)):
+            _, trips = loop.tick(now)
+            if trips[0]:
+                trip_tick[name] = k
+    assert trip_tick == {"counted": 21, "wall": 5}  # 25 ms: the first tick past 22 ms
+    assert wall.safe[0] and wall.trips[0] == 1 and wall.trip_ticks.window().tolist() == [5]
+    assert 25.0 <= wall.trip_delay_ns.window()[0] / 1e6 < 26.0
+    assert counted.trip_delay_ns.count == 0  # kept only with the wall clock
+
+
+def test_on_time_ticks_trip_the_wall_clock_watchdog_at_the_counted_tick():
+    """Ticks that keep time: the count trips first, so the trip tick is the firmware's (the
+    tick more than watchdog_ticks after the setpoint), with or without the wall clock."""
+    ticks = {}
+    for wall_clock in (False, True):
+        loop = segment.embedded.EmbeddedLoop(_params(1), RecordingHardware(1), watchdog_s=0.02, wall_clock=wall_clock)
+        loop.offer_setpoint(0, 10.0, 1, 0)
+        t0 = time.monotonic_ns()
+        for k in range(40):
+            # each tick up to 0.9 of a period late, as a loaded VM's are
+            _, trips = loop.tick(t0 + k * 1_000_000 + (900_000 if k % 2 else 0))
+            if trips[0]:
+                ticks[wall_clock] = k
+    assert ticks == {False: 21, True: 21}

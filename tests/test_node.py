@@ -14,7 +14,15 @@ import segment
 import sims
 import transport
 from tentacle import plan_path, plan_setpoints, read_tentacle, resize
-from tentacle.deploy import TRACE_HEADER, Coordinator, SegmentNode, TraceWriter, hosted_params, parse_ids
+from tentacle.deploy import (
+    TRACE_HEADER,
+    Coordinator,
+    DeployError,
+    SegmentNode,
+    TraceWriter,
+    hosted_params,
+    parse_ids,
+)
 from tests.helpers import free_endpoint, wait_until
 
 NAME = "nodetest"
@@ -196,7 +204,7 @@ def test_coordinator_rrd_records_the_run_from_before_its_first_setpoint(cli, tmp
     with RunningNode(endpoint, listen=True, watchdog_s=1.0):
         result = cli("coordinator", "--resize", "2", "--tentacle", NAME, "--listen", endpoint, "--duration", "1",
                      "--trajectory", "knob", "--trace", str(trace), "--rrd", str(rrd), "--json")
-    log = (tmp_path / "run.log").read_text()
+    log = (tmp_path / "run.rrd.log").read_text()  # the recorder logs beside its recording
     assert result.returncode == 0, result.stderr + log
     # The coordinator drove only once its recorder process received both segments' telemetry.
     assert "receiving telemetry from all 2 segments" in log, log
@@ -282,3 +290,77 @@ print(len(masks), all({loop_cpu} not in m and m for m in masks.values()))
     assert result.returncode == 0, result.stderr
     count, clear = result.stdout.split()
     assert int(count) > 3 and clear == "True", result.stdout  # zenoh started threads, none on the loop's CPU
+
+
+def test_a_coordinator_of_the_other_setpoint_mode_is_refused_when_it_finds_the_segments(cli, tmp_path):
+    endpoint, rrd = free_endpoint(), tmp_path / "run.rrd"
+    rrd.write_bytes(b"an earlier recording")
+    with RunningNode(endpoint, listen=True):  # u_c segments
+        result = cli("coordinator", "--resize", "2", "--tentacle", NAME, "--listen", endpoint, "--setpoint-mode", "x_d",
+                     "--duration", "2", "--trajectory", "knob", "--rrd", str(rrd))
+    assert result.returncode == 2, result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert lines[-1].startswith("tentacle: error: segment 0 runs u_c setpoints and this coordinator sends x_d"), \
+        result.stderr
+    assert rrd.read_bytes() == b"an earlier recording"  # refused before it drove: the recording is kept
+    assert not (tmp_path / "run.rrd.part").exists()
+
+
+def test_discovery_names_segments_of_another_tentacle_and_ids_beyond_the_description(hub):
+    endpoint, session = hub
+    tentacle = resize(read_tentacle(None), 2, 0)
+    plan, _, _ = plan_path(tentacle, "knob", 3.0, 0)
+    coordinator = Coordinator(tentacle, plan, name="othername")
+    coordinator.start(session)
+    try:
+        with RunningNode(endpoint, ids=(0, 1)), RunningNode(endpoint, ids=(4,)):
+            assert not coordinator.wait_for_segments(2, 3.0)
+            said = coordinator.discovery()
+        assert "present: none; missing: 0-1" in said
+        assert "segments 0-1, 4 of tentacle 'nodetest' are alive" in said and "--tentacle nodetest" in said, said
+    finally:
+        coordinator.close()
+    coordinator = Coordinator(tentacle, plan, name=NAME)
+    coordinator.start(session)
+    try:
+        with RunningNode(endpoint, ids=(0, 4)):
+            assert not coordinator.wait_for_segments(2, 3.0)
+            said = coordinator.discovery()
+        assert "present: 0; missing: 1" in said and "alive beyond the description's 2 segments: 4" in said, said
+    finally:
+        coordinator.close()
+
+
+def test_a_segment_of_another_wire_version_is_named_from_its_role_or_its_telemetry(hub):
+    endpoint, session = hub
+    tentacle = resize(read_tentacle(None), 1, 0)
+    plan, _, _ = plan_path(tentacle, "knob", 3.0, 0)
+    with zenoh.open(transport.session_config(connect=[endpoint])) as other:
+        # A newer segment's tokens, as it would declare them: the coordinator reads its role.
+        role = other.liveliness().declare_token(transport.role_key(NAME, 0, "u_c", transport.VERSION + 1))
+        alive = other.liveliness().declare_token(transport.segment_key(NAME, 0, "alive"))
+        coordinator = Coordinator(tentacle, plan, name=NAME)
+        coordinator.start(session)
+        try:
+            with pytest.raises(DeployError, match=f"segment 0 speaks wire version {transport.VERSION + 1} and this "
+                                                  f"coordinator {transport.VERSION}"):
+                coordinator.wait_for_segments(1, 10.0)
+        finally:
+            coordinator.close()
+            role.undeclare()
+        # An older one declares no role; its telemetry, of version 1, is refused and named.
+        frame = bytearray(transport.encode_telemetry(0, 1, 0, 0, 0, 0, 0, np.zeros(10, transport.TELEMETRY_DTYPE)))
+        frame[2] = 1
+        pub = other.declare_publisher(transport.segment_key(NAME, 0, "telemetry"))
+        coordinator = Coordinator(tentacle, plan, name=NAME)
+        coordinator.start(session)
+        try:
+            with pytest.raises(DeployError, match="segment 0's telemetry was refused: unsupported wire version 1"):
+                end = time.monotonic() + 10.0
+                while time.monotonic() < end:
+                    pub.put(transport.reseal(bytes(frame[:-4])))
+                    coordinator.wait_for_segments(1, 0.05)
+        finally:
+            coordinator.close()
+            pub.undeclare()
+            alive.undeclare()

@@ -199,9 +199,11 @@ def test_segment_sees_the_coordinator_liveliness_token(router, credentials):
 
 
 def test_write_credentials_makes_secret_files_private(credentials):
-    assert set(credentials) >= {"ca", "cert", "key", "users", "coordinator", "segment"}
-    for name in ("key", "users", "coordinator", "segment"):
+    assert set(credentials) >= {"ca", "ca_key", "cert", "key", "users", "coordinator", "segment"}
+    for name in ("ca_key", "key", "users", "coordinator", "segment"):
         assert stat.S_IMODE(os.stat(credentials[name]).st_mode) == 0o600, name
+    for name in ("ca", "cert"):  # certificates are public
+        assert stat.S_IMODE(os.stat(credentials[name]).st_mode) == 0o644, name
     users = dict(line.split(":", 1) for line in open(credentials["users"]).read().splitlines())
     assert users == {user: transport.read_password(credentials[user])
                      for user in (transport.COORDINATOR_USER, transport.SEGMENT_USER)}
@@ -218,4 +220,151 @@ def test_read_password_rejects_bad_files(tmp_path, text):
 def test_read_password_strips_the_trailing_newline(tmp_path):
     path = tmp_path / "good.password"
     path.write_text("s3cret-Token_x\n")
+    os.chmod(path, 0o600)
     assert transport.read_password(path) == "s3cret-Token_x"
+
+
+def test_a_password_or_users_file_every_user_may_read_is_refused(tmp_path, credentials):
+    path = tmp_path / "open.password"
+    path.write_text("s3cret\n")
+    os.chmod(path, 0o644)
+    with pytest.raises(ValueError, match=r"open.password: the password file is readable by every user \(mode 644\); "
+                                         r"`chmod 600"):
+        transport.read_password(path)
+    users = tmp_path / "users.txt"
+    users.write_text(open(credentials["users"]).read())
+    os.chmod(users, 0o604)
+    options = transport.ZenohOptions("router", listen=("tcp/127.0.0.1:0",), users_file=str(users))
+    with pytest.raises(ValueError, match="users.txt: the users file is readable by every user"):
+        options.check()
+
+
+# --- 5. tentacle keys: never over a deployed set by accident, all or nothing ---------------------------------------
+
+
+def contents(directory):
+    return {p.name: p.read_bytes() for p in sorted(directory.iterdir()) if p.is_file()}
+
+
+def test_keys_refuse_an_existing_set_and_replace_it_only_when_asked(cli, tmp_path):
+    first = tmp_path / "creds"
+    assert cli("keys", "--out", str(first)).returncode == 0
+    old = contents(first)
+    assert set(old) == set(transport.CREDENTIAL_FILES.values())
+    again = cli("keys", "--out", str(first))
+    assert again.returncode == 2 and "holds a credential set already" in again.stderr and "--force" in again.stderr
+    assert contents(first) == old
+    forced = cli("keys", "--out", str(first), "--force")
+    assert forced.returncode == 0
+    new = contents(first)
+    assert all(new[name] != old[name] for name in old), "--force makes a whole new set"
+
+
+def test_keys_rotate_the_router_certificate_or_the_passwords_under_the_same_ca(cli, tmp_path):
+    from cryptography import x509
+
+    directory = tmp_path / "creds"
+    assert cli("keys", "--out", str(directory)).returncode == 0
+    old = contents(directory)
+    assert cli("keys", "--out", str(directory), "--rotate", "router", "--host", "10.0.0.7").returncode == 0
+    new = contents(directory)
+    changed = {name for name in old if new[name] != old[name]}
+    assert changed == {"router.pem", "router.key"}
+    ca = x509.load_pem_x509_certificate(new["ca.pem"])
+    cert = x509.load_pem_x509_certificate(new["router.pem"])
+    cert.verify_directly_issued_by(ca)  # the segments' CA still signs the router
+    names = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    assert [str(ip) for ip in names.get_values_for_type(x509.IPAddress)] == ["10.0.0.7"]
+    assert cli("keys", "--out", str(directory), "--rotate", "passwords").returncode == 0
+    rotated = contents(directory)
+    assert {name for name in new if rotated[name] != new[name]} == {"users.txt", "coordinator.password",
+                                                                      "segment.password"}
+    users = dict(line.split(":", 1) for line in rotated["users.txt"].decode().splitlines())
+    assert users["segment"] == rotated["segment.password"].decode()
+    # a set without the CA's key (made before it was kept) cannot be rotated: said, nothing changed
+    (directory / "ca.key").unlink()
+    refused = cli("keys", "--out", str(directory), "--rotate", "router")
+    assert refused.returncode == 2 and "no ca.key to rotate under" in refused.stderr
+    assert contents(directory) == {k: v for k, v in rotated.items() if k != "ca.key"}
+
+
+def test_keys_write_the_set_all_or_nothing(tmp_path):
+    directory = tmp_path / "creds"
+    transport.write_credentials(directory)
+    old = contents(directory)
+    # users.txt replaced by a directory: the CA and the router's files take their places, then
+    # users.txt cannot, and those already replaced get their old contents back
+    (directory / "users.txt").unlink()
+    (directory / "users.txt").mkdir()
+    with pytest.raises(IsADirectoryError):
+        transport.write_credentials(directory, force=True)
+    assert {name: data for name, data in contents(directory).items() if name != "users.txt"} == \
+        {name: data for name, data in old.items() if name != "users.txt"}
+    assert sorted(p.name for p in directory.iterdir()) == sorted(old)  # no staged or backup file left
+
+
+# --- 6. why a session cannot open, in words --------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("case, said", [
+    ("wrong password", "the router refused the login of user 'segment'"),
+    ("another CA", "the router's TLS certificate was refused"),
+    ("nothing there", "nothing accepts connections there"),
+])
+def test_a_refused_connection_says_which_credential_or_what_to_check(router, credentials, tmp_path, case, said):
+    _, endpoint = router
+    password = tmp_path / "segment.password"
+    password.write_text("not-the-password" if case == "wrong password" else
+                        transport.read_password(credentials["segment"]))
+    os.chmod(password, 0o600)
+    ca = credentials["ca"]
+    if case == "another CA":
+        ca = transport.write_credentials(tmp_path / "other")["ca"]
+    if case == "nothing there":
+        endpoint = f"tls/127.0.0.1:{free_port()}"
+    options = transport.ZenohOptions("client", connect=(endpoint,), user="segment", password_file=str(password),
+                                     tls_root_ca=ca)
+    with pytest.raises(zenoh.ZError) as caught:
+        options.open().close()
+    message = str(caught.value)
+    assert said in message and endpoint in message and ".rs" not in message, message
+
+
+def test_a_garbage_or_missing_ca_is_named_before_any_session(tmp_path):
+    garbage = tmp_path / "ca.pem"
+    garbage.write_text("hello\n")
+    for ca, said in ((garbage, "the TLS CA is not a PEM certificate"), (tmp_path / "missing.pem", "cannot read the TLS CA")):
+        with pytest.raises(ValueError, match=said):
+            transport.ZenohOptions("client", connect=("tls/127.0.0.1:7447",), tls_root_ca=str(ca)).check()
+
+
+# --- 7. a segment whose role token the ACL drops: its mode is found from its diagnostics ---------------------------
+
+
+def test_behind_the_acl_a_coordinator_of_the_other_mode_is_named_from_the_segments_diagnostics(router, credentials):
+    """The production ACL lets a segment declare only its alive token, so the coordinator does
+    not see its role; the segment's diagnostics, counting our setpoints refused for their mode,
+    name the mismatch instead."""
+    from tentacle import plan_path, read_tentacle, resize
+    from tentacle.deploy import Coordinator, DeployError, SegmentNode, hosted_params
+
+    coordinator_session, endpoint = router
+    tentacle = resize(read_tentacle(None), 1, 0)
+    plants, ctrl = hosted_params(tentacle, [0])
+    node = SegmentNode(TENTACLE, [0], plants, ctrl, mode="u_c")
+    plan, _, _ = plan_path(tentacle, "knob", 8.0, 0)
+    coordinator = Coordinator(tentacle, plan, name=TENTACLE, mode="x_d")
+    stop = threading.Event()
+    with zenoh.open(client_config(credentials, endpoint)) as session:
+        thread = threading.Thread(target=node.run, args=(session, stop))
+        thread.start()
+        coordinator.start(coordinator_session)
+        try:
+            assert coordinator.wait_for_segments(1, 30.0)  # no role seen: nothing to refuse yet
+            assert coordinator.links[0].role is None
+            with pytest.raises(DeployError, match="segment 0 rejects every setpoint for its mode .it runs u_c"):
+                coordinator.run(threading.Event(), 6.0)
+        finally:
+            coordinator.close()
+            stop.set()
+            thread.join(10)

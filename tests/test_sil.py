@@ -16,23 +16,34 @@ import transport
 from tentacle import plan_path, plan_setpoints, read_tentacle, resize
 from tentacle.deploy import Coordinator, hosted_params, start_bridges, start_sil_segments
 from tentacle.internal import stop_processes
-from tests.helpers import wait_until
+from tests.helpers import free_endpoint, wait_until
 
 pytestmark = pytest.mark.slow
 
 
 
+class Sil(tuple):
+    """``(tentacle, session, bridges)``, and the session's ``endpoint``."""
+
+    def __new__(cls, tentacle, session, bridges, endpoint):
+        sil = super().__new__(cls, (tentacle, session, bridges))
+        sil.endpoint = endpoint
+        return sil
+
+
 @pytest.fixture
 def sil(tmp_path, request):
-    """Two firmware segments behind bridges, on a session the coordinator uses (all on loopback);
-    their watchdog [ms] is the test's parameter (100 by default)."""
+    """Two firmware segments behind bridges, on a session the coordinator uses (all on loopback,
+    the session listening on ``sil.endpoint``); their watchdog [ms] is the test's parameter
+    (100 by default)."""
     tentacle = resize(read_tentacle(None), 2, 0)
     procs, ports = start_sil_segments(tentacle, tmp_path, getattr(request, "param", 100.0))
     stop = threading.Event()
-    with zenoh.open(transport.session_config(listen=["tcp/127.0.0.1:0"])) as session:
+    endpoint = free_endpoint()
+    with zenoh.open(transport.session_config(listen=[endpoint])) as session:
         bridges, thread = start_bridges(session, tentacle.name, ports, stop)
         try:
-            yield tentacle, session, bridges
+            yield Sil(tentacle, session, bridges, endpoint)
         finally:
             stop.set()
             thread.join(10)
@@ -117,3 +128,15 @@ def test_demo_sil_runs_the_firmware_end_to_end(tmp_path):
         assert row["watchdog_trips"] == 0 and row["model_rms_deg"] < 5.0
         assert link["coordinator_updates"] - 15 <= row["setpoints_sent"] <= link["coordinator_updates"]
     assert segment.read_trace(out / "trace.csv").t.size > 5000
+
+
+def test_a_run_that_never_tracked_is_an_error_not_a_report_of_nulls(cli, sil):
+    """x_d setpoints to firmware segments in u_c mode: behind a bridge a segment declares no role
+    and sends no diagnostics, so nothing names the mismatch while it runs; the segments stay
+    in their safe state and the report has no tracking error. That fails the command."""
+    result = cli("coordinator", "--resize", "2", "--connect", sil.endpoint, "--listen", free_endpoint(),
+                 "--setpoint-mode", "x_d", "--duration", "1", "--trajectory", "knob", "--json")
+    assert result.returncode == 2, result.stderr
+    assert result.stderr.strip().splitlines()[-1].startswith("tentacle: error: segments 0, 1 never tracked the plan")
+    report = json.loads(result.stdout)  # the report is still printed, its errors null
+    assert [row["rms_deg"] for row in report["segments"]] == [None, None]

@@ -240,3 +240,23 @@ def test_bench_grad_measures_a_finite_gradient_in_a_process_of_its_own(cli):
     assert set(row["grad_norms"]) == {"a1", "bm", "gamma", "payload_kg"}
     bad = cli("bench", "grad", "--checkpoint", "0")
     assert bad.returncode == 2 and "--checkpoint entries must be a positive integer" in bad.stderr
+
+
+def test_pwm_and_bm_act_in_the_tentacle_run():
+    """`--pwm switched` and `--bm` act on the tentacle too: b_m becomes every segment's reference
+    model gain (the coordinator plans its setpoints for it), and switched PWM drives the valves."""
+    from tentacle import plan_tentacle_sim, run_tentacle_sim
+
+    base = dict(segments=2, trajectory="knob", duration_s=2.5, coupling="none")
+    plans = {"averaged": plan_tentacle_sim(**base), "bm": plan_tentacle_sim(**base, bm=50.0),
+             "switched": plan_tentacle_sim(**base, pwm="switched")}
+    assert plans["bm"].parameters["bm"] == 50.0 and np.all(np.asarray(plans["bm"].ctrl.model.bm) == 50.0)
+    assert plans["averaged"].parameters["bm"] is None and plans["switched"].parameters["pwm"] == "switched"
+    # inverse dynamics: u_c = (a_R + a1m x_m + a2m v_m) / b_m, so a smaller b_m asks for more u_c
+    assert np.abs(plans["bm"].setpoints).max() > 1.5 * np.abs(plans["averaged"].setpoints).max()
+    runs = {name: run_tentacle_sim(plan) for name, plan in plans.items()}
+    for name in ("bm", "switched"):
+        assert not np.array_equal(runs[name].trace.q, runs["averaged"].trace.q), name
+        assert np.isfinite(runs[name].trace.q).all()
+    with pytest.raises(ValueError, match="gamma = 3.28e"):
+        plan_tentacle_sim(**base, gamma_paper=1e39)  # inf in float32: MRAC would be silently off

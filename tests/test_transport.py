@@ -235,3 +235,69 @@ def test_telemetry_over_real_zenoh_loopback():
     assert done.is_set()
     assert all(f.segment_id == 2 for f in got)
     np.testing.assert_array_equal(got[0].body.samples, rows())
+
+
+@pytest.mark.parametrize("endpoint, listen, said", [
+    ("tcp/127.0.0.1:7447", False, None), ("tls/[::1]:7447", False, None), ("tcp/127.0.0.1:0", True, None),
+    ("tcp/localhost:7447#iface=lo", False, None), ("unixsock-stream//tmp/z.sock", False, None),
+    ("tcp/127.0.0.1:99999", False, "port 99999 is outside 1..65535"),
+    ("tcp/127.0.0.1:0", False, "port 0 is outside 1..65535"),  # "any port" listens; it cannot be connected to
+    ("tcp/127.0.0.1", False, "HOST:PORT"), ("127.0.0.1:7447", False, "PROTOCOL/ADDRESS"),
+    ("smtp/127.0.0.1:25", False, "unknown protocol 'smtp'"), ("serial//dev/ttyUSB0", False, "tentacle bridge"),
+])
+def test_endpoints_zenoh_would_retry_silently_for_ever_are_named(endpoint, listen, said):
+    if said is None:
+        assert transport.check_endpoint(endpoint, listen=listen) == endpoint
+    else:
+        with pytest.raises(ValueError, match=said):
+            transport.check_endpoint(endpoint, listen=listen)
+
+
+def test_zenoh_options_check_their_pairs_and_files(tmp_path):
+    with pytest.raises(ValueError, match="a user and a password file together"):
+        transport.ZenohOptions("client", connect=("tcp/127.0.0.1:7447",), user="segment").check()
+    with pytest.raises(ValueError, match="a TLS CA verifies a tls"):  # a CA on tcp/ verifies nothing
+        creds = transport.write_credentials(tmp_path / "creds")
+        transport.ZenohOptions("client", connect=("tcp/127.0.0.1:7447",), tls_root_ca=creds["ca"]).check()
+    with pytest.raises(ValueError, match="serve tls/... listen endpoints"):
+        transport.ZenohOptions("router", listen=("tcp/127.0.0.1:0",), tls_certificate=creds["cert"],
+                               tls_private_key=creds["key"]).check()
+    ok = transport.ZenohOptions("router", listen=("tls/127.0.0.1:0",), users_file=creds["users"],
+                                tls_certificate=creds["cert"], tls_private_key=creds["key"], acl=True)
+    assert ok.check() is ok
+
+
+def test_role_keys_round_trip_and_a_newer_role_is_read_not_refused():
+    key = transport.role_key("arm", 3, "x_d", transport.VERSION)
+    assert key == f"tentacle/arm/segment/3/role/x_d/v{transport.VERSION}"
+    assert transport.parse_role_key(key) == ("arm", 3, "x_d", transport.VERSION)
+    assert transport.parse_role_key("tentacle/arm/segment/3/role/torque/v9") == ("arm", 3, "torque", 9)
+    assert transport.all_roles("arm") == "tentacle/arm/segment/*/role/**"
+    for bad in ("tentacle/arm/segment/3/alive", "tentacle/arm/segment/3/role/u_c/2", "tentacle/arm/x/3/role/u_c/v2"):
+        with pytest.raises(ValueError, match="not a tentacle role key"):
+            transport.parse_role_key(bad)
+    with pytest.raises(ValueError, match="setpoint mode"):
+        transport.role_key("arm", 0, "torque", 2)
+
+
+def test_the_decoder_keeps_the_reason_of_the_last_frame_it_dropped():
+    d = transport.Decoder(transport.TELEMETRY)
+    frame = bytearray(transport.encode_telemetry(1, 1, 0, 0, 0, 0, 0, rows(1)))
+    frame[2] = 1  # a version-1 sender
+    assert d.feed(transport.reseal(bytes(frame[:-4]))) is None
+    assert d.last_reason == "version" and "unsupported wire version 1" in d.last_error
+
+
+def test_a_serial_port_is_checked_to_be_a_line(tmp_path):
+    import os
+
+    master, slave = os.openpty()
+    try:
+        assert transport.check_serial_port(os.ttyname(slave)) == os.ttyname(slave)
+    finally:
+        os.close(master)
+        os.close(slave)
+    with pytest.raises(ValueError, match="/dev/null: not a serial line"):
+        transport.check_serial_port("/dev/null")
+    with pytest.raises(FileNotFoundError):
+        transport.check_serial_port(tmp_path / "ttyUSB9")

@@ -1,14 +1,45 @@
 """zenoh transport: key expressions, the wire format (v2, ``docs/protocol.md``), sessions.
 
-How a process reaches zenoh (:class:`ZenohOptions`, :func:`session_config`), the credentials
+How a process reaches zenoh (:class:`ZenohOptions`, :func:`session_config`, :func:`open_session`,
+which checks endpoints and credential files first and says why a connection failed), the credentials
 and access-control list of a production deployment, and the serial bridge of a firmware
 segment. The segment nodes and the coordinator (:mod:`tentacle.deploy`) build on these.
 """
 
-from ._keys import CHANNELS, all_segments, coordinator_key, parse_segment_key, segment_key
-from ._security import COORDINATOR_USER, SEGMENT_USER, access_control, read_password, write_credentials
-from ._serial_bridge import SerialBridge, run_bridges
-from ._session import MODES, RETRY, ZenohOptions, session_config
+from ._keys import (
+    ALL_ALIVE,
+    CHANNELS,
+    ROLE_MODES,
+    all_roles,
+    all_segments,
+    coordinator_key,
+    parse_role_key,
+    parse_segment_key,
+    role_key,
+    segment_key,
+)
+from ._security import (
+    COORDINATOR_USER,
+    CREDENTIAL_FILES,
+    ROTATIONS,
+    SEGMENT_USER,
+    access_control,
+    check_private,
+    read_password,
+    write_credentials,
+)
+from ._serial_bridge import SerialBridge, check_serial_port, run_bridges
+from ._session import (
+    MODES,
+    PROTOCOLS,
+    RETRY,
+    ZenohOptions,
+    check_certificate,
+    check_endpoint,
+    open_session,
+    session_config,
+    zenoh_message,
+)
 from ._wire import (
     ANGLE_BOUND,
     CONFIG,
@@ -65,4 +96,6 @@ __all__ = [
     "config_read_request", "run_bridges",
     "coordinator_key", "decode", "encode_config", "encode_diagnostics", "encode_setpoint", "encode_telemetry",
     "merge_counts", "parse_segment_key", "reseal", "segment_key", "seq_newer", "session_config", "ZenohOptions",
+    "ALL_ALIVE", "ROLE_MODES", "all_roles", "parse_role_key", "role_key", "CREDENTIAL_FILES", "ROTATIONS", "check_private",
+    "check_serial_port", "PROTOCOLS", "check_certificate", "check_endpoint", "open_session", "zenoh_message",
 ]

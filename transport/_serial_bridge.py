@@ -35,6 +35,21 @@ REOPEN_S = 0.1
 CONFIG_REPLY_S = 0.2
 
 
+def check_serial_port(port) -> str:
+    """``port`` if it is a serial line now (a character device that is a terminal: a UART, a
+    USB adapter, a pty); ``OSError``/``ValueError`` naming it otherwise. A bridge reopens a
+    line that goes away, so one that was never there (a typo, ``/dev/null``) would otherwise
+    be retried for ever without a word."""
+    path = str(port)
+    fd = os.open(path, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)  # OSError: the file and the reason
+    try:
+        if not os.isatty(fd):
+            raise ValueError(f"{path}: not a serial line (not a terminal device)")
+    finally:
+        os.close(fd)
+    return path
+
+
 class _Line:
     """One direction of a UART at ``baud``: when each frame has finished crossing it."""
 

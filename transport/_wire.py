@@ -385,10 +385,13 @@ class Decoder:
         self.accepted = 0
         self.last_seq: dict[int, int] = {}
         self.last_error = ""
+        #: The reason (:data:`REJECT_REASONS`) of the last frame dropped.
+        self.last_reason = ""
 
     def reject(self, reason: str, message: str = "") -> None:
         self.counts[reason] += 1
         self.last_error = message or reason
+        self.last_reason = reason
 
     def resync(self, segment_id: int | None = None) -> None:
         """Forget the last sequence number (of one segment, or of all)."""

@@ -4,6 +4,7 @@ One :meth:`EmbeddedLoop.tick` is one tick n for all the hosted segments at once:
 
     1. setpoints that arrived since the last tick are applied (at the tick boundary)
     2. the watchdog: a segment without a valid setpoint for ``watchdog_s`` enters its safe state
+       (counted in ticks, as the firmware does; with ``wall_clock``, also on the wall clock)
     3. x(n) = adapter.read_sensor(n)
     4. the controller step of :mod:`segment._controller` (eq. 4-10, the same function the
        simulations scan): u_c(n), theta(n), duty(n), x_m(n+1)
@@ -13,6 +14,17 @@ Safe state (watchdog tripped, or no setpoint received yet): duty = ``duty_center
 valves at 50 %), theta frozen (the MIT rule is skipped), and the reference model relaxes
 with u_c = 0 (x_d = 0 in x_d mode), so that x_m and the unpowered plant come to rest
 together. The first valid setpoint after a trip resumes the segment from that state.
+
+A loop on a host shares its CPU: its ticks can fall behind wall time (a busy machine, a
+starved process), and a watchdog that only counts ticks would then put the valves in their
+safe state later than ``watchdog_s`` after the last setpoint, by as much as the ticks fell
+behind. With ``wall_clock=True`` (the segment node) a segment also trips at the first tick
+more than ``watchdog_s`` + :data:`WALL_SLACK_TICKS` periods of wall time after its last
+setpoint arrived: on a loop whose ticks keep time the tick count always comes first (the
+trip tick is the firmware's), and when they do not, the wall clock bounds the delay by the
+gap to the next tick that runs. Ticks that ran late or not at all are counted by the
+:class:`Scheduler` (missed ticks), and each trip's delay in wall time is kept
+(:attr:`EmbeddedLoop.trip_delay_ns`).
 
 The loop knows nothing of the network: :meth:`offer_setpoint` may be called from any thread
 (a zenoh callback) and only stores the newest setpoint per segment.
@@ -48,6 +60,10 @@ MODES = {"u_c": "mrac", "x_d": "inverse_dynamics_mrac"}
 #: Telemetry columns per tick, in order.
 SAMPLE_FIELDS = ("x", "x_m", "v_m", "theta", "u_c", "duty")
 DEFAULT_WATCHDOG_S = 0.1
+#: Periods of wall time past ``watchdog_s`` before the wall-clock watchdog trips. One for the
+#: tick boundary a setpoint waits for after it arrives, one for the tick the count trips at:
+#: on a loop whose ticks keep time (late by less than a period) the count trips first.
+WALL_SLACK_TICKS = 2
 
 
 class PendingSetpoint(NamedTuple):
@@ -110,11 +126,16 @@ class EmbeddedLoop:
         adapter: the :class:`segment.embedded.HardwareAdapter` of the same ``n`` segments.
         mode: ``"u_c"`` (setpoints are u_c [duty units], MRAC) or ``"x_d"`` (setpoints are
             x_d [rad], inverse dynamics with ``horizon_ticks`` and MRAC on the segment).
-        watchdog_s: the setpoint timeout [s] (100 ms by default).
+        watchdog_s: the setpoint timeout [s] (100 ms by default): the safe state from the
+            tick more than ``watchdog_s / dt`` ticks after the last applied setpoint.
+        wall_clock: also trip on the wall clock (monotonic), for a loop paced in real time
+            (the segment node): see the module's docstring. Off for a loop driven faster or
+            slower than real time (a replay, a simulation), whose ticks are its clock.
     """
 
     def __init__(self, params: ControllerParams, adapter: HardwareAdapter, mode: str = "u_c",
-                 watchdog_s: float = DEFAULT_WATCHDOG_S, horizon_ticks: int = HORIZON_TICKS_PAPER):
+                 watchdog_s: float = DEFAULT_WATCHDOG_S, horizon_ticks: int = HORIZON_TICKS_PAPER,
+                 wall_clock: bool = False):
         if mode not in MODES:
             raise ValueError(f"unknown loop mode {mode!r}; choose one of {sorted(MODES)}")
         self.n = int(adapter.n_segments)
@@ -144,6 +165,13 @@ class EmbeddedLoop:
         self.sensor_fault = np.zeros(self.n, bool)
         #: send -> applied latencies [ns] of recent setpoints (same-host monotonic clock).
         self.latency_ns = RingStats(1 << 16)
+        self.wall_clock = bool(wall_clock)
+        #: When each segment's last applied setpoint arrived [ns, monotonic].
+        self.last_rx_ns = np.zeros(self.n, np.int64)
+        #: Per trip (with ``wall_clock``): wall time from the setpoint's arrival to the trip [ns].
+        self.trip_delay_ns = RingStats(1 << 12)
+        #: Per trip (with ``wall_clock``): ticks run from the last applied setpoint to the trip.
+        self.trip_ticks = RingStats(1 << 12)
 
     def _batched(self, params: ControllerParams) -> ControllerParams:
         # NumPy float32 rows, one per hosted segment: the laws then run in NumPy.
@@ -175,22 +203,34 @@ class EmbeddedLoop:
             self.applied_tick[i] = self.tick_index & 0xFFFFFFFF
             self.applied[i] += 1
             self.ever_set[i] = True
+            self.last_rx_ns[i] = sp.received_ns
             self.latency_ns.add(now_ns - sp.stamp_ns)
 
-    def _watchdog(self) -> np.ndarray:
+    def _watchdog(self, now_ns: int) -> np.ndarray:
         """Which segments time out at this tick (their first tick in the safe state)."""
-        stale = (self.tick_index - self.last_rx_tick) > self.watchdog_ticks
+        ticks = self.tick_index - self.last_rx_tick
+        stale = ticks > self.watchdog_ticks
+        if self.wall_clock:
+            limit_ns = (self.watchdog_ticks + WALL_SLACK_TICKS) * int(round(self.dt * 1e9))
+            stale |= (now_ns - self.last_rx_ns) > limit_ns
         expired = stale & self.ever_set
         trips = expired & ~self.safe
         self.trips += trips
         self.safe = expired | ~self.ever_set
+        if self.wall_clock:
+            for i in np.flatnonzero(trips):
+                self.trip_delay_ns.add(int(now_ns - self.last_rx_ns[i]))
+                self.trip_ticks.add(int(ticks[i]))
         return trips
 
     def tick(self, now_ns: int | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Run tick n; returns ``(sample, trips)``: ``(6, n)`` rows of :data:`SAMPLE_FIELDS`
-        at tick n, and which segments the watchdog tripped at this tick."""
-        self._apply_pending(time.monotonic_ns() if now_ns is None else now_ns)
-        trips = self._watchdog()
+        at tick n, and which segments the watchdog tripped at this tick. ``now_ns`` is the
+        tick's time on the monotonic clock [ns] (default: now), for the setpoint latencies
+        and, with ``wall_clock``, the watchdog."""
+        now_ns = time.monotonic_ns() if now_ns is None else now_ns
+        self._apply_pending(now_ns)
+        trips = self._watchdog(now_ns)
         x = np.asarray(self.adapter.read_sensor(self.tick_index), np.float32)
         bad = ~np.isfinite(x)
         self.sensor_fault |= bad

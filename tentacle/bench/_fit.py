@@ -42,9 +42,14 @@ import numpy as np
 import segment
 import sims
 from segment import sysid
-from segment.internal import check_positive_int
+from segment.internal import ParameterError, check_positive_int, check_seed
+
+from .._rollout import check_memory
 
 PARAMS = ("a1", "a2", "b", "delay_s")
+#: Bytes per segment of 3 s at 1 kHz: its simulated records, the trace and series the fit
+#: reads (float64), the fit's padded copies and the residuals' Jacobian (about 200 bytes a sample).
+SEGMENT_BYTES = 3001 * 200
 #: The bench's model options: symmetric gains, the dead time estimated (``fit_segments``' defaults).
 VARIANT = sysid.Variant(asymmetric=False, delay=True)
 
@@ -129,9 +134,13 @@ def bench_fit(n: int = 1024, seed: int = 0, scipy_n: int | None = None, repeats:
     from scipy.optimize import least_squares
 
     n, repeats = check_positive_int("n", n), check_positive_int("repeats", repeats)
-    scipy_n = n if scipy_n is None else int(scipy_n)
-    if not 1 <= scipy_n <= n:
-        raise ValueError(f"scipy_n must be in 1..{n}, got {scipy_n}")
+    seed = check_seed(seed)
+    scipy_n = n if scipy_n is None else scipy_n
+    if isinstance(scipy_n, bool) or not isinstance(scipy_n, int | np.integer) or not 1 <= scipy_n <= n:
+        raise ParameterError("scipy_n", f"scipy_n must be an integer in 1..{n}, got {scipy_n!r}")
+    scipy_n = int(scipy_n)
+    check_memory({"the step responses and their fit": float(SEGMENT_BYTES) * n}, f"bench fit of {n} segments",
+                 "give a smaller --n")  # before the population is drawn
     series, truth = step_population(n, seed)
 
     # SciPy first, on the same initial points the JAX fit uses.

@@ -20,10 +20,11 @@ import numpy as np
 
 import segment
 import sims
-from segment.internal import check_positive_int
+from segment.internal import ParameterError, as_float_array, check_positive_int, check_seed
 from sims.internal import noise_seeds, numpy_baseline
 
 from .._compile import CompileCounter
+from .._rollout import check_memory, check_ticks
 
 
 def _setup(n: int, duration_s: float, seed: int):
@@ -65,10 +66,16 @@ def bench_sim(sizes=(1, 64, 1024, 8192), duration_s: float = 30.0, numpy_duratio
     ``speedup_vs_one_process`` (ratio of medians) and ``round_speedups``.
     """
     repeats = check_positive_int("repeats", repeats)
+    seed = check_seed(seed)
     sizes = tuple(check_positive_int("--sizes entries", n) for n in sizes)
+    if not sizes:  # a benchmark of nothing would report nothing, and exit 0
+        raise ValueError("--sizes names no population size to measure")
     for name, value in (("duration_s", duration_s), ("numpy_duration_s", numpy_duration_s)):
-        if not value >= 0.01:  # also rejects NaN
-            raise ValueError(f"{name} must be at least 0.01 s (10 ticks), got {value!r}")
+        value = float(as_float_array(name, value))  # finite: inf would overflow the tick count
+        if not value >= 0.01:
+            raise ParameterError(name, f"{name} must be at least 0.01 s (10 ticks), got {value!r}")
+        check_ticks(name, value, segment.DT_PAPER_S)  # within the tick counter
+    _check_memory(max(sizes), duration_s)
     if processes is not None:
         counts = tuple(check_positive_int("--processes entries", p) for p in processes)
         if len(set(counts)) != len(counts):
@@ -107,6 +114,22 @@ def bench_sim(sizes=(1, 64, 1024, 8192), duration_s: float = 30.0, numpy_duratio
         if progress is not None:
             progress(rows[-1])
     return _report(repeats, rows)
+
+
+#: Bytes per recorded sample of one actuator: six float32 signals, on the device and on the host.
+RECORD_BYTES = 2 * 4 * len(sims.TRACE_FIELDS)
+#: Bytes per actuator besides its records: its parameters (float64 draws and float32 copies,
+#: host and device), and the dead-time line with the rest of its state, on the device (twice:
+#: the carry is donated) and in the NumPy loop.
+ACTUATOR_BYTES = len(sims.PlantParams._fields) * (8 + 4 + 4) + 3 * 4 * (sims.DELAY_LINE_LEN + 32)
+
+
+def _check_memory(n: int, duration_s: float) -> None:
+    """``ValueError`` before the population is drawn when the largest size would not fit in memory."""
+    n_ticks = sims.tick_count(duration_s, segment.DT_PAPER_S)
+    records = -(-n_ticks // int(round(1.0 / (segment.RECORD_HZ_PAPER * segment.DT_PAPER_S))))
+    check_memory({"records": float(RECORD_BYTES) * records * n, "population and state": float(ACTUATOR_BYTES) * n},
+                 f"bench sim of {n} actuators over {duration_s:g} s", "give smaller --sizes or a shorter --duration")
 
 
 def _report(repeats: int, rows: list) -> dict:

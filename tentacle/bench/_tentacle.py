@@ -21,14 +21,15 @@ import numpy as np
 
 import segment
 import sims
-from segment.internal import check_positive_int
+from segment.internal import ParameterError, as_float_array, check_positive_int, check_seed
 from sims.internal import noise_seeds, numpy_baseline
 
 from .. import _plan
 from .._compile import CompileCounter
 from .._description import batch_plants, read_tentacle, resize
-from .._dynamics import Geometry, geometry, tick_coupling
-from .._rollout import segment_columns, tentacle_rollout
+from .._dynamics import COUPLINGS, Geometry, geometry, tick_coupling
+from .._rollout import check_memory, check_ticks, rollout_memory, segment_columns, tentacle_rollout
+from .._tentacle_sim import PLAN_SAMPLE_BYTES
 
 EVERY = 10  # ticks per coordinator update (100 Hz at 1 kHz)
 
@@ -113,15 +114,31 @@ def bench_tentacle(batches=(1, 100, 1000), couplings=("full", "gravity"), durati
     the median rates and ``round_ratios`` each round's own.
     """
     repeats = check_positive_int("repeats", repeats)
+    seed = check_seed(seed)
     if segments is not None:
         segments = check_positive_int("--segments", segments)
     batches = tuple(check_positive_int("--batches entries", n) for n in batches)
+    couplings = tuple(couplings)
+    if not batches or not couplings:  # a benchmark of nothing would report nothing, and exit 0
+        raise ValueError(f"--{'batches' if not batches else 'couplings'} names nothing to measure")
     for c in couplings:
-        if c not in ("full", "gravity", "none"):
-            raise ValueError(f"unknown coupling {c!r} in --couplings; choose from full, gravity, none")
+        if c not in COUPLINGS:
+            raise ValueError(f"unknown coupling {c!r} in --couplings; choose from {', '.join(COUPLINGS)}")
     for name, value in (("duration_s", duration_s), ("numpy_duration_s", numpy_duration_s)):
+        value = float(as_float_array(name, value))  # finite: inf would overflow the tick count
         if not value >= 0.01:
-            raise ValueError(f"{name} must be at least 0.01 s (10 ticks), got {value!r}")
+            raise ParameterError(name, f"{name} must be at least 0.01 s (10 ticks), got {value!r}")
+        check_ticks(name, value, segment.DT_PAPER_S)  # within the tick counter
+    # Every row's memory before the first is run: the largest batch of each coupling.
+    n_seg = len(read_tentacle().lengths_m) if segments is None else segments
+    n_ticks = sims.tick_count(duration_s, segment.DT_PAPER_S)
+    records = -(-n_ticks // int(round(1.0 / (segment.RECORD_HZ_PAPER * segment.DT_PAPER_S))))
+    plan_samples = int(round((max(duration_s, numpy_duration_s) + 0.05) * _plan.COORDINATOR_HZ)) + 1
+    for coupling in couplings:
+        parts = rollout_memory(n_seg, max(batches), records, coupling)
+        parts["plan"] = float(PLAN_SAMPLE_BYTES) * plan_samples * n_seg + 4.0 * plan_samples * n_seg * max(batches)
+        check_memory(parts, f"bench tentacle of {max(batches)} tentacles x {n_seg} segments over {duration_s:g} s "
+                            f"({coupling} coupling)")
     rows = []
     for coupling in couplings:
         for batch in batches:

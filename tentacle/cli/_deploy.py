@@ -1,20 +1,60 @@
-"""``tentacle segment``, ``tentacle coordinator``, ``tentacle demo``, ``tentacle keys`` and ``tentacle bench link``."""
+"""``tentacle segment``, ``coordinator``, ``demo``, ``record``, ``bridge``, ``keys`` and ``bench link``.
+
+Every argument is checked here, or by the library function before it touches anything, so
+that a bad value ends the command with one line, ``tentacle: error: ...`` naming the flag and
+the value, and exit status 2, before any output is touched or any process started (argparse's
+own complaints, ``--seed x``, take the same form: :func:`tentacle.cli.build_parser`).
+"""
 
 from __future__ import annotations
 
+import contextlib
 import json
+import math
 import threading
 
 import numpy as np
-import zenoh
 
 import segment
 import segment.embedded
 import transport
+from segment.internal import ParameterError
 
+from ._common import int_list
 from ._output import dump
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+#: The flag that gives each library parameter these commands pass on, where its name is not
+#: in :data:`tentacle.cli._common.PARAMETER_FLAGS` (same units).
+_FLAGS = {
+    "watchdog_ms": "--watchdog-ms", "wait_timeout_s": "--wait-timeout", "resize_to": "--resize", "seed": "--seed",
+    "trace_path": "--trace", "rrd_path": "--rrd", "stats_path": "--stats", "wait": "--wait", "out": "--out",
+    "setpoint_mode": "--setpoint-mode", "mode": "--setpoint-mode", "trajectory": "--trajectory",
+}
+
+
+@contextlib.contextmanager
+def _flags():
+    """A library :class:`segment.ParameterError` re-raised naming the command's flag."""
+    try:
+        yield
+    except ParameterError as exc:
+        flag = _FLAGS.get(exc.parameter)
+        message = str(exc)
+        if flag is None or not message.startswith(exc.parameter):
+            raise
+        raise ParameterError(flag, flag + message[len(exc.parameter):]) from None
+
+
+def _number(flag: str, value, low: float | None = None, high: float | None = None, *, low_open: bool = False) -> float:
+    """``value`` finite and in its range, else a one-line error naming ``flag`` and the value."""
+    if value is None or not math.isfinite(value) or (low is not None and (value <= low if low_open else value < low)) \
+            or (high is not None and value > high):
+        span = ("" if low is None else f"{'>' if low_open else '>='} {low:g}") + \
+               ("" if high is None else f"{' and ' if low is not None else ''}<= {high:g}")
+        raise ParameterError(flag, f"{flag} must be a finite number{' ' + span if span else ''}, got {value!r}")
+    return float(value)
 
 
 def _zenoh_args(p, *, connect_default=None) -> None:
@@ -25,62 +65,95 @@ def _zenoh_args(p, *, connect_default=None) -> None:
     g.add_argument("--zenoh-mode", choices=transport.MODES, default=None,
                    help="peer (default), client (production segments) or router (the production coordinator)")
     g.add_argument("--user", help="zenoh user name (production: 'segment' or 'coordinator')")
-    g.add_argument("--password-file", metavar="FILE", help="a file holding the user's password")
+    g.add_argument("--password-file", metavar="FILE", help="a file holding the user's password (not readable by "
+                                                           "every user: mode 600)")
     g.add_argument("--tls-ca", metavar="PEM", help="CA certificate to verify a tls/... router with")
 
 
-def _segment_config(args, connect_default):
+def _segment_config(args, connect_default) -> transport.ZenohOptions:
     if (args.user is None) != (args.password_file is None):
         raise ValueError("give --user and --password-file together")
     connect = tuple(args.connect or ([connect_default] if connect_default else []))
     mode = args.zenoh_mode or ("client" if args.user else "peer")
-    return transport.ZenohOptions(mode, connect, tuple(args.listen or ()), args.user, args.password_file, args.tls_ca)
+    return transport.ZenohOptions(mode, connect, tuple(args.listen or ()), args.user, args.password_file,
+                                  args.tls_ca).check()
+
+
+def _interrupted_status(stop) -> int | None:
+    """128 + the signal that ended the run early (as a shell reports it), if one did."""
+    signum = getattr(stop, "signum", None)
+    return 128 + signum if stop.is_set() and signum else None
 
 
 def _cmd_segment(args) -> int:
     from ..deploy import parse_ids, run_segment_node
 
-    stop = threading.Event()
-    from ..deploy import stop_on_signals
-
+    _number("--watchdog-ms", args.watchdog_ms)  # the range is the library's (check_watchdog_ms)
+    _number("--telemetry-hz", args.telemetry_hz, 0.0, 1000.0, low_open=True)
+    _number("--spin-us", args.spin_us, 0.0, 1000.0)
+    if args.duration is not None:
+        _number("--duration", args.duration, 0.0, low_open=True)
+    if args.cpu is not None and args.cpu < 0:
+        raise ParameterError("--cpu", f"--cpu must be a CPU number >= 0, got {args.cpu}")
+    ids = parse_ids(args.ids)
     options = _segment_config(args, DEFAULT_ENDPOINT)
-    with stop_on_signals(stop):
-        stats = run_segment_node(args.config, parse_ids(args.ids), options, tentacle_name=args.tentacle,
-                                 mode=args.setpoint_mode, watchdog_s=args.watchdog_ms * 1e-3,
-                                 telemetry_hz=args.telemetry_hz, duration_s=args.duration, stats_path=args.stats,
-                                 seed=args.seed, serial_port=args.serial, resize_to=args.resize,
-                                 spin_s=args.spin_us * 1e-6, realtime=args.realtime, cpu=args.cpu,
-                                 stop=stop)
+    stop = threading.Event()
+    with _flags():
+        stats = run_segment_node(args.config, ids, options, tentacle_name=args.tentacle, mode=args.setpoint_mode,
+                                 watchdog_s=args.watchdog_ms * 1e-3, telemetry_hz=args.telemetry_hz,
+                                 duration_s=args.duration, stats_path=args.stats, seed=args.seed,
+                                 serial_port=args.serial, resize_to=args.resize, spin_s=args.spin_us * 1e-6,
+                                 realtime=args.realtime, cpu=args.cpu, stop=stop)
     if args.json:
         print(dump(stats))
-    return 0
+    return 0  # a node asked to stop (SIGTERM, Ctrl-C) has done what it should
+
+
+def _untracked(report) -> None:
+    """A run whose report has a segment without tracking errors fails (after its report)."""
+    rows = [row for row in report["segments"] if not (np.isfinite(row["rms_deg"]) and np.isfinite(row["model_rms_deg"]))]
+    if rows:
+        from ..deploy import DeployError
+
+        trips = sum(row["watchdog_trips"] for row in rows)
+        raise DeployError(f"segment{'s' if len(rows) > 1 else ''} {', '.join(str(r['segment']) for r in rows)} "
+                          "never tracked the plan (no sample scored: it stayed in its safe state"
+                          + (f", {trips} watchdog trips" if trips else "") + "); see the segments' logs")
 
 
 def _cmd_coordinator(args) -> int:
-    from ..deploy import run_coordinator, stop_on_signals
+    from ..deploy import run_coordinator
 
-    password_file = args.password_file
     router = args.zenoh_mode == "router"
-    options = transport.ZenohOptions(args.zenoh_mode or "peer", tuple(args.connect or ()),
-                                     tuple(args.listen or ([] if router else [DEFAULT_ENDPOINT])), args.user,
-                                     password_file, args.tls_ca, args.users, args.tls_cert, args.tls_key,
-                                     acl=router and args.users is not None)
     if router and not args.listen:
         raise ValueError("a router coordinator needs --listen ENDPOINT (e.g. tls/0.0.0.0:7447)")
     if (args.tls_cert is None) != (args.tls_key is None):
         raise ValueError("give --tls-cert and --tls-key together")
+    if (args.user is None) != (args.password_file is None):
+        raise ValueError("give --user and --password-file together")
     if args.rrd is not None and args.users is not None:
         raise ValueError("--rrd starts an unauthenticated recorder; with --users run `tentacle record` "
                          "with the coordinator's credentials instead")
+    if args.angles_csv is not None and args.waypoints is not None:
+        raise ValueError("give --angles-csv or --waypoints, not both")
+    _number("--duration", args.duration, 0.0, low_open=True)
+    _number("--wait-timeout", args.wait_timeout, 0.0, low_open=True)
+    options = transport.ZenohOptions(args.zenoh_mode or "peer", tuple(args.connect or ()),
+                                     tuple(args.listen or ([] if router else [DEFAULT_ENDPOINT])), args.user,
+                                     args.password_file, args.tls_ca, args.users, args.tls_cert, args.tls_key,
+                                     acl=router and args.users is not None).check()
     stop = threading.Event()
-    with stop_on_signals(stop):
+    with _flags():
         report = run_coordinator(args.config, options, trajectory=args.trajectory, angles_csv=args.angles_csv,
                                  waypoints=args.waypoints, duration_s=args.duration, wait=args.wait,
                                  wait_timeout_s=args.wait_timeout, trace_path=args.trace, rrd_path=args.rrd,
                                  setpoint_mode=args.setpoint_mode, tentacle_name=args.tentacle,
                                  resize_to=args.resize, seed=args.seed, stop=stop)
     print(dump(report) if args.json else _summary_table(report))
-    return 0
+    status = _interrupted_status(stop)
+    if status is None:
+        _untracked(report)
+    return status or 0
 
 
 def _summary_table(report) -> str:
@@ -96,28 +169,38 @@ def _summary_table(report) -> str:
 def _cmd_demo(args) -> int:
     from ..deploy import run_demo
 
-    report = run_demo(segments=args.segments, duration_s=args.duration, out=args.out, config=args.config,
-                      trajectory=args.trajectory, seed=args.seed, segments_per_node=args.segments_per_node,
-                      rrd=not args.no_rrd, sil=args.sil, watchdog_ms=args.watchdog_ms)
+    stop = threading.Event()
+    with _flags():
+        report = run_demo(segments=args.segments, duration_s=args.duration, out=args.out, config=args.config,
+                          trajectory=args.trajectory, seed=args.seed, segments_per_node=args.segments_per_node,
+                          rrd=not args.no_rrd, sil=args.sil, watchdog_ms=args.watchdog_ms, stop=stop)
     print(dump(report) if args.json else _summary_table(report) + f"\ntrace: {report['trace']}  rrd: {report['rrd']}")
-    return 128 + report["signal"] if report["interrupted"] and report["signal"] else 0
+    status = _interrupted_status(stop)
+    if status is None:
+        _untracked(report)
+    return status or 0
 
 
 def _cmd_record(args) -> int:
     from .._description import read_tentacle
-    from ..deploy import record_telemetry, stop_on_signals
+    from ..deploy import check_output_file, record_telemetry, stop_on_signals
     from ..deploy._trace_writer import log
 
     if args.expect is not None:
         segment.internal.check_positive_int("--expect", args.expect)
-    tentacle = read_tentacle(args.config)
-    dt = float(np.asarray(tentacle.controllers.dt_s).reshape(-1)[0])
+    if args.duration is not None:
+        _number("--duration", args.duration, 0.0, low_open=True)
+    check_output_file(args.rrd, "--rrd")
     options = _segment_config(args, DEFAULT_ENDPOINT)
+    tentacle = read_tentacle(args.config)
+    name = args.tentacle or tentacle.name
+    transport.all_segments(name, "telemetry")  # a name the keys can hold
+    dt = float(np.asarray(tentacle.controllers.dt_s).reshape(-1)[0])
     stop = threading.Event()
-    with stop_on_signals(stop), zenoh.open(options.config()) as session:
-        frames = record_telemetry(session, args.tentacle or tentacle.name, dt, args.rrd, stop, args.duration,
-                                  args.expect)
-    log(f"recorded {frames} telemetry frames into {args.rrd}")
+    with stop_on_signals(stop), options.open() as session:
+        frames = record_telemetry(session, name, dt, args.rrd, stop, args.duration, args.expect)
+    log(f"recorded {frames} telemetry frames into {args.rrd}" if frames else
+        f"received no telemetry; {args.rrd} left as it was")
     return 0
 
 
@@ -126,24 +209,39 @@ def _cmd_bridge(args) -> int:
     from ..deploy import stop_on_signals
     from ..deploy._trace_writer import log
 
-    lines = []
+    _number("--baud", args.baud, 0.0, low_open=True)
+    name = args.tentacle or read_tentacle(args.config).name
+    transport.all_segments(name, "alive")  # a name the keys can hold
+    lines, ports, ids = [], {}, {}
     for item in args.line:
         port, sep, sid = item.rpartition("=")
-        if not sep or not port or not sid.isdigit():
-            raise ValueError(f"--line must be PORT=SEGMENT_ID, got {item!r}")
-        lines.append(transport.SerialBridge(port, args.tentacle or read_tentacle(args.config).name, int(sid), args.baud))
+        if not sep or not port or not sid.isdigit() or int(sid) > 0xFFFF:
+            raise ValueError(f"--line must be PORT=SEGMENT_ID (an id in 0..65535), got {item!r}")
+        if port in ports:
+            raise ValueError(f"--line {item}: port {port} is given twice (also for segment {ports[port]})")
+        if int(sid) in ids:
+            raise ValueError(f"--line {item}: segment {sid} is given twice (also on {ids[int(sid)]}); one line a segment")
+        ports[port], ids[int(sid)] = int(sid), port
+        lines.append((port, int(sid)))
+    for port, _ in lines:
+        transport.check_serial_port(port)
     options = _segment_config(args, DEFAULT_ENDPOINT)
+    bridges = [transport.SerialBridge(port, name, sid, args.baud) for port, sid in lines]
     stop = threading.Event()
-    with stop_on_signals(stop), zenoh.open(options.config()) as session:
-        log(f"bridging {len(lines)} serial lines at {args.baud:g} baud")
-        counts = transport.run_bridges(lines, session, stop)
-    for bridge, c in zip(lines, counts):
+    with stop_on_signals(stop), options.open() as session:
+        log(f"bridging {len(bridges)} serial lines at {args.baud:g} baud")
+        counts = transport.run_bridges(bridges, session, stop)
+    for bridge, c in zip(bridges, counts):
         log(f"segment {bridge.segment_id} on {bridge.port_path}: {c}")
     return 0
 
 
 def _cmd_keys(args) -> int:
-    paths = transport.write_credentials(args.out, hosts=tuple(args.host or ("localhost", "127.0.0.1")))
+    hosts = tuple(args.host or ("localhost", "127.0.0.1"))
+    for host in hosts:
+        if not host.strip() or any(c.isspace() or c in "/\\" for c in host):
+            raise ValueError(f"--host must be a host name or an IP address, got {host!r}")
+    paths = transport.write_credentials(args.out, hosts=hosts, force=args.force, rotate=tuple(args.rotate or ()))
     print(json.dumps(paths, indent=2))
     return 0
 
@@ -158,34 +256,52 @@ def _cmd_bench_firmware(args) -> int:
 
 def _cmd_bench_link(args) -> int:
     from ..bench import bench_link
+    from ..deploy import check_output_dir, check_run_length
 
-    sizes = [int(s) for s in str(args.sizes).split(",") if s.strip()]
+    sizes = int_list("--sizes", str(args.sizes))
+    for n in sizes:
+        if n > 0xFFFF:
+            raise ParameterError("--sizes", f"--sizes entries must be at most 65535 segments, got {n}")
+    # a second at least: the figures are rates and percentiles over the run
+    _number("--duration", args.duration, 1.0)
+    check_run_length(args.duration, max(sizes), "--duration")
+    if args.kill_trials < 0:
+        raise ParameterError("--kill-trials", f"--kill-trials must be an integer >= 0, got {args.kill_trials}")
+    check_output_dir(args.out, "--out")
     report = bench_link(sizes, args.duration, args.out, kill_trials=args.kill_trials)
     print(dump(report) if args.json else "\n".join(json.dumps(r) for r in report["results"]))
     return 0
 
 
 def add_deploy_commands(sub, bench_which) -> None:
+    from ..deploy._errors import MAX_WATCHDOG_MS, MIN_WATCHDOG_MS
+
+    watchdog_help = (f"safe state (valves at 50 %%, theta frozen) this long after the last valid setpoint, on the "
+                     f"wall clock [ms], {MIN_WATCHDOG_MS:g}..{MAX_WATCHDOG_MS:g} (default "
+                     f"{segment.embedded.DEFAULT_WATCHDOG_S * 1e3:g})")
     seg = sub.add_parser("segment", help="run segment nodes: the 1 kHz MIT-rule loop on zenoh", allow_abbrev=False)
-    seg.add_argument("--ids", default="0", help="the segments this process hosts, e.g. 0-7 (default 0)")
+    seg.add_argument("--ids", default="0", help="the segments this process hosts, e.g. 0-7 or 0,2,4 (ascending "
+                                                "ranges, each id once; default 0)")
     seg.add_argument("--config", metavar="TOML", help="tentacle description (default: the shipped tentacle8)")
     seg.add_argument("--resize", type=int, metavar="N", help="use the description resized to N segments")
     seg.add_argument("--tentacle", help="tentacle name in the keys (default: the description's)")
     seg.add_argument("--setpoint-mode", choices=sorted(segment.embedded.MODES), default="u_c",
-                     help="u_c: MRAC on the coordinator's u_c (default); x_d: inverse dynamics on the segment")
-    seg.add_argument("--watchdog-ms", type=float, default=segment.embedded.DEFAULT_WATCHDOG_S * 1e3,
-                     help="safe state after this long without a valid setpoint (default 100)")
-    seg.add_argument("--telemetry-hz", type=float, default=100.0, help="telemetry batches per second (default 100)")
-    seg.add_argument("--duration", type=float, help="stop after this many seconds (default: run until stopped)")
-    seg.add_argument("--stats", metavar="JSON", help="write the node's timing and link counters here at exit")
+                     help="u_c: MRAC on the coordinator's u_c (default); x_d: inverse dynamics on the segment "
+                          "(the coordinator must send the same)")
+    seg.add_argument("--watchdog-ms", type=float, default=segment.embedded.DEFAULT_WATCHDOG_S * 1e3, help=watchdog_help)
+    seg.add_argument("--telemetry-hz", type=float, default=100.0,
+                     help="telemetry batches per second, up to 1000 (default 100)")
+    seg.add_argument("--duration", type=float, help="stop after this many seconds of ticks (default: run until stopped)")
+    seg.add_argument("--stats", metavar="JSON", help="write the node's timing and link counters here at exit "
+                                                     "(replaced atomically)")
     seg.add_argument("--serial", metavar="PORT", help="drive a valve/sensor board on this serial port "
                                                       "instead of the simulated plant")
-    seg.add_argument("--seed", type=int, default=0, help="sensor-noise seed of the simulated plant")
+    seg.add_argument("--seed", type=int, default=0, help="sensor-noise seed of the simulated plant, 0..2^32-1")
     seg.add_argument("--cpu", type=int, help="pin the loop thread to this CPU (the coordinator on another)")
     seg.add_argument("--realtime", action="store_true",
                      help="run the loop thread SCHED_FIFO (needs CAP_SYS_NICE; logs what it got)")
     seg.add_argument("--spin-us", type=float, default=0.0,
-                     help="busy-wait the last SPIN microseconds before each tick: on time to ~50 us instead "
+                     help="busy-wait the last SPIN microseconds before each tick, 0..1000: on time to ~50 us instead "
                           "of ~0.5 ms (p99) on a VM, for SPIN/1000 of a core; 1000 never sleeps, which also "
                           "avoids a VM's late wake-ups of 1-10 ms (default 0)")
     seg.add_argument("--json", action="store_true", help="print the stats as JSON at exit")
@@ -196,23 +312,27 @@ def add_deploy_commands(sub, bench_which) -> None:
                         allow_abbrev=False)
     co.add_argument("--config", metavar="TOML", help="tentacle description (default: the shipped tentacle8)")
     co.add_argument("--resize", type=int, metavar="N", help="use the description resized to N segments")
-    co.add_argument("--seed", type=int, default=0)
+    co.add_argument("--seed", type=int, default=0, help="seed of the resize and the knob trajectory, 0..2^32-1")
     co.add_argument("--tentacle", help="tentacle name in the keys (default: the description's)")
     co.add_argument("--trajectory", choices=("figure-eight", "circle", "knob"), default="figure-eight")
-    co.add_argument("--angles-csv", metavar="CSV", help="per-segment angles t,q0..q(S-1) [s, rad]")
+    co.add_argument("--angles-csv", metavar="CSV", help="per-segment angles: a header t,s0,s1,... and rows of "
+                                                        "t [s] and one angle per segment [deg]")
     co.add_argument("--waypoints", metavar="CSV", help="timed tip waypoints t,x,y,z [s, m]")
     co.add_argument("--duration", type=float, default=20.0, help="seconds to drive (default 20)")
     co.add_argument("--wait", type=int, metavar="N", help="segments to wait for before driving (default: all)")
     co.add_argument("--wait-timeout", type=float, default=60.0, help="seconds to wait for them (default 60)")
-    co.add_argument("--setpoint-mode", choices=sorted(segment.embedded.MODES), default="u_c")
+    co.add_argument("--setpoint-mode", choices=sorted(segment.embedded.MODES), default="u_c",
+                    help="what the setpoints carry (default u_c); a segment that runs the other is named when found")
     co.add_argument("--trace", metavar="CSV", help="append telemetry to this trace file (the fit reads it)")
     co.add_argument("--rrd", metavar="FILE", help="stream telemetry into this rerun recording (a `tentacle record` "
-                                                 "process beside this one; as a peer it reaches nodes that listen "
+                                                 "process beside this one, logging to FILE.log; FILE is replaced "
+                                                 "only once the run drives; as a peer it reaches nodes that listen "
                                                  "on an endpoint, e.g. --listen tcp/127.0.0.1:0, or any node when "
                                                  "the coordinator is the router)")
-    co.add_argument("--users", metavar="FILE", help="router: user:password file; enables the access-control list")
+    co.add_argument("--users", metavar="FILE", help="router: user:password file (mode 600); enables the "
+                                                   "access-control list")
     co.add_argument("--tls-cert", metavar="PEM", help="router: certificate for tls/... listen endpoints")
-    co.add_argument("--tls-key", metavar="PEM", help="router: its private key")
+    co.add_argument("--tls-key", metavar="PEM", help="router: its private key (mode 600)")
     co.add_argument("--json", action="store_true")
     _zenoh_args(co)
     co.set_defaults(func=_cmd_coordinator)
@@ -226,11 +346,13 @@ def add_deploy_commands(sub, bench_which) -> None:
     demo.add_argument("--duration", type=float, default=20.0, help="seconds to drive (default 20)")
     demo.add_argument("--config", metavar="TOML", help="tentacle description (default: the shipped tentacle8)")
     demo.add_argument("--trajectory", choices=("figure-eight", "circle", "knob"), default="figure-eight")
-    demo.add_argument("--seed", type=int, default=0)
-    demo.add_argument("--out", default="tentacle-out/demo", metavar="DIR", help="output directory")
+    demo.add_argument("--seed", type=int, default=0, help="seed of the resize and the knob trajectory, 0..2^32-1")
+    demo.add_argument("--out", default="tentacle-out/demo", metavar="DIR",
+                      help="output directory: trace.csv, demo.rrd, summary.json, the children's logs and stats "
+                           "(default tentacle-out/demo)")
     demo.add_argument("--no-rrd", action="store_true", help="do not write the rerun recording")
     demo.add_argument("--watchdog-ms", type=float, default=segment.embedded.DEFAULT_WATCHDOG_S * 1e3,
-                      help="the segments' setpoint timeout (default 100)")
+                      help=watchdog_help)
     demo.add_argument("--sil", action="store_true", help="firmware segments: the C core as processes on ptys, "
                                                          "behind a serial bridge (software in the loop)")
     demo.add_argument("--json", action="store_true")
@@ -238,7 +360,9 @@ def add_deploy_commands(sub, bench_which) -> None:
 
     rec = sub.add_parser("record", help="stream the segments' telemetry into a rerun recording (its own process)",
                          allow_abbrev=False)
-    rec.add_argument("--rrd", required=True, metavar="FILE", help="the recording to write")
+    rec.add_argument("--rrd", required=True, metavar="FILE",
+                     help="the recording to write (made with the first telemetry: a recorder that receives none "
+                          "leaves FILE as it was)")
     rec.add_argument("--config", metavar="TOML", help="tentacle description (default: the shipped tentacle8)")
     rec.add_argument("--tentacle", help="tentacle name in the keys (default: the description's)")
     rec.add_argument("--duration", type=float, help="stop after this many seconds (default: until stopped)")
@@ -247,9 +371,10 @@ def add_deploy_commands(sub, bench_which) -> None:
     _zenoh_args(rec, connect_default=DEFAULT_ENDPOINT)
     rec.set_defaults(func=_cmd_record)
 
-    br = sub.add_parser("bridge", help="serial lines of firmware segments onto their zenoh keys", allow_abbrev=False)
+    br = sub.add_parser("bridge", help="serial lines of firmware segments onto their zenoh keys",
+                        allow_abbrev=False)
     br.add_argument("--line", action="append", required=True, metavar="PORT=ID",
-                    help="a serial port and the segment on it, repeatable (e.g. /dev/ttyUSB0=3)")
+                    help="a serial port and the segment on it, repeatable, one line a segment (e.g. /dev/ttyUSB0=3)")
     br.add_argument("--baud", type=float, default=1_000_000, help="the line's rate (default 1000000)")
     br.add_argument("--config", metavar="TOML", help="tentacle description (for its name)")
     br.add_argument("--tentacle", help="tentacle name in the keys (default: the description's)")
@@ -260,6 +385,12 @@ def add_deploy_commands(sub, bench_which) -> None:
                           allow_abbrev=False)
     keys.add_argument("--out", required=True, metavar="DIR")
     keys.add_argument("--host", action="append", help="router host name or IP for its certificate, repeatable")
+    keys.add_argument("--force", action="store_true",
+                      help="replace a credential set already in DIR with a new one (a new CA: every segment needs "
+                           "the new CA and passwords)")
+    keys.add_argument("--rotate", action="append", choices=transport.ROTATIONS,
+                      help="renew part of the set in DIR under its CA: router (a new router key and certificate; "
+                           "the segments keep trusting it) or passwords (new passwords for every user); repeatable")
     keys.set_defaults(func=_cmd_keys)
 
     fw = bench_which.add_parser("firmware", help="firmware size on a Cortex-M4F, instructions per tick, serial link",
@@ -270,10 +401,9 @@ def add_deploy_commands(sub, bench_which) -> None:
     link = bench_which.add_parser("link", help="setpoint latency, loss and loop lateness over real zenoh",
                                   allow_abbrev=False)
     link.add_argument("--sizes", default="8,64", help="segments per run, comma-separated (default 8,64)")
-    link.add_argument("--duration", type=float, default=60.0, help="seconds per run (default 60)")
+    link.add_argument("--duration", type=float, default=60.0, help="seconds per run, at least 1 (default 60)")
     link.add_argument("--kill-trials", type=int, default=3, metavar="K",
                       help="SIGKILLs of a node per size, timing how soon the coordinator marks it gone (default 3)")
     link.add_argument("--out", default="tentacle-out/bench-link", metavar="DIR")
     link.add_argument("--json", action="store_true")
     link.set_defaults(func=_cmd_bench_link)
-

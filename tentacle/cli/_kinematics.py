@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import math
 
+from ._common import check_finite, interruptible
 from ._output import dump as _dump
 
 
@@ -47,8 +48,7 @@ def _cmd_kin(args) -> int:
     import jax
     import numpy as np
 
-    from tentacle._description import read_tentacle
-    from tentacle._kinematics import segment_frames
+    from tentacle import read_tentacle, segment_frames
 
     tentacle = read_tentacle(args.config)
     angles_deg = np.asarray(_float_list("--angles", args.angles))
@@ -62,8 +62,13 @@ def _cmd_kin(args) -> int:
         i = int(outside[0])
         raise ValueError(f"--angles: segment {i} at {angles_deg[i]:g} deg is outside its range "
                          f"[{np.degrees(low[i]):g}, {np.degrees(high[i]):g}] deg")
-    with jax.enable_x64(True):
-        frames = np.asarray(segment_frames(q, tentacle.lengths_m, tentacle.twists_rad))
+    def frames_of(q):
+        with jax.enable_x64(True):  # in the worker: JAX's precision setting is per thread
+            return np.asarray(segment_frames(q, tentacle.lengths_m, tentacle.twists_rad))
+
+    frames = interruptible(frames_of, q)
+    if not np.isfinite(frames).all():
+        raise ValueError("kin: the forward kinematics are not finite numbers (check the description's lengths)")
     payload = {"points": frames[:, :3, 3].tolist(),
                "tip_pose": {"position": frames[-1, :3, 3].tolist(), "rotation": frames[-1, :3, :3].tolist()},
                "angles_deg": angles_deg.tolist(), "lengths_m": tentacle.lengths_m.tolist(),
@@ -84,8 +89,7 @@ def _cmd_ik(args) -> int:
     import jax
     import numpy as np
 
-    from tentacle._description import read_tentacle
-    from tentacle._ik import solve_ik
+    from tentacle import read_tentacle, solve_ik
 
     tentacle = read_tentacle(args.config)
     goal = np.asarray(_float_list("--tip", args.tip))
@@ -97,9 +101,15 @@ def _cmd_ik(args) -> int:
         if direction.size != 3 or not np.linalg.norm(direction) > 0:
             raise ValueError(f"--direction takes a nonzero X,Y,Z, got {args.direction!r}")
     low, high = tentacle.ranges_rad.T
-    with jax.enable_x64(True):
-        result = jax.device_get(jax.jit(solve_ik)(goal, tentacle.lengths_m, tentacle.twists_rad, low, high,
-                                                  direction=direction))
+    def solve():
+        with jax.enable_x64(True):  # in the worker: JAX's precision setting is per thread
+            return jax.device_get(jax.jit(solve_ik)(goal, tentacle.lengths_m, tentacle.twists_rad, low, high,
+                                                    direction=direction))
+
+    result = interruptible(solve)
+    check_finite("ik", {"the residual": result.residual_m, **({"the direction error": result.direction_error}
+                                                              if direction is not None else {}),
+                        "the angles": 1.0 if np.isfinite(result.angles).all() else float("nan")})
     active = ([{"segment": int(i), "limit": "low"} for i in np.flatnonzero(result.at_low)]
               + [{"segment": int(i), "limit": "high"} for i in np.flatnonzero(result.at_high)])
     payload = {"angles_deg": np.degrees(result.angles).tolist(), "residual_m": float(result.residual_m),

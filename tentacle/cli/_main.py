@@ -29,10 +29,19 @@ def _cmd_sim(args) -> int:
     return cmd_sim_actuators(args) if args.actuators is not None else run_tentacle_command(args)
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse's own complaints (an unknown flag, ``--segments x``) in the commands' one-line
+    form, ``tentacle: error: ...`` and exit 2, naming the flag and the value (argparse would
+    print the usage first). Subcommands' parsers are of the same class (``add_subparsers``)."""
+
+    def error(self, message):
+        self.exit(2, f"tentacle: error: {message} (see `{self.prog} --help`)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``tentacle`` argument parser: every command and its flags (no JAX work is done here)."""
     # No abbreviations: `bench sim --n 3` must not silently mean --numpy-duration 3.
-    parser = argparse.ArgumentParser(prog="tentacle", description=__doc__, allow_abbrev=False)
+    parser = _Parser(prog="tentacle", description=__doc__, allow_abbrev=False)
     sub = parser.add_subparsers(dest="command", required=True)
 
     exp = sub.add_parser("experiment", help="reproduce one of the paper's experiments in simulation", allow_abbrev=False)
@@ -56,8 +65,8 @@ def build_parser() -> argparse.ArgumentParser:
                                                     "--actuators)")
     sim.add_argument("--gamma", type=float, help="paper gamma, 1/(deg^2 s) (default: the description's; 0.005 "
                                                  "with --actuators)")
-    sim.add_argument("--bm", type=float, default=segment.BM_STEP_PAPER,
-                     help=f"--actuators: reference-model gain b_m (default {segment.BM_STEP_PAPER:g})")
+    sim.add_argument("--bm", type=float, help="reference-model gain b_m of every segment (default: the "
+                                              f"description's; {segment.BM_STEP_PAPER:g} with --actuators)")
     sim.add_argument("--seed", type=int, default=0)
     sim.add_argument("--pwm", choices=sims.PWM_MODES, default=sims.PWM_MODES[0])
     sim.add_argument("--out", default=DEFAULT_OUT, metavar="DIR", help=f"output directory (default {DEFAULT_OUT})")
@@ -152,13 +161,20 @@ _IN_JOB: list = []
 
 
 def main(argv=None) -> int:
-    """The command; a worker of a job that fails leaves at once (see ``finish_worker``)."""
+    """The command; a worker of a job that fails leaves at once (see ``finish_worker``), and so
+    does the program (``argv`` from the command line) after Ctrl-C or SIGTERM: XLA may still be
+    compiling or running in a thread (a worker :func:`tentacle.cli._common.interruptible` left),
+    and the interpreter's shutdown under it can crash (exit 134 or 139 measured, not 143)."""
     _IN_JOB.clear()
     status = _main(argv)
     if _IN_JOB:
         from .._processes import finish_worker
 
         return finish_worker(status)
+    if argv is None and status in (EXIT_INTERRUPTED, EXIT_TERMINATED):
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(status)
     return status
 
 

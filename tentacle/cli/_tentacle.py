@@ -11,7 +11,20 @@ from pathlib import Path
 
 import sims
 
-from ._common import INTERRUPT_NOTE, int_list, output_dir, output_file, progress_bar, table
+from ._common import (
+    INTERRUPT_NOTE,
+    check_distinct_paths,
+    check_finite,
+    choice_list,
+    in_main_thread,
+    int_list,
+    interruptible,
+    output_dir,
+    output_file,
+    progress_bar,
+    split_list,
+    table,
+)
 from ._output import dump
 
 #: ``--segments`` of ``sim`` and ``bench tentacle``: the description resized (:func:`tentacle.resize`).
@@ -42,33 +55,64 @@ _SEGMENT_COLUMNS = [("segment", "segment", "{}"), ("rms_deg", "RMS q-x_d [deg]",
                     ("theta_max", "theta max", "{:.3f}"), ("duty_saturated", "duty at clamp", "{:.1%}")]
 
 
+def _tentacle_outputs(args) -> tuple[Path, Path]:
+    """The recording and the figure of ``tentacle sim``, each proved writable and distinct
+    (from each other and from the inputs), before any work."""
+    out = output_dir(args.out)
+    rrd = output_file(args.rrd, "--rrd") if args.rrd else output_file(out / "tentacle.rrd", "--out")
+    png = output_file(args.png, "--png") if args.png else output_file(out / "tentacle.png", "--out")
+    check_distinct_paths({"--rrd" if args.rrd else "the recording": rrd, "--png" if args.png else "the figure": png},
+                         {"--config": args.config, "--angles-csv": args.angles_csv, "--waypoints": args.waypoints})
+    return rrd, png
+
+
+def _check_summary(summary: dict) -> None:
+    """A run whose tip or segment errors are not finite numbers fails (before anything is written)."""
+    tip = summary["tip_rms_mm"]
+    values = {"the tip RMS error with MRAC": tip["mrac"], "the tip RMS error without MRAC": tip["open_loop"]}
+    for run, d in summary.get("tip_rms_mm_distribution", {}).items():
+        if isinstance(d, dict):  # the mean is NaN if any tentacle of the batch is
+            values[f"the mean tip RMS error ({run})"] = d["mean"]
+    for row in summary["segments"]:
+        values[f"segment {row['segment']}'s RMS error"] = row["rms_deg"]
+        values[f"segment {row['segment']}'s RMS model error"] = row["rms_model_deg"]
+    check_finite("the tentacle simulation", values)
+
+
 def run_tentacle_command(args) -> int:
-    """``tentacle sim`` (the tentacle, the main job): plan, run, write the ``.rrd`` and the PNG, report."""
-    from tentacle._plan import backbone_path
-    from tentacle._tentacle_sim import plan_tentacle_sim, run_tentacle_sim
+    """``tentacle sim`` (the tentacle, the main job): plan, run, write the ``.rrd`` and the PNG, report.
+
+    Planning and simulating run in a worker thread (:func:`tentacle.cli._common.interruptible`):
+    compiling the loop holds its thread in C++ for tens of seconds at a few dozen segments, and
+    Ctrl-C or SIGTERM end the command at once all the same.
+    """
+    from tentacle import backbone_path, plan_tentacle_sim, run_tentacle_sim
 
     from ..viz import tentacle_figure, write_tentacle_rrd
 
-    plan = plan_tentacle_sim(args.config, segments=args.segments, batch=1 if args.batch is None else args.batch,
-                             coupling=args.coupling or "full", trajectory=args.trajectory or "figure-eight",
-                             duration_s=20.0 if args.duration is None else args.duration,
-                             controller=args.controller or "inverse_dynamics_mrac", gamma_paper=args.gamma,
-                             seed=args.seed, angles_csv=args.angles_csv,
-                             waypoints_csv=args.waypoints)
-    out = output_dir(args.out)
-    rrd = output_file(args.rrd) if args.rrd else out / "tentacle.rrd"
-    png = output_file(args.png) if args.png else out / "tentacle.png"
-    progress = None if (args.json or args.no_progress) else progress_bar()
+    if args.trajectory is not None and (args.angles_csv or args.waypoints):
+        given = "--angles-csv" if args.angles_csv else "--waypoints"
+        raise ValueError(f"--trajectory {args.trajectory} and {given}: {given} is the path to follow; give one")
+    INTERRUPT_NOTE[:] = ["planning the tentacle run; nothing was written"]
+    plan = interruptible(plan_tentacle_sim, args.config, segments=args.segments,
+                         batch=1 if args.batch is None else args.batch, coupling=args.coupling or "full",
+                         trajectory=args.trajectory or "figure-eight",
+                         duration_s=20.0 if args.duration is None else args.duration,
+                         controller=args.controller or "inverse_dynamics_mrac", gamma_paper=args.gamma, bm=args.bm,
+                         seed=args.seed, angles_csv=args.angles_csv, waypoints_csv=args.waypoints, pwm=args.pwm)
+    rrd, png = _tentacle_outputs(args)
+    progress = None if (args.json or args.no_progress) else in_main_thread(progress_bar())
     INTERRUPT_NOTE[:] = ["starting the tentacle run; nothing was written"]
     t0 = time.perf_counter()
-    result = run_tentacle_sim(plan, progress=progress)
+    result = interruptible(run_tentacle_sim, plan, progress=progress)
     elapsed = time.perf_counter() - t0
+    _check_summary(result.summary)
     INTERRUPT_NOTE[:] = [f"the simulation finished; {rrd} and {png} were not both written (a recording cut "
                          f"short stays in {rrd.name}.part)"]
     trace, tentacle = result.trace, plan.tentacle
     shown = 0 if plan.parameters["controller"] == "inverse_dynamics_mrac" else plan.parameters["batch"]
     q = trace.q[:, :, shown]
-    backbones = backbone_path(tentacle.lengths_m, tentacle.twists_rad, q)
+    backbones = interruptible(backbone_path, tentacle.lengths_m, tentacle.twists_rad, q)
     if sims.process_index() > 0:  # in a job of several processes, process 0 writes and reports
         INTERRUPT_NOTE.clear()
         return 0
@@ -131,15 +175,18 @@ def _cmd_bench_tentacle(args) -> int:
     from ..bench import bench_tentacle
 
     def show(row):
+        check_finite(f"bench tentacle ({row['coupling']}, B={row['n_tentacles']})",
+                     {"the JAX rate": row["segment_steps_per_s"], "the NumPy rate": row["numpy_segment_steps_per_s"],
+                      "the ratio": row["ratio"], "the simulated angles": 1.0 if row["finite"] else float("nan")})
         if not args.json:
             print(f"{row['coupling']:>7} B={row['n_tentacles']:>5} x S={row['n_segments']}: JAX "
                   f"{row['segment_steps_per_s'] / 1e6:7.2f} M/s, NumPy {row['numpy_segment_steps_per_s'] / 1e6:6.3f} "
                   f"M/s, ratio {row['ratio']:6.1f}x, compile {row['compile_s']:.1f} s", flush=True)
 
-    report = bench_tentacle(batches=int_list("--batches", args.batches),
-                            couplings=tuple(c.strip() for c in args.couplings.split(",") if c.strip()),
-                            duration_s=args.duration, numpy_duration_s=args.numpy_duration, repeats=args.repeats,
-                            segments=args.segments, progress=show)
+    report = interruptible(bench_tentacle, batches=int_list("--batches", args.batches),
+                           couplings=choice_list("--couplings", args.couplings, ("full", "gravity", "none")),
+                           duration_s=args.duration, numpy_duration_s=args.numpy_duration, repeats=args.repeats,
+                           segments=args.segments, progress=in_main_thread(show))
     if args.json:
         print(dump(report))
     return 0
@@ -170,10 +217,16 @@ def _cmd_bench_grad(args) -> int:
                                         f"compiled only: XLA buffers {memory / 2**20:.1f} MiB")
             print(f"checkpoint {row['checkpoint_ticks']}: {text}", flush=True)
 
-    ticks = tuple(None if c.strip() == "none" else int_list("--checkpoint", c)[0]
-                  for c in args.checkpoint.split(",") if c.strip())
+    ticks = tuple(None if c == "none" else int_list("--checkpoint", c)[0]
+                  for c in split_list("--checkpoint", args.checkpoint, "tick counts or 'none'"))
     report = bench_grad(batch=args.batch, duration_s=args.duration, segments=args.segments, checkpoint_ticks=ticks,
                         repeats=args.repeats, progress=show)
+    for row in report["results"]:  # a variant that failed, or ran to a non-finite gradient, fails the command
+        if row.get("error"):
+            raise ValueError(f"bench grad: the variant with checkpoint {row['checkpoint_ticks']} failed: {row['error']}")
+        if row.get("ran") and not row.get("finite"):
+            raise ValueError(f"bench grad: the variant with checkpoint {row['checkpoint_ticks']} gave a non-finite "
+                             "loss or gradient")
     if args.json:
         print(dump(report))
     return 0

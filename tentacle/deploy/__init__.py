@@ -10,28 +10,70 @@
   process); :func:`run_demo` starts nodes, a recorder and a coordinator on loopback
   (``tentacle demo``); :func:`start_sil_segments` and :func:`start_bridges` run the C firmware
   as segments behind serial bridges (software in the loop).
+* Every child a command starts follows it (:func:`start_process`,
+  :func:`follow_parent_command`): SIGTERM from Linux when the parent dies, SIGKILL included.
+* The checks every command makes before it touches an output or starts a process
+  (:func:`check_watchdog_ms`, :func:`check_run_length`, :func:`check_output_dir`,
+  :func:`check_output_file`, ...); :func:`measure_watchdog_trips` times a node's watchdog in
+  wall time, beside CPU hogs if asked (:func:`start_hogs`).
 
 The wire format and keys are :mod:`transport`'s (``docs/protocol.md``).
 """
 
+from .._processes import follow_parent_command
 from ._coordinator import Coordinator, SegmentLink
 from ._demo import (
-    DeployError,
+    TRAJECTORIES,
+    discard_recording,
     link_statistics,
     node_command,
     read_stats,
     record_command,
+    recorder_log_path,
     run_demo,
     start_process,
+    start_recorder,
     stop_on_signals,
+    wait_for_line,
+)
+from ._errors import (
+    MAX_WATCHDOG_MS,
+    MIN_WATCHDOG_MS,
+    DeployError,
+    check_count,
+    check_output_dir,
+    check_output_file,
+    check_run_length,
+    check_seconds,
+    check_watchdog_ms,
+    interruptible,
 )
 from ._node import SegmentNode, hosted_params, parse_ids, run_segment_node
 from ._record import RECORDER_READY, record_telemetry
 from ._run_coordinator import DEFAULT_ENDPOINT, run_coordinator
-from ._sil import firmware_args, start_bridges, start_sil_segments
+from ._sil import build_sil_firmware, firmware_args, start_bridges, start_sil_segments
 from ._trace_writer import FLUSH_S, TRACE_HEADER, TraceWriter
+from ._watchdog import measure_watchdog_trips, start_hogs
 
 __all__ = [
+    "MAX_WATCHDOG_MS",
+    "MIN_WATCHDOG_MS",
+    "TRAJECTORIES",
+    "build_sil_firmware",
+    "check_count",
+    "check_output_dir",
+    "check_output_file",
+    "check_run_length",
+    "check_seconds",
+    "check_watchdog_ms",
+    "discard_recording",
+    "follow_parent_command",
+    "interruptible",
+    "measure_watchdog_trips",
+    "recorder_log_path",
+    "start_hogs",
+    "start_recorder",
+    "wait_for_line",
     "DEFAULT_ENDPOINT",
     "FLUSH_S",
     "RECORDER_READY",

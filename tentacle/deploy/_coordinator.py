@@ -1,9 +1,16 @@
 """The coordinator: inverse-dynamic setpoints at 100 Hz for the segments it finds (``tentacle coordinator``).
 
-* Discovery: a liveliness subscriber on ``tentacle/<name>/segment/*/alive``. A segment
-  whose token goes (its process died: soon after a SIGKILL, when its socket closes)
+* Discovery: a liveliness subscriber on ``tentacle/*/segment/*/alive``. A segment of this
+  tentacle whose token goes (its process died: soon after a SIGKILL, when its socket closes)
   is marked gone at once and no longer driven; the others go on. One that comes back is
   re-synced from its first telemetry and driven again from the plan's current time.
+  Mismatched roles are named (:meth:`Coordinator.discovery`): a segment whose role token
+  (:func:`transport.role_key`) says another setpoint mode or wire version, or whose
+  telemetry is of another version, fails the run at once (:class:`DeployError`); segments of
+  other tentacles, and ids beyond the description, are said when the wait times out. A
+  segment without a role token (a firmware segment behind a bridge) whose diagnostics count
+  our setpoints rejected for their mode fails the run once it has been driven for
+  :data:`MODE_CHECK_S`.
 * The law, per segment and update c (10 ms): eq. (9)-(10) aiming the segment's reference
   model at ``x_d[c + 1]`` one horizon ahead, on a mirror of that model
   (:func:`segment.reference_model_step`, the segment's own function) re-synced from the
@@ -37,6 +44,7 @@ import segment.embedded
 import transport
 
 from .._description import Tentacle
+from ._errors import DeployError
 from ._trace_writer import TraceWriter, log
 
 #: Longest stretch [ticks] the mirror runs forward from the newest telemetry.
@@ -45,6 +53,9 @@ MAX_PROPAGATION_TICKS = 64
 HISTORY_TICKS = 256
 #: Skipped updates in a row that are logged (50 ms at 100 Hz); fewer are only counted.
 SKIPPED_UPDATES_LOGGED = 5
+#: Driving time [s] after which a segment that applied none of our setpoints, and whose
+#: diagnostics (1 Hz) count setpoints rejected for their mode, fails the run.
+MODE_CHECK_S = 2.5
 
 
 
@@ -119,6 +130,8 @@ class SegmentLink:
         self.sq_error = 0.0
         self.sq_model_error = 0.0
         self.samples = 0
+        self.role = None  # (setpoint mode, wire version) from its role token; None: not declared
+        self.version_error = None  # why its telemetry was refused as another wire version
 
 
 class Coordinator:
@@ -128,7 +141,11 @@ class Coordinator:
     the plan ends, ``duration_s`` passes or ``stop`` is set) and :meth:`close`.
     """
 
-    def __init__(self, tentacle: Tentacle, plan, *, name: str | None = None, trace_path=None, mode: str = "u_c"):
+    def __init__(self, tentacle: Tentacle, plan, *, name: str | None = None, trace_path=None, mode: str = "u_c",
+                 replace_trace: bool = False):
+        if mode not in segment.embedded.MODES:
+            raise segment.ParameterError("setpoint_mode", f"setpoint_mode must be one of "
+                                                          f"{sorted(segment.embedded.MODES)}, got {mode!r}")
         self.tentacle = tentacle
         self.name = name or tentacle.name
         self.plan = plan
@@ -154,7 +171,7 @@ class Coordinator:
         self._pubs = {}
         #: Where telemetry goes on disk (``None``: nowhere); a run appended to an existing
         #: trace continues its experiment numbering.
-        self.trace = None if trace_path is None else TraceWriter(trace_path, self.dt)
+        self.trace = None if trace_path is None else TraceWriter(trace_path, self.dt, replace=replace_trace)
         first_experiment = 0 if self.trace is None else self.trace.first_experiment
         for link in self.links:
             link.experiment = first_experiment - 1
@@ -162,6 +179,9 @@ class Coordinator:
         self.updates = 0
         self.skipped_updates = 0
         self.driving = threading.Event()
+        #: Segments alive under other tentacle names {name: ids}, and alive ids beyond the description.
+        self.other_tentacles: dict[str, set] = {}
+        self.unknown_ids: set = set()
         zeros = _MirrorInputs.zeros(s)
         self._mirror(zeros, np.zeros(s, np.float32))  # compiled now: a first update must not stall the segments
 
@@ -185,7 +205,13 @@ class Coordinator:
             session.liveliness().declare_token(transport.coordinator_key(self.name)),
             *self._pubs.values(),
         ]
-        self._declared.append(session.liveliness().declare_subscriber(key("alive"), self._on_alive, history=True))
+        # Roles first: a segment's role token is declared before its alive token, and a
+        # history query of each delivers what is there already.
+        self._declared.append(session.liveliness().declare_subscriber(transport.all_roles(self.name), self._on_role,
+                                                                      history=True))
+        # Every tentacle's segments: those of another name are said when the wait times out.
+        self._declared.append(session.liveliness().declare_subscriber(transport.ALL_ALIVE, self._on_alive,
+                                                                      history=True))
         if self.trace is not None:  # opened here, so that a bad path is an error before driving
             self.trace.open()
 
@@ -200,13 +226,38 @@ class Coordinator:
             self.trace.close()
 
     # -- callbacks (zenoh threads) ----------------------------------------------------------
-    def _on_alive(self, sample) -> None:
+    def _on_role(self, sample) -> None:
         try:
-            _, sid, _ = transport.parse_segment_key(str(sample.key_expr))
+            name, sid, mode, version = transport.parse_role_key(str(sample.key_expr))
         except ValueError:
             return
+        if name != self.name or sid >= len(self.links):
+            return
+        with self._lock:
+            self.links[sid].role = (mode, version) if sample.kind == zenoh.SampleKind.PUT else None
+
+    def _on_alive(self, sample) -> None:
+        try:
+            name, sid, _ = transport.parse_segment_key(str(sample.key_expr))
+        except ValueError:
+            return
+        alive = sample.kind == zenoh.SampleKind.PUT
+        if name != self.name:
+            with self._lock:
+                ids = self.other_tentacles.setdefault(name, set())
+                if alive:
+                    ids.add(sid)
+                else:
+                    ids.discard(sid)
+            return
         if sid >= len(self.links):
-            log(f"segment {sid} is alive but the description has {len(self.links)} segments; ignored")
+            with self._lock:
+                if alive:
+                    self.unknown_ids.add(sid)
+                else:
+                    self.unknown_ids.discard(sid)
+            if alive:
+                log(f"segment {sid} is alive but the description has {len(self.links)} segments; ignored")
             return
         link = self.links[sid]
         now = time.monotonic_ns()
@@ -240,12 +291,15 @@ class Coordinator:
                 self._telemetry_keys[key] = key_sid
         frame = self.decoder.feed(sample.payload.to_bytes())
         if frame is None:
+            if self.decoder.last_reason == "version" and key_sid < len(self.links):
+                self.links[key_sid].version_error = self.decoder.last_error
             return
         if frame.segment_id != key_sid or key_sid >= len(self.links):
             self.decoder.reject("segment", f"telemetry of segment {frame.segment_id} on segment {key_sid}'s key")
             return
         tel = frame.body
         link = self.links[key_sid]
+        link.version_error = None  # (a segment restarted at this version)
         n = tel.samples.size
         last_tick = tel.first_tick + n - 1
         with self._lock:
@@ -290,12 +344,76 @@ class Coordinator:
         link.sq_model_error += float(model_error @ model_error)
         link.samples += n
 
+    # -- discovery --------------------------------------------------------------------------
+    def mismatches(self) -> list:
+        """What makes a present segment unfit to be driven by this coordinator, in words: its
+        role token names another setpoint mode or wire version, or its telemetry is of
+        another wire version. Empty when nothing is wrong (or nothing is known yet)."""
+        problems = []
+        with self._lock:
+            for link in self.links:
+                if not link.present and link.role is None and link.version_error is None:
+                    continue
+                if link.role is not None:
+                    mode, version = link.role
+                    if mode != self.mode:
+                        problems.append(f"segment {link.segment_id} runs {mode} setpoints and this coordinator sends "
+                                        f"{self.mode} (give both the same --setpoint-mode)")
+                    if version != transport.VERSION:
+                        problems.append(f"segment {link.segment_id} speaks wire version {version} and this coordinator "
+                                        f"{transport.VERSION}")
+                if link.version_error is not None and (link.role is None or link.role[1] == transport.VERSION):
+                    problems.append(f"segment {link.segment_id}'s telemetry was refused: {link.version_error}")
+        return problems
+
+    def discovery(self, expected: int | None = None) -> str:
+        """What discovery found, in words, for a wait that timed out: the segments present and
+        missing, those of other tentacles and the ids beyond the description."""
+        with self._lock:
+            present = [link.segment_id for link in self.links if link.present]
+            silent = [link.segment_id for link in self.links if link.present and link.tick < 0]
+            missing = [link.segment_id for link in self.links if not link.present]
+            others = {name: sorted(ids) for name, ids in self.other_tentacles.items() if ids}
+            unknown = sorted(self.unknown_ids)
+        parts = [f"present: {_ids(present) or 'none'}", f"missing: {_ids(missing) or 'none'}"]
+        if silent:
+            parts.append(f"alive but no telemetry yet: {_ids(silent)}")
+        if unknown:
+            parts.append(f"alive beyond the description's {len(self.links)} segments: {_ids(unknown)} "
+                         "(a node with other --ids or --resize?)")
+        for name, ids in others.items():
+            parts.append(f"segments {_ids(ids)} of tentacle {name!r} are alive (this coordinator drives "
+                         f"{self.name!r}: give --tentacle {name} if they are these)")
+        return "; ".join(parts)
+
+    def mode_rejections(self, min_driven_s: float = MODE_CHECK_S) -> list:
+        """Segments driven for ``min_driven_s`` that applied none of our setpoints while their
+        diagnostics count setpoints rejected for their mode: a role mismatch that a segment
+        without a role token (firmware behind a bridge) shows only this way."""
+        if self.start_ns is None or time.monotonic_ns() - self.start_ns < min_driven_s * 1e9:
+            return []
+        mode_index = transport.REJECT_REASONS.index("mode")
+        other = "x_d" if self.mode == "u_c" else "u_c"
+        problems = []
+        with self._lock:
+            for link in self.links:
+                diag = self.diagnostics.get(link.segment_id)
+                if link.present and link.sent and link.last_applied_seq <= 0 and diag is not None \
+                        and len(diag.rejected) > mode_index and diag.rejected[mode_index] > 0:
+                    problems.append(f"segment {link.segment_id} rejects every setpoint for its mode (it runs {other}; "
+                                    f"this coordinator sends {self.mode}: give both the same --setpoint-mode)")
+        return problems
+
     # -- the 100 Hz loop --------------------------------------------------------------------
     def wait_for_segments(self, count: int, timeout_s: float, stop: threading.Event | None = None,
                           give_up=lambda: False) -> bool:
-        """Wait until ``count`` segments are present and reporting telemetry (or ``give_up()``)."""
+        """Wait until ``count`` segments are present and reporting telemetry (or ``give_up()``);
+        a segment unfit to be driven (:meth:`mismatches`) raises :class:`DeployError` at once."""
         end = time.monotonic() + timeout_s
         while time.monotonic() < end and not (stop is not None and stop.is_set()) and not give_up():
+            problems = self.mismatches()
+            if problems:
+                raise DeployError("; ".join(problems))
             with self._lock:
                 ready = sum(1 for link in self.links if link.present and link.tick >= 0)
             if ready >= count:
@@ -319,6 +437,9 @@ class Coordinator:
             while not stop.is_set():
                 if self.writer_error is not None:
                     raise OSError(f"cannot record telemetry: {self.writer_error}")
+                problems = self.mismatches() + (self.mode_rejections() if self.updates % 50 == 0 else [])
+                if problems:
+                    raise DeployError("; ".join(problems))
                 missed = sched.missed
                 sched.wait()
                 c = sched.n - 1
@@ -394,6 +515,11 @@ class Coordinator:
         return None if self.trace is None else self.trace.error
 
     # -- results ----------------------------------------------------------------------------
+    def untracked(self) -> list:
+        """The segments of :meth:`summary` with no tracking error (no sample scored: never
+        driven out of the safe state, or every setpoint refused)."""
+        return [row["segment"] for row in self.summary() if not np.isfinite(row["rms_deg"])]
+
     def summary(self) -> list:
         rows = []
         for link in self.links:
@@ -406,3 +532,16 @@ class Coordinator:
                          "setpoints_sent": link.sent, "telemetry_frames": link.telemetry_frames,
                          "telemetry_lost": int(link.telemetry_lost), "joins": link.joins, "present": link.present})
         return rows
+
+
+def _ids(ids) -> str:
+    """``[0, 1, 2, 5]`` -> ``"0-2, 5"``."""
+    ids = sorted(set(int(i) for i in ids))
+    runs, start = [], None
+    for k, i in enumerate(ids):
+        if start is None:
+            start = i
+        if k + 1 == len(ids) or ids[k + 1] != i + 1:
+            runs.append(str(start) if start == i else f"{start}-{i}")
+            start = None
+    return ", ".join(runs)

@@ -3,7 +3,13 @@ is :mod:`tentacle.bench._link`).
 
 Every process started here is a child of this one, stopped by its own PID (SIGTERM, then
 SIGKILL after a grace period) in a ``finally`` block, so none is left behind on success, on
-error or on Ctrl-C. All traffic is on 127.0.0.1 with multicast scouting off.
+error or on Ctrl-C; and each follows this process (:func:`start_process`), so none is left
+behind when this one is SIGKILLed either. All traffic is on 127.0.0.1 with multicast
+scouting off.
+
+Nothing is touched before every argument is checked and the path is planned; a run that
+never drives (its nodes do not come up) leaves the previous run's recording and trace as
+they were (both are replaced only once the new run has data).
 """
 
 from __future__ import annotations
@@ -23,18 +29,27 @@ import zenoh
 
 import segment
 import transport
+from segment.internal import atomic_path, check_seed
 
 from .._description import read_tentacle, resize
 from .._plan import plan_path
-from .._processes import free_port, stop_processes
+from .._processes import follow_parent_command, free_port, stop_processes
 from ._coordinator import Coordinator
+from ._errors import (
+    DeployError,
+    check_count,
+    check_output_dir,
+    check_run_length,
+    check_seconds,
+    check_watchdog_ms,
+    interruptible,
+)
 from ._record import RECORDER_READY
-from ._sil import start_sil_segments
+from ._sil import build_sil_firmware, start_sil_segments
 from ._trace_writer import log
 
-
-class DeployError(ValueError):
-    """A deployment that could not start or run (a node that did not come up, ...)."""
+#: The trajectories a demo drives (tip paths through IK, or the knob in angle space).
+TRAJECTORIES = ("figure-eight", "circle", "knob")
 
 
 def node_command(ids, endpoint: str, *, config=None, resize_to: int | None = None, seed: int = 0,
@@ -61,12 +76,41 @@ def record_command(endpoint: str, rrd_path, name: str, expect_segments: int) -> 
             "--tentacle", name, "--expect", str(expect_segments)]
 
 
-def start_process(cmd, log_path) -> subprocess.Popen:
-    """Start ``cmd`` with its output in ``log_path``, in its own session (so that a Ctrl-C
-    in the terminal reaches it only through us, in order)."""
-    with open(log_path, "wb") as out:
-        return subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                start_new_session=True)
+def start_process(cmd, log_path, *, follow: bool = True, append: bool = False) -> subprocess.Popen:
+    """Start ``cmd`` with its output in ``log_path`` (appended to with ``append``), in its own
+    session (so that a Ctrl-C in the terminal reaches it only through us, in order).
+
+    With ``follow`` (the default) it follows this process: SIGTERM from Linux when the
+    calling thread ends, this process's SIGKILL included (:func:`follow_parent_command`), so
+    call it from the main thread. ``follow=False`` for a process meant to outlive us."""
+    with open(log_path, "ab" if append else "wb") as out:
+        return subprocess.Popen(follow_parent_command(cmd) if follow else cmd, stdout=out, stderr=subprocess.STDOUT,
+                                stdin=subprocess.DEVNULL, start_new_session=True)
+
+
+def recorder_log_path(rrd_path) -> Path:
+    """Where a recorder started for ``rrd_path`` logs: ``<rrd_path>.log`` (``run.rrd.log``),
+    appended to, so that no file the user named, nor an earlier run's log, is replaced."""
+    rrd_path = Path(rrd_path)
+    return rrd_path.with_name(rrd_path.name + ".log")
+
+
+def start_recorder(endpoint: str, rrd_path, name: str, expect_segments: int, log_path=None):
+    """A ``tentacle record`` process for ``rrd_path`` (:func:`record_command`); returns
+    ``(process, log path, offset)``, the log's size before it started (for :func:`wait_for_line`)."""
+    log_path = Path(recorder_log_path(rrd_path) if log_path is None else log_path)
+    offset = log_path.stat().st_size if log_path.exists() else 0
+    return start_process(record_command(endpoint, rrd_path, name, expect_segments), log_path, append=True), \
+        log_path, offset
+
+
+def discard_recording(procs, rrd_path) -> None:
+    """End a recorder whose run was refused before it drove, keeping what ``rrd_path`` held:
+    SIGKILL, so that it does not rename its partial recording over the file on the way out,
+    then remove that partial file (:class:`tentacle.viz.TelemetryRecorder` writes
+    ``<rrd_path>.part``)."""
+    stop_processes(procs, grace_s=0.0, first_signal=signal.SIGKILL)
+    Path(rrd_path).with_name(Path(rrd_path).name + ".part").unlink(missing_ok=True)
 
 
 @contextmanager
@@ -124,26 +168,31 @@ def link_statistics(coordinator: Coordinator, node_stats: list) -> dict:
     }
 
 
-def wait_for_line(path, text: str, timeout_s: float, stop, proc) -> bool:
-    """Whether ``text`` appears in the log ``path`` within ``timeout_s`` (``False`` once
-    ``stop`` is set or ``proc`` exits)."""
+def wait_for_line(path, text: str, timeout_s: float, stop, proc, offset: int = 0) -> bool:
+    """Whether ``text`` appears in the log ``path`` past byte ``offset`` within ``timeout_s``
+    (``False`` once ``stop`` is set or ``proc`` exits)."""
     end = time.monotonic() + timeout_s
     while time.monotonic() < end and not stop.is_set() and proc.poll() is None:
         try:
-            if text in Path(path).read_text():
-                return True
+            with open(path, "rb") as f:
+                f.seek(offset)
+                if text.encode() in f.read():
+                    return True
         except OSError:
             pass
         time.sleep(0.05)
     return False
 
 
-def read_stats(paths) -> list:
-    """The node statistics JSON files ``paths`` (``tentacle segment --stats``) as dicts; a file a killed
-    node never wrote is skipped (and said on stderr)."""
+def read_stats(paths, since_ns: int | None = None) -> list:
+    """The node statistics JSON files ``paths`` (``tentacle segment --stats``) as dicts; a file
+    a killed node never wrote, or (with ``since_ns``, wall clock [ns]) one older than that (an
+    earlier run's), is skipped and said on stderr."""
     stats = []
     for path in paths:
         try:
+            if since_ns is not None and os.stat(path).st_mtime_ns < since_ns:
+                raise ValueError("stale")
             stats.append(json.loads(Path(path).read_text()))
         except (OSError, ValueError):
             log(f"{path}: a node left no stats (it was killed or failed; see its log)")
@@ -159,32 +208,54 @@ def run_demo(*, segments: int = 8, duration_s: float = 20.0, out="tentacle-out/d
     By default one node process per CPU core, each hosting its share of the segments: more
     1 kHz Python processes than cores compete for them, start far more slowly and run far
     later (measured: ``docs/benchmarks.md``). ``segments_per_node=1`` gives one process per
-    segment, as one microcontroller per segment would be.
+    segment, as one microcontroller per segment would be. ``watchdog_ms`` is the segments'
+    setpoint timeout [ms].
+
+    Writes into ``out``: ``trace.csv``, ``demo.rrd`` (with ``rrd``), ``summary.json``, and
+    each child's log (``node-<first id>.log`` and ``.json`` stats, ``record.log``, with
+    ``sil`` ``firmware-<id>.log`` and ``bridge.log``). Every argument is checked, the
+    description read and the path planned (a signal acted on at once meanwhile) before any
+    of them is touched or any process started; the previous run's ``trace.csv`` and
+    ``demo.rrd`` are replaced only once this run has telemetry.
     """
-    segments = segment.internal.check_positive_int("segments", segments)
-    if segments_per_node is None:
-        segments_per_node = -(-segments // max(1, len(os.sched_getaffinity(0))))
-    per_node = segment.internal.check_positive_int("segments_per_node", segments_per_node)
-    duration_s = float(segment.internal.check_positive("duration_s", duration_s))
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    tentacle = resize(read_tentacle(config), segments, seed)
-    trace_path = out / "trace.csv"
-    trace_path.unlink(missing_ok=True)
+    segments = check_count(segments, "segments")
+    n_cores = max(1, len(os.sched_getaffinity(0)))
+    per_node = check_count(-(-segments // n_cores) if segments_per_node is None else segments_per_node,
+                           "segments_per_node")
+    duration_s = check_run_length(duration_s, segments)
+    watchdog_ms = check_watchdog_ms(watchdog_ms)
+    seed = check_seed(seed)
+    startup_timeout_s = check_seconds(startup_timeout_s, "startup_timeout_s", 1.0)
+    if trajectory not in TRAJECTORIES:
+        raise segment.ParameterError("trajectory", f"trajectory must be one of {', '.join(TRAJECTORIES)}, "
+                                                   f"got {trajectory!r}")
+    out = check_output_dir(out)
     stop = stop if stop is not None else threading.Event()
+    tentacle = resize(read_tentacle(config), segments, seed)
+    planned = interruptible(plan_path, tentacle, trajectory, duration_s + 2.0, seed, knob_if_unreachable=True,
+                            stop=stop)
+    if planned is None:
+        return {"segments": [], "link": {}, "interrupted": True, "sil": sil, "signal": None, "duration_s": duration_s,
+                "trace": None, "rrd": None}
+    plan, used, _ = planned
+    if used != trajectory:
+        log(f"{segments} segments cannot reach the {trajectory} path at any scale; driving the knob instead")
+    firmware_exe = build_sil_firmware() if sil else None
+    # Checked and planned: from here on the run touches its outputs.
+    out.mkdir(parents=True, exist_ok=True)
+    trace_path, rrd_path = out / "trace.csv", out / "demo.rrd"
+    started_wall_ns = time.time_ns()
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     groups = [list(range(i, min(i + per_node, segments))) for i in range(0, segments, per_node)]
     stats_paths = [out / f"node-{g[0]}.json" for g in groups]
-    for p in stats_paths:
-        p.unlink(missing_ok=True)
     procs, recorder = [], []  # the nodes (or firmware and bridge); the rerun recorder
     t_start = time.monotonic()
     coordinator = None
+    drove = False
     with stop_on_signals(stop), zenoh.open(transport.session_config(listen=[endpoint])) as session:
         try:
-            # The nodes start (import, first tick) while the coordinator plans the path.
             if sil:
-                firmware, ports = start_sil_segments(tentacle, out, watchdog_ms)
+                firmware, ports = start_sil_segments(tentacle, out, watchdog_ms, exe=firmware_exe)
                 procs += firmware
                 lines = [arg for i, port in enumerate(ports) for arg in ("--line", f"{port}={i}")]
                 procs.append(start_process([sys.executable, "-m", "tentacle", "bridge", *lines, "--connect", endpoint,
@@ -201,40 +272,44 @@ def run_demo(*, segments: int = 8, duration_s: float = 20.0, out="tentacle-out/d
                 log(f"started {len(procs)} segment node processes (PIDs {[p.pid for p in procs]}) on {endpoint}")
             recorder_log = out / "record.log"
             if rrd:
-                recorder.append(start_process(record_command(endpoint, out / "demo.rrd", tentacle.name, segments),
+                recorder.append(start_process(record_command(endpoint, rrd_path, tentacle.name, segments),
                                               recorder_log))
-            plan, used, _ = plan_path(tentacle, trajectory, duration_s + 2.0, seed, knob_if_unreachable=True)
-            if used != trajectory:
-                log(f"{segments} segments cannot reach the {trajectory} path at any scale; driving the knob instead")
-            coordinator = Coordinator(tentacle, plan, trace_path=trace_path)
+            coordinator = Coordinator(tentacle, plan, trace_path=trace_path, replace_trace=True)
             coordinator.start(session)
             if not coordinator.wait_for_segments(segments, startup_timeout_s, stop,
                                                  give_up=lambda: any(p.poll() is not None for p in procs)) \
                     and not stop.is_set():
                 dead = [p.pid for p in procs if p.poll() is not None]
-                raise DeployError(f"only some of {segments} segments came up within {startup_timeout_s:g} s"
-                                   + (f"; node processes {dead} exited (see their logs in {out})" if dead else ""))
+                raise DeployError(f"only some of {segments} segments came up within {startup_timeout_s:g} s ("
+                                  f"{coordinator.discovery()})"
+                                  + (f"; node processes {dead} exited (see their logs in {out})" if dead else ""))
             # Until then the recorder's subscription may not have reached every node: it would
             # miss the run's first ticks.
             if rrd and not wait_for_line(recorder_log, RECORDER_READY, startup_timeout_s, stop, recorder[0]):
                 if not stop.is_set():
                     raise DeployError(f"the rerun recorder did not receive every segment's telemetry; see {recorder_log}")
-            log(f"all {segments} segments up after {time.monotonic() - t_start:.1f} s; driving for {duration_s:g} s")
-            coordinator.run(stop, duration_s)
+            if not stop.is_set():
+                log(f"all {segments} segments up after {time.monotonic() - t_start:.1f} s; driving for {duration_s:g} s")
+                drove = True
+                coordinator.run(stop, duration_s)
             if not stop.is_set():
                 time.sleep(0.2)  # the last setpoints reach the nodes before they are stopped
         finally:
             try:
+                if not drove and rrd:
+                    discard_recording(recorder, rrd_path)
                 # The recorder last, so that it records what the nodes sent until they stopped.
                 codes = stop_processes(procs) + stop_processes(recorder)
             finally:
                 if coordinator is not None:
                     coordinator.close()  # the trace's last rows are flushed even on a second Ctrl-C
-    node_stats = read_stats(stats_paths)
+    node_stats = read_stats(stats_paths, since_ns=started_wall_ns)
     link = link_statistics(coordinator, node_stats)
     link["node_exit_codes"] = codes[:len(groups)] if not sil else codes[:segments]
     report = {"segments": coordinator.summary(), "link": link, "interrupted": stop.is_set(), "sil": sil,
-              "signal": getattr(stop, "signum", None),
-              "duration_s": duration_s, "trace": str(trace_path), "rrd": str(out / "demo.rrd") if rrd else None}
-    (out / "summary.json").write_text(json.dumps(report, indent=2) + "\n")
+              "signal": getattr(stop, "signum", None), "duration_s": duration_s,
+              "trace": str(trace_path) if trace_path.exists() else None,
+              "rrd": str(rrd_path) if rrd and rrd_path.exists() else None}
+    with atomic_path(out / "summary.json") as tmp:
+        tmp.write_text(json.dumps(report, indent=2) + "\n")
     return report

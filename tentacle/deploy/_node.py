@@ -14,8 +14,17 @@ keys (:mod:`transport._keys`):
 * ``.../config``: a queryable. An empty query or a read frame answers the settings in
   force; a write frame is validated (:func:`segment.controller_params`), applied at a tick
   boundary, and answered with what was applied (or an error saying why not).
-* ``.../alive``: a liveliness token. The coordinator's token is watched and its coming and
-  going logged; the watchdog, not the token, puts the segments in their safe state.
+* ``.../alive``: a liveliness token, and beside it ``.../role/<mode>/v<version>``
+  (:func:`transport.role_key`, declared first) so that a coordinator of another setpoint
+  mode or wire version names the mismatch when it finds the segment. The coordinator's
+  token is watched and its coming and going logged; the watchdog, not the token, puts the
+  segments in their safe state.
+
+The watchdog runs on the wall clock as well as on the tick count
+(:class:`segment.embedded.EmbeddedLoop` with ``wall_clock``): a node whose ticks fall behind
+(a loaded machine) still puts its valves in the safe state within the timeout of the last
+setpoint, plus the gap to the next tick that runs; each trip's delay in wall time is in
+the stats (``watchdog_trip_delay_*``) beside the missed ticks.
 """
 
 from __future__ import annotations
@@ -26,7 +35,6 @@ import resource
 import sys
 import threading
 import time
-from pathlib import Path
 
 import jax
 import numpy as np
@@ -39,6 +47,7 @@ import transport
 from segment.internal import ParameterError
 
 from .._description import Tentacle, read_tentacle
+from ._errors import check_count, check_output_file, check_seconds, check_watchdog_ms
 
 #: Ticks between two diagnostics frames of a segment (1 s at 1 kHz).
 DIAGNOSTICS_EVERY = 1000
@@ -63,16 +72,24 @@ def hosted_params(tentacle: Tentacle, ids) -> tuple:
 
 
 def parse_ids(text: str) -> list:
-    """``"0-3,7"`` -> ``[0, 1, 2, 3, 7]``; ``ValueError`` for anything else."""
+    """``"0-3,7"`` -> ``[0, 1, 2, 3, 7]``: ids 0..65535, each range ascending, none twice;
+    ``segment.ParameterError`` naming the part for anything else (``7-5`` would otherwise
+    name no segment, and the node would host fewer than asked)."""
     ids = []
-    try:
-        for part in str(text).split(","):
-            low, _, high = part.strip().partition("-")
-            ids.extend(range(int(low), int(high or low) + 1))
-    except ValueError:
-        raise ParameterError("ids", f"ids must be a list like 0-3,7, got {text!r}") from None
-    if not ids:
-        raise ParameterError("ids", f"ids names no segment: {text!r}")
+    for part in str(text).split(","):
+        low, dash, high = part.strip().partition("-")
+        if not low.isdigit() or (dash and not high.isdigit()):
+            raise ParameterError("ids", f"ids must be a list like 0-3,7 (ids >= 0), got {text!r}")
+        first, last = int(low), int(high or low)
+        if last < first:
+            raise ParameterError("ids", f"ids range {part.strip()!r} runs backwards (write {last}-{first})")
+        if last > 0xFFFF:
+            raise ParameterError("ids", f"ids must be in 0..65535 (the wire's u16), got {part.strip()!r}")
+        ids.extend(range(first, last + 1))
+    repeated = sorted({i for i in ids if ids.count(i) > 1}) if len(set(ids)) != len(ids) else []
+    if repeated:
+        raise ParameterError("ids", f"ids name segment{'s' if len(repeated) > 1 else ''} "
+                                    f"{', '.join(map(str, repeated[:5]))} twice: {text!r}")
     return ids
 
 
@@ -88,7 +105,7 @@ class SegmentNode:
         self.adapter = adapter if adapter is not None else sims.SimulatedHardware(plants, dt, seed)
         if self.adapter.n_segments != len(self.ids):
             raise ValueError(f"the adapter drives {self.adapter.n_segments} segments, not {len(self.ids)}")
-        self.loop = segment.embedded.EmbeddedLoop(controllers, self.adapter, mode, watchdog_s)
+        self.loop = segment.embedded.EmbeddedLoop(controllers, self.adapter, mode, watchdog_s, wall_clock=True)
         self.wire_mode = transport.MODE_UC if mode == "u_c" else transport.MODE_XD
         if not float(telemetry_hz) > 0:
             raise ParameterError("telemetry_hz", f"telemetry_hz must be > 0, got {telemetry_hz!r}")
@@ -210,6 +227,9 @@ class SegmentNode:
                 # zenoh then queues setpoints without taking the GIL from the running tick.
                 subs.append(session.declare_subscriber(key(sid, "setpoint"), zenoh.handlers.FifoChannel(64)))
                 declared.append(session.declare_queryable(key(sid, "config"), lambda q, i=i: self.on_config(i, q)))
+                # The role before the alive token: a coordinator that finds the segment knows its role.
+                declared.append(session.liveliness().declare_token(
+                    transport.role_key(self.name, sid, self.loop.mode, transport.VERSION)))
                 declared.append(session.liveliness().declare_token(key(sid, "alive")))
                 pubs.append(session.declare_publisher(key(sid, "telemetry"),
                                                       congestion_control=zenoh.CongestionControl.BLOCK,
@@ -253,10 +273,8 @@ class SegmentNode:
                     self._apply_config()
                     tick = self.loop.tick_index
                     sample, trips = self.loop.tick()
-                    for i in np.flatnonzero(trips):
-                        self.decoders[i].resync()  # a new coordinator may start its sequence anywhere
-                        log(f"segment {self.ids[i]}: watchdog tripped at tick {tick} (no setpoint since tick "
-                            f"{self.loop.last_rx_tick[i]}): safe state")
+                    if trips.any():
+                        self._log_trips(trips, tick)
                     self._ring[tick % self._ring.shape[0]] = sample
                     batch_flags |= np.where(trips, transport.FLAG_WATCHDOG_TRIPPED, 0).astype(np.uint16)
                     due = np.flatnonzero((tick - np.arange(n)) % self.every == self.every - 1)
@@ -271,6 +289,17 @@ class SegmentNode:
         finally:
             sys.setswitchinterval(switch_interval)
         return self.stats()
+
+    def _log_trips(self, trips, tick: int) -> None:
+        now = time.monotonic_ns()
+        for i in np.flatnonzero(trips):
+            self.decoders[i].resync()  # a new coordinator may start its sequence anywhere
+            ran = tick - int(self.loop.last_rx_tick[i])
+            waited_ms = (now - int(self.loop.last_rx_ns[i])) / 1e6
+            behind = f", {waited_ms - ran * self.loop.dt * 1e3:.0f} ms of ticks behind" \
+                if waited_ms > (ran + 2) * self.loop.dt * 1e3 else ""
+            log(f"segment {self.ids[i]}: watchdog tripped at tick {tick}, {waited_ms:.0f} ms after its last setpoint "
+                f"(tick {self.loop.last_rx_tick[i]}; {ran} ticks run{behind}): safe state")
 
     def _publish(self, pubs, due, tick: int, batch_flags) -> None:
         first = max(0, tick - self.every + 1)
@@ -312,6 +341,7 @@ class SegmentNode:
         rejected = transport.merge_counts(*(d.counts for d in self.decoders))
         late = sched.lateness_ns.summary_us((50, 99, 100)) if sched else (-1e3,) * 3  # one sort each
         latency = loop.latency_ns.summary_us((50, 99))
+        trip_delay = loop.trip_delay_ns.summary_us((50, 99, 100))
         return {
             "segments": self.ids, "ticks": loop.tick_index, "missed_ticks": sched.missed if sched else 0,
             "lateness_p50_ms": late[0] / 1e3, "lateness_p99_ms": late[1] / 1e3, "lateness_max_ms": late[2] / 1e3,
@@ -319,6 +349,11 @@ class SegmentNode:
             "applied_setpoints": loop.applied.tolist(), "accepted_setpoints": [d.accepted for d in self.decoders],
             "setpoint_seq_gaps": self.seq_gaps.tolist(), "watchdog_trips": loop.trips.tolist(),
             "rejected": rejected, "cpu_s": cpu_seconds() - getattr(self, "cpu_at_start", 0.0),
+            # wall time from a setpoint's arrival to the trip it was the last before [ms]
+            "watchdog_trip_delay_p50_ms": trip_delay[0] / 1e3, "watchdog_trip_delay_p99_ms": trip_delay[1] / 1e3,
+            "watchdog_trip_delay_max_ms": trip_delay[2] / 1e3,
+            "watchdog_trip_delays_ms": (loop.trip_delay_ns.window() / 1e6).tolist(),
+            "watchdog_trip_ticks": loop.trip_ticks.window().tolist(),
         }
 
 
@@ -363,29 +398,72 @@ def run_segment_node(tentacle_path, ids, zenoh_options: transport.ZenohOptions, 
                      serial_port: str | None = None, resize_to: int | None = None, spin_s: float = 0.0,
                      realtime: bool = False, cpu: int | None = None,
                      stop: threading.Event | None = None) -> dict:
-    """``tentacle segment``: host segments ``ids`` of a description until stopped."""
+    """``tentacle segment``: host segments ``ids`` of a description until stopped (``stop``,
+    SIGINT or SIGTERM, or ``duration_s`` [s] of ticks); returns the node's stats.
+
+    Every argument is checked, and the description read, before the serial port, the zenoh
+    session or the stats file is touched. ``watchdog_s`` [s] is the setpoint timeout
+    (:data:`tentacle.deploy.MIN_WATCHDOG_MS` .. :data:`tentacle.deploy.MAX_WATCHDOG_MS` ms);
+    ``stats_path`` is written at exit (atomically: a killed node leaves the previous file as it was).
+    """
+    from segment.internal import atomic_path, check_seed
+
+    from .._description import resize
+    from ._demo import stop_on_signals
+
+    ids = [int(i) for i in ids]
+    check_watchdog_ms(float(watchdog_s) * 1e3, "watchdog_ms")
+    if mode not in segment.embedded.MODES:
+        raise ParameterError("mode", f"mode must be one of {sorted(segment.embedded.MODES)}, got {mode!r}")
+    seed = check_seed(seed)
+    if resize_to is not None:
+        resize_to = check_count(resize_to, "resize_to")
+    if stats_path is not None:
+        check_output_file(stats_path, "stats_path")
+    options = zenoh_options.check()
     tentacle = read_tentacle(tentacle_path)
     if resize_to is not None:
-        from .._description import resize
-
         tentacle = resize(tentacle, resize_to, seed)
+    name = tentacle_name or tentacle.name
+    transport.segment_key(name, 0, "alive")  # a name the keys can hold
     plants, controllers = hosted_params(tentacle, ids)
-    adapter = None
+    dt = float(np.asarray(controllers.dt_s).reshape(-1)[0])
+    if duration_s is not None:
+        duration_s = check_seconds(duration_s, "duration_s", dt, (2**32 - 1) * dt)
+    if not 0.0 < _finite(telemetry_hz, "telemetry_hz") <= 1.0 / dt:
+        raise ParameterError("telemetry_hz", f"telemetry_hz must be in (0, {1.0 / dt:g}] (one batch a tick at "
+                                             f"most), got {telemetry_hz!r}")
     if serial_port is not None:
-        adapter = segment.embedded.SerialHardware(serial_port, len(ids))
-    node = SegmentNode(tentacle_name or tentacle.name, ids, plants, controllers, mode=mode, watchdog_s=watchdog_s,
-                       telemetry_hz=telemetry_hz, adapter=adapter, seed=seed, spin_s=spin_s,
-                       realtime=realtime, cpu=cpu)
+        transport.check_serial_port(serial_port)
     stop = stop if stop is not None else threading.Event()
-    if cpu is not None:
-        keep_threads_off(cpu)
-    try:
-        with zenoh.open(zenoh_options.config()) as session:
-            stats = node.run(session, stop, duration_s)
-    finally:
-        node.adapter.close()
+    with stop_on_signals(stop):
+        adapter = None if serial_port is None else segment.embedded.SerialHardware(serial_port, len(ids))
+        node = None
+        try:
+            node = SegmentNode(name, ids, plants, controllers, mode=mode, watchdog_s=watchdog_s,
+                               telemetry_hz=telemetry_hz, adapter=adapter, seed=seed, spin_s=spin_s,
+                               realtime=realtime, cpu=cpu)
+            if cpu is not None:
+                keep_threads_off(cpu)
+            with options.open() as session:
+                stats = node.run(session, stop, duration_s)
+        finally:
+            owned = node.adapter if node is not None else adapter
+            if owned is not None:
+                owned.close()
     if stats_path is not None:
-        Path(stats_path).write_text(json.dumps(stats, indent=2) + "\n")
+        with atomic_path(stats_path) as tmp:
+            tmp.write_text(json.dumps(stats, indent=2) + "\n")
     log(f"stopped after {stats['ticks']} ticks: {stats['missed_ticks']} missed, lateness p99 "
         f"{stats['lateness_p99_ms']:.3f} ms, {sum(stats['watchdog_trips'])} watchdog trips")
     return stats
+
+
+def _finite(value, name: str) -> float:
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        raise ParameterError(name, f"{name} must be a number, got {value!r}") from None
+    if not np.isfinite(number):
+        raise ParameterError(name, f"{name} must be finite, got {value!r}")
+    return number

@@ -30,11 +30,15 @@ def record_telemetry(session: zenoh.Session, name: str, dt: float, rrd_path, sto
     With ``expect_segments``, it logs "receiving telemetry from all N segments" once frames
     of that many segments have come: a declared subscriber is not yet a subscription the
     nodes know of (a peer reaches them only once it has connected to each), and a caller
-    that waits for this line records the run from its first tick."""
+    that waits for this line records the run from its first tick.
+
+    The recording is made only with the first frame (:class:`tentacle.viz.TelemetryRecorder`
+    writes ``<rrd_path>.part`` and renames it to ``rrd_path`` when it closes): a recorder that
+    receives nothing leaves ``rrd_path`` as it was."""
     from ..viz import TelemetryRecorder
 
     decoder = transport.Decoder(transport.TELEMETRY, sequenced=False)
-    recorder = TelemetryRecorder(rrd_path, dt)
+    recorder = None
     frames = 0
     seen = set()
     end = None if duration_s is None else time.monotonic() + duration_s
@@ -43,10 +47,12 @@ def record_telemetry(session: zenoh.Session, name: str, dt: float, rrd_path, sto
     waiting = expect_segments is not None
 
     def drain() -> None:
-        nonlocal frames
+        nonlocal frames, recorder
         while (sample := sub.try_recv()) is not None:
             frame = decoder.feed(sample.payload.to_bytes())
             if frame is not None:
+                if recorder is None:
+                    recorder = TelemetryRecorder(rrd_path, dt)
                 recorder.log(frame.segment_id, frame.body.first_tick, frame.body.samples)
                 frames += 1
                 seen.add(frame.segment_id)
@@ -58,9 +64,11 @@ def record_telemetry(session: zenoh.Session, name: str, dt: float, rrd_path, sto
             if waiting and len(seen) >= expect_segments:
                 log(f"{RECORDER_READY} {expect_segments} segments")
                 waiting = False
-            recorder.flush()
+            if recorder is not None:
+                recorder.flush()
         drain()  # what came since the last flush: up to FLUSH_S of every segment's telemetry
     finally:
         sub.undeclare()
-        recorder.close()
+        if recorder is not None:
+            recorder.close()
     return frames

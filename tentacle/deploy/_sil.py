@@ -23,8 +23,14 @@ import sims
 import transport
 
 from .._description import Tentacle
+from .._processes import follow_parent_command
 
 SIL_SOURCES = ("host/seg_sil.c", "seg_ctrl.c", "seg_wire.c", "seg_cobs.c")
+
+
+def build_sil_firmware():
+    """The host firmware executable (built once, then cached); ``FirmwareBuildError`` without a C compiler."""
+    return _firmware.build(SIL_SOURCES, "seg_sil", shared=False)
 
 
 def firmware_args(tentacle: Tentacle, i: int, watchdog_ms: float = 100.0, telemetry_every: int = 10) -> list:
@@ -45,10 +51,13 @@ def firmware_args(tentacle: Tentacle, i: int, watchdog_ms: float = 100.0, teleme
     return [f"{k}={float(v)!r}" for k, v in values.items()]
 
 
-def start_sil_segments(tentacle: Tentacle, out_dir, watchdog_ms: float = 100.0) -> tuple[list, list]:
-    """Start one firmware process per segment (segment ``i`` on ``ports[i]``); returns
-    ``(processes, slave port paths)``."""
-    exe = _firmware.build(SIL_SOURCES, "seg_sil", shared=False)
+def start_sil_segments(tentacle: Tentacle, out_dir, watchdog_ms: float = 100.0, exe=None) -> tuple[list, list]:
+    """Start one firmware process per segment (segment ``i`` on ``ports[i]``, its log
+    ``firmware-<i>.log`` in ``out_dir``); returns ``(processes, slave port paths)``. Each
+    follows this process (SIGTERM when the calling thread ends, a SIGKILL of this process
+    included: :func:`tentacle.deploy.follow_parent_command`). ``exe``: a built
+    :func:`build_sil_firmware` (default: built here)."""
+    exe = build_sil_firmware() if exe is None else exe
     procs, ports = [], []
     try:
         for i in range(len(tentacle.lengths_m)):
@@ -56,8 +65,8 @@ def start_sil_segments(tentacle: Tentacle, out_dir, watchdog_ms: float = 100.0) 
             try:
                 ports.append(os.ttyname(slave))
                 with open(os.path.join(out_dir, f"firmware-{i}.log"), "wb") as log:
-                    procs.append(subprocess.Popen([str(exe), f"fd:{master}", *firmware_args(tentacle, i, watchdog_ms)],
-                                                  pass_fds=[master], stdout=log, stderr=subprocess.STDOUT,
+                    cmd = follow_parent_command([str(exe), f"fd:{master}", *firmware_args(tentacle, i, watchdog_ms)])
+                    procs.append(subprocess.Popen(cmd, pass_fds=[master], stdout=log, stderr=subprocess.STDOUT,
                                                   stdin=subprocess.DEVNULL, start_new_session=True))
             finally:
                 # The firmware holds the master; nobody holds the slave until a bridge opens it,

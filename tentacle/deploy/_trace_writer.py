@@ -5,6 +5,8 @@ which the fit ignores. The file is append-only and flushed every :data:`FLUSH_S`
 ``write`` per flush, so a SIGKILL leaves every flushed row readable and ``tentacle fit`` reads
 the file as it is. ``t`` is the segment's own tick time [s]. A run appended to an existing
 trace continues its experiment numbering; a last row cut short by a killed run is trimmed first.
+The file is created (or, with ``replace``, replaced) only when the first rows are written: a
+run that never gets telemetry leaves what was there as it was.
 """
 
 from __future__ import annotations
@@ -35,28 +37,47 @@ class TraceWriter:
 
     ``first_experiment`` is the first experiment id free in the file (checked at
     construction: a file that is not a deployment trace is a ``ValueError`` before anything
-    runs). :meth:`open` creates the file (and its header) and starts the writer;
-    :meth:`put` queues one telemetry batch (``samples``: the wire's structured array, ``(n,)``);
-    :meth:`close` flushes and stops. A write that fails (a full disk) sets :attr:`error` and
-    stops taking rows; nothing already written is lost.
+    runs). With ``replace``, an existing file is not read but replaced by this run's trace
+    (written to ``<path>.part`` and renamed over it with its first rows). :meth:`open` checks
+    that the file can be written and starts the writer; :meth:`put` queues one telemetry
+    batch (``samples``: the wire's structured array, ``(n,)``); :meth:`close` flushes and
+    stops. A write that fails (a full disk) sets :attr:`error` and stops taking rows;
+    nothing already written is lost.
     """
 
-    def __init__(self, path, dt: float):
+    def __init__(self, path, dt: float, replace: bool = False):
         self.path = Path(path)
         self.dt = float(dt)
-        self.first_experiment = _continue_trace(self.path)
+        self.replace = bool(replace)
+        self.first_experiment = 0 if self.replace else _continue_trace(self.path)
         self.error: str | None = None
         self._queue: queue.Queue = queue.Queue()
         self._fd = None
         self._thread = None
 
     def open(self) -> None:
-        new = not self.path.exists() or self.path.stat().st_size == 0
-        self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
-        if new:
-            _write_all(self._fd, TRACE_HEADER.encode())
+        """Check that the trace can be written (an error now, before driving) and start the writer."""
+        if self.path.is_dir():
+            raise IsADirectoryError(21, "Is a directory", str(self.path))
+        target = self.path if self.path.exists() and not self.replace else self.path.parent
+        if not os.access(target, os.W_OK):
+            raise PermissionError(13, "Permission denied", str(target))
         self._thread = threading.Thread(target=self._write_loop, name="telemetry-writer", daemon=True)
         self._thread.start()
+
+    def _open_file(self) -> int:
+        """The file descriptor rows are appended to, created with its header on first use."""
+        if self.replace:
+            partial = self.path.with_name(self.path.name + ".part")
+            fd = os.open(partial, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_APPEND, 0o644)
+            _write_all(fd, TRACE_HEADER.encode())
+            os.replace(partial, self.path)  # the descriptor follows the file to its name
+            return fd
+        new = not self.path.exists() or self.path.stat().st_size == 0
+        fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+        if new:
+            _write_all(fd, TRACE_HEADER.encode())
+        return fd
 
     def put(self, segment_id: int, experiment: int, first_tick: int, samples) -> None:
         if self.error is None:
@@ -69,7 +90,7 @@ class TraceWriter:
             self._thread = None
 
     def _write_loop(self) -> None:
-        fd = self._fd
+        fd = None
         try:
             buffer = io.StringIO()
             last_flush = time.monotonic()
@@ -101,7 +122,9 @@ class TraceWriter:
                         held[sid] = (exp, pending, count)
                 if done or time.monotonic() - last_flush >= FLUSH_S:
                     data = buffer.getvalue().encode()
-                    if fd is not None and data:
+                    if data:
+                        if fd is None:
+                            fd = self._fd = self._open_file()
                         _write_all(fd, data)
                     buffer = io.StringIO()
                     last_flush = time.monotonic()

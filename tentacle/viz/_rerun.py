@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 from pathlib import Path
 
 import numpy as np
@@ -12,6 +13,15 @@ from segment import rad_to_deg
 #: Signals written per actuator: (entity name, trace field, is an angle).
 _SIGNALS = (("x_deg", "x", True), ("x_m_deg", "x_m", True), ("reference", "reference", False),
             ("theta", "theta", False), ("duty_pct", "duty", False))
+
+
+def _save(rec, partial: Path) -> None:
+    """``rec`` streamed into ``partial``; rerun's failure to create it (a ``RuntimeError``) as the
+    ``OSError`` it is, so that a command reports it in one line."""
+    try:
+        rec.save(str(partial))
+    except RuntimeError as exc:
+        raise OSError(errno.EIO, f"cannot write the recording ({exc})", str(partial)) from None
 
 
 class TraceRecorder:
@@ -37,10 +47,12 @@ class TraceRecorder:
         self.labels = [str(label) for label in labels]
         self.reference_is_angle = reference_is_angle
         self._closed = False
+        #: Whether the recording took its final name (:meth:`close` with ``keep``).
+        self.kept = False
         # One recording id shared by the parts that processes of one job write: the viewer
         # shows them as one recording (``rerun sim.p*.rrd``), ``rerun rrd merge`` joins them.
         self._rec = rr.RecordingStream(application_id, recording_id=recording_id)
-        self._rec.save(str(self.partial_path))
+        _save(self._rec, self.partial_path)
         for label in self.labels:
             for name, _, _ in _SIGNALS:
                 self._rec.log(f"actuators/{label}/{name}", rr.SeriesLines(names=name), static=True)
@@ -69,6 +81,7 @@ class TraceRecorder:
         self._rec.disconnect()
         if keep:
             self.partial_path.replace(self.path)
+            self.kept = True
 
     def __enter__(self):
         return self
@@ -113,7 +126,7 @@ def write_tentacle_rrd(path, t, backbones, tips, goal, signals: dict, *, frame_e
     partial = path.with_name(path.name + ".part")
     path.parent.mkdir(parents=True, exist_ok=True)
     rec = rr.RecordingStream(application_id)
-    rec.save(str(partial))
+    _save(rec, partial)
     try:
         n_seg = backbones.shape[1]
         frames = np.arange(0, len(t), max(1, int(frame_every)))
@@ -175,7 +188,7 @@ class TelemetryRecorder:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.dt = float(dt)
         self._rec = rr.RecordingStream(application_id)
-        self._rec.save(str(self.partial_path))
+        _save(self._rec, self.partial_path)
         self._pending: dict[int, list] = {}
 
     def log(self, segment_id: int, first_tick: int, samples) -> None:
