@@ -8,8 +8,12 @@ a piecewise-constant-curvature arc. This face re-exports the tentacle body; it d
 * Kinematics: :func:`segment_frames`, :func:`tip_position`, :func:`tip_jacobian`,
   :func:`backbone_points`, :func:`sample_workspace`; inverse kinematics :func:`solve_ik`,
   :func:`solve_ik_trajectory`.
-* Coupled dynamics (a chain of arcs with lumped masses): :func:`geometry`, :class:`Geometry`,
-  :func:`coupling_acceleration`, :func:`energy`, :func:`tip_positions`.
+* Coupled dynamics (a chain of arcs, masses lumped at the tips or spread along the arcs):
+  :func:`geometry`, :class:`Geometry`, :func:`coupling_acceleration`, :func:`energy`,
+  :func:`tip_positions`, :func:`mass_matrix`, :func:`gravity_moments`, :func:`coupling_force`.
+* The coordinator's coupled feedforward (the whole tentacle's inverse dynamics):
+  :func:`plan_feedforward`, :func:`inverse_dynamics_duty`, :func:`two_channel_setpoints`,
+  :func:`evaluate_feedforward`.
 * Planning at the coordinator's 100 Hz: paths (:func:`figure_eight`, :func:`circle`,
   :func:`waypoints`, :func:`knob_angles`), :func:`plan_tip_path`, :func:`plan_angles`,
   :func:`plan_path`, and the inverse-dynamic setpoints :func:`plan_setpoints` (eq. 9-10).
@@ -43,16 +47,34 @@ from ._description import (
     write_tentacle,
 )
 from ._dynamics import (
+    ARC_FRACTIONS,
+    ARC_WEIGHTS,
     COUPLINGS,
     STIFFNESS_MARGIN,
     Geometry,
     coupling_acceleration,
+    coupling_force,
     coupling_terms,
     default_stiffness,
     energy,
     geometry,
+    gravity_moments,
+    mass_matrix,
     tick_coupling,
     tip_positions,
+)
+from ._feedforward import (
+    FEEDFORWARDS,
+    coupling_duty,
+    desired_motion,
+    evaluate_feedforward,
+    feedforward_table,
+    gravity_correction,
+    inverse_dynamics_duty,
+    model_geometry,
+    plan_feedforward,
+    two_channel_setpoints,
+    two_channel_tip_rms,
 )
 from ._fit import FitReport, fit_files, read_segment_config, write_segment_config
 from ._ik import IKResult, solve_ik, solve_ik_trajectory
@@ -89,6 +111,8 @@ from ._rollout import TentacleTrace, segment_columns, tentacle_rollout
 from ._tentacle_sim import SIM_CONTROLLERS, TentacleSimPlan, TentacleSimResult, plan_tentacle_sim, run_tentacle_sim
 
 __all__ = [
+    "ARC_FRACTIONS",
+    "ARC_WEIGHTS",
     "COORDINATOR_HZ",
     "COUPLINGS",
     "DEFAULT_DESCRIPTION",
@@ -105,20 +129,32 @@ __all__ = [
     "batch_plants",
     "circle",
     "coupling_acceleration",
+    "coupling_duty",
+    "coupling_force",
     "coupling_terms",
     "default_path",
     "default_stiffness",
     "DescriptionError",
+    "desired_motion",
     "energy",
+    "evaluate_feedforward",
+    "FEEDFORWARDS",
+    "feedforward_table",
     "figure_eight",
     "fit_files",
     "FitReport",
     "Geometry",
     "geometry",
+    "gravity_correction",
+    "gravity_moments",
     "IKResult",
+    "inverse_dynamics_duty",
     "knob_angles",
+    "mass_matrix",
+    "model_geometry",
     "Plan",
     "plan_angles",
+    "plan_feedforward",
     "plan_path",
     "plan_setpoints",
     "plan_tentacle_sim",
@@ -147,6 +183,8 @@ __all__ = [
     "tip_path",
     "tip_position",
     "tip_positions",
+    "two_channel_setpoints",
+    "two_channel_tip_rms",
     "waypoints",
     "write_segment_config",
     "write_tentacle",
