@@ -278,7 +278,7 @@ def test_keep_threads_off_leaves_the_loop_cpu_to_the_loop_thread_alone():
     loop_cpu = max(os.sched_getaffinity(0))
     script = f"""
 import os, threading, zenoh, transport
-from tentacle.deploy._node import keep_threads_off
+from tentacle.deploy import keep_threads_off
 before = threading.Thread(target=threading.Event().wait, args=(30,), daemon=True)
 before.start()
 keep_threads_off({loop_cpu})

@@ -48,7 +48,7 @@ from ._errors import (
     check_watchdog_ms,
     interruptible,
 )
-from ._node import SegmentNode, hosted_params, parse_ids, run_segment_node
+from ._node import SegmentNode, hosted_params, keep_threads_off, parse_ids, run_segment_node
 from ._record import RECORDER_READY, record_telemetry
 from ._run_coordinator import DEFAULT_ENDPOINT, run_coordinator
 from ._sil import build_sil_firmware, firmware_args, start_bridges, start_sil_segments
@@ -85,6 +85,7 @@ __all__ = [
     "TraceWriter",
     "firmware_args",
     "hosted_params",
+    "keep_threads_off",
     "link_statistics",
     "node_command",
     "parse_ids",
