@@ -21,7 +21,7 @@ The wire format and keys are :mod:`transport`'s (``docs/protocol.md``).
 """
 
 from .._processes import follow_parent_command
-from ._coordinator import Coordinator, SegmentLink
+from ._coordinator import Coordinator
 from ._demo import (
     TRAJECTORIES,
     discard_recording,
@@ -48,6 +48,7 @@ from ._errors import (
     check_watchdog_ms,
     interruptible,
 )
+from ._link import SegmentLink
 from ._node import SegmentNode, hosted_params, keep_threads_off, parse_ids, run_segment_node
 from ._record import RECORDER_READY, record_telemetry
 from ._run_coordinator import DEFAULT_ENDPOINT, run_coordinator
