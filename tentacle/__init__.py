@@ -34,6 +34,7 @@ Examples:
     [0.0, 0.0, 0.75]
 """
 
+from ._chain import STIFFNESS_MARGIN, Geometry, default_stiffness, geometry
 from ._closed_loop import TentacleClosedLoop, tentacle_closed_loop
 from ._description import (
     DEFAULT_DESCRIPTION,
@@ -46,18 +47,13 @@ from ._description import (
     resize,
     write_tentacle,
 )
+from ._distributed_mass import ARC_FRACTIONS, ARC_WEIGHTS
 from ._dynamics import (
-    ARC_FRACTIONS,
-    ARC_WEIGHTS,
     COUPLINGS,
-    STIFFNESS_MARGIN,
-    Geometry,
     coupling_acceleration,
     coupling_force,
     coupling_terms,
-    default_stiffness,
     energy,
-    geometry,
     gravity_moments,
     mass_matrix,
     tick_coupling,

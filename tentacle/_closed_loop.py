@@ -36,7 +36,8 @@ import segment
 import sims
 from sims.internal import CHECKPOINT_TICKS, as_dtype, batch_seeds, check_static, loop_dtype, positive_int, scan_ticks
 
-from ._dynamics import COUPLINGS, Geometry, tip_positions
+from ._chain import Geometry
+from ._dynamics import COUPLINGS, tip_positions
 from ._rollout import _Fixed, _tick
 
 
@@ -84,9 +85,9 @@ def tentacle_closed_loop(ctrl_params: segment.ControllerParams, plant_params, ge
             a1 [1/s^2], a2 [1/s], b [rad/(s^2 duty unit)], ... , discretized here by
             :func:`sims.discretize` (differentiable); or a :class:`sims.PlantModel` already
             discretized (Phi ``(4, S) + batch``), as :func:`tentacle.tentacle_rollout` uses.
-        geometry: :class:`tentacle._dynamics.Geometry`, leaves ``(S,)`` (or ``(S,) + batch``),
+        geometry: :class:`tentacle.Geometry`, leaves ``(S,)`` (or ``(S,) + batch``),
             gravity ``(3,)`` (or ``(3,) + batch``); build it from traced values with
-            :func:`tentacle._dynamics.geometry` (differentiable in the payload [kg], masses, ...).
+            :func:`tentacle.geometry` (differentiable in the payload [kg], masses, ...).
         setpoints: u_c [duty units], ``(T_c, S)`` (or ``(T_c, S) + batch``), one row per
             coordinator update, held for ``setpoint_every`` ticks (the last row after the end).
         setpoint_every, n_ticks: ticks per setpoint row and ticks to simulate (static).

@@ -8,7 +8,7 @@ the base frame, whose backbone starts along +z), ``tip_payload_kg``, and one
     length_m = 0.12          # arc length [m], > 0
     twist_deg = 90.0         # bending plane about the backbone, relative to the previous segment's
     mass_kg = 0.035          # > 0; lumped at the previous segment's tip (its connector)
-    stiffness_nm_per_rad = 0.4   # optional, > 0: bending stiffness (default: tentacle._dynamics.default_stiffness)
+    stiffness_nm_per_rad = 0.4   # optional, > 0: bending stiffness (default: tentacle.default_stiffness)
     range_deg = [-90, 90]    # bending range (the sensor reads at most +/- 180 deg)
     plant = { population_seed = 3 }          # or explicit a1, a2, b, delay_s, ... (sims.PlantParams names),
                                              # or { fit_file = "segments.toml", fit_segment = 4 }
@@ -43,7 +43,7 @@ and ``demo`` all read descriptions here, so they all refuse the same things:
   theta_max``, the reference model stable at the 1 ms tick), the duty limits within the
   valves' 20-80 %, and ``theta_min <= theta_init <= theta_max``.
 * 1 to :data:`MAX_SEGMENTS` segments.
-* After reading, the float32 geometry (:func:`tentacle._dynamics.geometry`) and the
+* After reading, the float32 geometry (:func:`tentacle.geometry`) and the
   kinematics at q = 0 are evaluated, and a description whose numbers are not all finite
   there is refused, naming the segment.
 
@@ -65,6 +65,8 @@ import numpy as np
 import segment
 import sims
 from segment.internal import ParameterError, atomic_path, check_positive_int
+
+from ._chain import default_stiffness
 
 # The rules (constants, errors, checks) are re-exported: the reader is known by them.
 from ._description_checks import (  # noqa: F401
@@ -108,7 +110,6 @@ from ._description_checks import (  # noqa: F401
     _too_many,
     static_reach_rad,
 )
-from ._dynamics import default_stiffness
 
 
 class Tentacle(NamedTuple):
@@ -118,7 +119,7 @@ class Tentacle(NamedTuple):
         name: its name.
         lengths_m, twists_rad, masses_kg: geometry and mass per segment.
         stiffness_nm_per_rad: bending stiffness per segment [N m/rad] (given, or
-            :func:`tentacle._dynamics.default_stiffness`).
+            :func:`tentacle.default_stiffness`).
         ranges_rad: bending range per segment, ``(S, 2)``.
         plants: :class:`sims.PlantParams` with leading axis ``(S,)``.
         controllers: :class:`segment.ControllerParams` with leading axis ``(S,)``.

@@ -17,7 +17,7 @@ import segment
 import sims
 from segment.internal import ParameterError, round_up_size
 
-from ._dynamics import geometry
+from ._chain import geometry
 from ._kinematics import segment_frames
 
 #: The description shipped with the package (8 heterogeneous segments).

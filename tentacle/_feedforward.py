@@ -49,7 +49,7 @@ segment on the wire, ``x_m = x_d`` and a coupling feedforward exclude each other
 **Corrected by telemetry** (:func:`gravity_correction`): ``G`` at the measured angles, the
 motion terms at ``x_d``. Only gravity: ``K q`` at measured angles would cancel the segment's own spring (a
 marginally stable loop through the dead time); the gravity gradient is a third of ``K`` by
-construction (:data:`tentacle._dynamics.STIFFNESS_MARGIN`). Measured: worse, the sensor noise
+construction (:data:`tentacle.STIFFNESS_MARGIN`). Measured: worse, the sensor noise
 (4-7 mrad) goes straight into the input.
 
 Everything here is NumPy on the host (float64): the shipped tentacle's 20 s table (2000 rows) in
@@ -62,7 +62,8 @@ import functools
 
 import numpy as np
 
-from ._dynamics import Geometry, coupling_force, geometry, gravity_moments
+from ._chain import Geometry, geometry
+from ._dynamics import coupling_force, gravity_moments
 from ._plan import TRAJECTORIES, plan_setpoints
 
 #: Feedforwards a plan can use: the paper's per-segment eq. 9-10 toward each reference model,

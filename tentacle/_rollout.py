@@ -29,7 +29,8 @@ import sims
 import sims.internal
 from segment.internal import ParameterError, check_positive, check_positive_int, check_seed
 
-from ._dynamics import COUPLINGS, Geometry, tick_coupling
+from ._chain import Geometry
+from ._dynamics import COUPLINGS, tick_coupling
 
 #: Signals recorded per segment, each ``(R, S, B)``: measured angle, true angle, model
 #: angle, u_c, duty, theta.
@@ -279,7 +280,7 @@ def tentacle_rollout(ctrl_params: segment.ControllerParams, plant_params: sims.P
     Args:
         ctrl_params, plant_params: per segment and tentacle, each leaf ``(S, B)`` or
             broadcastable to it (``(S, 1)``, scalars).
-        geometry: :class:`tentacle._dynamics.Geometry`, leaves ``(S, B)`` (gravity ``(3,)``).
+        geometry: :class:`tentacle.Geometry`, leaves ``(S, B)`` (gravity ``(3,)``).
         setpoints: u_c [duty units], ``(T_c, S)`` or ``(T_c, S, B)``, one row per coordinator
             update, held for ``setpoint_every`` ticks (the last row after the end).
         duration_s: simulated time [s]; ``coupling``: ``full``, ``gravity`` or ``none``.

@@ -28,8 +28,9 @@ from segment.internal import (
 )
 
 from . import _plan
+from ._chain import Geometry, geometry
 from ._description import Tentacle, batch_plants, read_tentacle, resize
-from ._dynamics import COUPLINGS, Geometry, geometry
+from ._dynamics import COUPLINGS
 from ._plan import plan_path
 from ._rollout import TentacleTrace, check_memory, check_ticks, rollout_memory, segment_columns, tentacle_rollout
 

@@ -36,9 +36,9 @@ import numpy as np
 from segment.internal import ParameterError, check_positive, check_positive_int
 from sims.internal import CHECKPOINT_TICKS
 
+from .._chain import geometry
 from .._closed_loop import tentacle_closed_loop
 from .._description import batch_plants, read_tentacle, resize
-from .._dynamics import geometry
 from .._plan import COORDINATOR_HZ, knob_angles, plan_angles, plan_setpoints, resample, tip_path
 from .._rollout import segment_columns
 

@@ -25,9 +25,10 @@ from segment.internal import ParameterError, as_float_array, check_positive_int,
 from sims.internal import noise_seeds, numpy_baseline
 
 from .. import _plan
+from .._chain import Geometry, geometry
 from .._compile import CompileCounter
 from .._description import batch_plants, read_tentacle, resize
-from .._dynamics import COUPLINGS, Geometry, geometry, tick_coupling
+from .._dynamics import COUPLINGS, tick_coupling
 from .._rollout import check_memory, check_ticks, rollout_memory, segment_columns, tentacle_rollout
 from .._tentacle_sim import PLAN_SAMPLE_BYTES
 
