@@ -12,6 +12,7 @@ ALLOWED = {"segment": set(), "sims": {"segment"}, "transport": {"segment"}, "ten
 #: The package each test file examines from the inside (it may read that package's private modules).
 TESTED = {"test_segment.py": "segment", "test_sysid.py": "segment", "test_trace.py": "segment",
           "test_sims.py": "sims", "test_tentacle.py": "tentacle", "test_cli.py": "tentacle", "test_e2e.py": "tentacle",
+          "test_cli_reliability.py": "tentacle",
           "test_transport.py": "transport", "test_kinematics.py": "tentacle",
           "test_dynamics.py": "tentacle", "test_plan.py": "tentacle", "test_serial.py": "segment",
           "test_embedded.py": "segment", "test_node.py": "tentacle", "test_deploy.py": "tentacle",
