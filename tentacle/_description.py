@@ -1,7 +1,9 @@
 """The tentacle description: a TOML file of segments in order, read with ``tomllib``.
 
 Top level: ``name``, ``gravity_m_s2`` (3 numbers, the direction and size of gravity in
-the base frame, whose backbone starts along +z), ``tip_payload_kg``, and one
+the base frame, whose backbone starts along +z), ``tip_payload_kg``, ``feedforward`` (how the
+coordinator plans each segment's u_c: ``"eq9-10"``, the paper's per-segment law and the default,
+or ``"inverse"``, the whole tentacle's inverse dynamics: :func:`tentacle.plan_feedforward`), and one
 ``[[segment]]`` table per segment, base to tip::
 
     [[segment]]
@@ -75,6 +77,7 @@ from ._description_checks import (  # noqa: F401
     _HEADER,
     CONTROLLER_KEYS,
     DEFAULT_DESCRIPTION,
+    FEEDFORWARDS,
     MAX_GRAVITY_M_S2,
     MAX_LENGTH_M,
     MAX_MASS_KG,
@@ -125,6 +128,8 @@ class Tentacle(NamedTuple):
         controllers: :class:`segment.ControllerParams` with leading axis ``(S,)``.
         gravity_m_s2: ``(3,)`` in the base frame; ``tip_payload_kg``: a mass at the tip.
         source: the file it came from.
+        feedforward: how the coordinator plans u_c, one of :data:`tentacle.FEEDFORWARDS`
+            (``eq9-10``, the paper's, by default).
     """
 
     name: str
@@ -138,6 +143,7 @@ class Tentacle(NamedTuple):
     gravity_m_s2: np.ndarray
     tip_payload_kg: float
     source: str
+    feedforward: str = FEEDFORWARDS[0]
 
 
 def read_tentacle(path=None) -> Tentacle:
@@ -164,6 +170,9 @@ def read_tentacle(path=None) -> Tentacle:
         r.fail(None, "", "name", f"must be a string, got {type(name).__name__}")
     gravity = _gravity(r, doc.get("gravity_m_s2", [0.0, 0.0, -9.81]))
     payload = r.number(doc, "tip_payload_kg", None, low=0.0, high=MAX_PAYLOAD_KG, unit=" kg", default=0.0)
+    feedforward = doc.get("feedforward", FEEDFORWARDS[0])
+    if feedforward not in FEEDFORWARDS:
+        r.fail(None, "", "feedforward", f"must be one of {', '.join(map(repr, FEEDFORWARDS))}, got {feedforward!r}")
 
     rows, plants, controls = [], [], []
     for i, seg in enumerate(segments):
@@ -196,7 +205,7 @@ def read_tentacle(path=None) -> Tentacle:
         raise DescriptionError(f"{path}: controller: {exc}") from None
     _check_geometry(r, lengths, twists, masses, payload, stiffness, a1, gravity)
     return Tentacle(name, lengths, twists, masses, stiffness, np.stack([low, high], 1), plant_params, controllers,
-                    np.asarray(gravity, float), payload, str(path))
+                    np.asarray(gravity, float), payload, str(path), feedforward)
 
 
 def resize(tentacle: Tentacle, n_segments: int, seed: int = 0) -> Tentacle:
@@ -271,7 +280,8 @@ def write_tentacle(tentacle: Tentacle, path) -> Path:
                "duty_max": ctrl.duty_max}
     control = {k: np.broadcast_to(np.asarray(v, float), (s,)) for k, v in control.items()}
     lines = [f"name = {_toml_value(tentacle.name)}", f"gravity_m_s2 = {_toml_value(tentacle.gravity_m_s2)}",
-             f"tip_payload_kg = {_toml_value(tentacle.tip_payload_kg)}"]
+             f"tip_payload_kg = {_toml_value(tentacle.tip_payload_kg)}",
+             f"feedforward = {_toml_value(tentacle.feedforward)}"]
     for i in range(s):
         plant = ", ".join(f"{k} = {_toml_value(getattr(plants, k)[i])}" for k in sims.PlantParams._fields)
         controller = ", ".join(f"{k} = {_toml_value(v[i])}" for k, v in control.items())

@@ -22,7 +22,11 @@ from ._kinematics import segment_frames
 
 #: The description shipped with the package (8 heterogeneous segments).
 DEFAULT_DESCRIPTION = Path(__file__).parent / "data" / "tentacle8.toml"
-TOP_KEYS = {"name", "gravity_m_s2", "tip_payload_kg", "segment"}
+TOP_KEYS = {"name", "gravity_m_s2", "tip_payload_kg", "feedforward", "segment"}
+#: The coordinator's feedforwards (a description's ``feedforward``; :func:`tentacle.plan_feedforward`): the
+#: paper's per-segment eq. 9-10 toward each reference model (the default), or the whole tentacle's
+#: inverse dynamics through each segment's b.
+FEEDFORWARDS = ("eq9-10", "inverse")
 SEGMENT_KEYS = {"length_m", "twist_deg", "mass_kg", "stiffness_nm_per_rad", "range_deg", "plant", "controller"}
 REQUIRED_SEGMENT_KEYS = ("length_m", "mass_kg", "range_deg")
 PLANT_KEYS = set(sims.PlantParams._fields)

@@ -63,12 +63,9 @@ import functools
 import numpy as np
 
 from ._chain import Geometry, geometry
+from ._description_checks import FEEDFORWARDS
 from ._dynamics import coupling_force, gravity_moments
 from ._plan import TRAJECTORIES, plan_setpoints
-
-#: Feedforwards a plan can use: the paper's per-segment eq. 9-10 toward each reference model,
-#: or the whole tentacle's inverse dynamics (1).
-FEEDFORWARDS = ("eq9-10", "inverse")
 
 
 def model_geometry(tentacle) -> Geometry:

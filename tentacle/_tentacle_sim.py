@@ -2,7 +2,9 @@
 
 The run: read the description (default: the shipped 8-segment tentacle), draw ``batch``
 tentacles (the first as described, the others with fabrication variance per segment),
-plan the path (IK, then the coordinator's u_c per 10 ms, :mod:`tentacle._plan`), and
+plan the path (IK, then the coordinator's u_c per 10 ms: eq. 9-10 of :mod:`tentacle._plan`, or the
+whole tentacle's inverse dynamics, :func:`tentacle.plan_feedforward`, by the description's
+``feedforward`` or the ``feedforward`` argument), and
 simulate them on the coupled plant (:mod:`tentacle._rollout`) twice in one batch: with
 MRAC (the description's gamma, or ``gamma_paper``) and without it (gamma = 0: the
 inverse-dynamic feedforward alone, theta held at 1). The summary compares their tip
@@ -30,7 +32,9 @@ from segment.internal import (
 from . import _plan
 from ._chain import Geometry, geometry
 from ._description import Tentacle, batch_plants, read_tentacle, resize
+from ._description_checks import FEEDFORWARDS
 from ._dynamics import COUPLINGS
+from ._feedforward import model_geometry, plan_feedforward
 from ._plan import plan_path
 from ._rollout import TentacleTrace, check_memory, check_ticks, rollout_memory, segment_columns, tentacle_rollout
 
@@ -89,11 +93,12 @@ def plan_tentacle_sim(config=None, *, segments: int | None = None, batch: int = 
                       trajectory: str = "figure-eight", duration_s: float = 20.0,
                       controller: str = "inverse_dynamics_mrac", gamma_paper: float | None = None,
                       bm: float | None = None, seed: int = 0, angles_csv=None, waypoints_csv=None,
-                      pwm: str = sims.PWM_MODES[0]) -> TentacleSimPlan:
+                      pwm: str = sims.PWM_MODES[0], feedforward: str | None = None) -> TentacleSimPlan:
     """Check every argument, read the description and plan the path; ``ValueError`` for bad ones.
 
     ``gamma_paper`` (1/(deg^2 s)) and ``bm`` (the reference model's gain b_m) replace every
-    segment's own when given; ``pwm`` is the valves' PWM (:data:`sims.PWM_MODES`). Before
+    segment's own when given; ``pwm`` is the valves' PWM (:data:`sims.PWM_MODES`);
+    ``feedforward`` (:data:`tentacle.FEEDFORWARDS`) replaces the description's. Before
     anything large is allocated, the run's memory (:func:`tentacle_sim_memory`) is checked
     against what the machine has available.
     """
@@ -105,6 +110,9 @@ def plan_tentacle_sim(config=None, *, segments: int | None = None, batch: int = 
         raise ValueError(f"unknown controller {controller!r}; choose one of {', '.join(SIM_CONTROLLERS)}")
     if pwm not in sims.PWM_MODES:
         raise ValueError(f"unknown PWM mode {pwm!r}; choose from {', '.join(sims.PWM_MODES)}")
+    if feedforward is not None and feedforward not in FEEDFORWARDS:
+        raise ParameterError("feedforward", f"feedforward must be one of {', '.join(FEEDFORWARDS)}, "
+                                            f"got {feedforward!r}")
     seed = check_seed(seed)
     if duration_s <= _plan.RAMP_S:
         raise ParameterError("duration_s", f"duration_s must be longer than the {_plan.RAMP_S:g} s blend from rest, "
@@ -132,7 +140,11 @@ def plan_tentacle_sim(config=None, *, segments: int | None = None, batch: int = 
                                                        .astype(np.float32)))
     every = int(round(1.0 / (_plan.COORDINATOR_HZ * dt)))
     plan, trajectory, scale = plan_path(tentacle, trajectory, duration_s, seed, angles_csv, waypoints_csv)
-    setpoints, _ = _plan.plan_setpoints(ctrl.model, plan.x_d, every, dt)
+    feedforward = tentacle.feedforward if feedforward is None else feedforward
+    # The coordinator's model: the description's tentacle (lumped masses, its nominal plants),
+    # whatever the simulated plant's coupling and the batch's fabrication variance.
+    setpoints = plan_feedforward(ctrl.model, model_geometry(tentacle), tentacle.plants, plan.x_d, every, dt,
+                                 feedforward=feedforward)
     plants = batch_plants(tentacle, batch, seed)
     plants = jax.tree.map(lambda a: np.concatenate([a, a], axis=1), plants)
     with_mrac = np.concatenate([np.ones(batch), np.zeros(batch)])[None, :]
@@ -144,7 +156,7 @@ def plan_tentacle_sim(config=None, *, segments: int | None = None, batch: int = 
     parameters = dict(config=tentacle.source, segments=n_seg, batch=batch, coupling=coupling,
                       trajectory=trajectory, duration_s=duration_s, controller=controller, seed=int(seed),
                       gamma_paper=None if gamma_paper is None else float(gamma_paper),
-                      bm=None if bm is None else float(bm), pwm=pwm,
+                      bm=None if bm is None else float(bm), pwm=pwm, feedforward=feedforward,
                       coordinator_hz=_plan.COORDINATOR_HZ, unreachable_goals=plan.unreachable,
                       path_scale=scale if trajectory in ("figure-eight", "circle") else None)
     return TentacleSimPlan(tentacle, plan, setpoints, every, plants, ctrl, geo, parameters)

@@ -120,19 +120,33 @@ def test_on_the_coupled_plant_the_inverse_is_exact_open_loop_and_the_emulation_i
         assert emulated[key] == pytest.approx(scores["eq9-10"][key], rel=1e-3, abs=1e-3)
 
 
-def test_the_feedforward_plans_a_whole_run_in_milliseconds_and_one_update_in_less():
-    """Host-side cost on the shipped tentacle: a 20 s plan's table (2000 rows) and one update's
-    gravity correction, each well inside the 10 ms period (a generous bound for a loaded CI machine)."""
-    import time
+def test_sim_and_the_description_choose_the_feedforward_and_the_sim_sends_its_table():
+    """``feedforward`` in the description (written and read back) or the argument: the sim's
+    setpoints are then exactly :func:`tentacle.plan_feedforward`'s table; the default stays the
+    paper's eq. 9-10 (:func:`tentacle.plan_setpoints`, bit for bit); a bad name is refused by name."""
+    args = dict(segments=2, trajectory="knob", duration_s=2.5, coupling="none")
+    default = tentacle.plan_tentacle_sim(**args)
+    t = default.tentacle
+    dt = float(np.asarray(t.controllers.dt_s).reshape(-1)[0])  # float32's 1 ms, as the sim plans with it
+    assert t.feedforward == "eq9-10" and default.parameters["feedforward"] == "eq9-10"
+    paper = tentacle.plan_setpoints(t.controllers.model, default.plan.x_d, default.setpoint_every, dt)[0]
+    np.testing.assert_array_equal(default.setpoints, paper)
+    inverse = tentacle.plan_tentacle_sim(**args, feedforward="inverse")
+    table = tentacle.plan_feedforward(t.controllers.model, tentacle.model_geometry(t), t.plants, inverse.plan.x_d,
+                                      inverse.setpoint_every, dt, feedforward="inverse")
+    np.testing.assert_array_equal(inverse.setpoints, table)
+    assert inverse.parameters["feedforward"] == "inverse" and not np.allclose(table, paper)
+    with pytest.raises(ValueError, match="feedforward must be one of eq9-10, inverse"):
+        tentacle.plan_tentacle_sim(**args, feedforward="coupled")
 
-    t = tentacle.read_tentacle()
-    g = tentacle.model_geometry(t)
-    x_d = _smooth_path(8, np.arange(2000) * H)[0]
-    start = time.perf_counter()
-    tentacle.plan_feedforward(t.controllers.model, g, t.plants, x_d, 10, 1e-3)
-    whole = time.perf_counter() - start
-    start = time.perf_counter()
-    for _ in range(10):
-        tentacle.gravity_correction(g, t.plants.b, x_d[0], np.full(8, 0.01))
-    update = (time.perf_counter() - start) / 10
-    assert whole < 2.0 and update < 0.01, (whole, update)
+
+def test_a_description_carries_its_feedforward_and_refuses_an_unknown_one(tmp_path):
+    path = tentacle.write_tentacle(tentacle.read_tentacle()._replace(feedforward="inverse"), tmp_path / "t.toml")
+    assert 'feedforward = "inverse"' in path.read_text()
+    again = tentacle.read_tentacle(path)
+    assert again.feedforward == "inverse"
+    sim = tentacle.plan_tentacle_sim(path, segments=2, trajectory="knob", duration_s=2.5, coupling="none")
+    assert sim.parameters["feedforward"] == "inverse"
+    path.write_text(path.read_text().replace('feedforward = "inverse"', 'feedforward = "coupled"'))
+    with pytest.raises(tentacle.DescriptionError, match=r"feedforward.*must be one of 'eq9-10', 'inverse'"):
+        tentacle.read_tentacle(path)

@@ -197,6 +197,7 @@ PARAMETER_FLAGS = {
     "checkpoint_ticks": "--checkpoint",
     "cpu": "--cpu",
     "duration_s": "--duration",
+    "feedforward": "--feedforward",
     "gamma_paper": "--gamma",
     "ids": "--ids",
     "n_segments": "--segments",

@@ -36,8 +36,12 @@ def add_tentacle_sim_args(p) -> None:
     p.add_argument("--segments", type=int, metavar="N", help=SEGMENTS_HELP)
     p.add_argument("--batch", type=int, metavar="B",
                    help="B tentacles with fabrication variance per segment (Monte Carlo; default 1)")
-    p.add_argument("--coupling", choices=("full", "gravity", "none"),
-                   help="full Lagrangian model (default), gravity moment only, or independent segments")
+    p.add_argument("--coupling", choices=("full", "gravity", "none", "distributed"),
+                   help="the simulated plant: full Lagrangian model (default), gravity moment only, independent "
+                        "segments, or the full model with each segment's mass along its arc")
+    p.add_argument("--feedforward", choices=("eq9-10", "inverse"),
+                   help="how the coordinator plans u_c: the paper's eq. 9-10 per segment, or the whole tentacle's "
+                        "inverse dynamics (an open-loop law: compare the open-loop row); default: the description's")
     p.add_argument("--trajectory", choices=("figure-eight", "circle", "knob"),
                    help="tip path (figure-eight, circle) or random per-segment angles (knob); default figure-eight")
     p.add_argument("--angles-csv", metavar="CSV", help="per-segment angles to follow: t [s], one column per "
@@ -99,7 +103,8 @@ def run_tentacle_command(args) -> int:
                          trajectory=args.trajectory or "figure-eight",
                          duration_s=20.0 if args.duration is None else args.duration,
                          controller=args.controller or "inverse_dynamics_mrac", gamma_paper=args.gamma, bm=args.bm,
-                         seed=args.seed, angles_csv=args.angles_csv, waypoints_csv=args.waypoints, pwm=args.pwm)
+                         seed=args.seed, angles_csv=args.angles_csv, waypoints_csv=args.waypoints, pwm=args.pwm,
+                         feedforward=args.feedforward)
     rrd, png = _tentacle_outputs(args)
     progress = None if (args.json or args.no_progress) else in_main_thread(progress_bar())
     INTERRUPT_NOTE[:] = ["starting the tentacle run; nothing was written"]
@@ -128,10 +133,11 @@ def run_tentacle_command(args) -> int:
         return 0
     p = plan.parameters
     print(f"simulated {p['batch']} x 2 tentacles ({p['segments']} segments, {p['coupling']} coupling, "
-          f"{p['trajectory']}, {p['duration_s']:g} s, with and without MRAC) in {elapsed:.1f} s")
+          f"{p['trajectory']}, {p['duration_s']:g} s, {p['feedforward']} feedforward, with and without MRAC) "
+          f"in {elapsed:.1f} s")
     print(table(summary["segments"], _SEGMENT_COLUMNS))
     tip = summary["tip_rms_mm"]
-    print(f"tip RMS error: {tip['mrac']:.1f} mm with MRAC, {tip['open_loop']:.1f} mm without (inverse dynamics "
+    print(f"tip RMS error: {tip['mrac']:.1f} mm with MRAC, {tip['open_loop']:.1f} mm without (the feedforward "
           f"alone){' (medians over the batch)' if p['batch'] > 1 else ''}")
     if "tip_rms_mm_distribution" in summary:
         d = summary["tip_rms_mm_distribution"]
