@@ -63,8 +63,11 @@ def free_endpoint() -> str:
     return f"tcp/127.0.0.1:{free_port()}"
 
 
-def wait_until(predicate, timeout: float = 5.0) -> bool:
-    """Poll ``predicate`` every 5 ms until it is true or ``timeout`` [s] passes; its last value."""
+def wait_until(predicate, timeout: float = 30.0) -> bool:
+    """Poll ``predicate`` every 5 ms until it is true or ``timeout`` [s] passes; its last value.
+
+    The timeouts only catch hangs (the suite must pass on a machine starved by other jobs):
+    a predicate that holds returns at once, so a long one costs nothing when things work."""
     end = time.monotonic() + timeout
     while time.monotonic() < end:
         if predicate():

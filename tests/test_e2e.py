@@ -260,7 +260,9 @@ def test_sigterm_ends_a_tentacle_run_at_once_with_status_143(tmp_path):
             proc.kill()
             proc.communicate()
     assert proc.returncode == 143, err
-    assert took < 2.0, took
+    # Within a second or two on a quiet machine (`docs/benchmarks.md`); the bound only tells "at
+    # once" from "after the compile and the 30 s run", which take minutes, on a starved machine too.
+    assert took < 60.0, took
     lines = [line for line in err.splitlines() if line.strip()]
     assert len(lines) == 1 and lines[0].startswith("tentacle: terminated after ") and "nothing was written" in err, err
     assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())
