@@ -17,13 +17,14 @@ TESTED = {"test_segment.py": "segment", "test_sysid.py": "segment", "test_trace.
           "test_dynamics.py": "tentacle", "test_plan.py": "tentacle", "test_serial.py": "segment",
           "test_embedded.py": "segment", "test_node.py": "tentacle", "test_deploy.py": "tentacle",
           "test_protocol.py": "transport", "test_security.py": "transport", "test_firmware_ctrl.py": "segment",
+          "test_acl.py": "transport",
           "test_firmware_wire.py": "segment", "test_sil.py": "tentacle", "test_firmware_size.py": "tentacle",
-          "test_protocol_doc.py": "transport",
+          "test_protocol_doc.py": "transport", "test_protocol_doc_vectors.py": "transport",
           "test_deploy_args.py": "tentacle",
           "test_feedforward.py": "tentacle",
-          "test_firmware_qemu.py": "segment",
+          "test_firmware_qemu.py": "segment", "test_firmware_arm.py": "segment",
           "test_distributed.py": "tentacle", "test_rollout.py": "sims", "test_firmware_build.py": "segment",
-          "test_firmware_cobs.py": "segment"}
+          "test_firmware_cobs.py": "segment", "test_chaos.py": "tentacle"}
 #: The only modules that may import rerun and matplotlib (visualization).
 DRAWING_MODULES = {"rerun": {"tentacle/viz/_rerun.py"}, "matplotlib": {"tentacle/viz/_figures.py"}}
 #: The public faces: each has ``__all__``, and every name in it has a docstring.

@@ -364,3 +364,38 @@ def test_a_segment_of_another_wire_version_is_named_from_its_role_or_its_telemet
             coordinator.close()
             pub.undeclare()
             alive.undeclare()
+
+
+def test_a_flipped_version_byte_is_corruption_not_another_version(hub):
+    """A telemetry frame whose version byte was flipped in transit (its CRC no longer holds) is
+    refused, and the run goes on; only an intact frame of another version, or several such frames
+    in a row (``VERSION_EVIDENCE``) with nothing valid between, name the segment as another version."""
+    from tentacle.deploy import VERSION_EVIDENCE
+
+    endpoint, session = hub
+    tentacle = resize(read_tentacle(None), 1, 0)
+    plan, _, _ = plan_path(tentacle, "knob", 3.0, 0)
+    good = transport.encode_telemetry(0, 1, 0, 0, 0, 0, 0, np.zeros(10, transport.TELEMETRY_DTYPE))
+    flipped = bytearray(good)
+    flipped[2] ^= 0x08  # version 2 -> 10, the CRC left as it was
+    with zenoh.open(transport.session_config(connect=[endpoint])) as other:
+        pub = other.declare_publisher(transport.segment_key(NAME, 0, "telemetry"))
+        coordinator = Coordinator(tentacle, plan, name=NAME)
+        coordinator.start(session)
+        try:
+            for sent in range(1, VERSION_EVIDENCE):
+                pub.put(bytes(flipped))
+                assert wait_until(lambda: coordinator.decoder.counts["version"] >= sent)  # noqa: B023
+                assert coordinator.mismatches() == [], coordinator.mismatches()
+            pub.put(good)  # a valid frame between: the count starts again
+            assert wait_until(lambda: coordinator.links[0].telemetry_frames >= 1)
+            for _ in range(VERSION_EVIDENCE - 1):
+                pub.put(bytes(flipped))
+            assert wait_until(lambda: coordinator.decoder.counts["version"] >= 2 * VERSION_EVIDENCE - 2)
+            assert coordinator.mismatches() == []
+            pub.put(bytes(flipped))  # the VERSION_EVIDENCE-th in a row
+            assert wait_until(lambda: coordinator.mismatches() != [])
+            assert "unsupported wire version 10" in coordinator.mismatches()[0]
+        finally:
+            coordinator.close()
+            pub.undeclare()

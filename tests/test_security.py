@@ -17,6 +17,8 @@ import transport
 from tests.helpers import free_port, wait_until
 
 TENTACLE = "arm"
+#: The users of segments 0 and 1 (a user per segment: `tentacle keys --segments 2`).
+SEGMENT, OTHER = transport.segment_user([0]), transport.segment_user([1])
 #: How long a message that the ACL drops is given to arrive anyway, once the legitimate path works.
 NEGATIVE_WINDOW_S = 0.3
 
@@ -55,7 +57,7 @@ class Recorder:
 
 @pytest.fixture(scope="module")
 def credentials(tmp_path_factory):
-    return transport.write_credentials(tmp_path_factory.mktemp("credentials"))
+    return transport.write_credentials(tmp_path_factory.mktemp("credentials"), segments=2)
 
 
 @pytest.fixture(scope="module")
@@ -68,7 +70,7 @@ def router(credentials):
         yield session, endpoint
 
 
-def client_config(credentials, endpoint, user=transport.SEGMENT_USER, password=None, ca=True):
+def client_config(credentials, endpoint, user=SEGMENT, password=None, ca=True):
     """A client of the router as ``user`` (its password from the credentials unless given); ``user=None``: no login."""
     if user is not None and password is None:
         password = transport.read_password(credentials[user])
@@ -93,7 +95,7 @@ def test_router_refuses_clients_without_valid_credentials_or_ca(router, credenti
         session.close()  # only reached if the open wrongly succeeded
 
 
-@pytest.mark.parametrize("user", [transport.SEGMENT_USER, transport.COORDINATOR_USER])
+@pytest.mark.parametrize("user", [SEGMENT, OTHER, transport.COORDINATOR_USER])
 def test_router_accepts_clients_with_credentials_and_ca(router, credentials, user):
     _, endpoint = router
     with zenoh.open(client_config(credentials, endpoint, user=user)) as session:
@@ -122,7 +124,7 @@ def test_only_the_coordinator_puts_setpoints_and_queries_configs(router, credent
     tel_sub = coordinator.declare_subscriber(telemetry, lambda s: telemetry_seen.add(s.payload.to_bytes()))
     try:
         with zenoh.open(client_config(credentials, endpoint)) as seg_a, \
-                zenoh.open(client_config(credentials, endpoint)) as seg_b, \
+                zenoh.open(client_config(credentials, endpoint, user=OTHER)) as seg_b, \
                 zenoh.open(client_config(credentials, endpoint, user=transport.COORDINATOR_USER)) as coord_client:
             seg_a.declare_queryable(config, on_config)
             seg_a.declare_subscriber(setpoint, lambda s: setpoints.add(s.payload.to_bytes()))
@@ -199,14 +201,14 @@ def test_segment_sees_the_coordinator_liveliness_token(router, credentials):
 
 
 def test_write_credentials_makes_secret_files_private(credentials):
-    assert set(credentials) >= {"ca", "ca_key", "cert", "key", "users", "coordinator", "segment"}
-    for name in ("ca_key", "key", "users", "coordinator", "segment"):
+    assert set(credentials) == {"ca", "ca_key", "cert", "key", "users", "coordinator", SEGMENT, OTHER}
+    for name in ("ca_key", "key", "users", "coordinator", SEGMENT, OTHER):
         assert stat.S_IMODE(os.stat(credentials[name]).st_mode) == 0o600, name
     for name in ("ca", "cert"):  # certificates are public
         assert stat.S_IMODE(os.stat(credentials[name]).st_mode) == 0o644, name
     users = dict(line.split(":", 1) for line in open(credentials["users"]).read().splitlines())
     assert users == {user: transport.read_password(credentials[user])
-                     for user in (transport.COORDINATOR_USER, transport.SEGMENT_USER)}
+                     for user in (transport.COORDINATOR_USER, SEGMENT, OTHER)}
 
 
 @pytest.mark.parametrize("text", ["one\ntwo\n", "user:password\n", "", "\n"])
@@ -250,7 +252,8 @@ def test_keys_refuse_an_existing_set_and_replace_it_only_when_asked(cli, tmp_pat
     first = tmp_path / "creds"
     assert cli("keys", "--out", str(first)).returncode == 0
     old = contents(first)
-    assert set(old) == set(transport.CREDENTIAL_FILES.values())
+    # a user per segment of the description (the shipped tentacle8) besides the coordinator's
+    assert set(old) == {*transport.CREDENTIAL_FILES.values(), *(f"segment-{i}.password" for i in range(8))}
     again = cli("keys", "--out", str(first))
     assert again.returncode == 2 and "holds a credential set already" in again.stderr and "--force" in again.stderr
     assert contents(first) == old
@@ -277,10 +280,10 @@ def test_keys_rotate_the_router_certificate_or_the_passwords_under_the_same_ca(c
     assert [str(ip) for ip in names.get_values_for_type(x509.IPAddress)] == ["10.0.0.7"]
     assert cli("keys", "--out", str(directory), "--rotate", "passwords").returncode == 0
     rotated = contents(directory)
-    assert {name for name in new if rotated[name] != new[name]} == {"users.txt", "coordinator.password",
-                                                                      "segment.password"}
+    assert {name for name in new if rotated[name] != new[name]} == \
+        {"users.txt", "coordinator.password", *(f"segment-{i}.password" for i in range(8))}
     users = dict(line.split(":", 1) for line in rotated["users.txt"].decode().splitlines())
-    assert users["segment"] == rotated["segment.password"].decode()
+    assert users["segment-3"] == rotated["segment-3.password"].decode()
     # a set without the CA's key (made before it was kept) cannot be rotated: said, nothing changed
     (directory / "ca.key").unlink()
     refused = cli("keys", "--out", str(directory), "--rotate", "router")
@@ -307,7 +310,7 @@ def test_keys_write_the_set_all_or_nothing(tmp_path):
 
 
 @pytest.mark.parametrize("case, said", [
-    ("wrong password", "the router refused the login of user 'segment'"),
+    ("wrong password", f"the router refused the login of user '{SEGMENT}'"),
     ("another CA", "the router's TLS certificate was refused"),
     ("nothing there", "nothing accepts connections there"),
 ])
@@ -315,14 +318,14 @@ def test_a_refused_connection_says_which_credential_or_what_to_check(router, cre
     _, endpoint = router
     password = tmp_path / "segment.password"
     password.write_text("not-the-password" if case == "wrong password" else
-                        transport.read_password(credentials["segment"]))
+                        transport.read_password(credentials[SEGMENT]))
     os.chmod(password, 0o600)
     ca = credentials["ca"]
     if case == "another CA":
         ca = transport.write_credentials(tmp_path / "other")["ca"]
     if case == "nothing there":
         endpoint = f"tls/127.0.0.1:{free_port()}"
-    options = transport.ZenohOptions("client", connect=(endpoint,), user="segment", password_file=str(password),
+    options = transport.ZenohOptions("client", connect=(endpoint,), user=SEGMENT, password_file=str(password),
                                      tls_root_ca=ca)
     with pytest.raises(zenoh.ZError) as caught:
         options.open().close()
@@ -338,13 +341,14 @@ def test_a_garbage_or_missing_ca_is_named_before_any_session(tmp_path):
             transport.ZenohOptions("client", connect=("tls/127.0.0.1:7447",), tls_root_ca=str(ca)).check()
 
 
-# --- 7. a segment whose role token the ACL drops: its mode is found from its diagnostics ---------------------------
+# --- 7. behind the ACL a segment's role reaches the coordinator; without it, its diagnostics name the mode -------
 
 
-def test_behind_the_acl_a_coordinator_of_the_other_mode_is_named_from_the_segments_diagnostics(router, credentials):
-    """The production ACL lets a segment declare only its alive token, so the coordinator does
-    not see its role; the segment's diagnostics, counting our setpoints refused for their mode,
-    name the mismatch instead."""
+def test_behind_the_acl_a_coordinator_of_the_other_mode_names_the_segments_role_or_its_diagnostics(router, credentials):
+    """The production ACL lets a segment declare its role token beside its alive token, so the
+    coordinator names a mode mismatch at discovery. A segment whose role it has not seen (a
+    firmware segment behind a bridge declares none: here the role is forgotten) is named from
+    its diagnostics instead, which count our setpoints refused for their mode."""
     from tentacle import plan_path, read_tentacle, resize
     from tentacle.deploy import Coordinator, DeployError, SegmentNode, hosted_params
 
@@ -360,8 +364,11 @@ def test_behind_the_acl_a_coordinator_of_the_other_mode_is_named_from_the_segmen
         thread.start()
         coordinator.start(coordinator_session)
         try:
-            assert coordinator.wait_for_segments(1, 30.0)  # no role seen: nothing to refuse yet
-            assert coordinator.links[0].role is None
+            with pytest.raises(DeployError, match="segment 0 runs u_c setpoints and this coordinator sends x_d"):
+                coordinator.wait_for_segments(1, 30.0)
+            assert coordinator.links[0].role == ("u_c", transport.VERSION)
+            coordinator.links[0].role = None
+            assert coordinator.wait_for_segments(1, 30.0)
             with pytest.raises(DeployError, match="segment 0 rejects every setpoint for its mode .it runs u_c"):
                 coordinator.run(threading.Event(), 6.0)
         finally:

@@ -21,11 +21,16 @@ from ._keys import (
 from ._security import (
     COORDINATOR_USER,
     CREDENTIAL_FILES,
+    DEFAULT_SEGMENTS,
     ROTATIONS,
-    SEGMENT_USER,
+    SEGMENT_USER_PREFIX,
     access_control,
     check_private,
+    check_segment_user,
     read_password,
+    segment_user,
+    user_segments,
+    users_in,
     write_credentials,
 )
 from ._serial_bridge import SerialBridge, check_serial_port, run_bridges
@@ -87,7 +92,8 @@ from ._wire import (
 
 __all__ = [
     "ANGLE_BOUND", "CONFIG_BOUNDS", "UC_BOUND",
-    "CHANNELS", "COORDINATOR_USER", "RETRY", "SEGMENT_USER", "access_control", "read_password",
+    "CHANNELS", "COORDINATOR_USER", "RETRY", "SEGMENT_USER_PREFIX", "DEFAULT_SEGMENTS", "segment_user",
+    "user_segments", "check_segment_user", "users_in", "access_control", "read_password",
     "write_credentials", "CONFIG", "CONFIG_APPLIED", "CONFIG_FIELDS", "CONFIG_READ", "CONFIG_WRITE", "DIAGNOSTICS",
     "FLAG_SAFE", "FLAG_SENSOR_FAULT", "FLAG_SETPOINT_REJECTED", "FLAG_WATCHDOG_TRIPPED", "MAX_TELEMETRY_SAMPLES",
     "MESSAGE_TYPES", "MODES", "MODE_UC", "MODE_XD", "REJECT_REASONS", "SETPOINT", "SETPOINT_MODES",

@@ -17,7 +17,7 @@ from typing import NamedTuple
 
 import zenoh
 
-from ._security import access_control, check_private, read_password
+from ._security import access_control, check_private, read_password, users_in
 
 MODES = ("peer", "client", "router")
 #: Reconnection: retry a lost or refused connect endpoint every 100 ms, backing off to 500 ms.
@@ -39,7 +39,8 @@ def session_config(mode: str = "peer", listen=(), connect=(), multicast_scouting
 
     Security (production): a router gets ``users_file`` (``user:password`` lines),
     ``tls_certificate``/``tls_private_key`` for its ``tls/...`` listen endpoints and, with
-    ``acl``, the access-control list of :func:`transport.access_control`; a client gets
+    ``acl``, the access-control list of :func:`transport.access_control` for the users of
+    ``users_file`` (each segment user for its own ids alone); a client gets
     ``user``/``password`` and ``tls_root_ca``. ``wait_for_router`` makes a client's open
     wait for its router instead of failing at once.
     """
@@ -72,7 +73,8 @@ def session_config(mode: str = "peer", listen=(), connect=(), multicast_scouting
         conf.insert_json5("transport/link/tls/listen_certificate", json.dumps(str(tls_certificate)))
         conf.insert_json5("transport/link/tls/listen_private_key", json.dumps(str(tls_private_key)))
     if acl:
-        conf.insert_json5("access_control", json.dumps(access_control()))
+        users = users_in(users_file) if users_file is not None else ()
+        conf.insert_json5("access_control", json.dumps(access_control(users)))
     return conf
 
 
@@ -178,6 +180,11 @@ class ZenohOptions(NamedTuple):
             check_private(self.tls_private_key, "TLS private key")
         if self.users_file is not None:
             _check_users_file(self.users_file)
+            if self.acl:  # a user the ACL does not know is said now, not found silent later
+                try:
+                    access_control(users_in(self.users_file))
+                except ValueError as exc:
+                    raise ValueError(f"{self.users_file}: {exc}") from None
         # (QUIC runs over TLS: zenoh gives it the same certificates)
         secure = [e for e in (*self.connect, *self.listen) if str(e).startswith(("tls/", "quic/"))]
         if self.tls_certificate is not None and not any(str(e).startswith(("tls/", "quic/")) for e in self.listen):

@@ -52,21 +52,34 @@ def build(sources, name: str, *, shared: bool = True, sanitize: bool = False, ex
         flags += SANITIZERS
     if shared:
         flags += ["-fPIC", "-shared"]
+    cmd = [cc, *flags, "-o", "{out}", *map(str, paths), "-lm"]
+    return cached_build(f"{name}{'.so' if shared else ''}", [*paths, *sorted(FIRMWARE_DIR.glob("*.h")),
+                                                               " ".join([cc, *flags])], cmd)
+
+
+def cached_build(name: str, inputs, cmd) -> Path:
+    """Run the compile-and-link command ``cmd`` (its ``"{out}"`` word the output path) unless
+    its output is cached: ``name`` with a hash of ``inputs`` (paths, hashed with their content,
+    and strings, the flags) in :func:`build_dir`. Returns the output's path; a failed command
+    raises :class:`FirmwareBuildError` with the compiler's message."""
     digest = hashlib.sha256()
-    for p in paths + sorted(FIRMWARE_DIR.glob("*.h")):
-        digest.update(p.name.encode())
-        digest.update(p.read_bytes())
-    digest.update(" ".join([cc, *flags]).encode())
+    for item in inputs:
+        if isinstance(item, Path):
+            digest.update(item.name.encode())
+            digest.update(item.read_bytes())
+        else:
+            digest.update(item.encode())
+    stem, dot, suffix = name.partition(".")
     out_dir = build_dir()
     out_dir.mkdir(parents=True, exist_ok=True)
-    out = out_dir / f"{name}-{digest.hexdigest()[:16]}{'.so' if shared else ''}"
+    out = out_dir / f"{stem}-{digest.hexdigest()[:16]}{dot}{suffix}"
     if out.exists():
         return out
     tmp = out.with_name(out.name + f".{os.getpid()}.part")
-    cmd = [cc, *flags, "-o", str(tmp), *map(str, paths), "-lm"]
+    cmd = [str(tmp) if word == "{out}" else word for word in cmd]
     result = subprocess.run(cmd, capture_output=True, text=True)
     if result.returncode != 0:
         tmp.unlink(missing_ok=True)
         raise FirmwareBuildError(f"{' '.join(cmd)}\n{result.stderr}")
-    tmp.replace(out)  # atomic: parallel test workers may build the same library
+    tmp.replace(out)  # atomic: parallel test workers may build the same output
     return out

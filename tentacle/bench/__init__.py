@@ -9,8 +9,12 @@
 * :func:`bench_link`: the deploy path on loopback (setpoint latency, telemetry age, loop
   lateness, how soon a killed node or coordinator is noticed) beside the machine's timing floor.
 * :func:`bench_firmware`: the C firmware's size on a Cortex-M4F, its tick cost, the UART's capacity.
+* :func:`bench_chaos`: 8 segments on 4 node processes under a seeded schedule of faults (SIGKILL,
+  SIGSTOP, a coordinator restart, a dropped link, corrupted frames): time to the safe state and to
+  rejoin, what was lost outside the fault windows, file descriptors and memory, processes left.
 """
 
+from ._chaos import bench_chaos
 from ._firmware import bench_firmware, cross_size, telemetry_capacity
 from ._fit import bench_fit, step_population
 from ._floor import floor
@@ -20,6 +24,7 @@ from ._sim import bench_sim, device_report
 from ._tentacle import bench_tentacle, numpy_tentacles
 
 __all__ = [
+    "bench_chaos",
     "bench_firmware",
     "bench_fit",
     "bench_grad",

@@ -6,9 +6,22 @@
   segment is what one segment needs on the target (``seg_ctrl_t``, ``seg_rx_t``, a 10-tick
   telemetry batch, one encoded telemetry frame and the UART receive buffer), their sizes read
   from the ARM object's symbols, not the host's.
-* Cost: instructions per tick of ``seg_update`` (x_d mode, the heavier one) under callgrind on
-  the host build, and that count at 168 MHz assuming one instruction per cycle (a Cortex-M4F
-  runs this float code at roughly that rate; a measurement on a board replaces the estimate).
+* The board image: text/data/bss of the netduinoplus2 segment image (``segment/firmware/boards/``:
+  the core, the codec, ``seg_app``, the STM32F405 drivers and the plant stand-in), linked with the
+  firmware's flags (``segment.firmware.ARM_FLAGS``).
+* Cost (``tick``): the ARM build's tick, counted by QEMU. Instructions are exact (``-icount``:
+  one nanosecond of virtual time per instruction, read from TIM2 around each ``board_tick``):
+  ``seg_update`` alone, the typical tick (a setpoint every 10 ticks, telemetry) and the worst
+  (every tick receives a setpoint and a config query, plus the batch, COBS or diagnostics work
+  of that tick). Cycles are instructions times the cycles per instruction of a Cortex-M4 model of
+  the instructions the worst ticks execute (``segment.firmware.tick_cycles``: the TRM's timings,
+  taken branches 1 + 2, the STM32F4's ART accelerator hitting), at 168 MHz; the bound with the
+  ART missing at every taken branch (5 wait states) is reported beside it.
+* ``arm_cycles_per_tick``: the headline of ``tick``: cycles of the typical tick (u_c and x_d
+  mode) and of the worst, beside ``budget_10_percent`` (10 % of the 1 ms tick at 168 MHz).
+* ``tick_host_callgrind``: the earlier estimate, kept for comparison: instructions per tick of
+  ``seg_update`` (x_d mode) under callgrind on the host build, at 168 MHz and one instruction
+  per cycle.
 * Link: the config round trip (coordinator -> bridge -> line -> firmware -> back) over a
   modelled UART at 115200 baud and 1 Mbaud, and the most telemetry ticks per second each rate
   carries with the wire format's framing.
@@ -106,6 +119,8 @@ def cross_size(workdir: Path) -> dict:
 
 
 def tick_cost(workdir: Path, mhz: float = 168.0) -> dict:
+    """The host estimate: ``seg_update``'s instructions per tick under callgrind, at ``mhz`` [MHz]
+    and one instruction per cycle."""
     if shutil.which("valgrind") is None:
         raise _firmware.FirmwareBuildError("valgrind is not installed (Debian: apt-get install valgrind)")
     driver = workdir / "tick_driver.c"
@@ -122,6 +137,42 @@ def tick_cost(workdir: Path, mhz: float = 168.0) -> dict:
     per_tick = (instructions(["many"]) - instructions([])) / (100000 - 1)
     return {"instructions_per_tick": round(per_tick, 1), "mhz": mhz, "estimated_us_at_1_ipc": round(per_tick / mhz, 3),
             "host_compiler": _firmware.compiler(), "mode": "x_d (inverse dynamics + MRAC), -O2 host build"}
+
+
+def arm_tick_cost(mhz: float = 168.0) -> dict:
+    """The tick's cost on the ARM build under QEMU (instructions exact, cycles from the Cortex-M4
+    model), per scenario, at ``mhz`` [MHz]; and the share of the 1 ms tick [%]."""
+    counted, model = _firmware.tick_instructions(), _firmware.tick_cycles()
+    cpi, cpi_bound = model["cpi_max"], model["cpi_max_art_missing"]
+    scenarios = {k: v for k, v in counted.items() if isinstance(v, dict)}
+    worst_name = max((k for k in scenarios if k not in ("core_xd", "core_uc", "rx_byte")),
+                     key=lambda k: scenarios[k]["max"])
+    budget = mhz * 1e3  # cycles in one 1 ms tick
+
+    def cycles(instructions: float) -> dict:
+        c = instructions * cpi
+        return {"instructions": round(instructions, 1), "cycles": round(c), "us": round(c / mhz, 2),
+                "percent_of_tick": round(100 * c / budget, 2),
+                "percent_of_tick_art_missing": round(100 * instructions * cpi_bound / budget, 2)}
+
+    return {"method": "QEMU netduinoplus2 (STM32F405 model) -icount shift=0: TIM2 counts instructions; cycles = "
+                      f"instructions x {cpi} (Cortex-M4 timing model of the worst ticks, ART hitting)",
+            "mhz": mhz, "cpi": cpi, "cpi_mean": model["cpi_mean"], "cpi_art_missing": cpi_bound,
+            "seg_update_xd": cycles(scenarios["core_xd"]["mean"]), "seg_update_uc": cycles(scenarios["core_uc"]["mean"]),
+            "typical_tick_uc": cycles(scenarios["tick_uc"]["mean"]), "typical_tick_xd": cycles(scenarios["tick_xd"]["mean"]),
+            "worst_tick": {"scenario": worst_name, **cycles(scenarios[worst_name]["max"])},
+            "rx_interrupt_per_byte": cycles(scenarios["rx_byte"]["mean"]),
+            "arm_cycles_per_tick": {"typical": round(scenarios["tick_uc"]["mean"] * cpi),
+                                    "typical_xd": round(scenarios["tick_xd"]["mean"] * cpi),
+                                    "worst": round(scenarios[worst_name]["max"] * cpi),
+                                    "budget_10_percent": round(budget / 10)},
+            "instructions": scenarios, "compiler": counted["compiler"], "flags": counted["flags"]}
+
+
+def board_image_size() -> dict:
+    """text/data/bss [bytes] of the netduinoplus2 segment image and its flags."""
+    size = _firmware.image_size(_firmware.build_image("segment"))
+    return {**size, "board": _firmware.BOARD, "flags": " ".join(_firmware.arm_flags())}
 
 
 def telemetry_capacity(baud: float, batch: int = TELEMETRY_BATCH) -> dict:
@@ -173,16 +224,20 @@ def link_round_trip(bauds=(115_200, 460_800, 1_000_000), queries: int = 100) -> 
 
 
 def bench_firmware() -> dict:
-    """``tentacle bench firmware``: the Cortex-M4F size, the host tick's instruction count (callgrind) and
-    what a UART carries (telemetry capacity and config round trips per baud rate)."""
+    """``tentacle bench firmware``: the Cortex-M4F size, the board image's size, the tick's cost on the
+    ARM build (QEMU) and the host estimate (callgrind), and what a UART carries (telemetry capacity
+    and config round trips per baud rate)."""
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
         report = {}
-        for name, fn in (("size_cortex_m4f", lambda: cross_size(work)), ("tick", lambda: tick_cost(work))):
+        for name, fn in (("size_cortex_m4f", lambda: cross_size(work)), ("board_image", board_image_size),
+                         ("tick", arm_tick_cost), ("tick_host_callgrind", lambda: tick_cost(work))):
             try:
                 report[name] = fn()
             except _firmware.FirmwareBuildError as exc:
                 report[name] = {"error": str(exc).splitlines()[0]}
+    if "arm_cycles_per_tick" in report["tick"]:  # the headline, beside the host estimate
+        report["arm_cycles_per_tick"] = report["tick"]["arm_cycles_per_tick"]
     report["telemetry"] = [telemetry_capacity(b, k) for b in (115_200, 460_800, 1_000_000) for k in (10, 100)]
     report["link"] = link_round_trip()
     return report

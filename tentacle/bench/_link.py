@@ -27,7 +27,16 @@ import transport
 from .._description import read_tentacle, resize
 from .._plan import plan_path
 from .._processes import free_port, stop_processes
-from ..deploy import Coordinator, DeployError, link_statistics, node_command, read_stats, start_process, stop_on_signals
+from ..deploy import (
+    Coordinator,
+    DeployError,
+    link_statistics,
+    measure_watchdog_trips,
+    node_command,
+    read_stats,
+    start_process,
+    stop_on_signals,
+)
 from ..deploy._node import cpu_seconds
 
 
@@ -48,6 +57,9 @@ BENCH_SPIN_US = 1000.0
 KILL_TRIALS = 3
 #: How long a killed node's departure is waited for before it counts as unseen [s].
 KILL_SEEN_WITHIN_S = 2.0
+#: The CPU hogs beside the node in the loaded watchdog trials, on its CPU: the node at its own
+#: niceness (``hogged``: a fair share) and at 19 (``starved``: a few percent of the CPU).
+WATCHDOG_HOGS, WATCHDOG_NICE = 2, 19
 
 
 def _rejoined(link, joins: int, proc, stop: threading.Event, timeout_s: float) -> bool:
@@ -252,6 +264,17 @@ def coordinator_kill_safe_ms(tentacle_name: str, n_segments: int, out: Path, sto
     return entries, delays
 
 
+def _trip_keys(trips: dict | None) -> dict:
+    """``bench link``'s flat watchdog keys from :func:`watchdog_figures` (``None``: not run)."""
+    if trips is None:
+        return {"watchdog_trips": None}
+    keys = {"watchdog_trips": trips}
+    for which, prefix in (("quiet", "watchdog_"), ("hogged", "watchdog_hogged_"), ("starved", "watchdog_starved_")):
+        for q in ("p99", "max"):
+            keys[f"{prefix}trip_delay_{q}_ms"] = trips[which].get(f"trip_delay_{q}_ms")
+    return keys
+
+
 def timing_floor(duration_s: float, spin_us: float, cpu: int | None, log_path) -> dict:
     """The machine's floor for the node's loop timing (:mod:`tentacle.bench._floor`): the node's
     scheduler with empty ticks, in a child process on the node's CPU, for ``duration_s``."""
@@ -271,8 +294,25 @@ def timing_floor(duration_s: float, spin_us: float, cpu: int | None, log_path) -
     return json.loads(out)
 
 
+def watchdog_figures(out: Path, n_segments: int, trials: int, stop: threading.Event) -> dict:
+    """The watchdog's trip delay in wall time (:func:`tentacle.deploy.measure_watchdog_trips`),
+    ``trials`` trips of a node of ``n_segments``, on a quiet CPU (``quiet``), beside
+    :data:`WATCHDOG_HOGS` CPU hogs (``hogged``: its fair share of the CPU, where the bound holds)
+    and beside them at niceness :data:`WATCHDOG_NICE` (``starved``: the trip comes at the first
+    tick that runs); a variant whose node did not come up is ``{"error": why}``."""
+    figures = {}
+    for which, hogs, nice in (("quiet", 0, 0), ("hogged", WATCHDOG_HOGS, 0), ("starved", WATCHDOG_HOGS, WATCHDOG_NICE)):
+        try:
+            figures[which] = measure_watchdog_trips(out / f"watchdog-{which}", n_segments=n_segments, trials=trials,
+                                                    hogs=hogs, nice=nice, stop=stop)
+        except DeployError as exc:  # a node at niceness 19 on a loaded machine may not start in time: said
+            figures[which] = {"error": str(exc)}
+    return figures
+
+
 def bench_link(sizes=(8, 64), duration_s: float = 60.0, out="tentacle-out/bench-link", stop=None,
-               spin_us: float = BENCH_SPIN_US, pin: bool = True, kill_trials: int = KILL_TRIALS) -> dict:
+               spin_us: float = BENCH_SPIN_US, pin: bool = True, kill_trials: int = KILL_TRIALS,
+               watchdog_trials: int | None = None) -> dict:
     """``tentacle bench link``: one node process hosting N segments, the coordinator here.
 
     Setpoint latency is the node's (coordinator send -> applied at a tick boundary, both on
@@ -283,9 +323,18 @@ def bench_link(sizes=(8, 64), duration_s: float = 60.0, out="tentacle-out/bench-
     ``kill_seen_ms``), and as many SIGKILLs of a coordinator process time how soon every
     segment of a node is in its safe state (:func:`coordinator_kill_safe_ms`;
     ``coordinator_kill_safe_ms``, the watchdog's 100 ms included, beside how far the node's
-    ticks ran behind, ``coordinator_kill_node_delay_ms``).
+    ticks ran behind, ``coordinator_kill_node_delay_ms``). Then ``watchdog_trials`` (default:
+    ``kill_trials``) watchdog trips of a node of N segments driven from here time the safe
+    state in wall time, quiet and beside CPU hogs (:func:`watchdog_figures`): the last setpoint's
+    arrival -> the tick that tripped, by the node (``watchdog_trip_delay_{p99,max}_ms`` quiet,
+    ``watchdog_hogged_trip_delay_{p99,max}_ms`` hogged and ``watchdog_starved_...`` starved,
+    against the 100 ms + 20 ms bound), and
+    every figure of both under ``watchdog_trips``.
     """
     kill_trials = 0 if kill_trials == 0 else segment.internal.check_positive_int("--kill-trials", kill_trials)
+    watchdog_trials = kill_trials if watchdog_trials is None else watchdog_trials
+    watchdog_trials = 0 if watchdog_trials == 0 else \
+        segment.internal.check_positive_int("--watchdog-trials", watchdog_trials)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     stop = stop if stop is not None else threading.Event()
@@ -333,6 +382,15 @@ def bench_link(sizes=(8, 64), duration_s: float = 60.0, out="tentacle-out/bench-
                 with stop_on_signals(stop):
                     safe_ms, safe_delay_ms = coordinator_kill_safe_ms(tentacle.name, n, out, stop, kill_trials,
                                                                       node_extra)
+            trips = None
+            if watchdog_trials and not stop.is_set():
+                os.sched_setaffinity(0, previous_affinity)  # the trials pick their CPUs themselves
+                try:
+                    with stop_on_signals(stop):
+                        trips = watchdog_figures(out / f"watchdog-trips-{n}", n, watchdog_trials, stop)
+                finally:
+                    if pin_node:
+                        os.sched_setaffinity(0, set(cpus[:-1]))
             node = read_stats([stats_path])
             link = link_statistics(coordinator, node)
             cpu = node[0]["cpu_s"] if node else float("nan")
@@ -355,7 +413,8 @@ def bench_link(sizes=(8, 64), duration_s: float = 60.0, out="tentacle-out/bench-
                             "coordinator_kill_safe_max_ms": max(safe_ms) if safe_ms else None,
                             "coordinator_kill_node_delay_ms": safe_delay_ms,
                             "node_cpu_pct": 100.0 * cpu / duration_s,
-                            "coordinator_cpu_pct": 100.0 * coordinator_cpu / duration_s})
+                            "coordinator_cpu_pct": 100.0 * coordinator_cpu / duration_s,
+                            **_trip_keys(trips)})
             if stop.is_set():
                 break
     finally:

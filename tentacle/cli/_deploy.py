@@ -1,4 +1,4 @@
-"""``tentacle segment``, ``coordinator``, ``demo``, ``record``, ``bridge``, ``keys`` and ``bench link``.
+"""``tentacle segment``, ``coordinator``, ``demo``, ``record``, ``bridge``, ``keys``, ``bench link`` and ``bench chaos``.
 
 Every argument is checked here, or by the library function before it touches anything, so
 that a bad value ends the command with one line, ``tentacle: error: ...`` naming the flag and
@@ -64,7 +64,8 @@ def _zenoh_args(p, *, connect_default=None) -> None:
     g.add_argument("--listen", action="append", metavar="ENDPOINT", help="endpoint to listen on, repeatable")
     g.add_argument("--zenoh-mode", choices=transport.MODES, default=None,
                    help="peer (default), client (production segments) or router (the production coordinator)")
-    g.add_argument("--user", help="zenoh user name (production: 'segment' or 'coordinator')")
+    g.add_argument("--user", help="zenoh user name (production: a segment node's segment-<ids>, as `tentacle keys` "
+                                  "made it, covering its --ids; or 'coordinator')")
     g.add_argument("--password-file", metavar="FILE", help="a file holding the user's password (not readable by "
                                                            "every user: mode 600)")
     g.add_argument("--tls-ca", metavar="PEM", help="CA certificate to verify a tls/... router with")
@@ -148,7 +149,7 @@ def _cmd_coordinator(args) -> int:
                                  waypoints=args.waypoints, duration_s=args.duration, wait=args.wait,
                                  wait_timeout_s=args.wait_timeout, trace_path=args.trace, rrd_path=args.rrd,
                                  setpoint_mode=args.setpoint_mode, tentacle_name=args.tentacle,
-                                 resize_to=args.resize, seed=args.seed, stop=stop)
+                                 resize_to=args.resize, seed=args.seed, feedforward=args.feedforward, stop=stop)
     print(dump(report) if args.json else _summary_table(report))
     status = _interrupted_status(stop)
     if status is None:
@@ -173,7 +174,8 @@ def _cmd_demo(args) -> int:
     with _flags():
         report = run_demo(segments=args.segments, duration_s=args.duration, out=args.out, config=args.config,
                           trajectory=args.trajectory, seed=args.seed, segments_per_node=args.segments_per_node,
-                          rrd=not args.no_rrd, sil=args.sil, watchdog_ms=args.watchdog_ms, stop=stop)
+                          rrd=not args.no_rrd, sil=args.sil or False, watchdog_ms=args.watchdog_ms,
+                          stop=stop)
     print(dump(report) if args.json else _summary_table(report) + f"\ntrace: {report['trace']}  rrd: {report['rrd']}")
     status = _interrupted_status(stop)
     if status is None:
@@ -223,6 +225,11 @@ def _cmd_bridge(args) -> int:
             raise ValueError(f"--line {item}: segment {sid} is given twice (also on {ids[int(sid)]}); one line a segment")
         ports[port], ids[int(sid)] = int(sid), port
         lines.append((port, int(sid)))
+    if args.user is not None:  # the router would drop every frame of a line the user does not cover
+        try:
+            transport.check_segment_user(args.user, list(ids))
+        except ValueError as exc:
+            raise ValueError(f"--line: {exc}") from None
     for port, _ in lines:
         transport.check_serial_port(port)
     options = _segment_config(args, DEFAULT_ENDPOINT)
@@ -241,7 +248,27 @@ def _cmd_keys(args) -> int:
     for host in hosts:
         if not host.strip() or any(c.isspace() or c in "/\\" for c in host):
             raise ValueError(f"--host must be a host name or an IP address, got {host!r}")
-    paths = transport.write_credentials(args.out, hosts=hosts, force=args.force, rotate=tuple(args.rotate or ()))
+    if args.segments is not None and args.node:
+        raise ValueError("give --segments N (a user per segment) or --node IDS (a user per node), not both")
+    if args.segments is not None and not 1 <= args.segments <= 0x10000:
+        raise ParameterError("--segments", f"--segments must be an integer in 1..65536, got {args.segments}")
+    nodes = None
+    if args.node:
+        from ..deploy import parse_ids
+
+        nodes = []
+        for text in args.node:
+            try:
+                nodes.append(parse_ids(text))
+            except ParameterError as exc:
+                raise ParameterError("--node", "--node" + str(exc)[len("ids"):]) from None
+    segments = args.segments
+    if segments is None and nodes is None and not args.rotate:
+        from .._description import read_tentacle
+
+        segments = len(read_tentacle(args.config).lengths_m)  # a user per segment of the description
+    paths = transport.write_credentials(args.out, hosts=hosts, segments=segments, nodes=nodes, force=args.force,
+                                        rotate=tuple(args.rotate or ()))
     print(json.dumps(paths, indent=2))
     return 0
 
@@ -267,10 +294,37 @@ def _cmd_bench_link(args) -> int:
     check_run_length(args.duration, max(sizes), "--duration")
     if args.kill_trials < 0:
         raise ParameterError("--kill-trials", f"--kill-trials must be an integer >= 0, got {args.kill_trials}")
+    if args.watchdog_trials is not None and args.watchdog_trials < 0:
+        raise ParameterError("--watchdog-trials", f"--watchdog-trials must be an integer >= 0, got "
+                                                  f"{args.watchdog_trials}")
     check_output_dir(args.out, "--out")
-    report = bench_link(sizes, args.duration, args.out, kill_trials=args.kill_trials)
+    report = bench_link(sizes, args.duration, args.out, kill_trials=args.kill_trials,
+                        watchdog_trials=args.watchdog_trials)
     print(dump(report) if args.json else "\n".join(json.dumps(r) for r in report["results"]))
     return 0
+
+
+def _cmd_bench_chaos(args) -> int:
+    from ..bench import bench_chaos
+
+    _number("--duration", args.duration, 1.0, 86_400.0)
+    _number("--corrupt-fraction", args.corrupt_fraction, 0.0, 1.0, low_open=True)
+    _number("--watchdog-ms", args.watchdog_ms)  # the range is the library's (check_watchdog_ms)
+    _number("--quiet-s", args.quiet_s, 0.0, 300.0)
+    _number("--drop-s", args.drop_s, 0.01, 600.0)
+    _number("--corrupt-s", args.corrupt_s, 0.01, 600.0)
+    stop = threading.Event()
+    with _flags():
+        report = bench_chaos(args.duration, args.out, seed=args.seed, watchdog_ms=args.watchdog_ms,
+                             corrupt_fraction=args.corrupt_fraction, quiet_s=(args.quiet_s, 2.0 * args.quiet_s),
+                             drop_s=args.drop_s, corrupt_s=args.corrupt_s, stop=stop)
+    print(dump(report if args.json else {k: report[k] for k in _CHAOS_HEADLINE}))
+    return _interrupted_status(stop) or 0
+
+
+#: What ``bench chaos`` prints without ``--json``.
+_CHAOS_HEADLINE = ("ran_s", "faults", "safe_state", "stop_resume", "setpoints", "telemetry", "trace", "corruption",
+                   "spurious_trips", "left_behind", "unexpected_exits", "within_bound")
 
 
 def add_deploy_commands(sub, bench_which) -> None:
@@ -323,6 +377,10 @@ def add_deploy_commands(sub, bench_which) -> None:
     co.add_argument("--wait-timeout", type=float, default=60.0, help="seconds to wait for them (default 60)")
     co.add_argument("--setpoint-mode", choices=sorted(segment.embedded.MODES), default="u_c",
                     help="what the setpoints carry (default u_c); a segment that runs the other is named when found")
+    co.add_argument("--feedforward", choices=("eq9-10", "inverse"),
+                    help="how u_c is planned: the paper's eq. 9-10 per segment, live, or the whole tentacle's inverse "
+                         "dynamics planned as `tentacle sim` plans it (u_c mode; an open-loop law, for gamma 0); "
+                         "default: the description's")
     co.add_argument("--trace", metavar="CSV", help="append telemetry to this trace file (the fit reads it)")
     co.add_argument("--rrd", metavar="FILE", help="stream telemetry into this rerun recording (a `tentacle record` "
                                                  "process beside this one, logging to FILE.log; FILE is replaced "
@@ -353,8 +411,10 @@ def add_deploy_commands(sub, bench_which) -> None:
     demo.add_argument("--no-rrd", action="store_true", help="do not write the rerun recording")
     demo.add_argument("--watchdog-ms", type=float, default=segment.embedded.DEFAULT_WATCHDOG_S * 1e3,
                       help=watchdog_help)
-    demo.add_argument("--sil", action="store_true", help="firmware segments: the C core as processes on ptys, "
-                                                         "behind a serial bridge (software in the loop)")
+    demo.add_argument("--sil", nargs="?", const="host", choices=("host", "qemu"), metavar="{host,qemu}",
+                      help="firmware segments behind a serial bridge (software in the loop): host (the default "
+                           "with --sil alone), the C core as processes on ptys; qemu, its Cortex-M4F image on one "
+                           "emulated STM32F405 board per segment (needs qemu-system-arm and gcc-arm-none-eabi)")
     demo.add_argument("--json", action="store_true")
     demo.set_defaults(func=_cmd_demo)
 
@@ -390,10 +450,20 @@ def add_deploy_commands(sub, bench_which) -> None:
                            "the new CA and passwords)")
     keys.add_argument("--rotate", action="append", choices=transport.ROTATIONS,
                       help="renew part of the set in DIR under its CA: router (a new router key and certificate; "
-                           "the segments keep trusting it) or passwords (new passwords for every user); repeatable")
+                           "the segments keep trusting it) or passwords (new passwords for every user of DIR's "
+                           "users.txt, or for those --segments or --node name); repeatable")
+    keys.add_argument("--segments", type=int, metavar="N",
+                      help="a user per segment, segment-0 .. segment-<N-1>, each allowed its own keys alone (default: "
+                           "the description's segments)")
+    keys.add_argument("--node", action="append", metavar="IDS",
+                      help="a user per node process instead, for the segments it hosts (as its --ids: 0-3 makes "
+                           "segment-0-3); repeatable, no id in two")
+    keys.add_argument("--config", metavar="TOML", help="tentacle description whose segment count is the default "
+                                                       "(default: the shipped tentacle8)")
     keys.set_defaults(func=_cmd_keys)
 
-    fw = bench_which.add_parser("firmware", help="firmware size on a Cortex-M4F, instructions per tick, serial link",
+    fw = bench_which.add_parser("firmware", help="firmware size on a Cortex-M4F, the tick's cost on the ARM build "
+                                                 "(QEMU) and on the host (callgrind), serial link",
                                 allow_abbrev=False)
     fw.add_argument("--json", action="store_true")
     fw.set_defaults(func=_cmd_bench_firmware)
@@ -404,6 +474,30 @@ def add_deploy_commands(sub, bench_which) -> None:
     link.add_argument("--duration", type=float, default=60.0, help="seconds per run, at least 1 (default 60)")
     link.add_argument("--kill-trials", type=int, default=3, metavar="K",
                       help="SIGKILLs of a node per size, timing how soon the coordinator marks it gone (default 3)")
+    link.add_argument("--watchdog-trials", type=int, metavar="T",
+                      help="watchdog trips per size timed in wall time, quiet and beside 2 CPU hogs (default: K)")
     link.add_argument("--out", default="tentacle-out/bench-link", metavar="DIR")
     link.add_argument("--json", action="store_true")
     link.set_defaults(func=_cmd_bench_link)
+
+    chaos = bench_which.add_parser("chaos", help="8 segments on 4 node processes under a seeded schedule of faults",
+                                   allow_abbrev=False)
+    chaos.add_argument("--duration", type=float, default=600.0,
+                       help="seconds of faults after the demo is up (default 600; the first round of every kind "
+                            "always completes)")
+    chaos.add_argument("--seed", type=int, default=0, help="seed of the schedule and the corruption, 0..2^32-1")
+    chaos.add_argument("--watchdog-ms", type=float, default=segment.embedded.DEFAULT_WATCHDOG_S * 1e3,
+                       help=watchdog_help)
+    chaos.add_argument("--corrupt-fraction", type=float, default=0.05,
+                       help="fraction of the setpoint and telemetry frames corrupted on a link, in (0, 1] "
+                            "(default 0.05)")
+    chaos.add_argument("--quiet-s", type=float, default=2.0, metavar="S",
+                       help="quiet time between two faults: drawn from S..2S seconds (default 2)")
+    chaos.add_argument("--drop-s", type=float, default=2.0, metavar="S",
+                       help="how long a dropped link stays down [s] (default 2)")
+    chaos.add_argument("--corrupt-s", type=float, default=5.0, metavar="S",
+                       help="how long frames are corrupted on a link [s] (default 5)")
+    chaos.add_argument("--out", default="tentacle-out/bench-chaos", metavar="DIR",
+                       help="logs, node stats and the coordinators' trace (default tentacle-out/bench-chaos)")
+    chaos.add_argument("--json", action="store_true")
+    chaos.set_defaults(func=_cmd_bench_chaos)

@@ -9,7 +9,8 @@
 * :func:`record_telemetry` streams the telemetry to a rerun file (``tentacle record``, its own
   process); :func:`run_demo` starts nodes, a recorder and a coordinator on loopback
   (``tentacle demo``); :func:`start_sil_segments` and :func:`start_bridges` run the C firmware
-  as segments behind serial bridges (software in the loop).
+  as segments behind serial bridges (software in the loop), :func:`start_qemu_segments` its
+  Cortex-M4F image in QEMU, one emulated board per segment (``tentacle demo --sil qemu``).
 * Every child a command starts follows it (:func:`start_process`,
   :func:`follow_parent_command`): SIGTERM from Linux when the parent dies, SIGKILL included.
 * The checks every command makes before it touches an output or starts a process
@@ -21,7 +22,7 @@ The wire format and keys are :mod:`transport`'s (``docs/protocol.md``).
 """
 
 from .._processes import follow_parent_command
-from ._coordinator import Coordinator
+from ._coordinator import VERSION_EVIDENCE, Coordinator
 from ._demo import (
     TRAJECTORIES,
     discard_recording,
@@ -50,6 +51,7 @@ from ._errors import (
 )
 from ._link import SegmentLink
 from ._node import SegmentNode, hosted_params, keep_threads_off, parse_ids, run_segment_node
+from ._qemu import build_qemu_firmware, start_qemu_segments, wait_for_boards
 from ._record import RECORDER_READY, record_telemetry
 from ._run_coordinator import DEFAULT_ENDPOINT, run_coordinator
 from ._sil import build_sil_firmware, firmware_args, start_bridges, start_sil_segments
@@ -60,6 +62,7 @@ __all__ = [
     "MAX_WATCHDOG_MS",
     "MIN_WATCHDOG_MS",
     "TRAJECTORIES",
+    "build_qemu_firmware",
     "build_sil_firmware",
     "check_count",
     "check_output_dir",
@@ -80,6 +83,7 @@ __all__ = [
     "RECORDER_READY",
     "TRACE_HEADER",
     "Coordinator",
+    "VERSION_EVIDENCE",
     "DeployError",
     "SegmentLink",
     "SegmentNode",
@@ -98,6 +102,8 @@ __all__ = [
     "run_segment_node",
     "start_bridges",
     "start_process",
+    "start_qemu_segments",
     "start_sil_segments",
     "stop_on_signals",
+    "wait_for_boards",
 ]

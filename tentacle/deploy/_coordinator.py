@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import threading
 import time
+import zlib
 from pathlib import Path
 
 import jax
@@ -42,7 +43,8 @@ import segment.embedded
 import transport
 
 from .._description import Tentacle
-from ._errors import DeployError
+from .._feedforward import model_geometry, plan_feedforward
+from ._errors import DeployError, check_feedforward
 from ._link import HISTORY_TICKS, MAX_PROPAGATION_TICKS, SegmentLink, _mirror_update, _MirrorInputs
 from ._trace_writer import TraceWriter, log
 
@@ -55,6 +57,15 @@ MODE_CHECK_S = 2.5
 
 
 
+#: Telemetry frames of another wire version in a row, CRC or not, that prove a segment speaks it.
+VERSION_EVIDENCE = 5
+
+
+def _crc_holds(raw: bytes) -> bool:
+    """The frame's last 4 bytes are the CRC-32 of the rest: intact, whatever its header says."""
+    return len(raw) > 4 and zlib.crc32(raw[:-4]) == int.from_bytes(raw[-4:], "little")
+
+
 class Coordinator:
     """Drives the segments of ``tentacle`` along ``plan`` (a :class:`tentacle._plan.Plan`).
 
@@ -63,10 +74,12 @@ class Coordinator:
     """
 
     def __init__(self, tentacle: Tentacle, plan, *, name: str | None = None, trace_path=None, mode: str = "u_c",
-                 replace_trace: bool = False):
+                 replace_trace: bool = False, feedforward: str | None = None):
         if mode not in segment.embedded.MODES:
             raise segment.ParameterError("setpoint_mode", f"setpoint_mode must be one of "
                                                           f"{sorted(segment.embedded.MODES)}, got {mode!r}")
+        feedforward = check_feedforward(tentacle.feedforward if feedforward is None else feedforward, mode)
+        self.feedforward = feedforward
         self.tentacle = tentacle
         self.name = name or tentacle.name
         self.plan = plan
@@ -79,7 +92,15 @@ class Coordinator:
         self.dt = float(np.asarray(tentacle.controllers.dt_s).reshape(-1)[0])
         self.dt_ns = int(round(self.dt * 1e9))
         self.every = int(round(plan.dt_s / self.dt))
-        self.decoder = transport.Decoder(transport.TELEMETRY)
+        #: ``feedforward="inverse"``: u_c per plan row [duty units] ``(T_c, S)``, planned once, as
+        #: ``tentacle sim`` plans it (:func:`tentacle.plan_feedforward`); row c is sent at update c.
+        self.feedforward_table = None if feedforward == "eq9-10" else plan_feedforward(
+            tentacle.controllers.model, model_geometry(tentacle), tentacle.plants, plan.x_d, self.every, self.dt,
+            feedforward=feedforward)
+        # The frame's id is checked against its key's (``_key_sid``, set per frame on the
+        # receiving thread) before its seq: a frame of another id cannot advance that id's seq.
+        self._key_sid = threading.local()
+        self.decoder = transport.Decoder(transport.TELEMETRY, check=self._check_key)
         self.diagnostics_decoder = transport.Decoder(transport.DIAGNOSTICS, sequenced=False)
         self.diagnostics: dict[int, transport.Diagnostics] = {}
         self.telemetry_age_ns = segment.embedded.RingStats(1 << 18)
@@ -210,17 +231,24 @@ class Coordinator:
                 return
             if key_sid < len(self.links):  # ours: the dict stays as small as the tentacle
                 self._telemetry_keys[key] = key_sid
-        frame = self.decoder.feed(sample.payload.to_bytes())
+        self._key_sid.value = key_sid
+        raw = sample.payload.to_bytes()
+        frame = self.decoder.feed(raw)
         if frame is None:
             if self.decoder.last_reason == "version" and key_sid < len(self.links):
-                self.links[key_sid].version_error = self.decoder.last_error
-            return
-        if frame.segment_id != key_sid or key_sid >= len(self.links):
-            self.decoder.reject("segment", f"telemetry of segment {frame.segment_id} on segment {key_sid}'s key")
+                link = self.links[key_sid]
+                # One flipped bit in the version byte reads as another version (the decoder checks
+                # the version before the CRC, as section 9 of the protocol says), and a run must not
+                # end on it: another version is believed from a frame whose CRC holds, or from
+                # VERSION_EVIDENCE such frames in a row, with nothing valid between.
+                link.version_rejects += 1
+                if _crc_holds(raw) or link.version_rejects >= VERSION_EVIDENCE:
+                    link.version_error = self.decoder.last_error
             return
         tel = frame.body
         link = self.links[key_sid]
         link.version_error = None  # (a segment restarted at this version)
+        link.version_rejects = 0
         n = tel.samples.size
         last_tick = tel.first_tick + n - 1
         with self._lock:
@@ -249,6 +277,12 @@ class Coordinator:
             self.telemetry_age_ns.add(now - frame.stamp_ns)
         if self.trace is not None:
             self.trace.put(key_sid, experiment, tel.first_tick, tel.samples)
+
+    def _check_key(self, frame):
+        key_sid = self._key_sid.value
+        if frame.segment_id != key_sid or key_sid >= len(self.links):
+            return "segment", f"telemetry of segment {frame.segment_id} on segment {key_sid}'s key"
+        return None
 
     def _score(self, link: SegmentLink, tel: transport.Telemetry, now: int) -> None:
         """Tracking error against the plan: sample j ran about ``(n - 1 - j)`` ticks before receipt."""
@@ -410,7 +444,9 @@ class Coordinator:
         if not active:
             return
         target = np.asarray(self.plan.x_d[target_row], np.float32)
-        if self.mode == "u_c":
+        if self.feedforward_table is not None:  # update c aims at row c + 1; the table's row c is for update c
+            values = self.feedforward_table[max(target_row - 1, 0)]
+        elif self.mode == "u_c":
             values = self._mirror(m, target)
         else:  # x_d on the wire: within the largest float32 angle the decoder accepts (float32(pi) > pi)
             bound = np.nextafter(np.float32(transport.ANGLE_BOUND), np.float32(0.0))

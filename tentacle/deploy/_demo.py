@@ -44,12 +44,30 @@ from ._errors import (
     check_watchdog_ms,
     interruptible,
 )
+from ._qemu import build_qemu_firmware, start_qemu_segments, wait_for_boards
 from ._record import RECORDER_READY
 from ._sil import build_sil_firmware, start_sil_segments
 from ._trace_writer import log
 
 #: The trajectories a demo drives (tip paths through IK, or the knob in angle space).
 TRAJECTORIES = ("figure-eight", "circle", "knob")
+#: What runs the firmware segments of ``tentacle demo --sil``: ``host`` processes (``seg_sil``)
+#: or ``qemu`` (the Cortex-M4F image on an emulated STM32F405 board, one QEMU per segment).
+SIL_TARGETS = ("host", "qemu")
+#: Each target's (build, start) functions: ``start(tentacle, out_dir, watchdog_ms, exe)``.
+_SIL_STARTS = {"host": (build_sil_firmware, start_sil_segments), "qemu": (build_qemu_firmware, start_qemu_segments)}
+
+
+def sil_target(sil) -> str | None:
+    """``run_demo``'s ``sil`` as one of :data:`SIL_TARGETS`, or None (Python nodes): False or
+    None, True (``host``, as before the board port), ``"host"`` or ``"qemu"``."""
+    if sil is None or sil is False:
+        return None
+    if sil is True:
+        return "host"
+    if sil not in SIL_TARGETS:
+        raise segment.ParameterError("sil", f"sil must be one of {', '.join(SIL_TARGETS)}, got {sil!r}")
+    return sil
 
 
 def node_command(ids, endpoint: str, *, config=None, resize_to: int | None = None, seed: int = 0,
@@ -202,23 +220,29 @@ def read_stats(paths, since_ns: int | None = None) -> list:
 def run_demo(*, segments: int = 8, duration_s: float = 20.0, out="tentacle-out/demo", config=None,
              trajectory: str = "figure-eight", seed: int = 0, segments_per_node: int | None = None,
              rrd: bool = True, startup_timeout_s: float = 120.0, stop: threading.Event | None = None,
-             sil: bool = False, watchdog_ms: float = 100.0) -> dict:
+             sil: bool | str = False, watchdog_ms: float = 100.0) -> dict:
     """``tentacle demo``: segment node processes, the coordinator here, on loopback.
 
     By default one node process per CPU core, each hosting its share of the segments: more
     1 kHz Python processes than cores compete for them, start far more slowly and run far
     later (measured: ``docs/benchmarks.md``). ``segments_per_node=1`` gives one process per
     segment, as one microcontroller per segment would be. ``watchdog_ms`` is the segments'
-    setpoint timeout [ms].
+    setpoint timeout [ms]. ``sil``: firmware segments behind a ``tentacle bridge`` instead of
+    nodes (:func:`sil_target`: ``"host"`` or True, the C core as host processes on ptys;
+    ``"qemu"``, its ARM image on one emulated board per segment, each answering a config read
+    before the coordinator drives).
 
     Writes into ``out``: ``trace.csv``, ``demo.rrd`` (with ``rrd``), ``summary.json``, and
     each child's log (``node-<first id>.log`` and ``.json`` stats, ``record.log``, with
-    ``sil`` ``firmware-<id>.log`` and ``bridge.log``). Every argument is checked, the
-    description read and the path planned (a signal acted on at once meanwhile) before any
-    of them is touched or any process started; the previous run's ``trace.csv`` and
+    ``sil`` ``firmware-<id>.log`` and ``bridge.log``). The report's ``sil`` says whether the
+    segments were firmware, ``firmware`` which (``host``, ``qemu`` or None). Every argument is
+    checked, the description read and the path planned (a signal acted on at once meanwhile)
+    before any of them is touched or any process started; the previous run's ``trace.csv`` and
     ``demo.rrd`` are replaced only once this run has telemetry.
     """
     segments = check_count(segments, "segments")
+    target = sil_target(sil)
+    sil = target is not None
     n_cores = max(1, len(os.sched_getaffinity(0)))
     per_node = check_count(-(-segments // n_cores) if segments_per_node is None else segments_per_node,
                            "segments_per_node")
@@ -235,12 +259,12 @@ def run_demo(*, segments: int = 8, duration_s: float = 20.0, out="tentacle-out/d
     planned = interruptible(plan_path, tentacle, trajectory, duration_s + 2.0, seed, knob_if_unreachable=True,
                             stop=stop)
     if planned is None:
-        return {"segments": [], "link": {}, "interrupted": True, "sil": sil, "signal": None, "duration_s": duration_s,
-                "trace": None, "rrd": None}
+        return {"segments": [], "link": {}, "interrupted": True, "sil": sil, "firmware": target, "signal": None,
+                "duration_s": duration_s, "trace": None, "rrd": None}
     plan, used, _ = planned
     if used != trajectory:
         log(f"{segments} segments cannot reach the {trajectory} path at any scale; driving the knob instead")
-    firmware_exe = build_sil_firmware() if sil else None
+    firmware_exe = _SIL_STARTS[target][0]() if sil else None
     # Checked and planned: from here on the run touches its outputs.
     out.mkdir(parents=True, exist_ok=True)
     trace_path, rrd_path = out / "trace.csv", out / "demo.rrd"
@@ -255,13 +279,13 @@ def run_demo(*, segments: int = 8, duration_s: float = 20.0, out="tentacle-out/d
     with stop_on_signals(stop), zenoh.open(transport.session_config(listen=[endpoint])) as session:
         try:
             if sil:
-                firmware, ports = start_sil_segments(tentacle, out, watchdog_ms, exe=firmware_exe)
+                firmware, ports = _SIL_STARTS[target][1](tentacle, out, watchdog_ms, exe=firmware_exe)
                 procs += firmware
                 lines = [arg for i, port in enumerate(ports) for arg in ("--line", f"{port}={i}")]
                 procs.append(start_process([sys.executable, "-m", "tentacle", "bridge", *lines, "--connect", endpoint,
                                             "--tentacle", tentacle.name], out / "bridge.log"))
-                log(f"started {segments} firmware processes and their bridge (PIDs {[p.pid for p in procs]}) "
-                    f"on {endpoint}")
+                what = "emulated boards (QEMU)" if target == "qemu" else "firmware processes"
+                log(f"started {segments} {what} and their bridge (PIDs {[p.pid for p in procs]}) on {endpoint}")
                 groups, stats_paths = [], []
             else:
                 for g, stats_path in zip(groups, stats_paths):
@@ -283,6 +307,10 @@ def run_demo(*, segments: int = 8, duration_s: float = 20.0, out="tentacle-out/d
                 raise DeployError(f"only some of {segments} segments came up within {startup_timeout_s:g} s ("
                                   f"{coordinator.discovery()})"
                                   + (f"; node processes {dead} exited (see their logs in {out})" if dead else ""))
+            if target == "qemu" and not wait_for_boards(session, tentacle.name, range(segments), startup_timeout_s, stop) \
+                    and not stop.is_set():
+                raise DeployError(f"not every board answered a config read within {startup_timeout_s:g} s "
+                                  f"(see firmware-*.log and bridge.log in {out})")
             # Until then the recorder's subscription may not have reached every node: it would
             # miss the run's first ticks.
             if rrd and not wait_for_line(recorder_log, RECORDER_READY, startup_timeout_s, stop, recorder[0]):
@@ -307,7 +335,7 @@ def run_demo(*, segments: int = 8, duration_s: float = 20.0, out="tentacle-out/d
     link = link_statistics(coordinator, node_stats)
     link["node_exit_codes"] = codes[:len(groups)] if not sil else codes[:segments]
     report = {"segments": coordinator.summary(), "link": link, "interrupted": stop.is_set(), "sil": sil,
-              "signal": getattr(stop, "signum", None), "duration_s": duration_s,
+              "firmware": target, "signal": getattr(stop, "signum", None), "duration_s": duration_s,
               "trace": str(trace_path) if trace_path.exists() else None,
               "rrd": str(rrd_path) if rrd and rrd_path.exists() else None}
     with atomic_path(out / "summary.json") as tmp:

@@ -14,6 +14,7 @@ from pathlib import Path
 
 from segment.internal import ParameterError
 
+from .._description_checks import FEEDFORWARDS
 from .._plan import COORDINATOR_HZ
 
 
@@ -41,6 +42,18 @@ def check_watchdog_ms(value, name: str = "watchdog_ms") -> float:
         raise ParameterError(name, f"{name} must be in {MIN_WATCHDOG_MS:g}..{MAX_WATCHDOG_MS:g} ms (at least two "
                                    f"coordinator updates, at most what the wire carries), got {value!r}")
     return ms
+
+
+def check_feedforward(feedforward, setpoint_mode: str = "u_c") -> str:
+    """``feedforward``, one of :data:`tentacle.FEEDFORWARDS`; anything but the paper's eq. 9-10
+    plans u_c on the coordinator, so it needs ``setpoint_mode`` ``u_c``."""
+    if feedforward not in FEEDFORWARDS:
+        raise ParameterError("feedforward", f"feedforward must be one of {', '.join(FEEDFORWARDS)}, "
+                                            f"got {feedforward!r}")
+    if feedforward != FEEDFORWARDS[0] and setpoint_mode != "u_c":
+        raise ParameterError("feedforward", f"feedforward {feedforward!r} sends u_c: it needs setpoint_mode "
+                                            f"'u_c', got {setpoint_mode!r}")
+    return feedforward
 
 
 def check_count(value, name: str, high: int = MAX_SEGMENTS, what: str = "") -> int:

@@ -95,3 +95,4 @@ class SegmentLink:
         self.samples = 0
         self.role = None  # (setpoint mode, wire version) from its role token; None: not declared
         self.version_error = None  # why its telemetry was refused as another wire version
+        self.version_rejects = 0  # telemetry frames of another version in a row

@@ -402,7 +402,9 @@ def run_segment_node(tentacle_path, ids, zenoh_options: transport.ZenohOptions, 
     SIGINT or SIGTERM, or ``duration_s`` [s] of ticks); returns the node's stats.
 
     Every argument is checked, and the description read, before the serial port, the zenoh
-    session or the stats file is touched. ``watchdog_s`` [s] is the setpoint timeout
+    session or the stats file is touched; a node logged in (``zenoh_options.user``) as a user
+    that does not cover ``ids`` (:func:`transport.check_segment_user`) is refused
+    (``ParameterError`` of ``ids``). ``watchdog_s`` [s] is the setpoint timeout
     (:data:`tentacle.deploy.MIN_WATCHDOG_MS` .. :data:`tentacle.deploy.MAX_WATCHDOG_MS` ms);
     ``stats_path`` is written at exit (atomically: a killed node leaves the previous file as it was).
     """
@@ -421,6 +423,11 @@ def run_segment_node(tentacle_path, ids, zenoh_options: transport.ZenohOptions, 
     if stats_path is not None:
         check_output_file(stats_path, "stats_path")
     options = zenoh_options.check()
+    if options.user is not None:  # (with another user the router's ACL drops the node's frames, silently)
+        try:
+            transport.check_segment_user(options.user, ids)
+        except ValueError as exc:
+            raise ParameterError("ids", f"ids: {exc}") from None
     tentacle = read_tentacle(tentacle_path)
     if resize_to is not None:
         tentacle = resize(tentacle, resize_to, seed)

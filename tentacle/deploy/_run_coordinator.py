@@ -22,7 +22,15 @@ from .._plan import plan_path
 from .._processes import stop_processes
 from ._coordinator import Coordinator
 from ._demo import TRAJECTORIES, discard_recording, link_statistics, start_recorder, stop_on_signals, wait_for_line
-from ._errors import DeployError, check_count, check_output_file, check_run_length, check_seconds, interruptible
+from ._errors import (
+    DeployError,
+    check_count,
+    check_feedforward,
+    check_output_file,
+    check_run_length,
+    check_seconds,
+    interruptible,
+)
 from ._record import RECORDER_READY
 from ._trace_writer import log
 
@@ -34,7 +42,7 @@ def run_coordinator(config=None, zenoh_options: transport.ZenohOptions | None = 
                     trajectory: str = "figure-eight", angles_csv=None, waypoints=None, duration_s: float = 20.0,
                     wait: int | None = None, wait_timeout_s: float = 30.0, trace_path=None, rrd_path=None,
                     setpoint_mode: str = "u_c", tentacle_name: str | None = None, resize_to: int | None = None,
-                    seed: int = 0, stop: threading.Event | None = None) -> dict:
+                    seed: int = 0, feedforward: str | None = None, stop: threading.Event | None = None) -> dict:
     """Drive the segments of the description ``config`` for ``duration_s`` [s] and report.
 
     Args:
@@ -53,6 +61,10 @@ def run_coordinator(config=None, zenoh_options: transport.ZenohOptions | None = 
             leaves it as it was.
         setpoint_mode: ``u_c`` (MRAC on the coordinator's u_c) or ``x_d``; a segment that
             runs the other fails the run when it is found.
+        feedforward: how u_c is planned (:data:`tentacle.FEEDFORWARDS`; default: the
+            description's): ``eq9-10`` live on a mirror of each segment's reference model, or
+            ``inverse``, the whole tentacle's inverse dynamics planned once as ``tentacle sim``
+            plans it (u_c mode only; an open-loop law: run it with the description's gamma 0).
         stop: set it to end the run early; SIGINT and SIGTERM set it once the path is
             planned (before, they end the planning at once).
 
@@ -88,6 +100,7 @@ def run_coordinator(config=None, zenoh_options: transport.ZenohOptions | None = 
     if resize_to is not None:
         tentacle = resize(tentacle, resize_to, seed)
     n_segments = len(tentacle.lengths_m)
+    check_feedforward(tentacle.feedforward if feedforward is None else feedforward, setpoint_mode)
     duration_s = check_run_length(duration_s, n_segments)
     expected = n_segments if wait is None else check_count(wait, "wait", n_segments,
                                                            f" (the description has {n_segments} segments)")
@@ -103,7 +116,8 @@ def run_coordinator(config=None, zenoh_options: transport.ZenohOptions | None = 
     plan, used, _ = planned
     if used != trajectory and angles_csv is None and waypoints is None:
         log(f"the tentacle cannot reach the {trajectory} path at any scale; driving the knob instead")
-    coordinator = Coordinator(tentacle, plan, name=tentacle_name, trace_path=trace_path, mode=setpoint_mode)
+    coordinator = Coordinator(tentacle, plan, name=tentacle_name, trace_path=trace_path, mode=setpoint_mode,
+                              feedforward=feedforward)
     recorder = []
     drove = False
     with stop_on_signals(stop), options.open() as session:
