@@ -445,16 +445,19 @@ def test_no_recompilation_when_masses_lengths_gains_goals_or_durations_change(co
 
 
 def test_the_distributed_plant_runs_in_the_differentiable_closed_loop():
-    """coupling="distributed" in tentacle.tentacle_closed_loop (the rollout's own tick): two segments
-    of the shipped tentacle under MRAC for 0.3 s stay finite, move otherwise than on the lumped
-    plant, and the tip's mean height has a finite, nonzero derivative in the payload."""
+    """coupling="distributed" in tentacle.tentacle_closed_loop (the rollout's own tick): the shipped
+    tentacle's first segment under MRAC for 0.3 s stays finite, moves otherwise than on the lumped
+    plant (where a segment alone is exactly its identified model), and the tip's mean height has a
+    finite, nonzero derivative in the payload. One segment: the gradient's compile grows fast with
+    the segments (two took 2.5 min of the suite); one runs the arc nodes and the payload through the
+    gradient, and the terms between segments have their own tests (the autodiff Lagrangian, RK4)."""
     import jax
     import jax.numpy as jnp
 
     from tentacle import tentacle_closed_loop
 
-    d = tentacle.resize(tentacle.read_tentacle(), 2)
-    setpoints = np.tile(np.array([[12.0, -8.0]], np.float32), (40, 1))
+    d = tentacle.resize(tentacle.read_tentacle(), 1)
+    setpoints = np.full((40, 1), 12.0, np.float32)
     plants = jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), d.plants)
 
     def height(payload, coupling):
