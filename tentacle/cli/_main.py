@@ -20,6 +20,7 @@ from .._processes import EXIT_INTERRUPTED, EXIT_TERMINATED, WorkerError, add_job
 from ._actuators import add_bench_fit_args, add_bench_sim_args, cmd_experiment, cmd_fit, cmd_sim_actuators
 from ._common import DEFAULT_OUT, INTERRUPT_NOTE, describe
 from ._deploy import add_deploy_commands
+from ._deploy_bench import add_deploy_bench_commands
 from ._kinematics import add_kinematics_commands
 from ._tentacle import add_bench_grad, add_bench_tentacle, add_tentacle_sim_args, add_view_command, run_tentacle_command
 
@@ -101,7 +102,8 @@ def build_parser() -> argparse.ArgumentParser:
                                      allow_abbrev=False))
     add_bench_tentacle(which)
     add_bench_grad(which)
-    add_deploy_commands(sub, which)
+    add_deploy_commands(sub)
+    add_deploy_bench_commands(which)
     return parser
 
 

@@ -22,7 +22,7 @@ The wire format and keys are :mod:`transport`'s (``docs/protocol.md``).
 """
 
 from .._processes import follow_parent_command
-from ._coordinator import VERSION_EVIDENCE, Coordinator
+from ._coordinator import Coordinator
 from ._demo import (
     TRAJECTORIES,
     discard_recording,
@@ -49,7 +49,7 @@ from ._errors import (
     check_watchdog_ms,
     interruptible,
 )
-from ._link import SegmentLink
+from ._link import VERSION_EVIDENCE, SegmentLink
 from ._node import SegmentNode, hosted_params, keep_threads_off, parse_ids, run_segment_node
 from ._qemu import build_qemu_firmware, start_qemu_segments, wait_for_boards
 from ._record import RECORDER_READY, record_telemetry

@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import threading
 import time
-import zlib
 from pathlib import Path
 
 import jax
@@ -45,7 +44,15 @@ import transport
 from .._description import Tentacle
 from .._feedforward import model_geometry, plan_feedforward
 from ._errors import DeployError, check_feedforward
-from ._link import HISTORY_TICKS, MAX_PROPAGATION_TICKS, SegmentLink, _mirror_update, _MirrorInputs
+from ._link import (
+    HISTORY_TICKS,
+    MAX_PROPAGATION_TICKS,
+    VERSION_EVIDENCE,
+    SegmentLink,
+    _crc_holds,
+    _mirror_update,
+    _MirrorInputs,
+)
 from ._trace_writer import TraceWriter, log
 
 #: Skipped updates in a row that are logged (50 ms at 100 Hz); fewer are only counted.
@@ -55,15 +62,6 @@ SKIPPED_UPDATES_LOGGED = 5
 MODE_CHECK_S = 2.5
 
 
-
-
-#: Telemetry frames of another wire version in a row, CRC or not, that prove a segment speaks it.
-VERSION_EVIDENCE = 5
-
-
-def _crc_holds(raw: bytes) -> bool:
-    """The frame's last 4 bytes are the CRC-32 of the rest: intact, whatever its header says."""
-    return len(raw) > 4 and zlib.crc32(raw[:-4]) == int.from_bytes(raw[-4:], "little")
 
 
 class Coordinator:
@@ -237,10 +235,8 @@ class Coordinator:
         if frame is None:
             if self.decoder.last_reason == "version" and key_sid < len(self.links):
                 link = self.links[key_sid]
-                # One flipped bit in the version byte reads as another version (the decoder checks
-                # the version before the CRC, as section 9 of the protocol says), and a run must not
-                # end on it: another version is believed from a frame whose CRC holds, or from
-                # VERSION_EVIDENCE such frames in a row, with nothing valid between.
+                # A flipped version bit (checked before the CRC: protocol section 9) must not end the run:
+                # believe another version from an intact frame, or from VERSION_EVIDENCE in a row.
                 link.version_rejects += 1
                 if _crc_holds(raw) or link.version_rejects >= VERSION_EVIDENCE:
                     link.version_error = self.decoder.last_error

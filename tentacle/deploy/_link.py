@@ -9,6 +9,7 @@ segment is applying, to the tick the next setpoint will be applied at (see
 from __future__ import annotations
 
 import functools
+import zlib
 from typing import NamedTuple
 
 import jax
@@ -63,6 +64,15 @@ class _MirrorInputs(NamedTuple):
     @classmethod
     def zeros(cls, s: int) -> _MirrorInputs:
         return cls(*(np.zeros(s, np.float32) for _ in range(5)), *(np.zeros(s, np.int32) for _ in range(3)))
+
+
+#: Telemetry frames of another wire version in a row, CRC or not, that prove a segment speaks it.
+VERSION_EVIDENCE = 5
+
+
+def _crc_holds(raw: bytes) -> bool:
+    """The frame's last 4 bytes are the CRC-32 of the rest: intact, whatever its header says."""
+    return len(raw) > 4 and zlib.crc32(raw[:-4]) == int.from_bytes(raw[-4:], "little")
 
 
 class SegmentLink:
