@@ -375,20 +375,24 @@ def test_a_flipped_version_byte_is_corruption_not_another_version(hub):
     endpoint, session = hub
     tentacle = resize(read_tentacle(None), 1, 0)
     plan, _, _ = plan_path(tentacle, "knob", 3.0, 0)
-    good = transport.encode_telemetry(0, 1, 0, 0, 0, 0, 0, np.zeros(10, transport.TELEMETRY_DTYPE))
-    flipped = bytearray(good)
+    def good(seq):
+        return transport.encode_telemetry(0, seq, 0, 0, 0, 0, 0, np.zeros(10, transport.TELEMETRY_DTYPE))
+
+    flipped = bytearray(good(1))
     flipped[2] ^= 0x08  # version 2 -> 10, the CRC left as it was
     with zenoh.open(transport.session_config(connect=[endpoint])) as other:
         pub = other.declare_publisher(transport.segment_key(NAME, 0, "telemetry"))
         coordinator = Coordinator(tentacle, plan, name=NAME)
         coordinator.start(session)
         try:
+            # the route first (a put before the subscriber's declaration has reached the publisher is lost)
+            assert wait_until(lambda: pub.put(good(1)) or coordinator.links[0].telemetry_frames >= 1)
             for sent in range(1, VERSION_EVIDENCE):
                 pub.put(bytes(flipped))
                 assert wait_until(lambda: coordinator.decoder.counts["version"] >= sent)  # noqa: B023
                 assert coordinator.mismatches() == [], coordinator.mismatches()
-            pub.put(good)  # a valid frame between: the count starts again
-            assert wait_until(lambda: coordinator.links[0].telemetry_frames >= 1)
+            pub.put(good(2))  # a valid frame between: the count starts again
+            assert wait_until(lambda: coordinator.links[0].telemetry_frames >= 2)
             for _ in range(VERSION_EVIDENCE - 1):
                 pub.put(bytes(flipped))
             assert wait_until(lambda: coordinator.decoder.counts["version"] >= 2 * VERSION_EVIDENCE - 2)
