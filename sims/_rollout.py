@@ -148,13 +148,14 @@ def tick_count(duration_s, dt) -> int:
 
 
 def available_memory_bytes() -> int | None:
-    """Memory the system has available now [bytes] (``None`` where it cannot say)."""
+    """Memory the system has available now [bytes] (``MemAvailable`` of ``/proc/meminfo``;
+    ``None`` where it cannot say: no such file, or a line it cannot read)."""
     try:
         with open("/proc/meminfo") as f:
             for line in f:
                 if line.startswith("MemAvailable:"):
                     return int(line.split()[1]) * 1024
-    except OSError:
+    except (OSError, ValueError, IndexError):
         pass
     return None
 

@@ -5,6 +5,8 @@ beyond its public API, as ``equinox.internal`` is for equinox. Not for users.
 * :func:`prepare`: a rollout's discretized plants and initial state, for a batch of any shape
   (the tentacle rollout starts its segments the same way).
 * :data:`CPU_COMPILER_OPTIONS`: the XLA options the 1 kHz loops compile with on CPU.
+* :func:`available_memory_bytes`: what the machine has available, for the memory checks made
+  before a run allocates (the tentacle's rollout and the deploy commands check the same way).
 * :func:`batch_mesh`: the one-axis mesh a rollout splits its batch over (across processes in a job).
 * :func:`padded_size`: the batch a rollout of N actuators runs (small ones padded to a power of two).
 * :func:`chunk_plan`, :func:`chunk_capacity`, :func:`plan_capacity`: how a run is cut into
@@ -24,13 +26,14 @@ from . import _distributed as distributed
 from . import _numpy_baseline as numpy_baseline
 from ._chunks import chunk_capacity, chunk_plan, plan_capacity
 from ._closed_loop import CHECKPOINT_TICKS, as_dtype, batch_seeds, check_static, loop_dtype, positive_int, scan_ticks
-from ._rollout import CPU_COMPILER_OPTIONS, noise_seeds, prepare
+from ._rollout import CPU_COMPILER_OPTIONS, available_memory_bytes, noise_seeds, prepare
 from ._shards import batch_mesh, padded_size
 
 __all__ = [
     "CHECKPOINT_TICKS",
     "CPU_COMPILER_OPTIONS",
     "as_dtype",
+    "available_memory_bytes",
     "batch_mesh",
     "batch_seeds",
     "check_static",

@@ -204,3 +204,21 @@ def _cholesky_solve(m, rhs, xp=jnp, token=None):
         for i, value in _staged(functools.partial(backward, rows[::-1]), token).items():
             x[i] = value
     return x
+
+
+def _implicit_tick(g: Geometry, m, forces, qd, qd_free, gain_v, b, dt, xp=jnp, token=None) -> list:
+    """The implicit tick both coupled models share (:func:`tentacle.tick_coupling`): solve
+    ``(diag(B dt / Gamma_v) + M - J) q'(n+1) = diag(B dt / Gamma_v) q'_free + (M - J) q'(n) - dt (C q' + G)``
+    and return the input correction ``(q'(n+1) - q'_free) / Gamma_v`` [duty units] per segment.
+    ``m``: the upper triangle of ``M - J`` (lists of S batch arrays; its diagonal is updated in
+    place), ``forces``: ``C q' + G`` [N m] per segment."""
+    n_seg = len(qd)
+    diag = [b[i] * g.inertia[i] * dt / gain_v[i] for i in range(n_seg)]
+    rhs = []
+    for i in range(n_seg):
+        carried = sum(((m[min(i, k)][max(i, k)]) * qd[k] for k in range(n_seg)), 0.0)
+        rhs.append(diag[i] * qd_free[i] + carried - dt * forces[i])
+    for i in range(n_seg):
+        m[i][i] = m[i][i] + diag[i]
+    rate = _cholesky_solve(m, rhs, xp, token)
+    return [(rate[i] - qd_free[i]) / gain_v[i] for i in range(n_seg)]

@@ -27,6 +27,18 @@ TOP_KEYS = {"name", "gravity_m_s2", "tip_payload_kg", "feedforward", "segment"}
 #: paper's per-segment eq. 9-10 toward each reference model (the default), or the whole tentacle's
 #: inverse dynamics through each segment's b.
 FEEDFORWARDS = ("eq9-10", "inverse")
+
+
+def check_feedforward(feedforward, setpoint_mode: str = "u_c") -> str:
+    """``feedforward``, one of :data:`tentacle.FEEDFORWARDS`; anything but the paper's eq. 9-10
+    plans u_c on the coordinator, so it needs ``setpoint_mode`` ``u_c``."""
+    if feedforward not in FEEDFORWARDS:
+        raise ParameterError("feedforward", f"feedforward must be one of {', '.join(FEEDFORWARDS)}, "
+                                            f"got {feedforward!r}")
+    if feedforward != FEEDFORWARDS[0] and setpoint_mode != "u_c":
+        raise ParameterError("feedforward", f"feedforward {feedforward!r} sends u_c: it needs setpoint_mode "
+                                            f"'u_c', got {setpoint_mode!r}")
+    return feedforward
 SEGMENT_KEYS = {"length_m", "twist_deg", "mass_kg", "stiffness_nm_per_rad", "range_deg", "plant", "controller"}
 REQUIRED_SEGMENT_KEYS = ("length_m", "mass_kg", "range_deg")
 PLANT_KEYS = set(sims.PlantParams._fields)

@@ -21,7 +21,19 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._arc_terms import _arc_terms, sin_cos
-from ._chain import _ZERO, Geometry, _add, _cholesky_solve, _cross, _dot, _gravity_vector, _scale, _staged, _sub
+from ._chain import (
+    _ZERO,
+    Geometry,
+    _add,
+    _cholesky_solve,
+    _cross,
+    _dot,
+    _gravity_vector,
+    _implicit_tick,
+    _scale,
+    _staged,
+    _sub,
+)
 
 #: Gauss-Legendre nodes per arc of the ``distributed`` model. Three integrate a polynomial of
 #: degree 5 in the arc fraction exactly: the straight arc's inertia (``sigma^4``) is exact,
@@ -256,15 +268,7 @@ def _distributed_tick(g: Geometry, q, qd, qd_free, gain_v, b, dt, xp=jnp, token=
     m = _node_mass_matrix(g, frames, point, token)
     for i in range(n_seg):
         m[i][i] = m[i][i] - g.inertia[i]  # M - J
-    diag = [b[i] * g.inertia[i] * dt / gain_v[i] for i in range(n_seg)]
-    rhs = []
-    for i in range(n_seg):
-        carried = sum(((m[min(i, k)][max(i, k)]) * qd[k] for k in range(n_seg)), 0.0)
-        rhs.append(diag[i] * qd_free[i] + carried - dt * forces[i])
-    for i in range(n_seg):
-        m[i][i] = m[i][i] + diag[i]
-    rate = _cholesky_solve(m, rhs, xp, token)
-    return [(rate[i] - qd_free[i]) / gain_v[i] for i in range(n_seg)]
+    return _implicit_tick(g, m, forces, qd, qd_free, gain_v, b, dt, xp, token)
 
 
 def _distributed_energy(g: Geometry, q, qd, a1):

@@ -70,6 +70,7 @@ from ._chain import (
     _cross,
     _dot,
     _gravity_vector,
+    _implicit_tick,
     _scale,
     _staged,
     _sub,
@@ -284,15 +285,7 @@ def tick_coupling(g: Geometry, q, qd, qd_free, gain_v, b, dt, coupling: str, xp=
     frames = _outward(g, q, qd, [0.0] * n_seg, xp=xp, token=token)
     forces = _staged(lambda: _generalized_forces(g, frames, with_inertia=True), token)  # C q' + G
     m = carried_mass_matrix(g, frames, token)
-    diag = [b[i] * g.inertia[i] * dt / gain_v[i] for i in range(n_seg)]
-    rhs = []
-    for i in range(n_seg):
-        carried = sum(((m[min(i, k)][max(i, k)]) * qd[k] for k in range(n_seg)), 0.0)
-        rhs.append(diag[i] * qd_free[i] + carried - dt * forces[i])
-    for i in range(n_seg):
-        m[i][i] = m[i][i] + diag[i]
-    rate = _cholesky_solve(m, rhs, xp, token)
-    return [(rate[i] - qd_free[i]) / gain_v[i] for i in range(n_seg)]
+    return _implicit_tick(g, m, forces, qd, qd_free, gain_v, b, dt, xp, token)
 
 
 def energy(g: Geometry, q, qd, a1, coupling: str = "full"):

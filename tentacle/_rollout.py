@@ -83,17 +83,6 @@ def check_ticks(name: str, duration_s, dt: float) -> int:
         raise ParameterError(name, message) from None
 
 
-def available_memory_bytes() -> int | None:
-    """Memory the system has available now [bytes] (``MemAvailable``; ``None`` where it cannot say)."""
-    try:
-        with open("/proc/meminfo") as f:
-            for line in f:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except (OSError, ValueError, IndexError):
-        pass
-    return None
-
 
 def rollout_memory(n_seg: int, n_batch: int, n_records: int, coupling: str) -> dict:
     """What a rollout of ``n_batch`` tentacles x ``n_seg`` segments recording ``n_records``
@@ -109,7 +98,7 @@ def check_memory(parts: dict, what: str, advice: str = "simulate fewer segments 
     than :data:`MEMORY_FRACTION` of the memory the machine has available; the message names the
     largest parts."""
     need = sum(parts.values())
-    have = available_memory_bytes()
+    have = sims.internal.available_memory_bytes()
     if have is None or need <= MEMORY_FRACTION * have:
         return
     largest = sorted(parts.items(), key=lambda item: -item[1])

@@ -32,7 +32,7 @@ from segment.internal import (
 from . import _plan
 from ._chain import Geometry, geometry
 from ._description import Tentacle, batch_plants, read_tentacle, resize
-from ._description_checks import FEEDFORWARDS
+from ._description_checks import check_feedforward
 from ._dynamics import COUPLINGS
 from ._feedforward import model_geometry, plan_feedforward
 from ._plan import plan_path
@@ -110,9 +110,8 @@ def plan_tentacle_sim(config=None, *, segments: int | None = None, batch: int = 
         raise ValueError(f"unknown controller {controller!r}; choose one of {', '.join(SIM_CONTROLLERS)}")
     if pwm not in sims.PWM_MODES:
         raise ValueError(f"unknown PWM mode {pwm!r}; choose from {', '.join(sims.PWM_MODES)}")
-    if feedforward is not None and feedforward not in FEEDFORWARDS:
-        raise ParameterError("feedforward", f"feedforward must be one of {', '.join(FEEDFORWARDS)}, "
-                                            f"got {feedforward!r}")
+    if feedforward is not None:
+        check_feedforward(feedforward)
     seed = check_seed(seed)
     if duration_s <= _plan.RAMP_S:
         raise ParameterError("duration_s", f"duration_s must be longer than the {_plan.RAMP_S:g} s blend from rest, "

@@ -42,8 +42,9 @@ import segment.embedded
 import transport
 
 from .._description import Tentacle
+from .._description_checks import check_feedforward
 from .._feedforward import model_geometry, plan_feedforward
-from ._errors import DeployError, check_feedforward
+from ._errors import DeployError
 from ._link import (
     HISTORY_TICKS,
     MAX_PROPAGATION_TICKS,
@@ -76,8 +77,7 @@ class Coordinator:
         if mode not in segment.embedded.MODES:
             raise segment.ParameterError("setpoint_mode", f"setpoint_mode must be one of "
                                                           f"{sorted(segment.embedded.MODES)}, got {mode!r}")
-        feedforward = check_feedforward(tentacle.feedforward if feedforward is None else feedforward, mode)
-        self.feedforward = feedforward
+        self.feedforward = check_feedforward(tentacle.feedforward if feedforward is None else feedforward, mode)
         self.tentacle = tentacle
         self.name = name or tentacle.name
         self.plan = plan
@@ -92,9 +92,9 @@ class Coordinator:
         self.every = int(round(plan.dt_s / self.dt))
         #: ``feedforward="inverse"``: u_c per plan row [duty units] ``(T_c, S)``, planned once, as
         #: ``tentacle sim`` plans it (:func:`tentacle.plan_feedforward`); row c is sent at update c.
-        self.feedforward_table = None if feedforward == "eq9-10" else plan_feedforward(
+        self.feedforward_table = None if self.feedforward == "eq9-10" else plan_feedforward(
             tentacle.controllers.model, model_geometry(tentacle), tentacle.plants, plan.x_d, self.every, self.dt,
-            feedforward=feedforward)
+            feedforward=self.feedforward)
         # The frame's id is checked against its key's (``_key_sid``, set per frame on the
         # receiving thread) before its seq: a frame of another id cannot advance that id's seq.
         self._key_sid = threading.local()

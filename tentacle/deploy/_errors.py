@@ -13,8 +13,8 @@ import threading
 from pathlib import Path
 
 from segment.internal import ParameterError
+from sims.internal import available_memory_bytes
 
-from .._description_checks import FEEDFORWARDS
 from .._plan import COORDINATOR_HZ
 
 
@@ -37,23 +37,11 @@ _PLAN_BYTES_PER_VALUE = 8 * 6
 
 def check_watchdog_ms(value, name: str = "watchdog_ms") -> float:
     """A setpoint timeout [ms] in [:data:`MIN_WATCHDOG_MS`, :data:`MAX_WATCHDOG_MS`]."""
-    ms = _number(value, name)
+    ms = check_finite(value, name)
     if not MIN_WATCHDOG_MS <= ms <= MAX_WATCHDOG_MS:
         raise ParameterError(name, f"{name} must be in {MIN_WATCHDOG_MS:g}..{MAX_WATCHDOG_MS:g} ms (at least two "
                                    f"coordinator updates, at most what the wire carries), got {value!r}")
     return ms
-
-
-def check_feedforward(feedforward, setpoint_mode: str = "u_c") -> str:
-    """``feedforward``, one of :data:`tentacle.FEEDFORWARDS`; anything but the paper's eq. 9-10
-    plans u_c on the coordinator, so it needs ``setpoint_mode`` ``u_c``."""
-    if feedforward not in FEEDFORWARDS:
-        raise ParameterError("feedforward", f"feedforward must be one of {', '.join(FEEDFORWARDS)}, "
-                                            f"got {feedforward!r}")
-    if feedforward != FEEDFORWARDS[0] and setpoint_mode != "u_c":
-        raise ParameterError("feedforward", f"feedforward {feedforward!r} sends u_c: it needs setpoint_mode "
-                                            f"'u_c', got {setpoint_mode!r}")
-    return feedforward
 
 
 def check_count(value, name: str, high: int = MAX_SEGMENTS, what: str = "") -> int:
@@ -69,7 +57,7 @@ def check_count(value, name: str, high: int = MAX_SEGMENTS, what: str = "") -> i
 
 def check_seconds(value, name: str, least_s: float, most_s: float | None = None) -> float:
     """A finite time [s] in [``least_s``, ``most_s``]."""
-    seconds = _number(value, name)
+    seconds = check_finite(value, name)
     if seconds < least_s or (most_s is not None and seconds > most_s):
         span = f">= {least_s:g}" if most_s is None else f"in {least_s:g}..{most_s:g}"
         raise ParameterError(name, f"{name} must be a time {span} s, got {value!r}")
@@ -89,17 +77,6 @@ def check_run_length(duration_s, n_segments: int, name: str = "duration_s") -> f
                                    "available; drive shorter runs one after another")
     return duration_s
 
-
-def available_memory_bytes() -> int | None:
-    """``MemAvailable`` of ``/proc/meminfo`` [bytes]; ``None`` where it is not known."""
-    try:
-        with open("/proc/meminfo") as f:
-            for line in f:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except (OSError, ValueError, IndexError):
-        pass
-    return None
 
 
 def check_output_dir(path, name: str = "out") -> Path:
@@ -130,7 +107,8 @@ def check_output_file(path, name: str) -> Path:
     return path
 
 
-def _number(value, name: str) -> float:
+def check_finite(value, name: str) -> float:
+    """``value`` as a finite float; a ``ParameterError`` naming ``name`` otherwise."""
     try:
         number = float(value)
     except (TypeError, ValueError):

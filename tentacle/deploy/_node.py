@@ -47,7 +47,7 @@ import transport
 from segment.internal import ParameterError
 
 from .._description import Tentacle, read_tentacle
-from ._errors import check_count, check_output_file, check_seconds, check_watchdog_ms
+from ._errors import check_count, check_finite, check_output_file, check_seconds, check_watchdog_ms
 
 #: Ticks between two diagnostics frames of a segment (1 s at 1 kHz).
 DIAGNOSTICS_EVERY = 1000
@@ -437,7 +437,7 @@ def run_segment_node(tentacle_path, ids, zenoh_options: transport.ZenohOptions, 
     dt = float(np.asarray(controllers.dt_s).reshape(-1)[0])
     if duration_s is not None:
         duration_s = check_seconds(duration_s, "duration_s", dt, (2**32 - 1) * dt)
-    if not 0.0 < _finite(telemetry_hz, "telemetry_hz") <= 1.0 / dt:
+    if not 0.0 < check_finite(telemetry_hz, "telemetry_hz") <= 1.0 / dt:
         raise ParameterError("telemetry_hz", f"telemetry_hz must be in (0, {1.0 / dt:g}] (one batch a tick at "
                                              f"most), got {telemetry_hz!r}")
     if serial_port is not None:
@@ -465,12 +465,3 @@ def run_segment_node(tentacle_path, ids, zenoh_options: transport.ZenohOptions, 
         f"{stats['lateness_p99_ms']:.3f} ms, {sum(stats['watchdog_trips'])} watchdog trips")
     return stats
 
-
-def _finite(value, name: str) -> float:
-    try:
-        number = float(value)
-    except (TypeError, ValueError):
-        raise ParameterError(name, f"{name} must be a number, got {value!r}") from None
-    if not np.isfinite(number):
-        raise ParameterError(name, f"{name} must be finite, got {value!r}")
-    return number

@@ -18,6 +18,7 @@ import transport
 from segment.internal import ParameterError, check_seed
 
 from .._description import read_tentacle, resize
+from .._description_checks import check_feedforward
 from .._plan import plan_path
 from .._processes import stop_processes
 from ._coordinator import Coordinator
@@ -25,7 +26,6 @@ from ._demo import TRAJECTORIES, discard_recording, link_statistics, start_recor
 from ._errors import (
     DeployError,
     check_count,
-    check_feedforward,
     check_output_file,
     check_run_length,
     check_seconds,
