@@ -9,6 +9,16 @@ trace schema live here too. Everything is SI (seconds,
 radians); see :mod:`segment._units` for the one place where the paper's degrees, duty percent and gamma are converted.
 """
 
+from ._adaptive import (
+    ERROR_RATE_FILTER_S,
+    LAW_DEFAULTS,
+    LAWS,
+    AdaptiveGains,
+    AdaptiveState,
+    adaptive_duty,
+    adaptive_update,
+    law_gains,
+)
 from ._config_rules import CONFIG_BOUNDS, check_controller_config, reference_model_stable
 from ._controller import (
     CONTROLLERS,
@@ -18,6 +28,7 @@ from ._controller import (
     ControllerState,
     SegmentController,
     SegmentObs,
+    adaptive_mrac,
     controller_params,
     get_controller,
     inverse_dynamics,
@@ -177,6 +188,15 @@ __all__ = [
     "RECORD_HZ_PAPER",
     "UC_LIMIT",
     "ControllerOutput",
+    "AdaptiveGains",
+    "AdaptiveState",
+    "ERROR_RATE_FILTER_S",
+    "LAWS",
+    "LAW_DEFAULTS",
+    "adaptive_duty",
+    "adaptive_mrac",
+    "adaptive_update",
+    "law_gains",
     "ControllerParams",
     "ControllerState",
     "ReferenceModelParams",

@@ -36,6 +36,7 @@ import numpy as np
 from jax import lax
 
 from . import _validate as v
+from ._adaptive import AdaptiveGains, AdaptiveState, adaptive_duty, adaptive_init, adaptive_update, law_gains
 from ._laws import (
     ReferenceModelParams,
     ReferenceModelState,
@@ -63,6 +64,8 @@ class ControllerParams(NamedTuple):
         theta_min, theta_max: guard bounds on theta [-].
         duty_center, duty_min, duty_max: eq. (4) offset and valve clamp [%].
         dt_s: loop period [s].
+        gains: the extra gains of the adaptive law family (:class:`segment.AdaptiveGains`, all 0
+            for the paper's MIT rule); read only by the ``adaptive_mrac`` controllers.
 
     The inverse-dynamics horizon k is not here: it sizes a buffer, so it belongs to
     the controller itself (``inverse_dynamics_mrac(horizon_ticks=10)``).
@@ -77,6 +80,7 @@ class ControllerParams(NamedTuple):
     duty_min: jnp.ndarray
     duty_max: jnp.ndarray
     dt_s: jnp.ndarray
+    gains: AdaptiveGains
 
 
 class ControllerState(NamedTuple):
@@ -88,19 +92,25 @@ class ControllerState(NamedTuple):
         xm_history: ring buffer of past x_m [rad], shape ``(k + 1,) + batch``;
             slot ``n % (k + 1)`` holds x_m(n). Empty (length 1) without inverse dynamics.
         tick: loop counter n (int32 scalar), shared by all segments of a batch.
+        adaptive: the law family's state beyond theta (:class:`segment.AdaptiveState`);
+            carried unchanged by the paper's controllers.
     """
 
     model: ReferenceModelState
     theta: jnp.ndarray
     xm_history: jnp.ndarray
     tick: jnp.ndarray
+    adaptive: AdaptiveState
 
 
 class SegmentObs(NamedTuple):
-    """What the loop reads each tick: the reference and the measured angle x(n) [rad]."""
+    """What the loop reads each tick: the reference, the measured angle x(n) [rad] and the
+    coordinator's second channel u_ff [duty units], added to the duty past the reference model
+    (read only by the ``adaptive_mrac`` controllers)."""
 
     reference: jnp.ndarray
     x_measured: jnp.ndarray
+    feedforward: jnp.ndarray = 0.0
 
 
 class ControllerOutput(NamedTuple):
@@ -141,12 +151,13 @@ def _make_init(history_len: int):
             theta=theta,
             xm_history=jnp.zeros((history_len,) + jnp.shape(zero), dtype),
             tick=jnp.zeros((), jnp.int32),
+            adaptive=adaptive_init(theta),
         )
 
     return init
 
 
-def _make_step(horizon_ticks: int, adaptive: bool):
+def _make_step(horizon_ticks: int, adaptive: bool, family: bool = False):
     inverse_dynamics = horizon_ticks > 0
     ring = horizon_ticks + 1
 
@@ -163,16 +174,25 @@ def _make_step(horizon_ticks: int, adaptive: bool):
             u_c = inverse_dynamics_uc(params.model, obs.reference, x_m, v_m, x_m_past, horizon_ticks * dt)
         else:
             u_c = saturate_uc(obs.reference, params.model.uc_limit)
-        if adaptive:
-            theta = mit_rule_update(
-                state.theta, obs.x_measured, x_m, params.gamma, dt, params.theta_min, params.theta_max
-            )
+        extra = state.adaptive
+        if family:
+            theta, extra = adaptive_update(state.theta, extra, params.gains, obs.x_measured, x_m, v_m, u_c,
+                                           gamma=params.gamma, theta_init=params.theta_init,
+                                           theta_min=params.theta_min, theta_max=params.theta_max,
+                                           a2m=params.model.a2m, dt=dt)
+            duty = adaptive_duty(u_c, theta, extra, obs.feedforward, params.duty_center, params.duty_min,
+                                 params.duty_max)
         else:
-            theta = state.theta
-        duty = mrac_duty(u_c, theta, params.duty_center, params.duty_min, params.duty_max)
+            if adaptive:
+                theta = mit_rule_update(
+                    state.theta, obs.x_measured, x_m, params.gamma, dt, params.theta_min, params.theta_max
+                )
+            else:
+                theta = state.theta
+            duty = mrac_duty(u_c, theta, params.duty_center, params.duty_min, params.duty_max)
         model = reference_model_step(params.model, state.model, u_c, t, dt)
         output = ControllerOutput(duty=duty, u_c=u_c, x_m=x_m, theta=theta)
-        return output, ControllerState(model, theta, history, state.tick + 1)
+        return output, ControllerState(model, theta, history, state.tick + 1, extra)
 
     return step
 
@@ -203,14 +223,26 @@ def inverse_dynamics_mrac(horizon_ticks: int = HORIZON_TICKS_PAPER) -> SegmentCo
     return _inverse(v.check_positive_int("horizon_ticks", horizon_ticks), True)
 
 
-CONTROLLERS = {"mrac": mrac, "inverse_dynamics": inverse_dynamics, "inverse_dynamics_mrac": inverse_dynamics_mrac}
+@functools.cache
+def adaptive_mrac() -> SegmentController:
+    """The adaptive law family on a given u_c (:mod:`segment._adaptive`): ``obs.reference`` is
+    u_c [duty units], ``obs.feedforward`` the second channel u_ff [duty units]; each segment's
+    law is its ``params.gains`` (traced: a batch mixes laws without recompiling). With every
+    extra gain 0 it computes what :func:`mrac` computes, bit for bit."""
+    return SegmentController("adaptive_mrac", "u_c", 0, _make_init(1), _make_step(0, True, True))
+
+
+CONTROLLERS = {"mrac": mrac, "inverse_dynamics": inverse_dynamics, "inverse_dynamics_mrac": inverse_dynamics_mrac,
+               "adaptive_mrac": adaptive_mrac}
 
 
 def get_controller(name: str, horizon_ticks: int = HORIZON_TICKS_PAPER) -> SegmentController:
     """Controller by name; raises ``ValueError`` listing the known names."""
     if name not in CONTROLLERS:
         raise ValueError(f"unknown controller {name!r}; choose one of {sorted(CONTROLLERS)}")
-    return mrac() if name == "mrac" else CONTROLLERS[name](horizon_ticks)
+    if name in ("mrac", "adaptive_mrac"):
+        return CONTROLLERS[name]()
+    return CONTROLLERS[name](horizon_ticks)
 
 
 def controller_params(
@@ -229,11 +261,17 @@ def controller_params(
     duty_min=DUTY_MIN,
     duty_max=DUTY_MAX,
     dt=DT_PAPER_S,
+    law="mit",
+    **law_overrides,
 ) -> ControllerParams:
     """Validated :class:`ControllerParams`; every argument may be a scalar or an array.
 
     Give the adaptation gain either as ``gamma_paper`` (the paper's 0.005 ... 0.02,
     1/(deg^2 s)) or as ``gamma_si`` (1/(rad^2 s)); the default is 0 (no adaptation).
+    ``law`` (:data:`segment.LAWS`) sets the extra gains of the adaptive family to that law's
+    defaults (:func:`segment.law_gains`), each replaced by a keyword of the same name
+    (``gamma_bias``, ``gamma_lyapunov``, ``normalization``, ``sigma``, ``split``,
+    ``bias_limit``); the ``lyapunov`` law turns the MIT gain off unless gamma is given.
     Each field keeps its own shape: a scalar is shared by every segment of a batch,
     an array ``(N,)`` sets one value per segment; the shapes must broadcast together.
 
@@ -256,6 +294,10 @@ def controller_params(
     """
     if gamma_paper is not None and gamma_si is not None:
         raise ValueError("give gamma_paper or gamma_si, not both")
+    gains = law_gains(law, **law_overrides)
+    if gamma_paper is None and gamma_si is None and "gamma" in gains:
+        gamma_si = gains["gamma"]
+    gains.pop("gamma", None)
     if gamma_si is None:
         gamma_si = gamma_from_paper(v.check_nonnegative("gamma_paper", 0.0 if gamma_paper is None else gamma_paper))
     gamma_si = v.check_nonnegative("gamma", gamma_si)
@@ -301,4 +343,14 @@ def controller_params(
         duty_min=f32("duty_min"),
         duty_max=f32("duty_max"),
         dt_s=f32("dt"),
+        gains=check_gains(gains),
     )
+
+
+def check_gains(gains: dict) -> AdaptiveGains:
+    """:class:`AdaptiveGains` (float32) from a dict of its fields; ``ParameterError`` naming a
+    gain that is negative or not finite, or a ``split`` other than 0 or 1."""
+    values = {name: v.check_nonnegative(name, gains[name]) for name in AdaptiveGains._fields}
+    if np.any((values["split"] != 0.0) & (values["split"] != 1.0)):
+        raise v.ParameterError("split", f"split must be 0 or 1, got {values['split']!r}")
+    return AdaptiveGains(**{name: jnp.asarray(v.check_float32(name, a), jnp.float32) for name, a in values.items()})
