@@ -70,19 +70,21 @@ ERROR_RATE_FILTER_S = 0.005
 #: docstring); :func:`law_gains` gives their default values.
 LAWS = ("mit", "mit-bias", "normalized", "lyapunov", "sigma", "split", "combined")
 
-#: Default gains per law. ``gamma_bias`` [duty units/(rad s)]: 0.01 rad of error moves the bias by
-#: 5 duty units in 1 s; ``normalization`` [1/rad^2]: halves the MIT increment at |x_m| = 0.5 rad;
-#: ``gamma_lyapunov`` [1/(rad s duty unit)]: about the paper's MIT rate at the sine grid's
-#: amplitudes; ``sigma`` [1/s]: a 10 s memory; ``bias_limit`` [duty units]: a fifth of the 30
+#: Default gains per law, chosen on the shipped tentacle's figure-eight (two-channel feedforward,
+#: distributed-mass plant; ``tentacle tune`` fits them per segment). ``gamma_bias`` [duty units/(rad
+#: s)]: 0.01 rad of error moves the bias by 0.5 duty units in 1 s (500 went unstable through the
+#: dead time, 20-100 gave 5.5-6.8 mm tip RMS); ``normalization`` [1/rad^2]: halves the MIT increment
+#: at |x_m| = 0.5 rad; ``gamma_lyapunov`` [1/(rad s duty unit)]: 0.2 (1.0 went unstable, 0.05 adapted
+#: slowly); ``sigma`` [1/s]: a 10 s memory; ``bias_limit`` [duty units]: a fifth of the 30
 #: duty units of authority either side. ``combined`` is bias + normalized + sigma + split.
 LAW_DEFAULTS = {
     "mit": {},
-    "mit-bias": {"gamma_bias": 500.0},
+    "mit-bias": {"gamma_bias": 50.0},
     "normalized": {"normalization": 4.0},
-    "lyapunov": {"gamma_lyapunov": 1.0, "gamma": 0.0},
+    "lyapunov": {"gamma_lyapunov": 0.2, "gamma": 0.0},
     "sigma": {"sigma": 0.1},
     "split": {"split": 1.0},
-    "combined": {"gamma_bias": 500.0, "normalization": 4.0, "sigma": 0.1, "split": 1.0},
+    "combined": {"gamma_bias": 50.0, "normalization": 4.0, "sigma": 0.1, "split": 1.0},
 }
 BIAS_LIMIT_DEFAULT = 6.0
 

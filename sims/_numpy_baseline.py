@@ -126,7 +126,7 @@ def simulate(ctrl, plant, knob, n_ticks: int, noise_seeds, horizon_ticks: int = 
     Returns:
         dict of recorded ``x`` (measured), ``x_m``, ``theta``, ``duty``: ``(N, R)``.
     """
-    c = {k: np.asarray(v, dtype) for k, v in ctrl._asdict().items() if k != "model"}
+    c = {k: np.asarray(v, dtype) for k, v in ctrl._asdict().items() if k not in ("model", "gains")}
     m = {k: np.asarray(v, dtype) for k, v in ctrl.model._asdict().items()}
     knots, knot_dt, limit = np.asarray(knob.knots, dtype), float(knob.knot_dt_s), np.asarray(knob.limit, dtype)
     seeds = np.asarray(noise_seeds, np.uint32)

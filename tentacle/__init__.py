@@ -4,7 +4,8 @@ A tentacle is S segments base to tip, each a 1-DOF soft bending actuator (:mod:`
 a piecewise-constant-curvature arc. This face re-exports the tentacle body; it defines nothing.
 
 * The description (:class:`Tentacle`, a TOML file): :func:`read_tentacle`, :func:`write_tentacle`,
-  :func:`resize`, :func:`batch_plants` (B tentacles with fabrication variance).
+  :func:`resize`, :func:`with_law` (every segment on one adaptive law), :func:`batch_plants` (B tentacles
+  with fabrication variance).
 * Kinematics: :func:`segment_frames`, :func:`tip_position`, :func:`tip_jacobian`,
   :func:`backbone_points`, :func:`sample_workspace`; inverse kinematics :func:`solve_ik`,
   :func:`solve_ik_trajectory`.
@@ -12,7 +13,7 @@ a piecewise-constant-curvature arc. This face re-exports the tentacle body; it d
   :func:`geometry`, :class:`Geometry`, :func:`coupling_acceleration`, :func:`energy`,
   :func:`tip_positions`, :func:`mass_matrix`, :func:`gravity_moments`, :func:`coupling_force`.
 * The coordinator's coupled feedforward (the whole tentacle's inverse dynamics):
-  :func:`plan_feedforward`, :func:`inverse_dynamics_duty`, :func:`two_channel_setpoints`,
+  :func:`plan_feedforward`, :func:`plan_channels`, :func:`inverse_dynamics_duty`, :func:`two_channel_setpoints`,
   :func:`evaluate_feedforward`.
 * Planning at the coordinator's 100 Hz: paths (:func:`figure_eight`, :func:`circle`,
   :func:`waypoints`, :func:`knob_angles`), :func:`plan_tip_path`, :func:`plan_angles`,
@@ -45,6 +46,7 @@ from ._description import (
     batch_plants,
     read_tentacle,
     resize,
+    with_law,
     write_tentacle,
 )
 from ._distributed_mass import ARC_FRACTIONS, ARC_WEIGHTS
@@ -68,6 +70,7 @@ from ._feedforward import (
     gravity_correction,
     inverse_dynamics_duty,
     model_geometry,
+    plan_channels,
     plan_feedforward,
     two_channel_setpoints,
     two_channel_tip_rms,
@@ -150,6 +153,7 @@ __all__ = [
     "model_geometry",
     "Plan",
     "plan_angles",
+    "plan_channels",
     "plan_feedforward",
     "plan_path",
     "plan_setpoints",
@@ -161,6 +165,7 @@ __all__ = [
     "read_waypoints_csv",
     "resample",
     "resize",
+    "with_law",
     "run_tentacle_sim",
     "sample_workspace",
     "segment_columns",

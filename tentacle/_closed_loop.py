@@ -73,7 +73,8 @@ def _segment_model(model: sims.PlantModel, i: int) -> sims.PlantModel:
 def tentacle_closed_loop(ctrl_params: segment.ControllerParams, plant_params, geometry: Geometry, setpoints,
                          setpoint_every: int, n_ticks: int, *, coupling: str = "full", record_every: int = 1,
                          seed=0, noise_seeds=None, pwm: str = "averaged",
-                         checkpoint_ticks: int | None = CHECKPOINT_TICKS) -> TentacleClosedLoop:
+                         checkpoint_ticks: int | None = CHECKPOINT_TICKS, feedforward=None,
+                         controller: segment.SegmentController | None = None) -> TentacleClosedLoop:
     """Simulate a tentacle of S segments under MRAC on the coordinator's setpoints; pure and
     differentiable (``jax.jit``, ``jax.vmap``, ``jax.grad``).
 
@@ -100,6 +101,9 @@ def tentacle_closed_loop(ctrl_params: segment.ControllerParams, plant_params, ge
         pwm: ``"averaged"`` or ``"switched"`` (static).
         checkpoint_ticks: ticks per rematerialized block in reverse mode (static; ``None``: one
             plain scan).
+        feedforward: the second channel u_ff [duty units], shaped as ``setpoints`` (traced), or None.
+        controller: the segments' u_c controller (static): :func:`segment.mrac` (the default) or
+            :func:`segment.adaptive_mrac` (the law family of ``ctrl_params.gains``, and u_ff).
 
     Returns:
         A :class:`TentacleClosedLoop`, time first, in the parameters' precision (at
@@ -109,16 +113,19 @@ def tentacle_closed_loop(ctrl_params: segment.ControllerParams, plant_params, ge
         raise ValueError(f"unknown coupling {coupling!r}; choose one of {', '.join(COUPLINGS)}")
     n_ticks, record_every, checkpoint_ticks = check_static(n_ticks, record_every, pwm, checkpoint_ticks)
     setpoint_every = positive_int("setpoint_every", setpoint_every)
-    return _tentacle_closed_loop(ctrl_params, plant_params, geometry, setpoints, seed, noise_seeds,
-                                 setpoint_every=setpoint_every, n_ticks=n_ticks, coupling=coupling,
+    controller = segment.mrac() if controller is None else controller
+    if controller.reference_kind != "u_c":
+        raise ValueError(f"the segments run a u_c controller on the coordinator's setpoints, got {controller.name!r}")
+    return _tentacle_closed_loop(ctrl_params, plant_params, geometry, setpoints, seed, noise_seeds, feedforward,
+                                 controller=controller, setpoint_every=setpoint_every, n_ticks=n_ticks, coupling=coupling,
                                  record_every=record_every, switched=pwm == "switched",
                                  checkpoint_ticks=checkpoint_ticks)
 
 
-@functools.partial(jax.jit, static_argnames=("setpoint_every", "n_ticks", "coupling", "record_every", "switched",
-                                             "checkpoint_ticks"))
-def _tentacle_closed_loop(ctrl_params, plant, geometry, setpoints, seed, noise_seeds, *, setpoint_every, n_ticks,
-                          coupling, record_every, switched, checkpoint_ticks):
+@functools.partial(jax.jit, static_argnames=("controller", "setpoint_every", "n_ticks", "coupling", "record_every",
+                                             "switched", "checkpoint_ticks"))
+def _tentacle_closed_loop(ctrl_params, plant, geometry, setpoints, seed, noise_seeds, feedforward, *, controller,
+                          setpoint_every, n_ticks, coupling, record_every, switched, checkpoint_ticks):
     dtype = loop_dtype(ctrl_params, plant, geometry)
     ctrl_params, plant, geometry, setpoints = as_dtype((ctrl_params, plant, geometry, setpoints), dtype)
     params = plant.params if isinstance(plant, sims.PlantModel) else plant
@@ -131,6 +138,10 @@ def _tentacle_closed_loop(ctrl_params, plant, geometry, setpoints, seed, noise_s
     full = lambda tree: jax.tree.map(lambda a: jnp.broadcast_to(lead(a), shape), tree)
     setpoints = jnp.broadcast_to(jnp.reshape(setpoints, setpoints.shape + (1,) * (rank + 1 - setpoints.ndim)),
                                  setpoints.shape[:1] + shape)
+    if feedforward is not None:
+        feedforward = jnp.asarray(feedforward, dtype)
+        feedforward = jnp.broadcast_to(jnp.reshape(feedforward, feedforward.shape + (1,) * (rank + 1 - feedforward.ndim)),
+                                       setpoints.shape)
     ctrl_params = full(ctrl_params)
     geometry = full(geometry._replace(gravity=None))._replace(gravity=geometry.gravity)
     dt = jnp.ravel(ctrl_params.dt_s)[0]
@@ -141,10 +152,9 @@ def _tentacle_closed_loop(ctrl_params, plant, geometry, setpoints, seed, noise_s
     models = tuple(_segment_model(models, i) for i in range(n_seg))
     ctrls = tuple(jax.tree.map(lambda a, i=i: a[i], ctrl_params) for i in range(n_seg))
     seeds = batch_seeds(seed, noise_seeds, shape)
-    controller = segment.mrac()
     carry = tuple((controller.init(ctrls[i]), sims.plant_init(models[i], seeds[i])) for i in range(n_seg))
     step = functools.partial(_tick, controller, coupling, switched, setpoint_every,
-                             _Fixed(ctrls, models, geometry, setpoints))
+                             _Fixed(ctrls, models, geometry, setpoints, feedforward))
 
     def tick(c):
         return step(c, sims.sensor_noise(seeds, c[0][0].tick))  # this tick's noise, (S,) + batch

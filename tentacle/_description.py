@@ -14,7 +14,8 @@ or ``"inverse"``, the whole tentacle's inverse dynamics: :func:`tentacle.plan_fe
     range_deg = [-90, 90]    # bending range (the sensor reads at most +/- 180 deg)
     plant = { population_seed = 3 }          # or explicit a1, a2, b, delay_s, ... (sims.PlantParams names),
                                              # or { fit_file = "segments.toml", fit_segment = 4 }
-    controller = { bm = 100.0, gamma_paper = 0.005 }   # a1m, a2m, bm, gamma_paper, theta_*, duty_*, hold_s
+    controller = { bm = 100.0, gamma_paper = 0.005 }   # a1m, a2m, bm, gamma_paper, theta_*, duty_*, hold_s,
+                                             # law (segment.LAWS) and its gains (segment.AdaptiveGains names)
 
 ``fit_file`` is the file ``tentacle fit --write-config`` writes, used as it is (a
 relative path is read from the description's directory). Degrees in the file, radians
@@ -130,6 +131,8 @@ class Tentacle(NamedTuple):
         source: the file it came from.
         feedforward: how the coordinator plans u_c, one of :data:`tentacle.FEEDFORWARDS`
             (``eq9-10``, the paper's, by default).
+        laws: each segment's adaptive law (:data:`segment.LAWS`), ``("mit",) * S`` by default;
+            its gains are ``controllers.gains``.
     """
 
     name: str
@@ -144,6 +147,14 @@ class Tentacle(NamedTuple):
     tip_payload_kg: float
     source: str
     feedforward: str = FEEDFORWARDS[0]
+    laws: tuple = ()
+
+    @property
+    def controller(self) -> segment.SegmentController:
+        """The segments' controller: the paper's MRAC (:func:`segment.mrac`) when every law is
+        the MIT rule and no second channel is planned, else :func:`segment.adaptive_mrac`."""
+        paper = all(law == segment.LAWS[0] for law in self.laws) and self.feedforward != "two-channel"
+        return segment.mrac() if paper else segment.adaptive_mrac()
 
 
 def read_tentacle(path=None) -> Tentacle:
@@ -193,7 +204,7 @@ def read_tentacle(path=None) -> Tentacle:
     lengths, twists, masses, stiffness, low, high = (np.array(c, float) for c in zip(*rows))
     columns = _plant_columns(r, plants)
     plant_params = _checked_plants(r, columns)
-    fields = {k: np.array([c[k] for c in controls]) for k in _CONTROLLER_DEFAULTS}
+    fields = {k: np.array([c[k] for c in controls]) for k in (*_CONTROLLER_DEFAULTS, *segment.AdaptiveGains._fields)}
     _check_reach(r, columns, fields, low, high)
     a1 = np.asarray(plant_params.a1, float)  # float32, as the rollouts see it
     given = np.isfinite(stiffness)
@@ -205,7 +216,7 @@ def read_tentacle(path=None) -> Tentacle:
         raise DescriptionError(f"{path}: controller: {exc}") from None
     _check_geometry(r, lengths, twists, masses, payload, stiffness, a1, gravity)
     return Tentacle(name, lengths, twists, masses, stiffness, np.stack([low, high], 1), plant_params, controllers,
-                    np.asarray(gravity, float), payload, str(path), feedforward)
+                    np.asarray(gravity, float), payload, str(path), feedforward, tuple(c["law"] for c in controls))
 
 
 def resize(tentacle: Tentacle, n_segments: int, seed: int = 0) -> Tentacle:
@@ -231,7 +242,21 @@ def resize(tentacle: Tentacle, n_segments: int, seed: int = 0) -> Tentacle:
                              masses_kg=take(tentacle.masses_kg),
                              stiffness_nm_per_rad=take(tentacle.stiffness_nm_per_rad),
                              ranges_rad=take(tentacle.ranges_rad), plants=plants,
-                             controllers=jax.tree.map(take, tentacle.controllers))
+                             controllers=jax.tree.map(take, tentacle.controllers),
+                             laws=tuple(tentacle.laws[j] for j in pick) if tentacle.laws else ())
+
+
+def with_law(tentacle: Tentacle, law: str, **gains) -> Tentacle:
+    """``tentacle`` with every segment on the adaptive law ``law`` (:data:`segment.LAWS`), its
+    gains the law's defaults (:func:`segment.law_gains`) replaced by ``gains`` (scalars or
+    ``(S,)``); a law that replaces the MIT rule (``lyapunov``) sets gamma to 0."""
+    s = len(tentacle.lengths_m)
+    values = segment.law_gains(law, **gains)
+    ctrl = tentacle.controllers
+    if "gamma" in values:
+        ctrl = ctrl._replace(gamma=np.broadcast_to(np.float32(values.pop("gamma")), (s,)).astype(np.float32))
+    new = segment.check_gains({k: np.broadcast_to(np.asarray(v, float), (s,)) for k, v in values.items()})
+    return tentacle._replace(controllers=ctrl._replace(gains=new), laws=(law,) * s)
 
 
 def batch_plants(tentacle: Tentacle, batch: int, seed: int) -> sims.PlantParams:
@@ -277,14 +302,15 @@ def write_tentacle(tentacle: Tentacle, path) -> Path:
     control = {"a1m": ctrl.model.a1m, "a2m": ctrl.model.a2m, "bm": ctrl.model.bm, "hold_s": ctrl.model.hold_s,
                "gamma_paper": segment.gamma_to_paper(np.asarray(ctrl.gamma, float)), "theta_init": ctrl.theta_init,
                "theta_min": ctrl.theta_min, "theta_max": ctrl.theta_max, "duty_min": ctrl.duty_min,
-               "duty_max": ctrl.duty_max}
+               "duty_max": ctrl.duty_max, **ctrl.gains._asdict()}
     control = {k: np.broadcast_to(np.asarray(v, float), (s,)) for k, v in control.items()}
     lines = [f"name = {_toml_value(tentacle.name)}", f"gravity_m_s2 = {_toml_value(tentacle.gravity_m_s2)}",
              f"tip_payload_kg = {_toml_value(tentacle.tip_payload_kg)}",
              f"feedforward = {_toml_value(tentacle.feedforward)}"]
     for i in range(s):
         plant = ", ".join(f"{k} = {_toml_value(getattr(plants, k)[i])}" for k in sims.PlantParams._fields)
-        controller = ", ".join(f"{k} = {_toml_value(v[i])}" for k, v in control.items())
+        law = tentacle.laws[i] if tentacle.laws else segment.LAWS[0]
+        controller = ", ".join([f"law = {_toml_value(law)}"] + [f"{k} = {_toml_value(v[i])}" for k, v in control.items()])
         lines += ["", "[[segment]]", f"length_m = {_toml_value(tentacle.lengths_m[i])}",
                   f"twist_deg = {_toml_value(math.degrees(tentacle.twists_rad[i]))}",
                   f"mass_kg = {_toml_value(tentacle.masses_kg[i])}",

@@ -25,8 +25,9 @@ DEFAULT_DESCRIPTION = Path(__file__).parent / "data" / "tentacle8.toml"
 TOP_KEYS = {"name", "gravity_m_s2", "tip_payload_kg", "feedforward", "segment"}
 #: The coordinator's feedforwards (a description's ``feedforward``; :func:`tentacle.plan_feedforward`): the
 #: paper's per-segment eq. 9-10 toward each reference model (the default), or the whole tentacle's
-#: inverse dynamics through each segment's b.
-FEEDFORWARDS = ("eq9-10", "inverse")
+#: inverse dynamics through each segment's b, or both on two channels (eq. 9-10's u_c toward the
+#: reference model, and u_ff = m* - u_c added past it: :func:`tentacle.two_channel_setpoints`).
+FEEDFORWARDS = ("eq9-10", "inverse", "two-channel")
 
 
 def check_feedforward(feedforward, setpoint_mode: str = "u_c") -> str:
@@ -44,7 +45,7 @@ REQUIRED_SEGMENT_KEYS = ("length_m", "mass_kg", "range_deg")
 PLANT_KEYS = set(sims.PlantParams._fields)
 PLANT_SOURCE_KEYS = {"population_seed", "population_index", "fit_file", "fit_segment"}
 CONTROLLER_KEYS = {"a1m", "a2m", "bm", "gamma_paper", "theta_init", "theta_min", "theta_max", "duty_min",
-                   "duty_max", "hold_s"}
+                   "duty_max", "hold_s", "law", *segment.AdaptiveGains._fields}
 #: The largest bending range [deg]: the curvature sensor reads angles within +/- 180 deg.
 MAX_RANGE_DEG = 180.0
 #: Bounds of a segment's numbers (module docstring): length [m], mass and payload [kg],
@@ -307,7 +308,18 @@ def _controller(r: _Reader, table, i: int) -> dict:
     if not isinstance(table, dict):
         r.fail(i, "", "controller", f"must be a table, got {type(table).__name__}")
     r.unknown(table, CONTROLLER_KEYS, i, "controller")
-    values = {k: r.number(table, k, i, "controller", default=v) for k, v in _CONTROLLER_DEFAULTS.items()}
+    law = table.get("law", segment.LAWS[0])
+    if law not in segment.LAWS:
+        r.fail(i, "controller", "law", f"must be one of {', '.join(map(repr, segment.LAWS))}, got {law!r}")
+    gains = segment.law_gains(law)
+    defaults = dict(_CONTROLLER_DEFAULTS)
+    if "gamma" in gains:  # the law replaces the MIT rule (lyapunov) unless gamma_paper is given
+        defaults["gamma_paper"] = segment.gamma_to_paper(gains.pop("gamma"))
+    values = {k: r.number(table, k, i, "controller", default=v) for k, v in defaults.items()}
+    for key, default in gains.items():
+        values[key] = r.number(table, key, i, "controller", low=0.0, default=default)
+    if values["split"] not in (0.0, 1.0):
+        r.fail(i, "controller", "split", f"must be 0 or 1, got {_show(values['split'])}")
     for key in ("duty_min", "duty_max"):
         if not segment.DUTY_MIN <= values[key] <= segment.DUTY_MAX:
             r.fail(i, "controller", key, f"must lie within the valves' {segment.DUTY_MIN:g}-{segment.DUTY_MAX:g} %, "
@@ -319,6 +331,7 @@ def _controller(r: _Reader, table, i: int) -> dict:
     if not values["theta_min"] <= values["theta_init"] <= values["theta_max"]:
         r.fail(i, "controller", "theta_init", f"must lie within [theta_min, theta_max] = [{values['theta_min']:g}, "
                                               f"{values['theta_max']:g}], got {values['theta_init']:g}")
+    values["law"] = law
     return values
 
 

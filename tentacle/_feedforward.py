@@ -135,10 +135,26 @@ def plan_feedforward(reference, model: Geometry, plants, x_d, every: int, dt: fl
     if feedforward == "eq9-10":
         return plan_setpoints(reference, x_d, every, dt)[0]
     if feedforward != "inverse":
+        if feedforward == "two-channel":
+            raise ValueError("plan_feedforward plans one channel (eq9-10 or inverse); two-channel: tentacle.plan_channels")
         raise ValueError(f"unknown feedforward {feedforward!r}; choose one of {', '.join(FEEDFORWARDS)}")
     limit = np.asarray(reference.uc_limit, float)
     m = inverse_dynamics_duty(model, plants, x_d, every * dt, coupling=coupling, lead_s=lead_s)
     return np.clip(m, -limit, limit).astype(np.float32)
+
+
+def plan_channels(reference, model: Geometry, plants, x_d, every: int, dt: float, *, feedforward: str,
+                  coupling: str = "full", lead_s=None):
+    """``(u_c, u_ff)`` [duty units], each float32 ``(T_c, S)``: what the coordinator sends per update
+    for ``feedforward`` (:data:`tentacle.FEEDFORWARDS`). ``"two-channel"``:
+    :func:`two_channel_setpoints` (the segments then run :func:`segment.adaptive_mrac`, which adds
+    u_ff past the reference model); otherwise :func:`plan_feedforward`'s u_c and u_ff = 0."""
+    if feedforward == "two-channel":
+        u_c, u_ff = two_channel_setpoints(reference, model, plants, x_d, every, dt, coupling=coupling, lead_s=lead_s)
+        return np.asarray(u_c, np.float32), np.asarray(u_ff, np.float32)
+    u_c = plan_feedforward(reference, model, plants, x_d, every, dt, feedforward=feedforward, coupling=coupling,
+                           lead_s=lead_s)
+    return u_c, np.zeros_like(u_c)
 
 
 def two_channel_setpoints(reference, model: Geometry, plants, x_d, every: int, dt: float, *,
@@ -178,8 +194,9 @@ def evaluate_feedforward(config=None, *, trajectories=TRAJECTORIES, feedforwards
     feedforward, with MRAC (the description's gamma) and without it, on the coupled plant
     ``plant`` (a :data:`tentacle.COUPLINGS` name), as ``tentacle sim`` runs and scores it
     (:func:`tentacle.run_tentacle_sim` with the setpoints replaced). ``model``: the coupled
-    model the feedforward inverts. ``two_channel``: also the two-channel law, emulated (rows
-    ``"two-channel"``); ``measured``: also the inverse and the two-channel law with the
+    model the feedforward inverts (``"two-channel"`` runs the deployed law,
+    :func:`segment.adaptive_mrac`). ``two_channel``: also the two-channel law, emulated (rows
+    ``"two-channel (emulated)"``); ``measured``: also the inverse and the two-channel law with the
     gravity term at the measured angles, per update (``"... + measured G"``).
 
     Returns:
@@ -200,9 +217,11 @@ def evaluate_feedforward(config=None, *, trajectories=TRAJECTORIES, feedforwards
             rows.append(dict(trajectory=trajectory, feedforward=name, plant=plant, **scores))
 
         for name in feedforwards:
-            u_c = plan_feedforward(reference, geo, tentacle.plants, x_d, sim.setpoint_every, dt, feedforward=name,
-                                   coupling=model)
-            tip = run_tentacle_sim(sim._replace(setpoints=u_c)).summary["tip_rms_mm"]
+            u_c, u_ff = plan_channels(reference, geo, tentacle.plants, x_d, sim.setpoint_every, dt, feedforward=name,
+                                      coupling=model)
+            run = sim._replace(setpoints=u_c, u_ff=u_ff if name == "two-channel" else None,
+                               tentacle=tentacle._replace(feedforward=name))
+            tip = run_tentacle_sim(run).summary["tip_rms_mm"]
             row(name, dict(mrac=tip["mrac"], open_loop=tip["open_loop"]))
         h = sim.setpoint_every * dt
         against = (desired_motion(x_d, h, _lead(tentacle.plants, h, x_d.shape[1], None))[0], x_d)
@@ -212,7 +231,7 @@ def evaluate_feedforward(config=None, *, trajectories=TRAJECTORIES, feedforwards
         if two_channel:
             u_c, u_ff = two_channel_setpoints(reference, geo, tentacle.plants, x_d, sim.setpoint_every, dt,
                                               coupling=model)
-            row("two-channel", two_channel_tip_rms(sim, u_c, u_ff, geo))
+            row("two-channel (emulated)", two_channel_tip_rms(sim, u_c, u_ff, geo))
             if measured:
                 row("two-channel + measured G", two_channel_tip_rms(sim, u_c, u_ff, geo, against))
     return rows

@@ -141,6 +141,7 @@ class _Fixed(NamedTuple):
     models: tuple
     geometry: Geometry
     setpoints: jnp.ndarray  # (T_c, S, B)
+    feedforward: jnp.ndarray | None = None  # u_ff (T_c, S, B), the second channel, or None
 
 
 def _tick(controller, coupling: str, switched: bool, every: int, fixed: _Fixed, carry, noise):
@@ -151,12 +152,15 @@ def _tick(controller, coupling: str, switched: bool, every: int, fixed: _Fixed, 
     tick = carry[0][0].tick
     row = jnp.minimum(tick // every, fixed.setpoints.shape[0] - 1)
     u_rows = jax.lax.dynamic_index_in_dim(fixed.setpoints, row, 0, keepdims=False)
+    ff_rows = (None if fixed.feedforward is None
+               else jax.lax.dynamic_index_in_dim(fixed.feedforward, row, 0, keepdims=False))
     outs, ctrls, moments, lines, drifts = [], [], [], [], []
     for i in range(n_seg):
         ctrl_state, plant_state = carry[i]
         model = fixed.models[i]
         y = plant_state.x + model.params.noise_std_rad * noise[i]
-        out, ctrl = controller.step(fixed.ctrl_params[i], ctrl_state, segment.SegmentObs(u_rows[i], y))
+        obs = segment.SegmentObs(u_rows[i], y) if ff_rows is None else segment.SegmentObs(u_rows[i], y, ff_rows[i])
+        out, ctrl = controller.step(fixed.ctrl_params[i], ctrl_state, obs)
         moment, line, drift = sims.plant_actuate(model, plant_state, out.duty, tick, switched)
         outs.append((y, plant_state.x, out.x_m, out.u_c, out.duty, out.theta))
         ctrls.append(ctrl)
@@ -263,7 +267,8 @@ def _full(tree, shape):
 def tentacle_rollout(ctrl_params: segment.ControllerParams, plant_params: sims.PlantParams, geometry: Geometry,
                      setpoints, setpoint_every: int, duration_s: float, *, coupling: str = "full", seed: int = 0,
                      record_hz: float = segment.RECORD_HZ_PAPER, pwm: str = "averaged", chunk_s: float | None = None,
-                     shards: int | None = None, progress=None) -> TentacleTrace:
+                     shards: int | None = None, progress=None, feedforward=None,
+                     controller: segment.SegmentController | None = None) -> TentacleTrace:
     """Simulate B tentacles of S segments under MRAC on the coordinator's setpoints.
 
     Args:
@@ -279,6 +284,9 @@ def tentacle_rollout(ctrl_params: segment.ControllerParams, plant_params: sims.P
             device of every process (``B`` must be a multiple of their number) and the
             trace is gathered, whole, on every process.
         progress: called as ``progress(done_s, total_s)`` after each chunk.
+        feedforward: the second channel u_ff [duty units], shaped as ``setpoints``, or None.
+        controller: the segments' (a u_c controller: :func:`segment.mrac`, the default, or
+            :func:`segment.adaptive_mrac`, which the laws beyond the MIT rule and u_ff need).
     """
     if coupling not in COUPLINGS:
         raise ValueError(f"unknown coupling {coupling!r}; choose one of {', '.join(COUPLINGS)}")
@@ -302,12 +310,18 @@ def tentacle_rollout(ctrl_params: segment.ControllerParams, plant_params: sims.P
     if setpoints.ndim == 2:
         setpoints = setpoints[:, :, None]
     setpoints = np.broadcast_to(setpoints, setpoints.shape[:2] + (n_batch,))
+    if feedforward is not None:
+        feedforward = np.asarray(feedforward, np.float32)
+        feedforward = feedforward[:, :, None] if feedforward.ndim == 2 else feedforward
+        feedforward = np.broadcast_to(feedforward, setpoints.shape)
     ctrl_params, plant_params = _full(ctrl_params, shape), _full(plant_params, shape)
     gravity = np.asarray(geometry.gravity, np.float32)
     gravity = np.broadcast_to(gravity.reshape((3,) + (1,) * (gravity.ndim == 1)), (3, n_batch))  # batch last
     geometry = geometry._replace(**{f: _full(getattr(geometry, f), shape) for f in Geometry._fields
                                     if f != "gravity"}, gravity=gravity)
-    controller = segment.mrac()
+    controller = segment.mrac() if controller is None else controller
+    if controller.reference_kind != "u_c":
+        raise ValueError(f"the segments run a u_c controller on the coordinator's setpoints, got {controller.name!r}")
     prepared = sims.internal.prepare(controller, ctrl_params, plant_params, np.uint32(check_seed(seed)))
     models, (ctrl_state, plant_state) = jax.tree.map(np.asarray, prepared)
 
@@ -318,7 +332,7 @@ def tentacle_rollout(ctrl_params: segment.ControllerParams, plant_params: sims.P
 
     carry = tuple((split(ctrl_state, i), split(plant_state, i)) for i in range(n_seg))
     fixed = _Fixed(tuple(split(ctrl_params, i) for i in range(n_seg)), tuple(split(models, i) for i in range(n_seg)),
-                   geometry, setpoints)
+                   geometry, setpoints, feedforward)
     processes = jax.process_count()
     if processes > 1:
         n_shards = len(jax.devices())

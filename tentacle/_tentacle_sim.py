@@ -3,7 +3,7 @@
 The run: read the description (default: the shipped 8-segment tentacle), draw ``batch``
 tentacles (the first as described, the others with fabrication variance per segment),
 plan the path (IK, then the coordinator's u_c per 10 ms: eq. 9-10 of :mod:`tentacle._plan`, or the
-whole tentacle's inverse dynamics, :func:`tentacle.plan_feedforward`, by the description's
+whole tentacle's inverse dynamics, :func:`tentacle.plan_channels`, by the description's
 ``feedforward`` or the ``feedforward`` argument), and
 simulate them on the coupled plant (:mod:`tentacle._rollout`) twice in one batch: with
 MRAC (the description's gamma, or ``gamma_paper``) and without it (gamma = 0: the
@@ -31,10 +31,10 @@ from segment.internal import (
 
 from . import _plan
 from ._chain import Geometry, geometry
-from ._description import Tentacle, batch_plants, read_tentacle, resize
+from ._description import Tentacle, batch_plants, read_tentacle, resize, with_law
 from ._description_checks import check_feedforward
 from ._dynamics import COUPLINGS
-from ._feedforward import model_geometry, plan_feedforward
+from ._feedforward import model_geometry, plan_channels
 from ._plan import plan_path
 from ._rollout import TentacleTrace, check_memory, check_ticks, rollout_memory, segment_columns, tentacle_rollout
 
@@ -53,6 +53,7 @@ class TentacleSimPlan(NamedTuple):
     ctrl: segment.ControllerParams  # (S, 2B)
     geometry: Geometry
     parameters: dict
+    u_ff: np.ndarray | None = None  # the second channel (T_c, S) with feedforward "two-channel", else None
 
 
 class TentacleSimResult(NamedTuple):
@@ -93,12 +94,15 @@ def plan_tentacle_sim(config=None, *, segments: int | None = None, batch: int = 
                       trajectory: str = "figure-eight", duration_s: float = 20.0,
                       controller: str = "inverse_dynamics_mrac", gamma_paper: float | None = None,
                       bm: float | None = None, seed: int = 0, angles_csv=None, waypoints_csv=None,
-                      pwm: str = sims.PWM_MODES[0], feedforward: str | None = None) -> TentacleSimPlan:
+                      pwm: str = sims.PWM_MODES[0], feedforward: str | None = None,
+                      law: str | None = None) -> TentacleSimPlan:
     """Check every argument, read the description and plan the path; ``ValueError`` for bad ones.
 
     ``gamma_paper`` (1/(deg^2 s)) and ``bm`` (the reference model's gain b_m) replace every
     segment's own when given; ``pwm`` is the valves' PWM (:data:`sims.PWM_MODES`);
-    ``feedforward`` (:data:`tentacle.FEEDFORWARDS`) replaces the description's. Before
+    ``feedforward`` (:data:`tentacle.FEEDFORWARDS`) replaces the description's, ``law``
+    (:data:`segment.LAWS`) every segment's adaptive law, with the law's default gains
+    (:func:`tentacle.with_law`). Before
     anything large is allocated, the run's memory (:func:`tentacle_sim_memory`) is checked
     against what the machine has available.
     """
@@ -112,6 +116,8 @@ def plan_tentacle_sim(config=None, *, segments: int | None = None, batch: int = 
         raise ValueError(f"unknown PWM mode {pwm!r}; choose from {', '.join(sims.PWM_MODES)}")
     if feedforward is not None:
         check_feedforward(feedforward)
+    if law is not None and law not in segment.LAWS:
+        raise ParameterError("law", f"law must be one of {', '.join(segment.LAWS)}, got {law!r}")
     seed = check_seed(seed)
     if duration_s <= _plan.RAMP_S:
         raise ParameterError("duration_s", f"duration_s must be longer than the {_plan.RAMP_S:g} s blend from rest, "
@@ -131,6 +137,8 @@ def plan_tentacle_sim(config=None, *, segments: int | None = None, batch: int = 
     check_memory(tentacle_sim_memory(n_seg, batch, duration_s, coupling, dt), _what(n_seg, batch, duration_s))
     if segments is not None:
         tentacle = resize(tentacle, n_seg, seed)
+    if law is not None:
+        tentacle = with_law(tentacle, law)
     ctrl = tentacle.controllers
     if gamma_si is not None:
         ctrl = ctrl._replace(gamma=np.broadcast_to(gamma_si, np.shape(ctrl.gamma)).astype(np.float32))
@@ -140,15 +148,19 @@ def plan_tentacle_sim(config=None, *, segments: int | None = None, batch: int = 
     every = int(round(1.0 / (_plan.COORDINATOR_HZ * dt)))
     plan, trajectory, scale = plan_path(tentacle, trajectory, duration_s, seed, angles_csv, waypoints_csv)
     feedforward = tentacle.feedforward if feedforward is None else feedforward
+    tentacle = tentacle._replace(feedforward=feedforward)
     # The coordinator's model: the description's tentacle (lumped masses, its nominal plants),
     # whatever the simulated plant's coupling and the batch's fabrication variance.
-    setpoints = plan_feedforward(ctrl.model, model_geometry(tentacle), tentacle.plants, plan.x_d, every, dt,
-                                 feedforward=feedforward)
+    setpoints, u_ff = plan_channels(ctrl.model, model_geometry(tentacle), tentacle.plants, plan.x_d, every, dt,
+                                    feedforward=feedforward)
     plants = batch_plants(tentacle, batch, seed)
     plants = jax.tree.map(lambda a: np.concatenate([a, a], axis=1), plants)
     with_mrac = np.concatenate([np.ones(batch), np.zeros(batch)])[None, :]
     ctrl = segment_columns(ctrl)
-    ctrl = ctrl._replace(gamma=np.asarray(ctrl.gamma) * with_mrac)
+    # The open-loop half adapts nothing: every adaptation gain off (sigma then leaves theta at theta_init).
+    gains = ctrl.gains._replace(gamma_bias=np.asarray(ctrl.gains.gamma_bias) * with_mrac,
+                                gamma_lyapunov=np.asarray(ctrl.gains.gamma_lyapunov) * with_mrac)
+    ctrl = ctrl._replace(gamma=np.asarray(ctrl.gamma) * with_mrac, gains=gains)
     a1 = np.asarray(plants.a1)
     geo = geometry(tentacle.lengths_m[:, None], tentacle.twists_rad[:, None], tentacle.masses_kg[:, None],
                    tentacle.tip_payload_kg, tentacle.stiffness_nm_per_rad[:, None], a1, tentacle.gravity_m_s2)
@@ -158,7 +170,10 @@ def plan_tentacle_sim(config=None, *, segments: int | None = None, batch: int = 
                       bm=None if bm is None else float(bm), pwm=pwm, feedforward=feedforward,
                       coordinator_hz=_plan.COORDINATOR_HZ, unreachable_goals=plan.unreachable,
                       path_scale=scale if trajectory in ("figure-eight", "circle") else None)
-    return TentacleSimPlan(tentacle, plan, setpoints, every, plants, ctrl, geo, parameters)
+    laws = sorted(set(tentacle.laws)) if tentacle.laws else [segment.LAWS[0]]
+    parameters["laws"] = laws
+    return TentacleSimPlan(tentacle, plan, setpoints, every, plants, ctrl, geo, parameters,
+                           u_ff if feedforward == "two-channel" else None)
 
 
 def _what(n_seg: int, batch: int, duration_s: float) -> str:
@@ -179,7 +194,8 @@ def run_tentacle_sim(plan: TentacleSimPlan, progress=None) -> TentacleSimResult:
     trace = tentacle_rollout(plan.ctrl, plan.plants, plan.geometry, plan.setpoints,
                              plan.setpoint_every, p["duration_s"],
                              coupling=p["coupling"], seed=p["seed"], pwm=p.get("pwm", sims.PWM_MODES[0]),
-                             chunk_s=min(5.0, p["duration_s"]), progress=progress)
+                             chunk_s=min(5.0, p["duration_s"]), progress=progress, feedforward=plan.u_ff,
+                             controller=plan.tentacle.controller)
     tentacle = plan.tentacle
     r, s, nb = trace.q.shape
     q_flat = np.moveaxis(trace.q, 2, 1).reshape(r * nb, s)

@@ -59,7 +59,7 @@ def numpy_tentacles(ctrl, plants, geo: Geometry, setpoints, n_ticks: int, coupli
     def full(a):
         return np.broadcast_to(np.asarray(a, f32), shape).copy()
 
-    c = {k: full(v) for k, v in ctrl._asdict().items() if k != "model"}
+    c = {k: full(v) for k, v in ctrl._asdict().items() if k not in ("model", "gains")}
     m = {k: full(v) for k, v in ctrl.model._asdict().items()}
     p = {k: full(v) for k, v in plants._asdict().items()}
     g = Geometry(*(np.asarray(np.broadcast_to(np.asarray(a, f32), shape if np.ndim(a) else ()), f32)

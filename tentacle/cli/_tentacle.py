@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 import sims
+from segment import LAWS
 
 from ._common import (
     INTERRUPT_NOTE,
@@ -39,9 +40,14 @@ def add_tentacle_sim_args(p) -> None:
     p.add_argument("--coupling", choices=("full", "gravity", "none", "distributed"),
                    help="the simulated plant: full Lagrangian model (default), gravity moment only, independent "
                         "segments, or the full model with each segment's mass along its arc")
-    p.add_argument("--feedforward", choices=("eq9-10", "inverse"),
-                   help="how the coordinator plans u_c: the paper's eq. 9-10 per segment, or the whole tentacle's "
-                        "inverse dynamics (an open-loop law: compare the open-loop row); default: the description's")
+    p.add_argument("--feedforward", choices=("eq9-10", "inverse", "two-channel"),
+                   help="how the coordinator plans u_c: the paper's eq. 9-10 per segment, the whole tentacle's "
+                        "inverse dynamics (an open-loop law: compare the open-loop row), or both on two channels "
+                        "(eq. 9-10's u_c and the inverse's remainder past the reference model); default: the "
+                        "description's")
+    p.add_argument("--law", choices=LAWS,
+                   help="every segment's adaptive law, with its default gains (segment.LAWS; default: the "
+                        "description's, the paper's MIT rule unless it says otherwise)")
     p.add_argument("--trajectory", choices=("figure-eight", "circle", "knob"),
                    help="tip path (figure-eight, circle) or random per-segment angles (knob); default figure-eight")
     p.add_argument("--angles-csv", metavar="CSV", help="per-segment angles to follow: t [s], one column per "
@@ -104,7 +110,7 @@ def run_tentacle_command(args) -> int:
                          duration_s=20.0 if args.duration is None else args.duration,
                          controller=args.controller or "inverse_dynamics_mrac", gamma_paper=args.gamma, bm=args.bm,
                          seed=args.seed, angles_csv=args.angles_csv, waypoints_csv=args.waypoints, pwm=args.pwm,
-                         feedforward=args.feedforward)
+                         feedforward=args.feedforward, law=args.law)
     rrd, png = _tentacle_outputs(args)
     progress = None if (args.json or args.no_progress) else in_main_thread(progress_bar())
     INTERRUPT_NOTE[:] = ["starting the tentacle run; nothing was written"]
