@@ -102,7 +102,8 @@ def test_on_the_coupled_plant_the_inverse_is_exact_open_loop_and_the_emulation_i
     ideal actuators (no bias, symmetric chambers, no drift: what the model leaves out): open loop,
     the whole tentacle's inverse dynamics puts the tip within 0.1 mm of its path, where eq. 9-10
     miss by millimetres. The two-channel emulation with u_ff = 0 scores what
-    tentacle.run_tentacle_sim scores (the same tick, the same noise)."""
+    tentacle.run_tentacle_sim scores (the same tick, the same noise), and with the planned u_ff what
+    the deployed law (segment.adaptive_mrac on the rollout's second channel) scores."""
     sim = tentacle.plan_tentacle_sim(segments=3, trajectory="knob", duration_s=4.0, seed=1)
     p = sim.plants
     ideal = sim._replace(plants=p._replace(bias_duty=0.0 * p.bias_duty, gain_pos=np.ones_like(p.gain_pos),
@@ -110,7 +111,7 @@ def test_on_the_coupled_plant_the_inverse_is_exact_open_loop_and_the_emulation_i
     t = sim.tentacle
     g = tentacle.model_geometry(t)
     scores = {}
-    for name in tentacle.FEEDFORWARDS:
+    for name in ("eq9-10", "inverse"):
         u_c = tentacle.plan_feedforward(t.controllers.model, g, t.plants, sim.plan.x_d, sim.setpoint_every, 1e-3,
                                         feedforward=name)
         scores[name] = tentacle.run_tentacle_sim(ideal._replace(setpoints=u_c)).summary["tip_rms_mm"]
@@ -118,6 +119,14 @@ def test_on_the_coupled_plant_the_inverse_is_exact_open_loop_and_the_emulation_i
     emulated = tentacle.two_channel_tip_rms(ideal, ideal.setpoints, np.zeros_like(ideal.setpoints), g)
     for key in ("mrac", "open_loop"):
         assert emulated[key] == pytest.approx(scores["eq9-10"][key], rel=1e-3, abs=1e-3)
+    u_c, u_ff = tentacle.plan_channels(t.controllers.model, g, t.plants, sim.plan.x_d, sim.setpoint_every, 1e-3,
+                                       feedforward="two-channel")
+    assert np.abs(u_ff).max() > 1.0  # the second channel carries something
+    native = tentacle.run_tentacle_sim(ideal._replace(setpoints=u_c, u_ff=u_ff,
+                                                      tentacle=t._replace(feedforward="two-channel")))
+    emulated = tentacle.two_channel_tip_rms(ideal, u_c, u_ff, g)
+    for key in ("mrac", "open_loop"):
+        assert native.summary["tip_rms_mm"][key] == pytest.approx(emulated[key], rel=2e-3, abs=2e-3)
 
 
 def test_sim_and_the_description_choose_the_feedforward_and_the_sim_sends_its_table():
