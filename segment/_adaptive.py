@@ -47,8 +47,9 @@ and ``V' = -q e^2 <= 0`` for ``theta' = gamma (B' P eps) u_c``; ``q / (2 a1m)`` 
 ``gamma_lyapunov``. The rate ``e'`` is the model's ``v_m`` less the measured angle's differences,
 low-passed with :data:`ERROR_RATE_FILTER_S` (raw differences carry the sensor noise times 1/dt).
 
-Non-finite guards: a non-finite x (sensor fault) leaves every gain and ``x_rate`` unchanged and
-``x(n-1)`` at the last finite reading, as :func:`segment.mit_rule_update` does for theta.
+Non-finite guards: a non-finite x (sensor fault) adds no increment to any gain (the leakage goes
+on: it needs no measurement), leaves ``x_rate`` unchanged and ``x(n-1)`` at the last finite
+reading; with ``sigma = 0`` the gains keep their values, as :func:`segment.mit_rule_update` does.
 """
 
 from __future__ import annotations
