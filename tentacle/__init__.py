@@ -21,7 +21,8 @@ a piecewise-constant-curvature arc. This face re-exports the tentacle body; it d
 * Runs: :func:`tentacle_rollout` (the fast batched simulator, NumPy out),
   :func:`tentacle_closed_loop` (pure JAX, for ``jit``, ``vmap`` and ``grad``), and the main job
   (``tentacle sim``): :func:`plan_tentacle_sim`, :func:`run_tentacle_sim`.
-* Fitting front end: :func:`fit_files`, :func:`write_segment_config`, :func:`read_segment_config`.
+* Fitting front end: :func:`fit_files`, :func:`write_segment_config`, :func:`read_segment_config`,
+  :func:`fitted_description` (a description with the fitted plants).
 
 Wings: :mod:`tentacle.deploy` (segment nodes and the coordinator over zenoh),
 :mod:`tentacle.bench`, :mod:`tentacle.viz` (rerun and matplotlib), :mod:`tentacle.cli`.
@@ -75,7 +76,7 @@ from ._feedforward import (
     two_channel_setpoints,
     two_channel_tip_rms,
 )
-from ._fit import FitReport, fit_files, read_segment_config, write_segment_config
+from ._fit import FitReport, fit_files, fitted_description, read_segment_config, write_segment_config
 from ._ik import IKResult, solve_ik, solve_ik_trajectory
 from ._kinematics import (
     arc_transform,
@@ -188,5 +189,6 @@ __all__ = [
     "two_channel_tip_rms",
     "waypoints",
     "write_segment_config",
+    "fitted_description",
     "write_tentacle",
 ]

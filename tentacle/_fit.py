@@ -138,6 +138,30 @@ def write_segment_config(report: FitReport, path) -> Path:
     return path
 
 
+def fitted_description(report: FitReport, base=None):
+    """The tentacle description ``base`` (a path, a :class:`tentacle.Tentacle`, or None: the
+    shipped one) with each fitted segment's plant replaced by its fit: a1, a2, b, delay_s,
+    gain_pos = 1 and gain_neg (:func:`write_segment_config`'s fields; the plant's other fields,
+    which a fit does not estimate, stay as ``base`` gives them). Segment ``k`` of the traces is
+    segment ``k`` of the tentacle, base to tip; ``ValueError`` naming the segment when the
+    traces hold a segment the tentacle does not have, or a fit that is not finite."""
+    from ._description import Tentacle, read_tentacle
+
+    tentacle = base if isinstance(base, Tentacle) else read_tentacle(base)
+    n_seg = len(tentacle.lengths_m)
+    plants = {k: np.array(np.broadcast_to(np.asarray(v, float), (n_seg,))) for k, v in tentacle.plants._asdict().items()}
+    for f in report.fits:
+        if not 0 <= f.segment < n_seg:
+            raise ValueError(f"the traces hold segment {f.segment}; the tentacle {tentacle.name!r} has segments "
+                             f"0..{n_seg - 1}")
+        values = {"a1": f.a1, "a2": f.a2, "b": f.b, "delay_s": f.delay_s, "gain_pos": 1.0, "gain_neg": f.b_neg / f.b}
+        for key, value in values.items():
+            if not math.isfinite(float(value)):
+                raise ValueError(f"the fit of segment {f.segment} has {key} = {float(value)!r}")
+            plants[key][f.segment] = float(value)
+    return tentacle._replace(plants=sims.plant_params(**plants))
+
+
 #: The plant fields of a ``[segments.<id>]`` table: the first four required, the gains 1 if absent.
 CONFIG_PLANT_FIELDS = ("a1", "a2", "b", "delay_s", "gain_pos", "gain_neg")
 

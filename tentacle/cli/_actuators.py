@@ -92,11 +92,14 @@ def _check_fits(report) -> None:
 
 
 def cmd_fit(args) -> int:
-    from tentacle import fit_files, write_segment_config
+    from tentacle import fit_files, fitted_description, read_tentacle, write_segment_config, write_tentacle
     from tentacle.viz import plot_fit
 
     outputs = {flag: output_file(path, flag) for flag, path in (("--plot", args.plot),
-                                                                 ("--write-config", args.write_config)) if path}
+                                                                 ("--write-config", args.write_config),
+                                                                 ("--write-description", args.write_description))
+               if path}
+    base = read_tentacle(args.config) if args.write_description else None  # a bad description fails first
     check_distinct_paths(outputs, {f"FILE {path}": path for path in args.files})
     t0 = time.perf_counter()
     report = interruptible(fit_files, args.files, model=args.model, estimate_delay=args.delay,
@@ -108,6 +111,8 @@ def cmd_fit(args) -> int:
         written.append(str(plot_fit(report, args.plot)))
     if args.write_config:
         written.append(str(write_segment_config(report, args.write_config)))
+    if args.write_description:
+        written.append(str(write_tentacle(fitted_description(report, base), args.write_description)))
     if not args.json:
         print(f"fitted {len(report.fits)} segment(s) ({args.model} model, dead time "
               f"{'estimated' if args.delay else 'held at 0 (--no-delay)'}) in {elapsed:.1f} s")

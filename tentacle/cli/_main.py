@@ -88,6 +88,10 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument("--degrees", action="store_true", help="the x column is in degrees (converted on reading)")
     fit.add_argument("--plot", metavar="PNG", help="plot data against the fitted responses")
     fit.add_argument("--write-config", metavar="TOML", help="write fitted plants + reference model as TOML")
+    fit.add_argument("--write-description", metavar="TOML",
+                     help="write a tentacle description: --config's (default: the shipped tentacle8) with each "
+                          "fitted segment's plant replaced by its fit, for tentacle tune / sim / demo --config")
+    fit.add_argument("--config", metavar="TOML", help="the description --write-description starts from")
     fit.add_argument("--json", action="store_true")
     fit.set_defaults(func=cmd_fit)
 
