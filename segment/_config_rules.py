@@ -6,6 +6,7 @@ a node's runtime config write (a frame on ``.../config``). Both are checked here
 
 * each value finite and within :data:`CONFIG_BOUNDS` (the ranges a config frame may
   carry; ``gamma`` in SI, 1/(rad^2 s), or ``gamma_paper`` in the paper's 1/(deg^2 s));
+* ``split`` (the adaptive law's, :class:`segment.AdaptiveGains`) 0 or 1;
 * ``theta_min <= theta_max`` and ``duty_min < duty_max``;
 * the reference model (eq. 6-8) stable at the tick ``dt``: :func:`reference_model_stable`.
 
@@ -23,13 +24,21 @@ from ._validate import ParameterError
 
 #: Per setting ``(low, high, low is inclusive)``; ``high`` is always inclusive. Units: gamma
 #: 1/(rad^2 s), a1m 1/s^2, a2m 1/s, bm 1/s^2 per duty unit, hold_s s, uc_limit duty units,
-#: duty_min/duty_max %, theta_min/theta_max [-] (the MRAC gain). These are the ranges of a
-#: config frame: ``transport.CONFIG_BOUNDS`` holds the same numbers (segment may not import
-#: transport, so the numbers live here as well).
+#: duty_min/duty_max %, theta_min/theta_max [-] (the MRAC gain), then the adaptive law's gains
+#: (:class:`segment.AdaptiveGains`, wire format v3): gamma_bias [duty units/(rad s)] and
+#: gamma_lyapunov [1/(rad s duty unit)] up to 1e5 like gamma (200 and 1e5 times their laws'
+#: defaults), normalization [1/rad^2] up to 1e5 (the MIT increment then halved at |x_m| =
+#: 3 mrad), sigma [1/s] up to 1000 (sigma dt = 1 at the paper's 1 kHz: theta back at theta_init
+#: in one tick; beyond, the leakage overshoots it), split in [0, 1] and 0 or 1 exactly, and
+#: bias_limit [duty units] up to 50 (the bias then spans the whole 0-100 % duty about its 50 %
+#: centre). These are the ranges of a config frame: ``transport.CONFIG_BOUNDS`` holds the same
+#: numbers (segment may not import transport, so the numbers live here as well).
 CONFIG_BOUNDS = {
     "gamma": (0.0, 1e5, True), "a1m": (0.0, 1e7, False), "a2m": (0.0, 1e5, False), "bm": (0.0, 1e5, False),
     "hold_s": (0.0, 10.0, True), "uc_limit": (0.0, 50.0, False), "duty_min": (0.0, 100.0, True),
     "duty_max": (0.0, 100.0, True), "theta_min": (-100.0, 100.0, True), "theta_max": (-100.0, 100.0, True),
+    "gamma_bias": (0.0, 1e5, True), "gamma_lyapunov": (0.0, 1e5, True), "normalization": (0.0, 1e5, True),
+    "sigma": (0.0, 1000.0, True), "split": (0.0, 1.0, True), "bias_limit": (0.0, 50.0, True),
 }
 
 
@@ -80,6 +89,9 @@ eq. 7-8, needs a1m dt/2 < a2m < 2/dt: here a1m < 920000 and a2m < 2000)
             _bounded(name, float(value), *CONFIG_BOUNDS["gamma"], scale=GAMMA_PAPER_TO_SI)
         elif name in CONFIG_BOUNDS:
             _bounded(name, float(value), *CONFIG_BOUNDS[name])
+    if "split" in values and float(values["split"]) not in (0.0, 1.0):
+        raise ParameterError("split", f"split must be 0 (one gain) or 1 (a gain per sign of u_c), got "
+                                      f"{float(values['split']):g}")
     if "theta_min" in values and "theta_max" in values and values["theta_min"] > values["theta_max"]:
         raise ParameterError("theta_max", f"theta_max = {values['theta_max']:g} is below theta_min = "
                                           f"{values['theta_min']:g}")

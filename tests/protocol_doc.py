@@ -209,11 +209,12 @@ def distinctive_frames() -> list:
     rows = np.array([(0.1, 0.2, -0.3, 1.5, 5.0, 55.0), (0.4, 0.5, -0.6, 1.25, -7.0, 20.0),
                      (-0.7, -0.8, 0.9, 0.75, 12.0, 99.5)], transport.TELEMETRY_DTYPE)
     return [
-        transport.encode_setpoint(0x0102, 0x03040506, 0x0708090A0B0C0D0E, transport.MODE_XD, 777, -1.25),
+        transport.encode_setpoint(0x0102, 0x03040506, 0x0708090A0B0C0D0E, transport.MODE_XD, 777, -1.25, 3.5),
         transport.encode_telemetry(0x0201, 7, 99, 123456, transport.FLAG_SAFE | transport.FLAG_SETPOINT_REJECTED, 4242,
                                    4000, rows),
         transport.encode_config(0x0301, 5, 6, transport.Config(transport.CONFIG_WRITE, 1234, 1.5, 4000.0, 460.0, 100.0,
-                                                               0.25, 30.0, 20.0, 80.0, -2.0, 10.0)),
+                                                               0.25, 30.0, 20.0, 80.0, -2.0, 10.0, 7.0, 2.5, 0.75,
+                                                               0.125, 1.0, 12.0)),
         transport.encode_diagnostics(0x0401, 8, 9, transport.Diagnostics(1, 2, 3, 4, 5.5, 6.5, 7.5, 8.5, 9.5,
                                                                          transport.STATE_SAFE, (11, 22, 33))),
     ]

@@ -9,7 +9,8 @@ import pytest
 import segment
 import segment.embedded
 import sims
-from segment.embedded import LoopState, RingStats, loop_step
+from segment.embedded import RingStats, loop_step
+from segment.embedded._loop import loop_state
 
 
 class RecordingHardware:
@@ -52,8 +53,7 @@ def test_numpy_loop_step_equals_the_jax_controller(mode):
     measured = rng.normal(0, 0.2, (ticks, n)).astype(np.float32)
     measured[100:105, 2] = np.nan
     np_params = jax.tree.map(lambda a: np.array(np.broadcast_to(np.asarray(a, np.float32), (n,))), params)
-    state = LoopState(np.zeros(n, np.float32), np.zeros(n, np.float32), np_params.theta_init.copy(),
-                      np.zeros((k + 1, n), np.float32))
+    state = loop_state(np_params.theta_init, k)
     jax_state = controller.init(jax.tree.map(lambda a: np.broadcast_to(np.asarray(a, np.float32), (n,)), params))
     step = jax.jit(controller.step)
     safe = np.zeros(n, bool)
@@ -228,3 +228,87 @@ def test_on_time_ticks_trip_the_wall_clock_watchdog_at_the_counted_tick():
             if trips[0]:
                 ticks[wall_clock] = k
     assert ticks == {False: 21, True: 21}
+
+
+def _mit_loop_step(params, state, tick, reference, x, safe, k):
+    """The node's tick before the law family (eq. 4-5 and 9-10 alone), from segment's MIT laws."""
+    dt = params.dt_s
+    reference = np.where(safe, np.float32(0.0), reference).astype(np.float32)
+    if k > 0:
+        state.xm_history[tick % (k + 1)] = state.x_m
+        u_c = segment.inverse_dynamics_uc(params.model, reference, state.x_m, state.v_m,
+                                          state.xm_history[(tick + 1) % (k + 1)], np.float32(k) * dt)
+    else:
+        u_c = segment.saturate_uc(reference, params.model.uc_limit)
+    theta = np.where(safe, state.theta, segment.mit_rule_update(state.theta, x, state.x_m, params.gamma, dt,
+                                                                params.theta_min, params.theta_max))
+    duty = np.where(safe, params.duty_center, segment.mrac_duty(u_c, theta, params.duty_center, params.duty_min,
+                                                                params.duty_max))
+    model = segment.reference_model_step(params.model, segment.ReferenceModelState(state.x_m, state.v_m), u_c,
+                                         np.float32(tick) * dt, dt)
+    sample = np.stack([state.x_m, state.v_m, theta, u_c, duty]).astype(np.float32)
+    return sample, state._replace(x_m=model.x_m.astype(np.float32), v_m=model.v_m.astype(np.float32),
+                                  theta=theta.astype(np.float32))
+
+
+@pytest.mark.parametrize("mode", ["u_c", "x_d"])
+def test_zero_extra_gains_are_the_paper_mit_loop_bit_for_bit(mode):
+    """The law family with every extra gain 0 (``law="mit"``) computes today's MIT-rule tick to the
+    bit: theta, duty, u_c and the model, NaN readings and safe segments included."""
+    n, ticks = 6, 2000
+    params = _params(n)
+    np_params = jax.tree.map(lambda a: np.array(np.broadcast_to(np.asarray(a, np.float32), (n,))), params)
+    assert all(float(np.max(g)) == 0.0 for g in np_params.gains[:5])  # the default law is "mit"
+    k = segment.HORIZON_TICKS_PAPER if mode == "x_d" else 0
+    rng = np.random.default_rng(4)
+    reference = (rng.normal(0, 15, (ticks, n)) if mode == "u_c" else rng.normal(0, 0.3, (ticks, n))).astype(np.float32)
+    measured = rng.normal(0, 0.2, (ticks, n)).astype(np.float32)
+    measured[300:304, 1], measured[900, 4] = np.nan, np.inf
+    safe_ticks = rng.random((ticks, n)) < 0.05
+    family, mit = loop_state(np_params.theta_init, k), loop_state(np_params.theta_init, k)
+    for tick in range(ticks):
+        a, family = loop_step(np_params, family, tick, reference[tick], measured[tick], safe_ticks[tick], k)
+        b, mit = _mit_loop_step(np_params, mit, tick, reference[tick], measured[tick], safe_ticks[tick], k)
+        assert np.array_equal(a.view(np.uint32), b.view(np.uint32)), tick
+    assert np.ptp(family.theta) > 0.0 and np.array_equal(family.adaptive.theta_neg, family.theta)
+
+
+@pytest.mark.parametrize("law", segment.LAWS)
+def test_the_loop_runs_each_law_as_the_jax_adaptive_controller(law):
+    """One source of the law family: the loop's NumPy tick and ``segment.adaptive_mrac`` (JAX)
+    agree tick for tick for every law, with the second channel u_ff and NaN readings."""
+    n, ticks = 3, 600
+    params = segment.controller_params(gamma_paper=0.02, bm=100.0, law=law, theta_init=np.array([0.8, 1.0, 1.2]))
+    controller = segment.adaptive_mrac()
+    rng = np.random.default_rng(5)
+    reference = rng.normal(0, 10, (ticks, n)).astype(np.float32)
+    feedforward = rng.normal(0, 2, (ticks, n)).astype(np.float32)
+    measured = (0.2 * np.sin(np.arange(ticks) / 40.0)[:, None] + rng.normal(0, 0.005, (ticks, n))).astype(np.float32)
+    measured[100:103, 2] = np.nan
+    np_params = jax.tree.map(lambda a: np.array(np.broadcast_to(np.asarray(a, np.float32), (n,))), params)
+    state = loop_state(np_params.theta_init, 0)
+    jax_state = controller.init(np_params)
+    step = jax.jit(controller.step)
+    safe = np.zeros(n, bool)
+    for tick in range(ticks):
+        sample, state = loop_step(np_params, state, tick, reference[tick], measured[tick], safe, 0,
+                                  feedforward=feedforward[tick])
+        out, jax_state = step(np_params, jax_state, segment.SegmentObs(reference[tick], measured[tick], feedforward[tick]))
+        np.testing.assert_allclose(sample[2], out.theta, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(sample[4], out.duty, rtol=1e-5, atol=1e-4)
+    for name in ("theta_neg", "theta_bias", "x_rate"):
+        np.testing.assert_allclose(getattr(state.adaptive, name), getattr(jax_state.adaptive, name), rtol=1e-4,
+                                   atol=1e-5, err_msg=name)
+
+
+def test_the_second_channel_applies_with_its_setpoint_at_the_tick_boundary():
+    hw = RecordingHardware(2)
+    params = segment.controller_params(gamma_paper=0.0, bm=100.0)
+    loop = segment.embedded.EmbeddedLoop(params, hw)
+    loop.offer_setpoint(0, 5.0, 1, 0, feedforward=9.0)
+    loop.offer_setpoint(0, 7.0, 2, 0, feedforward=-2.0)  # newest wins, value and u_ff together
+    loop.offer_setpoint(1, 5.0, 1, 0)  # an existing caller: no u_ff
+    sample, _ = loop.tick(0)
+    assert sample[5].tolist() == [7.0 + 50.0 - 2.0, 55.0] and loop.feedforward.tolist() == [-2.0, 0.0]
+    sample, _ = loop.tick(0)  # u_ff stays until the next setpoint
+    assert sample[5, 0] == 55.0

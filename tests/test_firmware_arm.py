@@ -13,6 +13,7 @@ install; with ``TENTACLE_REQUIRE_QEMU=1`` (CI, ``.ci/run``) it fails instead.
 import json
 import os
 
+import jax
 import numpy as np
 import pytest
 
@@ -32,6 +33,7 @@ from tests.test_firmware_ctrl import (
     row,
     with_faults,
 )
+from tests.test_firmware_laws import law_params
 
 MISSING = fw.missing_tools()
 if MISSING and os.environ.get("TENTACLE_REQUIRE_QEMU") == "1":
@@ -55,10 +57,25 @@ def test_the_images_build_with_the_firmware_flags_no_heap_and_small():
 
 # -- bit-identical replays: the ARM build, the host build and the Python loop -----------------------------------------
 
+#: The law family on the ARM build: every law at its defaults, and ``combined`` with gains none a
+#: power of two (tests/test_firmware_laws.py runs them with u_ff on the host).
+ARM_LAWS = (*segment.LAWS, "combined")
+ARM_LAW_OVERRIDES = dict(normalization=3.0, sigma=0.3, gamma_bias=70.0, bias_limit=5.0)
+
+
 def _experiment(kind):
     """The host parity tests' experiment (tests/test_firmware_ctrl.py): params, full-rate readings
-    with failed reads, references, the loop's mode and horizon."""
-    if kind == "sine":
+    with failed reads, references, the loop's mode and horizon; ``laws``: the sine experiment with
+    one segment per law of :data:`ARM_LAWS`."""
+    if kind == "laws":
+        n = len(ARM_LAWS)
+        rows = [law_params([law], {law: ARM_LAW_OVERRIDES} if i == n - 1 else None, bm=80.0)
+                for i, law in enumerate(ARM_LAWS)]
+        params = jax.tree.map(lambda *a: np.concatenate(a), *rows)
+        names, freqs = [("1", "2", "3")[i % 3] for i in range(n)], np.array([(0.5, 2.0)[i % 2] for i in range(n)])
+        controller, reference = segment.adaptive_mrac(), sims.sine(np.full(n, 30.0), freqs)
+        mode, horizon = "u_c", 0
+    elif kind == "sine":
         names, freqs, gammas, amps, bms, tmins, tmaxs = map(list, zip(*SINE_CASES))
         params = segment.controller_params(gamma_paper=np.array(gammas), bm=np.array(bms), theta_min=np.array(tmins),
                                            theta_max=np.array(tmaxs), hold_s=0.05)
@@ -90,7 +107,7 @@ def _offers(reference):
     return offers
 
 
-@pytest.mark.parametrize("kind", ["sine", "step"])
+@pytest.mark.parametrize("kind", ["sine", "step", "laws"])
 def test_the_30_s_replays_give_the_host_builds_and_the_python_loops_outputs_bit_for_bit(kind):
     params, x, reference, mode, horizon = _experiment(kind)
     n, ticks = x.shape
@@ -103,6 +120,10 @@ def test_the_30_s_replays_give_the_host_builds_and_the_python_loops_outputs_bit_
         assert same.all(), (name, {f: int((~same[:, j]).sum()) for j, f in enumerate(fields)})
         assert np.array_equal(arm["flags"].T & SEG_OUT_SAFE != 0, other["safe"]), name
     assert np.all(arm["tick"] == np.arange(ticks))
+    if kind == "laws":  # the gains are the laws' (the bias moves the duty where it is on)
+        gains = fw.seg_params(row(params, n - 1), horizon, 100)
+        assert gains.normalization == 3.0 and gains.gamma_bias == 70.0 and np.ptp(rows[:, 3], axis=0).min() > 0.01
+        return
     tripped = arm["flags"].T & SEG_OUT_TRIPPED != 0
     # the guards acted as on the host: the start hold, the watchdog gap, the failed reads, the saturations
     assert_common_events({"x": x, "fw": {"rows": rows, "tripped": tripped, "safe": arm["flags"].T & SEG_OUT_SAFE != 0,

@@ -111,6 +111,8 @@ static seg_params_t paper(uint32_t horizon)
     p.dt_s = 0.001f;
     p.horizon_ticks = horizon;
     p.watchdog_ticks = 100u;
+    p.gamma_bias = p.gamma_lyapunov = p.normalization = p.sigma = p.split = 0.0f;
+    p.bias_limit = 6.0f;
     return p;
 }
 
@@ -133,9 +135,9 @@ int main(void)
             float x;
             if (i % 5000u < 4700u && rng_next(&rng) % 10u == 0u) {
                 const float v = horizons[c] ? uniform(&rng, -1.0f, 1.0f) : uniform(&rng, -50.0f, 50.0f);
-                if (seg_offer_setpoint(&ctrl, v, i) != SEG_CTRL_OK) return fail("offer", i, c);
+                if (seg_offer_setpoint(&ctrl, v, 0.0f, i) != SEG_CTRL_OK) return fail("offer", i, c);
             }
-            if (rng_next(&rng) % 97u == 0u && seg_offer_setpoint(&ctrl, NAN, i) != SEG_ERR_NOT_FINITE)
+            if (rng_next(&rng) % 97u == 0u && seg_offer_setpoint(&ctrl, NAN, 0.0f, i) != SEG_ERR_NOT_FINITE)
                 return fail("a NaN setpoint was accepted", i, c);
             if (i % 20000u == 19999u) {
                 seg_params_t bad;

@@ -263,11 +263,13 @@ def test_failed_reads_keep_theta_report_the_last_good_angle_and_match_the_python
         assert fw[k, 5] == np.clip(15.0 * fw[k, 3] + 50.0, 20.0, 80.0)  # duty from u_c theta, eq. (4)
     # a non-finite setpoint is ignored; the pending one stays
     lib, ref = fc.library(), ctypes.byref(ctrl.state)
-    assert lib.seg_offer_setpoint(ref, 3.0, 7) == 0
-    assert lib.seg_offer_setpoint(ref, float("nan"), 8) == fc.ERRORS["NOT_FINITE"]
-    assert lib.seg_offer_setpoint(ref, float("inf"), 9) == fc.ERRORS["NOT_FINITE"]
+    assert lib.seg_offer_setpoint(ref, 3.0, 1.5, 7) == 0
+    assert lib.seg_offer_setpoint(ref, float("nan"), 0.0, 8) == fc.ERRORS["NOT_FINITE"]
+    assert lib.seg_offer_setpoint(ref, float("inf"), 0.0, 9) == fc.ERRORS["NOT_FINITE"]
+    for feedforward in (float("nan"), float("inf"), float("-inf")):  # the second channel likewise
+        assert lib.seg_offer_setpoint(ref, 4.0, feedforward, 10) == fc.ERRORS["NOT_FINITE"]
     s = ctrl.update(0.0)
-    assert s.applied and s.u_c == 3.0 and ctrl.state.last_seq == 7
+    assert s.applied and s.u_c == 3.0 and ctrl.state.last_seq == 7 and ctrl.state.feedforward == 1.5
 
 
 def test_setpoints_apply_at_the_next_tick_boundary_newest_wins():

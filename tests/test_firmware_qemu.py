@@ -175,7 +175,7 @@ def _rejected_frames(count: int, seed: int = 11, long_ones: int = 20) -> list:
 
 def _reject_vectors() -> list:
     vectors = [frame for name, expect, frame in _vectors() if expect != "ok"]
-    assert len(vectors) == 17 and all(BoardModel(3).verdict(f) not in ("ok", "overflow") for f in vectors)
+    assert len(vectors) == 22 and all(BoardModel(3).verdict(f) not in ("ok", "overflow") for f in vectors)
     return vectors
 
 
@@ -188,7 +188,7 @@ def _expected(frames) -> tuple:
 
 
 def test_reject_vectors_and_fuzzed_frames_over_the_uart_change_nothing_but_the_counters(board):
-    """The 17 reject vectors and UART_FUZZ_FRAMES fuzzed frames go down the UART; the diagnostics
+    """The 22 reject vectors and UART_FUZZ_FRAMES fuzzed frames go down the UART; the diagnostics
     counters then hold, reason by reason, what the host build of the codec says of each, and the
     board still waits with its boot settings."""
     proc, line, log = board
@@ -217,7 +217,7 @@ def test_reject_vectors_and_fuzzed_frames_over_the_uart_change_nothing_but_the_c
 
 
 def test_ten_thousand_fuzzed_frames_through_the_boards_receive_path_on_arm():
-    """All 10 000 fuzzed frames and the 17 vectors through the ARM build of everything after the
+    """All 10 000 fuzzed frames and the 22 vectors through the ARM build of everything after the
     USART data register (the interrupt's splitter and frame queue, the tick's decoders): the
     counters say why each was rejected, and nothing was applied, tripped or answered."""
     frames = _reject_vectors() + _rejected_frames(10_000)
@@ -321,7 +321,8 @@ def test_the_arm_segments_track_as_perfect_timing_plants_fed_their_setpoints_do(
 def test_a_config_write_and_read_round_trip_through_the_bridge(tmp_path):
     with _in_the_loop(tmp_path, 100.0) as (tentacle, session, _, _):
         key = transport.segment_key(tentacle.name, 1, "config")
-        new = transport.Config(transport.CONFIG_WRITE, 250, 0.5, 4000.0, 460.0, 100.0, 0.05, 25.0, 22.0, 78.0, 0.0, 5.0)
+        new = transport.Config(transport.CONFIG_WRITE, 250, 0.5, 4000.0, 460.0, 100.0, 0.05, 25.0, 22.0, 78.0, 0.0, 5.0,
+                               **segment.law_gains("combined", gamma_lyapunov=0.25, bias_limit=7.5))  # every gain
 
         def ask(payload):
             for _ in range(5):  # the bridge answers an error while the line is busy; ask again
@@ -333,12 +334,48 @@ def test_a_config_write_and_read_round_trip_through_the_bridge(tmp_path):
 
         applied = ask(transport.encode_config(1, 0, 0, new))
         as_sent = new._replace(op=transport.CONFIG_APPLIED,
-                               **{f: float(np.float32(getattr(new, f))) for f in transport.CONFIG_FIELDS})
+                               **{f: float(np.float32(getattr(new, f))) for f in transport.CONFIG_FLOATS})
         assert applied == as_sent
         assert ask(transport.config_read_request(1)) == applied
         # a write the controller refuses (duty_min above the 50 % centre) gets no answer and changes nothing
-        assert ask(transport.encode_config(1, 0, 0, new._replace(duty_min=55.0))) is None
+        assert ask(transport.encode_config(1, 0, 0, new._replace(duty_min=55.0, sigma=0.0))) is None
         assert ask(transport.config_read_request(1)) == applied
+
+
+def test_the_boards_apply_the_coordinators_law_and_its_u_ff(tmp_path):
+    """A two-channel coordinator with the ``sigma`` law: the boards (booted on the MIT rule)
+    answer its law write through the bridge with the law as sent, and each telemetry duty is
+    ``(u_c theta + 50) + u_ff`` in float32 for a u_ff of the table, in the table's order: the
+    ARM build decodes u_ff and the core adds it past the reference model."""
+    with _in_the_loop(tmp_path, 1000.0) as (booted, session, _, telemetry):
+        gains = segment.check_gains({k: np.full(2, v) for k, v in segment.law_gains("sigma", sigma=0.5).items()})
+        tentacle = booted._replace(controllers=booted.controllers._replace(gains=gains), laws=("sigma",) * 2)
+        plan, _, _ = plan_path(tentacle, "knob", 4.0, 0)
+        coordinator = Coordinator(tentacle, plan, feedforward="two-channel")
+        coordinator.start(session)
+        try:
+            assert coordinator.wait_for_segments(2, 60.0)
+            applied = coordinator.write_laws(10.0)
+            assert all(applied[i].sigma == np.float32(0.5) and applied[i].bias_limit == 6.0 for i in (0, 1))
+            coordinator.run(threading.Event(), 2.0)
+        finally:
+            coordinator.close()
+        time.sleep(0.3)  # the last batches
+    u_ff, f32 = coordinator.feedforward_u_ff, np.float32
+    for i in (0, 1):
+        running = [f.body for f in telemetry[i]
+                   if not f.body.flags & (transport.FLAG_SAFE | transport.FLAG_WATCHDOG_TRIPPED)]
+        row = checked = 0
+        for batch in running[1:]:
+            for s in batch.samples:
+                if not 20.0 < s["duty"] < 80.0:
+                    continue
+                base = f32(f32(f32(s["u_c"]) * f32(s["theta"])) + f32(50.0))
+                ahead = np.flatnonzero(f32(base + (f32(0.0) + u_ff[row:, i])) == f32(s["duty"]))
+                assert ahead.size, f"board {i}: duty {s['duty']!r} at u_c {s['u_c']!r}: no u_ff from row {row} on"
+                row += int(ahead[0])
+                checked += 1
+        assert checked >= 300 and row >= 40 and np.abs(u_ff[:row, i]).max() > 0.1, (i, checked, row)
 
 
 def _tripped(frames) -> list:

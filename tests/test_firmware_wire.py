@@ -48,12 +48,12 @@ def _py_fields(frame: transport.Frame) -> dict:
     out = dict(type=frame.type, segment=frame.segment_id, seq=frame.seq, stamp_ns=frame.stamp_ns)
     b = frame.body
     if frame.type == transport.SETPOINT:
-        out.update(mode=b.mode, horizon=b.horizon_ticks, value=b.value)
+        out.update(mode=b.mode, horizon=b.horizon_ticks, value=b.value, u_ff=b.u_ff)
     elif frame.type == transport.TELEMETRY:
         out.update(first_tick=b.first_tick, count=len(b.samples), flags=b.flags, last_setpoint_seq=b.last_setpoint_seq,
                    applied_tick=b.applied_tick, samples=b.samples.view(np.float32).reshape(-1, 6))
     elif frame.type == transport.CONFIG:
-        out.update(op=b.op, watchdog_ms=b.watchdog_ms, **{name: getattr(b, name) for name in transport.CONFIG_FIELDS})
+        out.update(op=b.op, watchdog_ms=b.watchdog_ms, **{name: getattr(b, name) for name in transport.CONFIG_FLOATS})
     else:
         out.update(ticks=b.ticks, missed_ticks=b.missed_ticks, watchdog_trips=b.watchdog_trips,
                    applied_setpoints=b.applied_setpoints, **{name: getattr(b, name) for name in fw.DIAGNOSTICS_FLOATS},
@@ -125,7 +125,7 @@ def test_vector_decodes_to_its_verdict_and_fields(name, expect, frame, fields):
 def _c_encode(frame: transport.Frame) -> bytes:
     b, head = frame.body, (frame.segment_id, frame.seq, frame.stamp_ns)
     if frame.type == transport.SETPOINT:
-        return fw.encode_setpoint(*head, b.mode, b.horizon_ticks, b.value)
+        return fw.encode_setpoint(*head, b.mode, b.horizon_ticks, b.value, b.u_ff)
     if frame.type == transport.TELEMETRY:
         return fw.encode_telemetry(*head, b.first_tick, b.flags, b.last_setpoint_seq, b.applied_tick, b.samples)
     if frame.type == transport.CONFIG:
@@ -142,10 +142,14 @@ def test_c_encoders_refuse_what_a_receiver_rejects():
     sp = (3, 1, 0)
     fw.encode_setpoint(*sp, transport.MODE_XD, 1000, BELOW_PI_F32)
     fw.encode_setpoint(*sp, transport.MODE_UC, 1, -100.0)
-    for mode, horizon, value in ((transport.MODE_XD, 10, PI_F32), (transport.MODE_UC, 10, 100.0001), (3, 10, 0.0),
-                                 (0, 10, 0.0), (1, 0, 0.0), (1, 1001, 0.0), (1, 10, math.nan), (2, 10, math.inf)):
+    fw.encode_setpoint(*sp, transport.MODE_XD, 10, 0.0, -100.0)  # u_ff's bound, in either mode
+    fw.encode_setpoint(*sp, transport.MODE_UC, 10, 0.0, 100.0)
+    for mode, horizon, value, u_ff in ((transport.MODE_XD, 10, PI_F32, 0.0), (transport.MODE_UC, 10, 100.0001, 0.0),
+                                       (3, 10, 0.0, 0.0), (0, 10, 0.0, 0.0), (1, 0, 0.0, 0.0), (1, 1001, 0.0, 0.0),
+                                       (1, 10, math.nan, 0.0), (2, 10, math.inf, 0.0), (1, 10, 0.0, math.nan),
+                                       (2, 10, 0.0, -math.inf), (1, 10, 0.0, 100.0001), (2, 10, 0.0, -100.0001)):
         with pytest.raises(ValueError, match="refused"):
-            fw.encode_setpoint(*sp, mode, horizon, value)
+            fw.encode_setpoint(*sp, mode, horizon, value, u_ff)
     good = np.array([[0.1, 0.1, 0.0, 1.0, 5.0, 50.0]] * 3, np.float32)
     fw.encode_telemetry(*sp, 0, 15, 0, 0, good)
     for flags, samples in ((16, good), (0, np.where(np.arange(18).reshape(3, 6) == 17, -0.5, good)),
@@ -157,9 +161,14 @@ def test_c_encoders_refuse_what_a_receiver_rejects():
     cfg = transport.Config(transport.CONFIG_WRITE, 100, 1.0, 4000.0, 460.0, 100.0, 0.05, 30.0, 20.0, 80.0, 0.0, 10.0)
     fw.encode_config(*sp, *cfg)
     fw.encode_config(*sp, *cfg._replace(op=transport.CONFIG_READ, watchdog_ms=0, a1m=-5.0))  # a read checks nothing
+    fw.encode_config(*sp, *cfg._replace(gamma_bias=1e5, gamma_lyapunov=1e5, normalization=1e5, sigma=1000.0,
+                                        split=1.0, bias_limit=50.0))
+    fw.encode_config(*sp, *cfg._replace(op=transport.CONFIG_READ, split=0.5))  # nor split
     for bad in (cfg._replace(op=4), cfg._replace(watchdog_ms=0), cfg._replace(watchdog_ms=60001), cfg._replace(a1m=0.0),
                 cfg._replace(uc_limit=50.5), cfg._replace(theta_min=-100.5), cfg._replace(gamma=math.nan),
-                cfg._replace(op=transport.CONFIG_READ, hold_s=math.inf)):
+                cfg._replace(op=transport.CONFIG_READ, hold_s=math.inf), cfg._replace(split=0.5),
+                cfg._replace(split=2.0), cfg._replace(sigma=1000.5), cfg._replace(bias_limit=-1.0),
+                cfg._replace(gamma_bias=math.inf), cfg._replace(op=transport.CONFIG_READ, normalization=math.nan)):
         with pytest.raises(ValueError, match="refused"):
             fw.encode_config(*sp, *bad)
     diag = transport.Diagnostics(1, 0, 0, 0, 1.0, 1.0, 1.0, -1.0, -1.0, 1, (0,) * 11)
@@ -184,6 +193,10 @@ def test_every_range_bound_and_its_neighbours_get_the_python_verdict():
         for value in _around(bound) + _around(-bound):
             base[24:28] = struct.pack("<f", value)
             frames.append(reseal(base))
+        base = bytearray(transport.encode_setpoint(3, 1, 0, mode, 10, 0.0))
+        for u_ff in _around(100.0) + _around(-100.0):  # u_ff's bound, the same in both modes
+            base[28:32] = struct.pack("<f", u_ff)
+            frames.append(reseal(base))
     tel = bytearray(transport.encode_telemetry(3, 1, 0, 0, 0, 0, 0, np.zeros(2, transport.TELEMETRY_DTYPE)))
     for value in _around(0.0) + _around(100.0):
         tel[36 + 24 + 20: 36 + 24 + 24] = struct.pack("<f", value)
@@ -191,9 +204,9 @@ def test_every_range_bound_and_its_neighbours_get_the_python_verdict():
     cfg = transport.Config(transport.CONFIG_WRITE, 100, 1.0, 4000.0, 460.0, 100.0, 0.05, 30.0, 20.0, 80.0, 0.0, 10.0)
     for op in (transport.CONFIG_WRITE, transport.CONFIG_APPLIED):
         base = bytearray(transport.encode_config(3, 0, 0, cfg._replace(op=op)))
-        for k, name in enumerate(transport.CONFIG_FIELDS):
+        for k, name in enumerate(transport.CONFIG_FLOATS):
             low, high, _ = transport.CONFIG_BOUNDS[name]
-            for value in _around(low) + _around(high):
+            for value in _around(low) + _around(high) + ([0.5, 0.9999999, 1e-45] if name == "split" else []):
                 frame = bytearray(base)
                 frame[24 + 4 * k: 28 + 4 * k] = struct.pack("<f", value)
                 frames.append(reseal(frame))
@@ -251,6 +264,42 @@ def test_fuzz_c_and_python_decoders_agree_on_100k_frames(seed):
 def test_c_encoders_match_python_encoders_on_random_valid_frames(seed):
     frame = random_valid(np.random.default_rng(seed))
     assert _c_encode(transport.decode(frame)) == frame
+
+
+@settings(max_examples=200, deadline=None, derandomize=True, database=None)
+@given(seed=st.integers(0, 2**32 - 1))
+def test_u_ff_and_the_law_gains_round_trip_through_both_codecs(seed):
+    """v3's new fields (random, often at their bounds): each encoder gives the other's bytes, each
+    decoder the other's fields; a rejection is the same reason in both, and counted as it."""
+    rng = np.random.default_rng(seed)
+    edge = rng.random() < 0.3
+    mode = int(rng.integers(1, 3))
+    u_ff = float(rng.choice([100.0, -100.0, 0.0, -0.0])) if edge else float(rng.uniform(-100.0, 100.0))
+    sp = transport.encode_setpoint(5, int(rng.integers(1, 2**32)), 7, mode, 10, 0.25, u_ff)
+    gains = {}
+    for name in transport.CONFIG_GAINS:
+        low, high, _ = transport.CONFIG_BOUNDS[name]
+        gains[name] = float(rng.choice([low, high])) if edge or name == "split" else float(rng.uniform(low, high))
+    cfg = transport.Config(transport.CONFIG_APPLIED, 100, 1.0, 4000.0, 460.0, 100.0, 0.05, 30.0, 20.0, 80.0, 0.0, 10.0,
+                           **gains)
+    for frame in (sp, transport.encode_config(5, 0, 7, cfg)):
+        assert _c_encode(transport.decode(frame)) == frame
+        verdict, fields = fw.decode(frame)
+        assert verdict == "ok" and _comparable(fields) == _comparable(_py_fields(transport.decode(frame)))
+    assert transport.decode(sp).body.u_ff == np.float32(u_ff)
+    bad_u_ff = float(rng.choice([math.nan, math.inf, -math.inf, 100.00001, -150.0, 1e30]))
+    bad_gain = transport.CONFIG_GAINS[int(rng.integers(len(transport.CONFIG_GAINS)))]
+    high = transport.CONFIG_BOUNDS[bad_gain][1]
+    bad_value = float(rng.choice([math.nan, -math.inf, -1.0, float(np.nextafter(np.float32(high), np.float32(2e5)))]))
+    for frame, offset, value in ((sp, 28, bad_u_ff), (transport.encode_config(5, 0, 7, cfg),
+                                                      24 + 4 * transport.CONFIG_FLOATS.index(bad_gain), bad_value)):
+        frame = bytearray(frame)
+        frame[offset:offset + 4] = struct.pack("<f", value)
+        frame = reseal(frame)
+        py, counters = transport.Decoder(sequenced=False), fw.Counters()
+        expect = "non_finite" if not math.isfinite(value) else "out_of_range"
+        assert _py_verdict(py, frame)[0] == expect and fw.decode(frame, counters)[0] == expect, (frame.hex(), value)
+        assert tuple(counters.rejected) == py.rejected_counts() and py.counts[expect] == 1
 
 
 # -- the receiving segment: sequence numbers --

@@ -1,6 +1,7 @@
 """The segment node and the coordinator on real zenoh sessions (loopback, in this process)."""
 
 import os
+import struct
 import subprocess
 import sys
 import threading
@@ -106,12 +107,20 @@ def test_node_applies_setpoints_reports_telemetry_and_survives_garbage(hub):
             expected = {"short": 2, "crc": 1, "segment": 1, "mode": 1}
             assert wait_until(lambda: all(counts[k] == n for k, n in expected.items())), dict(counts)
             assert node.loop.applied[0] == 0 and node.loop.safe[0]
-            # a valid setpoint is applied at a tick boundary; a replay of it is refused
+            # u_ff non-finite or out of range (v3's second channel): refused and counted by reason
+            bad_ff = bytearray(transport.encode_setpoint(0, 9, 0, transport.MODE_UC, 10, 8.0, 1.0))
+            for u_ff in (float("nan"), 150.0):
+                bad_ff[28:32] = struct.pack("<f", u_ff)
+                pub.put(transport.reseal(bytes(bad_ff[:-4])))
+            assert wait_until(lambda: counts["non_finite"] == 1 and counts["out_of_range"] == 1), dict(counts)
+            # a valid setpoint is applied at a tick boundary, its u_ff too; a replay of it is refused
+            good = transport.encode_setpoint(0, 10, time.monotonic_ns(), transport.MODE_UC, 10, 8.0, -3.5)
             pub.put(good)
             assert wait_until(lambda: node.loop.applied[0] == 1)
             pub.put(good)
             assert wait_until(lambda: counts["stale"] == 1)
             assert node.loop.applied[0] == 1 and float(node.loop.reference[0]) == pytest.approx(8.0)
+            assert float(node.loop.feedforward[0]) == -3.5
             seen = len(frames)
             assert wait_until(lambda: any(f.segment_id == 0 and f.body.last_setpoint_seq == 10 and
                                           not f.body.flags & transport.FLAG_SAFE for f in frames[seen:]))
@@ -159,6 +168,19 @@ def test_config_queryable_reads_validates_and_applies(hub):
         assert float(running.node.loop.params.gamma[1]) == pytest.approx(33.0)
         reply = ask(b"\x00garbage")
         assert reply.err is not None and "rejected config frame" in reply.err.payload.to_string()
+        # the adaptive law's gains (v3): read as the description's (the MIT rule), written, applied, reported
+        assert {k: getattr(applied, k) for k in transport.CONFIG_GAINS} == segment.law_gains("mit")
+        law = dict(gamma_bias=500.0, gamma_lyapunov=0.5, normalization=4.0, sigma=0.1, split=1.0, bias_limit=8.0)
+        reply = ask(transport.encode_config(1, 0, 0, wanted._replace(**law)))
+        now = transport.decode(reply.ok.payload.to_bytes()).body
+        assert {k: getattr(now, k) for k in transport.CONFIG_GAINS} == pytest.approx(law)
+        gains = running.node.loop.params.gains
+        assert {k: float(getattr(gains, k)[1]) for k in law} == pytest.approx(law)
+        assert float(gains.gamma_bias[0]) == 0.0  # only segment 1 changed
+        # a write refused for another setting changes no gain either (all or nothing)
+        reply = ask(transport.encode_config(1, 0, 0, wanted._replace(**law)._replace(sigma=0.5, duty_min=60.0)))
+        assert reply.err is not None and "duty bounds" in reply.err.payload.to_string()
+        assert float(running.node.loop.params.gains.sigma[1]) == pytest.approx(0.1)
 
 
 def test_coordinator_drives_nodes_and_writes_a_fittable_trace(hub, tmp_path):
@@ -379,7 +401,7 @@ def test_a_flipped_version_byte_is_corruption_not_another_version(hub):
         return transport.encode_telemetry(0, seq, 0, 0, 0, 0, 0, np.zeros(10, transport.TELEMETRY_DTYPE))
 
     flipped = bytearray(good(1))
-    flipped[2] ^= 0x08  # version 2 -> 10, the CRC left as it was
+    flipped[2] ^= 0x08  # version 3 -> 11, the CRC left as it was
     with zenoh.open(transport.session_config(connect=[endpoint])) as other:
         pub = other.declare_publisher(transport.segment_key(NAME, 0, "telemetry"))
         coordinator = Coordinator(tentacle, plan, name=NAME)
@@ -399,7 +421,49 @@ def test_a_flipped_version_byte_is_corruption_not_another_version(hub):
             assert coordinator.mismatches() == []
             pub.put(bytes(flipped))  # the VERSION_EVIDENCE-th in a row
             assert wait_until(lambda: coordinator.mismatches() != [])
-            assert "unsupported wire version 10" in coordinator.mismatches()[0]
+            assert f"unsupported wire version {transport.VERSION ^ 0x08}" in coordinator.mismatches()[0]
         finally:
             coordinator.close()
             pub.undeclare()
+
+
+def test_a_segment_that_refuses_its_law_or_applies_another_fails_the_start_by_name(hub):
+    """``write_laws`` reads, writes and checks the applied reply: a segment that answers the
+    write with an error, or applies other gains, or does not answer, is a DeployError naming it."""
+    from tentacle.deploy import write_laws
+
+    endpoint, session = hub
+    tentacle = resize(read_tentacle(None), 2, 0)
+    gains = segment.check_gains({k: np.full(2, v) for k, v in segment.law_gains("mit-bias").items()})
+    tentacle = tentacle._replace(controllers=tentacle.controllers._replace(gains=gains), laws=("mit-bias",) * 2)
+    applied = transport.Config(transport.CONFIG_APPLIED, 100, 1.0, 4000.0, 460.0, 100.0, 0.05, 30.0, 20.0, 80.0, 0.0,
+                               10.0)
+    behaviour = {"write": "refuse"}
+
+    def serve(query):
+        frame = transport.decode(query.payload.to_bytes())
+        if frame.body.op == transport.CONFIG_READ:
+            query.reply(query.key_expr, transport.encode_config(1, 0, 0, applied))
+        elif behaviour["write"] == "refuse":
+            query.reply_err("config not applied: the test says no")
+        elif behaviour["write"] == "other":
+            query.reply(query.key_expr, transport.encode_config(1, 0, 0, frame.body._replace(
+                op=transport.CONFIG_APPLIED, gamma_bias=1.0)))
+
+    queryable = session.declare_queryable(transport.segment_key(NAME, 1, "config"), serve)
+    try:
+        bias = f"{segment.law_gains('mit-bias')['gamma_bias']:g}"
+        with pytest.raises(DeployError, match=rf"segment 1 refused its law 'mit-bias' \(gamma [\d.]+, gamma_bias {bias}, "
+                                              r".*\): config not applied: the test says no"):
+            write_laws(session, NAME, tentacle, [1], 2.0)
+        behaviour["write"] = "other"
+        with pytest.raises(DeployError, match="segment 1 answered its law 'mit-bias' with other settings: "
+                                              f"gamma_bias = 1, not {bias}"):
+            write_laws(session, NAME, tentacle, [1], 2.0)
+        behaviour["write"] = "silent"
+        with pytest.raises(DeployError, match="segment 1 refused its law 'mit-bias' .*: no reply within 0.5 s"):
+            write_laws(session, NAME, tentacle, [1], 0.5)
+        with pytest.raises(DeployError, match="segment 0 did not report its settings .*: no reply within 0.5 s"):
+            write_laws(session, NAME, tentacle, [0, 1], 0.5)  # nobody serves segment 0's config
+    finally:
+        queryable.undeclare()

@@ -143,8 +143,8 @@ def test_value_ranges_are_the_codecs():
 
     t = table("4.3", "frame")
     floats = [r for r in t.rows if t.col(r, "type") == "f32"]
-    assert tuple(code(t.col(r, "field")) for r in floats) == transport.CONFIG_FIELDS, \
-        f"section 4.3: the f32 rows must be CONFIG_FIELDS in order, {transport.CONFIG_FIELDS}"
+    assert tuple(code(t.col(r, "field")) for r in floats) == transport.CONFIG_FLOATS, \
+        f"section 4.3: the f32 rows must be CONFIG_FLOATS in order, {transport.CONFIG_FLOATS}"
     for r in floats:
         name = code(t.col(r, "field"))
         m = re.search(r"([\[(])(-?[\d.e]+), (-?[\d.e]+)\]", r.cells[-1])

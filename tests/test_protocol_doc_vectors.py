@@ -110,8 +110,9 @@ def test_decoder_checks_in_the_documented_order():
             assert got == t.col(r1, "reason"), (f"{r1.where(t)} comes before {r2.cells[0]}, but with both patches on "
                                                 f"{base} the codec says {got}")
     config = [code(t.col(r, "check")).split()[0] for r in t.rows if t.col(r, "message") == "config"]
-    assert config[config.index("watchdog_ms") + 1:] == list(transport.CONFIG_FIELDS), \
-        "section 9: the config bounds rows must follow CONFIG_FIELDS"
+    bounds = config[config.index("watchdog_ms") + 1:]
+    assert bounds == [*transport.CONFIG_FLOATS, "split"], \
+        "section 9: the config bounds rows must follow CONFIG_FLOATS, then split's 0 or 1"
 
 
 def test_receiver_checks_in_the_documented_order():

@@ -14,7 +14,7 @@ import segment
 import sims
 import transport
 from tentacle import plan_path, plan_setpoints, read_tentacle, resize
-from tentacle.deploy import Coordinator, hosted_params, start_bridges, start_sil_segments
+from tentacle.deploy import Coordinator, firmware_args, hosted_params, start_bridges, start_sil_segments
 from tentacle.internal import stop_processes
 from tests.helpers import free_endpoint, wait_until
 
@@ -140,3 +140,51 @@ def test_a_run_that_never_tracked_is_an_error_not_a_report_of_nulls(cli, sil):
     assert result.stderr.strip().splitlines()[-1].startswith("tentacle: error: segments 0, 1 never tracked the plan")
     report = json.loads(result.stdout)  # the report is still printed, its errors null
     assert [row["rms_deg"] for row in report["segments"]] == [None, None]
+
+
+@pytest.mark.parametrize("sil", [1000.0], indirect=True)
+def test_the_firmware_applies_the_coordinators_law_and_its_u_ff_over_the_bridge(sil):
+    """Two-channel feedforward and the ``sigma`` law to firmware booted on the MIT rule: the law
+    write goes through the bridge into ``seg_params_t`` (the applied reply and a later read carry
+    it), and each telemetry duty is ``(u_c theta + 50) + u_ff`` in float32 for a u_ff of the
+    table, in the table's order: the C decoder handed u_ff to ``seg_offer_setpoint``."""
+
+    booted, session, _ = sil
+    assert "gamma_bias=0.0" in firmware_args(booted, 0) and "bias_limit=6.0" in firmware_args(booted, 0)
+    gains = segment.check_gains({k: np.full(2, v) for k, v in segment.law_gains("sigma", sigma=0.5).items()})
+    tentacle = booted._replace(controllers=booted.controllers._replace(gains=gains), laws=("sigma",) * 2)
+    assert "sigma=0.5" in firmware_args(tentacle, 1)
+    plan, _, _ = plan_path(tentacle, "knob", 30.0, 0)
+    coordinator = Coordinator(tentacle, plan, feedforward="two-channel")
+    u_ff = coordinator.feedforward_u_ff
+    telemetry = []
+    sub = session.declare_subscriber(transport.segment_key(tentacle.name, 0, "telemetry"),
+                                     lambda s: telemetry.append(transport.decode(s.payload.to_bytes()).body))
+    key = transport.segment_key(tentacle.name, 1, "config")
+    coordinator.start(session)
+    stop = threading.Event()
+    try:
+        assert coordinator.wait_for_segments(2, 30.0)
+        before = transport.decode(next(iter(session.get(key, timeout=5.0))).ok.payload.to_bytes()).body
+        assert before.sigma == 0.0 and before.bias_limit == 6.0
+        applied = coordinator.write_laws()
+        now = transport.decode(next(iter(session.get(key, timeout=5.0))).ok.payload.to_bytes()).body
+        for got in (applied[1], now):
+            assert got.sigma == np.float32(0.5) and got.gamma_bias == 0.0 and got.split == 0.0
+            assert got._replace(sigma=0.0, op=before.op) == before  # the law alone changed
+        coordinator.run(stop, 2.0)
+    finally:
+        coordinator.close()
+        sub.undeclare()
+    f32, row, checked = np.float32, 0, 0
+    running = [b for b in telemetry if not b.flags & (transport.FLAG_SAFE | transport.FLAG_WATCHDOG_TRIPPED)]
+    for batch in running[1:]:
+        for s in batch.samples:
+            if not 20.0 < s["duty"] < 80.0:
+                continue
+            base = f32(f32(f32(s["u_c"]) * f32(s["theta"])) + f32(50.0))
+            ahead = np.flatnonzero(f32(base + (f32(0.0) + u_ff[row:, 0])) == f32(s["duty"]))
+            assert ahead.size, f"duty {s['duty']!r} at u_c {s['u_c']!r}: no u_ff of the table from row {row} on"
+            row += int(ahead[0])
+            checked += 1
+    assert checked >= 300 and row >= 40 and np.abs(u_ff[:row, 0]).max() > 0.1, (checked, row)

@@ -1,4 +1,4 @@
-"""Keys, wire format v2 (hex vectors, every rejection reason, a 100 000-frame fuzz), sessions on loopback."""
+"""Keys, wire format v3 (hex vectors, every rejection reason, a 100 000-frame fuzz), sessions on loopback."""
 
 import struct
 import threading
@@ -11,6 +11,7 @@ import zenoh
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+import segment
 import transport
 from tests.helpers import free_port
 from transport import WireError
@@ -47,20 +48,29 @@ def rows(n=10):
 
 
 def test_every_message_round_trips():
-    sp = transport.decode(transport.encode_setpoint(7, 41, 123456789, transport.MODE_UC, 10, 3.25))
+    sp = transport.decode(transport.encode_setpoint(7, 41, 123456789, transport.MODE_UC, 10, 3.25, -7.5))
     assert (sp.type, sp.segment_id, sp.seq, sp.stamp_ns) == (transport.SETPOINT, 7, 41, 123456789)
-    assert sp.body == transport.Setpoint(transport.MODE_UC, 10, 3.25)
+    assert sp.body == transport.Setpoint(transport.MODE_UC, 10, 3.25, -7.5)
+    assert transport.decode(transport.encode_setpoint(7, 1, 0, transport.MODE_XD, 10, 0.5, 100.0)).body.u_ff == 100.0
+    assert transport.decode(transport.encode_setpoint(7, 1, 0, transport.MODE_UC, 10, 1.0)).body.u_ff == 0.0
     tel = transport.decode(transport.encode_telemetry(7, 2, 99, 1000, transport.FLAG_SAFE, 41, 990, rows()))
     assert (tel.body.first_tick, tel.body.flags, tel.body.last_setpoint_seq, tel.body.applied_tick) == (1000, 1, 41, 990)
     np.testing.assert_array_equal(tel.body.samples, rows())
-    cfg = transport.Config(transport.CONFIG_WRITE, 250, 16.0, 4000.0, 460.0, 100.0, 0.05, 30.0, 20.0, 80.0, 0.0, 10.0)
+    cfg = transport.Config(transport.CONFIG_WRITE, 250, 16.0, 4000.0, 460.0, 100.0, 0.05, 30.0, 20.0, 80.0, 0.0, 10.0,
+                           500.0, 1.0, 4.0, 0.1, 1.0, 6.0)
     assert transport.decode(transport.encode_config(1, 0, 0, cfg)).body == pytest.approx(cfg)  # float32 on the wire
+    # the law's gains, in AdaptiveGains order; left out, they are the MIT rule's
+    assert transport.CONFIG_GAINS == segment.AdaptiveGains._fields
+    assert transport.CONFIG_FLOATS == transport.Config._fields[2:]
+    mit = transport.Config(transport.CONFIG_WRITE, 250, 16.0, 4000.0, 460.0, 100.0, 0.05, 30.0, 20.0, 80.0, 0.0, 10.0)
+    assert {k: getattr(mit, k) for k in transport.CONFIG_GAINS} == segment.law_gains("mit")
     assert transport.decode(transport.config_read_request(5)).body.op == transport.CONFIG_READ
     diag = transport.Diagnostics(10, 1, 2, 3, 40.0, 300.0, 900.0, -1.0, -1.0, transport.STATE_SAFE,
                                  tuple(range(len(transport.REJECT_REASONS))))
     assert transport.decode(transport.encode_diagnostics(1, 0, 0, diag)).body == diag
     # sizes a microcontroller budgets for: header 20 + payload + CRC 4
-    assert len(transport.encode_setpoint(1, 0, 0, transport.MODE_UC, 10, 0.0)) == 32
+    assert len(transport.encode_setpoint(1, 0, 0, transport.MODE_UC, 10, 0.0)) == 36
+    assert len(transport.encode_config(1, 0, 0, cfg)) == 20 + 68 + 4
     assert len(transport.encode_telemetry(1, 0, 0, 0, 0, 0, 0, rows(10))) == 20 + 16 + 240 + 4
 
 
@@ -107,6 +117,36 @@ def test_decoder_counts_each_reason_and_never_raises():
     assert not transport.seq_newer(0x80000000, 0)
 
 
+V2_SETPOINT = bytes.fromhex("544e020103000800290000007bca9a3b0000000001000a0000004841fd7ee17a")  # v2's setpoint_uc
+
+
+def test_a_v2_frame_is_an_unsupported_version_and_v3_rejections_are_counted_by_reason():
+    with pytest.raises(WireError, match="unsupported wire version 2, this build speaks 3") as info:
+        transport.decode(V2_SETPOINT)
+    assert info.value.reason == "version" and transport.VERSION == 3
+    d = transport.Decoder(transport.SETPOINT, segment_id=3)
+    good = bytearray(transport.encode_setpoint(3, 1, 0, transport.MODE_UC, 10, 1.0, 2.0))
+    frames = [V2_SETPOINT]
+    for u_ff in (float("nan"), float("-inf"), 100.5, -1e30):
+        good[32 - 4:32] = struct.pack("<f", u_ff)
+        frames.append(transport.reseal(bytes(good[:-4])))
+    cfg = bytearray(transport.encode_config(3, 0, 0, transport.Config(transport.CONFIG_WRITE, 100, 1.0, 4000.0, 460.0,
+                                                                      100.0, 0.05, 30.0, 20.0, 80.0, 0.0, 10.0)))
+    for name, value in (("sigma", float("inf")), ("split", 0.5), ("bias_limit", 60.0)):
+        bad = bytearray(cfg)
+        at = 24 + 4 * transport.CONFIG_FLOATS.index(name)
+        bad[at:at + 4] = struct.pack("<f", value)
+        frames.append(transport.reseal(bytes(bad[:-4])))
+    for frame in frames[:5]:
+        assert d.feed(frame) is None
+    assert d.accepted == 0
+    assert {k: v for k, v in d.counts.items() if v} == {"version": 1, "non_finite": 2, "out_of_range": 2}
+    c = transport.Decoder(transport.CONFIG, sequenced=False)
+    for frame in frames[-3:]:
+        assert c.feed(frame) is None
+    assert {k: v for k, v in c.counts.items() if v} == {"non_finite": 1, "out_of_range": 2}
+
+
 def test_encoders_refuse_what_decoders_would_reject():
     for call, message in [
         (lambda: transport.encode_setpoint(1, 0, 0, transport.MODE_UC, 10, float("nan")), "non-finite"),
@@ -117,6 +157,9 @@ def test_encoders_refuse_what_decoders_would_reject():
         (lambda: transport.encode_setpoint(70000, 0, 0, transport.MODE_UC, 10, 0.0), "segment id"),
         (lambda: transport.encode_setpoint(1, None, 0, transport.MODE_UC, 10, 0.0), "sequence number"),
         (lambda: transport.encode_setpoint(1, 0, -1, transport.MODE_UC, 10, 0.0), "timestamp"),
+        (lambda: transport.encode_setpoint(1, 0, 0, transport.MODE_UC, 10, 0.0, float("nan")), "non-finite setpoint u_ff"),
+        (lambda: transport.encode_setpoint(1, 0, 0, transport.MODE_XD, 10, 0.0, -100.5), "u_ff = -100.5 is outside"),
+        (lambda: transport.encode_setpoint(1, 0, 0, transport.MODE_UC, 10, 0.0, 1e39), "overflows float32"),
         (lambda: transport.encode_telemetry(1, 0, 0, 0, 0, 0, 0, rows(0)), "1..1000 samples"),
         (lambda: transport.encode_telemetry(1, 0, 0, 0, 0x100, 0, 0, rows(1)), "unknown telemetry flags"),
         (lambda: transport.encode_telemetry(1, 0, 0, 0, 0, 0, 0, np.zeros(2)), "do not fit"),
@@ -129,7 +172,10 @@ def test_encoders_refuse_what_decoders_would_reject():
         transport.encode_telemetry(1, 0, 0, 0, 0, 0, 0, bad)
     cfg = transport.Config(transport.CONFIG_WRITE, 100, 1.0, 4000.0, 460.0, 100.0, 0.05, 30.0, 20.0, 80.0, 0.0, 10.0)
     for field, value, message in [("uc_limit", 0.0, "uc_limit"), ("duty_max", 101.0, "duty_max"),
-                                  ("watchdog_ms", 0, "watchdog"), ("a1m", float("inf"), "non-finite")]:
+                                  ("watchdog_ms", 0, "watchdog"), ("a1m", float("inf"), "non-finite"),
+                                  ("split", 0.5, "split = 0.5 must be 0"), ("split", 2.0, "split = 2 is outside"),
+                                  ("sigma", 1000.5, "sigma"), ("bias_limit", 51.0, "bias_limit"),
+                                  ("gamma_bias", -1.0, "gamma_bias"), ("normalization", float("nan"), "non-finite")]:
         with pytest.raises(WireError, match=message):
             transport.encode_config(1, 0, 0, cfg._replace(**{field: value}))
 

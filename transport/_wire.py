@@ -1,10 +1,10 @@
-"""Wire format v2: fixed little-endian binary frames, CRC-32 checked (``docs/protocol.md``).
+"""Wire format v3: fixed little-endian binary frames, CRC-32 checked (``docs/protocol.md``).
 
 Every frame is a 20-byte header, a payload whose layout the message type fixes, and a CRC::
 
     offset size field
     0      2    magic b"TN" (0x54 0x4E)
-    2      1    version (2)
+    2      1    version (3)
     3      1    message type: 1 setpoint, 2 telemetry, 3 config, 4 diagnostics
     4      2    segment id (u16)
     6      2    payload length L [bytes] (u16)
@@ -16,20 +16,24 @@ Every frame is a 20-byte header, a payload whose layout the message type fixes, 
 
 Payloads (all fields little-endian; f32 are IEEE 754 binary32; units SI except duty [%]):
 
-* setpoint (8 B): mode u8 (1 u_c, 2 x_d), flags u8 (0), horizon [ticks] u16,
-  value f32 (u_c [duty units] or x_d [rad]).
+* setpoint (12 B): mode u8 (1 u_c, 2 x_d), flags u8 (0), horizon [ticks] u16,
+  value f32 (u_c [duty units] or x_d [rad]), u_ff f32 (the second channel [duty units], added
+  to the duty past the reference model; 0 for the paper's law).
 * telemetry (16 + 24 n B): first tick u32, count n u16, flags u16, last applied setpoint
   seq u32, tick it was applied at u32, then n samples of x, x_m, v_m, theta, u_c, duty (f32 each).
-* config (44 B): op u8 (1 read, 2 write, 3 applied), reserved u8, watchdog [ms] u16, then
+* config (68 B): op u8 (1 read, 2 write, 3 applied), reserved u8, watchdog [ms] u16, then
   gamma [1/(rad^2 s)], a1m [1/s^2], a2m [1/s], b_m, hold [s], u_c limit [duty units],
-  duty min, duty max [%], theta min, theta max (f32 each).
+  duty min, duty max [%], theta min, theta max, then the adaptive law's gains
+  (:class:`segment.AdaptiveGains` order) gamma_bias, gamma_lyapunov, normalization, sigma,
+  split (0 or 1), bias_limit (f32 each).
 * diagnostics (40 + 4 R B): ticks, missed ticks, watchdog trips, applied setpoints (u32 each),
   lateness p50, p99 and max [us], setpoint latency p50 and p99 [us] (f32, -1 when unknown),
   state u8 (0 waiting, 1 running, 2 safe), reserved u8, R u16, then R u32 rejection
   counters in :data:`REJECT_REASONS` order.
 
-Version 1 (a 12-byte header, setpoints as (t, x_d) samples, no timestamps) is retired: a v1
-frame is rejected as an unsupported version. :class:`Decoder` is the receive path for
+Versions 1 (a 12-byte header, setpoints as (t, x_d) samples, no timestamps) and 2 (an 8-byte
+setpoint without u_ff, a 44-byte config without the law's gains) are retired: their frames are
+rejected as an unsupported version. :class:`Decoder` is the receive path for
 control loops: it never raises, drops every malformed frame, and counts why.
 """
 
@@ -43,8 +47,10 @@ from typing import NamedTuple
 
 import numpy as np
 
+import segment
+
 MAGIC = b"TN"
-VERSION = 2
+VERSION = 3
 SETPOINT, TELEMETRY, CONFIG, DIAGNOSTICS = 1, 2, 3, 4
 MESSAGE_TYPES = {SETPOINT: "setpoint", TELEMETRY: "telemetry", CONFIG: "config", DIAGNOSTICS: "diagnostics"}
 MODE_UC, MODE_XD = 1, 2
@@ -65,9 +71,9 @@ REJECT_REASONS = ("short", "magic", "version", "type", "length", "crc", "non_fin
 
 HEADER = struct.Struct("<2sBBHHIQ")
 CRC = struct.Struct("<I")
-_SETPOINT = struct.Struct("<BBHf")
+_SETPOINT = struct.Struct("<BBHff")
 _TELEMETRY_HEAD = struct.Struct("<IHHII")
-_CONFIG = struct.Struct("<BBH10f")
+_CONFIG = struct.Struct("<BBH16f")
 _DIAGNOSTICS_HEAD = struct.Struct("<IIII5fBBH")
 TELEMETRY_DTYPE = np.dtype([("x", "<f4"), ("x_m", "<f4"), ("v_m", "<f4"), ("theta", "<f4"), ("u_c", "<f4"),
                             ("duty", "<f4")])
@@ -75,14 +81,23 @@ TELEMETRY_DTYPE = np.dtype([("x", "<f4"), ("x_m", "<f4"), ("v_m", "<f4"), ("thet
 MAX_TELEMETRY_SAMPLES = 1000
 MAX_HORIZON_TICKS = 1000
 #: Plausibility bounds a decoded value must lie in (the segment then applies its own limits).
-UC_BOUND = 100.0  # duty units: u_c beyond +/- 100 cannot be a setpoint (the valves span +/- 50)
+UC_BOUND = 100.0  # duty units: u_c (and u_ff) beyond +/- 100 cannot be a setpoint (the valves span +/- 50)
 ANGLE_BOUND = math.pi  # rad
 CONFIG_FIELDS = ("gamma", "a1m", "a2m", "bm", "hold_s", "uc_limit", "duty_min", "duty_max", "theta_min", "theta_max")
+#: The adaptive law's gains after them (v3), in :class:`segment.AdaptiveGains` order.
+CONFIG_GAINS = ("gamma_bias", "gamma_lyapunov", "normalization", "sigma", "split", "bias_limit")
+#: Every f32 of a config payload, in order.
+CONFIG_FLOATS = CONFIG_FIELDS + CONFIG_GAINS
 CONFIG_BOUNDS = {  # (low, high, low is inclusive)
     "gamma": (0.0, 1e5, True), "a1m": (0.0, 1e7, False), "a2m": (0.0, 1e5, False), "bm": (0.0, 1e5, False),
     "hold_s": (0.0, 10.0, True), "uc_limit": (0.0, 50.0, False), "duty_min": (0.0, 100.0, True),
     "duty_max": (0.0, 100.0, True), "theta_min": (-100.0, 100.0, True), "theta_max": (-100.0, 100.0, True),
+    # the law's gains (``segment.CONFIG_BOUNDS`` says why these highs); split is 0 or 1 as well
+    "gamma_bias": (0.0, 1e5, True), "gamma_lyapunov": (0.0, 1e5, True), "normalization": (0.0, 1e5, True),
+    "sigma": (0.0, 1000.0, True), "split": (0.0, 1.0, True), "bias_limit": (0.0, 50.0, True),
 }
+#: The law's gains of a Config left out: the MIT rule's (``segment.law_gains("mit")``).
+MIT_GAINS = segment.law_gains("mit")
 
 
 class WireError(ValueError):
@@ -94,11 +109,13 @@ class WireError(ValueError):
 
 
 class Setpoint(NamedTuple):
-    """mode (:data:`MODE_UC` or :data:`MODE_XD`), horizon [ticks], value (u_c [duty units] or x_d [rad])."""
+    """mode (:data:`MODE_UC` or :data:`MODE_XD`), horizon [ticks], value (u_c [duty units] or x_d [rad])
+    and u_ff, the second channel [duty units] the segment adds to its duty past the reference model."""
 
     mode: int
     horizon_ticks: int
     value: float
+    u_ff: float = 0.0
 
 
 class Telemetry(NamedTuple):
@@ -112,7 +129,10 @@ class Telemetry(NamedTuple):
 
 
 class Config(NamedTuple):
-    """A segment's run-time settings (SI, duty in %); ``op`` says read, write or applied."""
+    """A segment's run-time settings (SI, duty in %); ``op`` says read, write or applied.
+
+    The law's gains (:data:`CONFIG_GAINS`, as :class:`segment.AdaptiveGains`) default to the
+    MIT rule's (:data:`MIT_GAINS`)."""
 
     op: int
     watchdog_ms: int
@@ -126,6 +146,12 @@ class Config(NamedTuple):
     duty_max: float
     theta_min: float
     theta_max: float
+    gamma_bias: float = MIT_GAINS["gamma_bias"]
+    gamma_lyapunov: float = MIT_GAINS["gamma_lyapunov"]
+    normalization: float = MIT_GAINS["normalization"]
+    sigma: float = MIT_GAINS["sigma"]
+    split: float = MIT_GAINS["split"]
+    bias_limit: float = MIT_GAINS["bias_limit"]
 
 
 class Diagnostics(NamedTuple):
@@ -187,18 +213,29 @@ def _check_setpoint(sp: Setpoint) -> Setpoint:
     bound, unit = (UC_BOUND, "duty units") if sp.mode == MODE_UC else (ANGLE_BOUND, "rad")
     if not abs(sp.value) <= bound:
         raise WireError(f"setpoint {SETPOINT_MODES[sp.mode]} = {sp.value:g} is outside +/- {bound:g} {unit}")
+    if not abs(sp.u_ff) <= UC_BOUND:
+        raise WireError(f"setpoint u_ff = {sp.u_ff:g} is outside +/- {UC_BOUND:g} duty units")
     return sp
 
 
-def encode_setpoint(segment_id: int, seq: int, stamp_ns: int, mode: int, horizon_ticks: int, value) -> bytes:
-    """A setpoint frame; ``WireError`` for anything out of range or non-finite (a NaN never leaves)."""
+def _f32(name: str, value) -> float:
+    value = _finite(name, value)
+    with np.errstate(over="ignore"):
+        single = np.float32(value)
+    if not math.isfinite(single):
+        raise WireError(f"{name} {value!r} overflows float32", "non_finite")
+    return float(single)
+
+
+def encode_setpoint(segment_id: int, seq: int, stamp_ns: int, mode: int, horizon_ticks: int, value,
+                    u_ff=0.0) -> bytes:
+    """A setpoint frame (``u_ff``: the second channel [duty units], 0 for the paper's law);
+    ``WireError`` for anything out of range or non-finite (a NaN never leaves)."""
     mode = _int("setpoint mode", mode, 0xFF)
-    value = _finite("setpoint value", value)
-    if not math.isfinite(np.float32(value)):
-        raise WireError(f"setpoint value {value!r} overflows float32", "non_finite")
-    # Checked as the receiver will see it, rounded to float32 (float32(pi) is above pi).
-    sp = _check_setpoint(Setpoint(mode, _int("horizon", horizon_ticks, 0xFFFF), float(np.float32(value))))
-    return _frame(SETPOINT, segment_id, seq, stamp_ns, _SETPOINT.pack(sp.mode, 0, sp.horizon_ticks, sp.value))
+    # Checked as the receiver will see them, rounded to float32 (float32(pi) is above pi).
+    value, u_ff = _f32("setpoint value", value), _f32("setpoint u_ff", u_ff)
+    sp = _check_setpoint(Setpoint(mode, _int("horizon", horizon_ticks, 0xFFFF), value, u_ff))
+    return _frame(SETPOINT, segment_id, seq, stamp_ns, _SETPOINT.pack(sp.mode, 0, sp.horizon_ticks, sp.value, sp.u_ff))
 
 
 def encode_telemetry(segment_id: int, seq: int, stamp_ns: int, first_tick: int, flags: int,
@@ -233,20 +270,22 @@ def _check_config(c: Config) -> Config:
         return c
     if not 1 <= c.watchdog_ms <= 60000:
         raise WireError(f"watchdog must be 1..60000 ms, got {c.watchdog_ms}")
-    for name in CONFIG_FIELDS:
+    for name in CONFIG_FLOATS:
         value = getattr(c, name)
         if not math.isfinite(value):
             raise WireError(f"non-finite {name}", "non_finite")
         low, high, inclusive = CONFIG_BOUNDS[name]
         if not ((value >= low) if inclusive else (value > low)) or value > high:
             raise WireError(f"config {name} = {value:g} is outside {'[' if inclusive else '('}{low:g}, {high:g}]")
+    if c.split not in (0.0, 1.0):
+        raise WireError(f"config split = {c.split:g} must be 0 (one gain) or 1 (a gain per sign of u_c)")
     return c
 
 
 def encode_config(segment_id: int, seq: int, stamp_ns: int, config: Config) -> bytes:
     """A config frame (a read request, a write request, or the applied settings)."""
-    values = [_finite(name, getattr(config, name)) for name in CONFIG_FIELDS]
-    config = _check_config(config._replace(**dict(zip(CONFIG_FIELDS, values))))
+    values = [_finite(name, getattr(config, name)) for name in CONFIG_FLOATS]
+    config = _check_config(config._replace(**dict(zip(CONFIG_FLOATS, values))))
     payload = _CONFIG.pack(_int("config op", config.op, 0xFF), 0, _int("watchdog", config.watchdog_ms, 0xFFFF), *values)
     return _frame(CONFIG, segment_id, seq, stamp_ns, payload)
 
@@ -258,7 +297,7 @@ def reseal(body: bytes) -> bytes:
 
 def config_read_request(segment_id: int, seq: int = 0, stamp_ns: int = 0) -> bytes:
     """The frame that asks a segment for its settings."""
-    return encode_config(segment_id, seq, stamp_ns, Config(CONFIG_READ, 0, *([0.0] * len(CONFIG_FIELDS))))
+    return encode_config(segment_id, seq, stamp_ns, Config(CONFIG_READ, 0, *([0.0] * len(CONFIG_FLOATS))))
 
 
 def encode_diagnostics(segment_id: int, seq: int, stamp_ns: int, diag: Diagnostics) -> bytes:
@@ -289,12 +328,14 @@ def _payload(msg_type: int, payload: bytes):
     if msg_type == SETPOINT:
         if n != _SETPOINT.size:
             raise WireError(f"setpoint payload is {_SETPOINT.size} bytes, got {n}", "length")
-        mode, flags, horizon, value = _SETPOINT.unpack(payload)
+        mode, flags, horizon, value, u_ff = _SETPOINT.unpack(payload)
         if flags:
             raise WireError(f"setpoint flags must be 0, got {flags:#x}")
         if not math.isfinite(value):
             raise WireError("non-finite setpoint value", "non_finite")
-        return _check_setpoint(Setpoint(mode, horizon, value))
+        if not math.isfinite(u_ff):
+            raise WireError("non-finite setpoint u_ff", "non_finite")
+        return _check_setpoint(Setpoint(mode, horizon, value, u_ff))
     if msg_type == TELEMETRY:
         if n < _TELEMETRY_HEAD.size:
             raise WireError(f"telemetry payload of {n} bytes is shorter than its {_TELEMETRY_HEAD.size}-byte head",

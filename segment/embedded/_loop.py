@@ -6,14 +6,21 @@ One :meth:`EmbeddedLoop.tick` is one tick n for all the hosted segments at once:
     2. the watchdog: a segment without a valid setpoint for ``watchdog_s`` enters its safe state
        (counted in ticks, as the firmware does; with ``wall_clock``, also on the wall clock)
     3. x(n) = adapter.read_sensor(n)
-    4. the controller step of :mod:`segment._controller` (eq. 4-10, the same function the
-       simulations scan): u_c(n), theta(n), duty(n), x_m(n+1)
+    4. the controller step of :mod:`segment._controller` (eq. 4-10 and the adaptive law family of
+       :mod:`segment._adaptive`, the same functions the simulations scan): u_c(n), the gains at n,
+       duty(n), x_m(n+1)
     5. adapter.write_duty(n, duty)
 
+Every segment runs the law family (:data:`segment.LAWS`), its law set by ``params.gains``
+(all 0: the paper's MIT rule, bit for bit); a setpoint carries the coordinator's second
+channel u_ff [duty units] beside its value, added to the duty past the reference model. The
+firmware (``segment/firmware/seg_ctrl.c``) runs the same tick, bit for bit in float32.
+
 Safe state (watchdog tripped, or no setpoint received yet): duty = ``duty_center`` (both
-valves at 50 %), theta frozen (the MIT rule is skipped), and the reference model relaxes
-with u_c = 0 (x_d = 0 in x_d mode), so that x_m and the unpowered plant come to rest
-together. The first valid setpoint after a trip resumes the segment from that state.
+valves at 50 %, u_ff does not act), the gains frozen (theta, theta_neg, theta0; the measured
+rate's filter runs on), and the reference model relaxes with u_c = 0 (x_d = 0 in x_d mode),
+so that x_m and the unpowered plant come to rest together. The first valid setpoint after a
+trip resumes the segment from that state.
 
 A loop on a host shares its CPU: its ticks can fall behind wall time (a busy machine, a
 starved process), and a watchdog that only counts ticks would then put the valves in their
@@ -43,15 +50,9 @@ from typing import NamedTuple
 import jax
 import numpy as np
 
+from .._adaptive import AdaptiveState, adaptive_duty, adaptive_update
 from .._controller import HORIZON_TICKS_PAPER, ControllerParams
-from .._laws import (
-    ReferenceModelState,
-    inverse_dynamics_uc,
-    mit_rule_update,
-    mrac_duty,
-    reference_model_step,
-    saturate_uc,
-)
+from .._laws import ReferenceModelState, inverse_dynamics_uc, reference_model_step, saturate_uc
 from ._hardware import HardwareAdapter
 
 #: The embedded loop's controllers: MRAC on the coordinator's u_c, or inverse dynamics
@@ -67,37 +68,51 @@ WALL_SLACK_TICKS = 2
 
 
 class PendingSetpoint(NamedTuple):
-    """A setpoint waiting for the next tick boundary: value, its seq, the sender's stamp [ns]
-    and the local monotonic time [ns] it was received."""
+    """A setpoint waiting for the next tick boundary: value, its seq, the sender's stamp [ns],
+    the local monotonic time [ns] it was received and the second channel u_ff [duty units]."""
 
     value: float
     seq: int
     stamp_ns: int
     received_ns: int
+    feedforward: float = 0.0
 
 
 class LoopState(NamedTuple):
-    """The loop's controller state, NumPy arrays ``(n,)`` (the history ``(k + 1, n)``)."""
+    """The loop's controller state, NumPy arrays ``(n,)`` (the history ``(k + 1, n)``); ``adaptive``
+    is the law family's state beyond theta (:class:`segment.AdaptiveState`, ``(n,)`` each)."""
 
     x_m: np.ndarray
     v_m: np.ndarray
     theta: np.ndarray
     xm_history: np.ndarray
+    adaptive: AdaptiveState
+
+
+def loop_state(theta_init, horizon_ticks: int) -> LoopState:
+    """:class:`LoopState` at rest (as the firmware's ``seg_init``): model, history, bias, rate
+    and x(n-1) 0, theta = theta_neg = ``theta_init`` ``(n,)``."""
+    theta = np.array(theta_init, np.float32)
+    zero = np.zeros_like(theta)
+    return LoopState(zero, zero.copy(), theta, np.zeros((horizon_ticks + 1,) + theta.shape, np.float32),
+                     AdaptiveState(theta.copy(), zero.copy(), zero.copy(), zero.copy()))
 
 
 def loop_step(params: ControllerParams, state: LoopState, tick: int, reference, x, safe, horizon_ticks: int,
-              adaptive: bool = True):
+              adaptive: bool = True, feedforward=0.0):
     """One tick of the controller for the hosted segments, in NumPy, from the laws of
-    :mod:`segment._laws`, in the order of :func:`segment._controller` (a test proves the two
-    equal): u_c(n) (eq. 9-10 when ``horizon_ticks`` > 0), theta(n) (eq. 5), duty(n) (eq. 4),
-    x_m(n+1) (eq. 6-8). Safe segments get duty = ``duty_center``, theta frozen, u_c from a
-    zero reference.
+    :mod:`segment._laws` and :mod:`segment._adaptive`, in the order of :func:`segment._controller`
+    (tests prove the two equal, and the firmware's tick equal to this one): u_c(n) (eq. 9-10 when
+    ``horizon_ticks`` > 0), the gains at n (:func:`segment.adaptive_update`; eq. 5 with zero extra
+    gains), duty(n) (:func:`segment.adaptive_duty`, eq. 4 with the bias and ``feedforward``
+    u_ff), x_m(n+1) (eq. 6-8). Safe segments (and every segment with ``adaptive=False``) keep
+    their gains; safe ones get duty = ``duty_center`` and u_c from a zero reference.
 
     Returns ``(sample, state)``: ``sample`` rows x_m(n), v_m(n), theta(n), u_c(n), duty(n).
     """
     dt = params.dt_s
     t = np.float32(tick) * dt
-    reference = np.where(safe, np.float32(0.0), reference).astype(np.float32)
+    reference = np.where(safe, np.float32(0.0), reference).astype(np.float32, copy=False)
     history = state.xm_history
     if horizon_ticks > 0:
         ring = horizon_ticks + 1
@@ -106,16 +121,21 @@ def loop_step(params: ControllerParams, state: LoopState, tick: int, reference, 
                                   np.float32(horizon_ticks) * dt)
     else:
         u_c = saturate_uc(reference, params.model.uc_limit)
-    theta = state.theta
-    if adaptive:
-        theta = np.where(safe, theta, mit_rule_update(theta, x, state.x_m, params.gamma, dt, params.theta_min,
-                                                      params.theta_max))
-    duty = np.where(safe, params.duty_center, mrac_duty(u_c, theta, params.duty_center, params.duty_min,
-                                                        params.duty_max))
+    before = state.adaptive
+    theta, extra = adaptive_update(state.theta, before, params.gains, x, state.x_m, state.v_m, u_c,
+                                   gamma=params.gamma, theta_init=params.theta_init, theta_min=params.theta_min,
+                                   theta_max=params.theta_max, a2m=params.model.a2m, dt=dt)
+    frozen = np.asarray(safe) if adaptive else np.True_
+    if frozen.any():  # the gains keep their values; the measured rate's filter runs on
+        theta = np.where(frozen, state.theta, theta)
+        extra = extra._replace(theta_neg=np.where(frozen, before.theta_neg, extra.theta_neg),
+                               theta_bias=np.where(frozen, before.theta_bias, extra.theta_bias))
+    duty = np.where(safe, params.duty_center, adaptive_duty(u_c, theta, extra, feedforward, params.duty_center,
+                                                            params.duty_min, params.duty_max))
     model = reference_model_step(params.model, ReferenceModelState(state.x_m, state.v_m), u_c, t, dt)
-    sample = np.stack([state.x_m, state.v_m, theta, u_c, duty]).astype(np.float32)
-    return sample, LoopState(model.x_m.astype(np.float32), model.v_m.astype(np.float32), theta.astype(np.float32),
-                             history)
+    sample = np.stack([state.x_m, state.v_m, theta, u_c, duty]).astype(np.float32, copy=False)
+    return sample, LoopState(model.x_m.astype(np.float32, copy=False), model.v_m.astype(np.float32, copy=False),
+                             theta.astype(np.float32, copy=False), history, extra)
 
 
 class EmbeddedLoop:
@@ -147,12 +167,12 @@ class EmbeddedLoop:
         self._lock = threading.Lock()
         self._pending: dict[int, PendingSetpoint] = {}
         self.set_params(params)
-        zero = np.zeros(self.n, np.float32)
-        self.state = LoopState(zero, zero.copy(), self.params.theta_init.copy(),
-                               np.zeros((self.horizon_ticks + 1, self.n), np.float32))
+        self.state = loop_state(self.params.theta_init, self.horizon_ticks)
         self.set_watchdog(watchdog_s)
         self.tick_index = 0
         self.reference = np.zeros(self.n, np.float32)
+        #: The second channel u_ff [duty units] of each segment's last applied setpoint.
+        self.feedforward = np.zeros(self.n, np.float32)
         self.last_rx_tick = np.full(self.n, -1, np.int64)  # tick a setpoint was last applied at
         self.last_seq = np.zeros(self.n, np.uint32)
         self.applied_tick = np.zeros(self.n, np.uint32)
@@ -188,16 +208,19 @@ class EmbeddedLoop:
         #: Per segment: the configuration queryable may change one segment's timeout.
         self.watchdog_ticks = np.full(self.n, max(1, int(round(self.watchdog_s / self.dt))), np.int64)
 
-    def offer_setpoint(self, index: int, value: float, seq: int, stamp_ns: int) -> None:
-        """Store the newest setpoint of hosted segment ``index``; any thread may call this."""
+    def offer_setpoint(self, index: int, value: float, seq: int, stamp_ns: int, feedforward: float = 0.0) -> None:
+        """Store the newest setpoint of hosted segment ``index`` with its second channel u_ff
+        [duty units] (both applied at the next tick boundary); any thread may call this."""
         with self._lock:
-            self._pending[index] = PendingSetpoint(float(value), int(seq), int(stamp_ns), time.monotonic_ns())
+            self._pending[index] = PendingSetpoint(float(value), int(seq), int(stamp_ns), time.monotonic_ns(),
+                                                   float(feedforward))
 
     def _apply_pending(self, now_ns: int) -> None:
         with self._lock:
             pending, self._pending = self._pending, {}
         for i, sp in pending.items():
             self.reference[i] = sp.value
+            self.feedforward[i] = sp.feedforward
             self.last_rx_tick[i] = self.tick_index
             self.last_seq[i] = sp.seq & 0xFFFFFFFF
             self.applied_tick[i] = self.tick_index & 0xFFFFFFFF
@@ -232,15 +255,14 @@ class EmbeddedLoop:
         self._apply_pending(now_ns)
         trips = self._watchdog(now_ns)
         x = np.asarray(self.adapter.read_sensor(self.tick_index), np.float32)
-        bad = ~np.isfinite(x)
-        self.sensor_fault |= bad
-        x_report = np.where(bad, self.last_x, x)
-        self.last_x = x_report
+        self.sensor_fault |= ~np.isfinite(x)
         sample, self.state = loop_step(self.params, self.state, self.tick_index, self.reference, x, self.safe,
-                                       self.horizon_ticks)
+                                       self.horizon_ticks, feedforward=self.feedforward)
+        # the reported x: the reading, or the last finite one, which the law family keeps as x(n-1)
+        self.last_x = self.state.adaptive.x_prev
         self.adapter.write_duty(self.tick_index, sample[4])
         self.tick_index += 1
-        return np.concatenate([x_report[None], sample], axis=0), trips
+        return np.concatenate([self.last_x[None], sample], axis=0), trips
 
 
 class RingStats:

@@ -250,7 +250,7 @@ def replay_on_arm(params: Sequence, x, offers: Sequence[Mapping[int, Sequence[tu
     """Replay readings and setpoints through ``seg_update`` as built for the board, in QEMU.
 
     Args:
-        params: per case, a ``seg_params_t`` (:func:`segment.firmware.seg_params`, 60 bytes).
+        params: per case, a ``seg_params_t`` (:func:`segment.firmware.seg_params`, 84 bytes).
         x: ``(cases, ticks)`` readings [rad] (float32, NaN and inf allowed).
         offers: per case, ``{tick: [(value, seq), ...]}``: the setpoints offered before that tick, in
             order (at most two per tick).
@@ -269,8 +269,8 @@ def replay_on_arm(params: Sequence, x, offers: Sequence[Mapping[int, Sequence[tu
             f.write(struct.pack("<4I", _REPLAY_MAGIC, _REPLAY_VERSION, cases, ticks))
             for c in range(cases):
                 blob = bytes(params[c])
-                if len(blob) != 60:
-                    raise ValueError(f"params[{c}] is {len(blob)} bytes, not a seg_params_t (60)")
+                if len(blob) != 84:
+                    raise ValueError(f"params[{c}] is {len(blob)} bytes, not a seg_params_t (84)")
                 rec = np.zeros(ticks, _RECORD)
                 rec["x"] = x[c]
                 for k, items in offers[c].items():

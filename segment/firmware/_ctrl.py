@@ -14,6 +14,16 @@ True
 >>> sample = ctrl.update(0.0)
 >>> sample.safe, sample.u_c, sample.duty  # duty = u_c theta + 50 (eq. 4)
 (False, 10.0, 60.0)
+
+The adaptive law family (:data:`segment.LAWS`) is the settings' ``gains``; the second channel u_ff
+[duty units] comes with the setpoint:
+
+>>> ctrl = FirmwareController(segment.controller_params(gamma_paper=0.02, law="mit-bias", gamma_bias=50.0))
+>>> ctrl.state.params.gamma_bias, ctrl.state.params.bias_limit
+(50.0, 6.0)
+>>> ctrl.offer_setpoint(10.0, seq=1, feedforward=2.5)
+>>> ctrl.update(0.0).duty  # (u_c theta + 50) + (theta0 + u_ff), theta0 = 0 while x_m = x = 0
+62.5
 """
 
 from __future__ import annotations
@@ -24,6 +34,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from .._adaptive import AdaptiveGains, AdaptiveState
 from .._controller import HORIZON_TICKS_PAPER, ControllerParams
 from ..embedded._loop import DEFAULT_WATCHDOG_S, MODES
 from ._build import build
@@ -35,24 +46,30 @@ FLAG_SAFE, FLAG_WAITING, FLAG_TRIPPED, FLAG_SENSOR_FAULT, FLAG_APPLIED = 1, 2, 4
 ERRORS = {
     "NULL": -1, "NOT_FINITE": -2, "A1M": -3, "A2M": -4, "BM": -5, "HOLD": -6, "UC_LIMIT": -7, "GAMMA": -8,
     "THETA_BOUNDS": -9, "DUTY_RANGE": -10, "DUTY_ORDER": -11, "DT": -12, "HORIZON": -13, "WATCHDOG": -14,
-    "HORIZON_CHANGED": -15,
+    "HORIZON_CHANGED": -15, "GAMMA_BIAS": -16, "GAMMA_LYAPUNOV": -17, "NORMALIZATION": -18, "SIGMA": -19,
+    "SPLIT": -20, "BIAS_LIMIT": -21,
 }
 _FLOAT_PARAMS = ("a1m", "a2m", "bm", "hold_s", "uc_limit", "gamma", "theta_init", "theta_min", "theta_max",
                  "duty_center", "duty_min", "duty_max", "dt_s")
+#: The law family's gains at the end of ``seg_params_t``, named as :class:`segment.AdaptiveGains`.
+GAIN_PARAMS = AdaptiveGains._fields
 
 
 class SegParams(ctypes.Structure):
     """``seg_params_t``."""
 
     _fields_ = [*((name, ctypes.c_float) for name in _FLOAT_PARAMS),
-                ("horizon_ticks", ctypes.c_uint32), ("watchdog_ticks", ctypes.c_uint32)]
+                ("horizon_ticks", ctypes.c_uint32), ("watchdog_ticks", ctypes.c_uint32),
+                *((name, ctypes.c_float) for name in GAIN_PARAMS)]
 
 
 class SegCtrl(ctypes.Structure):
     """``seg_ctrl_t`` (caller-owned state; change it only through the library)."""
 
     _fields_ = [("params", SegParams),
-                *((name, ctypes.c_float) for name in ("x_m", "v_m", "theta", "reference", "last_x", "pending_value")),
+                *((name, ctypes.c_float) for name in ("x_m", "v_m", "theta", "reference", "last_x", "pending_value",
+                                                      "feedforward", "pending_feedforward", "theta_neg",
+                                                      "theta_bias", "x_prev", "x_rate")),
                 ("xm_history", ctypes.c_float * (MAX_HORIZON + 1)),
                 *((name, ctypes.c_uint32) for name in ("ring_pos", "tick", "age_ticks", "since_applied", "pending_seq",
                                                        "has_pending", "ever_set", "safe", "last_seq", "applied_tick",
@@ -94,7 +111,7 @@ def library() -> ctypes.CDLL:
         ("seg_init", ctypes.c_int, [ctrl_p, params_p]),
         ("seg_set_params", ctypes.c_int, [ctrl_p, params_p]),
         ("seg_reset", None, [ctrl_p]),
-        ("seg_offer_setpoint", ctypes.c_int, [ctrl_p, ctypes.c_float, ctypes.c_uint32]),
+        ("seg_offer_setpoint", ctypes.c_int, [ctrl_p, ctypes.c_float, ctypes.c_float, ctypes.c_uint32]),
         ("seg_update", SegOutput, [ctrl_p, ctypes.c_float]),
         ("seg_strerror", ctypes.c_char_p, [ctypes.c_int]),
         ("seg_struct_size", ctypes.c_size_t, [ctypes.c_int]),
@@ -128,11 +145,13 @@ def watchdog_ticks(watchdog_s: float, dt_s) -> int:
 
 
 def seg_params(params: ControllerParams, horizon_ticks: int, watchdog_ticks: int) -> SegParams:
-    """A ``seg_params_t`` from scalar :class:`segment.ControllerParams` (float32 values)."""
+    """A ``seg_params_t`` from scalar :class:`segment.ControllerParams` (float32 values), the law
+    family's gains (``params.gains``) included."""
     m = params.model
     values = dict(a1m=m.a1m, a2m=m.a2m, bm=m.bm, hold_s=m.hold_s, uc_limit=m.uc_limit, gamma=params.gamma,
                   theta_init=params.theta_init, theta_min=params.theta_min, theta_max=params.theta_max,
-                  duty_center=params.duty_center, duty_min=params.duty_min, duty_max=params.duty_max, dt_s=params.dt_s)
+                  duty_center=params.duty_center, duty_min=params.duty_min, duty_max=params.duty_max, dt_s=params.dt_s,
+                  **params.gains._asdict())
     return SegParams(**{k: _scalar(k, v) for k, v in values.items()}, horizon_ticks=int(horizon_ticks),
                      watchdog_ticks=int(watchdog_ticks))
 
@@ -180,9 +199,10 @@ class FirmwareController:
         """Back to the start state (waiting, theta = theta_init), same settings."""
         self._lib.seg_reset(self._ref)
 
-    def offer_setpoint(self, value: float, seq: int) -> None:
-        """Store the newest setpoint; applied at the next :meth:`update`. A non-finite value is ignored."""
-        self._lib.seg_offer_setpoint(self._ref, value, seq & 0xFFFFFFFF)
+    def offer_setpoint(self, value: float, seq: int, feedforward: float = 0.0) -> None:
+        """Store the newest setpoint and its second channel u_ff [duty units]; applied at the next
+        :meth:`update`. A non-finite value or feedforward is ignored."""
+        self._lib.seg_offer_setpoint(self._ref, value, feedforward, seq & 0xFFFFFFFF)
 
     def update(self, x: float) -> FirmwareSample:
         """Run one tick with the measured angle ``x`` [rad] (NaN for a failed read)."""
@@ -204,3 +224,9 @@ class FirmwareController:
     @property
     def theta(self) -> float:
         return float(self.state.theta)
+
+    @property
+    def adaptive(self) -> AdaptiveState:
+        """The law family's state beyond theta (:class:`segment.AdaptiveState` of floats)."""
+        s = self.state
+        return AdaptiveState(float(s.theta_neg), float(s.theta_bias), float(s.x_prev), float(s.x_rate))

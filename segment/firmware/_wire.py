@@ -1,6 +1,6 @@
 """ctypes binding of the firmware's wire codec (``segment/firmware/seg_wire.c``, ``seg_cobs.c``), for parity tests.
 
-The C codec is what a segment MCU runs to speak wire format v2 (``docs/protocol.md``) and to frame
+The C codec is what a segment MCU runs to speak wire format v3 (``docs/protocol.md``) and to frame
 it with COBS on a UART. This module compiles it for the host (:func:`segment.firmware._build.build`,
 cached) and wraps it: :func:`decode` gives ``(verdict, fields)`` with the verdict a name of
 ``transport.REJECT_REASONS`` or ``"ok"``; the encoders return frame bytes or raise ``ValueError``
@@ -22,7 +22,9 @@ REASONS = ("ok", "short", "magic", "version", "type", "length", "crc", "non_fini
            "segment", "mode")
 N_REASONS = len(REASONS) - 1
 SAMPLE_FIELDS = ("x", "x_m", "v_m", "theta", "u_c", "duty")
-CONFIG_FIELDS = ("gamma", "a1m", "a2m", "bm", "hold_s", "uc_limit", "duty_min", "duty_max", "theta_min", "theta_max")
+#: The config payload's floats, in order: the settings, then (v3) the adaptive law's gains.
+CONFIG_FLOATS = ("gamma", "a1m", "a2m", "bm", "hold_s", "uc_limit", "duty_min", "duty_max", "theta_min", "theta_max",
+                 "gamma_bias", "gamma_lyapunov", "normalization", "sigma", "split", "bias_limit")
 DIAGNOSTICS_FLOATS = ("lateness_p50_us", "lateness_p99_us", "lateness_max_us", "setpoint_latency_p50_us",
                       "setpoint_latency_p99_us")
 MAX_SAMPLES = 1000
@@ -36,7 +38,7 @@ class Header(ctypes.Structure):
 
 
 class SetpointBody(ctypes.Structure):
-    _fields_ = [("mode", _u8), ("horizon", _u16), ("value", _f32)]
+    _fields_ = [("mode", _u8), ("horizon", _u16), ("value", _f32), ("u_ff", _f32)]
 
 
 class Sample(ctypes.Structure):
@@ -49,7 +51,7 @@ class TelemetryBody(ctypes.Structure):
 
 
 class ConfigBody(ctypes.Structure):
-    _fields_ = [("op", _u8), ("watchdog_ms", _u16), *((name, _f32) for name in CONFIG_FIELDS)]
+    _fields_ = [("op", _u8), ("watchdog_ms", _u16), *((name, _f32) for name in CONFIG_FLOATS)]
 
 
 class DiagnosticsBody(ctypes.Structure):
@@ -140,7 +142,7 @@ def fields(msg: Msg, storage: _Storage | None = None) -> dict:
     out = dict(type=h.type, segment=h.segment_id, seq=h.seq, stamp_ns=h.stamp_ns)
     if h.type == 1:
         b = msg.body.setpoint
-        out.update(mode=b.mode, horizon=b.horizon, value=b.value)
+        out.update(mode=b.mode, horizon=b.horizon, value=b.value, u_ff=b.u_ff)
     elif h.type == 2:
         b = msg.body.telemetry
         out.update(first_tick=b.first_tick, count=b.count, flags=b.flags, last_setpoint_seq=b.last_setpoint_seq,
@@ -150,7 +152,7 @@ def fields(msg: Msg, storage: _Storage | None = None) -> dict:
         out["samples"] = np.frombuffer(raw, np.float32).reshape(n, len(SAMPLE_FIELDS)).copy()
     elif h.type == 3:
         b = msg.body.config
-        out.update(op=b.op, watchdog_ms=b.watchdog_ms, **{name: getattr(b, name) for name in CONFIG_FIELDS})
+        out.update(op=b.op, watchdog_ms=b.watchdog_ms, **{name: getattr(b, name) for name in CONFIG_FLOATS})
     else:
         b = msg.body.diagnostics
         out.update(ticks=b.ticks, missed_ticks=b.missed_ticks, watchdog_trips=b.watchdog_trips,
@@ -189,10 +191,11 @@ def _encoded(buf, n: int, what: str) -> bytes:
     return bytes(buf[:n])
 
 
-def encode_setpoint(segment_id: int, seq: int, stamp_ns: int, mode: int, horizon_ticks: int, value: float) -> bytes:
-    buf = (_u8 * 32)()
+def encode_setpoint(segment_id: int, seq: int, stamp_ns: int, mode: int, horizon_ticks: int, value: float,
+                    u_ff: float = 0.0) -> bytes:
+    buf = (_u8 * 36)()
     n = lib().seg_encode_setpoint(buf, len(buf), segment_id, seq, stamp_ns,
-                                  ctypes.byref(SetpointBody(mode, horizon_ticks, value)))
+                                  ctypes.byref(SetpointBody(mode, horizon_ticks, value, u_ff)))
     return _encoded(buf, n, "setpoint")
 
 
@@ -214,10 +217,10 @@ def encode_telemetry(segment_id: int, seq: int, stamp_ns: int, first_tick: int, 
 
 
 def encode_config(segment_id: int, seq: int, stamp_ns: int, op: int, watchdog_ms: int, *values: float) -> bytes:
-    """``values``: the ten floats of :data:`CONFIG_FIELDS`, so ``encode_config(sid, seq, stamp, *transport.Config)``."""
-    if len(values) != len(CONFIG_FIELDS):
-        raise ValueError(f"a config carries {len(CONFIG_FIELDS)} floats, got {len(values)}")
-    buf = (_u8 * 68)()
+    """``values``: the 16 floats of :data:`CONFIG_FLOATS`, so ``encode_config(sid, seq, stamp, *transport.Config)``."""
+    if len(values) != len(CONFIG_FLOATS):
+        raise ValueError(f"a config carries {len(CONFIG_FLOATS)} floats, got {len(values)}")
+    buf = (_u8 * 92)()
     n = lib().seg_encode_config(buf, len(buf), segment_id, seq, stamp_ns, ctypes.byref(ConfigBody(op, watchdog_ms,
                                                                                                    *values)))
     return _encoded(buf, n, "config")

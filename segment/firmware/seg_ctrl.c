@@ -1,7 +1,8 @@
 /*
  * seg_ctrl.c - the C99 core of one segment's 1 kHz loop; see seg_ctrl.h for the equations.
  *
- * Every law is written with the operations, in the order, of segment/_laws.py (float32 NumPy),
+ * Every law is written with the operations, in the order, of segment/_laws.py and
+ * segment/_adaptive.py (float32 NumPy),
  * so that the host build agrees with the Python node bit for bit: keep the expressions as they
  * are (no algebraic rewrites, no reciprocal for a division or the reverse).
  */
@@ -48,24 +49,59 @@ static float inverse_dynamics_uc(const seg_params_t *p, float x_desired, float x
     return saturate_uc(u_c, p->uc_limit);
 }
 
-/* mit_rule_update, eq. (5) with the errata's sign. */
-static float mit_rule_update(const seg_params_t *p, float theta, float x_measured, float x_m)
+/* The law family's state across ticks (segment.AdaptiveState, with theta: the u_c >= 0 gain). */
+typedef struct {
+    float theta;
+    float theta_neg;
+    float theta_bias;
+    float x_prev;
+    float x_rate;
+} adaptive_t;
+
+/* adaptive_update (segment/_adaptive.py): one tick of the law family from the state at n - 1. */
+static adaptive_t adaptive_update(const seg_params_t *p, adaptive_t s, float x_measured, float x_m, float v_m,
+                                  float u_c)
 {
-    float increment = p->gamma * (x_m - x_measured) * x_m * p->dt_s;
-    if (!isfinite(increment)) {
+    const float dt = p->dt_s;
+    const int finite = isfinite(x_measured);
+    const float x = finite ? x_measured : s.x_prev;
+    const float error = x_m - x;
+    const float rate = s.x_rate + (dt / (SEG_ERROR_RATE_FILTER_S + dt)) * ((x - s.x_prev) / dt - s.x_rate);
+    const int shared = p->split == 0.0f;
+    const int positive = u_c >= 0.0f;
+    const float bias_increment = finite ? p->gamma_bias * error * dt : 0.0f;
+    float increment = p->gamma * error * x_m * dt / (1.0f + p->normalization * x_m * x_m);
+    adaptive_t next;
+    increment = increment + p->gamma_lyapunov * (error + (v_m - rate) / p->a2m) * u_c * dt;
+    if (!(isfinite(increment) && finite)) {
         increment = 0.0f;
     }
-    return clip(theta + increment, p->theta_min, p->theta_max);
+    next.theta = clip(s.theta + ((shared || positive) ? increment : 0.0f) - p->sigma * (s.theta - p->theta_init) * dt,
+                      p->theta_min, p->theta_max);
+    next.theta_neg = clip(s.theta_neg + ((shared || !positive) ? increment : 0.0f)
+                              - p->sigma * (s.theta_neg - p->theta_init) * dt,
+                          p->theta_min, p->theta_max);
+    next.theta_bias = clip(s.theta_bias + bias_increment - p->sigma * s.theta_bias * dt, -p->bias_limit, p->bias_limit);
+    next.x_prev = x;
+    next.x_rate = finite ? rate : s.x_rate;
+    return next;
 }
 
-/* mrac_duty, eq. (4). */
-static float mrac_duty(const seg_params_t *p, float u_c, float theta)
+/* adaptive_duty: eq. (4) with the bias theta0 and the coordinator's u_ff. */
+static float adaptive_duty(const seg_params_t *p, float u_c, const adaptive_t *g, float u_ff)
 {
-    float duty = u_c * theta + p->duty_center;
+    const float gain = u_c >= 0.0f ? g->theta : g->theta_neg;
+    float duty = (u_c * gain + p->duty_center) + (g->theta_bias + u_ff);
     if (!isfinite(duty)) {
         duty = p->duty_center;
     }
     return clip(duty, p->duty_min, p->duty_max);
+}
+
+/* A law family gain: finite and >= 0. */
+static int nonnegative(float value)
+{
+    return isfinite(value) && value >= 0.0f;
 }
 
 int seg_params_check(const seg_params_t *p)
@@ -119,6 +155,24 @@ int seg_params_check(const seg_params_t *p)
     if (p->watchdog_ticks < 1u) {
         return SEG_ERR_WATCHDOG;
     }
+    if (!nonnegative(p->gamma_bias)) {
+        return SEG_ERR_GAMMA_BIAS;
+    }
+    if (!nonnegative(p->gamma_lyapunov)) {
+        return SEG_ERR_GAMMA_LYAPUNOV;
+    }
+    if (!nonnegative(p->normalization)) {
+        return SEG_ERR_NORMALIZATION;
+    }
+    if (!nonnegative(p->sigma)) {
+        return SEG_ERR_SIGMA;
+    }
+    if (!(p->split == 0.0f || p->split == 1.0f)) {
+        return SEG_ERR_SPLIT;
+    }
+    if (!nonnegative(p->bias_limit)) {
+        return SEG_ERR_BIAS_LIMIT;
+    }
     return SEG_CTRL_OK;
 }
 
@@ -132,6 +186,12 @@ static void start(seg_ctrl_t *ctrl, const seg_params_t *params)
     ctrl->reference = 0.0f;
     ctrl->last_x = 0.0f;
     ctrl->pending_value = 0.0f;
+    ctrl->feedforward = 0.0f;
+    ctrl->pending_feedforward = 0.0f;
+    ctrl->theta_neg = params->theta_init;
+    ctrl->theta_bias = 0.0f;
+    ctrl->x_prev = 0.0f;
+    ctrl->x_rate = 0.0f;
     for (i = 0u; i < SEG_MAX_HORIZON + 1u; ++i) {
         ctrl->xm_history[i] = 0.0f;
     }
@@ -186,15 +246,16 @@ void seg_reset(seg_ctrl_t *ctrl)
     }
 }
 
-int seg_offer_setpoint(seg_ctrl_t *ctrl, float value, uint32_t seq)
+int seg_offer_setpoint(seg_ctrl_t *ctrl, float value, float feedforward, uint32_t seq)
 {
     if (ctrl == NULL) {
         return SEG_ERR_NULL;
     }
-    if (!isfinite(value)) {
+    if (!isfinite(value) || !isfinite(feedforward)) {
         return SEG_ERR_NOT_FINITE;
     }
     ctrl->pending_value = value;
+    ctrl->pending_feedforward = feedforward;
     ctrl->pending_seq = seq;
     ctrl->has_pending = 1u;
     return SEG_CTRL_OK;
@@ -208,11 +269,13 @@ seg_output_t seg_update(seg_ctrl_t *ctrl, float x_measured)
     seg_output_t out;
     uint32_t flags = 0u;
     uint32_t expired;
-    float reference, x_m, v_m, u_c, theta, duty, accel;
+    float reference, feedforward, x_m, v_m, u_c, duty, accel;
+    adaptive_t gains;
 
     /* 1. the pending setpoint, at the tick boundary */
     if (ctrl->has_pending) {
         ctrl->reference = ctrl->pending_value;
+        ctrl->feedforward = ctrl->pending_feedforward;
         ctrl->last_seq = ctrl->pending_seq;
         ctrl->applied_tick = n;
         ctrl->since_applied = 0u;
@@ -245,8 +308,9 @@ seg_output_t seg_update(seg_ctrl_t *ctrl, float x_measured)
         flags |= SEG_OUT_SENSOR_FAULT;
     }
 
-    /* 4. the laws: u_c(n), theta(n), duty(n), x_m(n+1) */
+    /* 4. the laws: u_c(n), the gains at n, duty(n), x_m(n+1) */
     reference = ctrl->safe ? 0.0f : ctrl->reference;
+    feedforward = ctrl->safe ? 0.0f : ctrl->feedforward;
     x_m = ctrl->x_m;
     v_m = ctrl->v_m;
     if (p->horizon_ticks > 0u) {
@@ -258,15 +322,27 @@ seg_output_t seg_update(seg_ctrl_t *ctrl, float x_measured)
     } else {
         u_c = saturate_uc(reference, p->uc_limit);
     }
-    theta = ctrl->safe ? ctrl->theta : mit_rule_update(p, ctrl->theta, x_measured, x_m);
-    duty = ctrl->safe ? p->duty_center : mrac_duty(p, u_c, theta);
+    {
+        const adaptive_t before = {ctrl->theta, ctrl->theta_neg, ctrl->theta_bias, ctrl->x_prev, ctrl->x_rate};
+        gains = adaptive_update(p, before, x_measured, x_m, v_m, u_c);
+        if (ctrl->safe) { /* the gains keep their values; the rate filter runs on */
+            gains.theta = before.theta;
+            gains.theta_neg = before.theta_neg;
+            gains.theta_bias = before.theta_bias;
+        }
+    }
+    duty = ctrl->safe ? p->duty_center : adaptive_duty(p, u_c, &gains, feedforward);
     accel = -p->a1m * x_m - p->a2m * v_m + p->bm * u_c;
     if ((float)ctrl->age_ticks * dt < p->hold_s) {
         accel = 0.0f;
     }
     ctrl->x_m = x_m + v_m * dt + 0.5f * accel * dt * dt;
     ctrl->v_m = v_m + accel * dt;
-    ctrl->theta = theta;
+    ctrl->theta = gains.theta;
+    ctrl->theta_neg = gains.theta_neg;
+    ctrl->theta_bias = gains.theta_bias;
+    ctrl->x_prev = gains.x_prev;
+    ctrl->x_rate = gains.x_rate;
     ctrl->tick = n + 1u;
     ctrl->age_ticks = saturating_increment(ctrl->age_ticks);
 
@@ -275,7 +351,7 @@ seg_output_t seg_update(seg_ctrl_t *ctrl, float x_measured)
     out.x = ctrl->last_x;
     out.x_m = x_m;
     out.v_m = v_m;
-    out.theta = theta;
+    out.theta = gains.theta;
     out.u_c = u_c;
     out.duty = duty;
     return out;
@@ -300,6 +376,12 @@ const char *seg_strerror(int code)
     case SEG_ERR_HORIZON: return "horizon_ticks must be <= SEG_MAX_HORIZON";
     case SEG_ERR_WATCHDOG: return "watchdog_ticks must be >= 1";
     case SEG_ERR_HORIZON_CHANGED: return "the horizon cannot change on a running controller";
+    case SEG_ERR_GAMMA_BIAS: return "gamma_bias must be finite and >= 0";
+    case SEG_ERR_GAMMA_LYAPUNOV: return "gamma_lyapunov must be finite and >= 0";
+    case SEG_ERR_NORMALIZATION: return "normalization must be finite and >= 0";
+    case SEG_ERR_SIGMA: return "sigma must be finite and >= 0";
+    case SEG_ERR_SPLIT: return "split must be 0 or 1";
+    case SEG_ERR_BIAS_LIMIT: return "bias_limit must be finite and >= 0";
     default: return "unknown error";
     }
 }

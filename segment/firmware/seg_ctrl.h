@@ -1,9 +1,10 @@
 /*
  * seg_ctrl.h - the C99 core of one segment's 1 kHz embedded loop.
  *
- * The same loop as the Python node (segment/_embedded.py, EmbeddedLoop.tick, with the laws of
- * segment/_laws.py in the order of segment/_controller.py); tests/test_firmware_ctrl.py replays
- * simulated experiments through both, tick by tick. Behaviour contract: docs/protocol.md section 6.
+ * The same loop as the Python node (segment/embedded/_loop.py, EmbeddedLoop.tick, with the laws of
+ * segment/_laws.py and segment/_adaptive.py in the order of segment/_controller.py);
+ * tests/test_firmware_ctrl.py and tests/test_firmware_laws.py replay simulated experiments
+ * through both, tick by tick. Behaviour contract: docs/protocol.md section 6.
  *
  * Rules of this code: C99, float only (no double arithmetic anywhere), no heap, no OS or libc
  * calls, no global mutable state. The caller owns a seg_ctrl_t per segment; nothing is shared.
@@ -14,43 +15,59 @@
  *
  * Units (SI, as in the Python code): angles [rad], rates [rad/s], time [s], inputs in the paper's
  * shifted duty units (u = duty - 50), duty [%], gamma [1/(rad^2 s)] (the paper's gamma in
- * 1/(deg^2 s) times (180/pi)^2, see segment.gamma_from_paper).
+ * 1/(deg^2 s) times (180/pi)^2, see segment.gamma_from_paper); the law family's gains as in
+ * seg_params_t (segment.AdaptiveGains).
  *
  * One tick n (seg_update), in order:
  *   1. a pending setpoint (seg_offer_setpoint since the last tick, newest wins) is applied at the
- *      tick boundary: reference := value, last seq := seq, applied tick := n.
+ *      tick boundary: reference := value, u_ff := feedforward, last seq := seq, applied tick := n.
  *   2. watchdog: the segment is safe if no setpoint was ever applied (waiting), or if
  *      n - a > watchdog_ticks where a is the tick of the last applied setpoint. The tick at which
  *      a running segment becomes safe counts one trip (SEG_OUT_TRIPPED).
- *   3. x(n) is the caller's measurement; a non-finite x is a sensor fault: theta keeps its value
- *      and the reported x is the last finite reading (0 before any).
- *   4. the laws, r = reference (0 when safe):
+ *   3. x(n) is the caller's measurement; a non-finite x is a sensor fault: the laws use the last
+ *      finite reading x(n-1) for x (0 before any), add no increment (step 4) and the reported x is
+ *      that last finite reading.
+ *   4. the laws, r = reference and u_ff = the applied feedforward (both 0 when safe):
  *      u_c mode (horizon_ticks = 0): u_c(n) = clip(r, -uc_limit, uc_limit)
  *      x_d mode (horizon_ticks = k > 0), r = x_d:
  *          a_R    = (x_d - 2 x_m(n) + x_m(n-k)) / (k dt)^2                          (eq. 9)
  *          u_c(n) = clip((a_R + a1m x_m(n) + a2m v_m(n)) / bm, -uc_limit, uc_limit)  (eq. 10)
  *          (x_m(n-k) = 0 for n < k, the history starts at rest)
  *      a non-finite u_c becomes 0.
- *      theta(n) = clip(theta(n-1) + gamma (x_m(n) - x(n)) x_m(n) dt, theta_min, theta_max)
- *                                                   (eq. 5 with the errata's sign, MIT rule)
- *          a non-finite increment (x non-finite) adds 0; when safe, theta(n) = theta(n-1).
- *      duty(n) = clip(u_c(n) theta(n) + duty_center, duty_min, duty_max) [%]         (eq. 4)
- *          a non-finite product gives duty_center; when safe, duty(n) = duty_center.
+ *      the adaptive law family (segment.adaptive_update, segment/_adaptive.py; every extra gain 0
+ *      and split 0 is eq. (5) with the errata's sign, the MIT rule, to the bit), e = x_m(n) - x(n):
+ *          r_x  = x_rate + (dt / (SEG_ERROR_RATE_FILTER_S + dt)) ((x(n) - x(n-1)) / dt - x_rate)
+ *          inc  = gamma e x_m(n) dt / (1 + normalization x_m(n)^2)
+ *                 + gamma_lyapunov (e + (v_m(n) - r_x) / a2m) u_c(n) dt
+ *                 (0 if not finite, or if x(n) is not finite)
+ *          theta(n)     = clip(theta(n-1) + [split = 0 or u_c >= 0] inc
+ *                              - sigma (theta(n-1) - theta_init) dt, theta_min, theta_max)
+ *          theta_neg(n) = the same from theta_neg(n-1), with [split = 0 or u_c < 0]
+ *          theta0(n)    = clip(theta0(n-1) + gamma_bias e dt (0 if x(n) is not finite)
+ *                              - sigma theta0(n-1) dt, -bias_limit, bias_limit)
+ *          x_rate := r_x if x(n) is finite (else kept); x(n-1) := x(n) for the next tick.
+ *          when safe, theta, theta_neg and theta0 keep their values (the rate filter runs on).
+ *          The leakage (sigma) acts on a sensor-fault tick too, as segment.adaptive_update does.
+ *      duty(n) = clip((u_c(n) theta_act + duty_center) + (theta0(n) + u_ff), duty_min, duty_max) [%],
+ *          theta_act = theta(n) if u_c(n) >= 0 else theta_neg(n)   (eq. 4 with the bias and u_ff)
+ *          a non-finite sum gives duty_center; when safe, duty(n) = duty_center.
  *      reference model, t = n dt:
  *          a = -a1m x_m - a2m v_m + bm u_c(n), held at 0 while t < hold_s             (eq. 6)
  *          x_m(n+1) = x_m + v_m dt + a dt^2 / 2                                        (eq. 7)
  *          v_m(n+1) = v_m + a dt                                                       (eq. 8)
  *   5. the caller writes duty(n) to the valves.
- * A non-finite x therefore yields finite outputs: theta unchanged, duty from u_c(n) theta(n) as
- * the laws give it (the segment keeps driving on the last theta), the model advances as usual.
+ * A non-finite x therefore yields finite outputs: no increment (theta unchanged but for the
+ * leakage), duty from the gains as the laws give them (the segment keeps driving on the last
+ * gains), the model advances as usual. Every expression is computed in the order written, in
+ * float, as segment/_adaptive.py writes it (the host build is bit-identical to the Python node).
  *
  * The tick counter is uint32 and wraps after 2^32 ticks (49.7 days at 1 kHz); only the reported
  * tick wraps: the watchdog counts ticks since the last setpoint (saturating), the hold uses a
  * saturating age and the x_m history its own ring position, so the loop goes on as the Python
  * node's unbounded counter does.
  *
- * Differences from the Python node, by design: a non-finite setpoint is ignored here (the
- * node's decoder rejects it before the loop); the setpoint latency statistics and the sticky
+ * Differences from the Python node, by design: a non-finite setpoint (value or feedforward) is
+ * ignored here (the node's decoder rejects it before the loop); the setpoint latency statistics and the sticky
  * sensor-fault flag live in the node, the per-tick flags are here.
  */
 #ifndef SEG_CTRL_H
@@ -66,10 +83,14 @@ extern "C" {
 /** Largest inverse-dynamics horizon k [ticks] (sizes the x_m history of every controller). */
 #define SEG_MAX_HORIZON 32u
 
+/** Time constant [s] of the low-pass on the measured rate in the Lyapunov law's error rate
+ * (segment.ERROR_RATE_FILTER_S, the same number: a test compares them). */
+#define SEG_ERROR_RATE_FILTER_S 0.005f
+
 /** seg_params_check / seg_init / seg_set_params / seg_offer_setpoint results: 0 or one of these. */
 #define SEG_CTRL_OK 0
 #define SEG_ERR_NULL (-1)          /**< a NULL pointer */
-#define SEG_ERR_NOT_FINITE (-2)    /**< a float parameter is NaN or infinite */
+#define SEG_ERR_NOT_FINITE (-2)    /**< a float parameter a1m .. dt_s is NaN or infinite; a non-finite setpoint */
 #define SEG_ERR_A1M (-3)           /**< a1m <= 0 */
 #define SEG_ERR_A2M (-4)           /**< a2m <= 0 */
 #define SEG_ERR_BM (-5)            /**< bm <= 0 */
@@ -83,9 +104,15 @@ extern "C" {
 #define SEG_ERR_HORIZON (-13)      /**< horizon_ticks > SEG_MAX_HORIZON */
 #define SEG_ERR_WATCHDOG (-14)     /**< watchdog_ticks < 1 */
 #define SEG_ERR_HORIZON_CHANGED (-15) /**< seg_set_params: the horizon sizes the state, it cannot change */
+#define SEG_ERR_GAMMA_BIAS (-16)     /**< gamma_bias < 0 or not finite */
+#define SEG_ERR_GAMMA_LYAPUNOV (-17) /**< gamma_lyapunov < 0 or not finite */
+#define SEG_ERR_NORMALIZATION (-18)  /**< normalization < 0 or not finite */
+#define SEG_ERR_SIGMA (-19)          /**< sigma < 0 or not finite */
+#define SEG_ERR_SPLIT (-20)          /**< split neither 0 nor 1 */
+#define SEG_ERR_BIAS_LIMIT (-21)     /**< bias_limit < 0 or not finite */
 
 /** seg_output_t.flags bits. */
-#define SEG_OUT_SAFE 1u         /**< safe state at this tick: duty = duty_center, theta frozen, r = 0 */
+#define SEG_OUT_SAFE 1u         /**< safe state at this tick: duty = duty_center, gains frozen, r = u_ff = 0 */
 #define SEG_OUT_WAITING 2u      /**< no setpoint applied yet (a kind of safe) */
 #define SEG_OUT_TRIPPED 4u      /**< the watchdog tripped at this tick (running -> safe) */
 #define SEG_OUT_SENSOR_FAULT 8u /**< x(n) was not finite */
@@ -108,6 +135,14 @@ typedef struct {
     float dt_s;          /**< tick [s] (0.001), > 0 */
     uint32_t horizon_ticks;  /**< 0: u_c mode (MRAC on the given u_c); k > 0: x_d mode, eq. (9) horizon */
     uint32_t watchdog_ticks; /**< setpoint timeout W [ticks] (100), >= 1 */
+    /* The adaptive law family's extra gains (segment.AdaptiveGains, segment.law_gains): all 0 and
+     * split 0 is the paper's MIT rule (a zero-initialized tail gives it). */
+    float gamma_bias;     /**< bias adaptation gain [duty units/(rad s)], theta0' = gamma_bias e, >= 0 */
+    float gamma_lyapunov; /**< Lyapunov-rule gain [1/(rad s duty unit)], >= 0 */
+    float normalization;  /**< MIT-increment normalization [1/rad^2] (1/alpha), >= 0 */
+    float sigma;          /**< leakage [1/s] of theta, theta_neg toward theta_init and of theta0 toward 0, >= 0 */
+    float split;          /**< 1: theta for u_c >= 0 and theta_neg for u_c < 0 adapt apart; 0: one gain */
+    float bias_limit;     /**< bound on |theta0| [duty units] (6), >= 0 */
 } seg_params_t;
 
 /**
@@ -118,10 +153,16 @@ typedef struct {
     seg_params_t params;
     float x_m;            /**< reference model angle x_m(n) [rad] for the next tick n */
     float v_m;            /**< reference model rate v_m(n) [rad/s] */
-    float theta;          /**< adaptive gain theta(n-1) [-] */
+    float theta;          /**< adaptive gain theta(n-1) [-] (the u_c >= 0 gain) */
     float reference;      /**< last applied setpoint: u_c [duty units] or x_d [rad] */
     float last_x;         /**< last finite reading [rad] (0 before any) */
     float pending_value;  /**< setpoint waiting for the next tick boundary */
+    float feedforward;    /**< u_ff of the last applied setpoint [duty units] (the second channel) */
+    float pending_feedforward; /**< u_ff waiting with pending_value */
+    float theta_neg;      /**< the gain used while u_c < 0, theta_neg(n-1) [-] (= theta unless split) */
+    float theta_bias;     /**< theta0(n-1), the adapted bias [duty units] */
+    float x_prev;         /**< x(n-1): the laws' last finite reading [rad] (0 before any; = last_x between ticks) */
+    float x_rate;         /**< the low-passed measured rate [rad/s] (segment.AdaptiveState.x_rate) */
     float xm_history[SEG_MAX_HORIZON + 1u]; /**< x_m of the last k + 1 ticks, slot ring_pos = x_m(n) */
     uint32_t ring_pos;    /**< n mod (k + 1) */
     uint32_t tick;        /**< the next tick n (wraps) */
@@ -153,14 +194,14 @@ typedef struct {
 int seg_params_check(const seg_params_t *params);
 
 /**
- * Validate params and start ctrl: model at rest, history 0, theta = theta_init, tick 0, waiting
- * (safe until the first setpoint). On error ctrl is left as it was.
+ * Validate params and start ctrl: model at rest, history 0, theta = theta_neg = theta_init, bias,
+ * rate and x(n-1) 0, tick 0, waiting (safe until the first setpoint). On error ctrl is left as it was.
  */
 int seg_init(seg_ctrl_t *ctrl, const seg_params_t *params);
 
 /**
- * Replace the settings (a config write): validated; theta, the model state, the history, the
- * watchdog state and any pending setpoint are kept; the new watchdog_ticks applies from the next
+ * Replace the settings (a config write): validated; the gains (theta, theta_neg, theta0), the
+ * rate filter, the model state, the history, the watchdog state and any pending setpoint are kept; the new watchdog_ticks applies from the next
  * tick. The horizon cannot change (SEG_ERR_HORIZON_CHANGED). On error nothing changes.
  */
 int seg_set_params(seg_ctrl_t *ctrl, const seg_params_t *params);
@@ -169,11 +210,13 @@ int seg_set_params(seg_ctrl_t *ctrl, const seg_params_t *params);
 void seg_reset(seg_ctrl_t *ctrl);
 
 /**
- * Offer a setpoint (u_c [duty units] in u_c mode, x_d [rad] in x_d mode) with its seq; it is
- * applied at the next seg_update's tick boundary, a later offer before it replaces it. A
- * non-finite value is ignored (SEG_ERR_NOT_FINITE; a pending one stays); else SEG_CTRL_OK.
+ * Offer a setpoint (u_c [duty units] in u_c mode, x_d [rad] in x_d mode), the coordinator's
+ * second channel u_ff [duty units] (added to the duty past the reference model; 0 for none) and
+ * its seq; both are applied at the next seg_update's tick boundary, a later offer before it
+ * replaces them. A non-finite value or feedforward is ignored (SEG_ERR_NOT_FINITE; a pending
+ * one stays); else SEG_CTRL_OK.
  */
-int seg_offer_setpoint(seg_ctrl_t *ctrl, float value, uint32_t seq);
+int seg_offer_setpoint(seg_ctrl_t *ctrl, float value, float feedforward, uint32_t seq);
 
 /** Run tick n with the measured angle x(n) [rad] (NaN for a failed read); see the top of this file. */
 seg_output_t seg_update(seg_ctrl_t *ctrl, float x_measured);

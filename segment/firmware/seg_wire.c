@@ -1,4 +1,4 @@
-/* seg_wire: wire format v2 codec for segment MCUs; see seg_wire.h and docs/protocol.md. */
+/* seg_wire: wire format v3 codec for segment MCUs; see seg_wire.h and docs/protocol.md. */
 #include "seg_wire.h"
 
 /* float must be IEEE 754 binary32 (4 bytes); a compile error otherwise. */
@@ -88,12 +88,14 @@ static int non_finite(uint32_t bits) { return (bits & 0x7F800000u) == 0x7F800000
 /* Range checks compare IEEE bit patterns as integers, never floats: the verdicts cannot depend on an
  * FPU's flush-to-zero mode (a negative subnormal duty is below 0 everywhere, as in Python), and a core
  * without an FPU calls no soft-float routine. For finite values, f32_key orders like the floats do,
- * with -0 == +0. Bounds are the bits of 0, 10, 50, 100, -100, 1e5 and 1e7, all exact in binary32. */
+ * with -0 == +0. Bounds are the bits of 0, 1, 10, 50, 100, -100, 1000, 1e5 and 1e7, all exact in binary32. */
 #define F32_ZERO 0x00000000u
+#define F32_ONE 0x3F800000u
 #define F32_10 0x41200000u
 #define F32_50 0x42480000u
 #define F32_100 0x42C80000u
 #define F32_MINUS_100 0xC2C80000u
+#define F32_1000 0x447A0000u
 #define F32_1E5 0x47C35000u
 #define F32_1E7 0x4B189680u
 /* The largest float <= pi (0x1.921fb4p+1): |value| <= it iff the value, widened to double, is <=
@@ -106,17 +108,19 @@ static int32_t f32_key(uint32_t bits) {
 }
 
 static seg_reason_t check_setpoint(const uint8_t *p, uint16_t len) {
-    uint32_t bits;
+    uint32_t bits, u_ff;
     uint16_t horizon;
     if (len != SEG_SETPOINT_PAYLOAD) return SEG_E_LENGTH;
     if (p[1] != 0u) return SEG_E_OUT_OF_RANGE; /* flags */
     bits = rd32(p + 4);
-    if (non_finite(bits)) return SEG_E_NON_FINITE;
+    u_ff = rd32(p + 8);
+    if (non_finite(bits) || non_finite(u_ff)) return SEG_E_NON_FINITE;
     if (p[0] != SEG_MODE_UC && p[0] != SEG_MODE_XD) return SEG_E_OUT_OF_RANGE;
     horizon = rd16(p + 2);
     if (horizon < 1u || horizon > SEG_MAX_HORIZON_TICKS) return SEG_E_OUT_OF_RANGE;
     /* |value| <= bound: magnitudes of finite floats order as unsigned integers */
     if ((bits & 0x7FFFFFFFu) > (p[0] == SEG_MODE_UC ? F32_100 : F32_BELOW_PI)) return SEG_E_OUT_OF_RANGE;
+    if ((u_ff & 0x7FFFFFFFu) > F32_100) return SEG_E_OUT_OF_RANGE; /* |u_ff| <= 100 duty units, either mode */
     return SEG_OK;
 }
 
@@ -142,30 +146,38 @@ static seg_reason_t check_telemetry(const uint8_t *p, uint16_t len) {
     return duty_bad ? SEG_E_OUT_OF_RANGE : SEG_OK;
 }
 
-/* config floats from payload offset 4: gamma a1m a2m bm hold_s uc_limit duty_min duty_max theta_min theta_max */
-static const uint32_t config_low[10] = {F32_ZERO, F32_ZERO, F32_ZERO, F32_ZERO, F32_ZERO,
-                                        F32_ZERO, F32_ZERO, F32_ZERO, F32_MINUS_100, F32_MINUS_100};
-static const uint32_t config_high[10] = {F32_1E5, F32_1E7, F32_1E5, F32_1E5, F32_10,
-                                         F32_50, F32_100, F32_100, F32_100, F32_100};
-static const uint8_t config_low_inclusive[10] = {1, 0, 0, 0, 1, 0, 1, 1, 1, 1};
+/* config floats from payload offset 4: gamma a1m a2m bm hold_s uc_limit duty_min duty_max theta_min theta_max,
+ * then (v3) the law's gamma_bias gamma_lyapunov normalization sigma split bias_limit */
+#define CONFIG_FLOATS 16u
+#define CONFIG_SPLIT 14u /* index of split: 0 or 1 */
+static const uint32_t config_low[CONFIG_FLOATS] = {F32_ZERO, F32_ZERO, F32_ZERO, F32_ZERO, F32_ZERO, F32_ZERO,
+                                                   F32_ZERO, F32_ZERO, F32_MINUS_100, F32_MINUS_100, F32_ZERO, F32_ZERO,
+                                                   F32_ZERO, F32_ZERO, F32_ZERO, F32_ZERO};
+static const uint32_t config_high[CONFIG_FLOATS] = {F32_1E5, F32_1E7, F32_1E5, F32_1E5, F32_10, F32_50,
+                                                    F32_100, F32_100, F32_100, F32_100, F32_1E5, F32_1E5,
+                                                    F32_1E5, F32_1000, F32_ONE, F32_50};
+static const uint8_t config_low_inclusive[CONFIG_FLOATS] = {1, 0, 0, 0, 1, 0, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1};
 
 static seg_reason_t check_config(const uint8_t *p, uint16_t len) {
     unsigned k;
     uint16_t watchdog;
+    int32_t split;
     if (len != SEG_CONFIG_PAYLOAD) return SEG_E_LENGTH;
     if (p[1] != 0u) return SEG_E_OUT_OF_RANGE; /* reserved */
-    for (k = 0; k < 10u; k++) {
+    for (k = 0; k < CONFIG_FLOATS; k++) {
         if (non_finite(rd32(p + 4u + 4u * k))) return SEG_E_NON_FINITE;
     }
     if (p[0] < SEG_CONFIG_READ || p[0] > SEG_CONFIG_APPLIED) return SEG_E_OUT_OF_RANGE;
     if (p[0] == SEG_CONFIG_READ) return SEG_OK; /* a read checks nothing else */
     watchdog = rd16(p + 2);
     if (watchdog < 1u || watchdog > 60000u) return SEG_E_OUT_OF_RANGE;
-    for (k = 0; k < 10u; k++) {
+    for (k = 0; k < CONFIG_FLOATS; k++) {
         int32_t v = f32_key(rd32(p + 4u + 4u * k)), low = f32_key(config_low[k]);
         int low_ok = config_low_inclusive[k] ? (v >= low) : (v > low);
         if (!low_ok || v > f32_key(config_high[k])) return SEG_E_OUT_OF_RANGE;
     }
+    split = f32_key(rd32(p + 4u + 4u * CONFIG_SPLIT)); /* in [0, 1]: -0, +0 or 1 */
+    if (split != 0 && split != (int32_t)F32_ONE) return SEG_E_OUT_OF_RANGE;
     return SEG_OK;
 }
 
@@ -206,6 +218,7 @@ static void parse(const uint8_t *f, seg_msg_t *out) {
         s->mode = p[0];
         s->horizon = rd16(p + 2);
         s->value = rdf(p + 4);
+        s->u_ff = rdf(p + 8);
         break;
     }
     case SEG_TELEMETRY: {
@@ -241,6 +254,12 @@ static void parse(const uint8_t *f, seg_msg_t *out) {
         c->duty_max = rdf(p + 32);
         c->theta_min = rdf(p + 36);
         c->theta_max = rdf(p + 40);
+        c->gamma_bias = rdf(p + 44);
+        c->gamma_lyapunov = rdf(p + 48);
+        c->normalization = rdf(p + 52);
+        c->sigma = rdf(p + 56);
+        c->split = rdf(p + 60);
+        c->bias_limit = rdf(p + 64);
         break;
     }
     default: { /* SEG_DIAGNOSTICS: check_payload let nothing else through */
@@ -328,6 +347,7 @@ size_t seg_encode_setpoint(uint8_t *buf, size_t cap, uint16_t segment_id, uint32
     p[1] = 0u;
     wr16(p + 2, sp->horizon);
     wrf(p + 4, sp->value);
+    wrf(p + 8, sp->u_ff);
     return seal(buf, SEG_SETPOINT, segment_id, seq, stamp_ns, SEG_SETPOINT_PAYLOAD);
 }
 
@@ -377,6 +397,12 @@ size_t seg_encode_config(uint8_t *buf, size_t cap, uint16_t segment_id, uint32_t
     wrf(p + 32, c->duty_max);
     wrf(p + 36, c->theta_min);
     wrf(p + 40, c->theta_max);
+    wrf(p + 44, c->gamma_bias);
+    wrf(p + 48, c->gamma_lyapunov);
+    wrf(p + 52, c->normalization);
+    wrf(p + 56, c->sigma);
+    wrf(p + 60, c->split);
+    wrf(p + 64, c->bias_limit);
     return seal(buf, SEG_CONFIG, segment_id, seq, stamp_ns, SEG_CONFIG_PAYLOAD);
 }
 

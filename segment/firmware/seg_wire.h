@@ -1,4 +1,4 @@
-/* seg_wire: the tentacle deploy protocol, wire format v2 (docs/protocol.md), for segment MCUs.
+/* seg_wire: the tentacle deploy protocol, wire format v3 (docs/protocol.md), for segment MCUs.
  *
  * C99, freestanding-friendly: no heap, no OS calls, no global mutable state (one const 16-entry
  * CRC table), every multi-byte field (de)serialized byte by byte in little-endian order, so it runs
@@ -30,7 +30,7 @@ extern "C" {
 
 #define SEG_MAGIC0 0x54u /* 'T' */
 #define SEG_MAGIC1 0x4Eu /* 'N' */
-#define SEG_VERSION 2u
+#define SEG_VERSION 3u
 #define SEG_HEADER_SIZE 20u
 #define SEG_CRC_SIZE 4u
 #define SEG_FRAME_OVERHEAD 24u /* header + CRC; a frame is SEG_FRAME_OVERHEAD + L bytes */
@@ -62,13 +62,13 @@ extern "C" {
 #define SEG_MAX_HORIZON_TICKS 1000u
 
 /* Payload sizes L and whole-frame sizes. */
-#define SEG_SETPOINT_PAYLOAD 8u
+#define SEG_SETPOINT_PAYLOAD 12u
 #define SEG_TELEMETRY_HEAD 16u
 #define SEG_TELEMETRY_SAMPLE 24u
-#define SEG_CONFIG_PAYLOAD 44u
+#define SEG_CONFIG_PAYLOAD 68u
 #define SEG_DIAGNOSTICS_HEAD 40u
-#define SEG_SETPOINT_FRAME_SIZE 32u
-#define SEG_CONFIG_FRAME_SIZE 68u
+#define SEG_SETPOINT_FRAME_SIZE 36u
+#define SEG_CONFIG_FRAME_SIZE 92u
 #define SEG_TELEMETRY_FRAME_SIZE(n) (40u + 24u * (n))  /* n = 1..1000 samples */
 #define SEG_DIAGNOSTICS_FRAME_SIZE(r) (64u + 4u * (r)) /* r counters (108 B with r = 11) */
 #define SEG_MAX_DIAGNOSTICS_COUNTERS 16373u            /* L = 40 + 4 r fits its u16 */
@@ -78,7 +78,7 @@ typedef enum {
     SEG_OK = 0,
     SEG_E_SHORT = 1,         /* fewer than 24 bytes */
     SEG_E_MAGIC = 2,         /* bytes 0-1 are not "TN" */
-    SEG_E_VERSION = 3,       /* byte 2 is not 2 ("version") */
+    SEG_E_VERSION = 3,       /* byte 2 is not 3 ("version") */
     SEG_E_TYPE = 4,          /* unknown message type, or not the one the receiver wants */
     SEG_E_LENGTH = 5,        /* frame length != 24 + L, or L inconsistent with the payload's counts */
     SEG_E_CRC = 6,           /* CRC-32 mismatch */
@@ -109,6 +109,7 @@ typedef struct {
     uint8_t mode;     /* SEG_MODE_UC or SEG_MODE_XD (flags are always 0 on the wire) */
     uint16_t horizon; /* ticks, 1..1000 */
     float value;      /* u_c [duty units], |.| <= 100; or x_d [rad], |.| <= pi */
+    float u_ff;       /* the second channel [duty units], |.| <= 100, added to the duty past the model (v3) */
 } seg_setpoint_t;
 
 typedef struct {
@@ -127,6 +128,8 @@ typedef struct {
     uint8_t op;           /* SEG_CONFIG_READ / WRITE / APPLIED */
     uint16_t watchdog_ms; /* 1..60000 (ops 2, 3) */
     float gamma, a1m, a2m, bm, hold_s, uc_limit, duty_min, duty_max, theta_min, theta_max;
+    /* the adaptive law's gains (v3), segment.AdaptiveGains order; split is 0 or 1 */
+    float gamma_bias, gamma_lyapunov, normalization, sigma, split, bias_limit;
 } seg_config_t;
 
 typedef struct {

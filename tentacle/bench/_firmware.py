@@ -62,13 +62,14 @@ _TICK_DRIVER = """
 #include "seg_ctrl.h"
 int main(int argc, char **argv) {
     (void)argv;
-    seg_params_t p = {4000.f, 460.f, 100.f, 0.05f, 30.f, 65.6f, 1.f, 0.f, 10.f, 50.f, 20.f, 80.f, 0.001f, 10u, 100u};
+    seg_params_t p = {4000.f, 460.f, 100.f, 0.05f, 30.f, 65.6f, 1.f, 0.f, 10.f, 50.f, 20.f, 80.f, 0.001f, 10u, 100u,
+                      0.f, 0.f, 0.f, 0.f, 0.f, 6.f};
     seg_ctrl_t c;
     if (seg_init(&c, &p) != SEG_CTRL_OK) return 1;
     unsigned ticks = (unsigned)(argc > 1 ? 100000 : 1);
     float acc = 0.f, x = 0.f;
     for (unsigned n = 0; n < ticks; n++) {
-        if (n % 10u == 0u) seg_offer_setpoint(&c, 0.3f, n);
+        if (n % 10u == 0u) seg_offer_setpoint(&c, 0.3f, 0.f, n);
         seg_output_t o = seg_update(&c, x);
         x += 0.001f * (o.duty - 50.f) * 0.01f;
         acc += o.duty;

@@ -283,6 +283,8 @@ def watchdog_help() -> str:
 
 def add_deploy_commands(sub) -> None:
     """The deploy commands (the deploy benchmarks are :mod:`tentacle.cli._deploy_bench`'s)."""
+    from .._description_checks import FEEDFORWARDS
+
     watchdog_help_text = watchdog_help()
     seg = sub.add_parser("segment", help="run segment nodes: the 1 kHz MIT-rule loop on zenoh", allow_abbrev=False)
     seg.add_argument("--ids", default="0", help="the segments this process hosts, e.g. 0-7 or 0,2,4 (ascending "
@@ -328,10 +330,11 @@ def add_deploy_commands(sub) -> None:
     co.add_argument("--wait-timeout", type=float, default=60.0, help="seconds to wait for them (default 60)")
     co.add_argument("--setpoint-mode", choices=sorted(segment.embedded.MODES), default="u_c",
                     help="what the setpoints carry (default u_c); a segment that runs the other is named when found")
-    co.add_argument("--feedforward", choices=("eq9-10", "inverse"),
-                    help="how u_c is planned: the paper's eq. 9-10 per segment, live, or the whole tentacle's inverse "
-                         "dynamics planned as `tentacle sim` plans it (u_c mode; an open-loop law, for gamma 0); "
-                         "default: the description's")
+    co.add_argument("--feedforward", choices=FEEDFORWARDS,
+                    help="how u_c is planned: the paper's eq. 9-10 per segment, live; the whole tentacle's inverse "
+                         "dynamics planned as `tentacle sim` plans it (u_c mode; an open-loop law, for gamma 0); or "
+                         "two-channel, eq. 9-10's u_c plus the rest of the inverse dynamics as u_ff on the "
+                         "setpoint's second channel (u_c mode); default: the description's")
     co.add_argument("--trace", metavar="CSV", help="append telemetry to this trace file (the fit reads it)")
     co.add_argument("--rrd", metavar="FILE", help="stream telemetry into this rerun recording (a `tentacle record` "
                                                  "process beside this one, logging to FILE.log; FILE is replaced "

@@ -4,7 +4,9 @@
   the hosted segments' 1 kHz MIT-rule loop (:class:`segment.embedded.EmbeddedLoop`) on the
   simulated plant of the description or a valve/sensor board, with a watchdog.
 * The coordinator (:func:`run_coordinator`, :class:`Coordinator`; ``tentacle coordinator``)
-  finds segments by liveliness and sends inverse-dynamic setpoints (eq. 9-10) at 100 Hz; its
+  finds segments by liveliness, writes each its law (:func:`write_laws`: gamma and the adaptive
+  gains of the description, acknowledged) and sends inverse-dynamic setpoints (eq. 9-10, or the
+  planned ``inverse`` / ``two-channel`` tables: :func:`planned_channels`) at 100 Hz; its
   :class:`TraceWriter` appends their telemetry to a trace in the schema ``tentacle fit`` reads.
 * :func:`record_telemetry` streams the telemetry to a rerun file (``tentacle record``, its own
   process); :func:`run_demo` starts nodes, a recorder and a coordinator on loopback
@@ -49,6 +51,7 @@ from ._errors import (
     check_watchdog_ms,
     interruptible,
 )
+from ._laws import LAW_REPLY_S, planned_channels, write_laws
 from ._link import VERSION_EVIDENCE, SegmentLink
 from ._node import SegmentNode, hosted_params, keep_threads_off, parse_ids, run_segment_node
 from ._qemu import build_qemu_firmware, start_qemu_segments, wait_for_boards
@@ -79,6 +82,7 @@ __all__ = [
     "start_recorder",
     "wait_for_line",
     "DEFAULT_ENDPOINT",
+    "LAW_REPLY_S",
     "FLUSH_S",
     "RECORDER_READY",
     "TRACE_HEADER",
@@ -94,6 +98,7 @@ __all__ = [
     "link_statistics",
     "node_command",
     "parse_ids",
+    "planned_channels",
     "read_stats",
     "record_command",
     "record_telemetry",
@@ -106,4 +111,5 @@ __all__ = [
     "start_sil_segments",
     "stop_on_signals",
     "wait_for_boards",
+    "write_laws",
 ]

@@ -43,8 +43,9 @@ import transport
 
 from .._description import Tentacle
 from .._description_checks import check_feedforward
-from .._feedforward import model_geometry, plan_feedforward
 from ._errors import DeployError
+from ._errors import id_ranges as _ids
+from ._laws import LAW_REPLY_S, planned_channels, write_laws
 from ._link import (
     HISTORY_TICKS,
     MAX_PROPAGATION_TICKS,
@@ -63,13 +64,12 @@ SKIPPED_UPDATES_LOGGED = 5
 MODE_CHECK_S = 2.5
 
 
-
-
 class Coordinator:
     """Drives the segments of ``tentacle`` along ``plan`` (a :class:`tentacle._plan.Plan`).
 
-    Attach it to an open session with :meth:`start`, then call :meth:`run` (blocking, until
-    the plan ends, ``duration_s`` passes or ``stop`` is set) and :meth:`close`.
+    Attach it to an open session with :meth:`start`, wait for the segments, write their laws
+    (:meth:`write_laws`), then call :meth:`run` (blocking, until the plan ends, ``duration_s``
+    passes or ``stop`` is set) and :meth:`close`.
     """
 
     def __init__(self, tentacle: Tentacle, plan, *, name: str | None = None, trace_path=None, mode: str = "u_c",
@@ -90,11 +90,11 @@ class Coordinator:
         self.dt = float(np.asarray(tentacle.controllers.dt_s).reshape(-1)[0])
         self.dt_ns = int(round(self.dt * 1e9))
         self.every = int(round(plan.dt_s / self.dt))
-        #: ``feedforward="inverse"``: u_c per plan row [duty units] ``(T_c, S)``, planned once, as
-        #: ``tentacle sim`` plans it (:func:`tentacle.plan_feedforward`); row c is sent at update c.
-        self.feedforward_table = None if self.feedforward == "eq9-10" else plan_feedforward(
-            tentacle.controllers.model, model_geometry(tentacle), tentacle.plants, plan.x_d, self.every, self.dt,
-            feedforward=self.feedforward)
+        #: ``feedforward`` ``inverse`` or ``two-channel``: u_c and u_ff per plan row [duty units]
+        #: ``(T_c, S)`` each, planned once as ``tentacle sim`` plans them (:func:`tentacle.plan_channels`;
+        #: u_ff 0 but for ``two-channel``); row c is sent at update c. None for ``eq9-10``.
+        self.feedforward_table, self.feedforward_u_ff = planned_channels(tentacle, plan.x_d, self.every, self.dt,
+                                                                         self.feedforward)
         # The frame's id is checked against its key's (``_key_sid``, set per frame on the
         # receiving thread) before its seq: a frame of another id cannot advance that id's seq.
         self._key_sid = threading.local()
@@ -154,6 +154,14 @@ class Coordinator:
                                                                       history=True))
         if self.trace is not None:  # opened here, so that a bad path is an error before driving
             self.trace.open()
+
+    def write_laws(self, timeout_s: float = LAW_REPLY_S) -> dict:
+        """Write each present segment's law of the description (gamma and :class:`segment.AdaptiveGains`)
+        in a config write, acknowledged by its applied settings (:func:`tentacle.deploy.write_laws`;
+        :class:`DeployError` if one refuses); ``{segment id: applied transport.Config}``."""
+        with self._lock:
+            ids = [link.segment_id for link in self.links if link.present]
+        return write_laws(self.session, self.name, self.tentacle, ids, timeout_s)
 
     def close(self) -> None:
         for entity in reversed(self._declared):
@@ -440,8 +448,9 @@ class Coordinator:
         if not active:
             return
         target = np.asarray(self.plan.x_d[target_row], np.float32)
+        u_ff = np.zeros(s, np.float32)
         if self.feedforward_table is not None:  # update c aims at row c + 1; the table's row c is for update c
-            values = self.feedforward_table[max(target_row - 1, 0)]
+            values, u_ff = self.feedforward_table[max(target_row - 1, 0)], self.feedforward_u_ff[max(target_row - 1, 0)]
         elif self.mode == "u_c":
             values = self._mirror(m, target)
         else:  # x_d on the wire: within the largest float32 angle the decoder accepts (float32(pi) > pi)
@@ -453,7 +462,8 @@ class Coordinator:
                 continue
             link.sent_seq = (link.sent_seq + 1) & 0xFFFFFFFF
             stamp = time.monotonic_ns()
-            frame = transport.encode_setpoint(i, link.sent_seq, stamp, self.wire_mode, self.every, float(values[i]))
+            frame = transport.encode_setpoint(i, link.sent_seq, stamp, self.wire_mode, self.every, float(values[i]),
+                                              float(u_ff[i]))
             self._pubs[i].put(frame)
             link.sent_u_c, link.sent_ns = float(values[i]), stamp
             link.sent += 1
@@ -486,15 +496,3 @@ class Coordinator:
                          "telemetry_lost": int(link.telemetry_lost), "joins": link.joins, "present": link.present})
         return rows
 
-
-def _ids(ids) -> str:
-    """``[0, 1, 2, 5]`` -> ``"0-2, 5"``."""
-    ids = sorted(set(int(i) for i in ids))
-    runs, start = [], None
-    for k, i in enumerate(ids):
-        if start is None:
-            start = i
-        if k + 1 == len(ids) or ids[k + 1] != i + 1:
-            runs.append(str(start) if start == i else f"{start}-{i}")
-            start = None
-    return ", ".join(runs)

@@ -311,6 +311,8 @@ def run_demo(*, segments: int = 8, duration_s: float = 20.0, out="tentacle-out/d
                     and not stop.is_set():
                 raise DeployError(f"not every board answered a config read within {startup_timeout_s:g} s "
                                   f"(see firmware-*.log and bridge.log in {out})")
+            if not stop.is_set():
+                coordinator.write_laws()  # each segment's law of the description, acknowledged
             # Until then the recorder's subscription may not have reached every node: it would
             # miss the run's first ticks.
             if rrd and not wait_for_line(recorder_log, RECORDER_READY, startup_timeout_s, stop, recorder[0]):

@@ -141,3 +141,16 @@ def interruptible(fn, *args, stop: threading.Event | None = None, **kwargs):
     if "error" in box:
         raise box["error"]
     return box["value"]
+
+
+def id_ranges(ids) -> str:
+    """Segment ids for a message: ``[0, 1, 2, 5]`` -> ``"0-2, 5"``."""
+    ids = sorted(set(int(i) for i in ids))
+    runs, start = [], None
+    for k, i in enumerate(ids):
+        if start is None:
+            start = i
+        if k + 1 == len(ids) or ids[k + 1] != i + 1:
+            runs.append(str(start) if start == i else f"{start}-{i}")
+            start = None
+    return ", ".join(runs)

@@ -4,16 +4,17 @@ One process hosts one or many segments (the loop is vectorized over them), each 
 keys (:mod:`transport._keys`):
 
 * ``.../setpoint``: subscribed; frames go through a :class:`transport.Decoder` (malformed,
-  stale, replayed or foreign frames are dropped and counted) and are applied at the next
-  tick boundary.
+  stale, replayed or foreign frames are dropped and counted) and are applied, the value and
+  the second channel u_ff, at the next tick boundary.
 * ``.../telemetry``: every ``1 / telemetry_hz`` the segment's batch of ticks (x, x_m, v_m,
   theta, u_c, duty), the last applied setpoint's seq and tick, and flags. The batches of
   different segments are staggered over the ticks, so no tick publishes them all.
 * ``.../diagnostics``: once a second: ticks, missed ticks, lateness p50/p99/max, setpoint
   latency, watchdog trips, rejection counters, state.
 * ``.../config``: a queryable. An empty query or a read frame answers the settings in
-  force; a write frame is validated (:func:`segment.controller_params`), applied at a tick
-  boundary, and answered with what was applied (or an error saying why not).
+  force, the adaptive law's gains included; a write frame (a law's gains too) is validated
+  (:func:`segment.controller_params`), applied at a tick boundary, and answered with what was
+  applied (or an error saying why not).
 * ``.../alive``: a liveliness token, and beside it ``.../role/<mode>/v<version>``
   (:func:`transport.role_key`, declared first) so that a coordinator of another setpoint
   mode or wire version names the mismatch when it finds the segment. The coordinator's
@@ -142,7 +143,7 @@ class SegmentNode:
             return
         if last is not None:
             self.seq_gaps[i] += ((frame.seq - last) & 0xFFFFFFFF) - 1
-        self.loop.offer_setpoint(i, frame.body.value, frame.seq, frame.stamp_ns)
+        self.loop.offer_setpoint(i, frame.body.value, frame.seq, frame.stamp_ns, feedforward=frame.body.u_ff)
 
     def _check_mode(self, frame):
         if frame.body.mode != self.wire_mode:
@@ -183,20 +184,22 @@ class SegmentNode:
         table obeys too (:func:`segment.check_controller_config`: the frame's bounds, ordered
         bounds, the reference model stable at this tick), then as any controller params are."""
         dt = float(self.loop.params.dt_s[i])
-        segment.check_controller_config({name: getattr(c, name) for name in transport.CONFIG_FIELDS}, dt)
+        segment.check_controller_config({name: getattr(c, name) for name in transport.CONFIG_FLOATS}, dt)
         return segment.controller_params(gamma_si=c.gamma, a1m=c.a1m, a2m=c.a2m, bm=c.bm, hold_s=c.hold_s,
                                         uc_limit=c.uc_limit, duty_min=c.duty_min, duty_max=c.duty_max,
                                         theta_min=c.theta_min, theta_max=c.theta_max,
                                         theta_init=float(np.clip(1.0, c.theta_min, c.theta_max)),
                                         duty_center=float(self.loop.params.duty_center[i]),
-                                        dt=float(self.loop.params.dt_s[i]))
+                                        dt=float(self.loop.params.dt_s[i]),
+                                        **{name: getattr(c, name) for name in transport.CONFIG_GAINS})
 
     def config(self, i: int) -> transport.Config:
         p = self.loop.params
         m = p.model
         return transport.Config(transport.CONFIG_APPLIED, int(round(self.loop.watchdog_ticks[i] * self.loop.dt * 1e3)),
                                 *(float(np.asarray(a)[i]) for a in (p.gamma, m.a1m, m.a2m, m.bm, m.hold_s, m.uc_limit,
-                                                                    p.duty_min, p.duty_max, p.theta_min, p.theta_max)))
+                                                                    p.duty_min, p.duty_max, p.theta_min, p.theta_max,
+                                                                    *p.gains)))
 
     def _apply_config(self) -> None:
         with self._config_lock:

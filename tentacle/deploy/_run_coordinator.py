@@ -62,9 +62,14 @@ def run_coordinator(config=None, zenoh_options: transport.ZenohOptions | None = 
         setpoint_mode: ``u_c`` (MRAC on the coordinator's u_c) or ``x_d``; a segment that
             runs the other fails the run when it is found.
         feedforward: how u_c is planned (:data:`tentacle.FEEDFORWARDS`; default: the
-            description's): ``eq9-10`` live on a mirror of each segment's reference model, or
+            description's): ``eq9-10`` live on a mirror of each segment's reference model,
             ``inverse``, the whole tentacle's inverse dynamics planned once as ``tentacle sim``
-            plans it (u_c mode only; an open-loop law: run it with the description's gamma 0).
+            plans it (u_c mode only; an open-loop law: run it with the description's gamma 0),
+            or ``two-channel``, eq. 9-10's u_c and the rest of the inverse dynamics as u_ff on
+            the setpoint's second channel (:func:`tentacle.plan_channels`; u_c mode only).
+
+    Before driving, each segment found is given its law of the description (gamma and the
+    adaptive gains, :meth:`Coordinator.write_laws`): a segment that refuses it fails the run.
         stop: set it to end the run early; SIGINT and SIGTERM set it once the path is
             planned (before, they end the planning at once).
 
@@ -75,7 +80,8 @@ def run_coordinator(config=None, zenoh_options: transport.ZenohOptions | None = 
 
     Raises:
         ParameterError: a bad argument, named; ``zenoh.ZError``: the session cannot open.
-        DeployError: fewer segments than ``wait`` came up in time, or one's role differs.
+        DeployError: fewer segments than ``wait`` came up in time, one's role differs, or one
+            refused its law.
     """
     options = (zenoh_options or transport.ZenohOptions(listen=(DEFAULT_ENDPOINT,))).check()
     if options.mode == "router" and not options.listen:
@@ -131,6 +137,8 @@ def run_coordinator(config=None, zenoh_options: transport.ZenohOptions | None = 
             if not coordinator.wait_for_segments(expected, wait_timeout_s, stop) and not stop.is_set():
                 raise DeployError(f"only {sum(link.present for link in coordinator.links)} of {expected} segments "
                                   f"came up within {wait_timeout_s:g} s ({coordinator.discovery()})")
+            if not stop.is_set():
+                coordinator.write_laws()  # each segment's law of the description, acknowledged
             if recorder and not wait_for_line(rrd_log, RECORDER_READY, wait_timeout_s, stop, recorder[0], offset) \
                     and not stop.is_set():
                 raise DeployError(f"the rerun recorder did not receive every segment's telemetry; see {rrd_log}")

@@ -34,7 +34,7 @@ def build_sil_firmware():
 
 
 def firmware_args(tentacle: Tentacle, i: int, watchdog_ms: float = 100.0, telemetry_every: int = 10) -> list:
-    """``key=value`` arguments of segment ``i``'s firmware process (u_c mode)."""
+    """``key=value`` arguments of segment ``i``'s firmware process (u_c mode), the law's gains included."""
     plant = jax.tree.map(lambda a: np.asarray(a, np.float32)[i] if np.ndim(a) else np.float32(a), tentacle.plants)
     ctrl = jax.tree.map(lambda a: float(np.asarray(a).reshape(-1)[i if np.size(a) > 1 else 0]), tentacle.controllers)
     dt = ctrl.dt_s
@@ -47,7 +47,8 @@ def firmware_args(tentacle: Tentacle, i: int, watchdog_ms: float = 100.0, teleme
                   watchdog_ticks=max(1, round(watchdog_ms * 1e-3 / dt)), telemetry_every=telemetry_every,
                   delay_ticks=int(np.asarray(model.delay_ticks).reshape(-1)[0]), gain_pos=float(plant.gain_pos),
                   gain_neg=float(plant.gain_neg), bias=float(plant.bias_duty), moment_limit=float(plant.moment_limit),
-                  phi0=phi[0], phi1=phi[1], phi2=phi[2], phi3=phi[3], gam0=gam[0], gam1=gam[1])
+                  phi0=phi[0], phi1=phi[1], phi2=phi[2], phi3=phi[3], gam0=gam[0], gam1=gam[1],
+                  **ctrl.gains._asdict())  # the law's gains (segment.AdaptiveGains)
     return [f"{k}={float(v)!r}" for k, v in values.items()]
 
 

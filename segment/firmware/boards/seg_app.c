@@ -56,6 +56,12 @@ static void handle_config(seg_app_t *app, const seg_msg_t *msg)
         q.duty_max = c->duty_max;
         q.theta_min = c->theta_min;
         q.theta_max = c->theta_max;
+        q.gamma_bias = c->gamma_bias; /* the adaptive law's gains (wire format v3) */
+        q.gamma_lyapunov = c->gamma_lyapunov;
+        q.normalization = c->normalization;
+        q.sigma = c->sigma;
+        q.split = c->split;
+        q.bias_limit = c->bias_limit;
         q.theta_init = q.theta_init < q.theta_min ? q.theta_min : (q.theta_init > q.theta_max ? q.theta_max : q.theta_init);
         q.watchdog_ticks = (uint32_t)((float)c->watchdog_ms * 1e-3f / q.dt_s + 0.5f);
         if (seg_set_params(&app->ctrl, &q) != SEG_CTRL_OK) {
@@ -83,6 +89,12 @@ static void handle_config(seg_app_t *app, const seg_msg_t *msg)
     r->config.duty_max = p->duty_max;
     r->config.theta_min = p->theta_min;
     r->config.theta_max = p->theta_max;
+    r->config.gamma_bias = p->gamma_bias;
+    r->config.gamma_lyapunov = p->gamma_lyapunov;
+    r->config.normalization = p->normalization;
+    r->config.sigma = p->sigma;
+    r->config.split = p->split;
+    r->config.bias_limit = p->bias_limit;
 }
 
 /* One decoded frame; returns 1 when it was refused as a setpoint (telemetry flags it). */
@@ -99,7 +111,7 @@ static int handle_frame(seg_app_t *app, const uint8_t *frame, size_t n)
     if (seg_rx_feed(&app->setpoints, frame, n, &msg) != SEG_OK) {
         return 1;
     }
-    (void)seg_offer_setpoint(&app->ctrl, msg.body.setpoint.value, msg.hdr.seq);
+    (void)seg_offer_setpoint(&app->ctrl, msg.body.setpoint.value, msg.body.setpoint.u_ff, msg.hdr.seq);
     return 0;
 }
 

@@ -7,9 +7,10 @@
  * 1 kHz timer is clock_nanosleep, the UART a file descriptor). On a board these hooks are a
  * timer interrupt, the UART driver, the ADC of the curvature sensor and the valve PWM.
  *
- * Per 1 ms tick: read what the UART has (COBS frames -> seg_rx -> seg_offer_setpoint, config
- * reads/writes answered), seg_update on the simulated sensor, the duty to the simulated valves,
- * and every `telemetry_every` ticks one telemetry frame (COBS) to the UART. A hung-up line (the
+ * Per 1 ms tick: read what the UART has (COBS frames -> seg_rx -> seg_offer_setpoint with the
+ * setpoint's value and u_ff, config reads/writes answered, the law's gains included), seg_update
+ * on the simulated sensor, the duty to the simulated valves, and every `telemetry_every` ticks one
+ * telemetry frame (COBS) to the UART. A hung-up line (the
  * cable pulled) is reopened every 100 ms; meanwhile the loop runs on and the watchdog takes the
  * segment to its safe state.
  *
@@ -135,6 +136,8 @@ static int handle_frame(node_t *node, uart_t *u, const uint8_t *frame, size_t n)
             p.gamma = c.gamma; p.a1m = c.a1m; p.a2m = c.a2m; p.bm = c.bm; p.hold_s = c.hold_s;
             p.uc_limit = c.uc_limit; p.duty_min = c.duty_min; p.duty_max = c.duty_max;
             p.theta_min = c.theta_min; p.theta_max = c.theta_max;
+            p.gamma_bias = c.gamma_bias; p.gamma_lyapunov = c.gamma_lyapunov; p.normalization = c.normalization;
+            p.sigma = c.sigma; p.split = c.split; p.bias_limit = c.bias_limit;
             p.theta_init = p.theta_init < p.theta_min ? p.theta_min : (p.theta_init > p.theta_max ? p.theta_max : p.theta_init);
             p.watchdog_ticks = (uint32_t)((float)c.watchdog_ms * 1e-3f / p.dt_s + 0.5f);
             if (seg_set_params(&node->ctrl, &p) != SEG_CTRL_OK) return 0;  /* refused: no reply, the bridge says so */
@@ -142,14 +145,15 @@ static int handle_frame(node_t *node, uart_t *u, const uint8_t *frame, size_t n)
         const seg_params_t *p = &node->ctrl.params;
         seg_config_t out = {SEG_CONFIG_APPLIED, (uint16_t)((float)p->watchdog_ticks * p->dt_s * 1e3f + 0.5f),
                             p->gamma, p->a1m, p->a2m, p->bm, p->hold_s, p->uc_limit, p->duty_min, p->duty_max,
-                            p->theta_min, p->theta_max};
+                            p->theta_min, p->theta_max, p->gamma_bias, p->gamma_lyapunov, p->normalization,
+                            p->sigma, p->split, p->bias_limit};
         uint8_t buf[SEG_CONFIG_FRAME_SIZE];
         size_t m = seg_encode_config(buf, sizeof buf, node->segment_id, msg.hdr.seq, now_ns(), &out);
         if (m) uart_write(u, buf, m);
         return 0;
     }
     if (seg_rx_feed(&node->rx_setpoint, frame, n, &msg) != SEG_OK) return 1;
-    seg_offer_setpoint(&node->ctrl, msg.body.setpoint.value, msg.hdr.seq);
+    seg_offer_setpoint(&node->ctrl, msg.body.setpoint.value, msg.body.setpoint.u_ff, msg.hdr.seq);
     return 0;
 }
 
@@ -169,7 +173,7 @@ int main(int argc, char **argv) {
     double v_segment = 0, v_horizon = 0, v_a1m = 4000, v_a2m = 460, v_bm = 100, v_hold = 0.05, v_uc = 30,
            v_gamma = 0, v_theta0 = 1, v_tmin = 0, v_tmax = 10, v_center = 50, v_dmin = 20, v_dmax = 80, v_dt = 0.001,
            v_watchdog = 100, v_every = 10, v_duration = 0, v_delay = 0, v_gp = 1, v_gn = 1, v_bias = 0,
-           v_mlimit = 1e9;
+           v_mlimit = 1e9, v_gbias = 0, v_glyap = 0, v_norm = 0, v_sigma = 0, v_split = 0, v_blimit = 6;
     double phi[4] = {1, 0, 0, 1}, gam[2] = {0, 0};
     struct { const char *key; double *value; } keys[] = {
         {"segment", &v_segment}, {"horizon", &v_horizon}, {"a1m", &v_a1m}, {"a2m", &v_a2m}, {"bm", &v_bm},
@@ -178,7 +182,9 @@ int main(int argc, char **argv) {
         {"duty_max", &v_dmax}, {"dt", &v_dt}, {"watchdog_ticks", &v_watchdog}, {"telemetry_every", &v_every},
         {"duration_s", &v_duration}, {"delay_ticks", &v_delay}, {"gain_pos", &v_gp}, {"gain_neg", &v_gn},
         {"bias", &v_bias}, {"moment_limit", &v_mlimit}, {"phi0", &phi[0]}, {"phi1", &phi[1]}, {"phi2", &phi[2]},
-        {"phi3", &phi[3]}, {"gam0", &gam[0]}, {"gam1", &gam[1]},
+        {"phi3", &phi[3]}, {"gam0", &gam[0]}, {"gam1", &gam[1]}, {"gamma_bias", &v_gbias},
+        {"gamma_lyapunov", &v_glyap}, {"normalization", &v_norm}, {"sigma", &v_sigma}, {"split", &v_split},
+        {"bias_limit", &v_blimit},
     };
     for (int i = 2; i < argc; i++) {
         const char *eq = strchr(argv[i], '=');
@@ -198,7 +204,9 @@ int main(int argc, char **argv) {
     }
     seg_params_t params = {(float)v_a1m, (float)v_a2m, (float)v_bm, (float)v_hold, (float)v_uc, (float)v_gamma,
                            (float)v_theta0, (float)v_tmin, (float)v_tmax, (float)v_center, (float)v_dmin,
-                           (float)v_dmax, (float)v_dt, (uint32_t)v_horizon, (uint32_t)v_watchdog};
+                           (float)v_dmax, (float)v_dt, (uint32_t)v_horizon, (uint32_t)v_watchdog,
+                           (float)v_gbias, (float)v_glyap, (float)v_norm, (float)v_sigma, (float)v_split,
+                           (float)v_blimit};  /* the law's gains; by default the MIT rule's, segment.law_gains("mit") */
     node_t node;
     memset(&node, 0, sizeof node);
     node.segment_id = (uint16_t)v_segment;

@@ -117,8 +117,10 @@ static void report(const stat_t *s)
 
 static seg_params_t paper(uint32_t horizon)
 {
-    /* a1m a2m bm hold_s uc_limit gamma theta_init theta_min theta_max duty_center duty_min duty_max dt_s */
-    seg_params_t p = {4000.f, 460.f, 100.f, 0.05f, 30.f, 65.6f, 1.f, 0.f, 10.f, 50.f, 20.f, 80.f, 0.001f, 0u, 100u};
+    /* a1m a2m bm hold_s uc_limit gamma theta_init theta_min theta_max duty_center duty_min duty_max dt_s,
+     * horizon watchdog, the law family's gains (the MIT rule) */
+    seg_params_t p = {4000.f, 460.f, 100.f, 0.05f, 30.f, 65.6f, 1.f, 0.f, 10.f, 50.f, 20.f, 80.f, 0.001f, 0u, 100u,
+                      0.f, 0.f, 0.f, 0.f, 0.f, 6.f};
     p.horizon_ticks = horizon;
     return p;
 }
@@ -135,7 +137,7 @@ static void core(stat_t *s, uint32_t horizon, uint32_t ticks)
         seg_output_t o;
         uint32_t t0, t1;
         if (n % 10u == 0u) {
-            (void)seg_offer_setpoint(&c, horizon ? 0.3f : 10.0f, n);
+            (void)seg_offer_setpoint(&c, horizon ? 0.3f : 10.0f, 0.0f, n);
         }
         t0 = counter();
         o = seg_update(&c, x);
@@ -167,6 +169,7 @@ static void inject_setpoint(uint32_t horizon, uint32_t seq)
     sp.mode = horizon ? SEG_MODE_XD : SEG_MODE_UC;
     sp.horizon = 10u;
     sp.value = horizon ? 0.3f : 10.0f;
+    sp.u_ff = 2.0f; /* the second channel carries something, as a two-channel coordinator sends */
     inject(buf, seg_encode_setpoint(buf, sizeof buf, 0u, seq, (uint64_t)seq * 10000000u, &sp));
 }
 
@@ -187,6 +190,12 @@ static void inject_config(uint8_t op)
     c.duty_max = op == SEG_CONFIG_WRITE ? p->duty_max : 0.0f;
     c.theta_min = op == SEG_CONFIG_WRITE ? p->theta_min : 0.0f;
     c.theta_max = op == SEG_CONFIG_WRITE ? p->theta_max : 0.0f;
+    c.gamma_bias = op == SEG_CONFIG_WRITE ? p->gamma_bias : 0.0f;
+    c.gamma_lyapunov = op == SEG_CONFIG_WRITE ? p->gamma_lyapunov : 0.0f;
+    c.normalization = op == SEG_CONFIG_WRITE ? p->normalization : 0.0f;
+    c.sigma = op == SEG_CONFIG_WRITE ? p->sigma : 0.0f;
+    c.split = op == SEG_CONFIG_WRITE ? p->split : 0.0f;
+    c.bias_limit = op == SEG_CONFIG_WRITE ? p->bias_limit : 0.0f;
     inject(buf, seg_encode_config(buf, sizeof buf, 0u, 0u, 0u, &c));
 }
 

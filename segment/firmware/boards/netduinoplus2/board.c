@@ -266,7 +266,8 @@ int board_init(void)
     double v_segment = 0, v_horizon = 0, v_a1m = 4000, v_a2m = 460, v_bm = 100, v_hold = 0.05, v_uc = 30,
            v_gamma = 0, v_theta0 = 1, v_tmin = 0, v_tmax = 10, v_center = 50, v_dmin = 20, v_dmax = 80,
            v_dt = 0.001, v_watchdog = 100, v_every = 10, v_delay = 0, v_gp = 1, v_gn = 1, v_bias = 0,
-           v_mlimit = 1e9, v_clock = 0;
+           v_mlimit = 1e9, v_clock = 0, v_gbias = 0, v_glyap = 0, v_norm = 0, v_sigma = 0, v_split = 0,
+           v_blimit = 6;
     double phi[4] = {1, 0, 0, 1}, gam[2] = {0, 0};
     struct {
         const char *key;
@@ -279,6 +280,8 @@ int board_init(void)
         {"delay_ticks", &v_delay}, {"gain_pos", &v_gp}, {"gain_neg", &v_gn}, {"bias", &v_bias},
         {"moment_limit", &v_mlimit}, {"phi0", &phi[0]}, {"phi1", &phi[1]}, {"phi2", &phi[2]},
         {"phi3", &phi[3]}, {"gam0", &gam[0]}, {"gam1", &gam[1]}, {"clock_ns", &v_clock},
+        {"gamma_bias", &v_gbias}, {"gamma_lyapunov", &v_glyap}, {"normalization", &v_norm}, {"sigma", &v_sigma},
+        {"split", &v_split}, {"bias_limit", &v_blimit},
     };
     const size_t nkeys = sizeof keys / sizeof keys[0];
     seg_params_t params;
@@ -333,6 +336,12 @@ int board_init(void)
     params.dt_s = (float)v_dt;
     params.horizon_ticks = (uint32_t)v_horizon;
     params.watchdog_ticks = (uint32_t)v_watchdog;
+    params.gamma_bias = (float)v_gbias; /* the law's gains; by default the MIT rule's, segment.law_gains("mit") */
+    params.gamma_lyapunov = (float)v_glyap;
+    params.normalization = (float)v_norm;
+    params.sigma = (float)v_sigma;
+    params.split = (float)v_split;
+    params.bias_limit = (float)v_blimit;
     err = seg_app_init(&board_app, &params, (uint16_t)v_segment, (uint32_t)v_every);
     if (err != SEG_CTRL_OK) {
         sh_write0("seg_board: parameters refused: ");

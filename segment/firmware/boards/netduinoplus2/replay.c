@@ -4,7 +4,7 @@
  * the host build and the Python loop (segment.firmware.replay_on_arm, tests/test_firmware_qemu.py).
  *
  * Command line (semihosting): the image's path, `in=PATH out=PATH`. Files, little-endian:
- *   in:  u32 magic "SEGR", u32 version 1, u32 cases, u32 ticks; per case a seg_params_t (60 B),
+ *   in:  u32 magic "SEGR", u32 version 1, u32 cases, u32 ticks; per case a seg_params_t (84 B),
  *        then per tick a record {f32 x, u32 offers (0..2), f32 value0, u32 seq0, f32 value1, u32 seq1}:
  *        the reading x(n), and the setpoints offered before tick n, in order;
  *   out: per case, per tick, the seg_output_t (u32 tick, u32 flags, f32 x, x_m, v_m, theta, u_c, duty).
@@ -20,7 +20,7 @@
 #define CHUNK 512u
 #define RECORD_WORDS 6u
 
-typedef char seg_params_is_60_bytes[(sizeof(seg_params_t) == 60u) ? 1 : -1];
+typedef char seg_params_is_84_bytes[(sizeof(seg_params_t) == 84u) ? 1 : -1];
 typedef char seg_output_is_32_bytes[(sizeof(seg_output_t) == 32u) ? 1 : -1];
 
 static uint32_t records[CHUNK * RECORD_WORDS];
@@ -117,7 +117,7 @@ int main(void)
                 const uint32_t *r = records + k * RECORD_WORDS;
                 uint32_t o;
                 for (o = 0u; o < r[1] && o < 2u; ++o) {
-                    (void)seg_offer_setpoint(&ctrl, as_float(r[2u + 2u * o]), r[3u + 2u * o]);
+                    (void)seg_offer_setpoint(&ctrl, as_float(r[2u + 2u * o]), 0.0f, r[3u + 2u * o]);
                 }
                 outputs[k] = seg_update(&ctrl, as_float(r[0]));
             }

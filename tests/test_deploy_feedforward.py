@@ -1,0 +1,156 @@
+"""The coordinator's planned feedforwards on real zenoh with a real segment node process: the
+``inverse`` table and the ``two-channel`` (u_c, u_ff) table with a non-default adaptive law,
+what goes on the wire row for row, and what the segment applies."""
+
+import subprocess
+import sys
+import threading
+
+import numpy as np
+import pytest
+import zenoh
+
+import segment
+import transport
+from tentacle import plan_path, read_tentacle, resize
+from tentacle.deploy import Coordinator
+from tentacle.internal import stop_processes
+from tests.helpers import free_endpoint, wait_until
+
+pytestmark = pytest.mark.slow
+NAME = "tentacle8"  # the shipped description's name: the keys the processes use
+
+
+def spawn(args, log_path):
+    out = open(log_path, "wb")
+    proc = subprocess.Popen([sys.executable, "-m", "tentacle", *args], stdout=out, stderr=subprocess.STDOUT,
+                            stdin=subprocess.DEVNULL, start_new_session=True)
+    out.close()
+    return proc
+
+
+def test_a_coordinator_on_the_inverse_feedforward_sends_the_sims_table(tmp_path):
+    """``feedforward="inverse"``: what goes on the wire is row for row the table ``tentacle sim``
+    plans (:func:`tentacle.plan_feedforward`), and the segment applies it (its telemetry's u_c);
+    with x_d setpoints it is refused by name, before anything is opened."""
+    import tentacle as tentacle_lib
+
+    ep = free_endpoint()
+    tentacle = resize(read_tentacle(None), 1, 0)
+    plan, _, _ = plan_path(tentacle, "knob", 30.0, 0)
+    with pytest.raises(segment.ParameterError, match="feedforward 'inverse' sends u_c"):
+        Coordinator(tentacle, plan, name=NAME, mode="x_d", feedforward="inverse")
+    dt = float(np.asarray(tentacle.controllers.dt_s).reshape(-1)[0])
+    table = tentacle_lib.plan_feedforward(tentacle.controllers.model, tentacle_lib.model_geometry(tentacle),
+                                          tentacle.plants, plan.x_d, 10, dt, feedforward="inverse")
+    procs = [spawn(["segment", "--ids", "0", "--resize", "1", "--connect", ep], tmp_path / "node-0.log")]
+    sent, stop = [], threading.Event()
+    try:
+        with zenoh.open(transport.session_config(listen=[ep])) as session:
+            coordinator = Coordinator(tentacle, plan, name=NAME, feedforward="inverse")
+            np.testing.assert_array_equal(coordinator.feedforward_table, table)
+            watch = session.declare_subscriber(transport.segment_key(NAME, 0, "setpoint"),
+                                               lambda s: sent.append(transport.decode(s.payload.to_bytes())))
+            coordinator.start(session)
+            driver = threading.Thread(target=coordinator.run, args=(stop, 30.0))
+            try:
+                assert coordinator.wait_for_segments(1, 90.0), (tmp_path / "node-0.log").read_text()
+                driver.start()
+                assert wait_until(lambda: len(sent) >= 50, 60.0)
+                applied = lambda: np.float32(coordinator.links[0].u_c) in table[:, 0]  # noqa: E731
+                assert wait_until(applied, 10.0), coordinator.links[0].u_c
+            finally:
+                stop.set()
+                if driver.is_alive():
+                    driver.join(30.0)
+                watch.undeclare()
+                coordinator.close()
+    finally:
+        stop_processes(procs)
+    column, row = np.asarray(table[:, 0], np.float32), 0
+    for value in (frame.body.value for frame in sent):  # the table's rows in order (updates may skip), none invented
+        ahead = np.flatnonzero(column[row:] == value)
+        assert ahead.size, f"sent {value!r}: no row of the table from row {row} on"
+        row += int(ahead[0])
+    assert row >= 40, row
+
+
+def _law_tentacle(law: str, n: int = 1, **overrides):
+    """The shipped description resized to ``n`` segments, every segment on ``law`` (as a
+    description's ``controller = { law = ... }`` gives it)."""
+    tentacle = resize(read_tentacle(None), n, 0)
+    gains = segment.check_gains({k: np.full(n, v) for k, v in segment.law_gains(law, **overrides).items()
+                                 if k in segment.AdaptiveGains._fields})
+    return tentacle._replace(controllers=tentacle.controllers._replace(gains=gains), laws=(law,) * n)
+
+
+def test_a_two_channel_coordinator_writes_the_law_and_sends_u_c_and_u_ff_that_the_segment_applies(tmp_path):
+    """``feedforward="two-channel"`` and a non-default law (``sigma``, with a normalization): the
+    coordinator writes the law to a real node process at start (the node reads it back as sent),
+    puts on the wire row for row the (u_c, u_ff) table of :func:`tentacle.plan_channels`, and the
+    node applies both: each telemetry duty is ``(u_c theta + 50) + u_ff`` in float32 for a u_ff of
+    the table, in the table's order."""
+    import tentacle as tentacle_lib
+
+    ep = free_endpoint()
+    tentacle = _law_tentacle("sigma", sigma=0.5, normalization=2.0)
+    plan, _, _ = plan_path(tentacle, "knob", 30.0, 0)
+    dt = float(np.asarray(tentacle.controllers.dt_s).reshape(-1)[0])
+    u_c, u_ff = tentacle_lib.plan_channels(tentacle.controllers.model, tentacle_lib.model_geometry(tentacle),
+                                           tentacle.plants, plan.x_d, 10, dt, feedforward="two-channel")
+    assert np.abs(u_ff).max() > 0.5  # a second channel that does something
+    procs = [spawn(["segment", "--ids", "0", "--resize", "1", "--connect", ep], tmp_path / "node-0.log")]
+    sent, telemetry, stop = [], [], threading.Event()
+    key = transport.segment_key(NAME, 0, "config")
+    try:
+        with zenoh.open(transport.session_config(listen=[ep])) as session:
+            coordinator = Coordinator(tentacle, plan, name=NAME, feedforward="two-channel")
+            np.testing.assert_array_equal(coordinator.feedforward_table, u_c)
+            np.testing.assert_array_equal(coordinator.feedforward_u_ff, u_ff)
+            watch = [session.declare_subscriber(transport.segment_key(NAME, 0, "setpoint"),
+                                                lambda s: sent.append(transport.decode(s.payload.to_bytes()))),
+                     session.declare_subscriber(transport.segment_key(NAME, 0, "telemetry"),
+                                                lambda s: telemetry.append(transport.decode(s.payload.to_bytes())))]
+            coordinator.start(session)
+            driver = threading.Thread(target=coordinator.run, args=(stop, 30.0))
+            try:
+                assert coordinator.wait_for_segments(1, 90.0), (tmp_path / "node-0.log").read_text()
+                before = transport.decode(next(iter(session.get(key, timeout=5.0))).ok.payload.to_bytes()).body
+                assert before.sigma == 0.0  # the node's own description: the MIT rule
+                applied = coordinator.write_laws()
+                law = {"gamma": float(np.float32(tentacle.controllers.gamma[0])),
+                       **{k: float(np.float32(v[0])) for k, v in tentacle.controllers.gains._asdict().items()}}
+                now = transport.decode(next(iter(session.get(key, timeout=5.0))).ok.payload.to_bytes()).body
+                for got in (applied[0], now):
+                    assert {k: getattr(got, k) for k in law} == law
+                    assert got._replace(**{k: getattr(before, k) for k in law}, op=before.op) == before  # law only
+                driver.start()
+                assert wait_until(lambda: len(sent) >= 50, 60.0)
+            finally:
+                stop.set()
+                if driver.is_alive():
+                    driver.join(30.0)
+                for w in watch:
+                    w.undeclare()
+                coordinator.close()
+    finally:
+        stop_processes(procs)
+    row = 0
+    for frame in sent:  # the table's rows in order (updates may skip), both channels of one row, none invented
+        ahead = np.flatnonzero((u_c[row:, 0] == frame.body.value) & (u_ff[row:, 0] == frame.body.u_ff))
+        assert ahead.size, f"sent ({frame.body.value!r}, {frame.body.u_ff!r}): no row of the table from row {row} on"
+        row += int(ahead[0])
+    assert row >= 40, row
+    f32 = np.float32
+    running = [f.body for f in telemetry if not f.body.flags & (transport.FLAG_SAFE | transport.FLAG_WATCHDOG_TRIPPED)]
+    row, checked = 0, 0
+    for batch in running[1:]:  # (the first running batch may begin with ticks before the first setpoint)
+        for s in batch.samples:
+            if not 20.0 < s["duty"] < 80.0:
+                continue  # clipped: it says nothing of u_ff
+            base = f32(f32(f32(s["u_c"]) * f32(s["theta"])) + f32(50.0))
+            ahead = np.flatnonzero(f32(base + (f32(0.0) + u_ff[row:, 0])) == f32(s["duty"]))
+            assert ahead.size, f"duty {s['duty']!r} at u_c {s['u_c']!r}: no u_ff of the table from row {row} on"
+            row += int(ahead[0])
+            checked += 1
+    assert checked >= 300 and row >= 40, (checked, row)
