@@ -18,7 +18,7 @@ import pytest
 import segment
 import segment.embedded
 import sims
-from segment.firmware import _ctrl as fc
+from segment.firmware import ERRORS, FirmwareController, ctrl_library, error_text, seg_params
 from tests.test_firmware_ctrl import (
     DECOY_EVERY,
     DURATION_S,
@@ -73,7 +73,7 @@ def replay_laws(params, x, reference, feedforward, mode):
         py["safe"][k] = loop.safe
     fw = {key: np.zeros_like(value) for key, value in py.items()}
     for i in range(n):
-        ctrl = fc.FirmwareController(row(params, i), mode=mode)
+        ctrl = FirmwareController(row(params, i), mode=mode)
         state = ctrl.state
         xi, ri, fi = x[i].tolist(), reference[i].tolist(), feedforward[i].tolist()
         out, neg, bias = [], [], []
@@ -183,13 +183,13 @@ GAINS_BAD += [("split", 0.5), ("split", 2.0)]
 
 @pytest.mark.parametrize("name,value", GAINS_BAD, ids=[f"{n}={v}" for n, v in GAINS_BAD])
 def test_a_bad_gain_is_refused_by_name_in_the_firmware_and_in_python(name, value):
-    lib = fc.library()
-    bad = fc.seg_params(segment.controller_params(gamma_paper=0.02), 0, 100)
+    lib = ctrl_library()
+    bad = seg_params(segment.controller_params(gamma_paper=0.02), 0, 100)
     setattr(bad, name, value)
     code = lib.seg_params_check(ctypes.byref(bad))
-    assert code == fc.ERRORS[name.upper()], (name, value, code)
-    assert name in fc.error_text(code)
-    ctrl = fc.FirmwareController(segment.controller_params(gamma_paper=0.02))
+    assert code == ERRORS[name.upper()], (name, value, code)
+    assert name in error_text(code)
+    ctrl = FirmwareController(segment.controller_params(gamma_paper=0.02))
     before = bytes(ctrl.state)
     assert lib.seg_set_params(ctypes.byref(ctrl.state), ctypes.byref(bad)) == code and bytes(ctrl.state) == before
     with pytest.raises(segment.ParameterError, match=name):
@@ -197,12 +197,13 @@ def test_a_bad_gain_is_refused_by_name_in_the_firmware_and_in_python(name, value
 
 
 def test_every_law_default_passes_the_firmware_check_and_round_trips_the_binding():
-    lib = fc.library()
+    lib = ctrl_library()
     for law in segment.LAWS:
         params = segment.controller_params(law=law)
-        p = fc.seg_params(params, 0, 100)
+        p = seg_params(params, 0, 100)
         assert lib.seg_params_check(ctypes.byref(p)) == 0, law
-        assert {g: getattr(p, g) for g in fc.GAIN_PARAMS} == {g: float(v) for g, v in params.gains._asdict().items()}
+        wanted = {g: float(v) for g, v in params.gains._asdict().items()}
+        assert {g: getattr(p, g) for g in segment.AdaptiveGains._fields} == wanted
 
 
 def test_the_rate_filter_constant_is_the_python_one():
@@ -210,7 +211,7 @@ def test_the_rate_filter_constant_is_the_python_one():
     (value,) = re.findall(r"#define SEG_ERROR_RATE_FILTER_S ([0-9.eE+-]+)f\b", text)
     assert np.float32(value) == np.float32(segment.ERROR_RATE_FILTER_S)
     # and the firmware filters with it: one tick of a ramp from rest, x_rate = c_f (x / dt), c_f = dt / (tau + dt)
-    ctrl = fc.FirmwareController(segment.controller_params(gamma_paper=0.02))
+    ctrl = FirmwareController(segment.controller_params(gamma_paper=0.02))
     ctrl.offer_setpoint(0.0, 1)
     ctrl.update(0.01)
     dt = np.float32(0.001)
@@ -220,7 +221,7 @@ def test_the_rate_filter_constant_is_the_python_one():
 
 
 def test_a_non_finite_u_ff_is_ignored_and_u_ff_acts_only_while_driven():
-    ctrl = fc.FirmwareController(segment.controller_params(gamma_paper=0.0, law="mit-bias", gamma_bias=0.0))
+    ctrl = FirmwareController(segment.controller_params(gamma_paper=0.0, law="mit-bias", gamma_bias=0.0))
     ctrl.offer_setpoint(10.0, 1, feedforward=3.0)
     assert ctrl.update(0.0).duty == 63.0
     for bad in (float("nan"), float("inf")):

@@ -21,7 +21,8 @@ TESTED = {"test_segment.py": "segment", "test_sysid.py": "segment", "test_trace.
           "test_firmware_wire.py": "segment", "test_sil.py": "tentacle", "test_firmware_size.py": "tentacle",
           "test_protocol_doc.py": "transport", "test_protocol_doc_vectors.py": "transport",
           "test_deploy_args.py": "tentacle",
-          "test_feedforward.py": "tentacle", "test_adaptive.py": "segment",
+          "test_feedforward.py": "tentacle", "test_adaptive.py": "segment", "test_firmware_laws.py": "segment",
+          "test_deploy_feedforward.py": "tentacle",
           "test_firmware_qemu.py": "segment", "test_firmware_arm.py": "segment",
           "test_distributed.py": "tentacle", "test_rollout.py": "sims", "test_firmware_build.py": "segment",
           "test_firmware_cobs.py": "segment", "test_chaos.py": "tentacle"}

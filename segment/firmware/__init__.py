@@ -41,7 +41,8 @@ from ._arm import (
     words_from_args,
 )
 from ._build import FIRMWARE_DIR, SANITIZERS, WARNINGS, FirmwareBuildError, build, build_dir, compiler
-from ._ctrl import MAX_HORIZON, FirmwareController, FirmwareSample, error_text, seg_params, watchdog_ticks
+from ._ctrl import ERRORS, MAX_HORIZON, FirmwareController, FirmwareSample, error_text, seg_params, watchdog_ticks
+from ._ctrl import library as ctrl_library
 
 __all__ = [
     "ARM_FLAGS",
@@ -51,6 +52,7 @@ __all__ = [
     "FIRMWARE_DIR",
     "IMAGES",
     "INSTALL_HINT",
+    "ERRORS",
     "MAX_HORIZON",
     "N_COUNTERS",
     "OUTPUT",
@@ -58,6 +60,7 @@ __all__ = [
     "WARNINGS",
     "FirmwareBuildError",
     "FirmwareController",
+    "ctrl_library",
     "FirmwareSample",
     "arm_flags",
     "arm_tool",
