@@ -9,8 +9,7 @@ import pytest
 import segment
 import segment.embedded
 import sims
-from segment.embedded import RingStats, loop_step
-from segment.embedded._loop import loop_state
+from segment.embedded import RingStats, loop_state, loop_step
 
 
 class RecordingHardware:
