@@ -351,7 +351,9 @@ def add_deploy_commands(sub) -> None:
 
     demo = sub.add_parser("demo", help="the deploy path end to end on loopback: nodes, coordinator, trace, rrd",
                           allow_abbrev=False)
-    demo.add_argument("--segments", type=int, default=8, help="segments (default 8)")
+    demo.add_argument("--segments", type=int,
+                      help="segments: the description resized to N (default: the description's, 8 for the shipped "
+                           "tentacle8)")
     demo.add_argument("--segments-per-node", type=int,
                       help="segments one node process hosts (default: one process per CPU core; 1 = a process per "
                            "segment)")

@@ -217,11 +217,15 @@ def read_stats(paths, since_ns: int | None = None) -> list:
     return stats
 
 
-def run_demo(*, segments: int = 8, duration_s: float = 20.0, out="tentacle-out/demo", config=None,
+def run_demo(*, segments: int | None = None, duration_s: float = 20.0, out="tentacle-out/demo", config=None,
              trajectory: str = "figure-eight", seed: int = 0, segments_per_node: int | None = None,
              rrd: bool = True, startup_timeout_s: float = 120.0, stop: threading.Event | None = None,
              sil: bool | str = False, watchdog_ms: float = 100.0) -> dict:
     """``tentacle demo``: segment node processes, the coordinator here, on loopback.
+
+    ``config``'s tentacle (the shipped one by default) with its segments, or resized to
+    ``segments``; each segment runs the description's law, and the coordinator plans with its
+    feedforward (``two-channel`` sends u_ff).
 
     By default one node process per CPU core, each hosting its share of the segments: more
     1 kHz Python processes than cores compete for them, start far more slowly and run far
@@ -240,7 +244,8 @@ def run_demo(*, segments: int = 8, duration_s: float = 20.0, out="tentacle-out/d
     before any of them is touched or any process started; the previous run's ``trace.csv`` and
     ``demo.rrd`` are replaced only once this run has telemetry.
     """
-    segments = check_count(segments, "segments")
+    described = read_tentacle(config)  # the description's segments, unless ``segments`` resizes it
+    segments = len(described.lengths_m) if segments is None else check_count(segments, "segments")
     target = sil_target(sil)
     sil = target is not None
     n_cores = max(1, len(os.sched_getaffinity(0)))
@@ -255,7 +260,7 @@ def run_demo(*, segments: int = 8, duration_s: float = 20.0, out="tentacle-out/d
                                                    f"got {trajectory!r}")
     out = check_output_dir(out)
     stop = stop if stop is not None else threading.Event()
-    tentacle = resize(read_tentacle(config), segments, seed)
+    tentacle = resize(described, segments, seed) if segments != len(described.lengths_m) else described
     planned = interruptible(plan_path, tentacle, trajectory, duration_s + 2.0, seed, knob_if_unreachable=True,
                             stop=stop)
     if planned is None:
