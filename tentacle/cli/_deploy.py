@@ -174,7 +174,7 @@ def _cmd_demo(args) -> int:
         report = run_demo(segments=args.segments, duration_s=args.duration, out=args.out, config=args.config,
                           trajectory=args.trajectory, seed=args.seed, segments_per_node=args.segments_per_node,
                           rrd=not args.no_rrd, sil=args.sil or False, watchdog_ms=args.watchdog_ms,
-                          stop=stop)
+                          stop=stop, feedforward=args.feedforward)
     print(dump(report) if args.json else _summary_table(report) + f"\ntrace: {report['trace']}  rrd: {report['rrd']}")
     status = _interrupted_status(stop)
     if status is None:
@@ -360,6 +360,8 @@ def add_deploy_commands(sub) -> None:
     demo.add_argument("--duration", type=float, default=20.0, help="seconds to drive (default 20)")
     demo.add_argument("--config", metavar="TOML", help="tentacle description (default: the shipped tentacle8)")
     demo.add_argument("--trajectory", choices=("figure-eight", "circle", "knob"), default="figure-eight")
+    demo.add_argument("--feedforward", choices=FEEDFORWARDS,
+                      help="how the coordinator plans (default: the description's); two-channel sends u_ff")
     demo.add_argument("--seed", type=int, default=0, help="seed of the resize and the knob trajectory, 0..2^32-1")
     demo.add_argument("--out", default="tentacle-out/demo", metavar="DIR",
                       help="output directory: trace.csv, demo.rrd, summary.json, the children's logs and stats "

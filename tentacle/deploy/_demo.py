@@ -32,6 +32,7 @@ import transport
 from segment.internal import atomic_path, check_seed
 
 from .._description import read_tentacle, resize
+from .._description_checks import check_feedforward
 from .._plan import plan_path
 from .._processes import follow_parent_command, free_port, stop_processes
 from ._coordinator import Coordinator
@@ -220,12 +221,12 @@ def read_stats(paths, since_ns: int | None = None) -> list:
 def run_demo(*, segments: int | None = None, duration_s: float = 20.0, out="tentacle-out/demo", config=None,
              trajectory: str = "figure-eight", seed: int = 0, segments_per_node: int | None = None,
              rrd: bool = True, startup_timeout_s: float = 120.0, stop: threading.Event | None = None,
-             sil: bool | str = False, watchdog_ms: float = 100.0) -> dict:
+             sil: bool | str = False, watchdog_ms: float = 100.0, feedforward: str | None = None) -> dict:
     """``tentacle demo``: segment node processes, the coordinator here, on loopback.
 
     ``config``'s tentacle (the shipped one by default) with its segments, or resized to
     ``segments``; each segment runs the description's law, and the coordinator plans with its
-    feedforward (``two-channel`` sends u_ff).
+    feedforward, or ``feedforward`` (:data:`tentacle.FEEDFORWARDS`; ``two-channel`` sends u_ff).
 
     By default one node process per CPU core, each hosting its share of the segments: more
     1 kHz Python processes than cores compete for them, start far more slowly and run far
@@ -244,7 +245,11 @@ def run_demo(*, segments: int | None = None, duration_s: float = 20.0, out="tent
     before any of them is touched or any process started; the previous run's ``trace.csv`` and
     ``demo.rrd`` are replaced only once this run has telemetry.
     """
+    if feedforward is not None:
+        check_feedforward(feedforward)
     described = read_tentacle(config)  # the description's segments, unless ``segments`` resizes it
+    if feedforward is not None:
+        described = described._replace(feedforward=feedforward)
     segments = len(described.lengths_m) if segments is None else check_count(segments, "segments")
     target = sil_target(sil)
     sil = target is not None
