@@ -72,7 +72,9 @@ nav:
   - Getting started: getting-started.md
   - Concepts: concepts.md
   - Examples: examples.md
+  - Comparing the laws: compare.md
   - Commands: commands.md
+  - Tuning gains: tuning.md
   - API reference:
       - segment: api/segment.md
       - segment.sysid: api/segment.sysid.md

@@ -21,6 +21,12 @@ a piecewise-constant-curvature arc. This face re-exports the tentacle body; it d
 * Runs: :func:`tentacle_rollout` (the fast batched simulator, NumPy out),
   :func:`tentacle_closed_loop` (pure JAX, for ``jit``, ``vmap`` and ``grad``), and the main job
   (``tentacle sim``): :func:`plan_tentacle_sim`, :func:`run_tentacle_sim`.
+* Comparing the adaptive laws (``tentacle experiment compare``): :func:`compare` (every law x
+  scenario x feedforward on held-out tentacles, :data:`HELD_OUT_SEED`), :func:`compare_table`,
+  :func:`held_out_plants`, :func:`recovery_time`; the independent actuators' half
+  :func:`compare_sine`, :func:`compare_steps`, :func:`step_limit_reason`.
+* Tuning the gains by gradient through the coupled closed loop (``tentacle tune``): :func:`tune`,
+  :class:`TuneResult`, :func:`tune_problem` (its loss), :data:`TUNED_GAINS`.
 * Fitting front end: :func:`fit_files`, :func:`write_segment_config`, :func:`read_segment_config`,
   :func:`fitted_description` (a description with the fitted plants).
 
@@ -38,6 +44,8 @@ Examples:
 
 from ._chain import STIFFNESS_MARGIN, Geometry, default_stiffness, geometry
 from ._closed_loop import TentacleClosedLoop, tentacle_closed_loop
+from ._compare import HELD_OUT_SEED, SCENARIOS, Comparison, compare, compare_table, held_out_plants, recovery_time
+from ._compare_actuators import compare_sine, compare_steps, step_limit_reason
 from ._description import (
     DEFAULT_DESCRIPTION,
     MAX_POPULATION_INDEX,
@@ -109,6 +117,7 @@ from ._plan import (
 )
 from ._rollout import TentacleTrace, segment_columns, tentacle_rollout
 from ._tentacle_sim import SIM_CONTROLLERS, TentacleSimPlan, TentacleSimResult, plan_tentacle_sim, run_tentacle_sim
+from ._tune import TUNED_GAINS, TuneProblem, TuneResult, tune, tune_problem
 
 __all__ = [
     "ARC_FRACTIONS",
@@ -123,11 +132,17 @@ __all__ = [
     "SIM_CONTROLLERS",
     "STIFFNESS_MARGIN",
     "TRAJECTORIES",
+    "TUNED_GAINS",
     "arc_transform",
     "backbone_path",
     "backbone_points",
     "batch_plants",
     "circle",
+    "compare",
+    "compare_sine",
+    "compare_steps",
+    "compare_table",
+    "Comparison",
     "coupling_acceleration",
     "coupling_duty",
     "coupling_force",
@@ -147,6 +162,8 @@ __all__ = [
     "geometry",
     "gravity_correction",
     "gravity_moments",
+    "HELD_OUT_SEED",
+    "held_out_plants",
     "IKResult",
     "inverse_dynamics_duty",
     "knob_angles",
@@ -165,24 +182,31 @@ __all__ = [
     "read_tentacle",
     "read_waypoints_csv",
     "resample",
+    "recovery_time",
     "resize",
     "with_law",
     "run_tentacle_sim",
     "sample_workspace",
+    "SCENARIOS",
     "segment_columns",
     "segment_frames",
     "solve_ik",
     "solve_ik_trajectory",
+    "step_limit_reason",
     "Tentacle",
     "tentacle_closed_loop",
     "tentacle_rollout",
     "TentacleClosedLoop",
+    "TuneProblem",
+    "TuneResult",
     "TentacleSimPlan",
     "TentacleSimResult",
     "TentacleTrace",
     "tick_coupling",
     "tip_jacobian",
     "tip_path",
+    "tune",
+    "tune_problem",
     "tip_position",
     "tip_positions",
     "two_channel_setpoints",

@@ -142,6 +142,8 @@ class _Fixed(NamedTuple):
     geometry: Geometry
     setpoints: jnp.ndarray  # (T_c, S, B)
     feedforward: jnp.ndarray | None = None  # u_ff (T_c, S, B), the second channel, or None
+    geometry_after: Geometry | None = None  # the plant's geometry from switch_tick on, or None
+    switch_tick: jnp.ndarray | None = None  # int32 scalar
 
 
 def _tick(controller, coupling: str, switched: bool, every: int, fixed: _Fixed, carry, noise):
@@ -174,7 +176,11 @@ def _tick(controller, coupling: str, switched: bool, every: int, fixed: _Fixed, 
         gain_v = [fixed.models[i].gam[1] for i in range(n_seg)]
         b = [fixed.models[i].params.b for i in range(n_seg)]
         dt = fixed.models[0].dt_s
-        correction = tick_coupling(fixed.geometry, q, v, free, gain_v, b, dt, coupling, token=tick >= 0)
+        geo = fixed.geometry
+        if fixed.geometry_after is not None:  # e.g. a payload that changes mid-run
+            geo = jax.tree.map(lambda before, after: jnp.where(tick >= fixed.switch_tick, after, before), geo,
+                               fixed.geometry_after)
+        correction = tick_coupling(geo, q, v, free, gain_v, b, dt, coupling, token=tick >= 0)
         moments = [moments[i] + correction[i] for i in range(n_seg)]
     new = []
     for i in range(n_seg):
@@ -264,11 +270,20 @@ def _full(tree, shape):
     return jax.tree.map(lambda a: np.broadcast_to(np.asarray(a, np.float32), shape), tree)
 
 
+def _full_geometry(geometry: Geometry, shape) -> Geometry:
+    """``geometry``'s per-segment leaves as :func:`_full` ``(S, B)``, gravity ``(3, B)`` (batch last)."""
+    gravity = np.asarray(geometry.gravity, np.float32)
+    gravity = np.broadcast_to(gravity.reshape((3,) + (1,) * (gravity.ndim == 1)), (3, shape[1]))
+    return geometry._replace(**{f: _full(getattr(geometry, f), shape) for f in Geometry._fields
+                                if f != "gravity"}, gravity=gravity)
+
+
 def tentacle_rollout(ctrl_params: segment.ControllerParams, plant_params: sims.PlantParams, geometry: Geometry,
                      setpoints, setpoint_every: int, duration_s: float, *, coupling: str = "full", seed: int = 0,
                      record_hz: float = segment.RECORD_HZ_PAPER, pwm: str = "averaged", chunk_s: float | None = None,
                      shards: int | None = None, progress=None, feedforward=None,
-                     controller: segment.SegmentController | None = None) -> TentacleTrace:
+                     controller: segment.SegmentController | None = None, geometry_after: Geometry | None = None,
+                     switch_s: float | None = None, noise_seeds=None) -> TentacleTrace:
     """Simulate B tentacles of S segments under MRAC on the coordinator's setpoints.
 
     Args:
@@ -287,6 +302,12 @@ def tentacle_rollout(ctrl_params: segment.ControllerParams, plant_params: sims.P
         feedforward: the second channel u_ff [duty units], shaped as ``setpoints``, or None.
         controller: the segments' (a u_c controller: :func:`segment.mrac`, the default, or
             :func:`segment.adaptive_mrac`, which the laws beyond the MIT rule and u_ff need).
+        geometry_after, switch_s: the plant's geometry from ``switch_s`` [s] on (the first tick
+            at or after it), shaped as ``geometry`` (a payload that changes mid-run; the
+            setpoints stay what they are; the coupling feels it, ``none`` feels no geometry); both or
+            neither (default: no switch, the run unchanged).
+        noise_seeds: uint32 sensor-noise seeds ``(S, B)`` instead of ``seed``'s (the same noise
+            for runs that should differ only in their controllers), or None.
     """
     if coupling not in COUPLINGS:
         raise ValueError(f"unknown coupling {coupling!r}; choose one of {', '.join(COUPLINGS)}")
@@ -315,15 +336,18 @@ def tentacle_rollout(ctrl_params: segment.ControllerParams, plant_params: sims.P
         feedforward = feedforward[:, :, None] if feedforward.ndim == 2 else feedforward
         feedforward = np.broadcast_to(feedforward, setpoints.shape)
     ctrl_params, plant_params = _full(ctrl_params, shape), _full(plant_params, shape)
-    gravity = np.asarray(geometry.gravity, np.float32)
-    gravity = np.broadcast_to(gravity.reshape((3,) + (1,) * (gravity.ndim == 1)), (3, n_batch))  # batch last
-    geometry = geometry._replace(**{f: _full(getattr(geometry, f), shape) for f in Geometry._fields
-                                    if f != "gravity"}, gravity=gravity)
+    if (geometry_after is None) != (switch_s is None):
+        raise ParameterError("switch_s", "switch_s and geometry_after go together: give both or neither")
+    switch_tick = None if switch_s is None else np.int32(round(check_positive("switch_s", switch_s) / dt))
+    geometry = _full_geometry(geometry, shape)
+    geometry_after = None if geometry_after is None else _full_geometry(geometry_after, shape)
     controller = segment.mrac() if controller is None else controller
     if controller.reference_kind != "u_c":
         raise ValueError(f"the segments run a u_c controller on the coordinator's setpoints, got {controller.name!r}")
     prepared = sims.internal.prepare(controller, ctrl_params, plant_params, np.uint32(check_seed(seed)))
     models, (ctrl_state, plant_state) = jax.tree.map(np.asarray, prepared)
+    if noise_seeds is not None:
+        plant_state = plant_state._replace(noise_seed=np.broadcast_to(np.asarray(noise_seeds, np.uint32), shape))
 
     def split(tree, i):
         # Leaves are (S, B), or (k, S, B) with a component or time axis first (Phi, Gamma,
@@ -332,7 +356,7 @@ def tentacle_rollout(ctrl_params: segment.ControllerParams, plant_params: sims.P
 
     carry = tuple((split(ctrl_state, i), split(plant_state, i)) for i in range(n_seg))
     fixed = _Fixed(tuple(split(ctrl_params, i) for i in range(n_seg)), tuple(split(models, i) for i in range(n_seg)),
-                   geometry, setpoints, feedforward)
+                   geometry, setpoints, feedforward, geometry_after, switch_tick)
     processes = jax.process_count()
     if processes > 1:
         n_shards = len(jax.devices())

@@ -19,10 +19,12 @@ from .._compile import trim_compilation_cache_now_and_then
 from .._processes import EXIT_INTERRUPTED, EXIT_TERMINATED, WorkerError, add_job_args, join_job
 from ._actuators import add_bench_fit_args, add_bench_sim_args, cmd_experiment, cmd_fit, cmd_sim_actuators
 from ._common import DEFAULT_OUT, INTERRUPT_NOTE, describe
+from ._compare import add_compare_args, with_compare
 from ._deploy import add_deploy_commands
 from ._deploy_bench import add_deploy_bench_commands
 from ._kinematics import add_kinematics_commands
 from ._tentacle import add_bench_grad, add_bench_tentacle, add_tentacle_sim_args, add_view_command, run_tentacle_command
+from ._tune import add_tune_command
 
 
 def _cmd_sim(args) -> int:
@@ -46,16 +48,18 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     exp = sub.add_parser("experiment", help="reproduce one of the paper's experiments in simulation", allow_abbrev=False)
-    exp.add_argument("name", choices=[*sims.EXPERIMENTS, "ident"],
-                     help="ident: the Sec. III step identification (writes ident-steps.csv into --out)")
+    exp.add_argument("name", choices=[*sims.EXPERIMENTS, "ident", "compare"],
+                     help="ident: the Sec. III step identification (writes ident-steps.csv into --out); compare: "
+                          "every adaptive law x scenario x feedforward (writes compare.json, compare.md into --out)")
     exp.add_argument("--json", action="store_true", help="print machine-readable results")
     exp.add_argument("--out", metavar="DIR", help="write PNG figures into DIR")
     exp.add_argument("--seed", type=int, default=0)
     exp.add_argument("--duration", type=float, help="seconds per run (default: the experiment's)")
     exp.add_argument("--actuators", help="comma-separated named actuators, e.g. 1,2,3")
     exp.add_argument("--pwm", choices=sims.PWM_MODES, default=sims.PWM_MODES[0])
+    add_compare_args(exp)
     add_job_args(exp)
-    exp.set_defaults(func=cmd_experiment)
+    exp.set_defaults(func=with_compare(cmd_experiment))
 
     sim = sub.add_parser("sim", help="simulate the tentacle (the main job), or --actuators N independent ones",
                          allow_abbrev=False)
@@ -97,6 +101,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_kinematics_commands(sub)
     add_view_command(sub)
+    add_tune_command(sub)
 
     bench = sub.add_parser("bench", help="benchmarks (JSON with --json)", allow_abbrev=False)
     which = bench.add_subparsers(dest="what", required=True)
