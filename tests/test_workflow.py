@@ -42,23 +42,25 @@ def test_fit_describe_tune_simulate_deploy(cli, tmp_path):
     assert np.array_equal(after_fit.lengths_m, described.lengths_m)  # the rest is the base's
 
     tuned = tmp_path / "tuned.toml"
-    proc = cli("tune", "--config", str(fitted), "--law", "mit-bias", "--train", "2", "--held-out", "2",
-               "--iterations", "2", "--duration", "4", "--write-config", str(tuned), "--json", "--no-progress")
+    # tests/test_tune.py's shapes (2 segments, 2 tentacles, 2.5 s, combined): its compiled gradient serves here
+    proc = cli("tune", "--config", str(fitted), "--law", "combined", "--train", "2", "--held-out", "2",
+               "--iterations", "2", "--duration", "2.5", "--write-config", str(tuned), "--json", "--no-progress")
     assert proc.returncode == 0, proc.stderr
     after_tune = tentacle.read_tentacle(tuned)
-    assert after_tune.laws == ("mit-bias", "mit-bias")
+    assert after_tune.laws == ("combined", "combined") and after_tune.feedforward == "two-channel"
     assert np.array_equal(after_tune.plants.a1, after_fit.plants.a1)  # tuning keeps the fitted plants
 
-    proc = cli("sim", "--config", str(tuned), "--duration", "4", "--feedforward", "two-channel", "--json",
+    proc = cli("sim", "--config", str(tuned), "--duration", "2.5", "--coupling", "distributed", "--json",
                "--out", str(tmp_path / "sim"))
     assert proc.returncode == 0, proc.stderr
     summary = json.loads(proc.stdout)
-    assert summary["parameters"]["laws"] == ["mit-bias"] and np.isfinite(summary["tip_rms_mm"]["mrac"])
+    assert summary["parameters"]["laws"] == ["combined"] and summary["parameters"]["feedforward"] == "two-channel"
+    assert np.isfinite(summary["tip_rms_mm"]["mrac"])
 
     proc = cli("demo", "--config", str(tuned), "--feedforward", "two-channel", "--duration", "4", "--no-rrd",
                "--out", str(tmp_path / "second"), "--json")
     assert proc.returncode == 0, proc.stderr
-    assert "wrote the law of 2 segments (mit-bias)" in proc.stderr
+    assert "wrote the law of 2 segments (combined)" in proc.stderr
     report = json.loads(proc.stdout)
     assert [s["watchdog_trips"] for s in report["segments"]] == [0, 0]
     assert report["link"]["lost_setpoints"] == 0
