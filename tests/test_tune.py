@@ -1,5 +1,7 @@
 """``tentacle tune`` (tentacle._tune, tentacle.cli._tune): gains tuned by gradient through the
-coupled closed loop, on a small case (2 segments, 2 training tentacles, 2.5 s)."""
+coupled closed loop, on a small case (2 segments, 2 training tentacles, 2.5 s, trained on the lumped
+plant: its gradient compiles in a fraction of the distributed plant's time; the held-out check
+stays on the distributed plant)."""
 
 import contextlib
 import io
@@ -13,8 +15,8 @@ import segment
 import tentacle
 from tentacle.cli import main
 
-SMALL = dict(segments=2, train=2, duration_s=2.5)
-FLAGS = ["--segments", "2", "--train", "2", "--duration", "2.5"]
+SMALL = dict(segments=2, train=2, duration_s=2.5, plant="full")
+FLAGS = ["--segments", "2", "--train", "2", "--duration", "2.5", "--plant", "full"]
 
 
 @pytest.fixture(scope="module")

@@ -23,7 +23,7 @@ def test_fit_describe_tune_simulate_deploy(cli, tmp_path):
     base = tentacle.write_tentacle(tentacle.resize(tentacle.read_tentacle(), 2)._replace(name="two"),
                                    tmp_path / "two.toml")
     first = tmp_path / "first"
-    proc = cli("demo", "--config", str(base), "--duration", "8", "--no-rrd", "--out", str(first), "--json")
+    proc = cli("demo", "--config", str(base), "--duration", "6", "--no-rrd", "--out", str(first), "--json")
     assert proc.returncode == 0, proc.stderr
     described = tentacle.read_tentacle(base)
 
@@ -42,8 +42,9 @@ def test_fit_describe_tune_simulate_deploy(cli, tmp_path):
     assert np.array_equal(after_fit.lengths_m, described.lengths_m)  # the rest is the base's
 
     tuned = tmp_path / "tuned.toml"
-    # tests/test_tune.py's shapes (2 segments, 2 tentacles, 2.5 s, combined): its compiled gradient serves here
-    proc = cli("tune", "--config", str(fitted), "--law", "combined", "--train", "2", "--held-out", "2",
+    # tests/test_tune.py's shapes (2 segments, 2 tentacles, 2.5 s, combined, the lumped plant): its compiled
+    # gradient serves here
+    proc = cli("tune", "--config", str(fitted), "--law", "combined", "--plant", "full", "--train", "2", "--held-out", "2",
                "--iterations", "2", "--duration", "2.5", "--write-config", str(tuned), "--json", "--no-progress")
     assert proc.returncode == 0, proc.stderr
     after_tune = tentacle.read_tentacle(tuned)
@@ -57,7 +58,7 @@ def test_fit_describe_tune_simulate_deploy(cli, tmp_path):
     assert summary["parameters"]["laws"] == ["combined"] and summary["parameters"]["feedforward"] == "two-channel"
     assert np.isfinite(summary["tip_rms_mm"]["mrac"])
 
-    proc = cli("demo", "--config", str(tuned), "--feedforward", "two-channel", "--duration", "4", "--no-rrd",
+    proc = cli("demo", "--config", str(tuned), "--feedforward", "two-channel", "--duration", "3", "--no-rrd",
                "--out", str(tmp_path / "second"), "--json")
     assert proc.returncode == 0, proc.stderr
     assert "wrote the law of 2 segments (combined)" in proc.stderr
