@@ -161,7 +161,7 @@ class Coordinator:
         :class:`DeployError` if one refuses); ``{segment id: applied transport.Config}``."""
         with self._lock:
             ids = [link.segment_id for link in self.links if link.present]
-        return write_laws(self.session, self.name, self.tentacle, ids, timeout_s)
+        return write_laws(self.session, self.name, self.tentacle, ids, timeout_s, unfit=self.mismatches)
 
     def close(self) -> None:
         for entity in reversed(self._declared):

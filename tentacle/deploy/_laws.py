@@ -77,10 +77,29 @@ def _ask(session, keys: dict, payloads: dict, timeout_s: float) -> dict:
     return out
 
 
-def write_laws(session, name: str, tentacle: Tentacle, ids, timeout_s: float = LAW_REPLY_S) -> dict:
+def write_laws(session, name: str, tentacle: Tentacle, ids, timeout_s: float = LAW_REPLY_S, unfit=None) -> dict:
     """Write the description's law to segments ``ids`` of tentacle ``name`` (module docstring);
     returns ``{sid: the applied transport.Config}``. Raises :class:`DeployError` naming the first
-    segment that did not answer the read, refused the write, or applied another law."""
+    segment that did not answer the read, refused the write, or applied another law. ``unfit``:
+    called before and after (and on a failure), it returns what makes a segment unfit to be driven
+    (:meth:`Coordinator.mismatches`: another setpoint mode or wire version); if anything, that is
+    the error, since it is the cause a user can act on."""
+    def check_fit():
+        problems = unfit() if unfit is not None else []
+        if problems:
+            raise DeployError("; ".join(problems))
+
+    check_fit()
+    try:
+        applied = _write_laws(session, name, tentacle, ids, timeout_s)
+    except DeployError:
+        check_fit()
+        raise
+    check_fit()
+    return applied
+
+
+def _write_laws(session, name: str, tentacle: Tentacle, ids, timeout_s: float) -> dict:
     ids = sorted(int(i) for i in ids)
     keys = {sid: transport.segment_key(name, sid, "config") for sid in ids}
     began = time.monotonic()
