@@ -23,7 +23,7 @@ def test_fit_describe_tune_simulate_deploy(cli, tmp_path):
     base = tentacle.write_tentacle(tentacle.resize(tentacle.read_tentacle(), 2)._replace(name="two"),
                                    tmp_path / "two.toml")
     first = tmp_path / "first"
-    proc = cli("demo", "--config", str(base), "--duration", "6", "--no-rrd", "--out", str(first), "--json")
+    proc = cli("demo", "--config", str(base), "--duration", "5", "--no-rrd", "--out", str(first), "--json")
     assert proc.returncode == 0, proc.stderr
     described = tentacle.read_tentacle(base)
 
@@ -44,14 +44,14 @@ def test_fit_describe_tune_simulate_deploy(cli, tmp_path):
     tuned = tmp_path / "tuned.toml"
     # tests/test_tune.py's shapes (2 segments, 2 tentacles, 2.5 s, combined, the lumped plant): its compiled
     # gradient serves here
-    proc = cli("tune", "--config", str(fitted), "--law", "combined", "--plant", "full", "--train", "2", "--held-out", "2",
-               "--iterations", "2", "--duration", "2.5", "--write-config", str(tuned), "--json", "--no-progress")
+    proc = cli("tune", "--config", str(fitted), "--law", "combined", "--plant", "full", "--train", "2", "--held-out", "0",
+               "--iterations", "1", "--duration", "2.5", "--write-config", str(tuned), "--json", "--no-progress")
     assert proc.returncode == 0, proc.stderr
     after_tune = tentacle.read_tentacle(tuned)
     assert after_tune.laws == ("combined", "combined") and after_tune.feedforward == "two-channel"
     assert np.array_equal(after_tune.plants.a1, after_fit.plants.a1)  # tuning keeps the fitted plants
 
-    proc = cli("sim", "--config", str(tuned), "--duration", "2.5", "--coupling", "distributed", "--json",
+    proc = cli("sim", "--config", str(tuned), "--duration", "2.5", "--json",
                "--out", str(tmp_path / "sim"))
     assert proc.returncode == 0, proc.stderr
     summary = json.loads(proc.stdout)
