@@ -234,8 +234,12 @@ class EmbeddedLoop:
         ticks = self.tick_index - self.last_rx_tick
         stale = ticks > self.watchdog_ticks
         if self.wall_clock:
-            limit_ns = (self.watchdog_ticks + WALL_SLACK_TICKS) * int(round(self.dt * 1e9))
-            stale |= (now_ns - self.last_rx_ns) > limit_ns
+            period_ns = int(round(self.dt * 1e9))
+            waited_ns = now_ns - self.last_rx_ns
+            # Ticks that run in a burst to catch up after a stall count faster than the wall: the
+            # count trips only once the watchdog's time has passed on the wall too (seen: 98 ms).
+            stale &= waited_ns >= self.watchdog_ticks * period_ns
+            stale |= waited_ns > (self.watchdog_ticks + WALL_SLACK_TICKS) * period_ns
         expired = stale & self.ever_set
         trips = expired & ~self.safe
         self.trips += trips
