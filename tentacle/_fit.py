@@ -104,6 +104,13 @@ def fitted_response(fit: segment.SegmentFit, s: segment.Series) -> np.ndarray:
     return x - x[0] + float(np.mean(s.x[: max(1, min(20, s.x.size))]))
 
 
+def _fitted_plant(fit: segment.SegmentFit) -> dict:
+    """A fit's :class:`sims.PlantParams` fields: a1, a2, b, delay_s, and the chamber gains
+    (``gain_pos = 1``, ``gain_neg`` relative to it)."""
+    return {"a1": fit.a1, "a2": fit.a2, "b": fit.b, "delay_s": fit.delay_s, "gain_pos": 1.0,
+            "gain_neg": fit.b_neg / fit.b}
+
+
 def write_segment_config(report: FitReport, path) -> Path:
     """Write the fitted plants and the recommended reference model as TOML (atomically).
 
@@ -121,8 +128,7 @@ def write_segment_config(report: FitReport, path) -> Path:
         lines.append(f"bm = {rec.bm!r}")
     lines.append("")
     for f in report.fits:
-        values = {"a1": f.a1, "a2": f.a2, "b": f.b, "delay_s": f.delay_s,
-                  "gain_pos": 1.0, "gain_neg": f.b_neg / f.b}
+        values = _fitted_plant(f)
         stds = {"a1_std": f.std["a1"], "a2_std": f.std["a2"], "b_std": f.std["b"],
                 "delay_s_std": f.std["delay_s"]}
         lines.append(f"[segments.{f.segment}]")
@@ -154,8 +160,7 @@ def fitted_description(report: FitReport, base=None):
         if not 0 <= f.segment < n_seg:
             raise ValueError(f"the traces hold segment {f.segment}; the tentacle {tentacle.name!r} has segments "
                              f"0..{n_seg - 1}")
-        values = {"a1": f.a1, "a2": f.a2, "b": f.b, "delay_s": f.delay_s, "gain_pos": 1.0, "gain_neg": f.b_neg / f.b}
-        for key, value in values.items():
+        for key, value in _fitted_plant(f).items():
             if not math.isfinite(float(value)):
                 raise ValueError(f"the fit of segment {f.segment} has {key} = {float(value)!r}")
             plants[key][f.segment] = float(value)

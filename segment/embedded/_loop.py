@@ -180,7 +180,6 @@ class EmbeddedLoop:
         self.ever_set = np.zeros(self.n, bool)
         self.trips = np.zeros(self.n, np.int64)
         self.applied = np.zeros(self.n, np.int64)
-        self.last_x = np.zeros(self.n, np.float32)
         #: A sensor read failed since the node last reported it (the node clears it).
         self.sensor_fault = np.zeros(self.n, bool)
         #: send -> applied latencies [ns] of recent setpoints (same-host monotonic clock).
@@ -262,11 +261,10 @@ class EmbeddedLoop:
         self.sensor_fault |= ~np.isfinite(x)
         sample, self.state = loop_step(self.params, self.state, self.tick_index, self.reference, x, self.safe,
                                        self.horizon_ticks, feedforward=self.feedforward)
-        # the reported x: the reading, or the last finite one, which the law family keeps as x(n-1)
-        self.last_x = self.state.adaptive.x_prev
         self.adapter.write_duty(self.tick_index, sample[4])
         self.tick_index += 1
-        return np.concatenate([self.last_x[None], sample], axis=0), trips
+        # the reported x: the reading, or the last finite one, which the law family keeps as x(n-1)
+        return np.concatenate([self.state.adaptive.x_prev[None], sample], axis=0), trips
 
 
 class RingStats:

@@ -67,7 +67,7 @@ class SegCtrl(ctypes.Structure):
     """``seg_ctrl_t`` (caller-owned state; change it only through the library)."""
 
     _fields_ = [("params", SegParams),
-                *((name, ctypes.c_float) for name in ("x_m", "v_m", "theta", "reference", "last_x", "pending_value",
+                *((name, ctypes.c_float) for name in ("x_m", "v_m", "theta", "reference", "pending_value",
                                                       "feedforward", "pending_feedforward", "theta_neg",
                                                       "theta_bias", "x_prev", "x_rate")),
                 ("xm_history", ctypes.c_float * (MAX_HORIZON + 1)),

@@ -184,7 +184,6 @@ static void start(seg_ctrl_t *ctrl, const seg_params_t *params)
     ctrl->v_m = 0.0f;
     ctrl->theta = params->theta_init;
     ctrl->reference = 0.0f;
-    ctrl->last_x = 0.0f;
     ctrl->pending_value = 0.0f;
     ctrl->feedforward = 0.0f;
     ctrl->pending_feedforward = 0.0f;
@@ -302,9 +301,7 @@ seg_output_t seg_update(seg_ctrl_t *ctrl, float x_measured)
     }
 
     /* 3. the reading */
-    if (isfinite(x_measured)) {
-        ctrl->last_x = x_measured;
-    } else {
+    if (!isfinite(x_measured)) { /* the laws keep the last finite reading as x(n-1) */
         flags |= SEG_OUT_SENSOR_FAULT;
     }
 
@@ -348,7 +345,7 @@ seg_output_t seg_update(seg_ctrl_t *ctrl, float x_measured)
 
     out.tick = n;
     out.flags = flags;
-    out.x = ctrl->last_x;
+    out.x = ctrl->x_prev; /* the reading, or the last finite one */
     out.x_m = x_m;
     out.v_m = v_m;
     out.theta = gains.theta;

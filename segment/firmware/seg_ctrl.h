@@ -155,13 +155,12 @@ typedef struct {
     float v_m;            /**< reference model rate v_m(n) [rad/s] */
     float theta;          /**< adaptive gain theta(n-1) [-] (the u_c >= 0 gain) */
     float reference;      /**< last applied setpoint: u_c [duty units] or x_d [rad] */
-    float last_x;         /**< last finite reading [rad] (0 before any) */
     float pending_value;  /**< setpoint waiting for the next tick boundary */
     float feedforward;    /**< u_ff of the last applied setpoint [duty units] (the second channel) */
     float pending_feedforward; /**< u_ff waiting with pending_value */
     float theta_neg;      /**< the gain used while u_c < 0, theta_neg(n-1) [-] (= theta unless split) */
     float theta_bias;     /**< theta0(n-1), the adapted bias [duty units] */
-    float x_prev;         /**< x(n-1): the laws' last finite reading [rad] (0 before any; = last_x between ticks) */
+    float x_prev;         /**< x(n-1): the last finite reading [rad] (0 before any): the laws' and the reported x */
     float x_rate;         /**< the low-passed measured rate [rad/s] (segment.AdaptiveState.x_rate) */
     float xm_history[SEG_MAX_HORIZON + 1u]; /**< x_m of the last k + 1 ticks, slot ring_pos = x_m(n) */
     uint32_t ring_pos;    /**< n mod (k + 1) */
