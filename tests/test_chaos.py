@@ -48,7 +48,9 @@ def test_bench_chaos_injects_every_fault_recovers_and_loses_nothing_outside_the_
     assert all(row["rejoin_ms"] is not None for row in log), log
     # every segment cut off from its setpoints was seen in its safe state (how soon is the bench's figure)
     assert report["safe_state"]["n"] >= 8 + 2 and report["safe_state"]["not_seen_safe"] == 0, report["safe_state"]
-    assert report["safe_state"]["unknown_last_setpoint"] == 0
+    # the applied setpoint's send stamp is known (the watch's, or an earlier one's where SIGKILL
+    # cut the watch's copy: counted in from_earlier_setpoint)
+    assert report["safe_state"]["unknown_last_setpoint"] == 0, report["safe_state"]
     assert all(row["restarted_safe"] for row in log if row["kind"] == "node_kill")  # a new node starts safe
     # a SIGSTOPped node, on SIGCONT, trips at once or resumes on a setpoint that came meanwhile
     assert report["stop_resume"]["not_seen_safe"] == 0, report["stop_resume"]
@@ -87,3 +89,4 @@ def test_bench_chaos_names_a_bad_argument_before_starting_anything(tmp_path, kwa
         bench_chaos(out=tmp_path / "out", **kwargs)
     assert info.value.parameter == parameter
     assert not (tmp_path / "out").exists()
+

@@ -383,7 +383,8 @@ def _report(run: _Run, t0: int, t1: int, me: dict, left: list, not_injected: dic
     cut = [v for r in log if r["kind"] in ("coordinator_restart", "link_drop") for v in r["safe_ms"]]
     unseen = sum(len(r["not_seen_safe"]) for r in log if r["kind"] in ("coordinator_restart", "link_drop"))
     safe = {**report.summary(cut), "bound_ms": bound_ms, "not_seen_safe": unseen,
-            "unknown_last_setpoint": sum(v is None for v in cut)}
+            "unknown_last_setpoint": sum(v is None for v in cut),
+            "from_earlier_setpoint": sum(r.get("safe_ms_from_earlier_setpoint", 0) for r in log)}
     safe["within_bound"] = bool(safe["n"]) and unseen == 0 and safe["max"] <= bound_ms
     stops = [r for r in log if r["kind"] == "node_stop"]
     resume = [v for r in stops for v in r["after_resume_ms"]]

@@ -66,11 +66,30 @@ def inside(spans, a: int, b: int | None = None) -> bool:
     return any(s <= a and b <= e for s, e in spans)
 
 
+def last_send_stamp(sent: dict, sid: int, seq: int) -> tuple:
+    """The send stamp [ns] of segment ``sid``'s setpoint ``seq``, and whether it was estimated.
+
+    The watch can miss the very setpoint a node applied last: SIGKILL can end the coordinator
+    after its frame left on the node's link but before the watch's copy did, and a loaded host
+    can drop a sample. Then the newest earlier setpoint the watch saw stands in; it was sent
+    sooner, so the safe-state time it gives is longer than the true one (conservative).
+    ``(None, False)`` when the watch saw none at or before ``seq``.
+    """
+    stamp = sent.get((sid, seq))
+    if stamp is not None:
+        return stamp, False
+    earlier = [k for k in sent if k[0] == sid and k[1] < seq]
+    if not earlier:
+        return None, False
+    return sent[max(earlier)], True
+
+
 def fault_figures(fault, records, sent_by_incarnation) -> dict:
     """Safe-state entry and rejoin of one fault, per affected segment.
 
     ``safe_ms``: from the last setpoint the segment applied before it (its send stamp) to its
-    safe state, for the faults that cut its setpoints (coordinator restart, link drop). For a
+    safe state, for the faults that cut its setpoints (coordinator restart, link drop; see
+    :func:`last_send_stamp` for a setpoint the watch missed). For a
     SIGSTOP (a stopped process runs no tick): ``after_resume_ms``, from SIGCONT to the safe
     state, or ``resumed_on_setpoint_age_ms``, how old the setpoint it resumed on was at SIGCONT.
     ``rejoin_ms``: from the fault's end (restart, SIGCONT, restore) to the segments being driven
@@ -83,15 +102,17 @@ def fault_figures(fault, records, sent_by_incarnation) -> dict:
     sent = sent_by_incarnation.get(fault.get("coordinator"), {})
     until = recovered if recovered is not None else lifted + 10_000_000_000
     if kind in ("coordinator_restart", "link_drop"):
-        values, unseen = [], []
+        values, unseen, n_estimated = [], [], 0
         for sid in fault["segments"]:
             trip = next((t for t in records[sid]["trips"] if start - 50_000_000 <= t[0] <= until), None)
             if trip is None:
                 unseen.append(sid)
             else:
-                last_sent = sent.get((sid, trip[2]))
+                last_sent, estimated = last_send_stamp(sent, sid, trip[2])
                 values.append(None if last_sent is None else (trip[0] - last_sent) / 1e6)
+                n_estimated += estimated
         row["safe_ms"], row["not_seen_safe"] = values, unseen
+        row["safe_ms_from_earlier_setpoint"] = n_estimated
     if kind == "node_stop":
         # On SIGCONT the node's first tick trips, unless a setpoint that arrived meanwhile (the
         # coordinator kept sending) is drained first: it then resumes on that one, as it should
