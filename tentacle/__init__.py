@@ -16,7 +16,8 @@ a piecewise-constant-curvature arc. This face re-exports the tentacle body; it d
   :func:`plan_feedforward`, :func:`plan_channels`, :func:`inverse_dynamics_duty`, :func:`two_channel_setpoints`,
   :func:`evaluate_feedforward`.
 * Planning at the coordinator's 100 Hz: paths (:func:`figure_eight`, :func:`circle`,
-  :func:`waypoints`, :func:`knob_angles`), :func:`plan_tip_path`, :func:`plan_angles`,
+  :func:`waypoints`, :func:`knob_angles`), :func:`plan_tip_path` (its poses balanced by
+  :func:`pose_demand`), :func:`plan_angles`,
   :func:`plan_path`, and the inverse-dynamic setpoints :func:`plan_setpoints` (eq. 9-10).
 * Runs: :func:`tentacle_rollout` (the fast batched simulator, NumPy out),
   :func:`tentacle_closed_loop` (pure JAX, for ``jit``, ``vmap`` and ``grad``), and the main job
@@ -100,6 +101,7 @@ from ._plan import (
     RAMP_S,
     TRAJECTORIES,
     Plan,
+    PoseDemand,
     backbone_path,
     circle,
     default_path,
@@ -109,6 +111,7 @@ from ._plan import (
     plan_path,
     plan_setpoints,
     plan_tip_path,
+    pose_demand,
     read_angles_csv,
     read_waypoints_csv,
     resample,
@@ -177,6 +180,8 @@ __all__ = [
     "plan_setpoints",
     "plan_tentacle_sim",
     "plan_tip_path",
+    "PoseDemand",
+    "pose_demand",
     "read_angles_csv",
     "read_segment_config",
     "read_tentacle",

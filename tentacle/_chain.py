@@ -222,3 +222,12 @@ def _implicit_tick(g: Geometry, m, forces, qd, qd_free, gain_v, b, dt, xp=jnp, t
         m[i][i] = m[i][i] + diag[i]
     rate = _cholesky_solve(m, rhs, xp, token)
     return [(rate[i] - qd_free[i]) / gain_v[i] for i in range(n_seg)]
+
+
+def model_geometry(tentacle) -> Geometry:
+    """The coupled model as the coordinator knows it, from a :class:`tentacle.Tentacle`: lumped
+    masses, ``J = k / a1`` with the description's plants' ``a1``; float64 NumPy, no batch."""
+    a1 = np.asarray(tentacle.plants.a1, float)
+    g = geometry(tentacle.lengths_m, tentacle.twists_rad, tentacle.masses_kg, tentacle.tip_payload_kg,
+                 tentacle.stiffness_nm_per_rad, a1, tentacle.gravity_m_s2)
+    return Geometry(*(np.asarray(a, float) for a in g))

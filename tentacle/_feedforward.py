@@ -62,19 +62,10 @@ import functools
 
 import numpy as np
 
-from ._chain import Geometry, geometry
+from ._chain import Geometry, model_geometry
 from ._description_checks import FEEDFORWARDS
 from ._dynamics import coupling_force, gravity_moments
 from ._plan import TRAJECTORIES, plan_setpoints
-
-
-def model_geometry(tentacle) -> Geometry:
-    """The coupled model as the coordinator knows it, from a :class:`tentacle.Tentacle`: lumped
-    masses, ``J = k / a1`` with the description's plants' ``a1``; float64 NumPy, no batch."""
-    a1 = np.asarray(tentacle.plants.a1, float)
-    g = geometry(tentacle.lengths_m, tentacle.twists_rad, tentacle.masses_kg, tentacle.tip_payload_kg,
-                 tentacle.stiffness_nm_per_rad, a1, tentacle.gravity_m_s2)
-    return Geometry(*(np.asarray(a, float) for a in g))
 
 
 def _lead(plants, dt_s: float, n_seg: int, lead_s) -> np.ndarray:

@@ -12,7 +12,10 @@ A tentacle is redundant and its ranges make the problem non-convex, so each goal
 solved from several starts (the warm start and random configurations within the
 ranges) and the best kept, unless the warm start reaches the goal (then it is kept, so a
 trajectory's poses stay on one branch). Batched over goals with ``vmap``; along a trajectory each
-goal starts from the previous solution (``lax.scan``). The result says whether the goal
+goal starts from the previous solution (``lax.scan``), then moves along the tip's null space
+to the reaching pose that leans least on the ranges (and on any other limit the caller
+weighs: the planner weighs the duty a pose's hold asks, :func:`tentacle.pose_demand`), so no
+segment sits at its range's edge where another pose would do. The result says whether the goal
 was reached: the residual, the angles at their limits, and ``reachable`` (residual below
 ``tolerance_m``), never a silently wrong pose.
 """
@@ -39,6 +42,13 @@ CONVERGED_M = 1e-6
 WARM_ITERATIONS = 30
 #: An angle within this of its bound [rad] counts as at the limit.
 AT_LIMIT_RAD = 1e-6
+#: The range balancing (:func:`_balance`): the power of its load, its largest step [rad], its
+#: pseudo-inverse's damping, and its steps per goal along a trajectory (each goal starts from
+#: the previous one's balanced pose, so a few steps follow the path).
+BALANCE_POWER = 8
+BALANCE_STEP_RAD = 0.02
+BALANCE_DAMPING = 1e-3
+BALANCE_ITERATIONS = 12
 
 
 class IKResult(NamedTuple):
@@ -86,6 +96,53 @@ def _descend(q0, goal, direction, use_direction, lengths, twists, low, high, ite
     return q, e
 
 
+def range_lean(q, low, high):
+    """``(q - c) / w`` (S,): each angle's lean on its range, ``c`` and ``w`` the range's centre
+    and half-width [rad] (+-1 at its edges)."""
+    return (q - 0.5 * (low + high)) / (0.5 * (high - low))
+
+
+def pose_load(leans):
+    """``sum(lean^p)`` over a pose's leans (each +-1 at its limit), ``p`` = :data:`BALANCE_POWER`:
+    a smooth stand-in for the largest ``|lean|``."""
+    return jnp.sum(leans ** BALANCE_POWER)
+
+
+def _balance(q0, goal, lengths, twists, low, high, iterations, lean=None):
+    """Moves ``q0`` along the tip's null space to lower the load ``h`` = :func:`pose_load` of its
+    :func:`range_lean` (and of ``lean(q)``, if given: any other leans, 1 at their limits), keeping the tip on
+    ``goal`` (a gradient projection, Liegeois 1977): with ``J+ = J^T (J J^T + lambda^2 I)^-1``,
+
+        dq = -s (I - J+ J) grad h / max|(I - J+ J) grad h| + J+ e,   q <- clip(q + dq, low, high)
+
+    at most ``s`` [rad] a step, accepted when the load falls and the tip stays within
+    :data:`TOLERANCE_M` / 2 (and ``s`` grows), refused otherwise (``s`` shrinks). A redundant
+    tentacle reaches most goals with many poses; the least loaded keeps every segment off its
+    range's edge, where a weaker actuator than the nominal one saturates."""
+    tip_error = lambda q: goal - segment_frames(q, lengths, twists)[-1][:3, 3]  # noqa: E731
+
+    def load(q):
+        leans = range_lean(q, low, high)
+        return pose_load(leans if lean is None else jnp.concatenate([leans, lean(q)]))
+
+    load_gradient = jax.grad(load)
+
+    def step(_, carry):
+        q, size = carry
+        jac = -jax.jacfwd(tip_error)(q)
+        pinv = jac.T @ jnp.linalg.inv(jac @ jac.T + BALANCE_DAMPING**2 * jnp.eye(3, dtype=q.dtype))
+        grad = load_gradient(q)
+        null = grad - pinv @ (jac @ grad)
+        move = -size * null / (jnp.max(jnp.abs(null)) + 1e-12)
+        q_new = jnp.clip(q + move + pinv @ tip_error(q), low, high)
+        better = (load(q_new) < load(q)) & \
+            (jnp.linalg.norm(tip_error(q_new)) <= 0.5 * TOLERANCE_M)
+        return jnp.where(better, q_new, q), jnp.where(better, jnp.minimum(size * 1.5, BALANCE_STEP_RAD), size * 0.5)
+
+    q, _ = jax.lax.fori_loop(0, iterations, step, (q0, jnp.asarray(BALANCE_STEP_RAD, q0.dtype)))
+    return q
+
+
 def solve_ik(goal, lengths, twists, low, high, q0=None, direction=None, *, key=None,
              tolerance_m: float = TOLERANCE_M) -> IKResult:
     """Angles putting the tip at ``goal`` (3,) [m] (and its z-axis along ``direction`` (3,),
@@ -111,13 +168,17 @@ def solve_ik(goal, lengths, twists, low, high, q0=None, direction=None, *, key=N
     return IKResult(q, residual, direction_error, reachable, q <= low + AT_LIMIT_RAD, q >= high - AT_LIMIT_RAD)
 
 
-def solve_ik_trajectory(goals, lengths, twists, low, high, q0=None, *, key=None, valid=None) -> IKResult:
+def solve_ik_trajectory(goals, lengths, twists, low, high, q0=None, *, key=None, valid=None,
+                        balance: bool = True, lean=None) -> IKResult:
     """:func:`solve_ik` along ``goals`` (T, 3) [m], each warm-started from the previous solution.
 
     The warm start alone runs first (at most :data:`WARM_ITERATIONS` steps); the random
     starts are tried only for a goal it does not reach, so a smooth path costs a few
     steps per goal. ``valid`` (T,) bool, optional: goals marked False (padding to a fixed
     length) are skipped at no cost; their rows hold the previous solution, flagged reachable.
+    ``balance`` (default): each reached pose then moves along the tip's null space to the one
+    that leans least on the ranges (:func:`_balance`), the tip staying on its goal; ``lean``
+    (optional, ``q (S,) -> (K,)``, traceable): further leans it weighs, 1 at their limits.
     """
     key = jax.random.key(0) if key is None else key
     direction = jnp.zeros(3, lengths.dtype)
@@ -130,8 +191,13 @@ def solve_ik_trajectory(goals, lengths, twists, low, high, q0=None, *, key=None,
     def solve(q, goal, k):
         q_warm, e_warm = _descend(q, goal, direction, False, lengths, twists, low, high, WARM_ITERATIONS)
         residual = jnp.linalg.norm(e_warm[:3])
-        return jax.lax.cond(residual <= TOLERANCE_M, lambda _: result_at(q_warm, residual),
-                            lambda _: solve_ik(goal, lengths, twists, low, high, q, key=k), None)
+        result = jax.lax.cond(residual <= TOLERANCE_M, lambda _: result_at(q_warm, residual),
+                              lambda _: solve_ik(goal, lengths, twists, low, high, q, key=k), None)
+        if not balance:
+            return result
+        q_bal = _balance(result.angles, goal, lengths, twists, low, high, BALANCE_ITERATIONS, lean)
+        residual = jnp.linalg.norm(goal - segment_frames(q_bal, lengths, twists)[-1][:3, 3])
+        return jax.lax.cond(result.reachable, lambda _: result_at(q_bal, residual), lambda _: result, None)
 
     def step(q, inputs):
         goal, k, use = inputs

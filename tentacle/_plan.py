@@ -32,7 +32,9 @@ import segment
 import sims
 from segment.internal import ParameterError
 
+from ._chain import Geometry, model_geometry
 from ._description import Tentacle
+from ._dynamics import gravity_moments
 from ._ik import solve_ik_trajectory
 from ._kinematics import backbone_points, segment_frames
 
@@ -230,17 +232,47 @@ def _ramp_in(t, x_d):
 IK_BLOCK = 128
 
 
+class PoseDemand(NamedTuple):
+    """What holding a pose asks of each segment, as the coordinator's model knows it: the
+    static part of the inverse dynamics (1), ``m_s(q) = (a1 q + G(q) / J) / b`` [duty units],
+    against ``room``, the duty each side of the centre (30 between the 20-80 % clamps).
+
+    Attributes: ``model`` (the lumped :class:`tentacle.Geometry`); ``a1`` [1/s^2], ``b``
+    [rad/(s^2 duty unit)] (S,); ``room`` [duty units].
+    """
+
+    model: Geometry
+    a1: jnp.ndarray
+    b: jnp.ndarray
+    room: jnp.ndarray
+
+    def lean(self, q):
+        """``m_s(q) / room`` (S,): 1 where a segment's hold takes the whole duty room."""
+        g = gravity_moments(self.model, q, "full", xp=jnp)
+        return (self.a1 * q + g / self.model.inertia) / (self.b * self.room)
+
+
+def pose_demand(tentacle: Tentacle) -> PoseDemand:
+    """:class:`PoseDemand` of the description's tentacle (its lumped model and nominal plants), float32."""
+    f32 = lambda a: jnp.asarray(np.asarray(a, float), jnp.float32)  # noqa: E731
+    return PoseDemand(jax.tree.map(f32, model_geometry(tentacle)), f32(tentacle.plants.a1), f32(tentacle.plants.b),
+                  f32(segment.DUTY_MAX - segment.DUTY_CENTER))
+
+
 @jax.jit
-def _ik_block(goals, lengths, twists, low, high, q0, block, count):
+def _ik_block(goals, lengths, twists, low, high, q0, block, count, demand):
     key = jax.random.fold_in(jax.random.key(0), block)  # the random restarts' draws, per block
     valid = jnp.arange(goals.shape[0]) < count
-    result = solve_ik_trajectory(goals, lengths, twists, low, high, q0, key=key, valid=valid)
+    result = solve_ik_trajectory(goals, lengths, twists, low, high, q0, key=key, valid=valid,
+                                 lean=None if demand is None else demand.lean)
     return result, result.angles[-1]
 
 
-def plan_tip_path(t, goals, lengths, twists, ranges_rad) -> Plan:
+def plan_tip_path(t, goals, lengths, twists, ranges_rad, demand: PoseDemand | None = None) -> Plan:
     """IK along a tip path ``goals`` (T, 3) [m] at times ``t``, warm-started from block to
-    block, then the blend from rest."""
+    block, then the blend from rest. Each pose is the one (of the many that reach its goal)
+    that leans least on the segments' ranges and, given ``demand`` (:func:`pose_demand`), on
+    their duty room (:func:`tentacle.solve_ik_trajectory`'s balancing)."""
     ranges_rad = np.asarray(ranges_rad, float)
     goals = np.asarray(goals, float)
     n = len(goals)
@@ -250,7 +282,7 @@ def plan_tip_path(t, goals, lengths, twists, ranges_rad) -> Plan:
     blocks = []
     for start in range(0, len(padded), IK_BLOCK):
         result, q = _ik_block(padded[start:start + IK_BLOCK], *args, q, np.int32(start // IK_BLOCK),
-                              np.int32(n - start))
+                              np.int32(n - start), demand)
         blocks.append(jax.tree.map(np.asarray, result))
     result = jax.tree.map(lambda *parts: np.concatenate(parts)[:n], *blocks)
     angles = np.asarray(result.angles, float)
@@ -382,7 +414,8 @@ def plan_path(tentacle: Tentacle, trajectory: str, duration_s: float, seed: int 
     elif waypoints_csv is not None:
         times, points = read_waypoints_csv(waypoints_csv)
         goals = waypoints(t, times, points)
-        plan = plan_tip_path(t, goals, tentacle.lengths_m, tentacle.twists_rad, tentacle.ranges_rad)
+        plan = plan_tip_path(t, goals, tentacle.lengths_m, tentacle.twists_rad, tentacle.ranges_rad,
+                             pose_demand(tentacle))
         trajectory = "waypoints"
     elif trajectory == "knob":
         plan = plan_angles(t, knob_angles(seed, t, tentacle.ranges_rad))
@@ -391,7 +424,7 @@ def plan_path(tentacle: Tentacle, trajectory: str, duration_s: float, seed: int 
         # reach (a short or stiff-ranged tentacle) is shrunk until IK reaches all of it.
         # Each scale is tried on every 20th sample first (IK on a path it cannot reach runs to
         # its iteration limit on every sample); the full path is solved once, at the chosen scale.
-        args = (tentacle.lengths_m, tentacle.twists_rad, tentacle.ranges_rad)
+        args = (tentacle.lengths_m, tentacle.twists_rad, tentacle.ranges_rad, pose_demand(tentacle))
         for scale in PATH_SCALES:
             goals = default_path(trajectory, t, tentacle.lengths_m, duration_s, scale)
             if plan_tip_path(t[::20], goals[::20], *args).unreachable == 0:

@@ -16,11 +16,13 @@ from tentacle import (
     plan_path,
     plan_setpoints,
     plan_tip_path,
+    pose_demand,
     read_angles_csv,
     read_tentacle,
     read_waypoints_csv,
     resample,
     resize,
+    solve_ik_trajectory,
     tip_path,
     waypoints,
 )
@@ -158,3 +160,32 @@ def test_a_tip_path_for_more_segments_than_ik_plans_is_refused_before_ik(tmp_pat
             plan_path(big, trajectory, 4.0)
     plan, used, _ = plan_path(big, "knob", 4.0)  # angles need no IK
     assert used == "knob" and plan.x_d.shape[1] == MAX_IK_SEGMENTS + 1
+
+
+def test_the_planner_balances_each_pose_off_the_ranges_and_the_duty_room():
+    """Of the poses that put the tip on a goal, the plan takes the one that leans least on the
+    ranges and on the duty the hold asks (static inverse dynamics, 30 units each side)."""
+    tentacle = read_tentacle()
+    t = np.arange(int(12.0 * COORDINATOR_HZ) + 1) / COORDINATOR_HZ
+    goals = default_path("figure-eight", t, tentacle.lengths_m, 12.0)[::10]
+    args = [jnp.asarray(a, jnp.float32) for a in (tentacle.lengths_m, tentacle.twists_rad, tentacle.ranges_rad[:, 0],
+                                                  tentacle.ranges_rad[:, 1])]
+    demand = pose_demand(tentacle)
+    plain = jax.jit(lambda g: solve_ik_trajectory(g, *args, balance=False))(jnp.asarray(goals, jnp.float32))
+    balanced = plan_tip_path(t[::10], goals, tentacle.lengths_m, tentacle.twists_rad, tentacle.ranges_rad, demand)
+    assert bool(np.all(plain.reachable)) and balanced.unreachable == 0 and balanced.ik_residual_m.max() < 1e-3
+    after = t[::10] >= RAMP_S
+    tips = tip_path(tentacle.lengths_m, tentacle.twists_rad, balanced.x_d)
+    assert np.linalg.norm(tips[after] - goals[after], axis=1).max() < 1e-3  # the tip stays on the goal
+
+    def leans(q):
+        q = jnp.asarray(q, jnp.float32)
+        hold = np.abs(np.asarray(jax.vmap(demand.lean)(q)))
+        return np.rad2deg(np.abs(np.asarray(q))).max(), hold.max(), hold.max(axis=1)
+
+    (plain_deg, plain_hold, plain_rows), (deg, hold, rows) = leans(plain.angles[after]), leans(balanced.x_d[after])
+    assert deg < plain_deg - 0.5 and plain_deg > 34.5  # unbalanced, segments sit at their 35 deg edge
+    assert hold <= plain_hold and np.median(rows) < np.median(plain_rows) - 0.05  # the hold asks less duty
+    # the lean is the model's own static duty: stiffness and gravity over b, at rest 0
+    np.testing.assert_allclose(np.asarray(demand.lean(jnp.zeros(8, jnp.float32))), 0.0, atol=1e-6)
+    assert np.abs(np.diff(np.rad2deg(balanced.x_d), axis=0)).max() < 10.0  # smooth at 10 Hz: no branch jumps
