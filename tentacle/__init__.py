@@ -96,6 +96,7 @@ from ._kinematics import (
     tip_position,
 )
 from ._plan import (
+    BALANCES,
     COORDINATOR_HZ,
     MAX_IK_SEGMENTS,
     RAMP_S,
@@ -104,6 +105,7 @@ from ._plan import (
     PoseDemand,
     backbone_path,
     circle,
+    default_balance,
     default_path,
     figure_eight,
     knob_angles,
@@ -180,6 +182,8 @@ __all__ = [
     "plan_setpoints",
     "plan_tentacle_sim",
     "plan_tip_path",
+    "BALANCES",
+    "default_balance",
     "PoseDemand",
     "pose_demand",
     "read_angles_csv",

@@ -77,7 +77,7 @@ from ._compare_actuators import (
 )
 from ._description import batch_plants, read_tentacle, resize, with_law
 from ._feedforward import model_geometry, plan_channels
-from ._plan import plan_path
+from ._plan import default_balance, plan_path
 from ._rollout import segment_columns, tentacle_rollout
 
 #: The fabrication seed of the held-out tentacles (:func:`tentacle.batch_plants`); ``tentacle
@@ -223,8 +223,10 @@ def _tentacle_rows(tentacle, configs, scenarios, batch, duration_s, held_out_see
     """Every (scenario, config, feedforward) x ``batch`` held-out tentacles in one rollout, scored."""
     dt = float(np.asarray(tentacle.controllers.dt_s).reshape(-1)[0])
     every = int(round(1.0 / (_plan.COORDINATOR_HZ * dt)))
-    plans = {s: plan_path(tentacle, "knob" if s == "knob" else "figure-eight", duration_s, seed)[0]
-             for s in scenarios}
+    # one plan per scenario and feedforward: each feedforward's own balancing of the IK poses
+    plans = {(s, ff): plan_path(tentacle, "knob" if s == "knob" else "figure-eight", duration_s, seed,
+                                balance=default_balance(ff))[0]
+             for s in scenarios for ff in COMPARE_FEEDFORWARDS}
     runs = [(scenario, name, ff, t) for scenario in scenarios for name, t in configs for ff in COMPARE_FEEDFORWARDS]
     ctrl, plants, geo, after, setpoints, feedforward = _inputs(tentacle, runs, plans, batch, held_out_seed, every, dt)
     n_seg = len(tentacle.lengths_m)
@@ -242,7 +244,7 @@ def _tentacle_rows(tentacle, configs, scenarios, batch, duration_s, held_out_see
         c = slice(k * batch, (k + 1) * batch)
         row = dict(scenario=scenario, law=name, feedforward=ff, runs=batch,
                    laws=sorted(set(t.laws)) if name == TUNED else [name])
-        rows.append(_score(row, tentacle, plans[scenario], trace, tips, c, plants,
+        rows.append(_score(row, tentacle, plans[scenario, ff], trace, tips, c, plants,
                            switch_s if "payload" in scenarios else None))
     return rows
 
@@ -255,7 +257,8 @@ def _inputs(tentacle, runs, plans, batch, held_out_seed, every, dt):
     model = model_geometry(tentacle)
     u_c, u_ff, ctrls = [], [], []
     for scenario, _, ff, t in runs:
-        c, f = plan_channels(t.controllers.model, model, tentacle.plants, plans[scenario].x_d, every, dt, feedforward=ff)
+        c, f = plan_channels(t.controllers.model, model, tentacle.plants, plans[scenario, ff].x_d, every, dt,
+                             feedforward=ff)
         u_c.append(c)
         u_ff.append(f)
         ctrls.append(jax.tree.map(lambda a: np.broadcast_to(np.asarray(a, np.float32), (n_seg, batch)),

@@ -259,20 +259,21 @@ def pose_demand(tentacle: Tentacle) -> PoseDemand:
                   f32(segment.DUTY_MAX - segment.DUTY_CENTER))
 
 
-@jax.jit
-def _ik_block(goals, lengths, twists, low, high, q0, block, count, demand):
+@functools.partial(jax.jit, static_argnames=("balance",))
+def _ik_block(goals, lengths, twists, low, high, q0, block, count, demand, balance):
     key = jax.random.fold_in(jax.random.key(0), block)  # the random restarts' draws, per block
     valid = jnp.arange(goals.shape[0]) < count
-    result = solve_ik_trajectory(goals, lengths, twists, low, high, q0, key=key, valid=valid,
+    result = solve_ik_trajectory(goals, lengths, twists, low, high, q0, key=key, valid=valid, balance=balance,
                                  lean=None if demand is None else demand.lean)
     return result, result.angles[-1]
 
 
-def plan_tip_path(t, goals, lengths, twists, ranges_rad, demand: PoseDemand | None = None) -> Plan:
+def plan_tip_path(t, goals, lengths, twists, ranges_rad, demand: PoseDemand | None = None,
+                  balance: bool = True) -> Plan:
     """IK along a tip path ``goals`` (T, 3) [m] at times ``t``, warm-started from block to
-    block, then the blend from rest. Each pose is the one (of the many that reach its goal)
-    that leans least on the segments' ranges and, given ``demand`` (:func:`pose_demand`), on
-    their duty room (:func:`tentacle.solve_ik_trajectory`'s balancing)."""
+    block, then the blend from rest. With ``balance`` (default) each pose is the one (of the many
+    that reach its goal) that leans least on the segments' ranges and, given ``demand``
+    (:func:`pose_demand`), on their duty room (:func:`tentacle.solve_ik_trajectory`'s balancing)."""
     ranges_rad = np.asarray(ranges_rad, float)
     goals = np.asarray(goals, float)
     n = len(goals)
@@ -282,7 +283,7 @@ def plan_tip_path(t, goals, lengths, twists, ranges_rad, demand: PoseDemand | No
     blocks = []
     for start in range(0, len(padded), IK_BLOCK):
         result, q = _ik_block(padded[start:start + IK_BLOCK], *args, q, np.int32(start // IK_BLOCK),
-                              np.int32(n - start), demand)
+                              np.int32(n - start), demand, bool(balance))
         blocks.append(jax.tree.map(np.asarray, result))
     result = jax.tree.map(lambda *parts: np.concatenate(parts)[:n], *blocks)
     angles = np.asarray(result.angles, float)
@@ -386,14 +387,39 @@ PATH_SCALES = (1.0, 0.8, 0.64, 0.5, 0.4, 0.3)
 MAX_IK_SEGMENTS = 256
 
 
+#: How a tip path's IK poses are chosen among those that reach each goal (:func:`plan_path`):
+#: ``duty``, off the ranges' edges and the duty room (:func:`pose_demand`); ``range``, off the
+#: ranges' edges only; ``none``, the pose damped least squares finds from the previous one.
+BALANCES = ("duty", "range", "none")
+
+
+def default_balance(feedforward: str) -> str:
+    """The balancing a plan for ``feedforward`` gets by default: ``duty`` for the two-channel
+    feedforward, ``none`` for eq9-10 and the open-loop inverse.
+
+    Measured on the shipped figure-eight (docs/compare.md): balanced poses keep held-out segments
+    off their duty clamp, which the two-channel loop turns into accuracy (held-out p50 10.5 ->
+    8.5 mm, p95 18.8 -> 12.2); the poses spread the bending over more segments, and a loop that
+    does not feed the coupling forward (eq9-10) or does not close it (inverse) tracks them worse
+    (nominal 19.2 -> 25.6 mm, 9.0 -> 10.2)."""
+    return "duty" if feedforward == "two-channel" else "none"
+
+
 def plan_path(tentacle: Tentacle, trajectory: str, duration_s: float, seed: int = 0, angles_csv=None,
-              waypoints_csv=None, knob_if_unreachable: bool = False):
+              waypoints_csv=None, knob_if_unreachable: bool = False, balance: str | None = None):
     """The plan at the coordinator's rate from a built-in path, ``--angles-csv`` or ``--waypoints``
     (simulation and deployment share it); returns ``(plan, trajectory name, path scale)``.
+
+    ``balance`` (:data:`BALANCES`; default :func:`default_balance` of the description's
+    feedforward): how a tip path's poses are chosen (angle paths are taken as given).
 
     ``knob_if_unreachable`` (deployment): a built-in tip path that the tentacle cannot reach
     at any scale (a tentacle of one or two segments) becomes the knob trajectory in angle
     space, instead of a path IK can only approximate."""
+    balance = default_balance(tentacle.feedforward) if balance is None else balance
+    if balance not in BALANCES:
+        raise ParameterError("balance", f"balance must be one of {', '.join(BALANCES)}, got {balance!r}")
+    how = dict(balance=balance != "none", demand=pose_demand(tentacle) if balance == "duty" else None)
     t = _times(duration_s, COORDINATOR_HZ)
     scale = None
     if angles_csv is not None and waypoints_csv is not None:
@@ -414,8 +440,7 @@ def plan_path(tentacle: Tentacle, trajectory: str, duration_s: float, seed: int 
     elif waypoints_csv is not None:
         times, points = read_waypoints_csv(waypoints_csv)
         goals = waypoints(t, times, points)
-        plan = plan_tip_path(t, goals, tentacle.lengths_m, tentacle.twists_rad, tentacle.ranges_rad,
-                             pose_demand(tentacle))
+        plan = plan_tip_path(t, goals, tentacle.lengths_m, tentacle.twists_rad, tentacle.ranges_rad, **how)
         trajectory = "waypoints"
     elif trajectory == "knob":
         plan = plan_angles(t, knob_angles(seed, t, tentacle.ranges_rad))
@@ -424,13 +449,13 @@ def plan_path(tentacle: Tentacle, trajectory: str, duration_s: float, seed: int 
         # reach (a short or stiff-ranged tentacle) is shrunk until IK reaches all of it.
         # Each scale is tried on every 20th sample first (IK on a path it cannot reach runs to
         # its iteration limit on every sample); the full path is solved once, at the chosen scale.
-        args = (tentacle.lengths_m, tentacle.twists_rad, tentacle.ranges_rad, pose_demand(tentacle))
+        args = (tentacle.lengths_m, tentacle.twists_rad, tentacle.ranges_rad)
         for scale in PATH_SCALES:
             goals = default_path(trajectory, t, tentacle.lengths_m, duration_s, scale)
-            if plan_tip_path(t[::20], goals[::20], *args).unreachable == 0:
+            if plan_tip_path(t[::20], goals[::20], *args, **how).unreachable == 0:
                 break
         else:
             if knob_if_unreachable:
                 return plan_angles(t, knob_angles(seed, t, tentacle.ranges_rad)), "knob", None
-        plan = plan_tip_path(t, goals, *args)
+        plan = plan_tip_path(t, goals, *args, **how)
     return plan, trajectory, scale

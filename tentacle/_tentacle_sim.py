@@ -95,14 +95,15 @@ def plan_tentacle_sim(config=None, *, segments: int | None = None, batch: int = 
                       controller: str = "inverse_dynamics_mrac", gamma_paper: float | None = None,
                       bm: float | None = None, seed: int = 0, angles_csv=None, waypoints_csv=None,
                       pwm: str = sims.PWM_MODES[0], feedforward: str | None = None,
-                      law: str | None = None) -> TentacleSimPlan:
+                      law: str | None = None, balance: str | None = None) -> TentacleSimPlan:
     """Check every argument, read the description and plan the path; ``ValueError`` for bad ones.
 
     ``gamma_paper`` (1/(deg^2 s)) and ``bm`` (the reference model's gain b_m) replace every
     segment's own when given; ``pwm`` is the valves' PWM (:data:`sims.PWM_MODES`);
     ``feedforward`` (:data:`tentacle.FEEDFORWARDS`) replaces the description's, ``law``
     (:data:`segment.LAWS`) every segment's adaptive law, with the law's default gains
-    (:func:`tentacle.with_law`). Before
+    (:func:`tentacle.with_law`); ``balance`` (:data:`tentacle.BALANCES`) how a tip path's poses
+    are chosen (default: :func:`tentacle.default_balance` of the feedforward). Before
     anything large is allocated, the run's memory (:func:`tentacle_sim_memory`) is checked
     against what the machine has available.
     """
@@ -119,6 +120,8 @@ def plan_tentacle_sim(config=None, *, segments: int | None = None, batch: int = 
     if law is not None and law not in segment.LAWS:
         raise ParameterError("law", f"law must be one of {', '.join(segment.LAWS)}, got {law!r}")
     seed = check_seed(seed)
+    if balance is not None and balance not in _plan.BALANCES:
+        raise ParameterError("balance", f"balance must be one of {', '.join(_plan.BALANCES)}, got {balance!r}")
     if duration_s <= _plan.RAMP_S:
         raise ParameterError("duration_s", f"duration_s must be longer than the {_plan.RAMP_S:g} s blend from rest, "
                                            f"got {duration_s:g}")
@@ -146,9 +149,10 @@ def plan_tentacle_sim(config=None, *, segments: int | None = None, batch: int = 
         ctrl = ctrl._replace(model=ctrl.model._replace(bm=np.broadcast_to(bm, np.shape(ctrl.model.bm))
                                                        .astype(np.float32)))
     every = int(round(1.0 / (_plan.COORDINATOR_HZ * dt)))
-    plan, trajectory, scale = plan_path(tentacle, trajectory, duration_s, seed, angles_csv, waypoints_csv)
     feedforward = tentacle.feedforward if feedforward is None else feedforward
     tentacle = tentacle._replace(feedforward=feedforward)
+    plan, trajectory, scale = plan_path(tentacle, trajectory, duration_s, seed, angles_csv, waypoints_csv,
+                                        balance=balance)
     # The coordinator's model: the description's tentacle (lumped masses, its nominal plants),
     # whatever the simulated plant's coupling and the batch's fabrication variance.
     setpoints, u_ff = plan_channels(ctrl.model, model_geometry(tentacle), tentacle.plants, plan.x_d, every, dt,
@@ -169,7 +173,9 @@ def plan_tentacle_sim(config=None, *, segments: int | None = None, batch: int = 
                       gamma_paper=None if gamma_paper is None else float(gamma_paper),
                       bm=None if bm is None else float(bm), pwm=pwm, feedforward=feedforward,
                       coordinator_hz=_plan.COORDINATOR_HZ, unreachable_goals=plan.unreachable,
-                      path_scale=scale if trajectory in ("figure-eight", "circle") else None)
+                      path_scale=scale if trajectory in ("figure-eight", "circle") else None,
+                      balance=(_plan.default_balance(feedforward) if balance is None else balance)
+                      if angles_csv is None and trajectory != "knob" else None)
     laws = sorted(set(tentacle.laws)) if tentacle.laws else [segment.LAWS[0]]
     parameters["laws"] = laws
     return TentacleSimPlan(tentacle, plan, setpoints, every, plants, ctrl, geo, parameters,

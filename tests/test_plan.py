@@ -10,6 +10,7 @@ from tentacle import (
     COORDINATOR_HZ,
     RAMP_S,
     circle,
+    default_balance,
     default_path,
     figure_eight,
     knob_angles,
@@ -189,3 +190,21 @@ def test_the_planner_balances_each_pose_off_the_ranges_and_the_duty_room():
     # the lean is the model's own static duty: stiffness and gravity over b, at rest 0
     np.testing.assert_allclose(np.asarray(demand.lean(jnp.zeros(8, jnp.float32))), 0.0, atol=1e-6)
     assert np.abs(np.diff(np.rad2deg(balanced.x_d), axis=0)).max() < 10.0  # smooth at 10 Hz: no branch jumps
+
+
+def test_the_plan_balances_as_its_feedforward_asks_and_names_a_bad_choice():
+    """Balanced poses for the two-channel feedforward, IK's own for eq9-10 and the inverse
+    (docs/compare.md measures why); ``balance`` overrides, a bad one is named."""
+    assert [default_balance(f) for f in ("two-channel", "eq9-10", "inverse")] == ["duty", "none", "none"]
+    shipped = read_tentacle()
+    plain, _, _ = plan_path(shipped._replace(feedforward="eq9-10"), "figure-eight", 4.0)
+    same, _, _ = plan_path(shipped._replace(feedforward="two-channel"), "figure-eight", 4.0, balance="none")
+    balanced, _, _ = plan_path(shipped._replace(feedforward="two-channel"), "figure-eight", 4.0)
+    np.testing.assert_array_equal(plain.x_d, same.x_d)
+    assert np.abs(balanced.x_d - plain.x_d).max() > np.deg2rad(1.0)  # another pose, the same tip
+    after = plain.t >= RAMP_S  # (the blend from rest mixes the poses with rest, so its tips differ)
+    np.testing.assert_allclose(tip_path(shipped.lengths_m, shipped.twists_rad, balanced.x_d[after]),
+                               tip_path(shipped.lengths_m, shipped.twists_rad, plain.x_d[after]), atol=2e-3)
+    with pytest.raises(segment.ParameterError) as info:
+        plan_path(shipped, "figure-eight", 4.0, balance="sideways")
+    assert info.value.parameter == "balance"

@@ -56,6 +56,7 @@ def test_fit_describe_tune_simulate_deploy(cli, tmp_path):
     assert proc.returncode == 0, proc.stderr
     summary = json.loads(proc.stdout)
     assert summary["parameters"]["laws"] == ["combined"] and summary["parameters"]["feedforward"] == "two-channel"
+    assert summary["parameters"]["balance"] == "duty"  # the two-channel plan's poses are balanced (--balance)
     assert np.isfinite(summary["tip_rms_mm"]["mrac"])
 
     proc = cli("demo", "--config", str(tuned), "--feedforward", "two-channel", "--duration", "3", "--no-rrd",

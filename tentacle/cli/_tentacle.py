@@ -12,6 +12,7 @@ from pathlib import Path
 import sims
 from segment import LAWS
 
+from .._plan import BALANCES
 from ._common import (
     INTERRUPT_NOTE,
     check_distinct_paths,
@@ -48,6 +49,10 @@ def add_tentacle_sim_args(p) -> None:
     p.add_argument("--law", choices=LAWS,
                    help="every segment's adaptive law, with its default gains (segment.LAWS; default: the "
                         "description's, the paper's MIT rule unless it says otherwise)")
+    p.add_argument("--balance", choices=BALANCES,
+                   help="how a tip path's poses are chosen among those that reach each goal: off the ranges' "
+                        "edges and the duty room (duty), off the ranges' edges (range), or as IK finds them "
+                        "(none); default: duty with the two-channel feedforward, else none")
     p.add_argument("--trajectory", choices=("figure-eight", "circle", "knob"),
                    help="tip path (figure-eight, circle) or random per-segment angles (knob); default figure-eight")
     p.add_argument("--angles-csv", metavar="CSV", help="per-segment angles to follow: t [s], one column per "
@@ -110,7 +115,7 @@ def run_tentacle_command(args) -> int:
                          duration_s=20.0 if args.duration is None else args.duration,
                          controller=args.controller or "inverse_dynamics_mrac", gamma_paper=args.gamma, bm=args.bm,
                          seed=args.seed, angles_csv=args.angles_csv, waypoints_csv=args.waypoints, pwm=args.pwm,
-                         feedforward=args.feedforward, law=args.law)
+                         feedforward=args.feedforward, law=args.law, balance=args.balance)
     rrd, png = _tentacle_outputs(args)
     progress = None if (args.json or args.no_progress) else in_main_thread(progress_bar())
     INTERRUPT_NOTE[:] = ["starting the tentacle run; nothing was written"]

@@ -19,7 +19,7 @@ from segment.internal import ParameterError, check_seed
 
 from .._description import read_tentacle, resize
 from .._description_checks import check_feedforward
-from .._plan import plan_path
+from .._plan import default_balance, plan_path
 from .._processes import stop_processes
 from ._coordinator import Coordinator
 from ._demo import TRAJECTORIES, discard_recording, link_statistics, start_recorder, stop_on_signals, wait_for_line
@@ -116,7 +116,8 @@ def run_coordinator(config=None, zenoh_options: transport.ZenohOptions | None = 
         raise ParameterError("trajectory", f"trajectory must be one of {', '.join(TRAJECTORIES)}, got {trajectory!r}")
     stop = stop or threading.Event()
     planned = interruptible(plan_path, tentacle, trajectory, duration_s + 2.0, seed, angles_csv, waypoints,
-                            knob_if_unreachable=True, stop=stop)
+                            knob_if_unreachable=True, stop=stop,
+                            balance=default_balance(tentacle.feedforward if feedforward is None else feedforward))
     if planned is None:
         return {"segments": [], "link": {}, "interrupted": True, "signal": getattr(stop, "signum", None)}
     plan, used, _ = planned
