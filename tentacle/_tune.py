@@ -20,11 +20,12 @@ the first the nominal one), recorded every :data:`RECORD_EVERY` ticks of the fir
         + DUTY_WEIGHT * mean_{t, i, b} max(|duty - 50| - DUTY_MARGIN, 0)^2       [mm^2 per duty unit^2]
 
 ``p_tip`` from :class:`tentacle.TentacleClosedLoop` (``tip``, the true angles), the plant the
-distributed-mass coupling (``plant``), the segments :func:`segment.adaptive_mrac` on the
-coordinator's two channels. The coordinator plans on the description's nominal lumped model, as
-``tentacle sim`` does; ``b_m`` enters its plan (eq. 9-10), so the plan is made inside the loss,
-differentiably: ``u_c`` by the coordinator's mirror of the reference model
-(:func:`tentacle.plan_setpoints`' own scan, with the traced ``b_m``) and ``u_ff = sat(m*) - u_c``,
+lumped coupling by default (``plant``; the held-out score runs on the distributed-mass one), the
+segments :func:`segment.adaptive_mrac` on the coordinator's two channels. The coordinator plans
+on the description's nominal lumped model, as ``tentacle sim`` does; ``b_m`` enters its plan
+(eq. 9-10), so the plan is made inside the loss, differentiably: ``u_c`` by the coordinator's
+mirror of the reference model (:func:`tentacle.plan_setpoints`' own scan, with the traced
+``b_m``) and ``u_ff = sat(m*) - u_c``,
 the inverse dynamics ``m*`` not depending on ``b_m`` (planned once, NumPy).
 
 Validation: ``validate`` tentacles of a third fabrication seed, scored by the same loss each
@@ -270,7 +271,7 @@ class TuneProblem(NamedTuple):
 
 def tune_problem(config=None, *, law: str = "combined", train: int = 64, validate: int = 0,
                  duration_s: float = 8.0, path_duration_s: float = 20.0, trajectory: str = "figure-eight",
-                 plant: str = "distributed", feedforward: str = "two-channel", seed: int = 0,
+                 plant: str = "full", feedforward: str = "two-channel", seed: int = 0,
                  checkpoint_ticks: int = 250, segments: int | None = None) -> TuneProblem:
     """Build :func:`tune`'s loss (module docstring); ``ParameterError`` naming a bad argument."""
     train = check_positive_int("train", train)
@@ -371,7 +372,7 @@ def _stats(rms) -> dict:
 
 def tune(config=None, *, law: str = "combined", train: int = 64, held_out: int = 256, validate: int = 0,
          iterations: int = 20, learning_rate: float = 0.08, duration_s: float = 8.0, path_duration_s: float = 20.0,
-         trajectory: str = "figure-eight", plant: str = "distributed", feedforward: str = "two-channel",
+         trajectory: str = "figure-eight", plant: str = "full", feedforward: str = "two-channel",
          seed: int = 0, plateau: float = 0.005, window: int = 4, checkpoint_ticks: int = 250,
          segments: int | None = None, eval_plant: str = "distributed", progress=None) -> TuneResult:
     """Tune the description's per-segment gains for ``law`` by gradient (module docstring).
@@ -387,9 +388,10 @@ def tune(config=None, *, law: str = "combined", train: int = 64, held_out: int =
             ``path_duration_s``, over which the held-out tentacles are scored).
         trajectory, plant, feedforward, seed: the path, the simulated coupling of the training
             loss, the coordinator's plan (two-channel) and the training seed (fabrication and
-            sensor noise). ``eval_plant``: the coupling the held-out tentacles are scored on (the
-            distributed-mass plant; ``plant="full"`` trains on the lumped one, whose gradient
-            compiles in a fraction of the time: docs/tuning.md).
+            sensor noise). ``plant`` defaults to the lumped model the coordinator plans on, whose
+            gradient compiles in minutes (the distributed one's about 40 min: docs/tuning.md);
+            ``eval_plant``: the coupling the held-out tentacles are scored on (the distributed-mass
+            plant, richer than the one trained on).
         checkpoint_ticks: ticks per rematerialized block of the gradient.
         progress: called with a dict per event: ``{"stage": "compiled"|"iteration"|"held-out",
             ...}`` (an iteration's ``iteration``, ``loss_mm2``, ``validation_mm2``, ``elapsed_s``).

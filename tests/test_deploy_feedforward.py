@@ -5,6 +5,7 @@ what goes on the wire row for row, and what the segment applies."""
 import subprocess
 import sys
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -154,3 +155,55 @@ def test_a_two_channel_coordinator_writes_the_law_and_sends_u_c_and_u_ff_that_th
             row += int(ahead[0])
             checked += 1
     assert checked >= 300 and row >= 40, (checked, row)
+
+
+def test_a_segment_that_joins_again_gets_its_law_before_its_setpoints(tmp_path):
+    """A node SIGKILLed mid-run and started again boots on its own description's law (the MIT
+    rule); the coordinator holds it until its law is written again (acknowledged), then drives
+    it: no setpoint goes to it in between, and the node then runs the described law."""
+    import os
+    import signal
+
+    ep = free_endpoint()
+    tentacle = _law_tentacle("sigma", sigma=0.5, normalization=2.0)
+    plan, _, _ = plan_path(tentacle, "knob", 30.0, 0)
+    node = ["segment", "--ids", "0", "--resize", "1", "--connect", ep]
+    procs = [spawn(node, tmp_path / "node-0.log")]
+    sent, stop = [], threading.Event()
+    key = transport.segment_key(NAME, 0, "config")
+    law = {"gamma": float(np.float32(tentacle.controllers.gamma[0])),
+           **{k: float(np.float32(v[0])) for k, v in tentacle.controllers.gains._asdict().items()}}
+    try:
+        with zenoh.open(transport.session_config(listen=[ep])) as session:
+            coordinator = Coordinator(tentacle, plan, name=NAME)
+            watch = session.declare_subscriber(transport.segment_key(NAME, 0, "setpoint"),
+                                               lambda s: sent.append(transport.decode(s.payload.to_bytes())))
+            coordinator.start(session)
+            driver = threading.Thread(target=coordinator.run, args=(stop, 30.0))
+            try:
+                assert coordinator.wait_for_segments(1, 90.0), (tmp_path / "node-0.log").read_text()
+                coordinator.write_laws()
+                driver.start()
+                assert wait_until(lambda: len(sent) >= 20, 60.0)
+                os.kill(procs[0].pid, signal.SIGKILL)
+                procs[0].wait()
+                assert wait_until(lambda: not coordinator.links[0].present, 10.0)
+                killed_ns = time.monotonic_ns()
+                procs.append(spawn(node, tmp_path / "node-0-again.log"))
+                assert wait_until(lambda: coordinator.laws.rewrites.get(0) == 1, 90.0), \
+                    (tmp_path / "node-0-again.log").read_text()
+                assert wait_until(lambda: sum(f.stamp_ns > killed_ns for f in sent) >= 20, 30.0)
+                now = transport.decode(next(iter(session.get(key, timeout=5.0))).ok.payload.to_bytes()).body
+            finally:
+                stop.set()
+                if driver.is_alive():
+                    driver.join(30.0)
+                watch.undeclare()
+                coordinator.close()
+    finally:
+        stop_processes(procs)
+    assert {k: getattr(now, k) for k in law} == law  # the restarted node runs the described law
+    after = [f.stamp_ns for f in sent if f.stamp_ns > killed_ns]
+    assert min(after) > coordinator.laws.written_ns[0]  # and was sent nothing before it was written
+    row = coordinator.summary()[0]
+    assert row["joins"] == 2 and row["law_rewrites"] == 1 and row["law_rewrites_failed"] == 0

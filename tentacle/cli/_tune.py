@@ -41,10 +41,10 @@ def add_tune_command(sub) -> None:
     p.add_argument("--learning-rate", type=float, default=0.08, help="Adam's, on the log gains (default 0.08)")
     p.add_argument("--plateau", type=float, default=0.005,
                    help="stop when 4 iterations improve the best loss by less than this fraction (default 0.005)")
-    p.add_argument("--plant", choices=("distributed", "full", "gravity", "none"), default="distributed",
-                   help="the simulated coupling of the training loss (default distributed, the masses along the "
-                        "arcs; full: lumped, whose gradient compiles several times faster); the held-out tentacles "
-                        "run on the distributed plant")
+    p.add_argument("--plant", choices=("distributed", "full", "gravity", "none"), default="full",
+                   help="the simulated coupling of the training loss (default full: the lumped model the "
+                        "coordinator plans on, whose gradient compiles in minutes; distributed, the masses along "
+                        "the arcs, compiles for about 40 min); the held-out tentacles run on the distributed plant")
     p.add_argument("--seed", type=int, default=0,
                    help="training seed (fabrication and sensor noise; default 0); the held-out tentacles are "
                         "always tentacle.HELD_OUT_SEED's, which this may not be")

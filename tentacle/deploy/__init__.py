@@ -5,7 +5,8 @@
   simulated plant of the description or a valve/sensor board, with a watchdog.
 * The coordinator (:func:`run_coordinator`, :class:`Coordinator`; ``tentacle coordinator``)
   finds segments by liveliness, writes each its law (:func:`write_laws`: gamma and the adaptive
-  gains of the description, acknowledged) and sends inverse-dynamic setpoints (eq. 9-10, or the
+  gains of the description, acknowledged; again, before its setpoints, to one that joins later:
+  :class:`LawKeeper`) and sends inverse-dynamic setpoints (eq. 9-10, or the
   planned ``inverse`` / ``two-channel`` tables: :func:`planned_channels`) at 100 Hz; its
   :class:`TraceWriter` appends their telemetry to a trace in the schema ``tentacle fit`` reads.
 * :func:`record_telemetry` streams the telemetry to a rerun file (``tentacle record``, its own
@@ -51,7 +52,7 @@ from ._errors import (
     check_watchdog_ms,
     interruptible,
 )
-from ._laws import LAW_REPLY_S, planned_channels, write_laws
+from ._laws import LAW_REPLY_S, LawKeeper, planned_channels, write_laws
 from ._link import VERSION_EVIDENCE, SegmentLink
 from ._node import SegmentNode, hosted_params, keep_threads_off, parse_ids, run_segment_node
 from ._qemu import build_qemu_firmware, start_qemu_segments, wait_for_boards
@@ -112,4 +113,5 @@ __all__ = [
     "stop_on_signals",
     "wait_for_boards",
     "write_laws",
+    "LawKeeper",
 ]

@@ -2,8 +2,8 @@
 
 * Discovery: a liveliness subscriber on ``tentacle/*/segment/*/alive``. A segment of this
   tentacle whose token goes (its process died: soon after a SIGKILL, when its socket closes)
-  is marked gone at once and no longer driven; the others go on. One that comes back is
-  re-synced from its first telemetry and driven again from the plan's current time.
+  is marked gone at once and no longer driven; the others go on. One that comes back gets its
+  law written (:class:`LawKeeper`), is re-synced from its first telemetry and driven again.
   Mismatched roles are named (:meth:`Coordinator.discovery`): a segment whose role token
   (:func:`transport.role_key`) says another setpoint mode or wire version, or whose
   telemetry is of another version, fails the run at once (:class:`DeployError`); segments of
@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import threading
 import time
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -45,7 +44,7 @@ from .._description import Tentacle
 from .._description_checks import check_feedforward
 from ._errors import DeployError
 from ._errors import id_ranges as _ids
-from ._laws import LAW_REPLY_S, planned_channels, write_laws
+from ._laws import LAW_REPLY_S, LawKeeper, planned_channels, write_laws
 from ._link import (
     HISTORY_TICKS,
     MAX_PROPAGATION_TICKS,
@@ -107,21 +106,19 @@ class Coordinator:
         #: How long each update took [ns] (wall time: the GIL shared with the telemetry callbacks included).
         self.update_ns = segment.embedded.RingStats(1 << 16)
         self._lock = threading.Lock()
-        self._declared = []
-        self._pubs = {}
+        self._declared, self._pubs = [], {}
         #: Where telemetry goes on disk (``None``: nowhere); a run appended to an existing
         #: trace continues its experiment numbering.
         self.trace = None if trace_path is None else TraceWriter(trace_path, self.dt, replace=replace_trace)
         first_experiment = 0 if self.trace is None else self.trace.first_experiment
         for link in self.links:
             link.experiment = first_experiment - 1
-        self.start_ns = None
-        self.updates = 0
-        self.skipped_updates = 0
+        self.start_ns, self.updates, self.skipped_updates = None, 0, 0
         self.driving = threading.Event()
         #: Segments alive under other tentacle names {name: ids}, and alive ids beyond the description.
         self.other_tentacles: dict[str, set] = {}
         self.unknown_ids: set = set()
+        self.laws = LawKeeper(self)  # a segment that joins after the start gets its law before its setpoints
         zeros = _MirrorInputs.zeros(s)
         self._mirror(zeros, np.zeros(s, np.float32))  # compiled now: a first update must not stall the segments
 
@@ -158,7 +155,9 @@ class Coordinator:
     def write_laws(self, timeout_s: float = LAW_REPLY_S) -> dict:
         """Write each present segment's law of the description (gamma and :class:`segment.AdaptiveGains`)
         in a config write, acknowledged by its applied settings (:func:`tentacle.deploy.write_laws`;
-        :class:`DeployError` if one refuses); ``{segment id: applied transport.Config}``."""
+        :class:`DeployError` if one refuses); ``{segment id: applied transport.Config}``. From
+        here on, a segment that joins gets its law before its setpoints (:class:`LawKeeper`)."""
+        self.laws.arm()  # first: a segment joining while these are written is written too
         with self._lock:
             ids = [link.segment_id for link in self.links if link.present]
         return write_laws(self.session, self.name, self.tentacle, ids, timeout_s, unfit=self.mismatches)
@@ -217,6 +216,7 @@ class Coordinator:
                 link.last_telemetry_seq = None
                 self.decoder.resync(sid)  # a restarted node numbers its telemetry from 1 again
                 log(f"segment {sid} joined" + (" again" if link.joins > 1 else ""))
+                self.laws.joined(sid)
             elif sample.kind == zenoh.SampleKind.DELETE and link.present:
                 link.present, link.left_ns = False, now
                 log(f"segment {sid} gone; driving the others")
@@ -429,7 +429,7 @@ class Coordinator:
         with self._lock:
             for link in self.links:
                 i = link.segment_id
-                if not link.present or link.tick < 0:
+                if not link.present or link.tick < 0 or self.laws.held(i):
                     continue
                 active.append(i)
                 now_tick = link.tick + 1 + (now - link.received_ns) // self.dt_ns
@@ -468,9 +468,7 @@ class Coordinator:
             link.sent_u_c, link.sent_ns = float(values[i]), stamp
             link.sent += 1
 
-    @property
-    def trace_path(self) -> Path | None:
-        return None if self.trace is None else self.trace.path
+    trace_path = property(lambda self: None if self.trace is None else self.trace.path)  #: the trace file, or None
 
     @property
     def writer_error(self) -> str | None:
@@ -493,6 +491,8 @@ class Coordinator:
             rows.append({"segment": link.segment_id, "rms_deg": float(np.degrees(rms)),
                          "model_rms_deg": float(np.degrees(rms_model)), "watchdog_trips": int(link.watchdog_trips),
                          "setpoints_sent": link.sent, "telemetry_frames": link.telemetry_frames,
-                         "telemetry_lost": int(link.telemetry_lost), "joins": link.joins, "present": link.present})
+                         "telemetry_lost": int(link.telemetry_lost), "joins": link.joins, "present": link.present,
+                         **{f"law_{k}": getattr(self.laws, k).get(link.segment_id, 0)
+                            for k in ("rewrites", "rewrites_failed")}})
         return rows
 

@@ -10,10 +10,13 @@
   and reference model stay as its node set them. Every segment must answer with the applied
   settings, the law as sent; a refusal, a silence or another law applied is a
   :class:`DeployError` naming the segment, before any setpoint goes out.
+* :class:`LawKeeper`: after that, a segment that joins (again: a restarted node boots on its own
+  description's law) gets its law written before it is driven.
 """
 
 from __future__ import annotations
 
+import threading
 import time
 
 import numpy as np
@@ -32,6 +35,8 @@ from ._trace_writer import log
 LAW_REPLY_S = 5.0
 #: The fields a law sets: the MIT gain and the adaptive family's gains.
 LAW_FIELDS = ("gamma", *transport.CONFIG_GAINS)
+#: Tries of a law write to a segment that joined during the run, before it is left undriven.
+REWRITE_TRIES = 3
 
 
 def planned_channels(tentacle: Tentacle, x_d, every: int, dt: float, feedforward: str):
@@ -132,3 +137,63 @@ def _write_laws(session, name: str, tentacle: Tentacle, ids, timeout_s: float) -
 
 def _law_text(c: transport.Config) -> str:
     return ", ".join(f"{k} {getattr(c, k):g}" for k in LAW_FIELDS)
+
+
+class LawKeeper:
+    """Each segment's law during the run. Once :meth:`arm` is called (the start's
+    :func:`write_laws`), a segment that joins (again) is :meth:`held`: it gets no setpoint until
+    its law is written and acknowledged (:func:`write_laws`' read-modify-write, in a thread of its
+    own, so the other segments' updates go on), at most :data:`REWRITE_TRIES` tries. A segment
+    whose tries all fail stays held, in its safe state, and is logged; it is tried again when it
+    next joins. ``rewrites``, ``rewrites_failed``: ``{segment id: count}`` (the coordinator's
+    summary rows' ``law_rewrites``, ``law_rewrites_failed``); ``errors``: the last failure's;
+    ``written_ns``: when each last write was acknowledged (this host's monotonic clock [ns]).
+
+    ``session``, ``name``, ``tentacle``: the coordinator's (``session`` read when a write starts).
+    """
+
+    def __init__(self, coordinator):
+        self._coordinator = coordinator
+        self._armed = False
+        self._held: set = set()
+        self._lock = threading.Lock()
+        self.rewrites: dict = {}
+        self.rewrites_failed: dict = {}
+        self.errors: dict = {}
+        self.written_ns: dict = {}
+
+    def arm(self) -> None:
+        self._armed = True
+
+    def held(self, sid: int) -> bool:
+        return sid in self._held
+
+    def joined(self, sid: int) -> None:
+        """Segment ``sid`` joined: hold it and write its law (a no-op before :meth:`arm`, or while a
+        write to it is under way)."""
+        if not self._armed:
+            return
+        with self._lock:
+            if sid in self._held and self.errors.get(sid) is None:
+                return  # a write is under way; its retries reach the new node
+            self._held.add(sid)
+            self.errors[sid] = None
+        threading.Thread(target=self._write, args=(sid,), name=f"law-{sid}", daemon=True).start()
+
+    def _write(self, sid: int) -> None:
+        c, error = self._coordinator, None
+        for _ in range(REWRITE_TRIES):
+            try:
+                _write_laws(c.session, c.name, c.tentacle, [sid], LAW_REPLY_S)
+            except Exception as exc:  # noqa: BLE001 - a refusal, a silence, or the session closing
+                error = str(exc)
+                continue
+            with self._lock:
+                self.rewrites[sid] = self.rewrites.get(sid, 0) + 1
+                self.written_ns[sid] = time.monotonic_ns()
+                self._held.discard(sid)
+            return
+        with self._lock:
+            self.rewrites_failed[sid] = self.rewrites_failed.get(sid, 0) + 1
+            self.errors[sid] = error
+        log(f"segment {sid} joined during the run but its law was not written ({error}); it is not driven")
