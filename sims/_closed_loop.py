@@ -101,19 +101,28 @@ def as_dtype(tree, dtype):
 
 def _ticks(tick: Callable, carry, n: int, every: int):
     """``n`` ticks (static) of ``tick: carry -> (carry, signals)``, the first of every
-    ``every`` recorded: ``(carry, records)``, records ``(ceil(n / every),) + signal``."""
-    def quiet(c, length):
-        return lax.scan(lambda c, _: (tick(c)[0], None), c, None, length=length)[0] if length else c
+    ``every`` recorded: ``(carry, records)``, records ``(ceil(n / every),) + signal``.
 
-    def record_block(c, _):
+    ``tick`` is traced once: one scan over the ticks, each keeping its signals when it is the
+    first of its period (a select). Scanning the first tick of a period apart from the others
+    put two copies of the tick in the program, and the gradient's rematerialized blocks six; XLA's
+    compile time grows with them."""
+    signal_shapes = jax.eval_shape(lambda c: tick(c)[1], carry)
+    none_yet = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), signal_shapes)
+
+    def one(state, first):
+        c, kept = state
         c, signals = tick(c)
-        return quiet(c, every - 1), signals
+        return (c, jax.tree.map(lambda s, k: jnp.where(first, s, k), signals, kept)), None
+
+    def period(c, length):
+        (c, kept), _ = lax.scan(one, (c, none_yet), jnp.arange(length) == 0)
+        return c, kept
 
     full, part = divmod(n, every)
-    carry, records = lax.scan(record_block, carry, None, length=full)
+    carry, records = lax.scan(lambda c, _: period(c, every), carry, None, length=full)
     if part:
-        carry, last = tick(carry)
-        carry = quiet(carry, part - 1)
+        carry, last = period(carry, part)
         records = jax.tree.map(lambda r, s: jnp.concatenate([r, s[None]]), records, last)
     return carry, records
 
