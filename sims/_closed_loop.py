@@ -99,25 +99,39 @@ def as_dtype(tree, dtype):
     return jax.tree.map(cast, tree)
 
 
-def _ticks(tick: Callable, carry, n: int, every: int):
+def _ticks(tick: Callable, carry, n: int, every: int, once: bool = False):
     """``n`` ticks (static) of ``tick: carry -> (carry, signals)``, the first of every
     ``every`` recorded: ``(carry, records)``, records ``(ceil(n / every),) + signal``.
 
-    ``tick`` is traced once: one scan over the ticks, each keeping its signals when it is the
-    first of its period (a select). Scanning the first tick of a period apart from the others
-    put two copies of the tick in the program, and the gradient's rematerialized blocks six; XLA's
-    compile time grows with them."""
-    signal_shapes = jax.eval_shape(lambda c: tick(c)[1], carry)
-    none_yet = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), signal_shapes)
+    ``once``: ``tick`` is traced once, one scan over the ticks, each keeping its signals when it
+    is the first of its period (a select); otherwise the first tick of a period runs apart from
+    a scan of the others, two copies of the tick in the program and six in the gradient's
+    rematerialized blocks. For a large tick (the tentacle's) once compiles in about 60 % of the
+    time (its gradient: 19.0 -> 11.1 s at 2 segments, 121.5 -> 86.6 s at 8) and runs no slower
+    (docs/benchmarks.md, 2026-12-24). A single actuator's small tick keeps the two copies, as
+    :func:`tentacle.tentacle_rollout` keeps them for its small ticks, whose selects cost 30 %.
+    """
+    if not once:
+        def quiet(c, length):
+            return lax.scan(lambda c, _: (tick(c)[0], None), c, None, length=length)[0] if length else c
 
-    def one(state, first):
-        c, kept = state
-        c, signals = tick(c)
-        return (c, jax.tree.map(lambda s, k: jnp.where(first, s, k), signals, kept)), None
+        def first_then_quiet(c, length):
+            c, signals = tick(c)
+            return quiet(c, length - 1), signals
 
-    def period(c, length):
-        (c, kept), _ = lax.scan(one, (c, none_yet), jnp.arange(length) == 0)
-        return c, kept
+        period = first_then_quiet
+    else:
+        signal_shapes = jax.eval_shape(lambda c: tick(c)[1], carry)
+        none_yet = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), signal_shapes)
+
+        def one(state, first):
+            c, kept = state
+            c, signals = tick(c)
+            return (c, jax.tree.map(lambda s, k: jnp.where(first, s, k), signals, kept)), None
+
+        def period(c, length):
+            (c, kept), _ = lax.scan(one, (c, none_yet), jnp.arange(length) == 0)
+            return c, kept
 
     full, part = divmod(n, every)
     carry, records = lax.scan(lambda c, _: period(c, every), carry, None, length=full)
@@ -127,23 +141,24 @@ def _ticks(tick: Callable, carry, n: int, every: int):
     return carry, records
 
 
-def scan_ticks(tick: Callable, carry, n_ticks: int, record_every: int, checkpoint_ticks: int | None):
+def scan_ticks(tick: Callable, carry, n_ticks: int, record_every: int, checkpoint_ticks: int | None,
+               once: bool = False):
     """``n_ticks`` of ``tick`` (see :func:`_ticks`) in blocks of about ``checkpoint_ticks``
     (rounded up to whole recording periods), each block rematerialized in reverse mode
     (``jax.checkpoint``); ``None``: one plain scan (reverse mode then stores every tick's
     residuals). Returns ``(carry, records)``, records ``(R,) + signal``, the same values
-    either way."""
+    either way. ``once``: trace ``tick`` once (see :func:`_ticks`)."""
     if checkpoint_ticks is None:
-        return _ticks(tick, carry, n_ticks, record_every)
+        return _ticks(tick, carry, n_ticks, record_every, once)
     block = record_every * max(1, -(-checkpoint_ticks // record_every))
     n_blocks, tail = divmod(n_ticks, block)
     # prevent_cse=False: the recomputation runs in the backward scan, apart from the forward, so XLA
     # cannot merge the two (no barrier needed, as JAX advises for checkpoints under a scan)
-    run_block = jax.checkpoint(lambda c: _ticks(tick, c, block, record_every), prevent_cse=False)
+    run_block = jax.checkpoint(lambda c: _ticks(tick, c, block, record_every, once), prevent_cse=False)
     carry, records = lax.scan(lambda c, _: run_block(c), carry, None, length=n_blocks)
     records = jax.tree.map(lambda r: r.reshape((-1,) + r.shape[2:]), records)
     if tail:
-        carry, rest = jax.checkpoint(lambda c: _ticks(tick, c, tail, record_every), prevent_cse=False)(carry)
+        carry, rest = jax.checkpoint(lambda c: _ticks(tick, c, tail, record_every, once), prevent_cse=False)(carry)
         records = jax.tree.map(lambda r, s: jnp.concatenate([r, s]), records, rest)
     return carry, records
 

@@ -159,7 +159,7 @@ def _tentacle_closed_loop(ctrl_params, plant, geometry, setpoints, seed, noise_s
     def tick(c):
         return step(c, sims.sensor_noise(seeds, c[0][0].tick))  # this tick's noise, (S,) + batch
 
-    _, records = scan_ticks(tick, carry, n_ticks, record_every, checkpoint_ticks)
+    _, records = scan_ticks(tick, carry, n_ticks, record_every, checkpoint_ticks, once=True)  # a large tick
     q = records[1]  # (R, S) + batch
     tip = tip_positions(geometry, [q[:, i] for i in range(n_seg)])[-1]  # (3, R) + batch
     t = jnp.arange(q.shape[0], dtype=dtype) * (record_every * dt)
