@@ -2,6 +2,7 @@
 ``inverse`` table and the ``two-channel`` (u_c, u_ff) table with a non-default adaptive law,
 what goes on the wire row for row, and what the segment applies."""
 
+import contextlib
 import subprocess
 import sys
 import threading
@@ -30,6 +31,37 @@ def spawn(args, log_path):
     return proc
 
 
+@contextlib.contextmanager
+def driving(ep, tentacle, plan, frames, **kwargs):
+    """A :class:`Coordinator` of ``tentacle`` on a session listening at ``ep``, started, each list
+    of ``frames`` (``{channel: list}``) collecting segment 0's decoded frames of that channel;
+    yields ``(session, coordinator, drive)``, ``drive()`` starting its 30 s run in a thread. On
+    exit the run is stopped and joined, and everything is closed."""
+    stop = threading.Event()
+    with zenoh.open(transport.session_config(listen=[ep])) as session:
+        coordinator = Coordinator(tentacle, plan, name=NAME, **kwargs)
+        watch = [session.declare_subscriber(transport.segment_key(NAME, 0, channel),
+                                            lambda s, out=out: out.append(transport.decode(s.payload.to_bytes())))
+                 for channel, out in frames.items()]
+        coordinator.start(session)
+        driver = threading.Thread(target=coordinator.run, args=(stop, 30.0))
+        try:
+            yield session, coordinator, driver.start
+        finally:
+            stop.set()
+            if driver.is_alive():
+                driver.join(30.0)
+            for w in watch:
+                w.undeclare()
+            coordinator.close()
+
+
+def described_law(tentacle) -> dict:
+    """Segment 0's law in ``tentacle``: gamma and the adaptive gains, as float32 values."""
+    return {"gamma": float(np.float32(tentacle.controllers.gamma[0])),
+            **{k: float(np.float32(v[0])) for k, v in tentacle.controllers.gains._asdict().items()}}
+
+
 def test_a_coordinator_on_the_inverse_feedforward_sends_the_sims_table(tmp_path):
     """``feedforward="inverse"``: what goes on the wire is row for row the table ``tentacle sim``
     plans (:func:`tentacle.plan_feedforward`), and the segment applies it (its telemetry's u_c);
@@ -45,27 +77,15 @@ def test_a_coordinator_on_the_inverse_feedforward_sends_the_sims_table(tmp_path)
     table = tentacle_lib.plan_feedforward(tentacle.controllers.model, tentacle_lib.model_geometry(tentacle),
                                           tentacle.plants, plan.x_d, 10, dt, feedforward="inverse")
     procs = [spawn(["segment", "--ids", "0", "--resize", "1", "--connect", ep], tmp_path / "node-0.log")]
-    sent, stop = [], threading.Event()
+    sent = []
     try:
-        with zenoh.open(transport.session_config(listen=[ep])) as session:
-            coordinator = Coordinator(tentacle, plan, name=NAME, feedforward="inverse")
+        with driving(ep, tentacle, plan, {"setpoint": sent}, feedforward="inverse") as (_, coordinator, drive):
             np.testing.assert_array_equal(coordinator.feedforward_table, table)
-            watch = session.declare_subscriber(transport.segment_key(NAME, 0, "setpoint"),
-                                               lambda s: sent.append(transport.decode(s.payload.to_bytes())))
-            coordinator.start(session)
-            driver = threading.Thread(target=coordinator.run, args=(stop, 30.0))
-            try:
-                assert coordinator.wait_for_segments(1, 90.0), (tmp_path / "node-0.log").read_text()
-                driver.start()
-                assert wait_until(lambda: len(sent) >= 50, 60.0)
-                applied = lambda: np.float32(coordinator.links[0].u_c) in table[:, 0]  # noqa: E731
-                assert wait_until(applied, 10.0), coordinator.links[0].u_c
-            finally:
-                stop.set()
-                if driver.is_alive():
-                    driver.join(30.0)
-                watch.undeclare()
-                coordinator.close()
+            assert coordinator.wait_for_segments(1, 90.0), (tmp_path / "node-0.log").read_text()
+            drive()
+            assert wait_until(lambda: len(sent) >= 50, 60.0)
+            applied = lambda: np.float32(coordinator.links[0].u_c) in table[:, 0]  # noqa: E731
+            assert wait_until(applied, 10.0), coordinator.links[0].u_c
     finally:
         stop_processes(procs)
     column, row = np.asarray(table[:, 0], np.float32), 0
@@ -101,39 +121,24 @@ def test_a_two_channel_coordinator_writes_the_law_and_sends_u_c_and_u_ff_that_th
                                            tentacle.plants, plan.x_d, 10, dt, feedforward="two-channel")
     assert np.abs(u_ff).max() > 0.5  # a second channel that does something
     procs = [spawn(["segment", "--ids", "0", "--resize", "1", "--connect", ep], tmp_path / "node-0.log")]
-    sent, telemetry, stop = [], [], threading.Event()
+    sent, telemetry = [], []
     key = transport.segment_key(NAME, 0, "config")
     try:
-        with zenoh.open(transport.session_config(listen=[ep])) as session:
-            coordinator = Coordinator(tentacle, plan, name=NAME, feedforward="two-channel")
+        with driving(ep, tentacle, plan, {"setpoint": sent, "telemetry": telemetry},
+                     feedforward="two-channel") as (session, coordinator, drive):
             np.testing.assert_array_equal(coordinator.feedforward_table, u_c)
             np.testing.assert_array_equal(coordinator.feedforward_u_ff, u_ff)
-            watch = [session.declare_subscriber(transport.segment_key(NAME, 0, "setpoint"),
-                                                lambda s: sent.append(transport.decode(s.payload.to_bytes()))),
-                     session.declare_subscriber(transport.segment_key(NAME, 0, "telemetry"),
-                                                lambda s: telemetry.append(transport.decode(s.payload.to_bytes())))]
-            coordinator.start(session)
-            driver = threading.Thread(target=coordinator.run, args=(stop, 30.0))
-            try:
-                assert coordinator.wait_for_segments(1, 90.0), (tmp_path / "node-0.log").read_text()
-                before = transport.decode(next(iter(session.get(key, timeout=5.0))).ok.payload.to_bytes()).body
-                assert before.sigma == 0.0  # the node's own description: the MIT rule
-                applied = coordinator.write_laws()
-                law = {"gamma": float(np.float32(tentacle.controllers.gamma[0])),
-                       **{k: float(np.float32(v[0])) for k, v in tentacle.controllers.gains._asdict().items()}}
-                now = transport.decode(next(iter(session.get(key, timeout=5.0))).ok.payload.to_bytes()).body
-                for got in (applied[0], now):
-                    assert {k: getattr(got, k) for k in law} == law
-                    assert got._replace(**{k: getattr(before, k) for k in law}, op=before.op) == before  # law only
-                driver.start()
-                assert wait_until(lambda: len(sent) >= 50, 60.0)
-            finally:
-                stop.set()
-                if driver.is_alive():
-                    driver.join(30.0)
-                for w in watch:
-                    w.undeclare()
-                coordinator.close()
+            assert coordinator.wait_for_segments(1, 90.0), (tmp_path / "node-0.log").read_text()
+            before = transport.decode(next(iter(session.get(key, timeout=5.0))).ok.payload.to_bytes()).body
+            assert before.sigma == 0.0  # the node's own description: the MIT rule
+            applied = coordinator.write_laws()
+            law = described_law(tentacle)
+            now = transport.decode(next(iter(session.get(key, timeout=5.0))).ok.payload.to_bytes()).body
+            for got in (applied[0], now):
+                assert {k: getattr(got, k) for k in law} == law
+                assert got._replace(**{k: getattr(before, k) for k in law}, op=before.op) == before  # law only
+            drive()
+            assert wait_until(lambda: len(sent) >= 50, 60.0)
     finally:
         stop_processes(procs)
     row = 0
@@ -169,39 +174,26 @@ def test_a_segment_that_joins_again_gets_its_law_before_its_setpoints(tmp_path):
     plan, _, _ = plan_path(tentacle, "knob", 30.0, 0)
     node = ["segment", "--ids", "0", "--resize", "1", "--connect", ep]
     procs = [spawn(node, tmp_path / "node-0.log")]
-    sent, stop = [], threading.Event()
+    sent = []
     key = transport.segment_key(NAME, 0, "config")
-    law = {"gamma": float(np.float32(tentacle.controllers.gamma[0])),
-           **{k: float(np.float32(v[0])) for k, v in tentacle.controllers.gains._asdict().items()}}
     try:
-        with zenoh.open(transport.session_config(listen=[ep])) as session:
-            coordinator = Coordinator(tentacle, plan, name=NAME)
-            watch = session.declare_subscriber(transport.segment_key(NAME, 0, "setpoint"),
-                                               lambda s: sent.append(transport.decode(s.payload.to_bytes())))
-            coordinator.start(session)
-            driver = threading.Thread(target=coordinator.run, args=(stop, 30.0))
-            try:
-                assert coordinator.wait_for_segments(1, 90.0), (tmp_path / "node-0.log").read_text()
-                coordinator.write_laws()
-                driver.start()
-                assert wait_until(lambda: len(sent) >= 20, 60.0)
-                os.kill(procs[0].pid, signal.SIGKILL)
-                procs[0].wait()
-                assert wait_until(lambda: not coordinator.links[0].present, 10.0)
-                killed_ns = time.monotonic_ns()
-                procs.append(spawn(node, tmp_path / "node-0-again.log"))
-                assert wait_until(lambda: coordinator.laws.rewrites.get(0) == 1, 90.0), \
-                    (tmp_path / "node-0-again.log").read_text()
-                assert wait_until(lambda: sum(f.stamp_ns > killed_ns for f in sent) >= 20, 30.0)
-                now = transport.decode(next(iter(session.get(key, timeout=5.0))).ok.payload.to_bytes()).body
-            finally:
-                stop.set()
-                if driver.is_alive():
-                    driver.join(30.0)
-                watch.undeclare()
-                coordinator.close()
+        with driving(ep, tentacle, plan, {"setpoint": sent}) as (session, coordinator, drive):
+            assert coordinator.wait_for_segments(1, 90.0), (tmp_path / "node-0.log").read_text()
+            coordinator.write_laws()
+            drive()
+            assert wait_until(lambda: len(sent) >= 20, 60.0)
+            os.kill(procs[0].pid, signal.SIGKILL)
+            procs[0].wait()
+            assert wait_until(lambda: not coordinator.links[0].present, 10.0)
+            killed_ns = time.monotonic_ns()
+            procs.append(spawn(node, tmp_path / "node-0-again.log"))
+            assert wait_until(lambda: coordinator.laws.rewrites.get(0) == 1, 90.0), \
+                (tmp_path / "node-0-again.log").read_text()
+            assert wait_until(lambda: sum(f.stamp_ns > killed_ns for f in sent) >= 20, 30.0)
+            now = transport.decode(next(iter(session.get(key, timeout=5.0))).ok.payload.to_bytes()).body
     finally:
         stop_processes(procs)
+    law = described_law(tentacle)
     assert {k: getattr(now, k) for k in law} == law  # the restarted node runs the described law
     after = [f.stamp_ns for f in sent if f.stamp_ns > killed_ns]
     assert min(after) > coordinator.laws.written_ns[0]  # and was sent nothing before it was written
