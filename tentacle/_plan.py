@@ -405,6 +405,15 @@ def default_balance(feedforward: str) -> str:
     return "duty" if feedforward == "two-channel" else "none"
 
 
+def check_balance(balance: str | None, feedforward: str) -> str:
+    """``balance`` (:data:`BALANCES`), or :func:`default_balance` of ``feedforward`` for None;
+    :class:`segment.ParameterError` naming ``balance`` for another value."""
+    balance = default_balance(feedforward) if balance is None else balance
+    if balance not in BALANCES:
+        raise ParameterError("balance", f"balance must be one of {', '.join(BALANCES)}, got {balance!r}")
+    return balance
+
+
 def plan_path(tentacle: Tentacle, trajectory: str, duration_s: float, seed: int = 0, angles_csv=None,
               waypoints_csv=None, knob_if_unreachable: bool = False, balance: str | None = None):
     """The plan at the coordinator's rate from a built-in path, ``--angles-csv`` or ``--waypoints``
@@ -416,9 +425,7 @@ def plan_path(tentacle: Tentacle, trajectory: str, duration_s: float, seed: int 
     ``knob_if_unreachable`` (deployment): a built-in tip path that the tentacle cannot reach
     at any scale (a tentacle of one or two segments) becomes the knob trajectory in angle
     space, instead of a path IK can only approximate."""
-    balance = default_balance(tentacle.feedforward) if balance is None else balance
-    if balance not in BALANCES:
-        raise ParameterError("balance", f"balance must be one of {', '.join(BALANCES)}, got {balance!r}")
+    balance = check_balance(balance, tentacle.feedforward)
     how = dict(balance=balance != "none", demand=pose_demand(tentacle) if balance == "duty" else None)
     t = _times(duration_s, COORDINATOR_HZ)
     scale = None

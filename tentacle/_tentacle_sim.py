@@ -120,8 +120,6 @@ def plan_tentacle_sim(config=None, *, segments: int | None = None, batch: int = 
     if law is not None and law not in segment.LAWS:
         raise ParameterError("law", f"law must be one of {', '.join(segment.LAWS)}, got {law!r}")
     seed = check_seed(seed)
-    if balance is not None and balance not in _plan.BALANCES:
-        raise ParameterError("balance", f"balance must be one of {', '.join(_plan.BALANCES)}, got {balance!r}")
     if duration_s <= _plan.RAMP_S:
         raise ParameterError("duration_s", f"duration_s must be longer than the {_plan.RAMP_S:g} s blend from rest, "
                                            f"got {duration_s:g}")
@@ -151,6 +149,7 @@ def plan_tentacle_sim(config=None, *, segments: int | None = None, batch: int = 
     every = int(round(1.0 / (_plan.COORDINATOR_HZ * dt)))
     feedforward = tentacle.feedforward if feedforward is None else feedforward
     tentacle = tentacle._replace(feedforward=feedforward)
+    balance = _plan.check_balance(balance, feedforward)
     plan, trajectory, scale = plan_path(tentacle, trajectory, duration_s, seed, angles_csv, waypoints_csv,
                                         balance=balance)
     # The coordinator's model: the description's tentacle (lumped masses, its nominal plants),
@@ -174,8 +173,7 @@ def plan_tentacle_sim(config=None, *, segments: int | None = None, batch: int = 
                       bm=None if bm is None else float(bm), pwm=pwm, feedforward=feedforward,
                       coordinator_hz=_plan.COORDINATOR_HZ, unreachable_goals=plan.unreachable,
                       path_scale=scale if trajectory in ("figure-eight", "circle") else None,
-                      balance=(_plan.default_balance(feedforward) if balance is None else balance)
-                      if angles_csv is None and trajectory != "knob" else None)
+                      balance=balance if angles_csv is None and trajectory != "knob" else None)
     laws = sorted(set(tentacle.laws)) if tentacle.laws else [segment.LAWS[0]]
     parameters["laws"] = laws
     return TentacleSimPlan(tentacle, plan, setpoints, every, plants, ctrl, geo, parameters,
