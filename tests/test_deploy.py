@@ -19,7 +19,7 @@ import segment
 import transport
 from sims.internal import distributed
 from tentacle import plan_path, read_tentacle, resize
-from tentacle.bench import NodeWatch
+from tentacle.bench import NodeWatch, watchdog_entry
 from tentacle.deploy import Coordinator
 from tentacle.internal import stop_processes
 from tests.helpers import free_endpoint, wait_until
@@ -294,6 +294,27 @@ def test_bench_link_json_times_the_link_a_killed_segment_and_a_killed_coordinato
         trips = row["watchdog_trips"][which]
         # (a node catching up runs its late ticks back to back: its tick count can trip in less wall time)
         assert "error" in trips or (trips["trips"] >= 1 and trips["trip_delay_max_ms"] > 0.0), (which, trips)
+
+
+def test_the_watchdog_entry_is_read_from_the_batch_at_or_after_the_tick_count():
+    """The node trips no sooner than W ticks and W periods of wall time after the last setpoint:
+    after a burst of catch-up ticks the trip comes later than the tick count says, in a batch
+    that starts past it (a fresh clone's CI saw ticks 650+10 for a count at 649)."""
+    def batch(first_tick, duties, flags=transport.FLAG_WATCHDOG_TRIPPED | transport.FLAG_SAFE, applied=548):
+        rows = [(0.1, 0.1, 0.0, 1.0, 2.0, d) for d in duties]
+        raw = transport.encode_telemetry(0, 7, 1_000_000_000, first_tick, flags, 3, applied, rows)
+        return transport.decode(raw)
+
+    at_count = batch(640, [57.0] * 9 + [50.0])  # the count's tick 649 holds the trip
+    assert watchdog_entry(at_count) == (649, 1_000_000_000)
+    later = batch(650, [57.0, 56.0, 55.0] + [50.0] * 7)  # the wall rule held it to tick 653
+    assert watchdog_entry(later) == (653, 1_000_000_000 - 6 * 1_000_000)
+    with pytest.raises(ValueError, match="does not hold its watchdog trip at tick 649 or later"):
+        watchdog_entry(batch(650, [50.0] * 10, flags=transport.FLAG_SAFE))
+    with pytest.raises(ValueError, match="does not hold its watchdog trip"):
+        watchdog_entry(batch(630, [50.0] * 10))  # the count's tick past the batch
+    with pytest.raises(ValueError, match="valves are not centred"):
+        watchdog_entry(batch(650, [50.0] * 9 + [57.0]))
 
 
 def test_the_timing_floor_runs_the_node_scheduler_with_empty_ticks_and_restores_the_collector():

@@ -170,21 +170,26 @@ class NodeWatch:
 def watchdog_entry(frame, watchdog_ticks: int = 100, dt_ns: int = 1_000_000, duty_center: float = 50.0) -> tuple:
     """``(trip_tick, entry_ns)`` of a segment's first telemetry batch in the safe state.
 
-    The watchdog trips at the first tick more than ``watchdog_ticks`` after the last applied
-    setpoint (:meth:`segment.embedded.EmbeddedLoop._watchdog`); the batch holds it. Its wall time is
-    the batch's stamp (taken at its last tick) less the ticks since, at ``dt_ns`` each: on a
-    node whose ticks keep time, the moment the valves were centred. ``ValueError`` if the
-    batch does not show the trip (no trip flag, the tick outside it, or the valves not at
-    ``duty_center`` [%] from it on).
+    The watchdog trips no sooner than the first tick more than ``watchdog_ticks`` after the last
+    applied setpoint, and no sooner than that many periods of wall time after it
+    (:meth:`segment.embedded.EmbeddedLoop._watchdog`): ticks that ran in a burst to catch up
+    reach the count first, and the trip then comes at a later tick. The batch holds it: the
+    trip tick is the first, at or past the count's, from which the valves stay at
+    ``duty_center`` [%]. Its wall time is the batch's stamp (taken at its last tick) less the
+    ticks since, at ``dt_ns`` each: on a node whose ticks keep time, the moment the valves were
+    centred. ``ValueError`` if the batch does not show the trip (no trip flag, the count's tick
+    past it, or the valves not centred at its end).
     """
     tel = frame.body
-    trip_tick = tel.applied_tick + watchdog_ticks + 1
-    at = trip_tick - tel.first_tick
-    if not (tel.flags & transport.FLAG_WATCHDOG_TRIPPED and 0 <= at < tel.samples.size):
+    earliest = max(0, tel.applied_tick + watchdog_ticks + 1 - tel.first_tick)
+    if not (tel.flags & transport.FLAG_WATCHDOG_TRIPPED and earliest < tel.samples.size):
         raise ValueError(f"segment {frame.segment_id}'s batch of ticks {tel.first_tick}+{tel.samples.size} does not "
-                         f"hold its watchdog trip at tick {trip_tick}")
-    if not np.all(tel.samples["duty"][at:] == np.float32(duty_center)):
+                         f"hold its watchdog trip at tick {tel.applied_tick + watchdog_ticks + 1} or later")
+    driven = np.flatnonzero(tel.samples["duty"][earliest:] != np.float32(duty_center))
+    at = earliest + (int(driven[-1]) + 1 if driven.size else 0)
+    if at == tel.samples.size:
         raise ValueError(f"segment {frame.segment_id}'s valves are not centred from its watchdog trip on")
+    trip_tick = tel.first_tick + at
     last_tick = tel.first_tick + tel.samples.size - 1
     return trip_tick, frame.stamp_ns - (last_tick - trip_tick) * dt_ns
 
