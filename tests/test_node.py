@@ -429,7 +429,8 @@ def test_a_flipped_version_byte_is_corruption_not_another_version(hub):
 
 def test_a_segment_that_refuses_its_law_or_applies_another_fails_the_start_by_name(hub):
     """``write_laws`` reads, writes and checks the applied reply: a segment that answers the
-    write with an error, or applies other gains, or does not answer, is a DeployError naming it."""
+    write with an error, or applies other gains, or does not answer, is a DeployError naming it;
+    one that misses a query (a lost frame, a held-up bridge) is asked again."""
     from tentacle.deploy import write_laws
 
     endpoint, session = hub
@@ -439,16 +440,22 @@ def test_a_segment_that_refuses_its_law_or_applies_another_fails_the_start_by_na
     applied = transport.Config(transport.CONFIG_APPLIED, 100, 1.0, 4000.0, 460.0, 100.0, 0.05, 30.0, 20.0, 80.0, 0.0,
                                10.0)
     behaviour = {"write": "refuse"}
+    queries = []
 
     def serve(query):
         frame = transport.decode(query.payload.to_bytes())
+        queries.append(frame.body.op)
+        if behaviour["write"] == "flaky" and queries.count(frame.body.op) == 1:
+            if frame.body.op == transport.CONFIG_READ:
+                query.reply_err("the segment did not answer (config refused, or the line is down)")
+            return  # the first write is lost without a word
         if frame.body.op == transport.CONFIG_READ:
             query.reply(query.key_expr, transport.encode_config(1, 0, 0, applied))
         elif behaviour["write"] == "refuse":
             query.reply_err("config not applied: the test says no")
-        elif behaviour["write"] == "other":
+        elif behaviour["write"] in ("other", "flaky"):
             query.reply(query.key_expr, transport.encode_config(1, 0, 0, frame.body._replace(
-                op=transport.CONFIG_APPLIED, gamma_bias=1.0)))
+                op=transport.CONFIG_APPLIED, **({"gamma_bias": 1.0} if behaviour["write"] == "other" else {}))))
 
     queryable = session.declare_queryable(transport.segment_key(NAME, 1, "config"), serve)
     try:
@@ -465,5 +472,9 @@ def test_a_segment_that_refuses_its_law_or_applies_another_fails_the_start_by_na
             write_laws(session, NAME, tentacle, [1], 0.5)
         with pytest.raises(DeployError, match="segment 0 did not report its settings .*: no reply within 0.5 s"):
             write_laws(session, NAME, tentacle, [0, 1], 0.5)  # nobody serves segment 0's config
+        behaviour["write"], queries[:] = "flaky", []
+        got = write_laws(session, NAME, tentacle, [1], 2.0)[1]
+        assert got.op == transport.CONFIG_APPLIED and np.float32(got.gamma_bias) == np.float32(bias)
+        assert queries == [transport.CONFIG_READ] * 2 + [transport.CONFIG_WRITE] * 2
     finally:
         queryable.undeclare()

@@ -108,6 +108,33 @@ def test_pulling_the_cable_trips_the_firmware_watchdog_and_the_bridge_reconnects
         sub.undeclare()
 
 
+def test_a_config_query_to_a_pulled_line_is_refused_without_holding_the_other_lines(sil):
+    """The bridge answers a config query from its loop: with segment 0's cable out, a read of it
+    gets the bridge's error after ``config_reply_s``, and meanwhile segment 1's telemetry keeps
+    arriving (a callback that waited would hold zenoh's thread); plugged in, it answers again."""
+    tentacle, session, bridges = sil
+    key = lambda sid: transport.segment_key(tentacle.name, sid, "config")
+    arrivals = []
+    sub = session.declare_subscriber(transport.segment_key(tentacle.name, 1, "telemetry"),
+                                     lambda s: arrivals.append(time.monotonic()))
+    try:
+        assert wait_until(lambda: all(b.link_up for b in bridges), 30.0)
+        bridges[0].pull_cable(3.0)
+        asked = time.monotonic()
+        replies = list(session.get(key(0), timeout=5.0))
+        answered = time.monotonic()
+        assert [r.err.payload.to_string() for r in replies if r.ok is None] == [
+            "the segment did not answer (config refused, or the line is down)"]
+        assert bridges[0].config_reply_s - 0.05 <= answered - asked <= 3.0
+        during = [t for t in arrivals if asked < t < answered]
+        assert len(during) >= 10 and np.max(np.diff([asked, *during, answered])) < 0.5  # 100 Hz batches went on
+        assert wait_until(lambda: bridges[0].link_up, 10.0)
+        config = transport.decode(next(r.ok for r in session.get(key(0), timeout=5.0) if r.ok).payload.to_bytes())
+        assert config.type == transport.CONFIG and config.body.op == transport.CONFIG_APPLIED
+    finally:
+        sub.undeclare()
+
+
 def test_demo_sil_runs_the_firmware_end_to_end(tmp_path):
     out = tmp_path / "sil"
     result = subprocess.run([sys.executable, "-m", "tentacle", "demo", "--sil", "--segments", "2", "--duration", "3",

@@ -6,10 +6,11 @@ bridge, on the host at the other end of the line, maps them onto the segment's k
 * ``.../setpoint`` (subscribed) -> the frame, as it is, down the line;
 * frames up the line: telemetry -> ``.../telemetry``; config replies -> the pending query;
 * ``.../config`` (a queryable) -> a config frame down, the MCU's reply back (or an error after
-  200 ms);
+  1 s: an MCU answers at its next tick, but a loaded host may hold the bridge up for longer);
 * ``.../alive``: declared while the line carries valid frames, undeclared after 200 ms of
-  silence, so a pulled cable looks to the coordinator like a segment that left, and its return
-  like one that rejoined. The MCU's own watchdog takes it to its safe state meanwhile.
+  silence (a frame counts when the bridge reads it), so a pulled cable looks to the
+  coordinator like a segment that left, and its return like one that rejoined. The MCU's own
+  watchdog takes it to its safe state meanwhile.
 
 The line is modelled at ``baud`` (10 bits a byte): a frame is handed on only once it would have
 finished crossing a real UART, in each direction, so a pty behaves like the wire it stands for.
@@ -32,7 +33,8 @@ from . import _keys, _wire
 #: Silence on the line [s] after which the segment counts as gone.
 LINK_TIMEOUT_S = 0.2
 REOPEN_S = 0.1
-CONFIG_REPLY_S = 0.2
+#: How long [s] a config query waits for the MCU's reply.
+CONFIG_REPLY_S = 1.0
 
 
 def check_serial_port(port) -> str:
@@ -64,6 +66,9 @@ class _Line:
 
 class SerialBridge:
     """Bridge segment ``segment_id`` of tentacle ``name`` on the serial port ``port``."""
+
+    #: How long [s] a config query waits for the MCU's reply (:data:`CONFIG_REPLY_S`).
+    config_reply_s = CONFIG_REPLY_S
 
     def __init__(self, port: str, name: str, segment_id: int, baud: float = 1_000_000):
         if not float(baud) > 0:
@@ -141,21 +146,32 @@ class SerialBridge:
         if _wire.Decoder(_wire.CONFIG, self.segment_id, sequenced=False).feed(data) is None:
             query.reply_err("rejected config frame")
             return
-        done = threading.Event()
-        box = []
         with self._lock:
             self._config_seq += 1
             seq = self._config_seq
-            self._config_waiters[seq] = (done, box)
+            # Answered from the bridge's loop (the reply, or an error once the wait is over): a
+            # callback that waited here would hold zenoh's thread, and every other line's setpoints.
+            self._config_waiters[seq] = (query, time.monotonic() + self.config_reply_s)
         header = bytearray(data[:-4])
         header[8:12] = seq.to_bytes(4, "little")  # the MCU answers with the query's seq
         self._send(_wire.reseal(bytes(header)))
-        if done.wait(CONFIG_REPLY_S) and box:
-            query.reply(query.key_expr, box[0])
+
+    def _answer(self, seq: int, frame_bytes: bytes | None = None) -> None:
+        with self._lock:
+            query, _ = self._config_waiters.pop(seq, (None, None))
+        if query is None:
+            return  # a late reply, its query already answered
+        if frame_bytes is not None:
+            query.reply(query.key_expr, frame_bytes)
         else:
             query.reply_err("the segment did not answer (config refused, or the line is down)")
+        query.drop()  # the querier's get ends now, not when the query is garbage-collected
+
+    def _expire_config(self, now: float) -> None:
         with self._lock:
-            self._config_waiters.pop(seq, None)
+            late = [seq for seq, (_, deadline) in self._config_waiters.items() if deadline <= now]
+        for seq in late:
+            self._answer(seq)
 
     # -- the loop ---------------------------------------------------------------------------
     def _write_due(self, now: float) -> None:
@@ -188,12 +204,6 @@ class SerialBridge:
             return
         for encoded in self._splitter.feed(data):
             ready = self.up.done_at(len(encoded) + 1, now)
-            self._order += 1
-            heapq.heappush(self._incoming, (ready, self._order, encoded))
-
-    def _deliver_due(self, now: float, telemetry) -> None:
-        while self._incoming and self._incoming[0][0] <= now:
-            _, _, encoded = heapq.heappop(self._incoming)
             try:
                 frame_bytes = cobs_decode(encoded)
                 frame = _wire.decode(frame_bytes)
@@ -203,6 +213,16 @@ class SerialBridge:
             if frame.segment_id != self.segment_id:
                 self.counts["bad_frames"] += 1
                 continue
+            # Heard when read, not when its modelled crossing ends: a bridge that was itself held
+            # up (a loaded host) then finds the frames the line carried meanwhile, and must not
+            # take its own stall for the segment's silence.
+            self.last_rx = now
+            self._order += 1
+            heapq.heappush(self._incoming, (ready, self._order, frame_bytes, frame))
+
+    def _deliver_due(self, now: float, telemetry) -> None:
+        while self._incoming and self._incoming[0][0] <= now:
+            _, _, frame_bytes, frame = heapq.heappop(self._incoming)
             if frame.type == _wire.TELEMETRY:
                 last, self._last_telemetry_seq = self._last_telemetry_seq, frame.seq
                 if last is not None and not _wire.seq_newer(frame.seq, last) and self._token is not None:
@@ -211,16 +231,11 @@ class SerialBridge:
                     self._token.undeclare()
                     self._token = None
                     self.counts["restarts"] = self.counts.get("restarts", 0) + 1
-            self.last_rx = now
             self.counts["up_frames"] += 1
             if frame.type == _wire.TELEMETRY:
                 telemetry.put(frame_bytes)
             elif frame.type == _wire.CONFIG:
-                with self._lock:
-                    waiter = self._config_waiters.get(frame.seq)
-                if waiter is not None:
-                    waiter[1].append(frame_bytes)
-                    waiter[0].set()
+                self._answer(frame.seq, frame_bytes)
 
     def start(self, session: zenoh.Session) -> None:
         """Declare the segment's keys on ``session`` (its token follows the line, in :meth:`step`)."""
@@ -238,6 +253,7 @@ class SerialBridge:
             self._write_due(now)
         self._read(now)
         self._deliver_due(now, self._telemetry)
+        self._expire_config(now)
         alive = self.last_rx > 0 and now - self.last_rx < LINK_TIMEOUT_S
         if alive and self._token is None:
             self._token = self._session.liveliness().declare_token(self._alive_key)
@@ -247,6 +263,8 @@ class SerialBridge:
         self.link_up = alive
 
     def close(self) -> dict:
+        for seq in list(self._config_waiters):
+            self._answer(seq)
         if self._token is not None:
             self._token.undeclare()
             self._token = None

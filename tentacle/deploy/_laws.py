@@ -29,12 +29,16 @@ from .._feedforward import model_geometry, plan_channels
 from ._errors import DeployError
 from ._trace_writer import log
 
-#: How long [s] a segment may take to answer each config query of :func:`write_laws` (a node
-#: applies a write at its next tick and answers within 1 s; a firmware behind the serial bridge
-#: within 0.2 s).
+#: How long [s] a segment may take to answer each step of :func:`write_laws` (the read, the
+#: write), its repeats included (a node applies a write at its next tick and answers within 1 s;
+#: a firmware behind the serial bridge within 1 s).
 LAW_REPLY_S = 5.0
 #: The fields a law sets: the MIT gain and the adaptive family's gains.
 LAW_FIELDS = ("gamma", *transport.CONFIG_GAINS)
+#: Queries a segment is sent for each step of a law write (the read, the write) before it fails.
+ASK_TRIES = 3
+#: The pause [s] before a segment is asked again.
+ASK_PAUSE_S = 0.1
 #: Tries of a law write to a segment that joined during the run, before it is left undriven.
 REWRITE_TRIES = 3
 
@@ -62,23 +66,35 @@ def law_name(tentacle: Tentacle, sid: int) -> str:
     return laws[sid] if sid < len(laws) else segment.LAWS[0]
 
 
-def _ask(session, keys: dict, payloads: dict, timeout_s: float) -> dict:
-    """One query per segment, all in flight at once: ``{sid: Config | error text}``."""
-    pending = {sid: session.get(key, payload=payloads.get(sid), timeout=timeout_s) for sid, key in keys.items()}
+def _ask(session, keys: dict, payloads: dict, timeout_s: float, tries: int = ASK_TRIES) -> dict:
+    """One query per segment, all in flight at once: ``{sid: Config | error text}``. A segment
+    that did not answer with its settings is asked again, up to ``tries`` queries in all within
+    ``timeout_s`` [s] (a read, and a write of the same settings, may be repeated: a frame lost on
+    a line, or a bridge held up on a loaded host, must not end a run)."""
+    end = time.monotonic() + timeout_s
     out = {}
-    for sid, replies in pending.items():
-        out[sid] = f"no reply within {timeout_s:g} s"
-        for reply in replies:
-            if reply.ok is None:
-                out[sid] = reply.err.payload.to_string()
-                continue
-            try:
-                frame = transport.decode(reply.ok.payload.to_bytes())
-            except transport.WireError as exc:
-                out[sid] = f"an undecodable reply ({exc})"
-                continue
-            if frame.type == transport.CONFIG and frame.segment_id == sid:
-                out[sid] = frame.body
+    for attempt in range(tries):
+        ask = [sid for sid in keys if not isinstance(out.get(sid), transport.Config)]
+        left = end - time.monotonic()
+        if not ask or (attempt and left <= 0):
+            break
+        if attempt:
+            time.sleep(min(ASK_PAUSE_S, left))
+        wait_s = max(end - time.monotonic(), ASK_PAUSE_S)
+        pending = {sid: session.get(keys[sid], payload=payloads.get(sid), timeout=wait_s) for sid in ask}
+        for sid, replies in pending.items():
+            out[sid] = f"no reply within {timeout_s:g} s"
+            for reply in replies:
+                if reply.ok is None:
+                    out[sid] = reply.err.payload.to_string()
+                    continue
+                try:
+                    frame = transport.decode(reply.ok.payload.to_bytes())
+                except transport.WireError as exc:
+                    out[sid] = f"an undecodable reply ({exc})"
+                    continue
+                if frame.type == transport.CONFIG and frame.segment_id == sid:
+                    out[sid] = frame.body
     return out
 
 
