@@ -27,7 +27,8 @@ a piecewise-constant-curvature arc. This face re-exports the tentacle body; it d
   :func:`held_out_plants`, :func:`recovery_time`; the independent actuators' half
   :func:`compare_sine`, :func:`compare_steps`, :func:`step_limit_reason`.
 * Tuning the gains by gradient through the coupled closed loop (``tentacle tune``): :func:`tune`,
-  :class:`TuneResult`, :func:`tune_problem` (its loss), :data:`TUNED_GAINS`.
+  :class:`TuneResult`, :func:`tune_problem` (its loss), :data:`TUNED_GAINS`, :func:`minibatches`
+  and :func:`take_tentacles` (its steps' minibatches).
 * Fitting front end: :func:`fit_files`, :func:`write_segment_config`, :func:`read_segment_config`,
   :func:`fitted_description` (a description with the fitted plants).
 
@@ -122,7 +123,7 @@ from ._plan import (
 )
 from ._rollout import TentacleTrace, segment_columns, tentacle_rollout
 from ._tentacle_sim import SIM_CONTROLLERS, TentacleSimPlan, TentacleSimResult, plan_tentacle_sim, run_tentacle_sim
-from ._tune import TUNED_GAINS, TuneProblem, TuneResult, tune, tune_problem
+from ._tune import TUNED_GAINS, TuneProblem, TuneResult, minibatches, take_tentacles, tune, tune_problem
 
 __all__ = [
     "ARC_FRACTIONS",
@@ -216,6 +217,8 @@ __all__ = [
     "tip_path",
     "tune",
     "tune_problem",
+    "minibatches",
+    "take_tentacles",
     "tip_position",
     "tip_positions",
     "two_channel_setpoints",

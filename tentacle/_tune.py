@@ -28,6 +28,10 @@ mirror of the reference model (:func:`tentacle.plan_setpoints`' own scan, with t
 ``b_m``) and ``u_ff = sat(m*) - u_c``,
 the inverse dynamics ``m*`` not depending on ``b_m`` (planned once, NumPy).
 
+Each Adam step takes a minibatch of ``batch`` training tentacles (:func:`minibatches`: a fresh
+order each pass); the plateau and the kept iterate are judged on the mean loss over the last
+pass's steps, not on one minibatch's.
+
 Validation: ``validate`` tentacles of a third fabrication seed, scored by the same loss each
 iteration; the iterate kept is the one of least validation loss (training loss without them).
 Held out: ``held_out`` tentacles of :data:`tentacle.HELD_OUT_SEED` (:func:`tentacle.held_out_plants`,
@@ -42,6 +46,7 @@ from __future__ import annotations
 
 import functools
 import math
+import threading
 import time
 from typing import NamedTuple
 
@@ -85,8 +90,10 @@ class TuneResult(NamedTuple):
         tentacle: the tuned description (the kept iterate's gains, every segment on ``law``);
             :func:`tentacle.write_tentacle` writes it.
         gains, initial_gains: ``{name: (S,)}`` SI values, tuned and at the start.
-        history: per iteration ``{"iteration", "loss_mm2", "tracking_mm2", "validation_mm2",
-            "elapsed_s"}`` (the loss at that iteration's gains, before its step).
+        history: per iteration ``{"iteration", "loss_mm2", "tracking_mm2", "pass_loss_mm2",
+            "validation_mm2", "elapsed_s"}`` (the step's batch's loss at that iteration's gains,
+            before its step; ``pass_loss_mm2``: the mean over the last pass's steps, ``None``
+            before the first pass is complete).
         best_iteration: the iteration whose gains were kept; ``stop_reason``: ``"plateau"`` or
             ``"iterations"``.
         held_out: ``{"tentacles", "seed", "before": {"median_mm", "p95_mm"}, "after": ...}``.
@@ -101,6 +108,45 @@ class TuneResult(NamedTuple):
     stop_reason: str
     held_out: dict
     summary: dict
+
+
+class _Background:
+    """``fn()`` in a daemon thread (one the process does not wait for on Ctrl-C); :meth:`result`
+    waits for it and returns its value or raises its exception."""
+
+    def __init__(self, fn):
+        self._box = {}
+        self._thread = threading.Thread(target=self._run, args=(fn,), name="tune-background", daemon=True)
+        self._thread.start()
+
+    def _run(self, fn):
+        try:
+            self._box["value"] = fn()
+        except BaseException as exc:  # noqa: BLE001 - raised again by result()
+            self._box["error"] = exc
+
+    def result(self):
+        self._thread.join()
+        if "error" in self._box:
+            raise self._box["error"]
+        return self._box["value"]
+
+
+def minibatches(n: int, size: int, seed: int):
+    """The training tentacles' indices per step, ``(size,)`` int each, for ever: each pass over
+    the ``n`` tentacles in a fresh order (NumPy's generator seeded by ``seed``), ``n // size``
+    steps a pass (a remainder waits for a later pass's order)."""
+    rng = np.random.default_rng(seed)
+    while True:
+        order = rng.permutation(n)
+        for k in range(max(n // size, 1)):
+            yield np.sort(order[k * size:(k + 1) * size])
+
+
+def take_tentacles(batch: _Batch, index) -> _Batch:
+    """The tentacles ``index`` of ``batch`` (each ``(S, B)`` array on its last axis; the
+    gravity vector as it is)."""
+    return jax.tree.map(lambda a: a[:, index] if np.ndim(a) == 2 else a, batch)
 
 
 def plateaued(losses, window: int, threshold: float) -> bool:
@@ -326,7 +372,8 @@ def tune_problem(config=None, *, law: str = "combined", train: int = 64, validat
     fixed = _Fixed(jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), segment_columns(ctrl)),  # (S, 1)
                    jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), ctrl.model), targets, m_star, goal, weight,
                    jnp.float32(dt))
-    static = dict(every=every, n_ticks=n_ticks, plant=plant, checkpoint_ticks=int(checkpoint_ticks))
+    static = dict(every=every, n_ticks=n_ticks, plant=plant,
+                  checkpoint_ticks=None if checkpoint_ticks is None else int(checkpoint_ticks))
     value_and_grad = functools.partial(_value_and_grad, fixed=fixed, **static)
     loss = functools.partial(_loss, fixed=fixed, **static)
     channels = functools.partial(_channels_jit, fixed=fixed, every=every)
@@ -370,8 +417,9 @@ def _stats(rms) -> dict:
     return dict(median_mm=float(np.median(rms)), p95_mm=float(np.percentile(rms, 95)))
 
 
-def tune(config=None, *, law: str = "combined", train: int = 64, held_out: int = 256, validate: int = 0,
-         iterations: int = 20, learning_rate: float = 0.08, duration_s: float = 8.0, path_duration_s: float = 20.0,
+def tune(config=None, *, law: str = "combined", train: int = 64, batch: int | None = 16, held_out: int = 256,
+         validate: int = 0, iterations: int = 20, learning_rate: float = 0.08, duration_s: float = 8.0,
+         path_duration_s: float = 20.0,
          trajectory: str = "figure-eight", plant: str = "full", feedforward: str = "two-channel",
          seed: int = 0, plateau: float = 0.005, window: int = 4, checkpoint_ticks: int = 250,
          segments: int | None = None, eval_plant: str = "distributed", progress=None) -> TuneResult:
@@ -381,6 +429,11 @@ def tune(config=None, *, law: str = "combined", train: int = 64, held_out: int =
         config: the description (default: the shipped tentacle); ``segments``: resized first.
         law: :data:`segment.LAWS`; ``train``, ``validate``, ``held_out``: tentacles per batch
             (``held_out = 0``: no before/after figures).
+        batch: training tentacles per step (a minibatch: the training batch is reshuffled each
+            pass, :func:`minibatches`); ``None`` or ``>= train``: all of them every step. A step
+            costs about ``batch / train`` of a full one; the plateau and the kept iterate are
+            judged on the mean loss of the last pass's steps (``pass_loss_mm2``), not on one
+            minibatch's.
         iterations: the most Adam steps; ``learning_rate``: Adam's, on the log gains (0.08: up
             to about 8 % per step); ``plateau``, ``window``: stop when the best loss of the last
             ``window`` iterations improved by less than ``plateau`` (relative) on the best before.
@@ -410,6 +463,7 @@ def tune(config=None, *, law: str = "combined", train: int = 64, held_out: int =
     held_out = int(held_out)
     if held_out < 0:
         raise ParameterError("held_out", f"held_out must be >= 0, got {held_out!r}")
+    per_step = train if batch is None else min(check_positive_int("batch", batch), int(train))
     problem = tune_problem(config, law=law, train=train, validate=validate, duration_s=duration_s,
                            path_duration_s=path_duration_s, trajectory=trajectory, plant=plant,
                            feedforward=feedforward, seed=seed, checkpoint_ticks=checkpoint_ticks, segments=segments)
@@ -429,22 +483,37 @@ def tune(config=None, *, law: str = "combined", train: int = 64, held_out: int =
         z = optax.apply_updates(z, updates)
         return jax.tree.map(jnp.clip, z, low, high), opt_state
 
+    result_held = dict(tentacles=held_out, seed=HELD_OUT_SEED, duration_s=path_duration_s, plant=eval_plant)
+    before = _Background(lambda: None)
+    if held_out:
+        plants = held_out_plants(tentacle, held_out, HELD_OUT_SEED)
+        score = functools.partial(held_out_tip_rms, plants=plants, plan=problem.plan, duration_s=path_duration_s,
+                                  coupling=eval_plant, seed=HELD_OUT_SEED)
+        # Scored meanwhile: XLA compiles the gradient on one core, and the rollout compiles on the other
+        before = _Background(lambda: score(tentacle))
     history, kept, best, best_it, stop = [], z, math.inf, 0, "iterations"
+    steps = minibatches(problem.train.noise_seeds.shape[1], per_step, seed)
+    per_pass = max(problem.train.noise_seeds.shape[1] // per_step, 1)  # steps a pass, as minibatches takes them
+    host = jax.tree.map(np.asarray, problem.train)  # minibatches gathered on the host, as the whole one is given
     for it in range(iterations):
-        (loss, tracking), grads = problem.value_and_grad(z, problem.train)
+        data = problem.train if per_step == problem.train.noise_seeds.shape[1] else take_tentacles(host, next(steps))
+        (loss, tracking), grads = problem.value_and_grad(z, data)
         loss, tracking = float(loss), float(tracking)
         if not math.isfinite(loss) or not all(bool(jnp.all(jnp.isfinite(g))) for g in grads.values()):
             stop = "non-finite"
             break
         val = None if problem.validation is None else float(problem.loss(z, problem.validation)[0])
-        score = loss if val is None else val
-        if score < best:
-            best, kept, best_it = score, z, it
-        row = dict(iteration=it, loss_mm2=loss, tracking_mm2=tracking, validation_mm2=val,
+        losses = [h["loss_mm2"] for h in history[-(per_pass - 1):]] if per_pass > 1 else []
+        pass_loss = float(np.mean([*losses, loss])) if len(losses) == per_pass - 1 else None
+        judged = val if val is not None else pass_loss
+        if judged is not None and judged < best:
+            best, kept, best_it = judged, z, it
+        row = dict(iteration=it, loss_mm2=loss, tracking_mm2=tracking, pass_loss_mm2=pass_loss, validation_mm2=val,
                    elapsed_s=time.perf_counter() - t_start)
         history.append(row)
         report(dict(stage="iteration", iterations=iterations, **row))
-        if plateaued([h["validation_mm2"] if val is not None else h["loss_mm2"] for h in history], window, plateau):
+        scores = [h["validation_mm2"] if val is not None else h["pass_loss_mm2"] for h in history]
+        if plateaued([x for x in scores if x is not None], window, plateau):
             stop = "plateau"
             break
         z, opt_state = step(z, opt_state, grads)
@@ -453,18 +522,16 @@ def tune(config=None, *, law: str = "combined", train: int = 64, held_out: int =
         raise ValueError("tune: the loss or its gradient is not finite at the starting gains")
     gains = {k: np.asarray(np.exp(np.asarray(v, float)), float) for k, v in kept.items()}
     tuned = with_gains(tentacle, gains)
-    result_held = dict(tentacles=held_out, seed=HELD_OUT_SEED, duration_s=path_duration_s, plant=eval_plant)
+    rms_before = before.result()
     if held_out:
-        plants = held_out_plants(tentacle, held_out, HELD_OUT_SEED)
-        for name, which in (("before", tentacle), ("after", tuned)):
-            rms = held_out_tip_rms(which, plants, problem.plan, duration_s=path_duration_s, coupling=eval_plant,
-                                   seed=result_held["seed"])
-            result_held[name] = _stats(rms)
+        for name, rms in (("before", rms_before), ("after", None)):
+            result_held[name] = _stats(score(tuned) if rms is None else rms)
             report(dict(stage="held-out", which=name, elapsed_s=time.perf_counter() - t_start, **result_held[name]))
     listed = lambda d: {k: [float(x) for x in v] for k, v in d.items()}  # noqa: E731
     summary = dict(law=law, tuned=list(problem.names), train=int(train), validate=int(validate),
                    duration_s=float(duration_s), path_duration_s=float(path_duration_s), trajectory=trajectory,
-                   plant=plant, feedforward=feedforward, seed=int(seed), learning_rate=learning_rate,
+                   batch=int(per_step), plant=plant, feedforward=feedforward, seed=int(seed),
+                   learning_rate=learning_rate,
                    iterations=len(history), best_iteration=int(best_it), stop_reason=stop, history=history,
                    initial_gains=listed(problem.start), gains=listed(gains), held_out=result_held,
                    wall_s=time.perf_counter() - t_start)

@@ -7,6 +7,7 @@ import contextlib
 import io
 import json
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -82,6 +83,35 @@ def test_tuning_stops_on_a_plateau_of_a_flat_loss():
     assert max(losses) - min(losses) <= 1e-4 * losses[0]
 
 
+def test_each_pass_of_minibatches_takes_every_training_tentacle_once_in_a_fresh_order():
+    steps = tentacle.minibatches(64, 16, seed=3)
+    passes = [np.stack([next(steps) for _ in range(4)]) for _ in range(3)]
+    for p in passes:
+        assert p.shape == (4, 16) and sorted(p.ravel().tolist()) == list(range(64))
+    assert not np.array_equal(passes[0], passes[1])
+    again = tentacle.minibatches(64, 16, seed=3)
+    np.testing.assert_array_equal(np.stack([next(again) for _ in range(4)]), passes[0])
+    odd = tentacle.minibatches(10, 4, seed=0)  # 2 steps a pass; the other 2 wait for a later pass
+    assert [next(odd).size for _ in range(4)] == [4] * 4
+
+
+@pytest.mark.slow  # the gradient of the small case (cached between runs; the same shapes as train = 2)
+def test_minibatch_steps_run_on_their_tentacles_and_are_judged_by_the_pass_mean():
+    """``batch = 2`` of 4 training tentacles: each step's loss is that minibatch's (the loss of
+    the tentacles :func:`tentacle.minibatches` names), the pass mean is the mean of a pass's two
+    steps, and the kept iterate is judged by it, not by one minibatch's loss."""
+    result = tentacle.tune(law="combined", held_out=0, iterations=4, learning_rate=0.08,
+                           **dict(SMALL, train=4), batch=2, seed=0)
+    h = result.history
+    assert result.summary["batch"] == 2 and len(h) == 4 and h[0]["pass_loss_mm2"] is None
+    four = tentacle.tune_problem(law="combined", **dict(SMALL, train=4))
+    first = tentacle.take_tentacles(jax.tree.map(np.asarray, four.train), next(tentacle.minibatches(4, 2, 0)))
+    assert float(four.loss(_start(four), first)[0]) == pytest.approx(h[0]["loss_mm2"], rel=1e-5)
+    for i in (1, 2, 3):
+        assert h[i]["pass_loss_mm2"] == pytest.approx((h[i - 1]["loss_mm2"] + h[i]["loss_mm2"]) / 2)
+    assert result.best_iteration == min((1, 2, 3), key=lambda i: h[i]["pass_loss_mm2"])
+
+
 @pytest.fixture(scope="module")
 def tuned_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("tune") / "tuned.toml"
@@ -140,6 +170,7 @@ def test_the_command_prints_the_loss_of_every_iteration_and_the_table(capsys):
 
 @pytest.mark.parametrize("flags, message", [
     (["--train", "0"], "--train must be a positive integer"),
+    (["--batch", "0"], "--batch must be a positive integer"),
     (["--iterations", "1.5"], "--iterations: invalid int value"),
     (["--duration", "1"], "--duration must be longer than the 2 s blend"),
     (["--held-out", "-1"], "--held-out must be >= 0"),

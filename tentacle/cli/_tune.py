@@ -18,9 +18,10 @@ from ._common import (
 from ._output import dump
 
 #: The flag each of :func:`tentacle.tune`'s parameters is given by (same units).
-TUNE_FLAGS = {"train": "--train", "held_out": "--held-out", "validate": "--validate", "iterations": "--iterations",
-              "duration_s": "--duration", "seed": "--seed", "law": "--law", "learning_rate": "--learning-rate",
-              "plateau": "--plateau", "segments": "--segments", "n_segments": "--segments", "window": "--window"}
+TUNE_FLAGS = {"train": "--train", "batch": "--batch", "held_out": "--held-out", "validate": "--validate",
+              "iterations": "--iterations", "duration_s": "--duration", "seed": "--seed", "law": "--law",
+              "learning_rate": "--learning-rate", "plateau": "--plateau", "segments": "--segments",
+              "n_segments": "--segments", "window": "--window"}
 
 
 def add_tune_command(sub) -> None:
@@ -30,6 +31,9 @@ def add_tune_command(sub) -> None:
     p.add_argument("--config", metavar="TOML", help="tentacle description (default: the shipped 8-segment one)")
     p.add_argument("--law", choices=LAWS, default="combined", help="the adaptive law to tune (default combined)")
     p.add_argument("--train", type=int, default=64, metavar="N", help="training tentacles (default 64)")
+    p.add_argument("--batch", type=int, default=16, metavar="N",
+                   help="training tentacles per Adam step, the training set reshuffled each pass (default 16; "
+                        "the plateau and the kept gains judged on a whole pass's mean loss)")
     p.add_argument("--held-out", type=int, default=256, metavar="N",
                    help="held-out tentacles scored before and after, over the whole path (default 256; 0: none)")
     p.add_argument("--validate", type=int, default=0, metavar="N",
@@ -70,6 +74,8 @@ def _show_progress(stream=None):
             done, total = event["iteration"] + 1, event["iterations"]
             bar = "#" * int(20 * done / total)
             val = "" if event["validation_mm2"] is None else f"  validation {event['validation_mm2']:.2f}"
+            if event.get("pass_loss_mm2") is not None and event["pass_loss_mm2"] != event["loss_mm2"]:
+                val = f"  pass mean {event['pass_loss_mm2']:.2f}" + val
             out.write(f"[{bar:<20}] iteration {done}/{total}  loss {event['loss_mm2']:.2f} mm^2 (tracking "
                          f"{event['tracking_mm2']:.2f}){val}  {event['elapsed_s']:.1f} s\n")
         elif event["stage"] == "held-out":
@@ -91,7 +97,7 @@ def cmd_tune(args) -> int:
     progress = None if (args.json or args.no_progress) else in_main_thread(_show_progress())
     INTERRUPT_NOTE[:] = ["tuning; nothing was written"]
     try:
-        result = interruptible(tune, args.config, law=args.law, train=args.train, held_out=args.held_out,
+        result = interruptible(tune, args.config, law=args.law, train=args.train, batch=args.batch, held_out=args.held_out,
                                validate=args.validate, iterations=args.iterations, duration_s=args.duration,
                                learning_rate=args.learning_rate, plateau=args.plateau, seed=args.seed, plant=args.plant,
                                segments=args.segments, progress=progress)
@@ -110,7 +116,8 @@ def cmd_tune(args) -> int:
         print(dump(s))
         return 0
     print(f"tuned {', '.join(s['tuned'])} per segment for the {s['law']} law on {s['train']} tentacles "
-          f"({s['plant']} plant, {s['trajectory']}, first {s['duration_s']:g} s): {s['iterations']} iterations "
+          f"({s['batch']} a step, {s['plant']} plant, {s['trajectory']}, first {s['duration_s']:g} s): "
+          f"{s['iterations']} iterations "
           f"({s['stop_reason']}), kept iteration {s['best_iteration']}, in {s['wall_s']:.1f} s")
     rows = [dict(segment=i, **{k: v[i] for k, v in s["gains"].items()}) for i in range(len(s["gains"][s["tuned"][0]]))]
     print(table(rows, [("segment", "segment", "{}")] + [(k, k, "{:.4g}") for k in s["tuned"]]))
