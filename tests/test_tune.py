@@ -106,7 +106,8 @@ def test_minibatch_steps_run_on_their_tentacles_and_are_judged_by_the_pass_mean(
     assert result.summary["batch"] == 2 and len(h) == 4 and h[0]["pass_loss_mm2"] is None
     four = tentacle.tune_problem(law="combined", **dict(SMALL, train=4))
     first = tentacle.take_tentacles(jax.tree.map(np.asarray, four.train), next(tentacle.minibatches(4, 2, 0)))
-    assert float(four.loss(_start(four), first)[0]) == pytest.approx(h[0]["loss_mm2"], rel=1e-5)
+    (loss, _), _ = four.value_and_grad(_start(four), first)  # the program tune ran (its shapes), not another
+    assert float(loss) == pytest.approx(h[0]["loss_mm2"], rel=1e-5)
     for i in (1, 2, 3):
         assert h[i]["pass_loss_mm2"] == pytest.approx((h[i - 1]["loss_mm2"] + h[i]["loss_mm2"]) / 2)
     assert result.best_iteration == min((1, 2, 3), key=lambda i: h[i]["pass_loss_mm2"])
