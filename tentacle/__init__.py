@@ -123,7 +123,8 @@ from ._plan import (
 )
 from ._rollout import TentacleTrace, segment_columns, tentacle_rollout
 from ._tentacle_sim import SIM_CONTROLLERS, TentacleSimPlan, TentacleSimResult, plan_tentacle_sim, run_tentacle_sim
-from ._tune import TUNED_GAINS, TuneProblem, TuneResult, minibatches, take_tentacles, tune, tune_problem
+from ._tune import TuneResult, minibatches, take_tentacles, tune
+from ._tune_loss import TUNED_GAINS, TuneProblem, tune_problem
 
 __all__ = [
     "ARC_FRACTIONS",
