@@ -152,7 +152,7 @@ def tune(config=None, *, law: str = "combined", train: int = 64, batch: int | No
          validate: int = 0, iterations: int = 20, learning_rate: float = 0.08, duration_s: float = 8.0,
          path_duration_s: float = 20.0,
          trajectory: str = "figure-eight", plant: str = "full", feedforward: str = "two-channel",
-         seed: int = 0, plateau: float = 0.005, window: int = 4, checkpoint_ticks: int = 250,
+         seed: int = 0, plateau: float = 0.005, window: int = 4, checkpoint_ticks: int | str | None = "auto",
          segments: int | None = None, eval_plant: str = "distributed", progress=None) -> TuneResult:
     """Tune the description's per-segment gains for ``law`` by gradient (module docstring).
 
@@ -176,7 +176,8 @@ def tune(config=None, *, law: str = "combined", train: int = 64, batch: int | No
             gradient compiles in minutes (the distributed one's about 40 min: docs/tuning.md);
             ``eval_plant``: the coupling the held-out tentacles are scored on (the distributed-mass
             plant, richer than the one trained on).
-        checkpoint_ticks: ticks per rematerialized block of the gradient.
+        checkpoint_ticks: ticks per rematerialized block of the gradient (:func:`tune_problem`:
+            ``"auto"``, a plain scan for a minibatch of 16 over 8 s, blocks of 250 ticks beyond).
         progress: called with a dict per event: ``{"stage": "compiled"|"iteration"|"held-out",
             ...}`` (an iteration's ``iteration``, ``loss_mm2``, ``validation_mm2``, ``elapsed_s``).
     """
@@ -194,10 +195,12 @@ def tune(config=None, *, law: str = "combined", train: int = 64, batch: int | No
     held_out = int(held_out)
     if held_out < 0:
         raise ParameterError("held_out", f"held_out must be >= 0, got {held_out!r}")
-    per_step = train if batch is None else min(check_positive_int("batch", batch), int(train))
+    train = check_positive_int("train", train)
+    per_step = train if batch is None else min(check_positive_int("batch", batch), train)
     problem = tune_problem(config, law=law, train=train, validate=validate, duration_s=duration_s,
                            path_duration_s=path_duration_s, trajectory=trajectory, plant=plant,
-                           feedforward=feedforward, seed=seed, checkpoint_ticks=checkpoint_ticks, segments=segments)
+                           feedforward=feedforward, seed=seed, checkpoint_ticks=checkpoint_ticks,
+                           step_tentacles=per_step, segments=segments)
     report = progress or (lambda event: None)
     tentacle = problem.tentacle
     low = {k: jnp.asarray(np.log(b[0]), jnp.float32) for k, b in problem.bounds.items()}
