@@ -28,7 +28,10 @@ a piecewise-constant-curvature arc. This face re-exports the tentacle body; it d
   :func:`compare_sine`, :func:`compare_steps`, :func:`step_limit_reason`.
 * Tuning the gains by gradient through the coupled closed loop (``tentacle tune``): :func:`tune`,
   :class:`TuneResult`, :func:`tune_problem` (its loss), :data:`TUNED_GAINS`, :func:`minibatches`
-  and :func:`take_tentacles` (its steps' minibatches).
+  and :func:`take_tentacles` (its steps' minibatches), :func:`held_out_tip_rms` (a description's
+  two-channel plan scored on other plants).
+* Identifying a tentacle's segments through its coupled model, from one run of it:
+  :func:`fit_coupled`, :class:`CoupledFit`, :data:`COUPLED_FIT_FIELDS`.
 * Fitting front end: :func:`fit_files`, :func:`write_segment_config`, :func:`read_segment_config`,
   :func:`fitted_description` (a description with the fitted plants).
 
@@ -48,6 +51,7 @@ from ._chain import STIFFNESS_MARGIN, Geometry, default_stiffness, geometry
 from ._closed_loop import TentacleClosedLoop, tentacle_closed_loop
 from ._compare import HELD_OUT_SEED, SCENARIOS, Comparison, compare, compare_table, held_out_plants, recovery_time
 from ._compare_actuators import compare_sine, compare_steps, step_limit_reason
+from ._coupled_fit import COUPLED_FIT_FIELDS, CoupledFit, fit_coupled
 from ._description import (
     DEFAULT_DESCRIPTION,
     MAX_POPULATION_INDEX,
@@ -123,7 +127,7 @@ from ._plan import (
 )
 from ._rollout import TentacleTrace, segment_columns, tentacle_rollout
 from ._tentacle_sim import SIM_CONTROLLERS, TentacleSimPlan, TentacleSimResult, plan_tentacle_sim, run_tentacle_sim
-from ._tune import TuneResult, minibatches, take_tentacles, tune
+from ._tune import TuneResult, held_out_tip_rms, minibatches, take_tentacles, tune
 from ._tune_loss import TUNED_GAINS, TuneProblem, tune_problem
 
 __all__ = [
@@ -220,6 +224,10 @@ __all__ = [
     "tune_problem",
     "minibatches",
     "take_tentacles",
+    "held_out_tip_rms",
+    "fit_coupled",
+    "CoupledFit",
+    "COUPLED_FIT_FIELDS",
     "tip_position",
     "tip_positions",
     "two_channel_setpoints",

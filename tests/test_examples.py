@@ -19,7 +19,7 @@ def run_example(name, *args, monkeypatch, capsys) -> str:
 def test_every_example_is_short_and_tested():
     scripts = sorted(p.name for p in EXAMPLES.glob("*.py"))
     tested = {"simulate_population.py", "fit_and_describe.py", "kinematics_and_ik.py", "tune_gamma.py",
-              "custom_controller.py", "deploy_loopback.py"}
+              "custom_controller.py", "deploy_loopback.py", "identify_coupled.py"}
     assert set(scripts) == tested
     for name in scripts:
         assert len((EXAMPLES / name).read_text().splitlines()) <= 70, name
@@ -56,3 +56,9 @@ def test_tune_gamma(monkeypatch, capsys):
 def test_deploy_loopback(monkeypatch, capsys, tmp_path):
     out = run_example("deploy_loopback.py", 2.0, tmp_path, monkeypatch=monkeypatch, capsys=capsys)
     assert out.count("RMS(x - x_d)") == 2 and "trace:" in out and "segments [0, 1]" in out
+
+
+def test_identify_coupled(monkeypatch, capsys):
+    out = run_example("identify_coupled.py", 2, 1.0, 25, 2, "knob", monkeypatch=monkeypatch, capsys=capsys)
+    assert "fit of 2 tentacles x 2 segments from 1 s: model RMS" in out
+    assert "nominal plan: tip RMS median" in out and "each on its own fit: tip RMS median" in out
