@@ -31,7 +31,9 @@ a piecewise-constant-curvature arc. This face re-exports the tentacle body; it d
   and :func:`take_tentacles` (its steps' minibatches), :func:`held_out_tip_rms` (a description's
   two-channel plan scored on other plants).
 * Identifying a tentacle's segments through its coupled model, from one run of it:
-  :func:`fit_coupled`, :class:`CoupledFit`, :data:`COUPLED_FIT_FIELDS`.
+  :func:`fit_coupled`, :class:`CoupledFit`, :data:`COUPLED_FIT_FIELDS`, :func:`identify_tentacles`
+  (a batch of tentacles run from rest and fitted; :data:`IDENT_S`, :data:`IDENT_ITERATIONS`);
+  :func:`checkpointing` and :data:`PLAIN_SCAN_TICKS` (when their gradients are one plain scan).
 * Fitting front end: :func:`fit_files`, :func:`write_segment_config`, :func:`read_segment_config`,
   :func:`fitted_description` (a description with the fitted plants).
 
@@ -48,10 +50,10 @@ Examples:
 """
 
 from ._chain import STIFFNESS_MARGIN, Geometry, default_stiffness, geometry
-from ._closed_loop import TentacleClosedLoop, tentacle_closed_loop
+from ._closed_loop import PLAIN_SCAN_TICKS, TentacleClosedLoop, checkpointing, tentacle_closed_loop
 from ._compare import HELD_OUT_SEED, SCENARIOS, Comparison, compare, compare_table, held_out_plants, recovery_time
 from ._compare_actuators import compare_sine, compare_steps, step_limit_reason
-from ._coupled_fit import COUPLED_FIT_FIELDS, CoupledFit, fit_coupled
+from ._coupled_fit import COUPLED_FIT_FIELDS, IDENT_ITERATIONS, IDENT_S, CoupledFit, fit_coupled, identify_tentacles
 from ._description import (
     DEFAULT_DESCRIPTION,
     MAX_POPULATION_INDEX,
@@ -228,6 +230,11 @@ __all__ = [
     "fit_coupled",
     "CoupledFit",
     "COUPLED_FIT_FIELDS",
+    "identify_tentacles",
+    "IDENT_S",
+    "IDENT_ITERATIONS",
+    "PLAIN_SCAN_TICKS",
+    "checkpointing",
     "tip_position",
     "tip_positions",
     "two_channel_setpoints",

@@ -40,6 +40,24 @@ from ._chain import Geometry
 from ._dynamics import COUPLINGS, tip_positions
 from ._rollout import _Fixed, _tick
 
+#: The most tentacles x ticks a gradient runs as a plain scan under :func:`checkpointing`'s
+#: ``"auto"`` (16 tentacles x 8 s at 1 kHz).
+PLAIN_SCAN_TICKS = 16 * 8000
+#: Ticks per rematerialized block beyond it.
+AUTO_CHECKPOINT_TICKS = 250
+
+
+def checkpointing(checkpoint_ticks, tentacles: int, n_ticks: int):
+    """``checkpoint_ticks`` for :func:`tentacle_closed_loop`: ``"auto"`` is ``None`` (one plain
+    scan: it compiles faster, measured 85 against 102 s for tune's gradient, and keeps every
+    tick's residuals) while ``tentacles x n_ticks <= PLAIN_SCAN_TICKS``, else
+    :data:`AUTO_CHECKPOINT_TICKS`; ``None`` or a positive int as given."""
+    if checkpoint_ticks == "auto":
+        return None if tentacles * n_ticks <= PLAIN_SCAN_TICKS else AUTO_CHECKPOINT_TICKS
+    if checkpoint_ticks is None:
+        return None
+    return positive_int("checkpoint_ticks", checkpoint_ticks)
+
 
 class TentacleClosedLoop(NamedTuple):
     """What :func:`tentacle_closed_loop` returns (JAX arrays, time first).

@@ -14,6 +14,10 @@ scenario           what runs                                       feedforward
                    ``payload_switch_s`` (10 s)
 =================  ==============================================  ================================
 
+With ``identify=True`` the tentacle scenarios also have the rows :data:`IDENTIFIED`
+(``"two-channel, identified"``): each held-out tentacle identified from its first seconds
+(:func:`tentacle.identify_tentacles`), its two-channel plan made on its own fit.
+
 The actuator scenarios are :mod:`tentacle._compare_actuators`. The tentacle scenarios run on
 **held-out tentacles** only: ``batch`` draws of fabrication variance
 (:func:`tentacle.batch_plants`) from the fabrication seed ``held_out_seed``, default
@@ -75,6 +79,7 @@ from ._compare_actuators import (
     compare_steps,
     recovery_time,
 )
+from ._coupled_fit import IDENT_ITERATIONS, IDENT_S, identify_tentacles
 from ._description import batch_plants, read_tentacle, resize, with_law
 from ._feedforward import model_geometry, plan_channels
 from ._plan import default_balance, plan_path
@@ -91,6 +96,9 @@ TENTACLE_SCENARIOS = ("knob", "figure-eight", "payload")
 SCENARIOS = ACTUATOR_SCENARIOS + TENTACLE_SCENARIOS
 #: The tentacle scenarios' feedforwards: eq. 9-10 per segment, and the coupled two-channel one.
 COMPARE_FEEDFORWARDS = ("eq9-10", "two-channel")
+#: The two-channel feedforward planned on each held-out tentacle's own identified segments
+#: (``identify=True``: :func:`tentacle.fit_coupled` of its first seconds).
+IDENTIFIED = "two-channel, identified"
 PLANT_COUPLING = "distributed"
 PAYLOAD_SWITCH_S = 10.0
 PAYLOAD_FACTOR = 2.0
@@ -135,7 +143,8 @@ def compare(config=None, *, laws=segment.LAWS, scenarios=SCENARIOS, batch: int =
             duration_s: float = 20.0, tuned=None, held_out_seed: int = HELD_OUT_SEED, seed: int = 0,
             segments: int | None = None, payload_switch_s: float | None = None,
             sine_duration_s: float = SINE_DURATION_S, steps_duration_s: float = STEPS_DURATION_S,
-            pwm: str = sims.PWM_MODES[0], progress=None) -> Comparison:
+            pwm: str = sims.PWM_MODES[0], identify: bool = False, ident_s: float = IDENT_S,
+            ident_iterations: int = IDENT_ITERATIONS, progress=None) -> Comparison:
     """Run the comparison (module docstring); ``ValueError`` (a :class:`segment.ParameterError`
     naming the parameter) for a bad argument, before anything runs.
 
@@ -151,6 +160,11 @@ def compare(config=None, *, laws=segment.LAWS, scenarios=SCENARIOS, batch: int =
             shorter than 20 s); ``sine_duration_s``, ``steps_duration_s``: the actuator scenarios' runs.
         held_out_seed: the fabrication seed of the held-out tentacles; ``seed``: the path's
             (knob) and the sensor noise's seed; ``pwm``: :data:`sims.PWM_MODES`.
+        identify: also the rows :data:`IDENTIFIED`: each held-out tentacle identified first
+            (:func:`tentacle.identify_tentacles`: the first ``ident_s`` [s] of its figure-eight,
+            ``ident_iterations`` Adam steps, another sensor noise than the scored runs'), its
+            two-channel plan made on its own fit; the targets count them as the coupled
+            feedforward they are.
         progress: ``progress(done_s, total_s)`` of the tentacle rollout.
     """
     laws = _names("laws", laws, segment.LAWS)
@@ -187,7 +201,11 @@ def compare(config=None, *, laws=segment.LAWS, scenarios=SCENARIOS, batch: int =
                       plant_coupling=PLANT_COUPLING, coordinator_model="lumped (full)",
                       payload_switch_s=payload_switch_s, payload_factor=PAYLOAD_FACTOR,
                       recovery=dict(window_s=RECOVERY_WINDOW_S, factor=RECOVERY_FACTOR),
-                      sine_duration_s=float(sine_duration_s), steps_duration_s=float(steps_duration_s))
+                      sine_duration_s=float(sine_duration_s), steps_duration_s=float(steps_duration_s),
+                      identify=bool(identify))
+    if identify:
+        parameters.update(ident_s=min(float(check_positive("ident_s", ident_s)), duration_s),
+                          ident_iterations=check_positive_int("ident_iterations", ident_iterations))
     rows, not_run = [], []
     if "sine" in scenarios:
         rows += compare_sine(laws, duration_s=sine_duration_s, seed=seed, pwm=pwm)
@@ -202,7 +220,8 @@ def compare(config=None, *, laws=segment.LAWS, scenarios=SCENARIOS, batch: int =
                             reason="tuned gains are per segment of a tentacle, not of the paper's actuators"))
     if tentacle_scenarios:
         rows += _tentacle_rows(tentacle, configs, tentacle_scenarios, batch, duration_s, held_out_seed, seed,
-                               payload_switch_s, pwm, progress)
+                               payload_switch_s, pwm, progress,
+                               (parameters["ident_s"], parameters["ident_iterations"]) if identify else None)
     return Comparison(rows, targets(rows, payload_switch_s), not_run, parameters)
 
 
@@ -219,16 +238,29 @@ def _tuned(tentacle, path):
     return tentacle._replace(controllers=tuned.controllers, laws=tuple(laws))
 
 
-def _tentacle_rows(tentacle, configs, scenarios, batch, duration_s, held_out_seed, seed, switch_s, pwm, progress):
-    """Every (scenario, config, feedforward) x ``batch`` held-out tentacles in one rollout, scored."""
+def _tentacle_rows(tentacle, configs, scenarios, batch, duration_s, held_out_seed, seed, switch_s, pwm, progress,
+                   identify=None):
+    """Every (scenario, config, feedforward) x ``batch`` held-out tentacles in one rollout, scored;
+    ``identify``: ``(ident_s, iterations)`` for the :data:`IDENTIFIED` rows, or None."""
     dt = float(np.asarray(tentacle.controllers.dt_s).reshape(-1)[0])
     every = int(round(1.0 / (_plan.COORDINATOR_HZ * dt)))
     # one plan per scenario and feedforward: each feedforward's own balancing of the IK poses
     plans = {(s, ff): plan_path(tentacle, "knob" if s == "knob" else "figure-eight", duration_s, seed,
                                 balance=default_balance(ff))[0]
              for s in scenarios for ff in COMPARE_FEEDFORWARDS}
-    runs = [(scenario, name, ff, t) for scenario in scenarios for name, t in configs for ff in COMPARE_FEEDFORWARDS]
-    ctrl, plants, geo, after, setpoints, feedforward = _inputs(tentacle, runs, plans, batch, held_out_seed, every, dt)
+    feedforwards, fitted = COMPARE_FEEDFORWARDS, None
+    if identify:
+        feedforwards += (IDENTIFIED,)
+        plans.update({(s, IDENTIFIED): plans[s, "two-channel"] for s in scenarios})
+        first = plans.get(("figure-eight", "two-channel")) or plans.get(("payload", "two-channel")) or plan_path(
+            tentacle, "figure-eight", duration_s, seed, balance=default_balance("two-channel"))[0]
+        other_noise = sims.internal.noise_seeds(np.uint32((seed + 1) % 2**32), len(tentacle.lengths_m) * batch)
+        fitted = identify_tentacles(tentacle, held_out_plants(tentacle, batch, held_out_seed), first.x_d,
+                                    ident_s=identify[0], iterations=identify[1], seed=seed,
+                                    noise_seeds=np.asarray(other_noise).reshape(len(tentacle.lengths_m), batch))
+    runs = [(scenario, name, ff, t) for scenario in scenarios for name, t in configs for ff in feedforwards]
+    ctrl, plants, geo, after, setpoints, feedforward = _inputs(tentacle, runs, plans, batch, held_out_seed, every, dt,
+                                                               fitted)
     n_seg = len(tentacle.lengths_m)
     # Every run of a held-out tentacle reads the same sensor noise (common random numbers).
     noise = np.asarray(sims.internal.noise_seeds(np.uint32(seed), n_seg * batch)).reshape(n_seg, batch)
@@ -244,26 +276,37 @@ def _tentacle_rows(tentacle, configs, scenarios, batch, duration_s, held_out_see
         c = slice(k * batch, (k + 1) * batch)
         row = dict(scenario=scenario, law=name, feedforward=ff, runs=batch,
                    laws=sorted(set(t.laws)) if name == TUNED else [name])
+        if ff == IDENTIFIED:
+            row["identified"] = dict(ident_s=identify[0], iterations=identify[1],
+                                     model_rms_deg=_q(fitted.rms_deg), start_model_rms_deg=_q(fitted.start_rms_deg))
         rows.append(_score(row, tentacle, plans[scenario, ff], trace, tips, c, plants,
                            switch_s if "payload" in scenarios else None))
     return rows
 
 
-def _inputs(tentacle, runs, plans, batch, held_out_seed, every, dt):
+def _inputs(tentacle, runs, plans, batch, held_out_seed, every, dt, fitted=None):
     """The rollout's inputs, the runs side by side, ``batch`` columns each: controller
     parameters, plants and geometry ``(S, runs * B)``, the geometry after the payload change (or
-    None), u_c and u_ff ``(T_c, S, runs * B)``."""
+    None), u_c and u_ff ``(T_c, S, runs * B)`` (an :data:`IDENTIFIED` run's planned per tentacle
+    on ``fitted.tentacles``)."""
     n_seg, n_runs = len(tentacle.lengths_m), len(runs)
     model = model_geometry(tentacle)
-    u_c, u_ff, ctrls = [], [], []
+    u_c, u_ff, ctrls, own = [], [], [], {}
     for scenario, _, ff, t in runs:
-        c, f = plan_channels(t.controllers.model, model, tentacle.plants, plans[scenario, ff].x_d, every, dt,
-                             feedforward=ff)
+        if ff == IDENTIFIED:
+            key = (scenario, tuple(np.asarray(a).tobytes() for a in t.controllers.model))
+            if key not in own:  # one plan per tentacle, shared by the laws of one reference model
+                pairs = [plan_channels(t.controllers.model, model_geometry(f), f.plants, plans[scenario, ff].x_d,
+                                       every, dt, feedforward="two-channel") for f in fitted.tentacles]
+                own[key] = tuple(np.stack([p[k] for p in pairs], axis=-1) for k in (0, 1))
+            c, f = own[key]
+        else:
+            c, f = (np.repeat(np.asarray(a)[..., None], batch, axis=-1) for a in plan_channels(
+                t.controllers.model, model, tentacle.plants, plans[scenario, ff].x_d, every, dt, feedforward=ff))
         u_c.append(c)
         u_ff.append(f)
         ctrls.append(jax.tree.map(lambda a: np.broadcast_to(np.asarray(a, np.float32), (n_seg, batch)),
                                   segment_columns(t.controllers)))
-    cols = lambda arrays: np.repeat(np.stack(arrays, axis=-1), batch, axis=-1)  # noqa: E731  (T_c, S, runs*B)
     ctrl = jax.tree.map(lambda *a: np.concatenate(a, axis=1), *ctrls)
     plants = jax.tree.map(lambda a: np.tile(np.asarray(a), (1, n_runs)), held_out_plants(tentacle, batch, held_out_seed))
     payload = np.full(n_runs * batch, tentacle.tip_payload_kg, np.float32)
@@ -274,7 +317,8 @@ def _inputs(tentacle, runs, plans, batch, held_out_seed, every, dt):
     if any(r[0] == "payload" for r in runs):
         changed = np.repeat([r[0] == "payload" for r in runs], batch)
         after = geometry(*geo_args, np.where(changed, PAYLOAD_FACTOR, 1.0) * payload, *rest)
-    return ctrl, plants, geometry(*geo_args, payload, *rest), after, cols(u_c), cols(u_ff)
+    return (ctrl, plants, geometry(*geo_args, payload, *rest), after, np.concatenate(u_c, axis=-1),
+            np.concatenate(u_ff, axis=-1))
 
 
 def _score(row: dict, tentacle, plan, trace, tips, c: slice, plants, switch_s) -> dict:
@@ -315,8 +359,8 @@ def _q(values) -> list:
     return [np.inf if np.isnan(x) and np.isinf(v).any() else x for x in q]  # inf - inf in the interpolation
 
 
-def _best(rows, scenario, feedforward="two-channel", key="tip_rms_mm"):
-    candidates = [r for r in rows if r["scenario"] == scenario and r["feedforward"] == feedforward]
+def _best(rows, scenario, feedforwards=("two-channel", IDENTIFIED), key="tip_rms_mm"):
+    candidates = [r for r in rows if r["scenario"] == scenario and r["feedforward"] in feedforwards]
     return min(candidates, key=lambda r: r[key][0]) if candidates else None
 
 

@@ -34,10 +34,9 @@ import sims
 from segment.internal import ParameterError, check_positive, check_positive_int
 
 from ._chain import geometry
-from ._closed_loop import tentacle_closed_loop
+from ._closed_loop import checkpointing, tentacle_closed_loop
 from ._description import Tentacle
 from ._rollout import segment_columns
-from ._tune_loss import _checkpointing
 
 #: The plant fields :func:`fit_coupled` can fit, each with how it is optimized.
 COUPLED_FIT_FIELDS = {"a1": "log", "a2": "log", "b": "log", "bias_duty": "linear"}
@@ -160,7 +159,7 @@ def fit_coupled(tentacle: Tentacle, duty, x, *, names=tuple(COUPLED_FIT_FIELDS),
              np.float32(tentacle.tip_payload_kg), tentacle.stiffness_nm_per_rad[:, None], tentacle.gravity_m_s2)
     setpoints = jnp.asarray(duty - segment.DUTY_CENTER, jnp.float32)
     measured = jnp.asarray(x[::RECORD_EVERY][: -(-n_ticks // RECORD_EVERY)], jnp.float32)
-    static = dict(n_ticks=int(n_ticks), checkpoint_ticks=_checkpointing(checkpoint_ticks, batch, n_ticks))
+    static = dict(n_ticks=int(n_ticks), checkpoint_ticks=checkpointing(checkpoint_ticks, batch, n_ticks))
     args = (base, columns, shape, setpoints, measured)
     value_and_grad = functools.partial(_value_and_grad, **static)
     z = {k: np.asarray(np.log(getattr(base, k)) if COUPLED_FIT_FIELDS[k] == "log" else getattr(base, k), np.float32)
@@ -183,3 +182,34 @@ def fit_coupled(tentacle: Tentacle, duty, x, *, names=tuple(COUPLED_FIT_FIELDS),
                       for b in range(batch))
     return CoupledFit(plants, tentacles, np.asarray(losses), np.degrees(np.sqrt(errors)),
                       np.degrees(np.sqrt(start_errors)))
+
+
+#: The first seconds of each tentacle's run that identify it, and the fit's Adam steps
+#: (``tentacle experiment compare --identify``, ``examples/identify_coupled.py``).
+IDENT_S = 5.0
+IDENT_ITERATIONS = 60
+
+
+def identify_tentacles(tentacle: Tentacle, plants: sims.PlantParams, x_d, *, ident_s: float = IDENT_S,
+                       iterations: int = IDENT_ITERATIONS, coupling: str = "distributed", seed: int = 0,
+                       noise_seeds=None) -> CoupledFit:
+    """Identify B tentacles built as ``tentacle`` describes them with the plants ``plants``
+    ``(S, B)``: each runs the first ``ident_s`` [s] of the path ``x_d`` ``(T, S)`` [rad] (100 Hz
+    rows) from rest on the description's two-channel plan and its controllers, on the plant
+    ``coupling`` (default the distributed-mass one), recorded at 1 kHz, and is fitted by
+    :func:`fit_coupled` (``iterations`` steps). ``seed``, ``noise_seeds``: the sensor noise's."""
+    from ._feedforward import model_geometry, plan_channels
+    from ._rollout import tentacle_rollout
+
+    ctrl = tentacle.controllers
+    dt = float(np.asarray(ctrl.dt_s).reshape(-1)[0])
+    every = int(round(0.01 / dt))
+    u_c, u_ff = plan_channels(ctrl.model, model_geometry(tentacle), tentacle.plants, x_d, every, dt,
+                              feedforward="two-channel")
+    geo = geometry(tentacle.lengths_m[:, None], tentacle.twists_rad[:, None], tentacle.masses_kg[:, None],
+                   tentacle.tip_payload_kg, tentacle.stiffness_nm_per_rad[:, None], np.asarray(plants.a1),
+                   tentacle.gravity_m_s2)
+    run = tentacle_rollout(segment_columns(ctrl), plants, geo, u_c, every, float(check_positive("ident_s", ident_s)),
+                           coupling=coupling, seed=seed, record_hz=1.0 / dt, chunk_s=min(5.0, ident_s),
+                           feedforward=u_ff, controller=segment.adaptive_mrac(), noise_seeds=noise_seeds)
+    return fit_coupled(tentacle, run.duty, run.x, iterations=iterations)

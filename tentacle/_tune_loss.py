@@ -46,7 +46,7 @@ from segment.internal import ParameterError, check_positive, check_positive_int,
 
 from . import _plan
 from ._chain import geometry
-from ._closed_loop import tentacle_closed_loop
+from ._closed_loop import checkpointing, tentacle_closed_loop
 from ._compare import HELD_OUT_SEED
 from ._description import Tentacle, batch_plants, read_tentacle, with_law
 from ._description_checks import check_feedforward
@@ -192,20 +192,6 @@ def _mean_loss(z, batch: _Batch, fixed: _Fixed, **static):
     return parts[0], parts[1]
 
 
-#: Ticks per rematerialized block where the gradient is checkpointed.
-CHECKPOINT_TICKS = 250
-#: The most tentacles x ticks one gradient runs as a plain scan (16 tentacles x 8 s at 1 kHz: 128,000).
-PLAIN_SCAN_TICKS = 16 * 8000
-
-
-def _checkpointing(checkpoint_ticks, tentacles: int, n_ticks: int):
-    if checkpoint_ticks == "auto":
-        return None if tentacles * n_ticks <= PLAIN_SCAN_TICKS else CHECKPOINT_TICKS
-    if checkpoint_ticks is None:
-        return None
-    return check_positive_int("checkpoint_ticks", checkpoint_ticks)
-
-
 _STATIC = ("every", "n_ticks", "plant", "checkpoint_ticks")
 # Module-level programs, every array an argument: a second problem of the same shapes (a test, a
 # second tune in one process) reuses the traced and compiled programs.
@@ -248,7 +234,7 @@ def tune_problem(config=None, *, law: str = "combined", train: int = 64, validat
     ``checkpoint_ticks``: ticks per rematerialized block of the gradient, ``None`` for one plain
     scan, ``"auto"`` (the default) for a plain scan while ``step_tentacles`` (the tentacles one
     gradient takes, default ``train``) times the horizon's ticks is at most
-    :data:`PLAIN_SCAN_TICKS`, else blocks of :data:`CHECKPOINT_TICKS` (a plain scan keeps every
+    :data:`tentacle.PLAIN_SCAN_TICKS`, else blocks of 250 ticks (a plain scan keeps every
     tick's residuals, but compiles faster: measured, 85 against 102 s, the step as fast)."""
     train = check_positive_int("train", train)
     validate = int(validate)
@@ -303,7 +289,7 @@ def tune_problem(config=None, *, law: str = "combined", train: int = 64, validat
                    jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), ctrl.model), targets, m_star, goal, weight,
                    jnp.float32(dt))
     static = dict(every=every, n_ticks=n_ticks, plant=plant,
-                  checkpoint_ticks=_checkpointing(checkpoint_ticks, step_tentacles or train, n_ticks))
+                  checkpoint_ticks=checkpointing(checkpoint_ticks, step_tentacles or train, n_ticks))
     value_and_grad = functools.partial(_value_and_grad, fixed=fixed, **static)
     loss = functools.partial(_loss, fixed=fixed, **static)
     channels = functools.partial(_channels_jit, fixed=fixed, every=every)

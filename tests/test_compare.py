@@ -193,3 +193,21 @@ def test_the_papers_experiments_refuse_the_comparisons_flags(cli):
     r = cli("experiment", "sine", "--batch", "3")
     assert r.returncode == 2 and "--batch" in r.stderr and "compare" in r.stderr
 
+
+
+@pytest.mark.slow  # identifies the held-out tentacles (the 2-segment coupled gradient, cached between runs)
+def test_identified_rows_plan_each_held_out_tentacle_on_its_own_fit():
+    """``identify=True`` adds the two-channel rows planned on each held-out tentacle's own fit
+    (its first seconds, through the coupled model), which explains that run better than the
+    description did; the targets weigh them with the two-channel rows."""
+    result = tentacle.compare(laws=("combined",), scenarios=("figure-eight",), batch=2, segments=2, duration_s=4.0,
+                              identify=True, ident_s=2.5, ident_iterations=15)
+    rows = {r["feedforward"]: r for r in result.rows}
+    assert set(rows) == {"eq9-10", "two-channel", "two-channel, identified"} and result.parameters["identify"]
+    fit = rows["two-channel, identified"]["identified"]
+    assert fit["ident_s"] == 2.5 and fit["iterations"] == 15
+    assert fit["model_rms_deg"][0] < fit["start_model_rms_deg"][0] and _finite(fit["model_rms_deg"])
+    assert _finite(rows["two-channel, identified"]["tip_rms_mm"])
+    best = min((rows[ff] for ff in ("two-channel", "two-channel, identified")), key=lambda r: r["tip_rms_mm"][0])
+    assert result.targets[0]["row"]["feedforward"] == best["feedforward"]
+    assert "identified" not in rows["two-channel"]

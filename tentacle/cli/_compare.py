@@ -24,7 +24,7 @@ _FLAGS = {"laws": "--laws", "scenarios": "--scenarios", "tuned": "--tuned", "hel
           "n_segments": "--segments"}
 #: The flags only ``compare`` takes (``dest`` -> flag).
 _OWN = {"batch": "--batch", "tuned": "--tuned", "laws": "--laws", "scenarios": "--scenarios",
-        "held_out_seed": "--held-out-seed", "segments": "--segments", "config": "--config"}
+        "held_out_seed": "--held-out-seed", "segments": "--segments", "config": "--config", "identify": "--identify"}
 
 
 def add_compare_args(parser) -> None:
@@ -44,6 +44,9 @@ def add_compare_args(parser) -> None:
                         "trains on other seeds)")
     g.add_argument("--segments", type=int, metavar="N", help="resize the tentacle to N segments")
     g.add_argument("--config", metavar="TOML", help="the tentacle description (default: the shipped one)")
+    g.add_argument("--identify", action="store_true", default=None,
+                   help="also rows 'two-channel, identified': each held-out tentacle identified from its first 5 s "
+                        "through the coupled model (tentacle.fit_coupled), its plan made on its own fit")
 
 
 def with_compare(otherwise):
@@ -83,7 +86,8 @@ def cmd_compare(args) -> int:
                          "(steps); drop --actuators")
     if sims.process_count() > 1:
         raise ValueError("experiment compare runs in one process (drop --processes and the job flags)")
-    kwargs = dict(seed=args.seed, pwm=args.pwm, config=args.config, tuned=args.tuned, segments=args.segments)
+    kwargs = dict(seed=args.seed, pwm=args.pwm, config=args.config, tuned=args.tuned, segments=args.segments,
+                  identify=bool(args.identify))
     if args.laws is not None:
         kwargs["laws"] = choice_list("--laws", args.laws, segment.LAWS)
     if args.scenarios is not None:
