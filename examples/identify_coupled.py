@@ -4,7 +4,8 @@
 
 Held-out tentacles (fabrication variance) on the distributed-mass plant: a first ``IDENT_S``
 seconds of the figure-eight on the description's nominal plan, recorded at 1 kHz; each segment's
-a1, a2, b and duty bias fitted through the lumped coupled model (``tentacle.fit_coupled``); then
+a1, a2, b and duty bias fitted through the lumped coupled model (``tentacle.identify_tentacles``,
+``tentacle.fit_coupled``); then
 the whole 20 s path planned on each tentacle's own fit, scored against the nominal plan.
 Defaults: 8 tentacles, 5 s, 60 iterations, the shipped 8 segments, the figure-eight.
 """
@@ -14,7 +15,6 @@ import sys
 import jax
 import numpy as np
 
-import segment
 import tentacle
 
 n = int(sys.argv[1]) if len(sys.argv) > 1 else 8
@@ -27,16 +27,7 @@ desc = tentacle.resize(tentacle.read_tentacle(), segments, 0)
 desc = tentacle.with_law(desc, "combined")._replace(feedforward="two-channel")
 plan, _, _ = tentacle.plan_path(desc, trajectory, 20.0, 0)
 plants = tentacle.held_out_plants(desc, n)
-ctrl = desc.controllers
-u_c, u_ff = tentacle.plan_channels(ctrl.model, tentacle.model_geometry(desc), desc.plants, plan.x_d, 10, 0.001,
-                                   feedforward="two-channel")
-geo = tentacle.geometry(desc.lengths_m[:, None], desc.twists_rad[:, None], desc.masses_kg[:, None],
-                        desc.tip_payload_kg, desc.stiffness_nm_per_rad[:, None], np.asarray(plants.a1),
-                        desc.gravity_m_s2)
-first = tentacle.tentacle_rollout(tentacle.segment_columns(ctrl), plants, geo, u_c, 10, ident_s,
-                                  coupling="distributed", seed=123, record_hz=1000.0, feedforward=u_ff,
-                                  controller=segment.adaptive_mrac())
-fit = tentacle.fit_coupled(desc, first.duty, first.x, iterations=iterations)
+fit = tentacle.identify_tentacles(desc, plants, plan.x_d, ident_s=ident_s, iterations=iterations, seed=123)
 print(f"fit of {n} tentacles x {segments} segments from {ident_s:g} s: model RMS {np.median(fit.start_rms_deg):.2f} -> "
       f"{np.median(fit.rms_deg):.2f} deg (median)")
 

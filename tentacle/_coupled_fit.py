@@ -36,6 +36,7 @@ from segment.internal import ParameterError, check_positive, check_positive_int
 from ._chain import geometry
 from ._closed_loop import checkpointing, tentacle_closed_loop
 from ._description import Tentacle
+from ._plan import COORDINATOR_HZ
 from ._rollout import segment_columns
 
 #: The plant fields :func:`fit_coupled` can fit, each with how it is optimized.
@@ -203,7 +204,7 @@ def identify_tentacles(tentacle: Tentacle, plants: sims.PlantParams, x_d, *, ide
 
     ctrl = tentacle.controllers
     dt = float(np.asarray(ctrl.dt_s).reshape(-1)[0])
-    every = int(round(0.01 / dt))
+    every = int(round(1.0 / (COORDINATOR_HZ * dt)))  # the coordinator's 100 Hz updates
     u_c, u_ff = plan_channels(ctrl.model, model_geometry(tentacle), tentacle.plants, x_d, every, dt,
                               feedforward="two-channel")
     geo = geometry(tentacle.lengths_m[:, None], tentacle.twists_rad[:, None], tentacle.masses_kg[:, None],
