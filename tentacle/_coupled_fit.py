@@ -45,8 +45,11 @@ COUPLED_FIT_FIELDS = {"a1": "log", "a2": "log", "b": "log", "bias_duty": "linear
 RECORD_EVERY = 10
 #: The fewest ticks a fit accepts (0.5 s at 1 kHz: a few of the slow pole's time constants).
 MIN_TICKS = 500
-#: A run "at rest" at its start: the first reading within this of 0 [rad].
+#: A run "at rest" at its start: the mean of its first :data:`REST_TICKS` readings within this
+#: of 0 [rad] (one reading is not enough: 2048 of them, 256 tentacles x 8 segments, had one at
+#: 4 sigma of the sensor noise, 1.7 deg).
 REST_RAD = 0.02
+REST_TICKS = 20
 
 
 class CoupledFit(NamedTuple):
@@ -87,10 +90,10 @@ def _check_run(duty, x, n_seg: int):
             raise ParameterError(name, f"{name} is not finite at tick {bad[0]}, segment {bad[1]}")
     if np.any((duty < 0.0) | (duty > 100.0)):
         raise ParameterError("duty", "duty must be in [0, 100] %")
-    start = np.abs(x[0]).max()
+    start = np.abs(np.mean(x[:REST_TICKS], axis=0)).max()
     if start > REST_RAD:
-        raise ParameterError("x", f"the run must start at rest: its first reading is {np.degrees(start):.2f} deg "
-                                  f"(at most {np.degrees(REST_RAD):.2f})")
+        raise ParameterError("x", f"the run must start at rest: its first {REST_TICKS} readings average "
+                                  f"{np.degrees(start):.2f} deg (at most {np.degrees(REST_RAD):.2f})")
     return duty, x
 
 
