@@ -75,3 +75,14 @@ def test_unknown_fields_and_bad_settings_are_named(run):
         with pytest.raises(segment.ParameterError) as info:
             tentacle.fit_coupled(desc, trace.duty, trace.x, **kwargs)
         assert info.value.parameter == parameter
+
+
+@pytest.mark.slow  # the fit's programs (cached between runs; the shapes of the test above)
+def test_one_noisy_first_reading_is_still_a_run_from_rest(run):
+    """'At rest' is the mean of the first readings: one reading at 4 sigma of the sensor noise (1.7 deg,
+    as one of 2048 did at 256 tentacles x 8 segments) does not refuse the run."""
+    desc, _, trace = run
+    x = trace.x.copy()
+    x[0, 0, 0] += np.radians(1.7)
+    fit = tentacle.fit_coupled(desc, trace.duty, x, iterations=1)
+    assert fit.loss_rad2.shape == (1,) and np.all(np.isfinite(fit.rms_deg))
