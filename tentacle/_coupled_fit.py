@@ -36,8 +36,9 @@ from segment.internal import ParameterError, check_positive, check_positive_int
 from ._chain import geometry
 from ._closed_loop import checkpointing, tentacle_closed_loop
 from ._description import Tentacle
+from ._feedforward import model_geometry, plan_channels
 from ._plan import COORDINATOR_HZ
-from ._rollout import segment_columns
+from ._rollout import segment_columns, tentacle_rollout
 
 #: The plant fields :func:`fit_coupled` can fit, each with how it is optimized.
 COUPLED_FIT_FIELDS = {"a1": "log", "a2": "log", "b": "log", "bias_duty": "linear"}
@@ -113,14 +114,14 @@ def _per_tentacle(z, base, columns, shape, setpoints, measured, n_ticks: int, ch
 
 
 def _total(z, base, columns, shape, setpoints, measured, n_ticks: int, checkpoint_ticks):
-    """The sum of the tentacles' losses [(0.01 rad)^2]: each tentacle's parameters get their own
-    loss's gradient."""
-    return jnp.sum(_per_tentacle(z, base, columns, shape, setpoints, measured, n_ticks, checkpoint_ticks)) * 1e4
+    """The sum of the tentacles' losses [(0.01 rad)^2] (each tentacle's parameters get their own
+    loss's gradient), and each tentacle's mean squared error ``(B,)`` [rad^2] beside it."""
+    errors = _per_tentacle(z, base, columns, shape, setpoints, measured, n_ticks, checkpoint_ticks)
+    return jnp.sum(errors) * 1e4, errors
 
 
 _STATIC = ("n_ticks", "checkpoint_ticks")
-_errors = jax.jit(_per_tentacle, static_argnames=_STATIC)
-_value_and_grad = jax.jit(jax.value_and_grad(_total), static_argnames=_STATIC)
+_value_and_grad = jax.jit(jax.value_and_grad(_total, has_aux=True), static_argnames=_STATIC)
 
 
 def fit_coupled(tentacle: Tentacle, duty, x, *, names=tuple(COUPLED_FIT_FIELDS), iterations: int = 60,
@@ -170,16 +171,17 @@ def fit_coupled(tentacle: Tentacle, duty, x, *, names=tuple(COUPLED_FIT_FIELDS),
          for k in names}
     if any(not np.all(np.isfinite(v)) for v in z.values()):
         raise ParameterError("tentacle", f"the description's plants must have finite, positive {', '.join(names)}")
-    start_errors = np.asarray(_errors(z, *args, **static))
     optimizer = optax.adam(learning_rate)
     state = optimizer.init(z)
-    losses = []
+    losses, start_errors = [], None
     for _ in range(iterations):
-        value, grads = value_and_grad(z, *args)
+        (value, errors), grads = value_and_grad(z, *args)
+        start_errors = np.asarray(errors) if start_errors is None else start_errors
         losses.append(float(value) / 1e4 / batch)
         updates, state = optimizer.update(grads, state, z)
         z = jax.tree.map(np.asarray, optax.apply_updates(z, updates))
-    errors = np.asarray(_errors(z, *args, **static))
+    # the fitted parameters' errors: the same program once more (its gradient unused), not a second one to compile
+    errors = np.asarray(value_and_grad(z, *args)[0][1])
     fitted = {k: np.asarray(np.exp(v) if COUPLED_FIT_FIELDS[k] == "log" else v, float) for k, v in z.items()}
     plants = base._replace(**fitted)
     tentacles = tuple(tentacle._replace(plants=jax.tree.map(lambda a, b=b: np.asarray(a, float)[:, b], plants))
@@ -194,17 +196,13 @@ IDENT_S = 5.0
 IDENT_ITERATIONS = 60
 
 
-def identify_tentacles(tentacle: Tentacle, plants: sims.PlantParams, x_d, *, ident_s: float = IDENT_S,
-                       iterations: int = IDENT_ITERATIONS, coupling: str = "distributed", seed: int = 0,
-                       noise_seeds=None) -> CoupledFit:
-    """Identify B tentacles built as ``tentacle`` describes them with the plants ``plants``
-    ``(S, B)``: each runs the first ``ident_s`` [s] of the path ``x_d`` ``(T, S)`` [rad] (100 Hz
-    rows) from rest on the description's two-channel plan and its controllers, on the plant
-    ``coupling`` (default the distributed-mass one), recorded at 1 kHz, and is fitted by
-    :func:`fit_coupled` (``iterations`` steps). ``seed``, ``noise_seeds``: the sensor noise's."""
-    from ._feedforward import model_geometry, plan_channels
-    from ._rollout import tentacle_rollout
-
+def two_channel_run(tentacle: Tentacle, plants: sims.PlantParams, x_d, duration_s: float, *, coupling: str,
+                    seed: int = 0, record_hz: float = segment.RECORD_HZ_PAPER, noise_seeds=None):
+    """B tentacles built as ``tentacle`` describes them with the plants ``plants`` ``(S, B)``,
+    run from rest for ``duration_s`` [s] along ``x_d`` ``(T, S)`` [rad] (100 Hz rows) on the
+    description's two-channel plan (planned on its own lumped model) and its controllers
+    (:func:`segment.adaptive_mrac`), on the plant ``coupling``: a :class:`tentacle.TentacleTrace`
+    recorded at ``record_hz``. ``seed``, ``noise_seeds``: the sensor noise's."""
     ctrl = tentacle.controllers
     dt = float(np.asarray(ctrl.dt_s).reshape(-1)[0])
     every = int(round(1.0 / (COORDINATOR_HZ * dt)))  # the coordinator's 100 Hz updates
@@ -213,7 +211,20 @@ def identify_tentacles(tentacle: Tentacle, plants: sims.PlantParams, x_d, *, ide
     geo = geometry(tentacle.lengths_m[:, None], tentacle.twists_rad[:, None], tentacle.masses_kg[:, None],
                    tentacle.tip_payload_kg, tentacle.stiffness_nm_per_rad[:, None], np.asarray(plants.a1),
                    tentacle.gravity_m_s2)
-    run = tentacle_rollout(segment_columns(ctrl), plants, geo, u_c, every, float(check_positive("ident_s", ident_s)),
-                           coupling=coupling, seed=seed, record_hz=1.0 / dt, chunk_s=min(5.0, ident_s),
-                           feedforward=u_ff, controller=segment.adaptive_mrac(), noise_seeds=noise_seeds)
+    return tentacle_rollout(segment_columns(ctrl), plants, geo, u_c, every, duration_s, coupling=coupling, seed=seed,
+                            record_hz=record_hz, chunk_s=min(5.0, duration_s), feedforward=u_ff,
+                            controller=segment.adaptive_mrac(), noise_seeds=noise_seeds)
+
+
+def identify_tentacles(tentacle: Tentacle, plants: sims.PlantParams, x_d, *, ident_s: float = IDENT_S,
+                       iterations: int = IDENT_ITERATIONS, coupling: str = "distributed", seed: int = 0,
+                       noise_seeds=None) -> CoupledFit:
+    """Identify B tentacles built as ``tentacle`` describes them with the plants ``plants``
+    ``(S, B)``: each runs the first ``ident_s`` [s] of the path ``x_d`` ``(T, S)`` [rad] (100 Hz
+    rows) from rest (:func:`two_channel_run`, on the plant ``coupling``, default the
+    distributed-mass one), recorded at 1 kHz, and is fitted by :func:`fit_coupled`
+    (``iterations`` steps). ``seed``, ``noise_seeds``: the sensor noise's."""
+    dt = float(np.asarray(tentacle.controllers.dt_s).reshape(-1)[0])
+    run = two_channel_run(tentacle, plants, x_d, float(check_positive("ident_s", ident_s)), coupling=coupling,
+                          seed=seed, record_hz=1.0 / dt, noise_seeds=noise_seeds)
     return fit_coupled(tentacle, run.duty, run.x, iterations=iterations)

@@ -29,16 +29,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-import segment
 from segment.internal import ParameterError, check_positive, check_positive_int
 
 from . import _plan
-from ._chain import geometry
 from ._compare import HELD_OUT_SEED, held_out_plants
+from ._coupled_fit import two_channel_run
 from ._description import Tentacle
 from ._dynamics import COUPLINGS
-from ._feedforward import model_geometry, plan_channels
-from ._rollout import segment_columns, tentacle_rollout
 from ._tune_loss import _Batch, tune_problem, with_gains
 
 
@@ -123,16 +120,7 @@ def held_out_tip_rms(tentacle: Tentacle, plants, plan: _plan.Plan, *, duration_s
     """Tip RMS [mm] per tentacle ``(B,)`` of ``tentacle`` (its gains, laws and two-channel plan)
     on ``plants`` ``(S, B)`` along ``plan`` over ``duration_s``, scored as ``tentacle sim``
     scores (after the blend from rest, 40 Hz records); ``seed``: the sensor noise's."""
-    ctrl = tentacle.controllers
-    dt = float(np.asarray(ctrl.dt_s).reshape(-1)[0])
-    every = int(round(1.0 / (_plan.COORDINATOR_HZ * dt)))
-    u_c, u_ff = plan_channels(ctrl.model, model_geometry(tentacle), tentacle.plants, plan.x_d, every, dt,
-                              feedforward="two-channel")
-    a1 = np.asarray(plants.a1)
-    geo = geometry(tentacle.lengths_m[:, None], tentacle.twists_rad[:, None], tentacle.masses_kg[:, None],
-                   tentacle.tip_payload_kg, tentacle.stiffness_nm_per_rad[:, None], a1, tentacle.gravity_m_s2)
-    trace = tentacle_rollout(segment_columns(ctrl), plants, geo, u_c, every, duration_s, coupling=coupling, seed=seed,
-                             chunk_s=min(5.0, duration_s), feedforward=u_ff, controller=segment.adaptive_mrac())
+    trace = two_channel_run(tentacle, plants, plan.x_d, duration_s, coupling=coupling, seed=seed)
     r, s, nb = trace.q.shape
     tips = _plan.tip_path(tentacle.lengths_m, tentacle.twists_rad, np.moveaxis(trace.q, 2, 1).reshape(r * nb, s))
     tips = tips.reshape(r, nb, 3).transpose(0, 2, 1)
@@ -218,7 +206,7 @@ def tune(config=None, *, law: str = "combined", train: int = 64, batch: int | No
         return jax.tree.map(jnp.clip, z, low, high), opt_state
 
     result_held = dict(tentacles=held_out, seed=HELD_OUT_SEED, duration_s=path_duration_s, plant=eval_plant)
-    before = _Background(lambda: None)
+    before = None
     if held_out:
         plants = held_out_plants(tentacle, held_out, HELD_OUT_SEED)
         score = functools.partial(held_out_tip_rms, plants=plants, plan=problem.plan, duration_s=path_duration_s,
@@ -256,9 +244,8 @@ def tune(config=None, *, law: str = "combined", train: int = 64, batch: int | No
         raise ValueError("tune: the loss or its gradient is not finite at the starting gains")
     gains = {k: np.asarray(np.exp(np.asarray(v, float)), float) for k, v in kept.items()}
     tuned = with_gains(tentacle, gains)
-    rms_before = before.result()
     if held_out:
-        for name, rms in (("before", rms_before), ("after", None)):
+        for name, rms in (("before", before.result()), ("after", None)):
             result_held[name] = _stats(score(tuned) if rms is None else rms)
             report(dict(stage="held-out", which=name, elapsed_s=time.perf_counter() - t_start, **result_held[name]))
     listed = lambda d: {k: [float(x) for x in v] for k, v in d.items()}  # noqa: E731
