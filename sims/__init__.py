@@ -40,7 +40,9 @@ from ._plant import (
     measure,
     sensor_noise,
     soft_limit,
+    soft_limit_inverse,
     valve_input,
+    valve_inverse,
 )
 from ._plant import actuate as plant_actuate
 from ._plant import core_step as plant_core_step
@@ -121,6 +123,8 @@ __all__ = [
     "sensor_noise",
     "sine",
     "soft_limit",
+    "soft_limit_inverse",
+    "valve_inverse",
     "step",
     "steps",
     "tick_count",

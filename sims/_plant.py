@@ -43,6 +43,9 @@ MAX_DELAY_TICKS = 127
 DELAY_LINE_LEN = MAX_DELAY_TICKS + 1
 #: Fraction of ``moment_limit`` up to which the moment limit is exactly linear.
 MOMENT_KNEE = 0.8
+#: How far from the knee toward the moment limit :func:`soft_limit_inverse` goes at most (the
+#: input there is 0.8 + 0.2 * 99 = 20.6 times the limit: beyond any duty's reach).
+INVERSE_REACH = 0.99
 #: Valve PWM modes: ``averaged`` (mean input) or ``switched`` (60 Hz ripple).
 PWM_MODES = ("averaged", "switched")
 
@@ -211,6 +214,30 @@ def soft_limit(u, limit):
     mag = xp.abs(u)
     z = xp.maximum(mag - knee, 0.0) * (1.0 / span)
     return xp.sign(u) * xp.minimum(mag, knee + span * z / (1.0 + z))
+
+
+def soft_limit_inverse(moment, limit):
+    """The input ``u`` whose :func:`soft_limit` is ``moment``: the identity up to the knee
+    ``k = 0.8 limit``, then ``k + s z`` with ``z = w / (1 - w)``, ``w = (|moment| - k) / s``.
+    A moment at or beyond the limit has no input; it gets the one whose moment is
+    :data:`INVERSE_REACH` of the way from the knee to the limit (a large input the duty clamp
+    then bounds). NumPy in, NumPy out."""
+    moment, limit = np.asarray(moment, float), np.asarray(limit, float)
+    knee = MOMENT_KNEE * limit
+    span = limit - knee
+    mag = np.abs(moment)
+    w = np.clip((mag - knee) / span, 0.0, INVERSE_REACH)
+    return np.sign(moment) * np.where(mag > knee, knee + span * w / (1.0 - w), mag)
+
+
+def valve_inverse(params: PlantParams, moment) -> np.ndarray:
+    """The shifted duty ``duty - 50`` [duty units] whose valves, chambers and moment limit
+    (:func:`actuate`'s chain, averaged PWM, the drift at 1) deliver ``moment`` [duty units]:
+    ``v = soft_limit_inverse(moment, moment_limit)``, then ``(v - bias_duty) / gain_pos`` where
+    that is >= 0, else ``/ gain_neg``. Not clamped (a moment beyond the limit or the clamp asks
+    for more than the valves give). ``params``' leaves broadcast against ``moment``; NumPy."""
+    v = soft_limit_inverse(moment, params.moment_limit) - np.asarray(params.bias_duty, float)
+    return np.where(v >= 0.0, v / np.asarray(params.gain_pos, float), v / np.asarray(params.gain_neg, float))
 
 
 def valve_input(duty, t, pwm_hz, dt, switched: bool):

@@ -14,10 +14,10 @@ a piecewise-constant-curvature arc. This face re-exports the tentacle body; it d
   :func:`tip_positions`, :func:`mass_matrix`, :func:`gravity_moments`, :func:`coupling_force`.
 * The coordinator's coupled feedforward (the whole tentacle's inverse dynamics):
   :func:`plan_feedforward`, :func:`plan_channels`, :func:`inverse_dynamics_duty`, :func:`two_channel_setpoints`,
-  :func:`evaluate_feedforward`.
+  :func:`valve_duty`, :func:`evaluate_feedforward`.
 * Planning at the coordinator's 100 Hz: paths (:func:`figure_eight`, :func:`circle`,
   :func:`waypoints`, :func:`knob_angles`), :func:`plan_tip_path` (its poses balanced by
-  :func:`pose_demand`), :func:`plan_angles`,
+  :func:`pose_demand`; :func:`rebalance_plan` on another tentacle's), :func:`plan_angles`,
   :func:`plan_path`, and the inverse-dynamic setpoints :func:`plan_setpoints` (eq. 9-10).
 * Runs: :func:`tentacle_rollout` (the fast batched simulator, NumPy out),
   :func:`tentacle_closed_loop` (pure JAX, for ``jit``, ``vmap`` and ``grad``), and the main job
@@ -91,6 +91,7 @@ from ._feedforward import (
     plan_feedforward,
     two_channel_setpoints,
     two_channel_tip_rms,
+    valve_duty,
 )
 from ._fit import FitReport, fit_files, fitted_description, read_segment_config, write_segment_config
 from ._ik import IKResult, solve_ik, solve_ik_trajectory
@@ -123,6 +124,7 @@ from ._plan import (
     pose_demand,
     read_angles_csv,
     read_waypoints_csv,
+    rebalance_plan,
     resample,
     tip_path,
     waypoints,
@@ -184,6 +186,7 @@ __all__ = [
     "model_geometry",
     "Plan",
     "plan_angles",
+    "rebalance_plan",
     "plan_channels",
     "plan_feedforward",
     "plan_path",
@@ -239,6 +242,7 @@ __all__ = [
     "tip_positions",
     "two_channel_setpoints",
     "two_channel_tip_rms",
+    "valve_duty",
     "waypoints",
     "write_segment_config",
     "fitted_description",

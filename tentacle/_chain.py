@@ -23,18 +23,19 @@ class Geometry(NamedTuple):
         lengths_m: arc lengths [m].
         cos_twist, sin_twist: the twist of each segment's bending plane about the
             backbone, relative to the previous one (as cosine and sine).
-        tip_mass_kg: the mass lumped at each segment's tip [kg]: the next segment's
-            mass, and the payload at the last tip.
+        tip_mass_kg: the mass lumped at each segment's tip [kg]: half its own mass and
+            half the next segment's (each segment's mass split between its two ends), and
+            the payload at the last tip.
         inertia: ``J_i = k_i / a1_i`` [kg m^2], the segment's own inertia (in the
             ``distributed`` model only the scale of its identified core: ``K = a1 J``,
             ``D = a2 J``, ``B = b J``).
         gravity: gravity in the base frame [m/s^2], ``(3,)`` or ``(3,) + batch``.
         arc_mass_kg: each segment's own mass [kg], which the ``distributed`` coupling
-            spreads along its arc (the lumped models put it at the previous tip, inside
+            spreads along its arc (the lumped models split it between its two ends, inside
             ``tip_mass_kg``); ``None`` where only the lumped models run. The
             ``distributed`` model keeps at tip ``t`` what ``tip_mass_kg`` holds beyond the
-            next segment's own mass, ``tip_mass_kg[t] - arc_mass_kg[t + 1]`` (0 from
-            :func:`geometry`), and the payload ``tip_mass_kg[-1]`` at the last tip.
+            halves of the two segments that meet there, ``tip_mass_kg[t] - (arc_mass_kg[t] +
+            arc_mass_kg[t + 1]) / 2`` (0 from :func:`geometry`), and the payload at the last tip.
     """
 
     lengths_m: jnp.ndarray
@@ -75,8 +76,8 @@ def default_stiffness(lengths_m, masses_kg, payload_kg: float, a1, gravity_m_s2)
 def geometry(lengths_m, twists_rad, masses_kg, payload_kg, stiffness_nm_per_rad, a1, gravity) -> Geometry:
     """The :class:`Geometry` of a tentacle from its description's numbers (any batch).
 
-    ``tip_mass_kg = (m_1, ..., m_(S-1), payload)`` [kg] (each segment carries the next one's
-    mass, the last the payload), ``inertia = stiffness / a1`` [kg m^2], the twists [rad] as
+    ``tip_mass_kg = ((m_0 + m_1) / 2, ..., (m_(S-2) + m_(S-1)) / 2, m_(S-1) / 2 + payload)``
+    [kg] (each segment's mass split between its two ends; the base's half does not move), ``inertia = stiffness / a1`` [kg m^2], the twists [rad] as
     cosine and sine, ``arc_mass_kg = masses_kg`` (for the ``distributed`` coupling); per-segment
     arguments ``(S,) + batch``, ``payload_kg`` scalar or ``batch``.
 
@@ -94,7 +95,7 @@ def geometry(lengths_m, twists_rad, masses_kg, payload_kg, stiffness_nm_per_rad,
     lengths_m = xp.asarray(lengths_m, dtype)
     masses = xp.asarray(masses_kg, dtype)
     payload = xp.broadcast_to(xp.asarray(payload_kg, dtype), masses.shape[1:])
-    tip_mass = xp.concatenate([masses[1:], payload[None]], axis=0)
+    tip_mass = xp.concatenate([0.5 * (masses[:-1] + masses[1:]), (0.5 * masses[-1] + payload)[None]], axis=0)
     twists = xp.asarray(twists_rad, dtype)
     inertia = xp.asarray(stiffness_nm_per_rad, dtype) / xp.asarray(a1, dtype)
     return Geometry(lengths_m, xp.cos(twists), xp.sin(twists), tip_mass, inertia, xp.asarray(gravity, dtype),

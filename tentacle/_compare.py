@@ -16,7 +16,9 @@ scenario           what runs                                       feedforward
 
 With ``identify=True`` the tentacle scenarios also have the rows :data:`IDENTIFIED`
 (``"two-channel, identified"``): each held-out tentacle identified from its first seconds
-(:func:`tentacle.identify_tentacles`), its two-channel plan made on its own fit.
+(:func:`tentacle.identify_tentacles`), its two-channel plan made on its own fit: the tip path's
+poses balanced on its own duty demand (:func:`tentacle.rebalance_plan`) and its inputs planned on
+its own lumped model, as ``tentacle sim`` plans a fitted description.
 
 The actuator scenarios are :mod:`tentacle._compare_actuators`. The tentacle scenarios run on
 **held-out tentacles** only: ``batch`` draws of fabrication variance
@@ -82,7 +84,7 @@ from ._compare_actuators import (
 from ._coupled_fit import IDENT_ITERATIONS, IDENT_S, identify_tentacles
 from ._description import batch_plants, read_tentacle, resize, with_law
 from ._feedforward import model_geometry, plan_channels
-from ._plan import default_balance, plan_path
+from ._plan import default_balance, plan_path, rebalance_plan
 from ._rollout import segment_columns, tentacle_rollout
 
 #: The fabrication seed of the held-out tentacles (:func:`tentacle.batch_plants`); ``tentacle
@@ -163,7 +165,7 @@ def compare(config=None, *, laws=segment.LAWS, scenarios=SCENARIOS, batch: int =
         identify: also the rows :data:`IDENTIFIED`: each held-out tentacle identified first
             (:func:`tentacle.identify_tentacles`: the first ``ident_s`` [s] of its figure-eight,
             ``ident_iterations`` Adam steps, another sensor noise than the scored runs'), its
-            two-channel plan made on its own fit; the targets count them as the coupled
+            two-channel plan (poses and inputs) made on its own fit; the targets count them as the coupled
             feedforward they are.
         progress: ``progress(done_s, total_s)`` of the tentacle rollout.
     """
@@ -251,13 +253,22 @@ def _tentacle_rows(tentacle, configs, scenarios, batch, duration_s, held_out_see
     feedforwards, fitted = COMPARE_FEEDFORWARDS, None
     if identify:
         feedforwards += (IDENTIFIED,)
-        plans.update({(s, IDENTIFIED): plans[s, "two-channel"] for s in scenarios})
         first = plans.get(("figure-eight", "two-channel")) or plans.get(("payload", "two-channel")) or plan_path(
             tentacle, "figure-eight", duration_s, seed, balance=default_balance("two-channel"))[0]
         other_noise = sims.internal.noise_seeds(np.uint32((seed + 1) % 2**32), len(tentacle.lengths_m) * batch)
         fitted = identify_tentacles(tentacle, held_out_plants(tentacle, batch, held_out_seed), first.x_d,
                                     ident_s=identify[0], iterations=identify[1], seed=seed,
                                     noise_seeds=np.asarray(other_noise).reshape(len(tentacle.lengths_m), batch))
+        # each tentacle's poses balanced on its own fit, as tentacle sim on its fitted description plans them
+        own = {}
+        for s in scenarios:
+            path = plans[s, "two-channel"]
+            if s == "payload" and "figure-eight" in scenarios:
+                own[s] = own["figure-eight"]
+            else:
+                own[s] = [rebalance_plan(path, f) for f in fitted.tentacles]
+            plans[s, IDENTIFIED] = path._replace(x_d=np.stack([p.x_d for p in own[s]], axis=-1),
+                                                 unreachable=sum(p.unreachable for p in own[s]))
     runs = [(scenario, name, ff, t) for scenario in scenarios for name, t in configs for ff in feedforwards]
     ctrl, plants, geo, after, setpoints, feedforward = _inputs(tentacle, runs, plans, batch, held_out_seed, every, dt,
                                                                fitted)
@@ -296,8 +307,9 @@ def _inputs(tentacle, runs, plans, batch, held_out_seed, every, dt, fitted=None)
         if ff == IDENTIFIED:
             key = (scenario, tuple(np.asarray(a).tobytes() for a in t.controllers.model))
             if key not in own:  # one plan per tentacle, shared by the laws of one reference model
-                pairs = [plan_channels(t.controllers.model, model_geometry(f), f.plants, plans[scenario, ff].x_d,
-                                       every, dt, feedforward="two-channel") for f in fitted.tentacles]
+                x_d = plans[scenario, ff].x_d  # (T_c, S, B): each tentacle's own poses
+                pairs = [plan_channels(t.controllers.model, model_geometry(f), f.plants, x_d[..., j], every, dt,
+                                       feedforward="two-channel") for j, f in enumerate(fitted.tentacles)]
                 own[key] = tuple(np.stack([p[k] for p in pairs], axis=-1) for k in (0, 1))
             c, f = own[key]
         else:
@@ -325,13 +337,15 @@ def _score(row: dict, tentacle, plan, trace, tips, c: slice, plants, switch_s) -
     """``row`` with the metrics (module docstring) of the columns ``c`` of ``trace`` (tips
     ``(R, 3, N)`` [m]); ``switch_s``: the payload change's time where the payload scenario ran."""
     ramp = trace.t >= _plan.RAMP_S
-    x_d = _plan.resample(plan.t, plan.x_d, trace.t)
+    per_tentacle = np.ndim(plan.x_d) == 3  # (T_c, S, B): each tentacle's own poses (the IDENTIFIED rows)
+    x_d = np.stack([_plan.resample(plan.t, plan.x_d[..., j], trace.t) for j in range(plan.x_d.shape[-1])], -1) \
+        if per_tentacle else _plan.resample(plan.t, plan.x_d, trace.t)[:, :, None]
     if np.all(np.isfinite(plan.tip_goal)):
-        goal = _plan.resample(plan.t, plan.tip_goal, trace.t)
-    else:
-        goal = _plan.tip_path(tentacle.lengths_m, tentacle.twists_rad, x_d)
-    err = 1e3 * np.linalg.norm(tips[:, :, c] - goal[:, :, None], axis=1)  # (R, B) [mm]
-    dq = np.degrees(trace.q[ramp][:, :, c] - x_d[ramp][:, :, None])  # (R', S, B)
+        goal = _plan.resample(plan.t, plan.tip_goal, trace.t)[:, :, None]
+    else:  # an angle plan is the same for every tentacle
+        goal = _plan.tip_path(tentacle.lengths_m, tentacle.twists_rad, x_d[:, :, 0])[:, :, None]
+    err = 1e3 * np.linalg.norm(tips[:, :, c] - goal, axis=1)  # (R, B) [mm]
+    dq = np.degrees(trace.q[ramp][:, :, c] - x_d[ramp])  # (R', S, B)
     duty = trace.duty[ramp][:, :, c]
     theta = trace.theta[:, :, c]
     moment = chamber_moment(duty, sims.PlantParams(*(np.asarray(a)[:, c] for a in plants)))[1]

@@ -9,7 +9,7 @@ or ``"inverse"``, the whole tentacle's inverse dynamics: :func:`tentacle.plan_fe
     [[segment]]
     length_m = 0.12          # arc length [m], > 0
     twist_deg = 90.0         # bending plane about the backbone, relative to the previous segment's
-    mass_kg = 0.035          # > 0; lumped at the previous segment's tip (its connector)
+    mass_kg = 0.035          # > 0; split between its two ends in the lumped model
     stiffness_nm_per_rad = 0.4   # optional, > 0: bending stiffness (default: tentacle.default_stiffness)
     range_deg = [-90, 90]    # bending range (the sensor reads at most +/- 180 deg)
     plant = { population_seed = 3 }          # or explicit a1, a2, b, delay_s, ... (sims.PlantParams names),

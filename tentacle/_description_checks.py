@@ -384,8 +384,10 @@ def _check_geometry(r: _Reader, lengths, twists, masses, payload, stiffness, a1,
     for field, key in keys.items():
         bad = np.flatnonzero(~np.isfinite(getattr(g, field)))
         if bad.size:
-            i = int(bad[0]) + (1 if field == "tip_mass_kg" else 0)  # segment i carries the mass of i + 1
-            i = min(i, len(lengths) - 1)
+            i = int(bad[0])
+            if field == "tip_mass_kg":  # tip t holds half of segments t and t + 1: name the first bad mass
+                bad_mass = np.flatnonzero(~np.isfinite(np.asarray(masses, np.float32)))
+                i = int(bad_mass[0]) if bad_mass.size else len(lengths) - 1
             why = f"the float32 geometry's {field} is not finite"
             if field == "inertia":
                 why += f" (stiffness {stiffness[i]:g} / plant.a1 {a1[i]:g}, in float32)"

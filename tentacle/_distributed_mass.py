@@ -132,7 +132,9 @@ def _point_masses(g: Geometry, n_seg: int) -> list:
     if g.arc_mass_kg is None:
         raise ValueError("the distributed coupling needs Geometry.arc_mass_kg (each segment's own mass); "
                          "build the geometry with tentacle.geometry")
-    return [g.tip_mass_kg[t] - g.arc_mass_kg[t + 1] for t in range(n_seg - 1)] + [g.tip_mass_kg[n_seg - 1]]
+    arcs = g.arc_mass_kg
+    return ([g.tip_mass_kg[t] - 0.5 * (arcs[t] + arcs[t + 1]) for t in range(n_seg - 1)]
+            + [g.tip_mass_kg[n_seg - 1] - 0.5 * arcs[n_seg - 1]])
 
 
 def _node_forces(g: Geometry, frames: _NodePass, point_mass, with_inertia: bool) -> list:

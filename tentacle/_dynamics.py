@@ -11,16 +11,25 @@ The model, for S segments with bending angles ``q`` [rad] (the kinematics of
   segment's own inertia about its bending [kg m^2] from its bending stiffness ``k_i``
   [N m/rad]. So ``x'' + a2 x' + a1 x = b m`` (the identified model, errata section 1) is
   the segment on the bench: its own mass and inertia are inside its identified a1, a2, b.
-* What a segment carries: the mass of segment ``i + 1`` (its end caps, connector and
-  valves) is lumped at the tip of segment ``i``, the tip payload at the last tip. With
+* What a segment carries: each segment's mass is split between its two ends (the lumped-mass
+  convention of finite elements: it keeps a straight segment's first moment about the joints
+  below it, m L / 2 along its chord, and overstates the moment that bends the segment itself,
+  m L / 4 against a uniform arc's m L / 6 at small angles), so tip ``t`` holds ``(m_t + m_(t+1)) / 2``, the last tip ``m_(S-1) / 2`` and the
+  tip payload; the base's half does not move. (Lumping all of segment ``i + 1``'s mass at the
+  tip of segment ``i``, as a model of connector-borne mass, put the lever arms half a segment
+  short of mass along the arcs: ``M`` 20 % and the gravity moments 10-100 % below the
+  distributed model's, and the shipped figure-eight 4.3-4.5 mm instead of 1.7 mm at the tip on
+  known plants; docs/benchmarks.md, 2026-12-24 sixth session.) With
   ``mu_t`` the mass at tip ``t`` and ``p_t`` its position (base frame)::
 
       T = 1/2 sum_i J_i q_i'^2 + 1/2 sum_t mu_t |p_t'|^2,   V = 1/2 q^T K q - sum_t mu_t g . p_t
 
   so ``M = diag(J) + sum_t mu_t J_t^T J_t`` (``J_t = dp_t/dq``, 3 x S), ``G = -sum_t mu_t
-  J_t^T g``, and ``C q'`` are the velocity-product terms. A segment alone and unloaded
-  carries nothing: M = J, C = G = 0, and it is exactly its identified model (gravity
-  then does not act on it, as on the bench with gravity normal to its bending plane).
+  J_t^T g``, and ``C q'`` are the velocity-product terms. A segment alone carries half its
+  own mass at its tip: on the bench (gravity normal to its bending plane) G = 0 and its
+  inertia grows by ``m |dp/dq|^2 / 2`` (about ``m L^2 / 8``: on the shipped segments 16 %
+  of ``J`` at the base, 2.5 ``J`` at the tip), which leaves its slow pole (``~ K / D``, what a slow path feels) where the
+  identification put it and lowers the fast one; massless, it is exactly its identified model.
 
 Columns of ``J_t`` are analytic (no autodiff in the loop): for ``i <= t``,
 

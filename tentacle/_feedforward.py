@@ -41,10 +41,11 @@ segment on the wire, ``x_m = x_d`` and a coupling feedforward exclude each other
   an open-loop law: run it with ``gamma = 0``.
 * Two channels keep both (:func:`two_channel_setpoints`): ``duty = theta u_c + u_ff + 50``, the
   reference model on ``u_c`` alone, ``u_c = R^-1 x_d`` (eq. 9-10: ``x_m = x_d``) and ``u_ff = m* -
-  u_c``. At ``theta = 1`` the plant gets ``m*``; the MIT error ``x_d - q`` is what the feedforward
-  misses, so MRAC corrects the model's errors instead of fighting the coupling. It needs a
-  second field in the setpoint (the segment law, firmware and wire): not wired; emulated here
-  (:func:`evaluate_feedforward` with ``two_channel=True``) for its figures.
+  u_c``, with ``m*`` turned into the duty that delivers it (:func:`valve_duty`: the described
+  chamber gains, bias and moment limit inverted). At ``theta = 1`` the plant gets ``m*``; the MIT
+  error ``x_d - q`` is what the feedforward misses, so MRAC corrects the model's errors instead
+  of fighting the coupling. The setpoint carries ``u_ff`` as its second field (the wire, the
+  segment law :func:`segment.adaptive_mrac` and the firmware).
 
 **Corrected by telemetry** (:func:`gravity_correction`): ``G`` at the measured angles, the
 motion terms at ``x_d``. Only gravity: ``K q`` at measured angles would cancel the segment's own spring (a
@@ -61,6 +62,8 @@ from __future__ import annotations
 import functools
 
 import numpy as np
+
+import sims
 
 from ._chain import Geometry, model_geometry
 from ._description_checks import FEEDFORWARDS
@@ -129,9 +132,8 @@ def plan_feedforward(reference, model: Geometry, plants, x_d, every: int, dt: fl
         if feedforward == "two-channel":
             raise ValueError("plan_feedforward plans one channel (eq9-10 or inverse); two-channel: tentacle.plan_channels")
         raise ValueError(f"unknown feedforward {feedforward!r}; choose one of {', '.join(FEEDFORWARDS)}")
-    limit = np.asarray(reference.uc_limit, float)
     m = inverse_dynamics_duty(model, plants, x_d, every * dt, coupling=coupling, lead_s=lead_s)
-    return np.clip(m, -limit, limit).astype(np.float32)
+    return valve_duty(plants, m, reference.uc_limit).astype(np.float32)
 
 
 def plan_channels(reference, model: Geometry, plants, x_d, every: int, dt: float, *, feedforward: str,
@@ -156,11 +158,23 @@ def two_channel_setpoints(reference, model: Geometry, plants, x_d, every: int, d
     angle the plant should have when the input arrives); ``u_ff = sat(m*) - u_c``."""
     x_d = np.asarray(x_d, float)
     h = every * dt
-    lead = _lead(plants, h, x_d.shape[1], lead_s) - 0.5 * h  # eq. 9-10 already aims one period ahead
-    u_c = plan_setpoints(reference, desired_motion(x_d, h, lead)[0], every, dt)[0]
-    limit = np.asarray(reference.uc_limit, float)
-    m = np.clip(inverse_dynamics_duty(model, plants, x_d, h, coupling=coupling, lead_s=lead_s), -limit, limit)
+    u_c = plan_setpoints(reference, x_d, every, dt)[0]
+    m = valve_duty(plants, inverse_dynamics_duty(model, plants, x_d, h, coupling=coupling, lead_s=lead_s),
+                   reference.uc_limit)
     return u_c, (m - u_c).astype(np.float32)
+
+
+def valve_duty(plants, moment, limit) -> np.ndarray:
+    """``clip(sims.valve_inverse(plants, moment), -limit, limit)`` [duty units], ``(T, S)``: the
+    shifted duty (``duty - 50``) whose valves deliver the effective input ``moment`` ``(T, S)``
+    (:func:`inverse_dynamics_duty`'s ``m*``) through the chamber gains, the bias and the moment
+    limit ``plants`` (:class:`sims.PlantParams`, leaves ``(S,)``) describe, within the duty room
+    ``limit`` (the reference model's ``uc_limit``: 30, the 20-80 % clamp). Measured (shipped
+    figure-eight, 8 held-out tentacles planned on their own plants, docs/benchmarks.md
+    2026-12-24 sixth session): the tip's RMS falls from 4.54 to 4.28 mm; the drift (a slow gain,
+    1 at the start) is left to the segment's theta."""
+    return np.clip(sims.valve_inverse(plants, np.asarray(moment, float)), -np.asarray(limit, float),
+                   np.asarray(limit, float))
 
 
 def gravity_correction(model: Geometry, b, q_planned, deviation, coupling: str = "full") -> np.ndarray:

@@ -292,6 +292,22 @@ def plan_tip_path(t, goals, lengths, twists, ranges_rad, demand: PoseDemand | No
                 int(np.sum(~np.asarray(result.reachable))))
 
 
+def rebalance_plan(plan: Plan, tentacle: Tentacle) -> Plan:
+    """``plan``'s tip path with its poses balanced on ``tentacle``'s own duty demand
+    (:func:`pose_demand`: its lumped model and plants, e.g. an identified tentacle's), the
+    same goals, times and blend from rest; an angle plan (no tip path) is returned as it is.
+
+    Why: a pose's hold asks each segment for a duty set by that segment's a1 and b. Poses
+    balanced on the description's nominal plants put a weaker fabricated segment at its clamp;
+    balanced on its own fit they spread the load over the others (measured on 8 held-out
+    tentacles, shipped figure-eight: tentacles with a segment clamped 10 % of the run or more
+    0.25 -> 0.12, tip RMS p95 7.2 -> 5.8 mm; docs/benchmarks.md)."""
+    if not np.all(np.isfinite(plan.tip_goal)):
+        return plan
+    return plan_tip_path(plan.t, plan.tip_goal, tentacle.lengths_m, tentacle.twists_rad, tentacle.ranges_rad,
+                         demand=pose_demand(tentacle))
+
+
 def plan_angles(t, angles) -> Plan:
     """A plan straight from per-segment angles (T, S) [rad], blended in from rest."""
     angles = np.asarray(angles, float)

@@ -51,7 +51,7 @@ from ._compare import HELD_OUT_SEED
 from ._description import Tentacle, batch_plants, read_tentacle, with_law
 from ._description_checks import check_feedforward
 from ._dynamics import COUPLINGS
-from ._feedforward import _lead, desired_motion, model_geometry, plan_channels
+from ._feedforward import model_geometry, plan_channels
 from ._plan import _mirror, plan_path
 from ._rollout import segment_columns
 
@@ -273,9 +273,8 @@ def tune_problem(config=None, *, law: str = "combined", train: int = 64, validat
     u_c0, u_ff0 = plan_channels(ctrl.model, model_geometry(tentacle), tentacle.plants, plan.x_d, every, dt,
                                 feedforward="two-channel")
     m_star = jnp.asarray((u_c0.astype(float) + u_ff0)[:rows], jnp.float32)
-    h = every * dt
-    ahead = desired_motion(plan.x_d, h, _lead(tentacle.plants, h, plan.x_d.shape[1], None) - 0.5 * h)[0]
-    targets = jnp.asarray(np.concatenate([ahead[1:], ahead[-1:]])[:rows], jnp.float32)
+    x_d = np.asarray(plan.x_d, float)  # eq. 9-10 aims each row at the next one (two_channel_setpoints' u_c)
+    targets = jnp.asarray(np.concatenate([x_d[1:], x_d[-1:]])[:rows], jnp.float32)
     t_rec = np.arange(-(-n_ticks // RECORD_EVERY)) * RECORD_EVERY * dt
     if np.all(np.isfinite(plan.tip_goal)):
         goal = _plan.resample(plan.t, plan.tip_goal, t_rec)

@@ -26,13 +26,24 @@ def geometry64(lengths=LENGTHS, twists=TWISTS, masses=MASSES, payload=PAYLOAD, s
                gravity=GRAVITY):
     """The Geometry in float64 NumPy (``xp=numpy``), for reference computations."""
     return tentacle.Geometry(np.asarray(lengths, float), np.cos(twists), np.sin(twists),
-                        np.concatenate([masses[1:], [payload]]), np.asarray(stiffness) / np.asarray(a1),
+                        _tip_masses(np.asarray(masses, float), payload), np.asarray(stiffness) / np.asarray(a1),
                         np.asarray(gravity, float), np.asarray(masses, float))
 
 
-def test_geometry_puts_each_mass_at_the_previous_tip():
+def _tip_masses(masses, payload):
+    """Each segment's mass split between its two ends, the payload at the last tip."""
+    return np.r_[0.5 * (masses[:-1] + masses[1:]), 0.5 * masses[-1] + payload]
+
+
+def test_geometry_splits_each_mass_between_its_ends():
     g = tentacle.geometry(LENGTHS, TWISTS, MASSES, PAYLOAD, STIFF, A1, GRAVITY)
-    np.testing.assert_allclose(np.asarray(g.tip_mass_kg), np.r_[MASSES[1:], PAYLOAD], rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(g.tip_mass_kg), _tip_masses(np.asarray(MASSES, float), PAYLOAD), rtol=1e-6)
+    # one straight segment: the half-mass at its tip bends it with m L / 4 (per unit of gravity in
+    # its bending plane), the same mass along its arc with m L / 6 (its nodes move sigma^2 L / 2 per rad)
+    one = [np.asarray(a, float)[:1] for a in (LENGTHS, TWISTS, MASSES, STIFF, A1)]
+    g1 = geometry64(one[0], one[1], one[2], 0.0, one[3], one[4], np.array([9.81, 0.0, 0.0]))
+    lumped, spread = (abs(float(tentacle.gravity_moments(g1, [0.0], c, xp=np)[0])) for c in ("full", "distributed"))
+    assert spread > 1e-4 and lumped / spread == pytest.approx(1.5, rel=1e-6)
     np.testing.assert_allclose(np.asarray(g.inertia), STIFF / A1, rtol=1e-6)
     np.testing.assert_allclose(np.asarray(g.arc_mass_kg), MASSES, rtol=1e-6)  # the distributed model's
 
@@ -45,7 +56,7 @@ def test_analytic_model_equals_the_autodiff_lagrangian():
 
     from tentacle import segment_frames
 
-    mu = np.r_[MASSES[1:], PAYLOAD]
+    mu = _tip_masses(np.asarray(MASSES, float), PAYLOAD)
     inertia = STIFF / A1
     with jax.enable_x64(True):
         def tips(q):
@@ -180,7 +191,8 @@ def test_distributed_quadrature_is_exact_for_a_straight_arc_and_converged_when_b
     import jax
     import jax.numpy as jnp
 
-    one = tentacle.Geometry(np.array([0.1]), np.ones(1), np.zeros(1), np.zeros(1), np.array([1e-4]),
+    # tip_mass_kg: the segment's half at its tip, which the distributed model spreads along its arc
+    one = tentacle.Geometry(np.array([0.1]), np.ones(1), np.zeros(1), np.array([0.02]), np.array([1e-4]),
                             np.zeros(3), np.array([0.04]))
     assert float(tentacle.mass_matrix(one, [0.0], "distributed", xp=np)[0, 0]) == pytest.approx(0.04 * 0.01 / 20,
                                                                                                rel=1e-12)
@@ -201,10 +213,10 @@ def test_distributed_quadrature_is_exact_for_a_straight_arc_and_converged_when_b
 
 
 def test_distributed_masses_against_the_lumped_chain_on_the_shipped_tentacle():
-    """The shipped tentacle, its mass along each arc against lumped at the previous tip: M differs by
-    about a fifth (its diagonal 15-40 % larger above the tip segment, whose own inertia m L^2 / 20 is
-    J = k / a1 there, its stiffness being the default's floor), and every gravity moment is larger
-    (the masses sit further out along the arcs), by 10-100 % per segment."""
+    """The shipped tentacle, its mass along each arc against split between each arc's ends: M differs
+    by 2-3 % (its diagonal 2-16 % smaller above the tip segment, 40 % at the tip segment, whose own
+    inertia J = k / a1 the lumped model keeps and the distributed one replaces by its mass points),
+    and the gravity moments by at most 15 % (an arc's mass lies inside its chord's midpoint)."""
     t = tentacle.read_tentacle()
     a1 = np.asarray(t.plants.a1, float)
     g = tentacle.geometry(t.lengths_m, t.twists_rad, t.masses_kg, t.tip_payload_kg, t.stiffness_nm_per_rad, a1,
@@ -213,12 +225,12 @@ def test_distributed_masses_against_the_lumped_chain_on_the_shipped_tentacle():
     np.testing.assert_array_equal(g.arc_mass_kg, np.asarray(t.masses_kg, np.float32))
     for q in (np.zeros(8), np.radians(np.full(8, 10.0)), np.random.default_rng(0).uniform(-0.5, 0.5, 8)):
         lumped, spread = (tentacle.mass_matrix(g, list(q), c, xp=np) for c in ("full", "distributed"))
-        assert 0.15 < np.linalg.norm(spread - lumped) / np.linalg.norm(lumped) < 0.3
+        assert 0.015 < np.linalg.norm(spread - lumped) / np.linalg.norm(lumped) < 0.04
         ratio = np.diag(spread) / np.diag(lumped)
-        assert np.all((ratio[:-1] > 1.1) & (ratio[:-1] < 1.45)) and ratio[-1] == pytest.approx(1.0, abs=2e-3)
+        assert np.all((ratio[:-1] > 0.8) & (ratio[:-1] < 0.99)) and ratio[-1] == pytest.approx(0.6, abs=0.02)
         if np.any(q):
             lumped, spread = (tentacle.gravity_moments(g, list(q), c, xp=np) for c in ("full", "distributed"))
-            assert np.all((spread / lumped > 1.1) & (spread / lumped < 2.0)), spread / lumped
+            assert np.all((spread / lumped > 0.85) & (spread / lumped < 1.03)), spread / lumped
 
 
 def test_arc_terms_are_smooth_derivatives_through_zero():
@@ -386,15 +398,16 @@ def _energy_drift(coupling, q0, v0, h=1e-4, n_steps=20000):
 
 
 def test_one_segment_alone_is_its_identified_model():
-    """S = 1, no payload: the coupled rollout equals sims.rollout of MRAC on the same u_c and
-    plant (float32), whatever gravity is: nothing beyond the segment loads it."""
+    """S = 1, no payload, its mass in its identified model (0 in the chain's, where half of it would
+    sit at its tip): the coupled rollout equals sims.rollout of MRAC on the same u_c and plant
+    (float32), whatever gravity is: nothing beyond the segment loads it."""
     from tentacle import tentacle_rollout
 
     plants = sims.named_actuators(["2"])
     ctrl = segment.controller_params(gamma_paper=0.01)
     rng = np.random.default_rng(3)
     setpoints = rng.uniform(-20.0, 20.0, (300, 1))
-    g = tentacle.geometry([0.1], [0.0], [0.03], 0.0, [1.0], np.asarray(plants.a1), [0.0, 5.0, 9.81])
+    g = tentacle.geometry([0.1], [0.0], [0.0], 0.0, [1.0], np.asarray(plants.a1), [0.0, 5.0, 9.81])
     trace = tentacle_rollout(jax_tree_add_axis(ctrl), jax_tree_add_axis(plants), g, setpoints, 10, 3.0,
                              coupling="full", seed=4, record_hz=1000.0)
     reference = sims.samples(np.repeat(setpoints[:, 0], 10), 1e-3)
@@ -447,7 +460,7 @@ def test_no_recompilation_when_masses_lengths_gains_goals_or_durations_change(co
 def test_the_distributed_plant_runs_in_the_differentiable_closed_loop():
     """coupling="distributed" in tentacle.tentacle_closed_loop (the rollout's own tick): the shipped
     tentacle's first segment under MRAC for 0.3 s stays finite, moves otherwise than on the lumped
-    plant (where a segment alone is exactly its identified model), and the tip's mean height has a
+    plant (lumped half-masses at its two ends), and the tip's mean height has a
     finite, nonzero derivative in the payload. One segment: the gradient's compile grows fast with
     the segments (two took 2.5 min of the suite); one runs the arc nodes and the payload through the
     gradient, and the terms between segments have their own tests (the autodiff Lagrangian, RK4)."""

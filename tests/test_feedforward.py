@@ -55,10 +55,11 @@ def test_desired_motion_differences_and_lead():
 
 
 def test_a_segment_alone_gets_its_own_inverse_and_eq_9_10_stays_the_papers():
-    """One segment carrying nothing: no coupling, m* = (x'' + a2 x' + a1 x) / b at the lead (half a
+    """One segment carrying nothing (massless, no payload: a segment's own half-mass sits at its tip):
+    no coupling, m* = (x'' + a2 x' + a1 x) / b at the lead (half a
     period plus its dead time). And ``feedforward="eq9-10"`` is tentacle.plan_setpoints itself."""
     t = _small_tentacle(1)
-    t = t._replace(tip_payload_kg=0.0)
+    t = t._replace(tip_payload_kg=0.0, masses_kg=np.zeros(1))
     g = tentacle.model_geometry(t)
     times = np.arange(400) * H
     x_d = _smooth_path(1, times)[0]
@@ -99,15 +100,17 @@ def test_gravity_correction_is_zero_on_plan_and_the_gravity_moment_difference_of
 
 def test_on_the_coupled_plant_the_inverse_is_exact_open_loop_and_the_emulation_is_the_rollout():
     """Three segments of the shipped tentacle on the knob path (4 s), on the full coupled plant with
-    ideal actuators (no bias, symmetric chambers, no drift: what the model leaves out): open loop,
-    the whole tentacle's inverse dynamics puts the tip within 0.1 mm of its path, where eq. 9-10
-    miss by millimetres. The two-channel emulation with u_ff = 0 scores what
-    tentacle.run_tentacle_sim scores (the same tick, the same noise), and with the planned u_ff what
-    the deployed law (segment.adaptive_mrac on the rollout's second channel) scores."""
+    the described valves (asymmetric chambers, a bias, the moment limit) and no drift (what the
+    model leaves out): open loop, the whole tentacle's inverse dynamics through the inverted valves
+    (tentacle.valve_duty) puts the tip within 0.1 mm of its path, where eq. 9-10 miss by
+    millimetres. The two-channel emulation with u_ff = 0 scores what tentacle.run_tentacle_sim
+    scores (the same tick, the same noise), and with the planned u_ff what the deployed law
+    (segment.adaptive_mrac on the rollout's second channel) scores."""
     sim = tentacle.plan_tentacle_sim(segments=3, trajectory="knob", duration_s=4.0, seed=1)
     p = sim.plants
-    ideal = sim._replace(plants=p._replace(bias_duty=0.0 * p.bias_duty, gain_pos=np.ones_like(p.gain_pos),
-                                           gain_neg=np.ones_like(p.gain_neg), drift_gain=np.ones_like(p.drift_gain)))
+    np.testing.assert_array_equal(np.asarray(p.gain_pos)[:, 0], np.asarray(sim.tentacle.plants.gain_pos))
+    assert np.abs(np.asarray(p.gain_pos) - 1.0).max() > 0.01 and np.abs(np.asarray(p.bias_duty)).max() > 0.1
+    ideal = sim._replace(plants=p._replace(drift_gain=np.ones_like(p.drift_gain)))
     t = sim.tentacle
     g = tentacle.model_geometry(t)
     scores = {}

@@ -115,6 +115,30 @@ def test_soft_limit_is_linear_below_knee_and_bounded():
     assert float(slope(24.0 - 1e-3)) == pytest.approx(1.0) and float(slope(24.0 + 1e-3)) == pytest.approx(1.0, abs=1e-3)
 
 
+def test_valve_inverse_gives_the_duty_whose_chambers_deliver_a_moment():
+    """sims.valve_inverse is the plant chain's inverse: the duty it gives, through
+    sims.plant_actuate (chamber asymmetry, bias, moment limit; no dead time, no drift), delivers
+    the moment asked, on either side, inside and beyond the knee; a moment beyond the limit gets
+    a duty past the clamp (the most the valves give)."""
+    drawn = sims.sample_population(64, seed=3)
+    params = drawn._replace(delay_s=jnp.zeros(64), drift_gain=jnp.ones(64))
+    limit = np.asarray(params.moment_limit, float)
+    model = sims.discretize(params, 1e-3)
+    state = sims.plant_init(model, jnp.zeros(64, jnp.uint32))
+    for fraction in (-0.97, -0.85, -0.5, -0.01, 0.0, 0.3, 0.79, 0.9, 0.97):
+        moment = fraction * limit
+        duty = segment.DUTY_CENTER + sims.valve_inverse(params, moment)
+        assert np.all((duty > segment.DUTY_MIN - 200) & np.isfinite(duty))
+        inside = (duty >= segment.DUTY_MIN) & (duty <= segment.DUTY_MAX)
+        if abs(fraction) == 0.85:  # past the knee (0.8 of the limit) and still within the clamp for many
+            assert inside.sum() >= 10
+        got = np.asarray(sims.plant_actuate(model, state, jnp.asarray(duty, jnp.float32), 0)[0], float)
+        np.testing.assert_allclose(got[inside], moment[inside], atol=2e-3 * limit.max())
+    beyond = sims.valve_inverse(params, 1.2 * limit)
+    assert np.all(beyond > segment.DUTY_MAX - segment.DUTY_CENTER)
+    assert np.all(sims.valve_inverse(params, -1.2 * limit) < segment.DUTY_MIN - segment.DUTY_CENTER)
+
+
 def test_sensor_noise_is_unit_variance_and_deterministic():
     seeds = jnp.asarray(np.arange(4096, dtype=np.uint32))
     n = np.asarray(jax.vmap(lambda k: sims.sensor_noise(seeds, k))(jnp.arange(100)))
