@@ -10,12 +10,14 @@ The model, for S segments with bending angles ``q`` [rad] (the kinematics of
 * ``K = diag(a1 J)``, ``D = diag(a2 J)``, ``B = diag(b J)``, with ``J_i = k_i / a1_i`` the
   segment's own inertia about its bending [kg m^2] from its bending stiffness ``k_i``
   [N m/rad]. So ``x'' + a2 x' + a1 x = b m`` (the identified model, errata section 1) is
-  the segment on the bench: its own mass and inertia are inside its identified a1, a2, b.
+  the segment on the bench: its own inertia is inside its identified a1, a2, b (the half of
+  its mass the chain puts at its tip adds to it; see below).
 * What a segment carries: each segment's mass is split between its two ends (the lumped-mass
   convention of finite elements: it keeps a straight segment's first moment about the joints
   below it, m L / 2 along its chord, and overstates the moment that bends the segment itself,
-  m L / 4 against a uniform arc's m L / 6 at small angles), so tip ``t`` holds ``(m_t + m_(t+1)) / 2``, the last tip ``m_(S-1) / 2`` and the
-  tip payload; the base's half does not move. (Lumping all of segment ``i + 1``'s mass at the
+  m L / 4 against a uniform arc's m L / 6 at small angles), so tip ``t`` holds
+  ``(m_t + m_(t+1)) / 2``, the last tip ``m_(S-1) / 2`` and the tip payload; the base's half
+  does not move. (Lumping all of segment ``i + 1``'s mass at the
   tip of segment ``i``, as a model of connector-borne mass, put the lever arms half a segment
   short of mass along the arcs: ``M`` 20 % and the gravity moments 10-100 % below the
   distributed model's, and the shipped figure-eight 4.3-4.5 mm instead of 1.7 mm at the tip on
