@@ -78,8 +78,9 @@ def geometry(lengths_m, twists_rad, masses_kg, payload_kg, stiffness_nm_per_rad,
 
     ``tip_mass_kg = ((m_0 + m_1) / 2, ..., (m_(S-2) + m_(S-1)) / 2, m_(S-1) / 2 + payload)``
     [kg] (each segment's mass split between its two ends; the base's half does not move),
-    ``inertia = stiffness / a1`` [kg m^2], the twists [rad] as cosine and sine, ``arc_mass_kg = masses_kg`` (for the ``distributed`` coupling); per-segment
-    arguments ``(S,) + batch``, ``payload_kg`` scalar or ``batch``.
+    ``inertia = stiffness / a1`` [kg m^2], the twists [rad] as cosine and sine, ``arc_mass_kg =
+    masses_kg`` (for the ``distributed`` coupling); per-segment arguments ``(S,) + batch``,
+    ``payload_kg`` scalar or ``batch``.
 
     NumPy in: float32 NumPy arrays (computed on the host: these are the rollouts' inputs, not
     part of the loop). Any JAX array or tracer in: ``jax.numpy``, in the arguments' precision
