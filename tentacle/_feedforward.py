@@ -35,8 +35,9 @@ segment on the wire, ``x_m = x_d`` and a coupling feedforward exclude each other
   9-10 both ways (the shipped figure-eight: 42 mm with MRAC, 53 open loop, against 25 and 48);
   not offered.
 * ``u_c = m*`` (``"inverse"``, :func:`plan_feedforward`): the plant follows ``x_d`` up to what the
-  model leaves out (within 1 mm at the tip on an ideal actuator; the shipped chambers'
-  asymmetry, bias and drift leave 10 mm); ``x_m = R m*`` is not ``x_d``, and with ``gamma > 0`` the
+  model leaves out (within 0.1 mm at the tip with the described chambers, their valves inverted
+  by :func:`valve_duty`, and no drift; the shipped drift leaves 3.5 mm, ``tentacle sim
+  --feedforward inverse``); ``x_m = R m*`` is not ``x_d``, and with ``gamma > 0`` the
   MIT rule adapts theta against that wrong target (about 40 mm). On today's wire the inverse is
   an open-loop law: run it with ``gamma = 0``.
 * Two channels keep both (:func:`two_channel_setpoints`): ``duty = theta u_c + u_ff + 50``, the
@@ -153,9 +154,14 @@ def plan_channels(reference, model: Geometry, plants, x_d, every: int, dt: float
 def two_channel_setpoints(reference, model: Geometry, plants, x_d, every: int, dt: float, *,
                           coupling: str = "full", lead_s=None):
     """``(u_c, u_ff)`` [duty units], each ``(T_c, S)``, for a segment that runs ``duty = theta u_c +
-    u_ff + 50`` with its reference model on ``u_c`` alone (not the deployed law: see the module
-    docstring). ``u_c``: eq. 9-10 toward ``x_d`` read ``lead_s`` ahead (so ``x_m`` is the desired
-    angle the plant should have when the input arrives); ``u_ff = sat(m*) - u_c``."""
+    u_ff + 50`` with its reference model on ``u_c`` alone (:func:`segment.adaptive_mrac`).
+    ``u_c``: eq. 9-10 toward ``x_d`` itself (:func:`tentacle.plan_setpoints`), so that ``x_m`` is
+    where the plant should be at the time the MIT rule compares it with the measured angle;
+    ``u_ff = valve_duty(m*) - u_c``, ``m*`` read ``lead_s`` ahead (the input is felt after the dead
+    time). (Aiming ``x_m`` a dead time ahead as well, where the input it sends is felt, had the
+    MIT rule see ``x_d' d`` as an error and push the plant ahead of the path: the shipped
+    figure-eight on known plants with the coordinator on the plant's own model went from 5.9 to
+    1.3 mm at the tip without that lead; docs/benchmarks.md, 2026-12-24 sixth session.)"""
     x_d = np.asarray(x_d, float)
     h = every * dt
     u_c = plan_setpoints(reference, x_d, every, dt)[0]

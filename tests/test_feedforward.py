@@ -85,6 +85,8 @@ def test_inverse_and_two_channel_setpoints_are_bounded_and_add_up():
     u_c, u_ff = tentacle.two_channel_setpoints(reference, g, t.plants, x_d, 10, 1e-3)
     np.testing.assert_allclose(u_c + u_ff, u, atol=1e-5)
     assert np.abs(u_c).max() <= 30.0
+    # u_c aims x_m at x_d itself, eq. 9-10 to the bit (the MIT rule compares x_m with the angle now)
+    np.testing.assert_array_equal(u_c, tentacle.plan_setpoints(reference, x_d, 10, 1e-3)[0])
 
 
 def test_gravity_correction_is_zero_on_plan_and_the_gravity_moment_difference_off_it():
