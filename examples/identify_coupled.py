@@ -6,7 +6,8 @@ Held-out tentacles (fabrication variance) on the distributed-mass plant: a first
 seconds of the figure-eight on the description's nominal plan, recorded at 1 kHz; each segment's
 a1, a2, b and duty bias fitted through the lumped coupled model (``tentacle.identify_tentacles``,
 ``tentacle.fit_coupled``); then
-the whole 20 s path planned on each tentacle's own fit, scored against the nominal plan.
+the whole 20 s path planned on each tentacle's own fit (its poses balanced on its own duty demand,
+``tentacle.rebalance_plan``, and its inputs on its own lumped model), scored against the nominal plan.
 Defaults: 8 tentacles, 5 s, 60 iterations, the shipped 8 segments, the figure-eight.
 """
 
@@ -32,13 +33,13 @@ print(f"fit of {n} tentacles x {segments} segments from {ident_s:g} s: model RMS
       f"{np.median(fit.rms_deg):.2f} deg (median)")
 
 
-def score(description, which):
-    return tentacle.held_out_tip_rms(description, which, plan, duration_s=20.0, coupling="distributed",
+def score(description, which, poses):
+    return tentacle.held_out_tip_rms(description, which, poses, duration_s=20.0, coupling="distributed",
                                      seed=tentacle.HELD_OUT_SEED)
 
 
-nominal = score(desc, plants)
-own = np.array([score(t, jax.tree.map(lambda a, b=b: np.asarray(a)[:, b:b + 1], plants))[0]
+nominal = score(desc, plants, plan)
+own = np.array([score(t, jax.tree.map(lambda a, b=b: np.asarray(a)[:, b:b + 1], plants), tentacle.rebalance_plan(plan, t))[0]
                 for b, t in enumerate(fit.tentacles)])
 for name, rms in (("nominal plan", nominal), ("each on its own fit", own)):
     print(f"{name}: tip RMS median {np.median(rms):.2f} mm, p95 {np.percentile(rms, 95):.2f} mm, "
