@@ -246,29 +246,31 @@ def _tentacle_rows(tentacle, configs, scenarios, batch, duration_s, held_out_see
     ``identify``: ``(ident_s, iterations)`` for the :data:`IDENTIFIED` rows, or None."""
     dt = float(np.asarray(tentacle.controllers.dt_s).reshape(-1)[0])
     every = int(round(1.0 / (_plan.COORDINATOR_HZ * dt)))
-    # one plan per scenario and feedforward: each feedforward's own balancing of the IK poses
-    plans = {(s, ff): plan_path(tentacle, "knob" if s == "knob" else "figure-eight", duration_s, seed,
-                                balance=default_balance(ff))[0]
-             for s in scenarios for ff in COMPARE_FEEDFORWARDS}
+    # one plan per path and feedforward (each feedforward's own balancing of the IK poses): the
+    # payload scenario runs the figure-eight's
+    path_of = {s: "knob" if s == "knob" else "figure-eight" for s in scenarios}
+    paths = {}
+    for s in scenarios:
+        for ff in COMPARE_FEEDFORWARDS:
+            if (path_of[s], ff) not in paths:
+                paths[path_of[s], ff] = plan_path(tentacle, path_of[s], duration_s, seed, balance=default_balance(ff))[0]
+    plans = {(s, ff): paths[path_of[s], ff] for s in scenarios for ff in COMPARE_FEEDFORWARDS}
     feedforwards, fitted = COMPARE_FEEDFORWARDS, None
     if identify:
         feedforwards += (IDENTIFIED,)
-        first = plans.get(("figure-eight", "two-channel")) or plans.get(("payload", "two-channel")) or plan_path(
+        first = paths.get(("figure-eight", "two-channel")) or plan_path(
             tentacle, "figure-eight", duration_s, seed, balance=default_balance("two-channel"))[0]
         other_noise = sims.internal.noise_seeds(np.uint32((seed + 1) % 2**32), len(tentacle.lengths_m) * batch)
         fitted = identify_tentacles(tentacle, held_out_plants(tentacle, batch, held_out_seed), first.x_d,
                                     ident_s=identify[0], iterations=identify[1], seed=seed,
                                     noise_seeds=np.asarray(other_noise).reshape(len(tentacle.lengths_m), batch))
         # each tentacle's poses balanced on its own fit, as tentacle sim on its fitted description plans them
-        own = {}
-        for s in scenarios:
-            path = plans[s, "two-channel"]
-            if s == "payload" and "figure-eight" in scenarios:
-                own[s] = own["figure-eight"]
-            else:
-                own[s] = [rebalance_plan(path, f) for f in fitted.tentacles]
-            plans[s, IDENTIFIED] = path._replace(x_d=np.stack([p.x_d for p in own[s]], axis=-1),
-                                                 unreachable=sum(p.unreachable for p in own[s]))
+        for path in sorted(set(path_of.values())):
+            shared = paths[path, "two-channel"]
+            own = [rebalance_plan(shared, f) for f in fitted.tentacles]
+            paths[path, IDENTIFIED] = shared._replace(x_d=np.stack([p.x_d for p in own], axis=-1),
+                                                      unreachable=sum(p.unreachable for p in own))
+        plans.update({(s, IDENTIFIED): paths[path_of[s], IDENTIFIED] for s in scenarios})
     runs = [(scenario, name, ff, t) for scenario in scenarios for name, t in configs for ff in feedforwards]
     ctrl, plants, geo, after, setpoints, feedforward = _inputs(tentacle, runs, plans, batch, held_out_seed, every, dt,
                                                                fitted)
