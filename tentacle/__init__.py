@@ -14,7 +14,10 @@ a piecewise-constant-curvature arc. This face re-exports the tentacle body; it d
   :func:`tip_positions`, :func:`mass_matrix`, :func:`gravity_moments`, :func:`coupling_force`.
 * The coordinator's coupled feedforward (the whole tentacle's inverse dynamics):
   :func:`plan_feedforward`, :func:`plan_channels`, :func:`inverse_dynamics_duty`, :func:`two_channel_setpoints`,
-  :func:`valve_duty`, :func:`evaluate_feedforward`.
+  :func:`valve_duty`, :func:`evaluate_feedforward`; corrected by the telemetry's tracking errors
+  through an estimate of the tip payload: :func:`payload_adaptation`, :class:`PayloadAdaptation`,
+  :func:`payload_increment`, :class:`PayloadObserver` (the deployed coordinator's),
+  :data:`PAYLOAD_GAIN_DEFAULT`.
 * Planning at the coordinator's 100 Hz: paths (:func:`figure_eight`, :func:`circle`,
   :func:`waypoints`, :func:`knob_angles`), :func:`plan_tip_path` (its poses balanced by
   :func:`pose_demand`; :func:`rebalance_plan` on another tentacle's), :func:`plan_angles`,
@@ -103,6 +106,7 @@ from ._kinematics import (
     tip_jacobian,
     tip_position,
 )
+from ._payload import PAYLOAD_GAIN_DEFAULT, PayloadAdaptation, PayloadObserver, payload_adaptation, payload_increment
 from ._plan import (
     BALANCES,
     COORDINATOR_HZ,
@@ -135,6 +139,11 @@ from ._tune import TuneResult, held_out_tip_rms, minibatches, take_tentacles, tu
 from ._tune_loss import TUNED_GAINS, TuneProblem, tune_problem
 
 __all__ = [
+    "PAYLOAD_GAIN_DEFAULT",
+    "PayloadAdaptation",
+    "PayloadObserver",
+    "payload_adaptation",
+    "payload_increment",
     "ARC_FRACTIONS",
     "ARC_WEIGHTS",
     "COORDINATOR_HZ",

@@ -84,6 +84,7 @@ from ._compare_actuators import (
 from ._coupled_fit import IDENT_ITERATIONS, IDENT_S, identify_tentacles
 from ._description import batch_plants, read_tentacle, resize, with_law
 from ._feedforward import model_geometry, plan_channels
+from ._payload import PAYLOAD_GAIN_DEFAULT, PayloadAdaptation, check_payload_gain, payload_adaptation
 from ._plan import default_balance, plan_path, rebalance_plan
 from ._rollout import segment_columns, tentacle_rollout
 
@@ -146,7 +147,8 @@ def compare(config=None, *, laws=segment.LAWS, scenarios=SCENARIOS, batch: int =
             segments: int | None = None, payload_switch_s: float | None = None,
             sine_duration_s: float = SINE_DURATION_S, steps_duration_s: float = STEPS_DURATION_S,
             pwm: str = sims.PWM_MODES[0], identify: bool = False, ident_s: float = IDENT_S,
-            ident_iterations: int = IDENT_ITERATIONS, progress=None) -> Comparison:
+            ident_iterations: int = IDENT_ITERATIONS, payload_gain: float = PAYLOAD_GAIN_DEFAULT,
+            progress=None) -> Comparison:
     """Run the comparison (module docstring); ``ValueError`` (a :class:`segment.ParameterError`
     naming the parameter) for a bad argument, before anything runs.
 
@@ -167,9 +169,12 @@ def compare(config=None, *, laws=segment.LAWS, scenarios=SCENARIOS, batch: int =
             ``ident_iterations`` Adam steps, another sensor noise than the scored runs'), its
             two-channel plan (poses and inputs) made on its own fit; the targets count them as the coupled
             feedforward they are.
+        payload_gain: the coordinator's payload estimate in the coupled rows (two-channel and
+            identified), ``gamma_p`` [1/s] (:mod:`tentacle._payload`; 0: off).
         progress: ``progress(done_s, total_s)`` of the tentacle rollout.
     """
     laws = _names("laws", laws, segment.LAWS)
+    payload_gain = check_payload_gain(payload_gain)
     scenarios = _names("scenarios", scenarios, SCENARIOS)
     batch = check_positive_int("batch", batch)
     duration_s = float(check_positive("duration_s", duration_s))
@@ -204,7 +209,7 @@ def compare(config=None, *, laws=segment.LAWS, scenarios=SCENARIOS, batch: int =
                       payload_switch_s=payload_switch_s, payload_factor=PAYLOAD_FACTOR,
                       recovery=dict(window_s=RECOVERY_WINDOW_S, factor=RECOVERY_FACTOR),
                       sine_duration_s=float(sine_duration_s), steps_duration_s=float(steps_duration_s),
-                      identify=bool(identify))
+                      identify=bool(identify), payload_gain_per_s=payload_gain)
     if identify:
         parameters.update(ident_s=min(float(check_positive("ident_s", ident_s)), duration_s),
                           ident_iterations=check_positive_int("ident_iterations", ident_iterations))
@@ -223,7 +228,8 @@ def compare(config=None, *, laws=segment.LAWS, scenarios=SCENARIOS, batch: int =
     if tentacle_scenarios:
         rows += _tentacle_rows(tentacle, configs, tentacle_scenarios, batch, duration_s, held_out_seed, seed,
                                payload_switch_s, pwm, progress,
-                               (parameters["ident_s"], parameters["ident_iterations"]) if identify else None)
+                               (parameters["ident_s"], parameters["ident_iterations"]) if identify else None,
+                               payload_gain)
     return Comparison(rows, targets(rows, payload_switch_s), not_run, parameters)
 
 
@@ -241,7 +247,7 @@ def _tuned(tentacle, path):
 
 
 def _tentacle_rows(tentacle, configs, scenarios, batch, duration_s, held_out_seed, seed, switch_s, pwm, progress,
-                   identify=None):
+                   identify=None, payload_gain: float = 0.0):
     """Every (scenario, config, feedforward) x ``batch`` held-out tentacles in one rollout, scored;
     ``identify``: ``(ident_s, iterations)`` for the :data:`IDENTIFIED` rows, or None."""
     dt = float(np.asarray(tentacle.controllers.dt_s).reshape(-1)[0])
@@ -272,15 +278,16 @@ def _tentacle_rows(tentacle, configs, scenarios, batch, duration_s, held_out_see
                                                       unreachable=sum(p.unreachable for p in own))
         plans.update({(s, IDENTIFIED): paths[path_of[s], IDENTIFIED] for s in scenarios})
     runs = [(scenario, name, ff, t) for scenario in scenarios for name, t in configs for ff in feedforwards]
-    ctrl, plants, geo, after, setpoints, feedforward = _inputs(tentacle, runs, plans, batch, held_out_seed, every, dt,
-                                                               fitted)
+    ctrl, plants, geo, after, setpoints, feedforward, estimate = _inputs(tentacle, runs, plans, batch, held_out_seed,
+                                                                         every, dt, fitted, payload_gain)
     n_seg = len(tentacle.lengths_m)
     # Every run of a held-out tentacle reads the same sensor noise (common random numbers).
     noise = np.asarray(sims.internal.noise_seeds(np.uint32(seed), n_seg * batch)).reshape(n_seg, batch)
     trace = tentacle_rollout(ctrl, plants, geo, setpoints, every, duration_s, coupling=PLANT_COUPLING, seed=seed,
                              pwm=pwm, chunk_s=min(5.0, duration_s), progress=progress, feedforward=feedforward,
                              controller=segment.adaptive_mrac(), geometry_after=after,
-                             switch_s=None if after is None else switch_s, noise_seeds=np.tile(noise, (1, len(runs))))
+                             switch_s=None if after is None else switch_s, noise_seeds=np.tile(noise, (1, len(runs))),
+                             payload=estimate)
     r, s, nb = trace.q.shape
     tips = _plan.tip_path(tentacle.lengths_m, tentacle.twists_rad, np.moveaxis(trace.q, 2, 1).reshape(r * nb, s))
     tips = tips.reshape(r, nb, 3).transpose(0, 2, 1)
@@ -297,14 +304,15 @@ def _tentacle_rows(tentacle, configs, scenarios, batch, duration_s, held_out_see
     return rows
 
 
-def _inputs(tentacle, runs, plans, batch, held_out_seed, every, dt, fitted=None):
+def _inputs(tentacle, runs, plans, batch, held_out_seed, every, dt, fitted=None, payload_gain: float = 0.0):
     """The rollout's inputs, the runs side by side, ``batch`` columns each: controller
     parameters, plants and geometry ``(S, runs * B)``, the geometry after the payload change (or
     None), u_c and u_ff ``(T_c, S, runs * B)`` (an :data:`IDENTIFIED` run's planned per tentacle
     on ``fitted.tentacles``)."""
     n_seg, n_runs = len(tentacle.lengths_m), len(runs)
     model = model_geometry(tentacle)
-    u_c, u_ff, ctrls, own = [], [], [], {}
+    u_c, u_ff, ctrls, own, estimate = [], [], [], {}, []
+    columns = lambda a: np.repeat(np.asarray(a)[..., None], batch, axis=-1)  # noqa: E731
     for scenario, _, ff, t in runs:
         if ff == IDENTIFIED:
             key = (scenario, tuple(np.asarray(a).tobytes() for a in t.controllers.model))
@@ -313,10 +321,19 @@ def _inputs(tentacle, runs, plans, batch, held_out_seed, every, dt, fitted=None)
                 pairs = [plan_channels(t.controllers.model, model_geometry(f), f.plants, x_d[..., j], every, dt,
                                        feedforward="two-channel") for j, f in enumerate(fitted.tentacles)]
                 own[key] = tuple(np.stack([p[k] for p in pairs], axis=-1) for k in (0, 1))
-            c, f = own[key]
+                if payload_gain > 0.0:
+                    fits = [payload_adaptation(f, x_d[..., j], every, dt, payload_gain)
+                            for j, f in enumerate(fitted.tentacles)]
+                    own[key] += (PayloadAdaptation(*(np.stack([getattr(a, k) for a in fits], axis=-1)
+                                                     for k in PayloadAdaptation._fields)),)
+            c, f = own[key][:2]
+            estimate.append(own[key][2] if payload_gain > 0.0 else None)
         else:
-            c, f = (np.repeat(np.asarray(a)[..., None], batch, axis=-1) for a in plan_channels(
-                t.controllers.model, model, tentacle.plants, plans[scenario, ff].x_d, every, dt, feedforward=ff))
+            c, f = (columns(a) for a in plan_channels(t.controllers.model, model, tentacle.plants,
+                                                      plans[scenario, ff].x_d, every, dt, feedforward=ff))
+            estimate.append(None if ff != "two-channel" or payload_gain == 0.0 else jax.tree.map(
+                lambda a: columns(a) if np.ndim(a) else np.full(batch, a, np.float32),
+                payload_adaptation(t, plans[scenario, ff].x_d, every, dt, payload_gain)))
         u_c.append(c)
         u_ff.append(f)
         ctrls.append(jax.tree.map(lambda a: np.broadcast_to(np.asarray(a, np.float32), (n_seg, batch)),
@@ -332,7 +349,17 @@ def _inputs(tentacle, runs, plans, batch, held_out_seed, every, dt, fitted=None)
         changed = np.repeat([r[0] == "payload" for r in runs], batch)
         after = geometry(*geo_args, np.where(changed, PAYLOAD_FACTOR, 1.0) * payload, *rest)
     return (ctrl, plants, geometry(*geo_args, payload, *rest), after, np.concatenate(u_c, axis=-1),
-            np.concatenate(u_ff, axis=-1))
+            np.concatenate(u_ff, axis=-1), _estimates(estimate, u_c[0].shape[:2], batch))
+
+
+def _estimates(estimate: list, rows_shape, batch: int):
+    """The runs' payload estimates side by side (:class:`tentacle.PayloadAdaptation`, rows
+    ``(T_c, S, runs * B)``; a run without one: gain 0), or None when no run has one."""
+    if all(e is None for e in estimate):
+        return None
+    off = PayloadAdaptation(np.zeros(rows_shape + (batch,), np.float32), np.zeros(rows_shape + (batch,), np.float32),
+                            *(np.zeros(batch, np.float32) for _ in range(3)))
+    return jax.tree.map(lambda *a: np.concatenate(a, axis=-1), *(off if e is None else e for e in estimate))
 
 
 def _score(row: dict, tentacle, plan, trace, tips, c: slice, plants, switch_s) -> dict:

@@ -37,6 +37,7 @@ from ._chain import geometry
 from ._closed_loop import checkpointing, tentacle_closed_loop
 from ._description import Tentacle
 from ._feedforward import model_geometry, plan_channels
+from ._payload import payload_adaptation
 from ._plan import COORDINATOR_HZ
 from ._rollout import segment_columns, tentacle_rollout
 
@@ -202,18 +203,20 @@ def two_channel_run(tentacle: Tentacle, plants: sims.PlantParams, x_d, duration_
     run from rest for ``duration_s`` [s] along ``x_d`` ``(T, S)`` [rad] (100 Hz rows) on the
     description's two-channel plan (planned on its own lumped model) and its controllers
     (:func:`segment.adaptive_mrac`), on the plant ``coupling``: a :class:`tentacle.TentacleTrace`
-    recorded at ``record_hz``. ``seed``, ``noise_seeds``: the sensor noise's."""
+    recorded at ``record_hz``. ``seed``, ``noise_seeds``: the sensor noise's. The coordinator's
+    payload estimate runs where the description's ``payload_gain_per_s`` is above 0."""
     ctrl = tentacle.controllers
     dt = float(np.asarray(ctrl.dt_s).reshape(-1)[0])
     every = int(round(1.0 / (COORDINATOR_HZ * dt)))  # the coordinator's 100 Hz updates
     u_c, u_ff = plan_channels(ctrl.model, model_geometry(tentacle), tentacle.plants, x_d, every, dt,
                               feedforward="two-channel")
+    payload = payload_adaptation(tentacle, x_d, every, dt) if tentacle.payload_gain_per_s > 0.0 else None
     geo = geometry(tentacle.lengths_m[:, None], tentacle.twists_rad[:, None], tentacle.masses_kg[:, None],
                    tentacle.tip_payload_kg, tentacle.stiffness_nm_per_rad[:, None], np.asarray(plants.a1),
                    tentacle.gravity_m_s2)
     return tentacle_rollout(segment_columns(ctrl), plants, geo, u_c, every, duration_s, coupling=coupling, seed=seed,
                             record_hz=record_hz, chunk_s=min(5.0, duration_s), feedforward=u_ff,
-                            controller=segment.adaptive_mrac(), noise_seeds=noise_seeds)
+                            controller=segment.adaptive_mrac(), noise_seeds=noise_seeds, payload=payload)
 
 
 def identify_tentacles(tentacle: Tentacle, plants: sims.PlantParams, x_d, *, ident_s: float = IDENT_S,

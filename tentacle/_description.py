@@ -36,6 +36,9 @@ and ``demo`` all read descriptions here, so they all refuse the same things:
   larger is needed, and its float32 sine and cosine stay exact to 1e-5 there (1e300 deg
   was finite in float64 and NaN in the float32 geometry).
 * ``gravity_m_s2`` 3 numbers of norm at most :data:`MAX_GRAVITY_M_S2` m/s^2 (10 g).
+* ``payload_gain_per_s`` (the coordinator's tip-payload estimate, :mod:`tentacle._payload`; 0,
+  off, by default) in [0, :data:`MAX_PAYLOAD_GAIN_PER_S`] 1/s; it needs ``feedforward =
+  "two-channel"`` (it corrects the second channel).
 * ``range_deg`` within +/- :data:`MAX_RANGE_DEG` and what the segment can hold
   (:func:`static_reach_rad`).
 * ``plant``: :func:`sims.plant_params`' rules; ``population_index`` (default 0) needs
@@ -82,6 +85,7 @@ from ._description_checks import (  # noqa: F401
     MAX_GRAVITY_M_S2,
     MAX_LENGTH_M,
     MAX_MASS_KG,
+    MAX_PAYLOAD_GAIN_PER_S,
     MAX_PAYLOAD_KG,
     MAX_POPULATION_INDEX,
     MAX_RANGE_DEG,
@@ -133,6 +137,8 @@ class Tentacle(NamedTuple):
             (``eq9-10``, the paper's, by default).
         laws: each segment's adaptive law (:data:`segment.LAWS`), ``("mit",) * S`` by default;
             its gains are ``controllers.gains``.
+        payload_gain_per_s: the coordinator's tip-payload estimate's gain ``gamma_p`` [1/s]
+            (:mod:`tentacle._payload`; two-channel only), 0 (off) by default.
     """
 
     name: str
@@ -148,6 +154,7 @@ class Tentacle(NamedTuple):
     source: str
     feedforward: str = FEEDFORWARDS[0]
     laws: tuple = ()
+    payload_gain_per_s: float = 0.0
 
     @property
     def controller(self) -> segment.SegmentController:
@@ -184,6 +191,11 @@ def read_tentacle(path=None) -> Tentacle:
     feedforward = doc.get("feedforward", FEEDFORWARDS[0])
     if feedforward not in FEEDFORWARDS:
         r.fail(None, "", "feedforward", f"must be one of {', '.join(map(repr, FEEDFORWARDS))}, got {feedforward!r}")
+    payload_gain = r.number(doc, "payload_gain_per_s", None, low=0.0, high=MAX_PAYLOAD_GAIN_PER_S, unit=" 1/s",
+                            default=0.0)
+    if payload_gain > 0.0 and feedforward != "two-channel":
+        r.fail(None, "", "payload_gain_per_s", f"corrects the second channel: it needs feedforward = "
+                                               f"'two-channel', got {feedforward!r}")
 
     rows, plants, controls = [], [], []
     for i, seg in enumerate(segments):
@@ -216,7 +228,8 @@ def read_tentacle(path=None) -> Tentacle:
         raise DescriptionError(f"{path}: controller: {exc}") from None
     _check_geometry(r, lengths, twists, masses, payload, stiffness, a1, gravity)
     return Tentacle(name, lengths, twists, masses, stiffness, np.stack([low, high], 1), plant_params, controllers,
-                    np.asarray(gravity, float), payload, str(path), feedforward, tuple(c["law"] for c in controls))
+                    np.asarray(gravity, float), payload, str(path), feedforward, tuple(c["law"] for c in controls),
+                    payload_gain)
 
 
 def resize(tentacle: Tentacle, n_segments: int, seed: int = 0) -> Tentacle:
@@ -306,7 +319,8 @@ def write_tentacle(tentacle: Tentacle, path) -> Path:
     control = {k: np.broadcast_to(np.asarray(v, float), (s,)) for k, v in control.items()}
     lines = [f"name = {_toml_value(tentacle.name)}", f"gravity_m_s2 = {_toml_value(tentacle.gravity_m_s2)}",
              f"tip_payload_kg = {_toml_value(tentacle.tip_payload_kg)}",
-             f"feedforward = {_toml_value(tentacle.feedforward)}"]
+             f"feedforward = {_toml_value(tentacle.feedforward)}",
+             f"payload_gain_per_s = {_toml_value(tentacle.payload_gain_per_s)}"]
     for i in range(s):
         plant = ", ".join(f"{k} = {_toml_value(getattr(plants, k)[i])}" for k in sims.PlantParams._fields)
         law = tentacle.laws[i] if tentacle.laws else segment.LAWS[0]

@@ -22,7 +22,10 @@ from ._kinematics import segment_frames
 
 #: The description shipped with the package (8 heterogeneous segments).
 DEFAULT_DESCRIPTION = Path(__file__).parent / "data" / "tentacle8.toml"
-TOP_KEYS = {"name", "gravity_m_s2", "tip_payload_kg", "feedforward", "segment"}
+TOP_KEYS = {"name", "gravity_m_s2", "tip_payload_kg", "feedforward", "payload_gain_per_s", "segment"}
+#: The largest ``payload_gain_per_s`` [1/s] (the coordinator's payload estimate, :mod:`tentacle._payload`):
+#: a time constant of 10 ms, the coordinator's own update period.
+MAX_PAYLOAD_GAIN_PER_S = 100.0
 #: The coordinator's feedforwards (a description's ``feedforward``; :func:`tentacle.plan_feedforward`): the
 #: paper's per-segment eq. 9-10 toward each reference model (the default), or the whole tentacle's
 #: inverse dynamics through each segment's b, or both on two channels (eq. 9-10's u_c toward the

@@ -31,6 +31,7 @@ from segment.internal import ParameterError, check_positive, check_positive_int,
 
 from ._chain import Geometry
 from ._dynamics import COUPLINGS, tick_coupling
+from ._payload import payload_increment
 
 #: Signals recorded per segment, each ``(R, S, B)``: measured angle, true angle, model
 #: angle, u_c, duty, theta.
@@ -120,6 +121,8 @@ class TentacleTrace(NamedTuple):
         x, q, x_m, u_c, duty, theta: ``(R, S, B)``: measured angle [rad], true angle [rad],
             reference-model angle [rad], nominal input [duty units], duty [%], theta [-].
         n_ticks, dt, record_every: ticks simulated, tick [s], decimation.
+        payload_kg: the coordinator's payload estimate ``dm_hat`` [kg] at the end, ``(B,)``, where
+            one ran (``payload``), else None.
     """
 
     t: np.ndarray
@@ -132,6 +135,7 @@ class TentacleTrace(NamedTuple):
     n_ticks: int
     dt: float
     record_every: int
+    payload_kg: np.ndarray | None = None
 
 
 class _Fixed(NamedTuple):
@@ -144,6 +148,7 @@ class _Fixed(NamedTuple):
     feedforward: jnp.ndarray | None = None  # u_ff (T_c, S, B), the second channel, or None
     geometry_after: Geometry | None = None  # the plant's geometry from switch_tick on, or None
     switch_tick: jnp.ndarray | None = None  # int32 scalar
+    payload: object = None  # the coordinator's payload estimate (tentacle.PayloadAdaptation, (T_c, S, B)), or None
 
 
 def _tick(controller, coupling: str, switched: bool, every: int, fixed: _Fixed, carry, noise):
@@ -191,6 +196,32 @@ def _tick(controller, coupling: str, switched: bool, every: int, fixed: _Fixed, 
     return tuple(new), signals
 
 
+def _coordinated_tick(controller, coupling: str, switched: bool, every: int, fixed: _Fixed, state, noise):
+    """:func:`_tick` with the coordinator's payload estimate in the loop (:mod:`tentacle._payload`):
+    ``state = (carry, coordinator)``, ``coordinator`` ``()`` without one, else ``(dm_hat,
+    pending, held)`` ``(B,)`` each [kg]. Each tick adds the errors' share to ``dm_hat``; each
+    update (every ``every`` ticks) applies the estimate of the update before it (the telemetry
+    of a 10-tick batch arrives after the batch), ``u_ff + held s``."""
+    carry, coordinator = state
+    if fixed.payload is None:
+        carry, signals = _tick(controller, coupling, switched, every, fixed, carry, noise)
+        return (carry, coordinator), signals
+    estimate, pending, held = coordinator
+    tick = carry[0][0].tick
+    row = jnp.minimum(tick // every, fixed.setpoints.shape[0] - 1)
+    at = lambda a: jax.lax.dynamic_index_in_dim(a, row, 0, keepdims=False)  # noqa: E731
+    update = tick % every == 0
+    held = jnp.where(update, pending, held)
+    pending = jnp.where(update, estimate, pending)
+    p = fixed.payload
+    u_ff = at(fixed.feedforward) + held * at(p.sensitivity)
+    now = fixed._replace(setpoints=at(fixed.setpoints)[None], feedforward=u_ff[None], payload=None)
+    carry, signals = _tick(controller, coupling, switched, every, now, carry, noise)
+    error = signals[RECORDED.index("x_m")] - signals[RECORDED.index("x")]  # what the telemetry reports
+    estimate = jnp.clip(estimate + payload_increment(at(p.weights), error, p.gain, fixed.models[0].dt_s), p.low, p.high)
+    return (carry, (estimate, pending, held)), signals
+
+
 def _chunk(controller, coupling, switched, setpoint_every, every, capacity, fixed, carry, counts):
     """Up to ``capacity`` blocks of ``every`` ticks, the first tick of each recorded; the
     sensor noise of a block is drawn in one vectorized pass (see :mod:`sims._rollout`).
@@ -206,12 +237,12 @@ def _chunk(controller, coupling, switched, setpoint_every, every, capacity, fixe
     signals of every tick must then be materialized), so it keeps the second trace.
     """
     n_blocks, last_ticks = counts
-    tick_fn = functools.partial(_tick, controller, coupling, switched, setpoint_every, fixed)
-    seeds = jnp.stack([c[1].noise_seed for c in carry])  # (S, B), fixed for the run
+    tick_fn = functools.partial(_coordinated_tick, controller, coupling, switched, setpoint_every, fixed)
+    seeds = jnp.stack([c[1].noise_seed for c in carry[0]])  # (S, B), fixed for the run
     offsets = jnp.arange(every, dtype=jnp.int32)
 
     def block_noise(c):
-        return sims.sensor_noise(seeds, (c[0][0].tick + offsets)[:, None, None])
+        return sims.sensor_noise(seeds, (c[0][0][0].tick + offsets)[:, None, None])
 
     def tick_keeping_the_first(noise):
         def step(k, state):
@@ -283,7 +314,7 @@ def tentacle_rollout(ctrl_params: segment.ControllerParams, plant_params: sims.P
                      record_hz: float = segment.RECORD_HZ_PAPER, pwm: str = "averaged", chunk_s: float | None = None,
                      shards: int | None = None, progress=None, feedforward=None,
                      controller: segment.SegmentController | None = None, geometry_after: Geometry | None = None,
-                     switch_s: float | None = None, noise_seeds=None) -> TentacleTrace:
+                     switch_s: float | None = None, noise_seeds=None, payload=None) -> TentacleTrace:
     """Simulate B tentacles of S segments under MRAC on the coordinator's setpoints.
 
     Args:
@@ -308,6 +339,9 @@ def tentacle_rollout(ctrl_params: segment.ControllerParams, plant_params: sims.P
             neither (default: no switch, the run unchanged).
         noise_seeds: uint32 sensor-noise seeds ``(S, B)`` instead of ``seed``'s (the same noise
             for runs that should differ only in their controllers), or None.
+        payload: the coordinator's payload estimate in the loop (a
+            :class:`tentacle.PayloadAdaptation`, its rows shaped as ``setpoints``, its gain and
+            bounds scalars or ``(B,)``; it corrects ``feedforward``, which it needs), or None.
     """
     if coupling not in COUPLINGS:
         raise ValueError(f"unknown coupling {coupling!r}; choose one of {', '.join(COUPLINGS)}")
@@ -355,8 +389,19 @@ def tentacle_rollout(ctrl_params: segment.ControllerParams, plant_params: sims.P
         return jax.tree.map(lambda a: {2: lambda: a[i], 3: lambda: a[:, i]}.get(np.ndim(a), lambda: np.array(a))(), tree)
 
     carry = tuple((split(ctrl_state, i), split(plant_state, i)) for i in range(n_seg))
+    coordinator = ()
+    if payload is not None:
+        if feedforward is None:
+            raise ParameterError("payload", "the payload estimate corrects the second channel: give feedforward too")
+        rows = lambda a: np.broadcast_to(np.asarray(a, np.float32).reshape(  # noqa: E731
+            np.shape(a) + (1,) * (3 - np.ndim(a))), setpoints.shape)
+        per_tentacle = lambda a: np.broadcast_to(np.asarray(a, np.float32), (n_batch,))  # noqa: E731
+        payload = type(payload)(rows(payload.sensitivity), rows(payload.weights), per_tentacle(payload.gain),
+                                per_tentacle(payload.low), per_tentacle(payload.high))
+        coordinator = tuple(np.zeros(n_batch, np.float32) for _ in range(3))
+    carry = (carry, coordinator)
     fixed = _Fixed(tuple(split(ctrl_params, i) for i in range(n_seg)), tuple(split(models, i) for i in range(n_seg)),
-                   geometry, setpoints, feedforward, geometry_after, switch_tick)
+                   geometry, setpoints, feedforward, geometry_after, switch_tick, payload)
     processes = jax.process_count()
     if processes > 1:
         n_shards = len(jax.devices())
@@ -394,5 +439,9 @@ def tentacle_rollout(ctrl_params: segment.ControllerParams, plant_params: sims.P
     if processes > 1:
         pieces = sims.internal.distributed.gather(pieces)
     fields = [np.concatenate([np.asarray(p[k]) for p in pieces], axis=0)[:total_blocks] for k in range(len(RECORDED))]
+    estimate = None
+    if payload is not None:
+        estimate = carry[1][0] if processes == 1 else sims.internal.distributed.gather(carry[1][0])
+        estimate = np.asarray(estimate, float)
     return TentacleTrace(np.arange(fields[0].shape[0]) * every * dt, *fields, n_ticks=n_ticks, dt=dt,
-                         record_every=every)
+                         record_every=every, payload_kg=estimate)

@@ -35,6 +35,7 @@ from ._description import Tentacle, batch_plants, read_tentacle, resize, with_la
 from ._description_checks import check_feedforward
 from ._dynamics import COUPLINGS
 from ._feedforward import model_geometry, plan_channels
+from ._payload import PayloadAdaptation, check_payload_gain, payload_adaptation
 from ._plan import plan_path
 from ._rollout import TentacleTrace, check_memory, check_ticks, rollout_memory, segment_columns, tentacle_rollout
 
@@ -54,6 +55,7 @@ class TentacleSimPlan(NamedTuple):
     geometry: Geometry
     parameters: dict
     u_ff: np.ndarray | None = None  # the second channel (T_c, S) with feedforward "two-channel", else None
+    payload: PayloadAdaptation | None = None  # the coordinator's payload estimate, (T_c, S) rows, gain (2B,)
 
 
 class TentacleSimResult(NamedTuple):
@@ -95,7 +97,8 @@ def plan_tentacle_sim(config=None, *, segments: int | None = None, batch: int = 
                       controller: str = "inverse_dynamics_mrac", gamma_paper: float | None = None,
                       bm: float | None = None, seed: int = 0, angles_csv=None, waypoints_csv=None,
                       pwm: str = sims.PWM_MODES[0], feedforward: str | None = None,
-                      law: str | None = None, balance: str | None = None) -> TentacleSimPlan:
+                      law: str | None = None, balance: str | None = None,
+                      payload_gain: float | None = None) -> TentacleSimPlan:
     """Check every argument, read the description and plan the path; ``ValueError`` for bad ones.
 
     ``gamma_paper`` (1/(deg^2 s)) and ``bm`` (the reference model's gain b_m) replace every
@@ -103,7 +106,9 @@ def plan_tentacle_sim(config=None, *, segments: int | None = None, batch: int = 
     ``feedforward`` (:data:`tentacle.FEEDFORWARDS`) replaces the description's, ``law``
     (:data:`segment.LAWS`) every segment's adaptive law, with the law's default gains
     (:func:`tentacle.with_law`); ``balance`` (:data:`tentacle.BALANCES`) how a tip path's poses
-    are chosen (default: :func:`tentacle.default_balance` of the feedforward). Before
+    are chosen (default: :func:`tentacle.default_balance` of the feedforward); ``payload_gain``
+    [1/s] the description's ``payload_gain_per_s`` (the coordinator's payload estimate, which
+    corrects the two-channel plan: :mod:`tentacle._payload`). Before
     anything large is allocated, the run's memory (:func:`tentacle_sim_memory`) is checked
     against what the machine has available.
     """
@@ -149,6 +154,8 @@ def plan_tentacle_sim(config=None, *, segments: int | None = None, batch: int = 
     every = int(round(1.0 / (_plan.COORDINATOR_HZ * dt)))
     feedforward = tentacle.feedforward if feedforward is None else feedforward
     tentacle = tentacle._replace(feedforward=feedforward)
+    if payload_gain is not None:
+        tentacle = tentacle._replace(payload_gain_per_s=check_payload_gain(payload_gain, feedforward))
     balance = _plan.check_balance(balance, feedforward)
     plan, trajectory, scale = plan_path(tentacle, trajectory, duration_s, seed, angles_csv, waypoints_csv,
                                         balance=balance)
@@ -176,8 +183,13 @@ def plan_tentacle_sim(config=None, *, segments: int | None = None, batch: int = 
                       balance=balance if angles_csv is None and trajectory != "knob" else None)
     laws = sorted(set(tentacle.laws)) if tentacle.laws else [segment.LAWS[0]]
     parameters["laws"] = laws
+    payload = None
+    if feedforward == "two-channel" and tentacle.payload_gain_per_s > 0.0:  # a feedback: the MRAC half only
+        payload = payload_adaptation(tentacle, plan.x_d, every, dt)
+        payload = payload._replace(gain=(payload.gain * with_mrac[0]).astype(np.float32))
+    parameters["payload_gain_per_s"] = float(tentacle.payload_gain_per_s) if payload is not None else 0.0
     return TentacleSimPlan(tentacle, plan, setpoints, every, plants, ctrl, geo, parameters,
-                           u_ff if feedforward == "two-channel" else None)
+                           u_ff if feedforward == "two-channel" else None, payload)
 
 
 def _what(n_seg: int, batch: int, duration_s: float) -> str:
@@ -199,7 +211,7 @@ def run_tentacle_sim(plan: TentacleSimPlan, progress=None) -> TentacleSimResult:
                              plan.setpoint_every, p["duration_s"],
                              coupling=p["coupling"], seed=p["seed"], pwm=p.get("pwm", sims.PWM_MODES[0]),
                              chunk_s=min(5.0, p["duration_s"]), progress=progress, feedforward=plan.u_ff,
-                             controller=plan.tentacle.controller)
+                             controller=plan.tentacle.controller, payload=plan.payload)
     tentacle = plan.tentacle
     r, s, nb = trace.q.shape
     q_flat = np.moveaxis(trace.q, 2, 1).reshape(r * nb, s)

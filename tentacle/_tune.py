@@ -14,7 +14,10 @@ as ``tentacle experiment compare`` scores them: never the nominal one, so disjoi
 training batch, whose seed may not be that one), each simulated over the whole path as ``tentacle sim`` runs it
 (:func:`tentacle.tentacle_rollout`, 40 Hz records) before and after tuning: tip RMS [mm] after
 the blend from rest, median and p95; the "before" score runs in a thread while the gradient
-compiles (XLA compiles on one core, the rollout on the other).
+compiles (XLA compiles on one core, the rollout on the other). The training loss runs without
+the coordinator's tip-payload estimate (:mod:`tentacle._payload`: the training payload does not
+change); the held-out score runs it where the description's ``payload_gain_per_s`` is above 0,
+as a deployed coordinator would, and the tuned description keeps that gain.
 """
 
 from __future__ import annotations

@@ -199,3 +199,46 @@ def test_a_segment_that_joins_again_gets_its_law_before_its_setpoints(tmp_path):
     assert min(after) > coordinator.laws.written_ns[0]  # and was sent nothing before it was written
     row = coordinator.summary()[0]
     assert row["joins"] == 2 and row["law_rewrites"] == 1 and row["law_rewrites_failed"] == 0
+
+
+def test_a_two_channel_coordinator_with_a_payload_gain_corrects_u_ff_by_its_estimate(tmp_path):
+    """A description with ``payload_gain_per_s`` (two-channel): the coordinator's observer takes
+    every scored telemetry sample, and every setpoint it sends is the table's row (u_c as
+    planned) with u_ff moved by ``dm_hat s`` of that row: the estimates the frames imply move
+    (the lone segment's plant is not the plan's model), stay within the bounds, and the last one
+    is the observer's final estimate."""
+    import tentacle as tentacle_lib
+
+    ep = free_endpoint()
+    tentacle = _law_tentacle("mit-bias")._replace(feedforward="two-channel", payload_gain_per_s=4.0)
+    plan, _, _ = plan_path(tentacle, "knob", 30.0, 0)
+    dt = float(np.asarray(tentacle.controllers.dt_s).reshape(-1)[0])
+    u_c, u_ff = tentacle_lib.plan_channels(tentacle.controllers.model, tentacle_lib.model_geometry(tentacle),
+                                           tentacle.plants, plan.x_d, 10, dt, feedforward="two-channel")
+    s = np.asarray(tentacle_lib.payload_adaptation(tentacle, plan.x_d, 10, dt).sensitivity, float)[:, 0]
+    procs = [spawn(["segment", "--ids", "0", "--resize", "1", "--connect", ep], tmp_path / "node-0.log")]
+    sent = []
+    try:
+        with driving(ep, tentacle, plan, {"setpoint": sent}) as (session, coordinator, drive):
+            assert coordinator.payload is not None
+            assert coordinator.wait_for_segments(1, 90.0), (tmp_path / "node-0.log").read_text()
+            coordinator.write_laws()
+            drive()
+            assert wait_until(lambda: len(sent) >= 150, 60.0)
+            observer = coordinator.payload
+    finally:
+        stop_processes(procs)
+    assert observer.samples >= 1000 and observer.samples == coordinator.links[0].samples
+    assert np.isfinite(observer.estimate_kg) and observer.estimate_kg != 0.0
+    row, implied = 0, []
+    for frame in sent:
+        ahead = np.flatnonzero(u_c[row:, 0] == frame.body.value)
+        assert ahead.size, f"sent u_c {frame.body.value!r}: no row of the table from row {row} on"
+        row += int(ahead[0])
+        if abs(s[row]) > 0.2:  # where the correction is large enough to read back
+            implied.append((frame.stamp_ns, (frame.body.u_ff - float(u_ff[row, 0])) / s[row]))
+    values = np.array([v for _, v in implied])
+    assert values.size >= 30 and np.ptp(values) > 1e-3  # a live correction, not the table
+    low, high = -tentacle.tip_payload_kg, 100.0 - tentacle.tip_payload_kg
+    assert np.all((values > low - 1e-4) & (values < high)), values
+    assert values[-1] == pytest.approx(observer.estimate_kg, abs=0.005)

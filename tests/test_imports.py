@@ -26,7 +26,8 @@ TESTED = {"test_segment.py": "segment", "test_sysid.py": "segment", "test_trace.
           "test_firmware_qemu.py": "segment", "test_firmware_arm.py": "segment",
           "test_distributed.py": "tentacle", "test_rollout.py": "sims", "test_firmware_build.py": "segment",
           "test_firmware_cobs.py": "segment", "test_chaos.py": "tentacle", "test_compare.py": "tentacle",
-          "test_tune.py": "tentacle", "test_coupled_fit.py": "tentacle"}
+          "test_tune.py": "tentacle", "test_coupled_fit.py": "tentacle",
+          "test_payload.py": "tentacle"}
 #: The only modules that may import rerun and matplotlib (visualization).
 DRAWING_MODULES = {"rerun": {"tentacle/viz/_rerun.py"}, "matplotlib": {"tentacle/viz/_figures.py"}}
 #: The public faces: each has ``__all__``, and every name in it has a docstring.

@@ -59,11 +59,14 @@ def test_fit_describe_tune_simulate_deploy(cli, tmp_path):
     assert summary["parameters"]["balance"] == "duty"  # the two-channel plan's poses are balanced (--balance)
     assert np.isfinite(summary["tip_rms_mm"]["mrac"])
 
-    proc = cli("demo", "--config", str(tuned), "--feedforward", "two-channel", "--duration", "3", "--no-rrd",
+    # the deployed description turns the coordinator's tip-payload estimate on (payload_gain_per_s)
+    deployed = tentacle.write_tentacle(after_tune._replace(payload_gain_per_s=2.0), tmp_path / "deployed.toml")
+    proc = cli("demo", "--config", str(deployed), "--feedforward", "two-channel", "--duration", "3", "--no-rrd",
                "--out", str(tmp_path / "second"), "--json")
     assert proc.returncode == 0, proc.stderr
     assert "wrote the law of 2 segments (combined)" in proc.stderr
     report = json.loads(proc.stdout)
+    assert np.isfinite(report["payload_estimate_kg"]) and report["payload_estimate_kg"] != 0.0
     assert [s["watchdog_trips"] for s in report["segments"]] == [0, 0]
     assert report["link"]["lost_setpoints"] == 0
     trace = segment.read_trace(tmp_path / "second" / "trace.csv")

@@ -202,6 +202,7 @@ PARAMETER_FLAGS = {
     "ids": "--ids",
     "n_segments": "--segments",
     "numpy_duration_s": "--numpy-duration",
+    "payload_gain": "--payload-gain",
     "repeats": "--repeats",
     "scipy_n": "--scipy-n",
     "seed": "--seed",

@@ -21,15 +21,17 @@ from ._output import dump
 _FLAGS = {"laws": "--laws", "scenarios": "--scenarios", "tuned": "--tuned", "held_out_seed": "--held-out-seed",
           "batch": "--batch", "duration_s": "--duration", "segments": "--segments", "seed": "--seed",
           "payload_switch_s": "--duration", "sine_duration_s": "--duration", "steps_duration_s": "--duration",
-          "n_segments": "--segments"}
+          "n_segments": "--segments", "payload_gain": "--payload-gain"}
 #: The flags only ``compare`` takes (``dest`` -> flag).
 _OWN = {"batch": "--batch", "tuned": "--tuned", "laws": "--laws", "scenarios": "--scenarios",
-        "held_out_seed": "--held-out-seed", "segments": "--segments", "config": "--config", "identify": "--identify"}
+        "held_out_seed": "--held-out-seed", "segments": "--segments", "config": "--config", "identify": "--identify",
+        "payload_gain": "--payload-gain"}
 
 
 def add_compare_args(parser) -> None:
     """The flags of ``tentacle experiment compare`` (a group of the ``experiment`` parser)."""
     from .._compare import DEFAULT_BATCH, HELD_OUT_SEED, SCENARIOS
+    from .._payload import PAYLOAD_GAIN_DEFAULT
 
     g = parser.add_argument_group("compare (every adaptive law x scenario x feedforward: docs/compare.md)")
     g.add_argument("--batch", type=int, metavar="N",
@@ -47,6 +49,9 @@ def add_compare_args(parser) -> None:
     g.add_argument("--identify", action="store_true", default=None,
                    help="also rows 'two-channel, identified': each held-out tentacle identified from its first 5 s "
                         "through the coupled model (tentacle.fit_coupled), its plan made on its own fit")
+    g.add_argument("--payload-gain", type=float, metavar="PER_S",
+                   help="the coordinator's tip-payload estimate in the two-channel rows, gamma_p [1/s] (default "
+                        f"{PAYLOAD_GAIN_DEFAULT:g}; 0: off; docs/concepts.md)")
 
 
 def with_compare(otherwise):
@@ -96,6 +101,8 @@ def cmd_compare(args) -> int:
         kwargs["batch"] = args.batch
     if args.held_out_seed is not None:
         kwargs["held_out_seed"] = args.held_out_seed
+    if args.payload_gain is not None:
+        kwargs["payload_gain"] = args.payload_gain
     if args.duration is not None:  # every scenario's run
         kwargs.update(duration_s=args.duration, sine_duration_s=args.duration, steps_duration_s=args.duration)
     out = None

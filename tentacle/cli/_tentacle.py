@@ -53,6 +53,10 @@ def add_tentacle_sim_args(p) -> None:
                    help="how a tip path's poses are chosen among those that reach each goal: off the ranges' "
                         "edges and the duty room (duty), off the ranges' edges (range), or as IK finds them "
                         "(none); default: duty with the two-channel feedforward, else none")
+    p.add_argument("--payload-gain", type=float, metavar="PER_S",
+                   help="the coordinator's tip-payload estimate, which corrects the two-channel plan from the "
+                        "segments' tracking errors, gamma_p [1/s] (0: off; default: the description's "
+                        "payload_gain_per_s)")
     p.add_argument("--trajectory", choices=("figure-eight", "circle", "knob"),
                    help="tip path (figure-eight, circle) or random per-segment angles (knob); default figure-eight")
     p.add_argument("--angles-csv", metavar="CSV", help="per-segment angles to follow: t [s], one column per "
@@ -115,7 +119,8 @@ def run_tentacle_command(args) -> int:
                          duration_s=20.0 if args.duration is None else args.duration,
                          controller=args.controller or "inverse_dynamics_mrac", gamma_paper=args.gamma, bm=args.bm,
                          seed=args.seed, angles_csv=args.angles_csv, waypoints_csv=args.waypoints, pwm=args.pwm,
-                         feedforward=args.feedforward, law=args.law, balance=args.balance)
+                         feedforward=args.feedforward, law=args.law, balance=args.balance,
+                         payload_gain=args.payload_gain)
     rrd, png = _tentacle_outputs(args)
     progress = None if (args.json or args.no_progress) else in_main_thread(progress_bar())
     INTERRUPT_NOTE[:] = ["starting the tentacle run; nothing was written"]

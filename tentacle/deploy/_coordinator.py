@@ -42,6 +42,7 @@ import transport
 
 from .._description import Tentacle
 from .._description_checks import check_feedforward
+from .._payload import payload_observer
 from ._errors import DeployError
 from ._errors import id_ranges as _ids
 from ._laws import LAW_REPLY_S, LawKeeper, planned_channels, write_laws
@@ -53,6 +54,7 @@ from ._link import (
     _crc_holds,
     _mirror_update,
     _MirrorInputs,
+    summary_row,
 )
 from ._trace_writer import TraceWriter, log
 
@@ -94,6 +96,8 @@ class Coordinator:
         #: u_ff 0 but for ``two-channel``); row c is sent at update c. None for ``eq9-10``.
         self.feedforward_table, self.feedforward_u_ff = planned_channels(tentacle, plan.x_d, self.every, self.dt,
                                                                          self.feedforward)
+        #: The tip-payload estimate correcting u_ff (:class:`tentacle.PayloadObserver`), or None.
+        self.payload = payload_observer(tentacle, plan.x_d, self.every, self.dt, self.feedforward)
         # The frame's id is checked against its key's (``_key_sid``, set per frame on the
         # receiving thread) before its seq: a frame of another id cannot advance that id's seq.
         self._key_sid = threading.local()
@@ -296,9 +300,12 @@ class Coordinator:
         before = self._sample_ages_s.get(n)
         if before is None:
             before = self._sample_ages_s[n] = (n - 1 - np.arange(n)) * self.dt
-        x_d = np.interp((now - self.start_ns) / 1e9 - before, self.plan.t, self.plan.x_d[:, link.segment_id])
+        t = (now - self.start_ns) / 1e9 - before  # the plan's time at each sample
+        x_d = np.interp(t, self.plan.t, self.plan.x_d[:, link.segment_id])
         x = tel.samples["x"].astype(np.float64)
         error, model_error = x - x_d, x - tel.samples["x_m"]
+        if self.payload is not None:  # the update in force at plan time t is row t / h's
+            self.payload.add(link.segment_id, (t / self.plan.dt_s).astype(int), -model_error)
         link.sq_error += float(error @ error)
         link.sq_model_error += float(model_error @ model_error)
         link.samples += n
@@ -450,7 +457,10 @@ class Coordinator:
         target = np.asarray(self.plan.x_d[target_row], np.float32)
         u_ff = np.zeros(s, np.float32)
         if self.feedforward_table is not None:  # update c aims at row c + 1; the table's row c is for update c
-            values, u_ff = self.feedforward_table[max(target_row - 1, 0)], self.feedforward_u_ff[max(target_row - 1, 0)]
+            row = max(target_row - 1, 0)
+            values, u_ff = self.feedforward_table[row], self.feedforward_u_ff[row]
+            if self.payload is not None:
+                u_ff = u_ff + self.payload.correction(row)
         elif self.mode == "u_c":
             values = self._mirror(m, target)
         else:  # x_d on the wire: within the largest float32 angle the decoder accepts (float32(pi) > pi)
@@ -482,17 +492,6 @@ class Coordinator:
         return [row["segment"] for row in self.summary() if not np.isfinite(row["rms_deg"])]
 
     def summary(self) -> list:
-        rows = []
-        for link in self.links:
-            if link.joins == 0:
-                continue
-            rms = np.sqrt(link.sq_error / link.samples) if link.samples else float("nan")
-            rms_model = np.sqrt(link.sq_model_error / link.samples) if link.samples else float("nan")
-            rows.append({"segment": link.segment_id, "rms_deg": float(np.degrees(rms)),
-                         "model_rms_deg": float(np.degrees(rms_model)), "watchdog_trips": int(link.watchdog_trips),
-                         "setpoints_sent": link.sent, "telemetry_frames": link.telemetry_frames,
-                         "telemetry_lost": int(link.telemetry_lost), "joins": link.joins, "present": link.present,
-                         **{f"law_{k}": getattr(self.laws, k).get(link.segment_id, 0)
-                            for k in ("rewrites", "rewrites_failed")}})
-        return rows
+        """One row per segment that joined (:func:`tentacle.deploy._link.summary_row`)."""
+        return [summary_row(link, self.laws) for link in self.links if link.joins]
 

@@ -158,6 +158,12 @@ def _percentiles(values, qs=(50, 99)) -> dict:
     return {q: (float(np.percentile(values, q)) if values.size else float("nan")) for q in qs}
 
 
+def payload_estimate(coordinator) -> float | None:
+    """The tip payload beyond the described one that the coordinator estimated [kg]
+    (:class:`tentacle.PayloadObserver`), or None where it ran no estimate."""
+    return None if coordinator.payload is None else float(coordinator.payload.estimate_kg)
+
+
 def link_statistics(coordinator: Coordinator, node_stats: list) -> dict:
     """Link figures from the coordinator's view and the nodes' own stats files."""
     sent = sum(link.sent for link in coordinator.links)
@@ -346,7 +352,8 @@ def run_demo(*, segments: int | None = None, duration_s: float = 20.0, out="tent
     node_stats = read_stats(stats_paths, since_ns=started_wall_ns)
     link = link_statistics(coordinator, node_stats)
     link["node_exit_codes"] = codes[:len(groups)] if not sil else codes[:segments]
-    report = {"segments": coordinator.summary(), "link": link, "interrupted": stop.is_set(), "sil": sil,
+    report = {"segments": coordinator.summary(), "link": link, "payload_estimate_kg": payload_estimate(coordinator),
+              "interrupted": stop.is_set(), "sil": sil,
               "firmware": target, "signal": getattr(stop, "signum", None), "duration_s": duration_s,
               "trace": str(trace_path) if trace_path.exists() else None,
               "rrd": str(rrd_path) if rrd and rrd_path.exists() else None}

@@ -106,3 +106,16 @@ class SegmentLink:
         self.role = None  # (setpoint mode, wire version) from its role token; None: not declared
         self.version_error = None  # why its telemetry was refused as another wire version
         self.version_rejects = 0  # telemetry frames of another version in a row
+
+
+def summary_row(link: SegmentLink, laws) -> dict:
+    """A segment's line of the coordinator's summary: its tracking RMS against the plan and
+    against its reference model [deg], its link's counters and its law rewrites (``laws``: the
+    coordinator's :class:`tentacle.deploy._laws.LawKeeper`)."""
+    rms = np.sqrt(link.sq_error / link.samples) if link.samples else float("nan")
+    rms_model = np.sqrt(link.sq_model_error / link.samples) if link.samples else float("nan")
+    return {"segment": link.segment_id, "rms_deg": float(np.degrees(rms)), "model_rms_deg": float(np.degrees(rms_model)),
+            "watchdog_trips": int(link.watchdog_trips), "setpoints_sent": link.sent,
+            "telemetry_frames": link.telemetry_frames, "telemetry_lost": int(link.telemetry_lost), "joins": link.joins,
+            "present": link.present,
+            **{f"law_{k}": getattr(laws, k).get(link.segment_id, 0) for k in ("rewrites", "rewrites_failed")}}

@@ -22,7 +22,15 @@ from .._description_checks import check_feedforward
 from .._plan import default_balance, plan_path
 from .._processes import stop_processes
 from ._coordinator import Coordinator
-from ._demo import TRAJECTORIES, discard_recording, link_statistics, start_recorder, stop_on_signals, wait_for_line
+from ._demo import (
+    TRAJECTORIES,
+    discard_recording,
+    link_statistics,
+    payload_estimate,
+    start_recorder,
+    stop_on_signals,
+    wait_for_line,
+)
 from ._errors import (
     DeployError,
     check_count,
@@ -155,4 +163,5 @@ def run_coordinator(config=None, zenoh_options: transport.ZenohOptions | None = 
             stop_processes(recorder)
             coordinator.close()
     return {"segments": coordinator.summary(), "link": link_statistics(coordinator, []),
+            "payload_estimate_kg": payload_estimate(coordinator),
             "interrupted": stop.is_set(), "signal": getattr(stop, "signum", None)}
