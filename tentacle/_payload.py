@@ -144,6 +144,6 @@ def check_payload_gain(payload_gain, feedforward: str = "two-channel") -> float:
         raise ParameterError("payload_gain", f"payload_gain must lie in [0, {MAX_PAYLOAD_GAIN_PER_S:g}] 1/s, "
                                              f"got {payload_gain!r}")
     if value > 0.0 and feedforward != "two-channel":
-        raise ParameterError("payload_gain", "the payload estimate corrects the second channel: it needs the "
-                                             f"two-channel feedforward, got {feedforward!r}")
+        raise ParameterError("payload_gain", "payload_gain above 0 runs the payload estimate, which corrects the "
+                                             f"second channel: it needs the two-channel feedforward, got {feedforward!r}")
     return value

@@ -8,7 +8,9 @@ whole tentacle's inverse dynamics, :func:`tentacle.plan_channels`, by the descri
 simulate them on the coupled plant (:mod:`tentacle._rollout`) twice in one batch: with
 MRAC (the description's gamma, or ``gamma_paper``) and without it (gamma = 0: the
 inverse-dynamic feedforward alone, theta held at 1). The summary compares their tip
-errors, as RMS over the run after the blend from rest.
+errors, as RMS over the run after the blend from rest; with the coordinator's tip-payload
+estimate (two-channel, ``payload_gain``) it also gives the estimate at the end
+(``payload_estimate_kg``, the MRAC half's median).
 """
 
 from __future__ import annotations
@@ -238,6 +240,8 @@ def run_tentacle_sim(plan: TentacleSimPlan, progress=None) -> TentacleSimResult:
                          duty_saturated=float(np.mean((duty <= segment.DUTY_MIN) | (duty >= segment.DUTY_MAX)))))
     summary = dict(parameters=p, tip_rms_mm=dict(mrac=float(np.median(mrac)), open_loop=float(np.median(open_loop))),
                    segments=rows)
+    if trace.payload_kg is not None:  # the coordinator's tip-payload estimate at the end, the MRAC half's median
+        summary["payload_estimate_kg"] = float(np.median(trace.payload_kg[:batch]))
     if batch > 1:
         summary["tip_rms_mm_distribution"] = dict(mrac=_distribution(mrac), open_loop=_distribution(open_loop),
                                                   mrac_better_fraction=float(np.mean(mrac < open_loop)))

@@ -117,9 +117,12 @@ def test_a_rejected_run_leaves_the_previous_outputs_alone(cli, tmp_path):
     for args in (("--actuators", "4", "--duration", "0"), ("--actuators", "0"), ("--actuators", "4", "--gamma", "nan"),
                  ("--actuators", "4", "--seed", "-1"), ("--duration", "inf"), ("--duration", "1.5"),
                  ("--batch", "0"), ("--segments", "0"), ("--gamma", "-1"), ("--config", str(tmp_path / "none.toml")),
-                 ("--angles-csv", str(tmp_path / "sim.png")), ("--actuators", "4", "--coupling", "full")):
+                 ("--angles-csv", str(tmp_path / "sim.png")), ("--actuators", "4", "--coupling", "full"),
+                 ("--payload-gain", "2"), ("--feedforward", "two-channel", "--payload-gain", "-1")):
         proc = cli("sim", *args, "--out", str(tmp_path))
         assert proc.returncode == 2 and proc.stderr.startswith("tentacle: error: "), (args, proc.stderr)
+        if "--payload-gain" in args:  # the library's payload_gain named by its flag
+            assert proc.stderr.startswith("tentacle: error: --payload-gain"), proc.stderr
     for name in names:
         assert (tmp_path / name).read_bytes() == b"the previous run"
     assert sorted(p.name for p in tmp_path.iterdir()) == list(names)

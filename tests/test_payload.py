@@ -125,6 +125,7 @@ def test_the_sim_runs_the_estimate_on_its_mrac_half_only_and_refuses_it_without_
     assert tentacle.plan_tentacle_sim(**args, feedforward="two-channel").payload is None
     result = tentacle.run_tentacle_sim(sim)
     assert np.all(result.trace.payload_kg[2:] == 0.0) and np.all(np.isfinite(result.trace.payload_kg))
+    assert result.summary["payload_estimate_kg"] == float(np.median(result.trace.payload_kg[:2]))
     for feedforward, gain, why in (("eq9-10", 2.0, "two-channel"), ("two-channel", -1.0, r"\[0, 100\]")):
         with pytest.raises(segment.ParameterError, match=why) as info:
             tentacle.plan_tentacle_sim(**args, feedforward=feedforward, payload_gain=gain)
