@@ -48,7 +48,9 @@ tentacles with a segment at a duty clamp or the moment limit 10 % of the run or 
 beyond what a fabricated segment can hold); ``recovery_s`` ``[p50, p95]`` (payload):
 :func:`tentacle.recovery_time` of the tip error, 1 s moving RMS back within 2x its level before
 the change; the figure-eight rows carry the same measure with no change at the same time as
-``control_recovery_s`` (what the path alone does to it).
+``control_recovery_s`` (what the path alone does to it); ``payload_estimate_kg`` ``[p50, p95]``
+(the coupled rows with ``payload_gain`` above 0): the coordinator's tip-payload estimate at the
+end, beyond the described payload.
 
 ``targets``: figure-eight tip RMS p50 <= 4 mm and p95 <= 8 mm with the best law (the lowest p50)
 and the coupled (two-channel) feedforward; the steps to +30 deg on actuator 3 reached by the
@@ -299,6 +301,8 @@ def _tentacle_rows(tentacle, configs, scenarios, batch, duration_s, held_out_see
         if ff == IDENTIFIED:
             row["identified"] = dict(ident_s=identify[0], iterations=identify[1],
                                      model_rms_deg=_q(fitted.rms_deg), start_model_rms_deg=_q(fitted.start_rms_deg))
+        if trace.payload_kg is not None and ff != "eq9-10":
+            row["payload_estimate_kg"] = _q(trace.payload_kg[c])
         rows.append(_score(row, tentacle, plans[scenario, ff], trace, tips, c, plants,
                            switch_s if "payload" in scenarios else None))
     return rows

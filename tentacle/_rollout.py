@@ -8,6 +8,10 @@ Per 1 kHz tick n, for every segment of every tentacle at once (arrays ``(S, B)``
     m += tick_coupling(geometry, q, q', ...)            (the coupling as an input correction)
     (q, q') = sims.plant_core_step(model, q, q', m)    (exact ZOH core)
 
+With ``payload`` the coordinator's tip-payload estimate runs in the loop too
+(:func:`_coordinated_tick`, :mod:`tentacle._payload`): ``u_ff`` of each update corrected by the
+estimate, which each tick's tracking errors ``x_m - y`` move.
+
 The controllers are :mod:`segment`'s (MRAC on the coordinator's u_c, as a deployed
 segment runs), the plant chain is :mod:`sims`' unchanged, and the coupling is
 :mod:`tentacle._dynamics`. Recording is decimated (40 Hz by default, as the paper logged);

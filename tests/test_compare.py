@@ -78,6 +78,13 @@ def test_every_row_of_the_matrix_asked_for_runs_with_finite_metrics(small):
                        and p["feedforward"] == r["feedforward"])
         assert payload["tip_rms_mm"] != r["tip_rms_mm"] and "control_recovery_s" in r
     assert small.parameters["held_out_seed"] == tentacle.HELD_OUT_SEED
+    # the coordinator's tip-payload estimate runs in the coupled rows only, by default
+    assert small.parameters["payload_gain_per_s"] == tentacle.PAYLOAD_GAIN_DEFAULT > 0.0
+    for r in small.rows:
+        if r["scenario"] in scenarios:
+            assert ("payload_estimate_kg" in r) == (r["feedforward"] == "two-channel"), r
+            if r["feedforward"] == "two-channel":
+                assert _finite(r["payload_estimate_kg"]) and -0.01 <= r["payload_estimate_kg"][0] <= 99.99
 
 
 @pytest.mark.slow
@@ -181,6 +188,7 @@ def test_the_command_prints_one_json_document_with_the_targets(cli, small, tuned
                                           (("--scenarios", "sine,moon"), "--scenarios"),
                                           (("--held-out-seed", "-1"), "--held-out-seed"),
                                           (("--duration", "2"), "--duration"),
+                                          (("--payload-gain", "-1"), "--payload-gain"),
                                           (("--tuned", "/nonexistent/t.toml"), "--tuned: /nonexistent/t.toml")])
 def test_a_bad_flag_value_is_one_line_naming_the_flag(cli, flags, named):
     r = cli("experiment", "compare", *flags)
