@@ -31,8 +31,9 @@ a piecewise-constant-curvature arc. This face re-exports the tentacle body; it d
   :func:`compare_sine`, :func:`compare_steps`, :func:`step_limit_reason`.
 * Tuning the gains by gradient through the coupled closed loop (``tentacle tune``): :func:`tune`,
   :class:`TuneResult`, :func:`tune_problem` (its loss), :data:`TUNED_GAINS`, :func:`minibatches`
-  and :func:`take_tentacles` (its steps' minibatches), :func:`held_out_tip_rms` (a description's
-  two-channel plan scored on other plants).
+  and :func:`take_tentacles` (its steps' minibatches), :func:`part_count` (the parts, one thread
+  each, that a step's batch runs in), :func:`held_out_tip_rms` (a description's two-channel plan
+  scored on other plants).
 * Identifying a tentacle's segments through its coupled model, from one run of it:
   :func:`fit_coupled`, :class:`CoupledFit`, :data:`COUPLED_FIT_FIELDS`, :func:`identify_tentacles`
   (a batch of tentacles run from rest and fitted; :data:`IDENT_S`, :data:`IDENT_ITERATIONS`);
@@ -136,7 +137,7 @@ from ._plan import (
 from ._rollout import TentacleTrace, segment_columns, tentacle_rollout
 from ._tentacle_sim import SIM_CONTROLLERS, TentacleSimPlan, TentacleSimResult, plan_tentacle_sim, run_tentacle_sim
 from ._tune import TuneResult, held_out_tip_rms, minibatches, take_tentacles, tune
-from ._tune_loss import TUNED_GAINS, TuneProblem, tune_problem
+from ._tune_loss import TUNED_GAINS, TuneProblem, part_count, tune_problem
 
 __all__ = [
     "PAYLOAD_GAIN_DEFAULT",
@@ -237,6 +238,7 @@ __all__ = [
     "tune",
     "tune_problem",
     "minibatches",
+    "part_count",
     "take_tentacles",
     "held_out_tip_rms",
     "fit_coupled",

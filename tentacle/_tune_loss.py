@@ -26,19 +26,19 @@ on the description's nominal lumped model, as ``tentacle sim`` does; ``b_m`` ent
 (eq. 9-10), so the plan is made inside the loss, differentiably: ``u_c`` by the coordinator's
 mirror of the reference model (:func:`tentacle.plan_setpoints`' own scan, with the traced
 ``b_m``) and ``u_ff = sat(m*) - u_c``,
-the inverse dynamics ``m*`` not depending on ``b_m`` (planned once, NumPy). The batch is split over the CPU devices
-(one per core) with ``shard_map`` where it divides evenly.
+the inverse dynamics ``m*`` not depending on ``b_m`` (planned once, NumPy). The batch is taken in
+equal parts, one thread per CPU core, all on one single-device program (:func:`part_count`).
 """
 
 from __future__ import annotations
 
+import concurrent.futures
 import functools
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import PartitionSpec as P
 
 import segment
 import sims
@@ -177,26 +177,45 @@ def _shard_loss(z, batch: _Batch, fixed: _Fixed, *, every, n_ticks, plant, check
     return jnp.stack([total, tracking])
 
 
-def _mean_loss(z, batch: _Batch, fixed: _Fixed, **static):
-    """``(loss, tracking)`` [mm^2], the batch split over the CPU devices that divide it."""
-    fn = functools.partial(_shard_loss, **static)
-    n = batch.noise_seeds.shape[1]
-    shards = max(d for d in range(1, len(jax.local_devices()) + 1) if n % d == 0)
-    if shards == 1:
-        parts = fn(z, batch, fixed)
-    else:
-        spec = lambda a: P() if jnp.ndim(a) < 2 else P(*([None] * (jnp.ndim(a) - 1)), "batch")  # noqa: E731
-        mapped = jax.shard_map(lambda z, b, f: fn(z, b, f)[None], mesh=sims.internal.batch_mesh(shards),
-                               in_specs=(P(), jax.tree.map(spec, batch), P()), out_specs=P("batch"), check_vma=False)
-        parts = jnp.mean(mapped(z, batch, fixed), axis=0)
+def _part_loss(z, batch: _Batch, fixed: _Fixed, **static):
+    """``(loss, tracking)`` [mm^2] of one part of the batch."""
+    parts = _shard_loss(z, batch, fixed, **static)
     return parts[0], parts[1]
 
 
 _STATIC = ("every", "n_ticks", "plant", "checkpoint_ticks")
 # Module-level programs, every array an argument: a second problem of the same shapes (a test, a
 # second tune in one process) reuses the traced and compiled programs.
-_loss = jax.jit(_mean_loss, static_argnames=_STATIC)
-_value_and_grad = jax.jit(jax.value_and_grad(_mean_loss, has_aux=True), static_argnames=_STATIC)
+_part_value = jax.jit(_part_loss, static_argnames=_STATIC)
+_part_value_and_grad = jax.jit(jax.value_and_grad(_part_loss, has_aux=True), static_argnames=_STATIC)
+_workers = concurrent.futures.ThreadPoolExecutor(thread_name_prefix="tune-part")
+
+
+def part_count(n: int) -> int:
+    """How many equal parts a batch of ``n`` tentacles is taken in, each in its own thread: the
+    most CPU devices (one per core, :func:`sims.configure_host_devices`) that divide ``n``; 1 on
+    an accelerator, where the threads would only queue."""
+    cores = len(jax.local_devices()) if jax.default_backend() == "cpu" else 1
+    return max(d for d in range(1, cores + 1) if n % d == 0)
+
+
+def _in_parts(program, z, batch: _Batch, fixed: _Fixed, **static):
+    """``program`` (a loss, or its value and gradient) of the whole batch: the mean over
+    :func:`part_count` equal parts along the tentacles, each run in its own thread on the
+    default device, as NumPy. One single-device program serves every part, so it compiles once
+    and without XLA's SPMD partitioner: measured on this 2-core machine, 88 s against 167 s to
+    trace and compile the 16-tentacle gradient split by ``shard_map`` over two CPU devices (whose
+    partitioner alone took 57 s), and a step in 4.3 s against 6.3 s."""
+    n = batch.noise_seeds.shape[1]
+    parts = part_count(n)
+    size = n // parts
+    pieces = [jax.tree.map(lambda a, k=k: a[..., k * size:(k + 1) * size] if np.ndim(a) >= 2 else a, batch)
+              for k in range(parts)]
+    running = [_workers.submit(program, z, piece, fixed, **static) for piece in pieces[1:]]
+    results = [program(z, pieces[0], fixed, **static)] + [r.result() for r in running]
+    return jax.tree.map(lambda *xs: np.mean(np.stack([np.asarray(x) for x in xs]), axis=0), *results)
+
+
 _channels_jit = jax.jit(_channels, static_argnames=("every",))
 
 
@@ -289,8 +308,8 @@ def tune_problem(config=None, *, law: str = "combined", train: int = 64, validat
                    jnp.float32(dt))
     static = dict(every=every, n_ticks=n_ticks, plant=plant,
                   checkpoint_ticks=checkpointing(checkpoint_ticks, step_tentacles or train, n_ticks))
-    value_and_grad = functools.partial(_value_and_grad, fixed=fixed, **static)
-    loss = functools.partial(_loss, fixed=fixed, **static)
+    value_and_grad = functools.partial(_in_parts, _part_value_and_grad, fixed=fixed, **static)
+    loss = functools.partial(_in_parts, _part_value, fixed=fixed, **static)
     channels = functools.partial(_channels_jit, fixed=fixed, every=every)
     train_batch = _batch(tentacle, batch_plants(tentacle, train, seed), seed)
     validation = None

@@ -40,6 +40,24 @@ def test_the_gradient_is_finite_and_nonzero_for_every_tuned_gain(problem):
         assert g.shape == (2,) and np.all(np.isfinite(g)) and np.all(g != 0.0), (name, g)
 
 
+@pytest.mark.slow  # the gradient of the small case (cached between runs; one tentacle a part)
+def test_a_batch_in_parts_is_the_mean_of_its_tentacles(problem):
+    """The batch runs in :func:`tentacle.part_count` equal parts, one thread each (two on this
+    2-core machine): its loss and gradient are the mean of each tentacle's alone."""
+    assert tentacle.part_count(2) == min(2, len(jax.local_devices()))
+    assert tentacle.part_count(3) in (1, 3) and tentacle.part_count(7) in (1, 7)  # parts divide the batch
+    z = _start(problem)
+    (loss, tracking), grads = problem.value_and_grad(z, problem.train)
+    host = jax.tree.map(np.asarray, problem.train)
+    alone = [problem.value_and_grad(z, tentacle.take_tentacles(host, np.array([k]))) for k in (0, 1)]
+    assert float(alone[0][0][0]) != pytest.approx(float(alone[1][0][0]), rel=1e-3)  # two different tentacles
+    assert float(loss) == pytest.approx(np.mean([float(a[0][0]) for a in alone]), rel=1e-5)
+    assert float(tracking) == pytest.approx(np.mean([float(a[0][1]) for a in alone]), rel=1e-5)
+    for name in problem.names:
+        np.testing.assert_allclose(grads[name], np.mean([a[1][name] for a in alone], axis=0), rtol=1e-4, atol=1e-6)
+    assert float(problem.loss(z, problem.train)[0]) == pytest.approx(float(loss), rel=1e-5)
+
+
 def test_the_loss_runs_on_the_plan_tentacle_sim_makes_with_the_traced_bm(problem):
     """b_m enters eq. 9-10: the loss's (u_c, u_ff) are tentacle.plan_channels' for the same b_m,
     at the start and with every b_m raised by 20 %; u_c + u_ff (the inverse, m*) does not move."""
