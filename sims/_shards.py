@@ -8,6 +8,8 @@ last actuator (the copies are dropped afterwards).
 
 from __future__ import annotations
 
+import concurrent.futures
+
 import jax
 import numpy as np
 from jax.sharding import Mesh
@@ -55,6 +57,34 @@ def shard_count(n: int, shards: int | None) -> int:
             raise ValueError(f"shards must be an integer in 1..{devices} (the CPU devices JAX sees), got {shards!r}")
         return min(shards, n)
     return max(1, min(devices, n // MIN_ACTUATORS_PER_SHARD))
+
+
+_part_workers = concurrent.futures.ThreadPoolExecutor(thread_name_prefix="batch-part")
+
+
+def batch_part(tree, k: int, parts: int, min_ndim: int = 1):
+    """Part ``k`` of ``parts`` equal parts of a batch: the last axis of every leaf of at least
+    ``min_ndim`` dimensions sliced (with 1, every leaf but the scalars, as :func:`batch_spec`
+    shards it); the others shared."""
+    def take(leaf):
+        if np.ndim(leaf) < min_ndim:
+            return leaf
+        size = np.shape(leaf)[-1] // parts
+        return leaf[..., k * size:(k + 1) * size]
+
+    return jax.tree.map(take, tree)
+
+
+def run_parts(fn, args_per_part):
+    """``[fn(*args) for args in args_per_part]``, each part in its own thread (the first in
+    this one), so that one single-device program runs every part at once on the cores.
+
+    The alternative, ``shard_map`` over one CPU device per core, compiles an SPMD program:
+    measured on the coupled closed loop's gradient, XLA's SPMD pipeline took 57 s of its 142 s
+    compile, where one single-device program compiled in about 70 s and served both parts,
+    each step 30 % faster (docs/benchmarks.md, 2026-12-25, eighth session)."""
+    running = [_part_workers.submit(fn, *args) for args in args_per_part[1:]]
+    return [fn(*args_per_part[0])] + [r.result() for r in running]
 
 
 def padded_size(n: int, n_shards: int) -> int:

@@ -293,6 +293,12 @@ def _compiled(controller, coupling, switched, setpoint_every, every, capacity, n
     return jax.jit(mapped, donate_argnums=1, compiler_options=options)
 
 
+def _joined(parts):
+    """The parts of a batch (on its last axis) as one array; one part as it is (a device array,
+    or a global one in a job of several processes)."""
+    return parts[0] if len(parts) == 1 else np.concatenate([np.asarray(p) for p in parts], axis=-1)
+
+
 def segment_columns(tree):
     """Per-segment leaves ``(S,)`` as columns ``(S, 1)``, shared by every tentacle of a batch
     (scalars stay scalars): the form :func:`tentacle_rollout` broadcasts to ``(S, B)``."""
@@ -328,8 +334,10 @@ def tentacle_rollout(ctrl_params: segment.ControllerParams, plant_params: sims.P
         setpoints: u_c [duty units], ``(T_c, S)`` or ``(T_c, S, B)``, one row per coordinator
             update, held for ``setpoint_every`` ticks (the last row after the end).
         duration_s: simulated time [s]; ``coupling``: ``full``, ``gravity`` or ``none``.
-        shards: CPU devices to split the tentacles over (default: one per
-            :data:`MIN_TENTACLES_PER_SHARD` tentacles, up to the devices JAX sees). In a
+        shards: equal parts to split the tentacles into, each run in its own thread on one
+            single-device program (default: one per :data:`MIN_TENTACLES_PER_SHARD` tentacles,
+            up to the CPU devices JAX sees, one per core; a part count that does not divide
+            ``B`` runs one part). In a
             multi-process job (:mod:`sims._distributed`) the tentacles are split over every
             device of every process (``B`` must be a multiple of their number) and the
             trace is gathered, whole, on every process.
@@ -428,15 +436,23 @@ def tentacle_rollout(ctrl_params: segment.ControllerParams, plant_params: sims.P
         chunk_blocks = max(1, min(chunk_blocks, int(round(check_positive("chunk_s", chunk_s) / (every * dt)))))
     plan = sims.internal.chunk_plan(n_ticks, every, chunk_blocks)
     capacity = sims.internal.plan_capacity(plan, n_seg * n_batch)  # one program for the whole run, as sims.rollout
+    # One process: the parts run in threads on one single-device program (sims.internal.run_parts);
+    # a job of several processes: one program partitioned over every device of every process.
+    parts = n_shards if processes == 1 else 1
     run = _compiled(controller, coupling, pwm == "switched", int(setpoint_every), every, capacity,
-                    n_shards, treedef, ndims, processes)
+                    1 if processes == 1 else n_shards, treedef, ndims, processes)
+    fixed_parts, carries = [fixed], [carry]  # a job's global arrays stay whole
+    if parts > 1:
+        fixed_parts = [sims.internal.batch_part(fixed, k, parts) for k in range(parts)]
+        carries = [sims.internal.batch_part(carry, k, parts) for k in range(parts)]
     pieces, done = [], 0
     for n_blocks, last_ticks in plan:
         counts = (np.int32(n_blocks), np.int32(last_ticks))
         if processes > 1:
             counts = sims.internal.distributed.to_global(counts, sims.internal.batch_mesh(n_shards), (P(), P()))
-        carry, records = run(fixed, carry, counts)
-        pieces.append(records)
+        outs = sims.internal.run_parts(run, [(f, c, counts) for f, c in zip(fixed_parts, carries)])
+        carries = [c for c, _ in outs]
+        pieces.append(tuple(_joined([r[k] for _, r in outs]) for k in range(len(RECORDED))))
         done += every * (n_blocks - 1) + last_ticks
         if progress is not None:
             progress(done * dt, n_ticks * dt)
@@ -445,7 +461,7 @@ def tentacle_rollout(ctrl_params: segment.ControllerParams, plant_params: sims.P
     fields = [np.concatenate([np.asarray(p[k]) for p in pieces], axis=0)[:total_blocks] for k in range(len(RECORDED))]
     estimate = None
     if payload is not None:
-        estimate = carry[1][0] if processes == 1 else sims.internal.distributed.gather(carry[1][0])
-        estimate = np.asarray(estimate, float)
+        estimate = _joined([c[1][0] for c in carries])
+        estimate = np.asarray(estimate if processes == 1 else sims.internal.distributed.gather(estimate), float)
     return TentacleTrace(np.arange(fields[0].shape[0]) * every * dt, *fields, n_ticks=n_ticks, dt=dt,
                          record_every=every, payload_kg=estimate)

@@ -32,7 +32,6 @@ equal parts, one thread per CPU core, all on one single-device program (:func:`p
 
 from __future__ import annotations
 
-import concurrent.futures
 import functools
 from typing import NamedTuple
 
@@ -188,7 +187,6 @@ _STATIC = ("every", "n_ticks", "plant", "checkpoint_ticks")
 # second tune in one process) reuses the traced and compiled programs.
 _part_value = jax.jit(_part_loss, static_argnames=_STATIC)
 _part_value_and_grad = jax.jit(jax.value_and_grad(_part_loss, has_aux=True), static_argnames=_STATIC)
-_workers = concurrent.futures.ThreadPoolExecutor(thread_name_prefix="tune-part")
 
 
 def part_count(n: int) -> int:
@@ -201,18 +199,14 @@ def part_count(n: int) -> int:
 
 def _in_parts(program, z, batch: _Batch, fixed: _Fixed, **static):
     """``program`` (a loss, or its value and gradient) of the whole batch: the mean over
-    :func:`part_count` equal parts along the tentacles, each run in its own thread on the
-    default device, as NumPy. One single-device program serves every part, so it compiles once
-    and without XLA's SPMD partitioner: measured on this 2-core machine, 88 s against 167 s to
-    trace and compile the 16-tentacle gradient split by ``shard_map`` over two CPU devices (whose
-    partitioner alone took 57 s), and a step in 4.3 s against 6.3 s."""
-    n = batch.noise_seeds.shape[1]
-    parts = part_count(n)
-    size = n // parts
-    pieces = [jax.tree.map(lambda a, k=k: a[..., k * size:(k + 1) * size] if np.ndim(a) >= 2 else a, batch)
-              for k in range(parts)]
-    running = [_workers.submit(program, z, piece, fixed, **static) for piece in pieces[1:]]
-    results = [program(z, pieces[0], fixed, **static)] + [r.result() for r in running]
+    :func:`part_count` equal parts along the tentacles, each in its own thread on one
+    single-device program (:func:`sims.internal.run_parts`; the gravity vector ``(3,)`` shared), as
+    NumPy. Measured on this 2-core
+    machine: 88 s against 167 s to trace and compile the 16-tentacle gradient split by
+    ``shard_map`` over two CPU devices, and a step in 4.3 s against 6.3 s."""
+    parts = part_count(batch.noise_seeds.shape[1])
+    results = sims.internal.run_parts(lambda piece: program(z, piece, fixed, **static),
+                                      [(sims.internal.batch_part(batch, k, parts, min_ndim=2),) for k in range(parts)])
     return jax.tree.map(lambda *xs: np.mean(np.stack([np.asarray(x) for x in xs]), axis=0), *results)
 
 
