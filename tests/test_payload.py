@@ -130,3 +130,29 @@ def test_the_sim_runs_the_estimate_on_its_mrac_half_only_and_refuses_it_without_
         with pytest.raises(segment.ParameterError, match=why) as info:
             tentacle.plan_tentacle_sim(**args, feedforward=feedforward, payload_gain=gain)
         assert info.value.parameter == "payload_gain"
+
+
+def test_a_batch_in_parts_runs_as_one_program_does():
+    """``shards=2``: the tentacles in two parts, one thread each on one single-device program,
+    each part's carry (the payload estimate with it) kept across the chunks; the records and the
+    estimate are the one-part run's (float32 rounding aside), tentacle for tentacle."""
+    t, plan = _plan(segments=2, duration_s=2.0)
+    u_c, u_ff = tentacle.plan_channels(t.controllers.model, tentacle.model_geometry(t), t.plants, plan.x_d, 10, DT,
+                                       feedforward="two-channel")
+    b, s = 4, len(t.lengths_m)
+    adaptation = tentacle.payload_adaptation(t, plan.x_d, 10, DT)._replace(
+        gain=np.array([0.0, 2.0, 4.0, 8.0], np.float32))
+    a1 = np.broadcast_to(np.asarray(t.plants.a1)[:, None], (s, b))
+    heavy = tentacle.geometry(t.lengths_m[:, None], t.twists_rad[:, None], np.broadcast_to(t.masses_kg[:, None], (s, b)),
+                              np.array([1.0, 2.0, 3.0, 2.0]) * t.tip_payload_kg, t.stiffness_nm_per_rad[:, None], a1,
+                              t.gravity_m_s2)
+    runs = [tentacle.tentacle_rollout(tentacle.segment_columns(t.controllers), tentacle.segment_columns(t.plants), heavy,
+                                      u_c, 10, 2.0, coupling="full", feedforward=u_ff, controller=segment.adaptive_mrac(),
+                                      payload=adaptation, chunk_s=0.5, shards=shards, seed=3)
+            for shards in (1, 2)]
+    one, two = runs
+    assert one.q.shape == two.q.shape == (one.t.size, s, b) and one.payload_kg.shape == two.payload_kg.shape == (b,)
+    assert np.ptp(one.payload_kg) > 0.0  # the tentacles differ, so a part put in another's place would show
+    for field in ("q", "x_m", "u_c", "duty", "theta"):
+        np.testing.assert_allclose(getattr(two, field), getattr(one, field), rtol=1e-4, atol=1e-5, err_msg=field)
+    np.testing.assert_allclose(two.payload_kg, one.payload_kg, rtol=1e-4, atol=1e-7)
