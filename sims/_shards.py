@@ -81,8 +81,9 @@ def run_parts(fn, args_per_part):
 
     The alternative, ``shard_map`` over one CPU device per core, compiles an SPMD program:
     measured on the coupled closed loop's gradient, XLA's SPMD pipeline took 57 s of its 142 s
-    compile, where one single-device program compiled in about 70 s and served both parts,
-    each step 30 % faster (docs/benchmarks.md, 2026-12-25, eighth session)."""
+    compile; one single-device program was traced and compiled in 88 s against 167 s, served
+    both parts, and ran each step 30 % faster (docs/benchmarks.md, 2026-12-25, eighth session).
+    On CPU only: on an accelerator the threads would queue on its one device."""
     running = [_part_workers.submit(fn, *args) for args in args_per_part[1:]]
     return [fn(*args_per_part[0])] + [r.result() for r in running]
 

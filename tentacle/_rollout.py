@@ -334,10 +334,11 @@ def tentacle_rollout(ctrl_params: segment.ControllerParams, plant_params: sims.P
         setpoints: u_c [duty units], ``(T_c, S)`` or ``(T_c, S, B)``, one row per coordinator
             update, held for ``setpoint_every`` ticks (the last row after the end).
         duration_s: simulated time [s]; ``coupling``: ``full``, ``gravity`` or ``none``.
-        shards: equal parts to split the tentacles into, each run in its own thread on one
-            single-device program (default: one per :data:`MIN_TENTACLES_PER_SHARD` tentacles,
-            up to the CPU devices JAX sees, one per core; a part count that does not divide
-            ``B`` runs one part). In a
+        shards: equal parts to split the tentacles into (default: one per
+            :data:`MIN_TENTACLES_PER_SHARD` tentacles, up to the devices JAX sees; a count that
+            does not divide ``B`` runs one part). On CPU each part runs in its own thread on one
+            single-device program (one device per core); on accelerators the parts are the
+            devices, under ``shard_map``. In a
             multi-process job (:mod:`sims._distributed`) the tentacles are split over every
             device of every process (``B`` must be a multiple of their number) and the
             trace is gathered, whole, on every process.
@@ -436,11 +437,12 @@ def tentacle_rollout(ctrl_params: segment.ControllerParams, plant_params: sims.P
         chunk_blocks = max(1, min(chunk_blocks, int(round(check_positive("chunk_s", chunk_s) / (every * dt)))))
     plan = sims.internal.chunk_plan(n_ticks, every, chunk_blocks)
     capacity = sims.internal.plan_capacity(plan, n_seg * n_batch)  # one program for the whole run, as sims.rollout
-    # One process: the parts run in threads on one single-device program (sims.internal.run_parts);
-    # a job of several processes: one program partitioned over every device of every process.
-    parts = n_shards if processes == 1 else 1
+    # One process on CPU: the parts run in threads on one single-device program (sims.internal.run_parts);
+    # accelerators, and a job of several processes: one program partitioned over the devices.
+    threaded = processes == 1 and jax.default_backend() == "cpu"
+    parts = n_shards if threaded else 1
     run = _compiled(controller, coupling, pwm == "switched", int(setpoint_every), every, capacity,
-                    1 if processes == 1 else n_shards, treedef, ndims, processes)
+                    1 if threaded else n_shards, treedef, ndims, processes)
     fixed_parts, carries = [fixed], [carry]  # a job's global arrays stay whole
     if parts > 1:
         fixed_parts = [sims.internal.batch_part(fixed, k, parts) for k in range(parts)]
