@@ -75,6 +75,13 @@ def batch_part(tree, k: int, parts: int, min_ndim: int = 1):
     return jax.tree.map(take, tree)
 
 
+def threaded_parts() -> bool:
+    """Whether a batch's parts run in threads (:func:`run_parts`): in one process on CPU. On an
+    accelerator the threads would queue on its device, and a job of several processes runs one
+    program partitioned over every process's devices."""
+    return jax.process_count() == 1 and jax.default_backend() == "cpu"
+
+
 def run_parts(fn, args_per_part):
     """``[fn(*args) for args in args_per_part]``, each part in its own thread (the first in
     this one), so that one single-device program runs every part at once on the cores.
@@ -83,7 +90,7 @@ def run_parts(fn, args_per_part):
     measured on the coupled closed loop's gradient, XLA's SPMD pipeline took 57 s of its 142 s
     compile; one single-device program was traced and compiled in 88 s against 167 s, served
     both parts, and ran each step 30 % faster (docs/benchmarks.md, 2026-12-25, eighth session).
-    On CPU only: on an accelerator the threads would queue on its one device."""
+    Where it applies: :func:`threaded_parts`."""
     running = [_part_workers.submit(fn, *args) for args in args_per_part[1:]]
     return [fn(*args_per_part[0])] + [r.result() for r in running]
 

@@ -9,8 +9,9 @@ beyond its public API, as ``equinox.internal`` is for equinox. Not for users.
   before a run allocates (the tentacle's rollout and the deploy commands check the same way).
 * :func:`batch_mesh`: the one-axis mesh a rollout splits its batch over (across processes in a job).
 * :func:`padded_size`: the batch a rollout of N actuators runs (small ones padded to a power of two).
-* :func:`batch_part`, :func:`run_parts`: a batch in equal parts, each run in its own thread on one
-  single-device program (the tentacle's rollout and tune's gradient, instead of ``shard_map``).
+* :func:`batch_part`, :func:`run_parts`, :func:`threaded_parts`: a batch in equal parts, each
+  run in its own thread on one single-device program (the tentacle's rollout and tune's
+  gradient, instead of ``shard_map``).
 * :func:`chunk_plan`, :func:`chunk_capacity`, :func:`plan_capacity`: how a run is cut into
   chunks that one compiled program runs (the tentacle rollout cuts its runs the same way).
 * :mod:`distributed`: the pieces a rollout needs to run on the global mesh of a
@@ -29,7 +30,7 @@ from . import _numpy_baseline as numpy_baseline
 from ._chunks import chunk_capacity, chunk_plan, plan_capacity
 from ._closed_loop import CHECKPOINT_TICKS, as_dtype, batch_seeds, check_static, loop_dtype, positive_int, scan_ticks
 from ._rollout import CPU_COMPILER_OPTIONS, available_memory_bytes, noise_seeds, prepare
-from ._shards import batch_mesh, batch_part, padded_size, run_parts
+from ._shards import batch_mesh, batch_part, padded_size, run_parts, threaded_parts
 
 __all__ = [
     "CHECKPOINT_TICKS",
@@ -52,4 +53,5 @@ __all__ = [
     "prepare",
     "run_parts",
     "scan_ticks",
+    "threaded_parts",
 ]

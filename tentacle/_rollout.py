@@ -439,7 +439,7 @@ def tentacle_rollout(ctrl_params: segment.ControllerParams, plant_params: sims.P
     capacity = sims.internal.plan_capacity(plan, n_seg * n_batch)  # one program for the whole run, as sims.rollout
     # One process on CPU: the parts run in threads on one single-device program (sims.internal.run_parts);
     # accelerators, and a job of several processes: one program partitioned over the devices.
-    threaded = processes == 1 and jax.default_backend() == "cpu"
+    threaded = sims.internal.threaded_parts()
     parts = n_shards if threaded else 1
     run = _compiled(controller, coupling, pwm == "switched", int(setpoint_every), every, capacity,
                     1 if threaded else n_shards, treedef, ndims, processes)

@@ -156,8 +156,8 @@ def _channels(z, fixed: _Fixed, every: int):
     return u_c, fixed.m_star - u_c
 
 
-def _shard_loss(z, batch: _Batch, fixed: _Fixed, *, every, n_ticks, plant, checkpoint_ticks):
-    """``[loss, tracking]`` [mm^2] of one batch (the module docstring's loss)."""
+def _part_loss(z, batch: _Batch, fixed: _Fixed, *, every, n_ticks, plant, checkpoint_ticks):
+    """``(loss, tracking)`` [mm^2] of one part of the batch (the module docstring's loss)."""
     columns = fixed.columns
     value = {k: jnp.exp(v) for k, v in z.items()}
     model = columns.model._replace(bm=value["bm"][:, None]) if "bm" in value else columns.model
@@ -173,13 +173,7 @@ def _shard_loss(z, batch: _Batch, fixed: _Fixed, *, every, n_ticks, plant, check
     theta = jnp.mean((out.theta - columns.theta_init[None]) ** 2)
     excess = jnp.maximum(jnp.abs(out.duty - segment.DUTY_CENTER) - DUTY_MARGIN, 0.0)
     total = tracking + THETA_WEIGHT * theta + DUTY_WEIGHT * jnp.mean(excess**2)
-    return jnp.stack([total, tracking])
-
-
-def _part_loss(z, batch: _Batch, fixed: _Fixed, **static):
-    """``(loss, tracking)`` [mm^2] of one part of the batch."""
-    parts = _shard_loss(z, batch, fixed, **static)
-    return parts[0], parts[1]
+    return total, tracking
 
 
 _STATIC = ("every", "n_ticks", "plant", "checkpoint_ticks")
@@ -191,19 +185,19 @@ _part_value_and_grad = jax.jit(jax.value_and_grad(_part_loss, has_aux=True), sta
 
 def part_count(n: int) -> int:
     """How many equal parts a batch of ``n`` tentacles is taken in, each in its own thread: the
-    most CPU devices (one per core, :func:`sims.configure_host_devices`) that divide ``n``; 1 on
-    an accelerator, where the threads would only queue."""
-    cores = len(jax.local_devices()) if jax.default_backend() == "cpu" else 1
+    most CPU devices (one per core, :func:`sims.configure_host_devices`) that divide ``n``; 1 where
+    parts do not run in threads (:func:`sims.internal.threaded_parts`: an accelerator)."""
+    cores = len(jax.local_devices()) if sims.internal.threaded_parts() else 1
     return max(d for d in range(1, cores + 1) if n % d == 0)
 
 
 def _in_parts(program, z, batch: _Batch, fixed: _Fixed, **static):
     """``program`` (a loss, or its value and gradient) of the whole batch: the mean over
     :func:`part_count` equal parts along the tentacles, each in its own thread on one
-    single-device program (:func:`sims.internal.run_parts`; the gravity vector ``(3,)`` shared), as
-    NumPy. Measured on this 2-core
-    machine: 88 s against 167 s to trace and compile the 16-tentacle gradient split by
-    ``shard_map`` over two CPU devices, and a step in 4.3 s against 6.3 s."""
+    single-device program (:func:`sims.internal.run_parts`; the gravity vector ``(3,)`` shared),
+    as NumPy. Measured on this 2-core machine: 88 s against 167 s to trace and compile the
+    16-tentacle gradient split by ``shard_map`` over two CPU devices, and a step in 4.3 s
+    against 6.3 s."""
     parts = part_count(batch.noise_seeds.shape[1])
     results = sims.internal.run_parts(lambda piece: program(z, piece, fixed, **static),
                                       [(sims.internal.batch_part(batch, k, parts, min_ndim=2),) for k in range(parts)])
